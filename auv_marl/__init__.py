@@ -1,0 +1,40 @@
+"""auv-marl: a PettingZoo formation of Fossen 6-DOF AUVs where every control update and broadcast
+costs something.
+
+    >>> import auv_marl
+    >>> env = auv_marl.parallel_env("paper_wc1")
+    >>> obs, infos = env.reset(seed=0)
+"""
+
+from __future__ import annotations
+
+from .env import INFO_KEYS, FormationEnv
+from .layout import ObsLayout
+from .scenarios import Scenario, ScenarioError, list_scenarios, load_scenario
+from .vehicles import Vehicle, bluerov2_heavy
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "FormationEnv", "parallel_env", "env", "raw_env", "Scenario", "ScenarioError", "load_scenario",
+    "list_scenarios", "ObsLayout", "INFO_KEYS", "Vehicle", "bluerov2_heavy", "__version__",
+]
+
+
+def parallel_env(scenario="paper_wc1", render_mode=None, max_cycles=None) -> FormationEnv:
+    """The PettingZoo parallel environment (the native form)."""
+    return FormationEnv(scenario, render_mode=render_mode, max_cycles=max_cycles)
+
+
+def raw_env(scenario="paper_wc1", render_mode=None, max_cycles=None):
+    """The AEC form without the order-enforcing wrapper."""
+    from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+
+    return parallel_to_aec_wrapper(parallel_env(scenario, render_mode, max_cycles))
+
+
+def env(scenario="paper_wc1", render_mode=None, max_cycles=None):
+    """The AEC form (``parallel_to_aec``, which adds PettingZoo's order-enforcing wrapper)."""
+    from pettingzoo.utils.conversions import parallel_to_aec
+
+    return parallel_to_aec(parallel_env(scenario, render_mode, max_cycles))

@@ -1,0 +1,563 @@
+"""Acoustic broadcast channel between the vehicles of a formation.
+
+A triggered agent broadcasts a fixed-layout packet (its own state and a time
+stamp).  Every listener that listens to that sender on the *listening graph*
+receives it after a delay (``1 + delay_steps`` control steps plus an optional
+random jitter), unless the delivery is lost or the listener is out of range at
+send time.  Each listener keeps, per sender, the last (newest by time stamp)
+packet it has received.
+
+All state lives on the edge list of the listening graph, so a "leader" graph
+costs O(N) memory and work, not O(N^2).  The per-step path (:meth:`transmit`,
+:meth:`deliver`, :meth:`latest_from`, :meth:`neighbour_table`) is vectorised.
+
+Step contract
+-------------
+``deliver(step)`` must be called for every control step ``step`` at which
+packets may arrive, and before ``transmit(step)`` of the same step.  Both usual
+env orders satisfy this::
+
+    transmit(k); deliver(k + 1); observe(k + 1)      # or
+    deliver(k); observe(k); transmit(k)
+
+A packet sent at step ``k`` is available after ``deliver(k + 1 + delay_steps +
+jitter)``.  If a ring-buffer slot still holds undelivered packets when
+``transmit`` needs it, a :class:`RuntimeError` is raised rather than silently
+mixing arrival steps.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "PACKET_SIZE",
+    "PKT_SENDER",
+    "PKT_POS",
+    "PKT_VEL",
+    "PKT_ACC",
+    "PKT_PSI",
+    "PKT_STAMP",
+    "GRAPHS",
+    "make_packets",
+    "ChannelConfig",
+    "listening_graph",
+    "AcousticChannel",
+]
+
+# --------------------------------------------------------------------------
+# Packet layout
+# --------------------------------------------------------------------------
+PACKET_SIZE: int = 12
+"""Length of one packet (float64 entries)."""
+PKT_SENDER: int = 0
+"""Index of the sender id (agent index, stored as a float)."""
+PKT_POS: slice = slice(1, 4)
+"""NED position of the sender (m)."""
+PKT_VEL: slice = slice(4, 7)
+"""NED velocity of the sender (m/s)."""
+PKT_ACC: slice = slice(7, 10)
+"""NED acceleration of the sender (m/s^2)."""
+PKT_PSI: int = 10
+"""Heading psi of the sender (rad)."""
+PKT_STAMP: int = 11
+"""Send time stamp (s)."""
+
+GRAPHS: tuple[str, ...] = ("leader", "leader+neighbours", "all")
+"""Accepted values of :attr:`ChannelConfig.graph`."""
+
+LEADER: int = 0
+"""Index of the leader agent."""
+
+
+def make_packets(
+    ids: np.ndarray,
+    pos: np.ndarray,
+    vel: np.ndarray,
+    acc: np.ndarray,
+    psi: np.ndarray,
+    stamp: float,
+) -> np.ndarray:
+    """Assemble ``(N, PACKET_SIZE)`` packets from per-agent state.
+
+    Parameters
+    ----------
+    ids : (N,) agent ids.
+    pos, vel, acc : (N, 3) NED position (m), velocity (m/s), acceleration (m/s^2).
+    psi : (N,) heading (rad).
+    stamp : send time (s), the same for every packet.
+    """
+    ids = np.asarray(ids, dtype=np.float64)
+    if ids.ndim != 1:
+        raise ValueError(f"make_packets: ids must have shape (N,), got {ids.shape}")
+    n = ids.shape[0]
+    out = np.empty((n, PACKET_SIZE), dtype=np.float64)
+    for name, arr, sl in (("pos", pos, PKT_POS), ("vel", vel, PKT_VEL), ("acc", acc, PKT_ACC)):
+        arr = np.asarray(arr, dtype=np.float64)
+        if arr.shape != (n, 3):
+            raise ValueError(f"make_packets: {name} must have shape ({n}, 3), got {arr.shape}")
+        out[:, sl] = arr
+    psi = np.asarray(psi, dtype=np.float64)
+    if psi.shape != (n,):
+        raise ValueError(f"make_packets: psi must have shape ({n},), got {psi.shape}")
+    if np.ndim(stamp) != 0:
+        raise ValueError(f"make_packets: stamp must be a scalar (s), got shape {np.shape(stamp)}")
+    out[:, PKT_SENDER] = ids
+    out[:, PKT_PSI] = psi
+    out[:, PKT_STAMP] = float(stamp)
+    return out
+
+
+# --------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------
+def _as_count(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"ChannelConfig.{name} must be an integer, got {value!r}")
+    value = int(value)
+    if value < 0:
+        raise ValueError(f"ChannelConfig.{name} must be >= 0, got {value}")
+    return value
+
+
+def _as_real(name: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"ChannelConfig.{name} must be a real number, got {value!r}")
+    value = float(value)
+    if math.isnan(value):
+        raise ValueError(f"ChannelConfig.{name} must not be NaN")
+    return value
+
+
+@dataclass(frozen=True)
+class ChannelConfig:
+    """Parameters of the acoustic channel.  The default is an ideal channel."""
+
+    delay_steps: int = 0
+    """Extra delivery delay in control steps (>= 0). 0: a packet sent at step
+    k is available at step k + 1."""
+
+    delay_jitter_steps: int = 0
+    """If > 0, each (listener, sender) delivery gets an extra uniform random
+    integer delay in [0, delay_jitter_steps] control steps."""
+
+    loss_prob: float = 0.0
+    """Independent probability that one delivery is lost, in [0, 1)."""
+
+    max_range: float = math.inf
+    """Acoustic range (m), > 0; a listener farther than this from the sender at
+    send time receives nothing. ``inf`` means unlimited."""
+
+    graph: str = "leader"
+    """Listening graph, one of :data:`GRAPHS`: "leader" (followers listen to
+    the leader), "leader+neighbours" (followers listen to the leader and every
+    other follower), "all" (everyone listens to everyone else)."""
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "delay_steps", _as_count("delay_steps", self.delay_steps))
+        set_(self, "delay_jitter_steps", _as_count("delay_jitter_steps", self.delay_jitter_steps))
+        p = _as_real("loss_prob", self.loss_prob)
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"ChannelConfig.loss_prob must be in [0, 1), got {p}")
+        set_(self, "loss_prob", p)
+        r = _as_real("max_range", self.max_range)
+        if not r > 0.0:
+            raise ValueError(f"ChannelConfig.max_range must be > 0 (m), got {r}")
+        set_(self, "max_range", r)
+        if self.graph not in GRAPHS:
+            raise ValueError(f"ChannelConfig.graph must be one of {GRAPHS}, got {self.graph!r}")
+
+    @property
+    def ideal(self) -> bool:
+        """True when there is no extra delay, no loss and unlimited range."""
+        return (
+            self.delay_steps == 0
+            and self.delay_jitter_steps == 0
+            and self.loss_prob == 0.0
+            and math.isinf(self.max_range)
+        )
+
+
+# --------------------------------------------------------------------------
+# Listening graph
+# --------------------------------------------------------------------------
+def listening_graph(n_agents: int, graph: str) -> np.ndarray:
+    """Edges ``(E, 2)`` of ``(listener, sender)``, no self loops, sorted
+    lexicographically by listener then sender.
+
+    "leader": E = N - 1; "leader+neighbours": E = (N - 1)^2; "all": E = N(N - 1).
+    """
+    if isinstance(n_agents, bool) or not isinstance(n_agents, numbers.Integral) or n_agents < 1:
+        raise ValueError(f"n_agents must be a positive integer, got {n_agents!r}")
+    n = int(n_agents)
+    if graph == "leader":
+        listeners = np.arange(1, n, dtype=np.int64)
+        return np.stack([listeners, np.zeros_like(listeners)], axis=1)
+    if graph not in GRAPHS:
+        raise ValueError(f"graph must be one of {GRAPHS}, got {graph!r}")
+    listener, sender = np.divmod(np.arange(n * n, dtype=np.int64), n)
+    keep = listener != sender
+    if graph == "leader+neighbours":
+        keep &= listener != LEADER
+    return np.stack([listener[keep], sender[keep]], axis=1)
+
+
+# --------------------------------------------------------------------------
+# Channel
+# --------------------------------------------------------------------------
+class AcousticChannel:
+    """Stateful broadcast channel over the edges of a listening graph.
+
+    Owned and mutated by the env.  Picklable (plain numpy state).  All
+    randomness comes from the ``rng`` passed to :meth:`transmit`.
+
+    State (per edge ``e = (listener, sender)``):
+
+    * ``last[e]`` -- last packet the listener received from the sender;
+    * ``has[e]`` -- whether any packet has been received on that edge;
+    * a ring buffer of ``delay_steps + delay_jitter_steps + 1`` slots of
+      pending packets ``(E, PACKET_SIZE)`` plus a mask, indexed by arrival
+      step modulo the number of slots.
+    """
+
+    def __init__(self, config: ChannelConfig, n_agents: int) -> None:
+        if not isinstance(config, ChannelConfig):
+            raise ValueError(f"config must be a ChannelConfig, got {type(config).__name__}")
+        self.config = config
+        self._edges = listening_graph(n_agents, config.graph)
+        self.n_agents = int(n_agents)
+        self.n_edges = int(self._edges.shape[0])
+        self.n_slots = config.delay_steps + config.delay_jitter_steps + 1
+
+        self._lst = np.ascontiguousarray(self._edges[:, 0])
+        self._snd = np.ascontiguousarray(self._edges[:, 1])
+        # Edges grouped by sender (CSR) for latest_from.
+        self._by_sender = np.argsort(self._snd, kind="stable")
+        self._sender_ptr = np.zeros(self.n_agents + 1, dtype=np.int64)
+        np.cumsum(np.bincount(self._snd, minlength=self.n_agents), out=self._sender_ptr[1:])
+        # Edges whose sender is not the leader, laid out as a padded
+        # (listener, column) table for neighbour_table; columns follow sender
+        # order (edges are sorted by listener, then sender).
+        nb = np.flatnonzero(self._snd != LEADER)
+        nb_lst = self._lst[nb]
+        counts = np.bincount(nb_lst, minlength=self.n_agents)
+        width = int(counts.max()) if nb.size else 0
+        col = np.arange(nb.size) - (np.cumsum(counts) - counts)[nb_lst]
+        self._nb_edges = nb
+        self._nb_lst = nb_lst
+        self._nb_width = width
+        self._nb_flat = nb_lst * width + col
+        self._nb_table = np.zeros(self.n_agents * width, dtype=np.int64)
+        self._nb_table[self._nb_flat] = nb
+        self._nb_table = self._nb_table.reshape(self.n_agents, width)
+        self._nb_row_offset = np.arange(0, self.n_agents * width, max(width, 1))[:, None]
+        self._all_from_leader = bool(self.n_edges > 0 and not nb.size)
+
+        self._delay = 1 + config.delay_steps
+        self._jitter = config.delay_jitter_steps
+        self._loss = config.loss_prob
+        self._range2 = config.max_range**2 if math.isfinite(config.max_range) else None
+        self._n_draws = int(config.loss_prob > 0.0) + int(config.delay_jitter_steps > 0)
+        self._jitter_offsets = np.arange(config.delay_jitter_steps + 1, dtype=np.int64)
+        self._edge_ids = np.arange(self._edges.shape[0], dtype=np.int64)
+
+        e = self.n_edges
+        self._last = np.zeros((e, PACKET_SIZE), dtype=np.float64)
+        self._has = np.zeros(e, dtype=bool)
+        self._pend = np.zeros((self.n_slots, e, PACKET_SIZE), dtype=np.float64)
+        self._pmask = np.zeros((self.n_slots, e), dtype=bool)
+        # Arrival step held by each slot, -1 when the slot is empty.
+        self._slot_step = np.full(self.n_slots, -1, dtype=np.int64)
+
+    # ----------------------------------------------------------------- views
+    @property
+    def edges(self) -> np.ndarray:
+        """(E, 2) int ``(listener, sender)`` edges (read-only view)."""
+        return _ro(self._edges)
+
+    @property
+    def listeners(self) -> np.ndarray:
+        """(E,) listener of each edge (read-only view)."""
+        return _ro(self._lst)
+
+    @property
+    def senders(self) -> np.ndarray:
+        """(E,) sender of each edge (read-only view)."""
+        return _ro(self._snd)
+
+    @property
+    def last(self) -> np.ndarray:
+        """(E, PACKET_SIZE) last packet received on each edge (read-only view;
+        zeros where ``has`` is False)."""
+        return _ro(self._last)
+
+    @property
+    def has(self) -> np.ndarray:
+        """(E,) bool, whether each edge has received any packet (read-only view)."""
+        return _ro(self._has)
+
+    @property
+    def n_pending(self) -> int:
+        """Number of packets in flight."""
+        return int(np.count_nonzero(self._pmask))
+
+    # ------------------------------------------------------------ lifecycle
+    def reset(self) -> None:
+        """Forget every received and pending packet."""
+        self._last.fill(0.0)
+        self._has.fill(False)
+        self._pend.fill(0.0)
+        self._pmask.fill(False)
+        self._slot_step.fill(-1)
+
+    def transmit(
+        self,
+        step: int,
+        sent: np.ndarray,
+        packets: np.ndarray,
+        positions: np.ndarray,
+        rng: np.random.Generator,
+    ) -> int:
+        """Broadcast the packets of the agents with ``sent`` True at ``step``.
+
+        Every edge whose sender sent is scheduled for delivery at
+        ``step + 1 + delay_steps + jitter`` unless it is lost (probability
+        ``loss_prob``) or the listener is farther than ``max_range`` from the
+        sender (measured between ``positions`` at send time).  When loss or
+        jitter is enabled, one ``rng.random`` call draws a uniform per sending
+        edge for each (loss first, then jitter as ``floor(u * (J + 1))``), so
+        the draws do not depend on positions.  If an edge already has a
+        pending packet arriving at the same step, the newer time stamp wins.
+
+        Returns the number of deliveries scheduled.
+        """
+        n = self.n_agents
+        sent = np.asarray(sent, dtype=bool)
+        packets = np.asarray(packets, dtype=np.float64)
+        if sent.shape != (n,):
+            raise ValueError(f"transmit: sent must have shape ({n},), got {sent.shape}")
+        if packets.shape != (n, PACKET_SIZE):
+            raise ValueError(
+                f"transmit: packets must have shape ({n}, {PACKET_SIZE}), got {packets.shape}"
+            )
+        if not self.n_edges:
+            return 0
+        if self._all_from_leader:
+            if not sent[LEADER]:
+                return 0
+            idx = None  # every edge
+            m = self.n_edges
+        else:
+            idx = np.flatnonzero(sent[self._snd])
+            m = idx.size
+            if not m:
+                return 0
+
+        keep = None
+        extra = None
+        if self._n_draws:
+            u = rng.random((self._n_draws, m))
+            if self._loss > 0.0:
+                keep = u[0] >= self._loss
+            if self._jitter:
+                extra = (u[-1] * (self._jitter + 1)).astype(np.int64)
+        if self._range2 is not None:
+            positions = np.asarray(positions, dtype=np.float64)
+            if positions.shape != (n, 3):
+                raise ValueError(f"transmit: positions must have shape ({n}, 3), got {positions.shape}")
+            lst = self._lst if idx is None else self._lst[idx]
+            snd = self._snd if idx is None else self._snd[idx]
+            inside = _dist2(positions.take(lst, axis=0), positions.take(snd, axis=0)) <= self._range2
+            keep = inside if keep is None else keep & inside
+        if keep is not None:
+            idx = np.flatnonzero(keep) if idx is None else idx[keep]
+            if extra is not None:
+                extra = extra[keep]
+            if not idx.size:
+                return 0
+
+        base = step + self._delay
+        if extra is None:
+            # One arrival step, one slot.
+            s = base % self.n_slots
+            held = self._slot_step[s]
+            if held >= 0 and held != base:
+                raise RuntimeError(_stale_msg(int(held), step))
+            self._slot_step[s] = base
+            pend, pmask = self._pend[s], self._pmask[s]
+            if idx is None:  # every edge (leader graph, ideal)
+                new = packets.take(self._snd, axis=0)
+                if held < 0:
+                    pend[:] = new
+                    pmask.fill(True)
+                    return self.n_edges
+                ok = ~pmask | (new[:, PKT_STAMP] > pend[:, PKT_STAMP])
+                np.copyto(pend, new, where=ok[:, None])
+                pmask |= ok
+                return int(np.count_nonzero(ok))
+            new = packets.take(self._snd[idx], axis=0)
+            if held >= 0:
+                ok = ~pmask[idx] | (new[:, PKT_STAMP] > pend[idx, PKT_STAMP])
+                idx, new = idx[ok], new[ok]
+            pend[idx] = new
+            pmask[idx] = True
+            return int(idx.size)
+
+        # Jitter: arrival steps base .. base + J, one slot each.
+        arrivals = base + self._jitter_offsets
+        slots = arrivals % self.n_slots
+        held = self._slot_step[slots]
+        stale = (held >= 0) & (held != arrivals)
+        if stale.any():
+            raise RuntimeError(_stale_msg(int(held[stale][0]), step))
+        self._slot_step[slots] = arrivals
+        if idx is None:
+            idx = self._edge_ids
+        flat = ((base + extra) % self.n_slots) * self.n_edges + idx
+        pend = self._pend.reshape(-1, PACKET_SIZE)
+        pmask = self._pmask.reshape(-1)
+        new = packets.take(self._snd[idx], axis=0)
+        ok = ~pmask[flat] | (new[:, PKT_STAMP] > pend[flat, PKT_STAMP])
+        if not ok.all():
+            flat, new = flat[ok], new[ok]
+        pend[flat] = new
+        pmask[flat] = True
+        return int(flat.size)
+
+    def deliver(self, step: int) -> np.ndarray:
+        """Move the packets arriving at ``step`` into the "last received"
+        store, only where the arriving stamp is newer than the stored one
+        (an older packet arriving late never overwrites newer information).
+
+        Returns ``(N,)`` int: number of fresh packets each listener got.
+        """
+        s = step % self.n_slots
+        if self._slot_step[s] != step:
+            return np.zeros(self.n_agents, dtype=np.int64)
+        self._slot_step[s] = -1
+        pmask = self._pmask[s]
+        pend = self._pend[s]
+        fresh = pmask & (~self._has | (pend[:, PKT_STAMP] > self._last[:, PKT_STAMP]))
+        pmask.fill(False)
+        np.copyto(self._last, pend, where=fresh[:, None])
+        self._has |= fresh
+        return np.bincount(self._lst[fresh], minlength=self.n_agents)
+
+    # ------------------------------------------------------ observation API
+    def latest_from(self, sender: int) -> tuple[np.ndarray, np.ndarray]:
+        """Last packet every listener received from ``sender``.
+
+        Returns ``packets (N, PACKET_SIZE)`` (zeros where none) and
+        ``has (N,)`` bool (False where nothing was received or there is no
+        edge from ``sender`` to that listener).
+        """
+        if isinstance(sender, bool) or not isinstance(sender, numbers.Integral) or not (
+            0 <= sender < self.n_agents
+        ):
+            raise ValueError(f"latest_from: sender must be in [0, {self.n_agents}), got {sender!r}")
+        e = self._by_sender[self._sender_ptr[sender] : self._sender_ptr[sender + 1]]
+        out = np.zeros((self.n_agents, PACKET_SIZE), dtype=np.float64)
+        has = np.zeros(self.n_agents, dtype=bool)
+        lst = self._lst[e]
+        out[lst] = self._last[e]
+        has[lst] = self._has[e]
+        return out, has
+
+    def neighbour_table(
+        self, k: int, own_pos: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Up to ``k`` received packets per listener from non-leader senders,
+        nearest first by distance between the packet's position and the
+        listener's ``own_pos`` (ties broken by sender id).
+
+        Returns ``senders (N, k)`` int (-1 padding), ``packets (N, k,
+        PACKET_SIZE)`` (zero padding) and ``valid (N, k)`` bool.
+        """
+        if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0:
+            raise ValueError(f"neighbour_table: k must be a non-negative integer, got {k!r}")
+        n = self.n_agents
+        own_pos = np.asarray(own_pos, dtype=np.float64)
+        if own_pos.shape != (n, 3):
+            raise ValueError(f"neighbour_table: own_pos must have shape ({n}, 3), got {own_pos.shape}")
+        g = self._nb_width
+        if k == 0 or g == 0:
+            return (
+                np.full((n, k), -1, dtype=np.int64),
+                np.zeros((n, k, PACKET_SIZE), dtype=np.float64),
+                np.zeros((n, k), dtype=bool),
+            )
+        nb = self._nb_edges
+        d2 = _dist2(self._last.take(nb, axis=0)[:, PKT_POS], own_pos.take(self._nb_lst, axis=0))
+        d2[~self._has[nb]] = np.inf  # nothing received yet: never a neighbour
+        dist = np.full(n * g, np.inf)
+        dist[self._nb_flat] = d2
+        dist = dist.reshape(n, g)
+        if k >= g or g <= _FULL_SORT_WIDTH:
+            order = np.argsort(dist, axis=1, kind="stable")[:, :k]
+        else:
+            order = _k_nearest_columns(dist, k)
+        flat = order + self._nb_row_offset
+        valid = dist.ravel()[flat] < np.inf  # False for inf and NaN
+        e = self._nb_table.ravel()[flat]
+        senders = np.where(valid, self._snd[e], -1)
+        packets = self._last[e]
+        packets[~valid] = 0.0
+        if k > g:  # fewer candidate senders than k: pad
+            pad = k - g
+            senders = np.concatenate([senders, np.full((n, pad), -1, dtype=np.int64)], axis=1)
+            packets = np.concatenate([packets, np.zeros((n, pad, PACKET_SIZE))], axis=1)
+            valid = np.concatenate([valid, np.zeros((n, pad), dtype=bool)], axis=1)
+        return senders, packets, valid
+
+    def __repr__(self) -> str:
+        return (
+            f"AcousticChannel(n_agents={self.n_agents}, n_edges={self.n_edges}, "
+            f"n_slots={self.n_slots}, config={self.config!r})"
+        )
+
+
+_FULL_SORT_WIDTH = 32
+"""Up to this many candidate neighbours per listener, neighbour_table sorts
+whole rows; above it, it selects the k nearest with argpartition first."""
+
+
+def _k_nearest_columns(dist: np.ndarray, k: int) -> np.ndarray:
+    """Column indices (n, k) of the k smallest entries of each row of ``dist``
+    (0 < k < dist.shape[1]), ascending by value, ties by column -- the same
+    result as a stable full-row argsort, in O(n * width)."""
+    n = dist.shape[0]
+    dist = np.where(np.isnan(dist), np.inf, dist)
+    part = np.argpartition(dist, k - 1, axis=1)[:, :k]
+    kth = np.take_along_axis(dist, part, axis=1).max(axis=1)[:, None]
+    less = dist < kth
+    eq = dist == kth
+    need = k - np.count_nonzero(less, axis=1)
+    sel = less | (eq & (np.cumsum(eq, axis=1) <= need[:, None]))
+    cols = np.nonzero(sel)[1].reshape(n, k)  # exactly k per row, column order
+    by_value = np.argsort(np.take_along_axis(dist, cols, axis=1), axis=1, kind="stable")
+    return np.take_along_axis(cols, by_value, axis=1)
+
+
+def _dist2(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Row-wise squared distances between two (M, 3) point arrays."""
+    d = p - q
+    d *= d
+    return d[:, 0] + d[:, 1] + d[:, 2]
+
+
+def _ro(a: np.ndarray) -> np.ndarray:
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
+def _stale_msg(held: int, step: int) -> str:
+    return (
+        f"transmit(step={step}): packets due at step {held} were never delivered; "
+        f"call deliver(s) for every step s, and deliver(step) before transmit(step)"
+    )

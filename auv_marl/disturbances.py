@@ -1,0 +1,157 @@
+"""Environmental disturbances: ocean current, unknown external force, sensor noise.
+
+Each disturbance is a frozen configuration with ``reset(rng, ...) -> state`` and a pure
+``sample(state, ..., rng) -> (state, value)``: the state is a small tuple of arrays, returned anew,
+and all randomness comes from the generator the environment made in ``reset(seed=...)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["OceanCurrent", "CompositeForce", "SensorNoise"]
+
+
+def _vec(value, n, name):
+    arr = np.asarray(value, dtype=float).reshape(-1)
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: expected {n} finite numbers, got {value!r}")
+    return tuple(float(a) for a in arr)
+
+
+def _nonneg(value, name):
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name}: must be a non-negative finite number, got {value!r}")
+
+
+@dataclass(frozen=True)
+class OceanCurrent:
+    """An irrotational ocean current in NED: a constant mean plus slowly varying speed and
+    direction, each a first-order Gauss-Markov process (Fossen 2021, Sec. 10.3.1, the model used in
+    the Python Vehicle Simulator's REMUS 100 example: V_dot = -mu V + w). We use its exact
+    discretisation over the control period, so the stationary standard deviation is the one given,
+    whatever dt."""
+
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Mean current velocity (north, east, down), m/s."""
+    speed_std: float = 0.0
+    """Stationary standard deviation of the horizontal speed variation, m/s."""
+    direction_std: float = 0.0
+    """Stationary standard deviation of the horizontal direction variation, rad."""
+    time_constant: float = 30.0
+    """Correlation time 1/mu of both processes, s."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "velocity", _vec(self.velocity, 3, "current.velocity"))
+        _nonneg(self.speed_std, "current.speed_std")
+        _nonneg(self.direction_std, "current.direction_std")
+        if not (math.isfinite(self.time_constant) and self.time_constant > 0):
+            raise ValueError(f"current.time_constant: must be > 0, got {self.time_constant!r}")
+
+    @property
+    def varying(self) -> bool:
+        return self.speed_std > 0 or self.direction_std > 0
+
+    def reset(self, rng: np.random.Generator) -> np.ndarray:
+        """Initial (speed deviation, direction deviation), drawn from the stationary law."""
+        return rng.normal(size=2) * np.array([self.speed_std, self.direction_std]) if self.varying else np.zeros(2)
+
+    def velocity_of(self, state: np.ndarray) -> np.ndarray:
+        """NED current velocity for a state, (3,)."""
+        vn, ve, vd = self.velocity
+        speed = max(math.hypot(vn, ve) + float(state[0]), 0.0)
+        beta = math.atan2(ve, vn) + float(state[1])
+        return np.array([speed * math.cos(beta), speed * math.sin(beta), vd])
+
+    def sample(self, state: np.ndarray, dt: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Advance by dt; returns (new state, NED current velocity (3,))."""
+        if self.varying:
+            a = math.exp(-dt / self.time_constant)
+            state = a * state + math.sqrt(1 - a * a) * rng.normal(size=2) * np.array([self.speed_std, self.direction_std])
+        return state, self.velocity_of(state)
+
+
+@dataclass(frozen=True)
+class CompositeForce:
+    """The unknown external force tau_d(t) in body axes: per agent and per DOF, a sum of sinusoids
+    with seeded amplitudes, frequencies and phases, plus optional white noise, both sized as
+    fractions of the vehicle's generalised force limits (so the K, M parts stay within what the
+    onboard stabiliser rejects)."""
+
+    amplitude: tuple[float, float, float, float, float, float] = (0.0,) * 6
+    """Peak of the sinusoidal part per DOF (X, Y, Z, K, M, N), as a fraction of tau_max."""
+    components: int = 3
+    """Sinusoids per DOF."""
+    frequency_range: tuple[float, float] = (0.02, 0.2)
+    """Frequencies are drawn uniformly from this range, Hz."""
+    noise: tuple[float, float, float, float, float, float] = (0.0,) * 6
+    """Standard deviation of white noise per DOF (new draw every control step), fraction of tau_max."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "amplitude", _vec(self.amplitude, 6, "force.amplitude"))
+        object.__setattr__(self, "noise", _vec(self.noise, 6, "force.noise"))
+        object.__setattr__(self, "frequency_range", _vec(self.frequency_range, 2, "force.frequency_range"))
+        if min(self.amplitude) < 0 or min(self.noise) < 0:
+            raise ValueError("force.amplitude / force.noise: fractions must be >= 0")
+        lo, hi = self.frequency_range
+        if not (0 < lo <= hi):
+            raise ValueError(f"force.frequency_range: need 0 < low <= high, got {self.frequency_range}")
+        if not (isinstance(self.components, int) and self.components >= 1):
+            raise ValueError(f"force.components: must be a positive integer, got {self.components!r}")
+
+    def reset(self, rng: np.random.Generator, tau_max: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Draw per-agent sinusoids. tau_max (N, 6). Returns (amp (N,6,K), omega (N,6,K),
+        phase (N,6,K), noise_std (N,6))."""
+        tau_max = np.asarray(tau_max, dtype=float)
+        n, K = tau_max.shape[0], self.components
+        weights = rng.uniform(0.5, 1.0, size=(n, 6, K))
+        weights /= weights.sum(-1, keepdims=True)
+        amp = weights * (np.asarray(self.amplitude) * tau_max)[..., None]
+        omega = 2 * np.pi * rng.uniform(*self.frequency_range, size=(n, 6, K))
+        phase = rng.uniform(0, 2 * np.pi, size=(n, 6, K))
+        return amp, omega, phase, np.asarray(self.noise) * tau_max
+
+    @staticmethod
+    def sample(state: tuple[np.ndarray, ...], t: float, rng: np.random.Generator) -> np.ndarray:
+        """tau_d at time t, (N, 6)."""
+        amp, omega, phase, noise_std = state
+        tau = np.einsum("ijk,ijk->ij", amp, np.sin(omega * t + phase))
+        if noise_std.any():
+            tau = tau + rng.normal(size=noise_std.shape) * noise_std
+        return tau
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Zero-mean Gaussian noise on each agent's measurement of its own state (standard deviations)."""
+
+    position: float = 0.0
+    """m."""
+    attitude: float = 0.0
+    """rad."""
+    linear_velocity: float = 0.0
+    """m/s."""
+    angular_velocity: float = 0.0
+    """rad/s."""
+
+    def __post_init__(self):
+        for f in ("position", "attitude", "linear_velocity", "angular_velocity"):
+            _nonneg(getattr(self, f), f"noise.{f}")
+
+    @property
+    def std(self) -> np.ndarray:
+        """Per-component standard deviation of the 12-vector (eta, nu)."""
+        return np.repeat([self.position, self.attitude, self.linear_velocity, self.angular_velocity], 3)
+
+    @property
+    def active(self) -> bool:
+        return bool(self.std.any())
+
+    def sample(self, rng: np.random.Generator, n_agents: int) -> np.ndarray:
+        """Noise to add to the true states, (N, 12); zeros (and no draw) when inactive."""
+        if not self.active:
+            return np.zeros((n_agents, 12))
+        return rng.normal(size=(n_agents, 12)) * self.std

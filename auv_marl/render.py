@@ -1,0 +1,104 @@
+"""Top view of the formation (east to the right, north up), drawn with matplotlib's Agg canvas:
+obstacles, the leader's reference path, trails, formation links and slots, and a depth cue (marker
+colour = depth, on a fixed colour scale)."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+__all__ = ["TopViewRenderer", "AGENT_COLOURS"]
+
+#: One colour per AUV, shared with the experiment figures.
+AGENT_COLOURS = ("#d62728", "#1f77b4", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f")
+
+
+class TopViewRenderer:
+    def __init__(self, env, size=(640, 640), dpi=100, trail=750):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        self.fig = Figure(figsize=(size[0] / dpi, size[1] / dpi), dpi=dpi)
+        self.canvas = FigureCanvasAgg(self.fig)
+        self.ax = self.fig.add_axes((0.1, 0.08, 0.85, 0.85))
+        self.trails = deque(maxlen=trail)
+        sc = env.scenario
+        t = np.linspace(0.0, sc.duration, 400)
+        self.ref_path = np.asarray(sc.reference.evaluate(t)[0])
+        starts = np.asarray(sc.initial.positions, dtype=float)
+        pts = np.vstack([self.ref_path, starts, self.ref_path[-1] + env._offsets_body])
+        lo, hi = pts.min(0) - 3.0, pts.max(0) + 3.0
+        span = max(hi[0] - lo[0], hi[1] - lo[1])
+        mid = 0.5 * (lo + hi)
+        self.xlim = (mid[1] - span / 2, mid[1] + span / 2)  # east
+        self.ylim = (mid[0] - span / 2, mid[0] + span / 2)  # north
+        self.depth_range = (float(pts[:, 2].min() - 1.0), float(pts[:, 2].max() + 1.0))
+        self._window = None
+
+    def reset(self):
+        self.trails.clear()
+
+    def record(self, env):
+        self.trails.append(env.true_states[:, :3].copy())
+
+    def draw(self, env) -> np.ndarray:
+        from matplotlib.patches import Circle
+
+        ax = self.ax
+        ax.clear()
+        ax.set_xlim(*self.xlim)
+        ax.set_ylim(*self.ylim)
+        ax.set_aspect("equal")
+        ax.set_xlabel("east y [m]")
+        ax.set_ylabel("north x [m]")
+        ax.set_title(f"{env.scenario.name}  t = {env.time:5.2f} s")
+        ob = env.obstacles
+        for k in range(len(ob)):
+            c = ob.center[k]
+            cyl = ob.kind[k] == 1
+            ax.add_patch(Circle((c[1], c[0]), ob.radius[k], facecolor="0.55" if cyl else "0.75",
+                                edgecolor="0.3", hatch="//" if cyl else None, zorder=1))
+        ax.plot(self.ref_path[:, 1], self.ref_path[:, 0], "k--", lw=0.8, label="leader reference", zorder=2)
+        x = env.true_states
+        if self.trails:
+            tr = np.asarray(self.trails)
+            for i in range(x.shape[0]):
+                ax.plot(tr[:, i, 1], tr[:, i, 0], color=AGENT_COLOURS[i % len(AGENT_COLOURS)], lw=1.0, zorder=3)
+        slots = x[0, :3] + env._offsets_ned(x[0, 5])
+        for i in range(1, x.shape[0]):
+            ax.plot([x[0, 1], x[i, 1]], [x[0, 0], x[i, 0]], color="0.6", lw=0.6, zorder=2)
+            ax.plot(slots[i, 1], slots[i, 0], "o", mfc="none", mec=AGENT_COLOURS[i % len(AGENT_COLOURS)], ms=7, zorder=3)
+        sc = ax.scatter(x[:, 1], x[:, 0], c=x[:, 2], cmap="viridis_r", vmin=self.depth_range[0],
+                        vmax=self.depth_range[1], s=60, edgecolors=[AGENT_COLOURS[i % len(AGENT_COLOURS)] for i in range(x.shape[0])],
+                        linewidths=2.0, zorder=4)
+        for i in range(x.shape[0]):  # heading ticks
+            psi = x[i, 5]
+            ax.plot([x[i, 1], x[i, 1] + 0.8 * np.sin(psi)], [x[i, 0], x[i, 0] + 0.8 * np.cos(psi)], "k-", lw=1, zorder=5)
+        if not hasattr(self, "_cbar"):
+            self._cbar = self.fig.colorbar(sc, ax=ax, fraction=0.04, pad=0.02, label="depth z [m]")
+        self.canvas.draw()
+        return np.asarray(self.canvas.buffer_rgba())[..., :3].copy()
+
+    def show(self, frame):
+        """Show a frame in a window when matplotlib has an interactive backend; headless: no-op."""
+        import matplotlib
+
+        if matplotlib.get_backend().lower() in ("agg", "pdf", "svg", "ps", "cairo", "template"):
+            return
+        import matplotlib.pyplot as plt
+
+        if self._window is None:
+            self._window = plt.figure("auv-marl")
+            self._image = self._window.add_axes((0, 0, 1, 1)).imshow(frame)
+            self._window.axes[0].set_axis_off()
+        else:
+            self._image.set_data(frame)
+        plt.pause(0.001)
+
+    def close(self):
+        if self._window is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._window)
+            self._window = None

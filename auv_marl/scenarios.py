@@ -1,0 +1,420 @@
+"""Scenarios: a frozen, typed dataclass tree, loadable from and savable to TOML.
+
+A scenario is everything an episode needs except the seed: vehicles, start, formation, the
+leader's reference, obstacles, disturbances, channel, reward weights, observation sizes, timing.
+Named presets are TOML files in ``auv_marl/scenario_files/`` and are listed by
+:func:`list_scenarios`; :func:`load_scenario` takes a preset name or a path.
+
+Loading is strict: an unknown key, a value of the wrong type or an impossible value is a
+``ScenarioError`` naming the key (``scenario.current.speed_std: ...``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import types
+import typing
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
+
+import numpy as np
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+import tomli_w
+
+from .channel import ChannelConfig
+from .disturbances import CompositeForce, OceanCurrent, SensorNoise
+from .obstacles import Cylinder, ObstacleSet, Sphere, random_field
+from .reference import Helix, Line, Sinusoid, Waypoints
+from .vehicles import Vehicle
+
+__all__ = [
+    "Scenario", "Initial", "Formation", "Mismatch", "RewardWeights", "ObservationConfig",
+    "ObstacleField", "ScenarioError", "load_scenario", "list_scenarios", "scenario_from_dict",
+    "scenario_to_dict", "save_scenario", "SCENARIO_DIR",
+]
+
+SCENARIO_DIR = Path(__file__).with_name("scenario_files")
+#: The registered presets, in the order ``auv-marl list`` shows them. A test checks that this
+#: list and the TOML files in SCENARIO_DIR are the same set.
+PRESETS = ("paper_wc1", "paper_wc2", "obstacles", "cluttered", "tuning")
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be built; the message names the offending key."""
+
+
+Reference = Union[Line, Sinusoid, Helix, Waypoints]
+Obstacle = Union[Sphere, Cylinder]
+#: Tagged unions: the TOML table carries ``kind = "..."``.
+_KINDS: dict[Any, dict[str, type]] = {
+    Reference: {"line": Line, "sinusoid": Sinusoid, "helix": Helix, "waypoints": Waypoints},
+    Obstacle: {"sphere": Sphere, "cylinder": Cylinder},
+}
+
+Vec3 = tuple[float, float, float]
+
+
+def _finite_positive(name: str, value: float, allow_zero: bool = False) -> None:
+    ok = math.isfinite(value) and (value >= 0 if allow_zero else value > 0)
+    if not ok:
+        raise ScenarioError(f"scenario.{name}: must be {'>= 0' if allow_zero else '> 0'} and finite, got {value!r}")
+
+
+@dataclass(frozen=True)
+class Initial:
+    """Start state of every agent (agent 0 is the leader)."""
+
+    positions: tuple[Vec3, ...] = ()
+    """NED start positions, m, one per agent."""
+    headings: tuple[float, ...] = ()
+    """Start headings psi, rad, one per agent (empty: all 0, i.e. north)."""
+
+
+@dataclass(frozen=True)
+class Formation:
+    """Desired formation: follower i should sit at p_0 + o_i (the paper's o_i = -d_fi)."""
+
+    offsets: tuple[Vec3, ...] = ()
+    """Offsets o_i of followers 1..N-1 relative to the leader, m."""
+    rotate_with_leader: bool = False
+    """False: offsets fixed in NED (the paper). True: offsets are in the leader's heading frame and
+    rotate with its yaw, o_i^n = Rz(psi_0) o_i."""
+
+
+@dataclass(frozen=True)
+class Mismatch:
+    """Relative error of the true plant against the nominal model the controllers are given."""
+
+    mass: float = 0.0
+    """On mass and rotational inertia (the displaced volume follows, trim is kept)."""
+    added_mass: float = 0.0
+    """On every added-mass coefficient."""
+    damping: float = 0.0
+    """On every linear and quadratic damping coefficient."""
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weights of the per-agent reward r = -(w_z1 |z1|^2 + w_z2 |z2|^2 + w_effort |tau/tau_max|^2 / 4
+    + w_trigger [triggered] + w_collision [collided] + w_barrier b(clearance))."""
+
+    z1: float = 1.0
+    """Per m^2 of squared position (formation) error."""
+    z2: float = 0.5
+    """Per (m/s)^2 of squared body-axis velocity error."""
+    effort: float = 0.01
+    """Per unit mean squared normalised command (X, Y, Z, N)."""
+    trigger: float = 0.01
+    """Per trigger (control update + broadcast)."""
+    collision: float = 10.0
+    """Per step spent in collision."""
+    barrier: float = 1.0
+    """Scale of the obstacle-proximity barrier b = ((d_safe - c)_+ / d_safe)^2."""
+    safe_distance: float = 1.0
+    """d_safe, m: clearance below which the barrier acts."""
+
+
+@dataclass(frozen=True)
+class ObservationConfig:
+    """Sizes of the fixed slots of the observation."""
+
+    preview_points: int = 20
+    """Future reference points in the leader's preview."""
+    preview_dt: float = 0.2
+    """Spacing of the preview points, s (20 x 0.2 s = a 4 s MPC horizon)."""
+    neighbours: int = 4
+    """Neighbour packet slots (the K nearest received)."""
+    obstacles: int = 4
+    """Obstacle slots (the K nearest within sensor range)."""
+    sensor_range: float = 15.0
+    """Obstacle sensing range (signed distance), m."""
+
+
+@dataclass(frozen=True)
+class ObstacleField:
+    """A seeded random field of obstacles, generated from its own seed when the scenario is
+    loaded: part of the scenario's data (every method and every episode sees the same field),
+    kept clear of the leader's reference path and of the start positions."""
+
+    count: int = 0
+    """Number of obstacles (0: no field)."""
+    seed: int = 0
+    """Seed of the field's own generator."""
+    low: Vec3 = (0.0, 0.0, 0.0)
+    """Lower corner of the region, NED m."""
+    high: Vec3 = (10.0, 10.0, 10.0)
+    """Upper corner of the region, NED m."""
+    radius_range: tuple[float, float] = (0.5, 1.5)
+    """Obstacle radii, m."""
+    cylinder_fraction: float = 0.3
+    """Share of vertical cylinders (the rest are spheres)."""
+    path_margin: float = 2.0
+    """Minimum clearance of the leader's reference path and the start positions, m."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One episode's world. See the README's scenario table for the presets."""
+
+    name: str = "custom"
+    """Label."""
+    description: str = ""
+    """One line for ``auv-marl list``."""
+    dt: float = 0.02
+    """Control period, s. The paper states none; its Table 3 (up to 2,075 triggers in 50 s) bounds
+    it at <= 0.024 s, so the paper scenarios use 0.02 s (2,500 steps)."""
+    duration: float = 50.0
+    """Episode length, s (truncation)."""
+    substeps: int = 1
+    """RK4 substeps per control period (the substep-halving test shows what accuracy this buys)."""
+    vehicle: Vehicle = field(default_factory=Vehicle)
+    """The nominal vehicle (every agent; controllers are built from it)."""
+    mismatch: Mismatch = field(default_factory=Mismatch)
+    """True plant = nominal vehicle with these relative errors."""
+    initial: Initial = field(default_factory=Initial)
+    formation: Formation = field(default_factory=Formation)
+    reference: Reference = field(default_factory=lambda: Line(start=(0.0, 0.0, 5.0), velocity=(0.25, 0.0, 0.0)))
+    """The leader's pre-set trajectory."""
+    obstacles: tuple[Obstacle, ...] = ()
+    """Fixed obstacles."""
+    obstacle_field: ObstacleField = field(default_factory=ObstacleField)
+    """A seeded random field added to ``obstacles``."""
+    current: OceanCurrent = field(default_factory=OceanCurrent)
+    force: CompositeForce = field(default_factory=CompositeForce)
+    """Unknown external force tau_d."""
+    noise: SensorNoise = field(default_factory=SensorNoise)
+    channel: ChannelConfig = field(default_factory=ChannelConfig)
+    reward: RewardWeights = field(default_factory=RewardWeights)
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    arena: float = 500.0
+    """Sane bound, m: a vehicle farther than this from the origin (or any non-finite state)
+    truncates the episode with ``info['diverged']``."""
+    terminate_on_collision: bool = False
+    """End an agent's episode when it collides (otherwise collisions are counted and penalised)."""
+
+    def __post_init__(self):
+        _finite_positive("dt", self.dt)
+        _finite_positive("duration", self.duration)
+        _finite_positive("arena", self.arena)
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise ScenarioError(f"scenario.substeps: must be a positive integer, got {self.substeps!r}")
+        steps = self.duration / self.dt
+        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+            raise ScenarioError(f"scenario.duration: must be a whole number of dt ({self.dt}), got {self.duration}")
+        n = len(self.initial.positions)
+        if n < 1:
+            raise ScenarioError("scenario.initial.positions: at least one agent (the leader) is needed")
+        if len(self.formation.offsets) != n - 1:
+            raise ScenarioError(
+                f"scenario.formation.offsets: {n} agents in initial.positions need {n - 1} follower offsets, "
+                f"got {len(self.formation.offsets)}"
+            )
+        if self.initial.headings and len(self.initial.headings) != n:
+            raise ScenarioError(f"scenario.initial.headings: need {n} headings, got {len(self.initial.headings)}")
+        for key, arr in (("initial.positions", self.initial.positions), ("formation.offsets", self.formation.offsets)):
+            a = np.asarray(arr, dtype=float).reshape(-1, 3) if len(arr) else np.zeros((0, 3))
+            if not np.all(np.isfinite(a)):
+                raise ScenarioError(f"scenario.{key}: values must be finite")
+        o = self.observation
+        for key in ("preview_points", "neighbours", "obstacles"):
+            if getattr(o, key) < 0:
+                raise ScenarioError(f"scenario.observation.{key}: must be >= 0, got {getattr(o, key)}")
+        _finite_positive("observation.preview_dt", o.preview_dt)
+        _finite_positive("observation.sensor_range", o.sensor_range)
+        for f in fields(RewardWeights):
+            _finite_positive(f"reward.{f.name}", getattr(self.reward, f.name), allow_zero=f.name != "safe_distance")
+        for f in fields(Mismatch):
+            v = getattr(self.mismatch, f.name)
+            if not (math.isfinite(v) and v > -1):
+                raise ScenarioError(f"scenario.mismatch.{f.name}: relative error must be > -1, got {v!r}")
+        of = self.obstacle_field
+        if of.count < 0:
+            raise ScenarioError(f"scenario.obstacle_field.count: must be >= 0, got {of.count}")
+        if of.count and not (0 < of.radius_range[0] <= of.radius_range[1]):
+            raise ScenarioError(f"scenario.obstacle_field.radius_range: need 0 < low <= high, got {of.radius_range}")
+        if not 0 <= of.cylinder_fraction <= 1:
+            raise ScenarioError(f"scenario.obstacle_field.cylinder_fraction: must be in [0, 1], got {of.cylinder_fraction}")
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def n_agents(self) -> int:
+        return len(self.initial.positions)
+
+    @property
+    def steps(self) -> int:
+        """Control steps per episode."""
+        return int(round(self.duration / self.dt))
+
+    @property
+    def plant(self) -> Vehicle:
+        """The true vehicle (nominal + mismatch)."""
+        m = self.mismatch
+        return self.vehicle.with_mismatch(m.mass, m.added_mass, m.damping)
+
+    def obstacle_set(self) -> ObstacleSet:
+        """Fixed obstacles plus the seeded field (deterministic)."""
+        shapes = list(self.obstacles)
+        of = self.obstacle_field
+        if of.count:
+            t = np.linspace(0.0, self.duration, max(200, int(self.duration * 4)))
+            path = np.asarray(self.reference.evaluate(t)[0])
+            starts = np.asarray(self.initial.positions, dtype=float)
+            field_set = random_field(
+                np.random.default_rng(of.seed), of.count, of.low, of.high, of.radius_range,
+                of.cylinder_fraction, keep_clear=[(path, of.path_margin), (starts, of.path_margin)],
+            )
+            shapes += list(field_set.shapes())
+        return ObstacleSet.from_shapes(shapes)
+
+    def replace(self, **changes) -> "Scenario":
+        """A copy with some top-level fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+# ---------------------------------------------------------------------- strict (de)serialisation
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(value, tp, path: str):
+    origin = get_origin(tp)
+    if tp is Any:
+        return value
+    if tp in _KINDS:
+        if not isinstance(value, dict):
+            raise ScenarioError(f"{path}: expected a table with a 'kind' key, got {value!r}")
+        kinds = _KINDS[tp]
+        kind = value.get("kind")
+        if kind not in kinds:
+            raise ScenarioError(f"{path}.kind: unknown kind {kind!r}; valid kinds: {', '.join(kinds)}")
+        body = {k: v for k, v in value.items() if k != "kind"}
+        return _build(kinds[kind], body, path)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ScenarioError(f"{path}: expected a table, got {type(value).__name__} {value!r}")
+        return _build(tp, value, path)
+    if origin in (Union, types.UnionType):
+        errors = []
+        for arg in get_args(tp):
+            try:
+                return _convert(value, arg, path)
+            except ScenarioError as e:
+                errors.append(str(e))
+        raise ScenarioError(errors[0] if errors else f"{path}: no matching type")
+    if origin is Literal:
+        if value not in get_args(tp):
+            raise ScenarioError(f"{path}: must be one of {list(get_args(tp))}, got {value!r}")
+        return value
+    if origin is tuple:
+        args = get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ScenarioError(f"{path}: expected an array, got {type(value).__name__} {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], f"{path}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ScenarioError(f"{path}: expected {len(args)} values, got {len(value)}: {list(value)!r}")
+        return tuple(_convert(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ScenarioError(f"{path}: expected a number, got {type(value).__name__} {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"{path}: expected an integer, got {type(value).__name__} {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{path}: expected true or false, got {type(value).__name__} {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ScenarioError(f"{path}: expected a string, got {type(value).__name__} {value!r}")
+        return value
+    raise ScenarioError(f"{path}: unsupported type {_type_name(tp)}")  # pragma: no cover
+
+
+def _build(cls, data: dict, path: str):
+    hints = get_type_hints(cls, globalns=vars(sys.modules[cls.__module__]) | globals())
+    known = {f.name for f in fields(cls) if f.init}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ScenarioError(f"{path}.{unknown[0]}: unknown key; valid keys: {', '.join(sorted(known))}")
+    kwargs = {k: _convert(v, hints[k], f"{path}.{k}") for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except ScenarioError:
+        raise
+    except (ValueError, TypeError) as e:
+        raise ScenarioError(f"{path}: {e}") from e
+
+
+def scenario_from_dict(data: dict) -> Scenario:
+    """Build a scenario from plain data (e.g. parsed TOML), strictly."""
+    return _build(Scenario, data, "scenario")
+
+
+def _plain(value):
+    if dataclasses.is_dataclass(value):
+        out = {}
+        for tp, kinds in _KINDS.items():
+            for kind, cls in kinds.items():
+                if type(value) is cls:
+                    out["kind"] = kind
+        for f in fields(value):
+            if f.init:
+                out[f.name] = _plain(getattr(value, f.name))
+        return out
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def scenario_to_dict(scenario: Scenario) -> dict:
+    """Plain data that :func:`scenario_from_dict` turns back into an equal scenario."""
+    return _plain(scenario)
+
+
+def save_scenario(scenario: Scenario, path: str | Path) -> Path:
+    path = Path(path)
+    path.write_text(tomli_w.dumps(scenario_to_dict(scenario)))
+    return path
+
+
+def list_scenarios() -> dict[str, str]:
+    """Preset name -> one-line description."""
+    return {name: load_scenario(name).description for name in PRESETS}
+
+
+def load_scenario(name_or_path: str | Path, **overrides) -> Scenario:
+    """A preset by name, or a TOML file by path; ``overrides`` replace top-level fields."""
+    s = str(name_or_path)
+    if s in PRESETS:
+        path = SCENARIO_DIR / f"{s}.toml"
+    elif s.endswith(".toml") or Path(s).exists():
+        path = Path(s)
+        if not path.is_file():
+            raise ScenarioError(f"scenario file not found: {path}")
+    else:
+        raise ScenarioError(f"unknown scenario {s!r}; valid scenarios: {', '.join(PRESETS)} (or a path to a .toml file)")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{path}: not valid TOML: {e}") from e
+    scenario = scenario_from_dict(data)
+    if overrides:
+        unknown = sorted(set(overrides) - {f.name for f in fields(Scenario)})
+        if unknown:
+            raise ScenarioError(f"scenario.{unknown[0]}: unknown key")
+        scenario = scenario.replace(**overrides)
+    return scenario
