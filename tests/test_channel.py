@@ -52,12 +52,6 @@ def only(n: int, *who: int) -> np.ndarray:
     return s
 
 
-def edge_index(ch: AcousticChannel, listener: int, sender: int) -> int:
-    hits = np.flatnonzero((ch.edges[:, 0] == listener) & (ch.edges[:, 1] == sender))
-    assert hits.size == 1, (listener, sender)
-    return int(hits[0])
-
-
 class ScriptedRng:
     """Stand-in for np.random.Generator returning scripted uniforms.
 

@@ -1,0 +1,118 @@
+"""The paper's evaluation measures, as pure functions of a recorded trajectory.
+
+Arrays follow the runner's record: time on axis 0, agent on axis 1 (``z1`` (T, N, 3), ``trig``
+(T, N) bool, ...). Nothing here reads an environment.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "mse_components", "table2_row", "trigger_counts", "max_errors", "convergence_time",
+    "inter_event_times", "control_energy", "clearance_stats", "summary",
+]
+
+Z1_NAMES = ("z1_x", "z1_y", "z1_z")
+Z2_NAMES = ("z2_u", "z2_v", "z2_w")
+
+
+def mse_components(z) -> np.ndarray:
+    """Mean over time of the squared error, per agent and component: (T, N, 3) -> (N, 3)."""
+    z = np.asarray(z, dtype=float)
+    return np.mean(np.square(z), axis=0)
+
+
+def table2_row(z1, z2) -> dict[str, dict[str, float]]:
+    """The paper's Table 2 measures: per component, the MSE's maximum over agents ("MSE") and its
+    mean over agents ("Average MSE")."""
+    m = np.concatenate([mse_components(z1), mse_components(z2)], axis=1)  # (N, 6)
+    names = Z1_NAMES + Z2_NAMES
+    return {
+        "max": {n: float(v) for n, v in zip(names, m.max(axis=0))},
+        "mean": {n: float(v) for n, v in zip(names, m.mean(axis=0))},
+    }
+
+
+def trigger_counts(trig) -> np.ndarray:
+    """Triggers per agent (the paper's Table 3), (T, N) -> (N,)."""
+    return np.asarray(trig, dtype=bool).sum(axis=0)
+
+
+def max_errors(z1, z2) -> tuple[float, float]:
+    """Largest position error norm |z1| (m) and velocity error norm |z2| (m/s) over agents and time."""
+    return float(np.linalg.norm(z1, axis=-1).max()), float(np.linalg.norm(z2, axis=-1).max())
+
+
+def convergence_time(t, z1, tol: float) -> np.ndarray:
+    """Per agent, the first time after which |z1| stays below ``tol`` to the end (inf if never;
+    t[0] if always). t (T,), z1 (T, N, 3) -> (N,)."""
+    t = np.asarray(t, dtype=float)
+    e = np.linalg.norm(np.asarray(z1, dtype=float), axis=-1)
+    above = e >= tol
+    out = np.empty(e.shape[1])
+    for i in range(e.shape[1]):
+        idx = np.flatnonzero(above[:, i])
+        if idx.size == 0:
+            out[i] = t[0]
+        elif idx[-1] == len(t) - 1:
+            out[i] = np.inf
+        else:
+            out[i] = t[idx[-1] + 1]
+    return out
+
+
+def inter_event_times(t, trig) -> dict[str, np.ndarray]:
+    """Per agent, min and mean time between consecutive triggers (nan with fewer than 2)."""
+    t = np.asarray(t, dtype=float)
+    trig = np.asarray(trig, dtype=bool)
+    mins, means = np.full(trig.shape[1], np.nan), np.full(trig.shape[1], np.nan)
+    for i in range(trig.shape[1]):
+        ti = t[trig[:, i]]
+        if ti.size >= 2:
+            d = np.diff(ti)
+            mins[i], means[i] = d.min(), d.mean()
+    return {"min": mins, "mean": means}
+
+
+def control_energy(tau, dt: float, tau_max=None) -> np.ndarray:
+    """Per agent, integral of |tau|^2 dt (normalised by tau_max per DOF when given). tau (T, N, m)."""
+    tau = np.asarray(tau, dtype=float)
+    if tau_max is not None:
+        tau = tau / np.asarray(tau_max, dtype=float)
+    return np.sum(np.square(tau), axis=(0, 2)) * dt
+
+
+def clearance_stats(clearance, collided) -> dict[str, np.ndarray]:
+    """Per agent: minimum clearance (m) and the number of steps spent in collision."""
+    return {
+        "min_clearance": np.min(np.asarray(clearance, dtype=float), axis=0),
+        "collision_steps": np.asarray(collided, dtype=bool).sum(axis=0),
+    }
+
+
+def summary(t, z1, z2, trig, tau, clearance, collided, dt, tau_max=None, tol: float = 0.2) -> dict:
+    """Every scalar measure of one episode in a JSON-friendly dict."""
+    t2 = table2_row(z1, z2)
+    emax, vmax = max_errors(z1, z2)
+    conv = convergence_time(t, z1, tol)
+    iet = inter_event_times(t[: np.asarray(trig).shape[0]], trig)
+    cs = clearance_stats(clearance, collided)
+    counts = trigger_counts(trig)
+    return {
+        "mse_max": t2["max"],
+        "mse_mean": t2["mean"],
+        "mse_z1_per_agent": mse_components(z1).sum(axis=1).tolist(),
+        "triggers": counts.tolist(),
+        "trigger_fraction": (counts / max(np.asarray(trig).shape[0], 1)).tolist(),
+        "max_position_error": emax,
+        "max_velocity_error": vmax,
+        "convergence_time": conv.tolist(),
+        "convergence_tol": tol,
+        "inter_event_min": iet["min"].tolist(),
+        "inter_event_mean": iet["mean"].tolist(),
+        "control_energy": control_energy(tau, dt, tau_max).tolist(),
+        "min_clearance": cs["min_clearance"].tolist(),
+        "collision_steps": cs["collision_steps"].tolist(),
+        "final_position_error": np.linalg.norm(np.asarray(z1)[-1], axis=-1).tolist(),
+    }

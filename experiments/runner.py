@@ -1,0 +1,196 @@
+"""Episodes: roll a team through the env, record the trajectory, store it.
+
+A run is stored as one compressed ``.npz`` (arrays) and one ``.json`` (config, metrics, versions,
+seed), each written to a temporary file and renamed, so a killed process never leaves a
+half-written result under the final name. :func:`run_episode` returns plain data (arrays and a
+dict), which is what a process pool or a Ray task can ship back.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+import auv_marl
+from auv_marl import metrics
+from auv_marl.env import FormationEnv
+from auv_marl.scenarios import Scenario, load_scenario, scenario_to_dict
+
+__all__ = ["Trajectory", "rollout", "run_episode", "save_run", "load_run"]
+
+
+@dataclass
+class Trajectory:
+    """Arrays of one episode (time on axis 0, agent on axis 1). States and errors have T+1 rows
+    (t_0 .. t_T); per-step quantities (commands, triggers, disturbances) have T rows."""
+
+    t: np.ndarray
+    eta: np.ndarray
+    nu: np.ndarray
+    z1: np.ndarray
+    z2: np.ndarray
+    clearance: np.ndarray
+    collided: np.ndarray
+    tau: np.ndarray
+    trig: np.ndarray
+    tau_d: np.ndarray
+    lumped: np.ndarray
+    reward: np.ndarray
+    estimate: np.ndarray
+    """The controller's estimate of the lumped term (T, N, 3), nan where it has none."""
+    ref_pos: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {k: v for k, v in self.__dict__.items() if isinstance(v, np.ndarray)}
+        out.update({f"extra_{k}": np.asarray(v) for k, v in self.extra.items()})
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays) -> "Trajectory":
+        names = [f for f in cls.__dataclass_fields__ if f != "extra"]
+        extra = {k[6:]: arrays[k] for k in arrays if k.startswith("extra_")}
+        return cls(**{k: np.asarray(arrays[k]) for k in names}, extra=extra)
+
+
+def rollout(env: FormationEnv, team, seed: int, max_steps: int | None = None,
+            on_step: Callable[[int], None] | None = None) -> Trajectory:
+    """One episode of ``team`` in ``env`` from ``reset(seed=seed)``."""
+    obs, infos = env.reset(seed=seed)
+    team.reset(seed)
+    n, names = env.n, env.possible_agents
+    steps = env.max_cycles if max_steps is None else min(max_steps, env.max_cycles)
+    T1 = steps + 1
+    rec = {
+        "t": np.zeros(T1), "eta": np.zeros((T1, n, 6)), "nu": np.zeros((T1, n, 6)),
+        "z1": np.zeros((T1, n, 3)), "z2": np.zeros((T1, n, 3)), "clearance": np.zeros((T1, n)),
+        "collided": np.zeros((T1, n), bool), "tau": np.zeros((steps, n, 6)), "trig": np.zeros((steps, n), bool),
+        "tau_d": np.zeros((steps, n, 6)), "lumped": np.zeros((steps, n, 3)), "reward": np.zeros((steps, n)),
+        "estimate": np.full((steps, n, 3), np.nan), "ref_pos": np.zeros((T1, 3)),
+    }
+
+    def record_state(k, infos):
+        x = env.true_states
+        rec["t"][k] = env.time
+        rec["eta"][k], rec["nu"][k] = x[:, :6], x[:, 6:]
+        rec["ref_pos"][k] = env.scenario.reference.evaluate(env.time)[0]
+        for i, a in enumerate(names):
+            if a in infos:
+                rec["z1"][k, i] = infos[a]["z1"]
+                rec["z2"][k, i] = infos[a]["z2"]
+                rec["clearance"][k, i] = infos[a]["clearance"]
+                rec["collided"][k, i] = infos[a]["collided"]
+
+    record_state(0, infos)
+    k = 0
+    while env.agents and k < steps:
+        actions = team.act(obs)
+        for i, a in enumerate(names):
+            est = team.infos.get(a, {}).get("estimate")
+            if est is not None:
+                rec["estimate"][k, i] = est
+        obs, rewards, _, _, infos = env.step(actions)
+        for i, a in enumerate(names):
+            if a in infos:
+                inf = infos[a]
+                rec["tau"][k, i] = inf["tau"]
+                rec["trig"][k, i] = inf["triggered"]
+                rec["tau_d"][k, i] = inf["tau_d"]
+                rec["lumped"][k, i] = inf["lumped"]
+                rec["reward"][k, i] = rewards[a]
+        k += 1
+        record_state(k, infos)
+        if on_step is not None:
+            on_step(k)
+    if k < steps:  # ended early (divergence or every agent terminated): trim
+        for key in rec:
+            rec[key] = rec[key][: k + 1] if rec[key].shape[0] == T1 else rec[key][:k]
+    return Trajectory(**rec)
+
+
+def episode_metrics(traj: Trajectory, scenario: Scenario, tol: float = 0.2) -> dict:
+    return metrics.summary(traj.t, traj.z1, traj.z2, traj.trig, traj.tau, traj.clearance, traj.collided,
+                           scenario.dt, tau_max=scenario.vehicle.tau_max, tol=tol)
+
+
+def run_episode(scenario: Scenario | str, method: str, seed: int, team_factory: Callable | None = None,
+                max_steps: int | None = None) -> tuple[Trajectory, dict]:
+    """Build env and team, roll one episode, return (trajectory, record) -- plain, picklable data."""
+    sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    env = FormationEnv(sc)
+    if team_factory is None:
+        from policies.registry import make_team
+
+        team = make_team(method, sc, env.layout)
+    else:
+        team = team_factory(sc, env.layout)
+    t0 = time.perf_counter()
+    traj = rollout(env, team, seed, max_steps=max_steps)
+    wall = time.perf_counter() - t0
+    record = {
+        "scenario": sc.name, "method": method, "seed": seed, "wall_time_s": wall,
+        "steps": int(traj.trig.shape[0]), "metrics": episode_metrics(traj, sc),
+        "config": scenario_to_dict(sc), "versions": _versions(),
+    }
+    return traj, record
+
+
+def _versions() -> dict:
+    import numpy
+    import pettingzoo
+
+    return {"auv_marl": auv_marl.__version__, "numpy": numpy.__version__, "pettingzoo": pettingzoo.__version__,
+            "python": platform.python_version()}
+
+
+def _atomic_write(path: Path, write: Callable) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_run(directory: str | Path, stem: str, traj: Trajectory, record: dict) -> tuple[Path, Path]:
+    """Write ``stem.npz`` then ``stem.json`` atomically; the JSON (written last) marks completion."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    npz, js = directory / f"{stem}.npz", directory / f"{stem}.json"
+
+    def write_npz(tmp):
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **traj.arrays())
+
+    _atomic_write(npz, write_npz)
+    _atomic_write(js, lambda tmp: Path(tmp).write_text(json.dumps(record, indent=1, default=_json_default)))
+    return npz, js
+
+
+def load_run(directory: str | Path, stem: str) -> tuple[Trajectory, dict]:
+    directory = Path(directory)
+    record = json.loads((directory / f"{stem}.json").read_text())
+    with np.load(directory / f"{stem}.npz") as z:
+        traj = Trajectory.from_arrays({k: z[k] for k in z.files})
+    return traj, record
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, float) and not np.isfinite(o):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -1,0 +1,97 @@
+"""Composition of scripted policies: a controller computes, a trigger rule decides when.
+
+On every step a policy sees only its own observation (through the scenario's
+:class:`~auv_marl.layout.ObsLayout`). The trigger rule runs first, on what the agent observes
+now; only on a trigger step is the controller asked for a new command, which the env latches and
+holds (zero-order hold) until the next trigger, and the agent broadcasts. Controllers may update
+cheap internal estimates every step (:meth:`Controller.observe`), e.g. an adaptive law.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+from auv_marl.layout import ObsLayout
+
+__all__ = ["Controller", "TriggerRule", "EventTriggered", "Team"]
+
+
+class Controller:
+    """Computes a normalised command (X, Y, Z, N in [-1, 1]) from one agent's observation."""
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Start of an episode."""
+
+    def observe(self, f: Mapping[str, np.ndarray], dt: float) -> dict[str, Any]:
+        """Every step, before the trigger decision: update internal estimates; return diagnostics."""
+        return {}
+
+    def compute(self, f: Mapping[str, np.ndarray]) -> tuple[np.ndarray, dict[str, Any]]:
+        """On a trigger step: the new command (4,) and diagnostics."""
+        raise NotImplementedError
+
+
+class TriggerRule:
+    """Decides whether an agent triggers (recomputes, updates the actuator, broadcasts) now."""
+
+    def reset(self) -> None:
+        """Start of an episode."""
+
+    def should_trigger(self, f: Mapping[str, np.ndarray], dt: float) -> bool:
+        raise NotImplementedError
+
+    def triggered(self, f: Mapping[str, np.ndarray], command: np.ndarray, info: Mapping[str, Any]) -> None:
+        """Called after a trigger with the new command and the controller's diagnostics."""
+
+
+class EventTriggered:
+    """A policy: ``rule`` decides, ``controller`` computes on trigger steps."""
+
+    def __init__(self, controller: Controller, rule: TriggerRule, layout: ObsLayout, dt: float):
+        self.controller, self.rule, self.layout, self.dt = controller, rule, layout, float(dt)
+        self.info: dict[str, Any] = {}
+
+    def reset(self, rng: np.random.Generator) -> None:
+        self.controller.reset(rng)
+        self.rule.reset()
+        self._command = np.zeros(4)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        f = self.layout.unpack(obs)
+        info = dict(self.controller.observe(f, self.dt))
+        trig = bool(self.rule.should_trigger(f, self.dt))
+        if trig:
+            cmd, cinfo = self.controller.compute(f)
+            cmd = np.asarray(cmd, dtype=float)
+            if cmd.shape != (4,) or not np.all(np.isfinite(cmd)):
+                raise ValueError(f"{type(self.controller).__name__}.compute returned {cmd!r}; expected 4 finite numbers")
+            self._command = np.clip(cmd, -1.0, 1.0)
+            info.update(cinfo)
+            self.rule.triggered(f, self._command, info)
+        info["triggered"] = trig
+        self.info = info
+        return np.concatenate([self._command, [1.0 if trig else -1.0]]).astype(np.float32)
+
+
+class Team:
+    """Agent name -> policy; what a runner calls."""
+
+    def __init__(self, policies: Mapping[str, EventTriggered]):
+        self.policies = dict(policies)
+        self.infos: dict[str, dict[str, Any]] = {}
+
+    def reset(self, seed: int | None = None) -> None:
+        root = np.random.default_rng(seed)
+        for (name, policy), child in zip(self.policies.items(), root.spawn(len(self.policies))):
+            policy.reset(child)
+        self.infos = {}
+
+    def act(self, observations: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        unknown = set(observations) - set(self.policies)
+        if unknown:
+            raise KeyError(f"no policy for agent(s) {sorted(unknown)}; team has {sorted(self.policies)}")
+        actions = {a: self.policies[a].act(o) for a, o in observations.items()}
+        self.infos = {a: self.policies[a].info for a in observations}
+        return actions
