@@ -192,9 +192,11 @@ class FormationEnv(ParallelEnv):
                 raise ValueError(f"actions[{agent!r}]: not a numeric array: {act!r}") from e
             if arr.shape != (5,):
                 raise ValueError(f"actions[{agent!r}]: expected shape (5,) [X, Y, Z, N, trigger], got {arr.shape}")
-            if not np.all(np.isfinite(arr)):
-                raise ValueError(f"actions[{agent!r}]: non-finite values {arr.tolist()}")
             A[i] = arr
+        bad = ~np.isfinite(A).all(axis=1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"actions[{self.possible_agents[i]!r}]: non-finite values {A[i].tolist()}")
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"actions: missing live agent(s) {', '.join(missing)}")
@@ -396,6 +398,11 @@ class FormationEnv(ParallelEnv):
     def true_states(self) -> np.ndarray:
         """(N, 12) true (eta, nu) of every vehicle -- for recording and plotting, never for policies."""
         return self._x.copy()
+
+    @property
+    def current_velocity(self) -> np.ndarray:
+        """NED ocean current that will act over the next step, (3,) -- for recording, not for policies."""
+        return np.array(self._v_current, dtype=float)
 
     @property
     def time(self) -> float:

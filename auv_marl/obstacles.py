@@ -238,9 +238,22 @@ def vehicle_separation(points, radius: float) -> np.ndarray:
     return gap
 
 
+_KDTREE_MIN_N = 64  # below this the dense N x N matrix is cheaper than building a k-d tree
+
+
 def min_separation(points, radius: float) -> np.ndarray:
-    """(..., N) gap in m from each vehicle to its nearest neighbour (+inf if alone)."""
-    return vehicle_separation(points, radius).min(axis=-1, initial=np.inf)
+    """(..., N) gap in m from each vehicle to its nearest neighbour (+inf if alone).
+
+    Large teams (N >= 64, unbatched) use a k-d tree (scipy.spatial.cKDTree), O(N log N) instead of
+    the dense O(N^2) matrix; both give the same numbers."""
+    p = _points(points)
+    if p.ndim == 2 and p.shape[0] >= _KDTREE_MIN_N:
+        from scipy.spatial import cKDTree
+
+        r = _number("radius", radius, 0.0, strict=False)
+        d, _ = cKDTree(p).query(p, k=2)
+        return d[:, 1] - 2.0 * r
+    return vehicle_separation(p, radius).min(axis=-1, initial=np.inf)
 
 
 def nearest(points, obstacles: ObstacleSet, k: int, sensor_range: float):

@@ -1,0 +1,144 @@
+"""Benchmarks (``python -m experiments.bench {env,all}``; later ``auv-marl bench``).
+
+``env``: env steps/s of ``paper_wc1`` with random actions (sampled before the timed loop), the
+per-step cost for 5, 50 and 500 agents (whole env step and the physics call alone), and, on the
+same machine in the same run, the steps/s of the ``mpe2`` package's ``simple_spread_v3`` parallel
+env with 5 agents as a peer reference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+
+__all__ = ["bench_env", "scaled_scenario", "main"]
+
+
+def _steps_per_second(env, n_steps: int, seed: int = 0, repeats: int = 3) -> float:
+    """Median over ``repeats`` of env steps/s with pre-sampled uniform random actions."""
+    rates = []
+    for r in range(repeats):
+        obs, _ = env.reset(seed=seed + r)
+        agents = list(env.agents)
+        spaces = {a: env.action_space(a) for a in agents}
+        for a in agents:
+            spaces[a].seed(seed + r)
+        actions = [{a: spaces[a].sample() for a in agents} for _ in range(n_steps)]
+        done = 0
+        t0 = time.perf_counter()
+        for act in actions:
+            if not env.agents:
+                env.reset(seed=seed + r)
+            env.step({a: act[a] for a in env.agents})
+            done += 1
+        rates.append(done / (time.perf_counter() - t0))
+    return statistics.median(rates)
+
+
+def scaled_scenario(n_agents: int, graph: str = "leader"):
+    """``paper_wc1`` with ``n_agents`` vehicles: followers on a grid behind the leader, the
+    formation offsets a few metres from the start (as in the paper layout)."""
+    from auv_marl.channel import ChannelConfig
+    from auv_marl.scenarios import Formation, Initial, load_scenario
+
+    base = load_scenario("paper_wc1")
+    k = n_agents - 1
+    side = int(np.ceil(np.sqrt(max(k, 1))))
+    idx = np.arange(k)
+    grid = np.stack([-(2.0 + 3.0 * (idx // side)), 22.0 - 3.0 * (1 + idx % side), np.full(k, 5.0)], -1)
+    starts = np.vstack([[0.0, 22.0, 5.0], grid])
+    offsets = grid - starts[0] + np.array([-1.0, -1.0, 0.5])
+    return base.replace(
+        name=f"paper_wc1_x{n_agents}",
+        initial=Initial(positions=tuple(map(tuple, starts)), headings=(0.0,) * n_agents),
+        formation=Formation(offsets=tuple(map(tuple, offsets))),
+        channel=ChannelConfig(graph=graph),
+        arena=max(base.arena, 10.0 * side),
+    )
+
+
+def _physics_cost_us(n_agents: int, repeats: int = 200) -> float:
+    """Microseconds per RK4 control step for n vehicles, the compiled kernel alone."""
+    from auv_marl import dynamics
+    from auv_marl.vehicles import bluerov2_heavy
+
+    p = np.ascontiguousarray(np.broadcast_to(bluerov2_heavy().params(), (n_agents, 102)))
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(n_agents, 12)) * 0.1
+    tau = rng.normal(size=(n_agents, 6)) * 10
+    zero6, zero3, out = np.zeros((n_agents, 6)), np.zeros((n_agents, 3)), np.empty((n_agents, 12))
+    dynamics._rk4_batch(x, tau, zero6, zero3, p, 0.02, 1, out)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        dynamics._rk4_batch(x, tau, zero6, zero3, p, 0.02, 1, out)
+    return (time.perf_counter() - t0) / repeats * 1e6
+
+
+def bench_env(quick: bool = False) -> dict:
+    from auv_marl import parallel_env
+    from auv_marl.env import FormationEnv
+
+    n_steps = 500 if quick else 2500
+    out: dict = {}
+    env = parallel_env("paper_wc1")
+    out["paper_wc1_steps_per_s"] = _steps_per_second(env, n_steps)
+    out["paper_wc1_substeps"] = env.scenario.substeps
+    scaling = {}
+    for n in (5, 50, 500):
+        e = FormationEnv(scaled_scenario(n))
+        steps = max(50, n_steps // (1 if n <= 5 else 5 if n <= 50 else 25))
+        rate = _steps_per_second(e, steps, repeats=1 if n == 500 else 3)
+        scaling[n] = {
+            "env_step_us": 1e6 / rate,
+            "env_step_us_per_agent": 1e6 / rate / n,
+            "physics_us": _physics_cost_us(n),
+            "physics_us_per_agent": _physics_cost_us(n) / n,
+        }
+    out["scaling_leader_graph"] = scaling
+    try:
+        from mpe2 import simple_spread_v3
+
+        peer = simple_spread_v3.parallel_env(N=5, max_cycles=10**9, continuous_actions=True)
+        out["mpe2_simple_spread_v3_5_agents_steps_per_s"] = _steps_per_second(peer, n_steps)
+        out["ratio_ours_to_mpe2"] = out["paper_wc1_steps_per_s"] / out["mpe2_simple_spread_v3_5_agents_steps_per_s"]
+    except ImportError:
+        out["mpe2_simple_spread_v3_5_agents_steps_per_s"] = None
+    return out
+
+
+def _print_env(r: dict) -> None:
+    print(f"paper_wc1 (5 AUVs, RK4 x{r['paper_wc1_substeps']} substep): {r['paper_wc1_steps_per_s']:8.0f} env steps/s")
+    peer = r.get("mpe2_simple_spread_v3_5_agents_steps_per_s")
+    if peer:
+        print(f"mpe2 simple_spread_v3 (5 agents):          {peer:8.0f} env steps/s   ratio ours/peer = {r['ratio_ours_to_mpe2']:.2f}")
+    else:
+        print("mpe2 not installed: pip install -e '.[bench]' for the peer reference")
+    print("agents | env step [us] | per agent [us] | physics [us] | physics per agent [us]   (leader listening graph)")
+    for n, s in r["scaling_leader_graph"].items():
+        print(f"{n:6d} | {s['env_step_us']:13.1f} | {s['env_step_us_per_agent']:14.2f} | {s['physics_us']:12.1f} | {s['physics_us_per_agent']:10.3f}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__.splitlines()[0])
+    ap.add_argument("which", choices=["env", "all"], help="which benchmark")
+    ap.add_argument("--quick", action="store_true", help="fewer steps")
+    ap.add_argument("--json", action="store_true", help="print JSON")
+    args = ap.parse_args(argv)
+    results = {"env": bench_env(args.quick)}
+    if args.json:
+        print(json.dumps(results, indent=1))
+    else:
+        _print_env(results["env"])
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
