@@ -7,6 +7,7 @@ must satisfy (orthogonality, skew-symmetry, energy balance, integrator order, eq
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -222,7 +223,7 @@ def test_m2c_bad_shapes():
 @pytest.mark.parametrize("vehicle", [Vehicle(), OFFSET_CG, Vehicle().with_mismatch(0.2, -0.3, 0.5)])
 def test_mass_matrix_symmetric_positive_definite(vehicle):
     M = vehicle.M
-    np.testing.assert_allclose(M, M.T, atol=0)
+    np.testing.assert_allclose(M, M.T, rtol=0, atol=1e-15)
     assert np.linalg.eigvalsh(M).min() > 0
 
 
@@ -271,7 +272,7 @@ def test_gvect_matches_force_definition():
 
 def test_gvect_is_gradient_of_potential_energy():
     """g(eta) = J(eta)^T dU/deta, i.e. nu^T g = dU/dt (the restoring force is conservative)."""
-    v = OFFSET_CG.__class__(**{**OFFSET_CG.to_dict(), "volume": 0.0131})  # heavy, off-centre
+    v = dataclasses.replace(OFFSET_CG, volume=0.0131)  # heavy, off-centre CG and CB
     p = v.params()
     rng = _rng(12)
     h = 1e-6
@@ -513,8 +514,12 @@ def test_neutral_vehicle_at_rest_stays_at_rest(r_b):
     np.testing.assert_allclose(d.rhs(x0, np.zeros(6), v.params()), 0.0, atol=1e-15)
 
 
-@pytest.mark.parametrize("vehicle", [Vehicle(stabiliser_wn=0.0), OFFSET_CG.__class__(
-    **{**OFFSET_CG.to_dict(), "stabiliser_wn": 0.0, "volume": 0.0131})], ids=["default", "offset_cg_heavy"])
+@pytest.mark.parametrize("vehicle", [
+    Vehicle(stabiliser_wn=0.0),
+    _neutral(stabiliser_wn=0.0),
+    dataclasses.replace(OFFSET_CG, stabiliser_wn=0.0),
+    dataclasses.replace(OFFSET_CG, stabiliser_wn=0.0, volume=0.0131),
+], ids=["default_heavy", "neutral", "offset_cg", "offset_cg_heavy"])
 def test_energy_never_increases_without_inputs(vehicle):
     """dE/dt = -nu^T D(nu) nu <= 0 for E = T + U when tau = 0, no current, stabiliser off."""
     p = vehicle.params()
