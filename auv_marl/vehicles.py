@@ -72,7 +72,7 @@ class Vehicle:
     radius: float = 0.4
     """Radius of the collision sphere, m. The BlueROV2 Heavy frame is 0.457 x 0.575 x 0.254 m
     (Blue Robotics datasheet); half its diagonal is 0.39 m."""
-    stabiliser_wn: float = 8.0
+    stabiliser_wn: float = 10.0
     """Natural frequency of the onboard roll/pitch stabiliser, rad/s. Our choice: ArduSub's
     Stabilize mode holds roll and pitch on the real vehicle; we model it as a PD on phi and theta
     whose gains place the linearised (rigid-body + added) inertia's poles at this frequency. Zero

@@ -32,6 +32,10 @@ class Controller:
         """On a trigger step: the new command (4,) and diagnostics."""
         raise NotImplementedError
 
+    def commit(self, f: Mapping[str, np.ndarray], command: np.ndarray, triggered: bool) -> None:
+        """Every step, after the decision: the normalised command the actuator will hold over the
+        coming step (new on a trigger step, the previous one otherwise)."""
+
 
 class TriggerRule:
     """Decides whether an agent triggers (recomputes, updates the actuator, broadcasts) now."""
@@ -39,7 +43,8 @@ class TriggerRule:
     def reset(self) -> None:
         """Start of an episode."""
 
-    def should_trigger(self, f: Mapping[str, np.ndarray], dt: float) -> bool:
+    def should_trigger(self, f: Mapping[str, np.ndarray], dt: float, info: Mapping[str, Any]) -> bool:
+        """``info``: the controller's per-step diagnostics (e.g. its disturbance estimate)."""
         raise NotImplementedError
 
     def triggered(self, f: Mapping[str, np.ndarray], command: np.ndarray, info: Mapping[str, Any]) -> None:
@@ -61,7 +66,7 @@ class EventTriggered:
     def act(self, obs: np.ndarray) -> np.ndarray:
         f = self.layout.unpack(obs)
         info = dict(self.controller.observe(f, self.dt))
-        trig = bool(self.rule.should_trigger(f, self.dt))
+        trig = bool(self.rule.should_trigger(f, self.dt, info))
         if trig:
             cmd, cinfo = self.controller.compute(f)
             cmd = np.asarray(cmd, dtype=float)
@@ -70,6 +75,7 @@ class EventTriggered:
             self._command = np.clip(cmd, -1.0, 1.0)
             info.update(cinfo)
             self.rule.triggered(f, self._command, info)
+        self.controller.commit(f, self._command, trig)
         info["triggered"] = trig
         self.info = info
         return np.concatenate([self._command, [1.0 if trig else -1.0]]).astype(np.float32)

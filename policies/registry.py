@@ -1,34 +1,127 @@
-"""Named methods: ``make_team(name, scenario, layout)`` builds a team for a scenario."""
+"""Named methods: ``make_team(name, scenario, layout)`` builds a team for a scenario.
+
+| name | the paper's name | controller | trigger |
+|---|---|---|---|
+| ``etm_mpc`` | This paper | MPC + RBFNN estimate + command filter | prediction-error ETM |
+| ``etm_mpc_dynamic`` | (variant) | the same | dynamic ETM (Girard 2015) |
+| ``rbfnn`` | Method 1 | adaptive RBFNN command-filtered fixed-time backstepping | static ETM |
+| ``detm`` | Method 2 | command-filtered fixed-time backstepping, distributed (neighbour consensus) | static ETM |
+| ``backstepping`` | Backstepping | dynamic-surface backstepping (nominal model) | fixed-threshold ETM |
+| ``mpc`` | (ablation) | the same MPC as etm_mpc | periodic, every step |
+| ``pd`` | (reference) | PD with nominal feedforward | periodic, every step |
+
+Gains and thresholds come from ``policies/tuned/<name>.toml`` when present (written by the
+tuning procedure, ``auv-marl tune``); otherwise the defaults of the dataclasses.
+"""
 
 from __future__ import annotations
 
-from typing import Callable
+import sys
+from pathlib import Path
+from typing import Any, Callable
 
 from auv_marl.layout import ObsLayout
 from auv_marl.scenarios import Scenario
 
-from .base import Team
+from .base import EventTriggered, Team
 
-__all__ = ["make_team", "list_methods", "METHODS"]
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = ["make_team", "list_methods", "METHODS", "TUNED_DIR", "load_tuned"]
+
+TUNED_DIR = Path(__file__).with_name("tuned")
 
 
-def _pd(scenario: Scenario, layout: ObsLayout) -> Team:
-    from .pd import pd_team
+def load_tuned(name: str) -> dict[str, Any]:
+    """The tuned parameters of a method (empty when none are stored)."""
+    path = TUNED_DIR / f"{name}.toml"
+    if not path.exists():
+        return {}
+    return tomllib.loads(path.read_text()).get("params", {})
 
-    return pd_team(scenario, layout)
+
+def _team(scenario: Scenario, layout: ObsLayout, make: Callable[[], tuple]) -> Team:
+    names = [f"auv_{i}" for i in range(scenario.n_agents)]
+    policies = {}
+    for a in names:
+        controller, rule = make()
+        policies[a] = EventTriggered(controller, rule, layout, scenario.dt)
+    return Team(policies)
 
 
-#: name -> (description, factory)
-METHODS: dict[str, tuple[str, Callable[[Scenario, ObsLayout], Team]]] = {
-    "pd": ("(reference) PD with nominal-model feedforward, triggered every step", _pd),
+def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, Any] | None = None) -> Team:
+    """A team of method ``name`` with parameters ``params`` (a flat dict; see each factory)."""
+    from .avoidance import APF
+    from .backstepping import BacksteppingController, BacksteppingGains
+    from .common import NominalModel
+    from .pd import PDController
+    from .rbfnn import RBFConfig
+    from .triggers import DynamicETM, Periodic, PredictionErrorETM, StaticETM
+
+    P = dict(params or {})
+    model = NominalModel(scenario.vehicle)
+    apf = APF(vehicle_radius=scenario.vehicle.radius)
+
+    def take(prefix, cls):
+        keys = {k[len(prefix):]: v for k, v in P.items() if k.startswith(prefix)}
+        return cls(**keys)
+
+    if name == "pd":
+        return _team(scenario, layout, lambda: (PDController(model, **{k[3:]: v for k, v in P.items() if k.startswith("pd.")}), Periodic(1)))
+    if name in ("rbfnn", "detm", "backstepping"):
+        defaults = {
+            "rbfnn": {},
+            "detm": {"bs.consensus": 0.3},
+            "backstepping": {"bs.filter": "first_order", "bs.filter_wn": 10.0, "bs.alpha1": 0.0},
+        }[name]
+        P = {**defaults, **P}
+        gains = take("bs.", BacksteppingGains)
+        est = take("nn.", RBFConfig) if name == "rbfnn" else None
+        if name == "backstepping":
+            rule = lambda: StaticETM(sigma=0.0, **{"eps": 0.05, **{k[4:]: v for k, v in P.items() if k.startswith("etm.")}})
+        else:
+            rule = lambda: take("etm.", StaticETM)
+        return _team(scenario, layout, lambda: (BacksteppingController(model, gains, est, apf), rule()))
+    if name in ("etm_mpc", "etm_mpc_dynamic", "mpc"):
+        from .mpc import MPCConfig, MPCController
+
+        cfg = take("mpc.", MPCConfig)
+        est = take("nn.", RBFConfig)
+        fb = take("bs.", BacksteppingGains)
+
+        def make():
+            ctrl = MPCController(model, cfg, scenario, est, fallback=BacksteppingController(model, fb, None, apf))
+            if name == "mpc":
+                return ctrl, Periodic(1)
+            if name == "etm_mpc_dynamic":
+                return ctrl, take("etm.", DynamicETM)
+            return ctrl, PredictionErrorETM(model, horizon=cfg.horizon * cfg.step,
+                                            **{k[4:]: v for k, v in P.items() if k.startswith("etm.")})
+        return _team(scenario, layout, make)
+    raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
+
+
+#: name -> one-line description
+METHODS: dict[str, str] = {
+    "etm_mpc": "This paper: MPC (cvxpy/Clarabel) + RBFNN estimate + command filter, prediction-error ETM",
+    "etm_mpc_dynamic": "This paper's controller with the dynamic ETM of Girard 2015",
+    "rbfnn": "Method 1: adaptive RBFNN command-filtered fixed-time backstepping, static ETM",
+    "detm": "Method 2: command-filtered fixed-time backstepping, distributed static ETM",
+    "backstepping": "Backstepping: dynamic-surface backstepping on the nominal model, fixed-threshold ETM",
+    "mpc": "(ablation) the same MPC, triggered every step",
+    "pd": "(reference) PD with nominal-model feedforward, triggered every step",
 }
 
 
 def list_methods() -> dict[str, str]:
-    return {name: desc for name, (desc, _) in METHODS.items()}
+    return dict(METHODS)
 
 
 def make_team(name: str, scenario: Scenario, layout: ObsLayout) -> Team:
+    """The named method with its stored tuned parameters."""
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
-    return METHODS[name][1](scenario, layout)
+    return build(name, scenario, layout, load_tuned(name))

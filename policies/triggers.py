@@ -1,14 +1,68 @@
-"""Trigger rules: when an agent recomputes its command and broadcasts."""
+"""Trigger rules: when an agent recomputes its command, updates its actuator and broadcasts.
+
+Every rule triggers on the first step of an episode, never sooner than ``min_interval`` after its
+last trigger (no Zeno behaviour: the inter-event time is bounded below by construction) and always
+once ``max_interval`` has passed (a heartbeat, so neighbours keep hearing from it).
+
+The event-triggered rules watch the agent's *error-system state* x~ = (p - p_d, v - v_d), the state
+the controllers drive to the origin (p_d, v_d: :func:`policies.common.desired_motion`), with
+e = x~(t_k) - x~(t) the change since the last trigger t_k and z = x~(t).
+"""
 
 from __future__ import annotations
 
-from typing import Mapping
+import math
+from typing import Any, Mapping
 
 import numpy as np
 
 from .base import TriggerRule
+from .common import NominalModel, desired_motion
 
-__all__ = ["Periodic"]
+__all__ = ["Periodic", "StaticETM", "DynamicETM", "PredictionErrorETM", "error_state"]
+
+
+def error_state(f: Mapping[str, np.ndarray]) -> np.ndarray:
+    d = desired_motion(f)
+    return np.concatenate([np.asarray(f["pos"], float) - d.p, np.asarray(f["vel_ned"], float) - d.v])
+
+
+class _Timed(TriggerRule):
+    """Shared bookkeeping: first-step trigger, minimum and maximum inter-event times."""
+
+    def __init__(self, min_interval: float = 0.0, max_interval: float = math.inf):
+        if not (min_interval >= 0 and max_interval > 0 and max_interval >= min_interval):
+            raise ValueError(f"{type(self).__name__}: need 0 <= min_interval <= max_interval, "
+                             f"got {min_interval}, {max_interval}")
+        self.min_interval, self.max_interval = float(min_interval), float(max_interval)
+
+    def reset(self) -> None:
+        self._since = math.inf
+
+    def should_trigger(self, f, dt, info) -> bool:
+        first = math.isinf(self._since)
+        self._since = 0.0 if first else self._since + dt
+        if first:
+            return True
+        if self._since + 1e-9 < self.min_interval:
+            self._tick(f, dt, info)
+            return False
+        if self._since + 1e-9 >= self.max_interval:
+            return True
+        return self._event(f, dt, info)
+
+    def triggered(self, f, command, info) -> None:
+        self._since = 0.0
+        self._on_trigger(f, command, info)
+
+    def _tick(self, f, dt, info) -> None:
+        """Keep internal variables running while the minimum interval blocks triggers."""
+
+    def _event(self, f, dt, info) -> bool:
+        raise NotImplementedError
+
+    def _on_trigger(self, f, command, info) -> None:
+        pass
 
 
 class Periodic(TriggerRule):
@@ -22,7 +76,121 @@ class Periodic(TriggerRule):
     def reset(self) -> None:
         self._k = 0
 
-    def should_trigger(self, f: Mapping[str, np.ndarray], dt: float) -> bool:
+    def should_trigger(self, f, dt, info) -> bool:
         trig = self._k % self.every == 0
         self._k += 1
         return trig
+
+
+class StaticETM(_Timed):
+    """Relative-threshold static rule: trigger when ||e|| >= sigma ||z|| + eps (sigma = 0: a
+    fixed-threshold rule). Distributed: each agent decides from its own observation only."""
+
+    def __init__(self, sigma: float = 0.1, eps: float = 0.02, min_interval: float = 0.0, max_interval: float = 1.0):
+        super().__init__(min_interval, max_interval)
+        if sigma < 0 or eps < 0 or (sigma == 0 and eps == 0):
+            raise ValueError(f"StaticETM: need sigma, eps >= 0, not both 0; got {sigma}, {eps}")
+        self.sigma, self.eps = float(sigma), float(eps)
+
+    def reset(self) -> None:
+        super().reset()
+        self._x_k = None
+
+    def _event(self, f, dt, info) -> bool:
+        x = error_state(f)
+        e = self._x_k - x
+        return bool(np.linalg.norm(e) >= self.sigma * np.linalg.norm(x) + self.eps)
+
+    def _on_trigger(self, f, command, info) -> None:
+        self._x_k = error_state(f)
+
+
+class DynamicETM(_Timed):
+    """Girard (2015), "Dynamic triggering mechanisms for event-triggered control", IEEE TAC 60(7):
+    an internal variable eta_dot = -lam eta + sigma ||z||^2 - ||e||^2 (integrated with the control
+    period), trigger when eta + theta (sigma ||z||^2 - ||e||^2) <= 0. theta -> inf recovers the
+    static rule ||e||^2 >= sigma ||z||^2; eta lets the agent wait longer while it has slack. A small
+    absolute floor eps^2 keeps the rule from firing on measurement noise at the origin."""
+
+    def __init__(self, sigma: float = 0.1, lam: float = 1.0, theta: float = 1.0, eta0: float = 0.01,
+                 eps: float = 0.01, min_interval: float = 0.0, max_interval: float = 1.0):
+        super().__init__(min_interval, max_interval)
+        if sigma <= 0 or lam <= 0 or theta <= 0 or eta0 < 0 or eps < 0:
+            raise ValueError(f"DynamicETM: need sigma, lam, theta > 0 and eta0, eps >= 0; got {sigma}, {lam}, {theta}, {eta0}, {eps}")
+        self.sigma, self.lam, self.theta, self.eta0, self.eps = map(float, (sigma, lam, theta, eta0, eps))
+
+    def reset(self) -> None:
+        super().reset()
+        self._x_k = None
+        self.eta = self.eta0
+
+    def _margin(self, f) -> float:
+        x = error_state(f)
+        e = self._x_k - x
+        return self.sigma * float(x @ x) + self.eps**2 - float(e @ e)
+
+    def _tick(self, f, dt, info) -> None:
+        if self._x_k is not None:
+            self.eta = max(self.eta + dt * (-self.lam * self.eta + self._margin(f)), 0.0)
+
+    def _event(self, f, dt, info) -> bool:
+        m = self._margin(f)
+        fire = self.eta + self.theta * m <= 0.0
+        if not fire:
+            self.eta = max(self.eta + dt * (-self.lam * self.eta + m), 0.0)
+        return bool(fire)
+
+    def _on_trigger(self, f, command, info) -> None:
+        self._x_k = error_state(f)
+
+
+class PredictionErrorETM(_Timed):
+    """For MPC: trigger when the measured position leaves the one predicted by the nominal model
+    under the held command since the last trigger by more than ``delta`` (m), or when the plan's
+    horizon is used up. The prediction runs the nominal 6-DOF model (the controller's estimate of
+    the unknown term added as a body-frame force) with the same RK4 kernel as the env."""
+
+    def __init__(self, model: NominalModel, delta: float = 0.05, horizon: float = 4.0,
+                 min_interval: float = 0.0, max_interval: float = math.inf, velocity_weight: float = 0.5):
+        super().__init__(min_interval, min(max_interval, horizon))
+        if delta <= 0 or horizon <= 0:
+            raise ValueError(f"PredictionErrorETM: need delta > 0 and horizon > 0, got {delta}, {horizon}")
+        self.model, self.delta, self.horizon, self.vw = model, float(delta), float(horizon), float(velocity_weight)
+
+    def reset(self) -> None:
+        super().reset()
+        self._x_pred = None
+        self._tau = np.zeros(6)
+        self._td = np.zeros(6)
+
+    def _advance(self, dt) -> None:
+        if self._x_pred is not None:
+            self._x_pred = self.model.propagate(self._x_pred, self._tau, dt, self._td)
+
+    def _tick(self, f, dt, info) -> None:
+        self._advance(dt)
+
+    def prediction_error(self, f) -> float:
+        xp = self._x_pred
+        dp = np.asarray(f["pos"], float) - xp[:3]
+        from auv_marl.dynamics import Rzyx
+
+        vp = Rzyx(xp[3], xp[4], xp[5]) @ xp[6:9]
+        dv = np.asarray(f["vel_ned"], float) - vp
+        return float(np.sqrt(dp @ dp + self.vw * (dv @ dv)))
+
+    def _event(self, f, dt, info) -> bool:
+        self._advance(dt)
+        return self.prediction_error(f) > self.delta
+
+    def _on_trigger(self, f, command, info) -> None:
+        self._x_pred = NominalModel.state(f)
+        s = self.model.cmd_scale
+        self._tau = np.array([command[0] * s[0], command[1] * s[1], command[2] * s[2], 0.0, 0.0, command[3] * s[3]])
+        est = info.get("estimate")
+        self._td = np.zeros(6)
+        if est is not None:
+            from auv_marl.dynamics import Rzyx
+
+            R = Rzyx(*[float(a) for a in f["euler"]])
+            self._td[:3] = self.model.m * (R.T @ np.asarray(est, float))

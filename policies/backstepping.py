@@ -1,0 +1,192 @@
+"""Command-filtered fixed-time backstepping (the paper's Eqs. 7-15) and its dynamic-surface variant.
+
+Translation, per the paper's Eq. (6), as a double integrator x1 = p, x2 = p_dot, x2_dot = u + f
+(through the nominal inverse dynamics; f the lumped unknown term, 0 for a nominal design, the RBFNN
+estimate for the adaptive one). With our readings of the printed equations (each checked against
+the source it follows):
+
+- Eq. (7)  z1 = x1 - x_d - x_a : x_d + x_a is the desired formation point p_d (leader: the
+  reference; follower: the leader's extrapolated packet plus the offset), optionally blended with a
+  neighbour-consensus term (``consensus``) for the distributed variant.
+- Eq. (14) mu1 = -k1 z1 - alpha1 sig^p(z1) - beta1 sig^q(z1) + x_d_dot (+ the APF push), with
+  sig^p(z) = |z|^p sign(z), 0 < p < 1 < q (the printed z^p, z^q, and its stray lambda1 z1_dot term,
+  dropped: it makes Eq. 14 implicit). Eq. (11) read as z1_dot = x2 - x_d_dot.
+- Eq. (8)  the second-order command filter of Farrell et al. 2009 (IEEE TAC 54(6)), t -> omega_n,
+  kappa -> zeta: x_c = phi1 filters mu1, x_c_dot = wn phi2.
+- Eq. (15) the compensation system xi_dot = -k1 xi - alpha2 sig^p(xi) - beta2 sig^q(xi) + (x_c - mu1)
+  (Farrell's compensated tracking error v1 = z1 - xi), switched off (xi_dot = 0) inside a dead zone
+  both ||xi|| and the filter error ||x_c - mu1|| are below varpi (read literally, ||xi|| < varpi
+  alone would keep xi at its initial 0 for ever); the printed chi term has no definition in the
+  paper and is omitted.
+- Eq. (9)  z2 = x2 - x_c, and the second stage
+  u = -k2 z2 - alpha1 sig^p(z2) - beta1 sig^q(z2) - v1 + x_c_dot - f_hat,
+  mapped to body forces through the nominal model and smoothly saturated, tau = tau_max tanh(tau* / tau_max)
+  (the paper's tanh input saturation).
+- Eq. (2)  the fixed-time bound of Polyakov 2012 (IEEE TAC 57(8)): for V_dot <= -g1 V^a - g2 V^b,
+  T <= 1/(g1 (1 - a)) + 1/(g2 (b - 1)). For each component of z1_dot = -k1 z1 - alpha1 sig^p(z1)
+  - beta1 sig^q(z1) with V = z^2/2: a = (p+1)/2, g1 = alpha1 2^a, b = (q+1)/2, g2 = beta1 2^b
+  (:func:`fixed_time_bound`; the k1 term only helps).
+
+The dynamic-surface variant (``filter="first_order"``; Swaroop et al. 2000, IEEE TAC 45(10)) replaces
+the command filter by the first-order low-pass tau_f x_c_dot = mu1 - x_c, with no compensation
+system and no fixed-time terms unless given.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+
+from .avoidance import APF, apf_velocity
+from .base import Controller
+from .common import CommandFilter, NominalModel, desired_motion, heading_command, sig
+from .rbfnn import RBFConfig, RBFNNEstimator
+
+__all__ = ["BacksteppingGains", "BacksteppingController", "fixed_time_bound"]
+
+
+def fixed_time_bound(alpha1: float, beta1: float, p: float, q: float) -> dict[str, float]:
+    """Polyakov's settling-time bound for z_dot = -alpha1 sig^p(z) - beta1 sig^q(z) (per
+    component, V = z^2/2): returns gamma1, gamma2, alpha, beta and T_max (Eq. 2)."""
+    if not (0 < p < 1 < q) or alpha1 <= 0 or beta1 <= 0:
+        raise ValueError(f"fixed_time_bound: need 0 < p < 1 < q and alpha1, beta1 > 0; got p={p}, q={q}, alpha1={alpha1}, beta1={beta1}")
+    a, b = (p + 1) / 2, (q + 1) / 2
+    g1, g2 = alpha1 * 2**a, beta1 * 2**b
+    return {"gamma1": g1, "gamma2": g2, "alpha": a, "beta": b, "T_max": 1 / (g1 * (1 - a)) + 1 / (g2 * (b - 1))}
+
+
+@dataclass(frozen=True)
+class BacksteppingGains:
+    k1: float = 0.8
+    """Linear gain of the first stage, 1/s."""
+    k2: float = 2.0
+    """Linear gain of the second stage, 1/s."""
+    alpha1: float = 0.1
+    """Fixed-time gain on sig^p (0 disables the fixed-time terms)."""
+    beta1: float = 0.05
+    """Fixed-time gain on sig^q."""
+    p: float = 0.7
+    q: float = 1.5
+    alpha2: float = 0.1
+    """Compensation-system gain on sig^p(xi)."""
+    beta2: float = 0.05
+    filter: str = "second_order"
+    """"second_order" (command filter, Eq. 8) or "first_order" (dynamic surface)."""
+    filter_wn: float = 6.0
+    """Command-filter natural frequency, rad/s (first order: 1/tau_f)."""
+    filter_zeta: float = 0.9
+    deadzone: float = 1e-4
+    """varpi of Eq. (15), m."""
+    consensus: float = 0.0
+    """Weight of the neighbour-consensus error in z1 (distributed formation), 0..1."""
+    heading_wn: float = 1.0
+    """Natural frequency of the shared heading law, rad/s."""
+
+    def __post_init__(self):
+        if self.filter not in ("second_order", "first_order"):
+            raise ValueError(f"BacksteppingGains.filter: 'second_order' or 'first_order', got {self.filter!r}")
+        if min(self.k1, self.k2, self.filter_wn) <= 0:
+            raise ValueError("BacksteppingGains: k1, k2 and filter_wn must be > 0")
+        if self.alpha1 > 0 and not (0 < self.p < 1 < self.q):
+            raise ValueError(f"BacksteppingGains: need 0 < p < 1 < q, got p={self.p}, q={self.q}")
+
+
+class BacksteppingController(Controller):
+    """Per-agent backstepping on the NED double integrator; see the module docstring."""
+
+    def __init__(self, model: NominalModel, gains: BacksteppingGains = BacksteppingGains(),
+                 estimator: RBFConfig | None = None, avoidance: APF | None = APF()):
+        self.model, self.g, self.avoidance = model, gains, avoidance
+        self.estimator = RBFNNEstimator(estimator) if estimator is not None else None
+        self.filter = CommandFilter(gains.filter_wn, gains.filter_zeta) if gains.filter == "second_order" else None
+
+    def reset(self, rng) -> None:
+        self._started = False
+        self.xi = np.zeros(3)
+        self.x_c = np.zeros(3)
+        self.x_c_dot = np.zeros(3)
+        if self.estimator is not None:
+            self.estimator.reset()
+
+    # -------------------------------------------------------------- per-step internals
+    def _z1(self, f, d) -> np.ndarray:
+        z1 = np.asarray(f["pos"], float) - d.p
+        c = self.g.consensus
+        if c > 0 and f["role"] < 0.5:
+            nv = f["nb_valid"] > 0.5
+            if nv.any():
+                pj = f["nb_pos"][nv] + f["nb_vel"][nv] * f["nb_age"][nv][:, None]
+                cons = np.mean(np.asarray(f["pos"], float) - pj - (f["offset"] - f["nb_offset"][nv]), axis=0)
+                z1 = (1 - c) * z1 + c * cons
+        return z1
+
+    def _mu1(self, z1, d, f) -> np.ndarray:
+        g = self.g
+        mu = -g.k1 * z1 + d.v
+        if g.alpha1 > 0:
+            mu = mu - g.alpha1 * sig(z1, g.p) - g.beta1 * sig(z1, g.q)
+        if self.avoidance is not None:
+            mu = mu + apf_velocity(f, self.avoidance)
+        return mu
+
+    def observe(self, f, dt):
+        d = desired_motion(f)
+        z1 = self._z1(f, d)
+        mu1 = self._mu1(z1, d, f)
+        g = self.g
+        if not self._started:
+            self._started = True
+            self.x_c = mu1.copy()
+            self.x_c_dot = np.zeros(3)
+            if self.filter is not None:
+                self.filter.reset(mu1)
+        elif self.filter is not None:
+            self.x_c, self.x_c_dot = self.filter.step(mu1, dt)
+        else:
+            self.x_c_dot = g.filter_wn * (mu1 - self.x_c)
+            self.x_c = self.x_c + dt * self.x_c_dot
+        if self.filter is not None:
+            filt_err = self.x_c - mu1
+            if np.linalg.norm(self.xi) > g.deadzone or np.linalg.norm(filt_err) > g.deadzone:
+                xi_dot = -g.k1 * self.xi + filt_err
+                if g.alpha2 > 0:
+                    xi_dot -= g.alpha2 * sig(self.xi, g.p) + g.beta2 * sig(self.xi, g.q)
+                self.xi = self.xi + dt * xi_dot
+            else:
+                self.xi = np.zeros(3)
+        self._dt = dt
+        self._d, self._z1v, self._mu1v = d, z1, mu1
+        info = {"V": 0.5 * float(z1 @ z1)}
+        if self.estimator is not None:
+            info["estimate"] = self.estimator.correct(f["vel_ned"], dt).copy()
+        return info
+
+    def law(self, f) -> tuple[np.ndarray, dict]:
+        """The command (4,) from the current internal state (also the MPC's fallback)."""
+        g = self.g
+        z1 = self._z1v
+        z2 = np.asarray(f["vel_ned"], float) - self.x_c
+        v1 = z1 - self.xi if self.filter is not None else z1
+        u = -g.k2 * z2 - v1 + self.x_c_dot
+        if g.alpha1 > 0:
+            u = u - g.alpha1 * sig(z2, g.p) - g.beta1 * sig(z2, g.q)
+        f_hat = self.estimator.estimate if self.estimator is not None else None
+        tau = self.model.body_force(f, u, f_hat)
+        n_yaw = heading_command(self.model, float(f["euler"][2]), float(f["nu"][5]), self._d.psi, g.heading_wn)
+        raw = self.model.command(tau, n_yaw)
+        cmd = np.tanh(raw)  # smooth saturation: tau_max tanh(tau / tau_max)
+        return cmd, {"V": 0.5 * float(z1 @ z1 + z2 @ z2), "saturated": bool(np.any(np.abs(raw) > 1)),
+                     "z2_internal": z2}
+
+    def compute(self, f):
+        return self.law(f)
+
+    def commit(self, f, command, triggered) -> None:
+        if self.estimator is not None:
+            s = self.model.cmd_scale
+            tau6 = np.array([command[0] * s[0], command[1] * s[1], command[2] * s[2], 0.0, 0.0, command[3] * s[3]])
+            a_nom = self.model.ned_acceleration(NominalModel.state(f), tau6)
+            self.estimator.predict(f["vel_ned"], a_nom, f["vel_ned"], self._dt)

@@ -1,0 +1,207 @@
+"""What every scripted controller shares: the nominal model's force map, the desired motion an
+agent can form from its own observation, the heading law, and the command filter.
+
+Translation is handled as the paper's Eq. (6): through the nominal inverse dynamics each vehicle's
+NED translation is a double integrator p_ddot = u (+ the lumped unknown term, which an estimator may
+supply as f_hat). :meth:`NominalModel.force_map` gives the affine map tau_xyz = A u + b that
+realises a NED acceleration u at the current state, so a constraint on the body-frame force limits
+is linear in u.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from auv_marl import dynamics
+from auv_marl.vehicles import Vehicle
+
+__all__ = [
+    "NominalModel", "DesiredMotion", "desired_motion", "leader_preview", "extrapolate_packet",
+    "heading_command", "CommandFilter", "sig",
+]
+
+
+def sig(z, p):
+    """sig^p(z) = |z|^p sign(z), elementwise (the paper's z^p in Eq. 14)."""
+    z = np.asarray(z, dtype=float)
+    return np.abs(z) ** p * np.sign(z)
+
+
+class NominalModel:
+    """The scenario's nominal vehicle as a controller sees it (never the true plant)."""
+
+    def __init__(self, vehicle: Vehicle):
+        self.vehicle = vehicle
+        self.params = vehicle.params()
+        self.m = np.diag(vehicle.M)[:3].copy()
+        self.tau_max = np.asarray(vehicle.tau_max, dtype=float)
+        self.cmd_scale = self.tau_max[[0, 1, 2, 5]]
+        self.dl = np.asarray(vehicle.linear_damping, dtype=float)
+        self.dq = np.asarray(vehicle.quadratic_damping, dtype=float)
+        self._x = np.zeros((1, 12))
+        self._tau = np.zeros((1, 6))
+        self._z6, self._z3 = np.zeros((1, 6)), np.zeros((1, 3))
+        self._out = np.zeros((1, 12))
+        self._p = self.params[None, :].copy()
+
+    @staticmethod
+    def state(f: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The 12-state (eta, nu) from an agent's observation fields."""
+        return np.concatenate([f["pos"], f["euler"], f["nu"]]).astype(float)
+
+    def force_map(self, f: Mapping[str, np.ndarray], f_hat=None) -> tuple[np.ndarray, np.ndarray]:
+        """(A, b) with tau_xyz = A u + b giving NED acceleration u under the nominal model plus the
+        estimate f_hat of the unknown term (translational inertia, Coriolis, damping, restoring)."""
+        phi, theta, psi = (float(a) for a in f["euler"])
+        nu = np.asarray(f["nu"], dtype=float)
+        v, w = nu[:3], nu[3:]
+        R = dynamics.Rzyx(phi, theta, psi)
+        A = self.m[:, None] * R.T
+        fh = np.zeros(3) if f_hat is None else np.asarray(f_hat, dtype=float)
+        vb = self.vehicle
+        g = dynamics.gvect(vb.weight, vb.buoyancy, theta, phi, vb.r_g, vb.r_b)[:3]
+        b = (-self.m * (R.T @ fh + np.cross(w, v)) + np.cross(w, self.m * v)
+             + self.dl[:3] * v + self.dq[:3] * np.abs(v) * v + g)
+        return A, b
+
+    def body_force(self, f, u, f_hat=None) -> np.ndarray:
+        A, b = self.force_map(f, f_hat)
+        return A @ np.asarray(u, dtype=float) + b
+
+    def ned_acceleration(self, x12: np.ndarray, tau6: np.ndarray) -> np.ndarray:
+        """Nominal NED acceleration at state x12 under the body command tau6 (no disturbance)."""
+        self._x[0] = x12
+        self._tau[0] = tau6
+        acc, lumped = np.empty((1, 3)), np.empty((1, 3))
+        dynamics._diagnostics_batch(self._x, self._tau, self._z6, self._z3, self._p, self._p, acc, lumped)
+        return acc[0]
+
+    def propagate(self, x12: np.ndarray, tau6: np.ndarray, dt: float, tau_d6=None) -> np.ndarray:
+        """One nominal RK4 step of the 12-state under a held body command (and a body-frame force
+        tau_d6 standing for an estimated disturbance)."""
+        self._x[0] = x12
+        self._tau[0] = tau6
+        td = self._z6 if tau_d6 is None else np.asarray(tau_d6, dtype=float)[None, :]
+        dynamics._rk4_batch(self._x, self._tau, td, self._z3, self._p, float(dt), 1, self._out)
+        return self._out[0].copy()
+
+    def command(self, tau_xyz, n_yaw) -> np.ndarray:
+        """Normalised (X, Y, Z, N) command, not yet clipped."""
+        return np.array([tau_xyz[0], tau_xyz[1], tau_xyz[2], n_yaw]) / self.cmd_scale
+
+
+@dataclass
+class DesiredMotion:
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    psi: float
+    valid: bool
+
+
+def extrapolate_packet(pos, vel, acc, tau, tau_a: float = 1.0):
+    """A leader packet extrapolated ``tau`` seconds ahead (scalar or array), with the packet's
+    acceleration decaying as exp(-t / tau_a): constant acceleration over a short horizon, constant
+    velocity over a long one, so a 4 s MPC horizon does not fly off along a momentary curvature."""
+    tau = np.asarray(tau, dtype=float)[..., None]
+    e = np.exp(-tau / tau_a)
+    v = vel + acc * tau_a * (1 - e)
+    p = pos + vel * tau + acc * tau_a * (tau - tau_a * (1 - e))
+    a = acc * e
+    return p, v, a
+
+
+def desired_motion(f: Mapping[str, np.ndarray]) -> DesiredMotion:
+    """What the agent should do now: the reference (leader) or the leader's last packet
+    extrapolated over its age plus the formation offset (follower); hold position without any."""
+    if f["ref_valid"] < 0.5:
+        return DesiredMotion(np.asarray(f["pos"], float), np.zeros(3), np.zeros(3), float(f["euler"][2]), False)
+    if f["role"] > 0.5:
+        return DesiredMotion(np.asarray(f["ref_pos"], float), np.asarray(f["ref_vel"], float),
+                             np.asarray(f["ref_acc"], float), float(f["ref_psi"]), True)
+    p, v, a = extrapolate_packet(f["ref_pos"], f["ref_vel"], f["ref_acc"], float(f["ref_age"]))
+    return DesiredMotion(p + f["offset"], v, a, float(f["ref_psi"]), True)
+
+
+def leader_preview(f: Mapping[str, np.ndarray], times: np.ndarray, preview_dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Desired (p, v, a) at ``times`` seconds ahead (shape (H,)): the leader's reference preview
+    (interpolated, acceleration by finite differences; ``preview_dt`` is the scenario's preview
+    spacing), or the extrapolated leader packet plus the offset for a follower."""
+    times = np.asarray(times, dtype=float)
+    if f["ref_valid"] < 0.5:
+        p = np.repeat(np.asarray(f["pos"], float)[None], len(times), 0)
+        return p, np.zeros_like(p), np.zeros_like(p)
+    if f["role"] > 0.5:
+        P = f["preview_pos"].shape[0]
+        if P == 0:
+            return extrapolate_packet(f["ref_pos"], f["ref_vel"], f["ref_acc"], times)
+        tk = preview_dt * np.arange(0, P + 1)
+        pp = np.vstack([f["ref_pos"], f["preview_pos"]])
+        pv = np.vstack([f["ref_vel"], f["preview_vel"]])
+        p = np.stack([np.interp(times, tk, pp[:, i]) for i in range(3)], -1)
+        v = np.stack([np.interp(times, tk, pv[:, i]) for i in range(3)], -1)
+        acc = np.gradient(pv, tk, axis=0)
+        acc[0] = f["ref_acc"]
+        a = np.stack([np.interp(times, tk, acc[:, i]) for i in range(3)], -1)
+        return p, v, a
+    p, v, a = extrapolate_packet(f["ref_pos"], f["ref_vel"], f["ref_acc"], float(f["ref_age"]) + times)
+    return p + f["offset"], v, a
+
+
+def heading_command(model: NominalModel, psi: float, r: float, psi_d: float, wn: float = 1.0, zeta: float = 1.0) -> float:
+    """Yaw moment N of the heading law every method shares: inertia-scaled PD on the wrapped
+    heading error with yaw-damping compensation."""
+    jz = model.vehicle.M[5, 5]
+    e = float(dynamics.wrap_angle(psi_d - psi))
+    return jz * (wn * wn * e - 2 * zeta * wn * r) + model.dq[5] * abs(r) * r + model.dl[5] * r
+
+
+class CommandFilter:
+    """Second-order command filter (Farrell et al. 2009, "Command filtered backstepping", IEEE TAC
+    54(6)), the paper's Eq. (8) read with t -> omega_n and kappa -> zeta:
+    phi1_dot = wn phi2, phi2_dot = -2 zeta wn phi2 - wn (phi1 - mu); x_c = phi1, x_c_dot = wn phi2.
+    Vector-valued; integrated exactly for a mu held over the step (matrix exponential)."""
+
+    def __init__(self, wn: float, zeta: float = 1.0, dim: int = 3):
+        if wn <= 0 or zeta <= 0:
+            raise ValueError(f"CommandFilter: wn and zeta must be > 0, got {wn}, {zeta}")
+        from scipy.linalg import expm
+
+        self.wn, self.zeta, self.dim = float(wn), float(zeta), dim
+        A = np.array([[0.0, wn], [-wn, -2 * zeta * wn]])
+        self._A = A
+        self._expm = expm
+        self._cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self.reset(np.zeros(dim))
+
+    def reset(self, x0, xdot0=None) -> None:
+        self.phi1 = np.array(x0, dtype=float)
+        self.phi2 = np.zeros(self.dim) if xdot0 is None else np.asarray(xdot0, float) / self.wn
+
+    def _discrete(self, dt):
+        if dt not in self._cache:
+            Ad = self._expm(self._A * dt)
+            # input response to a held mu: integral of e^{A s} ds * [0, wn]^T
+            M = np.zeros((3, 3))
+            M[:2, :2] = self._A * dt
+            M[:2, 2] = np.array([0.0, self.wn]) * dt
+            Bd = self._expm(M)[:2, 2]
+            self._cache[dt] = (Ad, Bd)
+        return self._cache[dt]
+
+    def step(self, mu, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Advance by dt with input mu held; returns (x_c, x_c_dot)."""
+        Ad, Bd = self._discrete(float(dt))
+        mu = np.asarray(mu, dtype=float)
+        p1 = Ad[0, 0] * self.phi1 + Ad[0, 1] * self.phi2 + Bd[0] * mu
+        p2 = Ad[1, 0] * self.phi1 + Ad[1, 1] * self.phi2 + Bd[1] * mu
+        self.phi1, self.phi2 = p1, p2
+        return self.phi1.copy(), self.wn * self.phi2
+
+    @property
+    def output(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.phi1.copy(), self.wn * self.phi2

@@ -1,0 +1,490 @@
+"""Model predictive control of each vehicle's translation, solved as a QP with Clarabel.
+
+The model is the paper's Eq. (6): through the nominal inverse dynamics (plus the RBFNN estimate f_hat
+of the unknown term) each vehicle's NED translation is a double integrator p_ddot = u. Over a
+horizon of N steps of length h, with u held over each step (exact discretisation):
+
+    minimise   sum_{k=1}^{N-1} q_p |p_k - p_ref,k|^2 + q_v |v_k - v_ref,k|^2      (stage)
+             + sum_axes [p_N - p_ref,N; v_N - v_ref,N]^T P_f [.]                    (terminal, DARE)
+             + sum_{k=0}^{N-1} r |u_k - a_ref,k|^2 + rho sum_j s_j                  (effort, exact penalty)
+    subject to p_{k+1} = p_k + h v_k + h^2/2 u_k,  v_{k+1} = v_k + h u_k,  (p_0, v_0) measured
+               -f tau_max <= A u_k + b <= f tau_max                    (body-frame force limits)
+               n_jk^T (p_k - c_jk) >= d_j - s_j,  s_j >= 0               (obstacles, neighbours)
+
+where tau_xyz = A u + b is the nominal force map at the current attitude and velocity
+(:meth:`policies.common.NominalModel.force_map`), and each obstacle (or neighbour) j is a
+half-space linearised about the previous plan shifted by the time since it was made (that is the
+warm start: Clarabel is an interior-point solver and takes no primal warm start); its normal n_jk is
+the outward normal of the obstacle at the shifted plan's point. P_f is the solution of the discrete
+algebraic Riccati equation of one axis (so the unconstrained problem is the infinite-horizon LQR
+beyond N).
+
+Two statements of the one problem: :meth:`MPCProblem.cvxpy_problem` is the readable one, with cvxpy
+``Parameter`` s (DPP, checked in the tests); :class:`MPCProblem` solves the same QP by giving Clarabel
+the sparse matrices once and updating only what changes (q, b, and the values of A under a fixed
+sparsity pattern, which Clarabel allows with presolve off). Tests hold the two solutions equal.
+
+Design choices: the first input becomes the held command until the next trigger; the QP does not
+model the hold (no move blocking): the prediction-error trigger rule re-solves when the held command
+makes the state leave the nominal prediction. Heading is held toward the reference heading by the
+shared heading law. On a solver failure or infeasibility the controller falls back, for that step,
+to the backstepping law and counts it; it never raises.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+
+from .base import Controller
+from .common import NominalModel, desired_motion, heading_command, leader_preview
+from .rbfnn import RBFConfig, RBFNNEstimator
+
+__all__ = ["MPCConfig", "MPCProblem", "MPCController", "terminal_weight"]
+
+#: With ``slack_penalty <= 0`` the avoidance constraints are hard: the slacks get this penalty and
+#: any slack left above 1e-6 in the solution is reported as infeasible.
+_HARD_PENALTY = 1e6
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    horizon: int = 20
+    """N, steps."""
+    step: float = 0.2
+    """h, s (20 x 0.2 s: the env's 4 s preview)."""
+    q_pos: float = 4.0
+    """Stage weight on position error, per m^2."""
+    q_vel: float = 1.0
+    """Stage weight on velocity error, per (m/s)^2."""
+    r_acc: float = 1.0
+    """Weight on the deviation of u from the reference acceleration, per (m/s^2)^2."""
+    n_obstacles: int = 3
+    """Obstacle slots in the QP (the nearest in the observation)."""
+    n_neighbours: int = 2
+    """Neighbour-separation slots."""
+    obstacle_margin: float = 0.4
+    """Clearance kept beyond obstacle radius + vehicle radius, m."""
+    separation_margin: float = 0.6
+    """Clearance kept between vehicle spheres, m."""
+    slack_penalty: float = 500.0
+    """rho of the exact L1 penalty on the avoidance slacks; <= 0 makes those constraints hard."""
+    force_fraction: float = 0.95
+    """f: the QP keeps X, Y, Z within this fraction of the limits."""
+    filter_wn: float = 1.5
+    """Natural frequency of the critically damped command filter that smooths the desired point
+    into the MPC's reference (0: no filter), rad/s."""
+    use_estimator: bool = True
+    """Compensate the RBFNN estimate of the unknown term."""
+    heading_wn: float = 1.0
+    """Shared heading law, rad/s."""
+
+    def __post_init__(self):
+        if self.horizon < 1 or self.step <= 0:
+            raise ValueError(f"MPCConfig: horizon >= 1 and step > 0 required, got {self.horizon}, {self.step}")
+        if min(self.q_pos, self.q_vel, self.r_acc) <= 0:
+            raise ValueError("MPCConfig: q_pos, q_vel, r_acc must be > 0")
+        if not 0 < self.force_fraction <= 1:
+            raise ValueError(f"MPCConfig.force_fraction: must be in (0, 1], got {self.force_fraction}")
+
+
+def terminal_weight(h: float, q_pos: float, q_vel: float, r: float) -> np.ndarray:
+    """DARE solution for one axis of the discretised double integrator (2x2)."""
+    A = np.array([[1.0, h], [0.0, 1.0]])
+    B = np.array([[h * h / 2], [h]])
+    return scipy.linalg.solve_discrete_are(A, B, np.diag([q_pos, q_vel]), np.array([[r]]))
+
+
+class MPCProblem:
+    """The QP with a fixed sparsity pattern, solved by Clarabel with data updates.
+
+    Variable order: z = [u_0..u_{N-1} (3N), x_1..x_N with x_k = (p_k, v_k) (6N), s (n_s)]."""
+
+    def __init__(self, cfg: MPCConfig):
+        import clarabel
+
+        self.cfg = cfg
+        N, h = cfg.horizon, cfg.step
+        self.N, self.h = N, h
+        self.ns = cfg.n_obstacles + cfg.n_neighbours
+        nu, nx = 3 * N, 6 * N
+        self.nz = nu + nx + self.ns
+        self.iu = lambda k: 3 * k
+        self.ip = lambda k: nu + 6 * (k - 1)      # k = 1..N
+        self.iv = lambda k: nu + 6 * (k - 1) + 3
+        self.Pf = terminal_weight(h, cfg.q_pos, cfg.q_vel, cfg.r_acc)
+
+        # ---- cost P (constant)
+        P = sp.lil_matrix((self.nz, self.nz))
+        for k in range(N):
+            for i in range(3):
+                P[self.iu(k) + i, self.iu(k) + i] = 2 * cfg.r_acc
+        for k in range(1, N):
+            for i in range(3):
+                P[self.ip(k) + i, self.ip(k) + i] = 2 * cfg.q_pos
+                P[self.iv(k) + i, self.iv(k) + i] = 2 * cfg.q_vel
+        for i in range(3):
+            a, b = self.ip(N) + i, self.iv(N) + i
+            P[a, a] = 2 * self.Pf[0, 0]
+            P[b, b] = 2 * self.Pf[1, 1]
+            P[a, b] = 2 * self.Pf[0, 1]
+        self.P = sp.triu(P.tocsc()).tocsc()
+
+        # ---- constraints A z + s = b; rows: equalities (6N), force (6N), avoidance (ns N), slack (ns)
+        rows, cols, vals = [], [], []
+
+        def add(r, c, v):
+            rows.append(r)
+            cols.append(c)
+            vals.append(v)
+
+        r = 0
+        for k in range(N):  # dynamics
+            for i in range(3):
+                add(r, self.ip(k + 1) + i, 1.0)
+                add(r, self.iu(k) + i, -h * h / 2)
+                if k > 0:
+                    add(r, self.ip(k) + i, -1.0)
+                    add(r, self.iv(k) + i, -h)
+                r += 1
+            for i in range(3):
+                add(r, self.iv(k + 1) + i, 1.0)
+                add(r, self.iu(k) + i, -h)
+                if k > 0:
+                    add(r, self.iv(k) + i, -1.0)
+                r += 1
+        self.n_eq = r
+        self.force_pos = []  # positions in vals of the force-map entries, to update
+        for sign in (1.0, -1.0):
+            for k in range(N):
+                for i in range(3):
+                    for j in range(3):
+                        self.force_pos.append((len(vals), sign, i, j))
+                        add(r, self.iu(k) + j, sign)
+                    r += 1
+        self.row_force = self.n_eq
+        self.row_avoid = r
+        self.avoid_pos = []
+        for j in range(self.ns):
+            for k in range(1, N + 1):
+                for i in range(3):
+                    self.avoid_pos.append(len(vals))
+                    add(r, self.ip(k) + i, -1.0)
+                add(r, 3 * N + 6 * N + j, -1.0)
+                r += 1
+        for j in range(self.ns):
+            add(r, 3 * N + 6 * N + j, -1.0)
+            r += 1
+        self.m = r
+        A = sp.csc_matrix((vals, (rows, cols)), shape=(self.m, self.nz))
+        # map from our (row, col) triplet order to CSC data order, so values can be updated
+        order = sp.csc_matrix((np.arange(1, len(vals) + 1, dtype=float), (rows, cols)), shape=(self.m, self.nz))
+        A.sort_indices()
+        order.sort_indices()
+        assert np.array_equal(A.indices, order.indices) and np.array_equal(A.indptr, order.indptr)
+        self._csc_of_triplet = order.data.astype(np.int64) - 1  # CSC slot m holds triplet number [m]
+        self._triplet_vals = np.asarray(vals, dtype=float)
+        self.A = A
+        self.cones = [clarabel.ZeroConeT(self.n_eq), clarabel.NonnegativeConeT(self.m - self.n_eq)]
+        st = clarabel.DefaultSettings()
+        st.verbose = False
+        st.presolve_enable = False
+        st.input_sparse_dropzeros = False
+        st.max_iter = 100
+        self.settings = st
+        self._solver = None
+        self._clarabel = clarabel
+        self._fpos = np.array([p for p, _, _, _ in self.force_pos])
+        self._fsign = np.array([s for _, s, _, _ in self.force_pos])
+        self._fi = np.array([i for _, _, i, _ in self.force_pos])
+        self._fj = np.array([j for _, _, _, j in self.force_pos])
+        self._apos = np.array(self.avoid_pos, dtype=np.int64)
+
+        # condensed per-axis matrices for the exact unconstrained shortcut: p = p0 + h k v0 + Sp u
+        k = np.arange(1, N + 1)[:, None]
+        j = np.arange(N)[None, :]
+        self.Sp = np.where(j < k, h * h * (k - j - 0.5), 0.0)
+        self.Sv = np.where(j < k, h, 0.0)
+        Qp = np.full(N, cfg.q_pos)
+        Qv = np.full(N, cfg.q_vel)
+        Qp[-1], Qv[-1] = 0.0, 0.0
+        H = (self.Sp.T * Qp) @ self.Sp + (self.Sv.T * Qv) @ self.Sv + cfg.r_acc * np.eye(N)
+        sp_N, sv_N = self.Sp[-1], self.Sv[-1]
+        H += self.Pf[0, 0] * np.outer(sp_N, sp_N) + self.Pf[1, 1] * np.outer(sv_N, sv_N) \
+            + self.Pf[0, 1] * (np.outer(sp_N, sv_N) + np.outer(sv_N, sp_N))
+        self._Qp, self._Qv = Qp, Qv
+        self._H_cho = scipy.linalg.cho_factor(H)
+        self._kh = h * np.arange(1, N + 1)
+        # index arrays for the vectorised q and b
+        self._ip = np.array([self.ip(k) for k in range(1, N)])
+        self._iv = np.array([self.iv(k) for k in range(1, N)])
+
+    # ------------------------------------------------------------------ data
+    def data(self, p0, v0, pr, vr, ar, A_f, b_f, tau_hi, normals, centres, dists):
+        """q, b and A's values for one solve. pr, vr, ar (N,3); A_f (3,3), b_f (3,); tau_hi (3,);
+        normals, centres (ns, N, 3); dists (ns,) (inactive slots: normal 0, dist -1e3)."""
+        cfg, N, h = self.cfg, self.N, self.h
+        q = np.zeros(self.nz)
+        q[: 3 * N] = -2 * cfg.r_acc * ar.reshape(-1)
+        q[self._ip[:, None] + np.arange(3)] = -2 * cfg.q_pos * pr[:-1]
+        q[self._iv[:, None] + np.arange(3)] = -2 * cfg.q_vel * vr[:-1]
+        t = -2 * self.Pf @ np.stack([pr[N - 1], vr[N - 1]])
+        q[self.ip(N): self.ip(N) + 3] = t[0]
+        q[self.iv(N): self.iv(N) + 3] = t[1]
+        q[3 * N + 6 * N:] = cfg.slack_penalty if cfg.slack_penalty > 0 else _HARD_PENALTY
+        b = np.zeros(self.m)
+        b[0:3] = p0 + h * np.asarray(v0)
+        b[3:6] = v0
+        b[self.row_force: self.row_force + 3 * N] = np.tile(tau_hi - b_f, N)
+        b[self.row_force + 3 * N: self.row_avoid] = np.tile(tau_hi + b_f, N)
+        b[self.row_avoid: self.row_avoid + self.ns * N] = (-(dists[:, None] + np.einsum("jki,jki->jk", normals, centres))).reshape(-1)
+        vals = self._triplet_vals.copy()
+        vals[self._fpos] = self._fsign * A_f[self._fi, self._fj]
+        vals[self._apos] = -normals.reshape(-1)
+        return q, b, vals[self._csc_of_triplet]
+
+    def unconstrained(self, p0, v0, pr, vr, ar):
+        """The minimiser without inequality constraints (3 axes share one Cholesky factor):
+        returns u (N,3), p (N,3), v (N,3)."""
+        cfg, N = self.cfg, self.N
+        p_free = p0 + np.outer(self._kh, v0)       # positions with u = 0
+        v_free = np.broadcast_to(v0, (N, 3))
+        ep = p_free - pr
+        ev = v_free - vr
+        g = self.Sp.T @ (self._Qp[:, None] * ep) + self.Sv.T @ (self._Qv[:, None] * ev) - cfg.r_acc * ar
+        eN = np.stack([ep[-1], ev[-1]])            # (2, 3) terminal error with u = 0
+        tN = self.Pf @ eN
+        g += np.outer(self.Sp[-1], tN[0]) + np.outer(self.Sv[-1], tN[1])
+        u = -scipy.linalg.cho_solve(self._H_cho, g)
+        return u, p_free + self.Sp @ u, v_free + self.Sv @ u
+
+    def feasible(self, u, p, A_f, b_f, tau_hi, normals, centres, dists, tol=1e-9) -> bool:
+        """Whether (u, p, s = 0) satisfies every inequality."""
+        force = u @ A_f.T + b_f
+        if np.any(np.abs(force) > tau_hi + tol):
+            return False
+        lhs = np.einsum("jki,ki->jk", normals, p) - np.einsum("jki,jki->jk", normals, centres)
+        return bool(np.all(lhs >= dists[:, None] - tol))
+
+    def solve(self, q, b, Avals):
+        """Returns (z, status string, iterations, solve seconds)."""
+        t0 = time.perf_counter()
+        if self._solver is None:
+            A = self.A.copy()
+            A.data = Avals
+            self._solver = self._clarabel.DefaultSolver(self.P, q, A, b, self.cones, self.settings)
+        else:
+            self._solver.update(q=q, b=b, A=Avals)
+        sol = self._solver.solve()
+        dt = time.perf_counter() - t0
+        return np.asarray(sol.x), str(sol.status), int(sol.iterations), dt
+
+    def hard_constraints(self) -> bool:
+        return self.cfg.slack_penalty <= 0
+
+    # ------------------------------------------------------------------ readable statement
+    def cvxpy_problem(self):
+        """The same QP in cvxpy with Parameters; returns (problem, parameters dict, variables dict)."""
+        import cvxpy as cp
+
+        cfg, N, h, ns = self.cfg, self.N, self.h, self.ns
+        par = {
+            "p0": cp.Parameter(3), "v0": cp.Parameter(3), "pr": cp.Parameter((N, 3)), "vr": cp.Parameter((N, 3)),
+            "ar": cp.Parameter((N, 3)), "A_f": cp.Parameter((3, 3)), "b_f": cp.Parameter(3), "tau_hi": cp.Parameter(3),
+            "normals": [cp.Parameter((N, 3)) for _ in range(ns)], "rhs": [cp.Parameter(N) for _ in range(ns)],
+        }
+        u, p, v = cp.Variable((N, 3)), cp.Variable((N, 3)), cp.Variable((N, 3))
+        s = cp.Variable(ns, nonneg=True) if ns else None
+        cons = [p[0] == par["p0"] + h * par["v0"] + h * h / 2 * u[0], v[0] == par["v0"] + h * u[0]]
+        for k in range(N - 1):
+            cons += [p[k + 1] == p[k] + h * v[k] + h * h / 2 * u[k + 1], v[k + 1] == v[k] + h * u[k + 1]]
+        force = u @ par["A_f"].T + np.ones((N, 1)) @ cp.reshape(par["b_f"], (1, 3), order="C")
+        hi = np.ones((N, 1)) @ cp.reshape(par["tau_hi"], (1, 3), order="C")
+        cons += [force <= hi, force >= -hi]
+        for j in range(ns):
+            cons += [cp.sum(cp.multiply(par["normals"][j], p), axis=1) + s[j] >= par["rhs"][j]]
+        cost = (cfg.q_pos * cp.sum_squares(p[:-1] - par["pr"][:-1]) + cfg.q_vel * cp.sum_squares(v[:-1] - par["vr"][:-1])
+                + cfg.r_acc * cp.sum_squares(u - par["ar"]))
+        for i in range(3):
+            cost += cp.quad_form(cp.hstack([p[-1, i] - par["pr"][-1, i], v[-1, i] - par["vr"][-1, i]]), self.Pf)
+        if ns:
+            cost += (cfg.slack_penalty if cfg.slack_penalty > 0 else 0.0) * cp.sum(s)
+            if cfg.slack_penalty <= 0:
+                cons += [s == 0]
+        return cp.Problem(cp.Minimize(cost), cons), par, {"u": u, "p": p, "v": v, "s": s}
+
+
+class MPCController(Controller):
+    """Per-agent MPC on the nominal double integrator with the RBFNN estimate and a reference
+    command filter; falls back to ``fallback`` (a backstepping controller) when the QP fails."""
+
+    def __init__(self, model: NominalModel, cfg: MPCConfig, scenario, estimator: RBFConfig | None = RBFConfig(),
+                 fallback=None):
+        self.model, self.cfg = model, cfg
+        self.problem = MPCProblem(cfg)
+        self.estimator = RBFNNEstimator(estimator) if (estimator is not None and cfg.use_estimator) else None
+        self.fallback = fallback
+        self.preview_dt = scenario.observation.preview_dt
+        self.radius = scenario.vehicle.radius
+        self.times = cfg.step * np.arange(1, cfg.horizon + 1)
+        self.tau_hi = cfg.force_fraction * model.tau_max[:3]
+        self.shortcut = True
+        """Skip Clarabel when the unconstrained minimiser satisfies every inequality (then it is the
+        QP's optimum exactly: a convex QP whose unconstrained minimiser is feasible)."""
+
+    def reset(self, rng) -> None:
+        if self.estimator is not None:
+            self.estimator.reset()
+        if self.fallback is not None:
+            self.fallback.reset(rng)
+        self._t = 0.0
+        self._plan = None  # (time made, positions (N+1, 3), velocities)
+        self._xc = None
+        self.fallbacks = 0
+        self.shortcuts = 0
+
+    def observe(self, f, dt):
+        self._dt = dt
+        self._t = float(f["time"])
+        d = desired_motion(f)
+        wn = self.cfg.filter_wn
+        if wn > 0:
+            if self._xc is None:
+                self._xc, self._xcd = np.asarray(f["pos"], float).copy(), np.asarray(f["vel_ned"], float).copy()
+            else:  # critically damped 2nd-order filter of the desired point, exact for a held input
+                e, ed = self._xc - d.p, self._xcd - d.v
+                ex = math.exp(-wn * dt)
+                e_new = (e + (ed + wn * e) * dt) * ex
+                ed_new = (ed - wn * (ed + wn * e) * dt) * ex
+                self._xc, self._xcd = d.p + e_new, d.v + ed_new
+        info = {}
+        if self.fallback is not None:
+            self.fallback.observe(f, dt)
+        if self.estimator is not None:
+            info["estimate"] = self.estimator.correct(f["vel_ned"], dt).copy()
+        return info
+
+    def _reference(self, f):
+        cfg = self.cfg
+        pr, vr, ar = leader_preview(f, self.times, self.preview_dt)
+        if cfg.filter_wn > 0 and self._xc is not None:
+            d = desired_motion(f)
+            e0, ed0 = self._xc - d.p, self._xcd - d.v
+            wn, t = cfg.filter_wn, self.times[:, None]
+            ex = np.exp(-wn * t)
+            pr = pr + (e0 + (ed0 + wn * e0) * t) * ex
+            vr = vr + (ed0 - wn * (ed0 + wn * e0) * t) * ex
+        return pr, vr, ar
+
+    def _avoidance(self, f, pr):
+        """Normals, centres (ns, N, 3) and distances (ns,) of the linearised half-spaces."""
+        cfg, N = self.cfg, self.cfg.horizon
+        ns = cfg.n_obstacles + cfg.n_neighbours
+        normals = np.zeros((ns, N, 3))
+        centres = np.zeros((ns, N, 3))
+        dists = np.full(ns, -1e3)
+        if self._plan is not None:  # previous plan shifted by the elapsed time
+            t0, pp, pv = self._plan
+            tk = np.concatenate([[0.0], self.times])
+            tq = self._t - t0 + self.times
+            lin = np.stack([np.interp(tq, tk, pp[:, i]) for i in range(3)], -1)
+            beyond = tq > tk[-1]
+            if beyond.any():
+                lin[beyond] = pp[-1] + np.outer(tq[beyond] - tk[-1], pv[-1])
+        else:
+            lin = pr
+        pos = np.asarray(f["pos"], float)
+        slot = 0
+        ov = np.flatnonzero(f["obs_valid"] > 0.5)[: cfg.n_obstacles]
+        for j in ov:
+            c = pos + f["obs_rel"][j]
+            cyl = f["obs_kind"][j] > 0.5
+            diff = lin - c
+            if cyl:
+                diff[:, 2] = 0.0
+            nrm = np.linalg.norm(diff, axis=1, keepdims=True)
+            fallback_dir = pos - c
+            if cyl:
+                fallback_dir[2] = 0.0
+            fallback_dir = fallback_dir / max(np.linalg.norm(fallback_dir), 1e-9)
+            n = np.where(nrm > 1e-6, diff / np.maximum(nrm, 1e-9), fallback_dir)
+            normals[slot], centres[slot] = n, c
+            dists[slot] = f["obs_radius"][j] + self.radius + cfg.obstacle_margin
+            slot += 1
+        slot = cfg.n_obstacles
+        nv = np.flatnonzero(f["nb_valid"] > 0.5)[: cfg.n_neighbours]
+        for j in nv:
+            cj = f["nb_pos"][j] + np.outer(f["nb_age"][j] + self.times, f["nb_vel"][j])
+            diff = lin - cj
+            nrm = np.linalg.norm(diff, axis=1, keepdims=True)
+            n = np.where(nrm > 1e-6, diff / np.maximum(nrm, 1e-9), np.array([1.0, 0.0, 0.0]))
+            normals[slot], centres[slot] = n, cj
+            dists[slot] = 2 * self.radius + cfg.separation_margin
+            slot += 1
+        return normals, centres, dists
+
+    def plan(self, f):
+        """Solve the QP for observation fields ``f``; returns (u (N,3), p plan (N+1,3), v plan,
+        status, iterations, seconds, (A, b))."""
+        f_hat = self.estimator.estimate if self.estimator is not None else None
+        A_f, b_f = self.model.force_map(f, f_hat)
+        pr, vr, ar = self._reference(f)
+        normals, centres, dists = self._avoidance(f, pr)
+        p0, v0 = np.asarray(f["pos"], float), np.asarray(f["vel_ned"], float)
+        N = self.cfg.horizon
+        prob = self.problem
+        if self.shortcut:
+            t0 = time.perf_counter()
+            u, p, v = prob.unconstrained(p0, v0, pr, vr, ar)
+            if prob.feasible(u, p, A_f, b_f, self.tau_hi, normals, centres, dists):
+                secs = time.perf_counter() - t0
+                self.shortcuts += 1
+                return (u, np.vstack([p0, p]), np.vstack([v0, v]), "Solved (unconstrained optimum feasible)", 0, secs,
+                        (A_f, b_f), np.zeros(prob.ns))
+        q, b, Av = prob.data(p0, v0, pr, vr, ar, A_f, b_f, self.tau_hi, normals, centres, dists)
+        z, status, iters, secs = prob.solve(q, b, Av)
+        u = z[: 3 * N].reshape(N, 3)
+        x = z[3 * N: 9 * N].reshape(N, 6)
+        pp = np.vstack([p0, x[:, :3]])
+        pv = np.vstack([v0, x[:, 3:]])
+        return u, pp, pv, status, iters, secs, (A_f, b_f), z[9 * N:]
+
+    def compute(self, f):
+        cfg = self.cfg
+        try:
+            u, pp, pv, status, iters, secs, (A_f, b_f), slack = self.plan(f)
+            ok = status.startswith("Solved") or status == "AlmostSolved"
+            ok = ok and bool(np.all(np.isfinite(u)))
+            if ok and self.problem.hard_constraints():
+                ok = bool(np.all(slack <= 1e-6)) if slack.size else True
+        except Exception as e:  # a solver crash must not crash the agent
+            status, iters, secs, ok = f"error: {type(e).__name__}: {e}", 0, 0.0, False
+        d = desired_motion(f)
+        V = 0.5 * float(np.sum((np.asarray(f["pos"], float) - d.p) ** 2) + np.sum((np.asarray(f["vel_ned"], float) - d.v) ** 2))
+        info = {"solver_status": status, "solve_time": secs, "iterations": iters, "V": V}
+        if not ok:
+            self.fallbacks += 1
+            cmd, finfo = self.fallback.law(f) if self.fallback is not None else (np.zeros(4), {})
+            info.update({"fallback": True, "fallbacks": self.fallbacks})
+            self._plan = None
+            return cmd, info
+        tau = A_f @ u[0] + b_f
+        n_yaw = heading_command(self.model, float(f["euler"][2]), float(f["nu"][5]), d.psi, cfg.heading_wn)
+        cmd = self.model.command(tau, n_yaw)
+        self._plan = (self._t, pp, pv)
+        info.update({"fallback": False, "fallbacks": self.fallbacks, "command_raw": cmd.copy(),
+                     "plan_pos": pp, "u0": u[0].copy()})
+        return cmd, info
+
+    def commit(self, f, command, triggered) -> None:
+        if self.estimator is not None:
+            s = self.model.cmd_scale
+            tau6 = np.array([command[0] * s[0], command[1] * s[1], command[2] * s[2], 0.0, 0.0, command[3] * s[3]])
+            a_nom = self.model.ned_acceleration(NominalModel.state(f), tau6)
+            self.estimator.predict(f["vel_ned"], a_nom, f["vel_ned"], self._dt)

@@ -1,0 +1,117 @@
+"""A Gaussian RBF network that learns the lumped unknown term online (the paper's Eq. 4).
+
+    S_r(Z) = exp(-||Z - o_r||^2 / (2 sigma^2)),     f_hat(Z) = W_hat^T S(Z)
+
+Eq. (4) as printed has ||Z - o|| unsquared; the Gaussian RBF of the adaptive-NN literature it
+follows (Ge & Wang 2002, "Adaptive neural control of uncertain MIMO nonlinear systems", IEEE TNN
+13(1); Sanner & Slotine 1992) squares it, and so do we.
+
+What is learned: the lumped unknown term of a controller built on the nominal model -- the true
+translational NED acceleration minus the nominal model's at the same state and command (model
+mismatch + external force + current), which the env reports as ``info["lumped"]``.
+
+Our choices (documented, tuned on the `tuning` scenario only):
+- Input Z = the agent's measured NED velocity (3), the variable the mismatch (damping, Coriolis,
+  current drag) depends on; 3 centres per axis on [-span, span] (27 nodes) plus a constant node that
+  carries the slowly varying part (current, the low-frequency force).
+- Adaptation by a series-parallel identifier (Polycarpou & Ioannou 1991; Ioannou & Sun, *Robust
+  Adaptive Control*, Sec. 8.5): v_hat_dot = a_nom + f_hat + k_o (v - v_hat); W_hat_dot =
+  Gamma (S(Z) v_err^T - sigma W_hat), with sigma-modification and a projection that keeps every
+  output's weight vector inside a ball of radius w_max (bounded weights). The identifier error
+  v - v_hat is available at every step from the agent's own measurements, whatever the controller.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["RBFConfig", "RBFNetwork", "RBFNNEstimator"]
+
+
+@dataclass(frozen=True)
+class RBFConfig:
+    centres_per_axis: int = 3
+    """Centres per input axis (grid)."""
+    span: float = 0.5
+    """Centres on [-span, span] per axis, m/s."""
+    width: float = 0.35
+    """Gaussian width sigma, m/s."""
+    gain: float = 25.0
+    """Adaptation gain Gamma."""
+    leakage: float = 0.02
+    """sigma-modification."""
+    observer_gain: float = 10.0
+    """k_o of the identifier, 1/s."""
+    w_max: float = 10.0
+    """Bound on each output's weight-vector norm."""
+
+    def __post_init__(self):
+        if self.centres_per_axis < 1 or self.width <= 0 or self.gain <= 0 or self.observer_gain <= 0:
+            raise ValueError(f"RBFConfig: sizes, width and gains must be positive, got {self}")
+        if self.leakage < 0 or self.w_max <= 0:
+            raise ValueError(f"RBFConfig: leakage must be >= 0 and w_max > 0, got {self}")
+
+
+class RBFNetwork:
+    """Gaussian RBF layer with a constant node: S(Z) of shape (nodes,), f_hat = W^T S(Z)."""
+
+    def __init__(self, centres: np.ndarray, width: float, outputs: int = 3):
+        self.centres = np.asarray(centres, dtype=float)
+        self.width = float(width)
+        self.n_nodes = self.centres.shape[0] + 1
+        self.W = np.zeros((self.n_nodes, outputs))
+
+    @classmethod
+    def grid(cls, dim: int, per_axis: int, span: float, width: float, outputs: int = 3) -> "RBFNetwork":
+        axis = np.linspace(-span, span, per_axis) if per_axis > 1 else np.zeros(1)
+        centres = np.stack(np.meshgrid(*([axis] * dim), indexing="ij"), -1).reshape(-1, dim)
+        return cls(centres, width, outputs)
+
+    def features(self, Z) -> np.ndarray:
+        d2 = np.sum(np.square(np.asarray(Z, dtype=float) - self.centres), axis=-1)
+        return np.concatenate([np.exp(-d2 / (2 * self.width**2)), [1.0]])
+
+    def __call__(self, Z) -> np.ndarray:
+        return self.features(Z) @ self.W
+
+
+class RBFNNEstimator:
+    """Online estimate of the lumped unknown NED acceleration of one agent."""
+
+    def __init__(self, config: RBFConfig = RBFConfig(), dim: int = 3):
+        self.config = config
+        self.net = RBFNetwork.grid(dim, config.centres_per_axis, config.span, config.width)
+        self.reset()
+
+    def reset(self) -> None:
+        self.net.W[:] = 0.0
+        self.v_hat = None
+        self._S = None
+        self.estimate = np.zeros(3)
+        self.error = np.zeros(3)
+
+    def correct(self, v_meas, dt: float) -> np.ndarray:
+        """Adapt with the identifier error of the prediction made last step; returns f_hat."""
+        if self.v_hat is None:
+            return self.estimate
+        c = self.config
+        self.error = np.asarray(v_meas, dtype=float) - self.v_hat
+        W = self.net.W
+        W += dt * c.gain * (np.outer(self._S, self.error) - c.leakage * W)
+        norms = np.linalg.norm(W, axis=0)
+        over = norms > c.w_max
+        if over.any():
+            W[:, over] *= c.w_max / norms[over]
+        return self.estimate
+
+    def predict(self, v_meas, a_nom, Z, dt: float) -> np.ndarray:
+        """Form f_hat(Z) and propagate the identifier over the coming step under the nominal
+        acceleration a_nom of the command that will be held; returns f_hat."""
+        v = np.asarray(v_meas, dtype=float)
+        self._S = self.net.features(Z)
+        self.estimate = self._S @ self.net.W
+        v_hat = v if self.v_hat is None else self.v_hat
+        self.v_hat = v_hat + dt * (np.asarray(a_nom, dtype=float) + self.estimate + self.config.observer_gain * (v - v_hat))
+        return self.estimate
