@@ -325,7 +325,10 @@ class FormationEnv(ParallelEnv):
         if K:
             senders, pk, valid = self.channel.neighbour_table(K, meas[:, :3])
             s = np.where(valid, senders, 0)
-            nb_off = self._offsets_ned(psi_known[:, None])[s] if sc.formation.rotate_with_leader else offsets[s]
+            if sc.formation.rotate_with_leader:  # each listener rotates the offsets by the heading it knows
+                nb_off = self._offsets_ned(psi_known[:, None])[np.arange(n)[:, None], s]
+            else:
+                nb_off = offsets[s]
             buf[:, L["nb_valid"]] = valid
             buf[:, L["nb_id"]] = s
             buf[:, L["nb_offset"]] = (nb_off * valid[..., None]).reshape(n, -1)

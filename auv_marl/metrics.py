@@ -116,3 +116,37 @@ def summary(t, z1, z2, trig, tau, clearance, collided, dt, tau_max=None, tol: fl
         "collision_steps": cs["collision_steps"].tolist(),
         "final_position_error": np.linalg.norm(np.asarray(z1)[-1], axis=-1).tolist(),
     }
+
+
+def minimum_time(distance: float, force: float, mass: float, d_lin: float, d_quad: float,
+                 dt: float = 1e-3) -> float:
+    """Least time to move ``distance`` (m) from rest to rest along one body axis under
+    m v_dot = u - d_lin v - d_quad |v| v with |u| <= force: bang-bang (full thrust, then full
+    reverse thrust), the switch found by bisection. The bound a convergence claim is judged against."""
+    distance = abs(float(distance))
+    if distance == 0:
+        return 0.0
+
+    def run(t_switch):
+        x = v = t = 0.0
+        while True:
+            u = force if t < t_switch else -force
+            a = (u - d_lin * v - d_quad * abs(v) * v) / mass
+            v_new = v + a * dt
+            if t >= t_switch and v_new <= 0:
+                return x + v * dt * 0.5, t + dt
+            x += 0.5 * (v + v_new) * dt
+            v, t = v_new, t + dt
+            if t > 1e4:
+                return x, t
+
+    lo, hi = 0.0, 1.0
+    while run(hi)[0] < distance:
+        hi *= 2
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if run(mid)[0] < distance:
+            lo = mid
+        else:
+            hi = mid
+    return run(hi)[1]

@@ -239,6 +239,10 @@ class Scenario:
             raise ScenarioError(f"scenario.obstacle_field.count: must be >= 0, got {of.count}")
         if of.count and not (0 < of.radius_range[0] <= of.radius_range[1]):
             raise ScenarioError(f"scenario.obstacle_field.radius_range: need 0 < low <= high, got {of.radius_range}")
+        if of.count and np.any(np.asarray(of.low) > np.asarray(of.high)):
+            raise ScenarioError(f"scenario.obstacle_field.high: must be >= low componentwise, got low={of.low}, high={of.high}")
+        if not (math.isfinite(of.path_margin) and of.path_margin >= 0):
+            raise ScenarioError(f"scenario.obstacle_field.path_margin: must be >= 0, got {of.path_margin!r}")
         if not 0 <= of.cylinder_fraction <= 1:
             raise ScenarioError(f"scenario.obstacle_field.cylinder_fraction: must be in [0, 1], got {of.cylinder_fraction}")
 

@@ -1,4 +1,4 @@
-"""Benchmarks (``python -m experiments.bench {env,all}``; later ``auv-marl bench``).
+"""Benchmarks (``python -m experiments.bench {env,mpc,all}``; later ``auv-marl bench``).
 
 ``env``: env steps/s of ``paper_wc1`` with random actions (sampled before the timed loop), the
 per-step cost for 5, 50 and 500 agents (whole env step and the physics call alone), and, on the
@@ -114,6 +114,73 @@ def bench_env(quick: bool = False) -> dict:
     return out
 
 
+def _solve_times(scenario_name: str, steps: int, shortcut: bool) -> dict:
+    """Per-solve latency of the `mpc` team (every agent solves every step) in closed loop."""
+    from auv_marl.env import FormationEnv
+    from auv_marl.scenarios import load_scenario
+    from policies.registry import make_team
+
+    env = FormationEnv(load_scenario(scenario_name), max_cycles=steps)
+    team = make_team("mpc", env.scenario, env.layout)
+    for pol in team.policies.values():
+        pol.controller.shortcut = shortcut
+    obs, _ = env.reset(seed=0)
+    team.reset(0)
+    times, clarabel, env_time = [], [], 0.0
+    while env.agents:
+        actions = team.act(obs)
+        for info in team.infos.values():
+            if "solve_time" in info:
+                times.append(info["solve_time"])
+                if not str(info["solver_status"]).startswith("Solved (unconstrained"):
+                    clarabel.append(info["solve_time"])
+        t0 = time.perf_counter()
+        obs, *_ = env.step(actions)
+        env_time += time.perf_counter() - t0
+    t = np.array(times) * 1e3
+    c = np.array(clarabel) * 1e3 if clarabel else np.array([np.nan])
+    return {"solves": len(t), "median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
+            "clarabel_solves": len(clarabel), "clarabel_median_ms": float(np.median(c)),
+            "clarabel_p95_ms": float(np.percentile(c, 95)), "env_step_ms": env_time / steps * 1e3}
+
+
+def bench_mpc(quick: bool = False) -> dict:
+    """MPC solve latency (Clarabel always, and with the exact unconstrained shortcut), with and
+    without obstacle constraints, beside an env step; and a 50 s paper_wc1 episode per method."""
+    from auv_marl.env import FormationEnv
+    from auv_marl.scenarios import load_scenario
+    from experiments.runner import rollout
+    from policies.registry import METHODS, make_team
+
+    steps = 200 if quick else 500
+    out = {"solve": {}}
+    for scen, label in (("paper_wc1", "without obstacles"), ("obstacles", "with obstacles")):
+        for shortcut in (False, True):
+            out["solve"][f"{label}, {'shortcut' if shortcut else 'clarabel always'}"] = _solve_times(scen, steps, shortcut)
+    episodes = {}
+    sc = load_scenario("paper_wc1")
+    for m in METHODS:
+        env = FormationEnv(sc, max_cycles=500 if quick else None)
+        team = make_team(m, sc, env.layout)
+        t0 = time.perf_counter()
+        rollout(env, team, 0)
+        episodes[m] = time.perf_counter() - t0
+    out["episode_wall_s"] = episodes
+    out["episode_steps"] = 500 if quick else sc.steps
+    return out
+
+
+def _print_mpc(r: dict) -> None:
+    print("MPC solve latency in closed loop (5 AUVs, every agent solving every step):")
+    print(f"{'case':<44}{'solves':>7}{'median ms':>11}{'p95 ms':>9}{'Clarabel solves':>17}{'median':>8}{'p95':>7}{'env step ms':>13}")
+    for k, v in r["solve"].items():
+        print(f"{k:<44}{v['solves']:>7}{v['median_ms']:>11.3f}{v['p95_ms']:>9.3f}{v['clarabel_solves']:>17}"
+              f"{v['clarabel_median_ms']:>8.3f}{v['clarabel_p95_ms']:>7.3f}{v['env_step_ms']:>13.3f}")
+    print(f"episode wall time, paper_wc1, {r['episode_steps']} steps:")
+    for m, s in r["episode_wall_s"].items():
+        print(f"  {m:<16} {s:7.1f} s")
+
+
 def _print_env(r: dict) -> None:
     print(f"paper_wc1 (5 AUVs, RK4 x{r['paper_wc1_substeps']} substep): {r['paper_wc1_steps_per_s']:8.0f} env steps/s")
     peer = r.get("mpe2_simple_spread_v3_5_agents_steps_per_s")
@@ -128,15 +195,22 @@ def _print_env(r: dict) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__.splitlines()[0])
-    ap.add_argument("which", choices=["env", "all"], help="which benchmark")
+    ap.add_argument("which", choices=["env", "mpc", "all"], help="which benchmark")
     ap.add_argument("--quick", action="store_true", help="fewer steps")
     ap.add_argument("--json", action="store_true", help="print JSON")
     args = ap.parse_args(argv)
-    results = {"env": bench_env(args.quick)}
+    results = {}
+    if args.which in ("env", "all"):
+        results["env"] = bench_env(args.quick)
+    if args.which in ("mpc", "all"):
+        results["mpc"] = bench_mpc(args.quick)
     if args.json:
         print(json.dumps(results, indent=1))
-    else:
+        return 0
+    if "env" in results:
         _print_env(results["env"])
+    if "mpc" in results:
+        _print_mpc(results["mpc"])
     return 0
 
 

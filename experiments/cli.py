@@ -124,5 +124,165 @@ def run(scenario, method, seed, out, steps, as_json, quiet):
         click.echo(f"wrote {out_dir}/{stem}.npz, .json and {stem}_top.png")
 
 
+def _progress_cb(progress, task):
+    def cb(job, rec):
+        progress.advance(task)
+    return cb
+
+
+@main.command()
+@click.option("-s", "--scenario", "scenarios", multiple=True, required=True, callback=lambda c, p, v: [_check_scenario(c, p, x).name for x in v],
+              help="Scenario preset (repeatable).")
+@click.option("-m", "--method", "methods", multiple=True, required=True, callback=lambda c, p, v: [_check_method(c, p, x) for x in v],
+              help="Method (repeatable).")
+@click.option("--seeds", default=3, show_default=True, type=click.IntRange(min=1), help="Seeds 0..N-1 per pair.")
+@click.option("-j", "--jobs", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel episodes (process pool).")
+@click.option("-o", "--out", "out", default="results/compare", show_default=True, help="Output directory (resumable).")
+@click.option("--duration", default=None, type=click.FloatRange(min=0, min_open=True), help="Override the episode length, s.")
+@click.option("--json", "as_json", is_flag=True, help="Print the tables as JSON.")
+@click.option("-q", "--quiet", is_flag=True)
+def compare(scenarios, methods, seeds, jobs, out, duration, as_json, quiet):
+    """Run every (scenario, method, seed) and write the Table 2/3 analogues."""
+    from rich.progress import Progress
+
+    from experiments import tables
+    from experiments.sweep import Job, sweep
+
+    out_dir = _out_dir(out)
+    todo = [Job(s, m, k, duration) for s in scenarios for k in range(seeds) for m in methods]
+    with Progress(disable=quiet or as_json, transient=True) as progress:
+        task = progress.add_task("episodes", total=len(todo))
+        records, ran = sweep(todo, out_dir / "runs", jobs, _progress_cb(progress, task))
+    result = {s: {"table2": tables.table2(records, s, list(methods)), "table3": tables.table3(records, s, list(methods))}
+              for s in scenarios}
+    md = "\n".join(tables.to_markdown(r["table2"], r["table3"], s) for s, r in result.items())
+    (out_dir / "tables.md").write_text(md)
+    (out_dir / "tables.json").write_text(json.dumps(result, indent=1))
+    if as_json:
+        click.echo(json.dumps({"episodes": len(todo), "run_now": ran, "tables": result}, indent=1))
+    else:
+        click.echo(md)
+        click.echo(f"{len(todo)} episodes ({ran} run now); wrote {out_dir}/tables.md and tables.json")
+
+
+@main.command()
+@click.option("-o", "--out", "out", default="results/reproduce", show_default=True, help="Output directory (resumable).")
+@click.option("--quick", is_flag=True, help="2 seeds, 20 s episodes: a first look in a few minutes.")
+@click.option("--seeds", default=None, type=click.IntRange(min=1), help="Seeds per pair (default 10, quick 2).")
+@click.option("-j", "--jobs", default=2, show_default=True, type=click.IntRange(min=1), help="Parallel episodes.")
+@click.option("--json", "as_json", is_flag=True, help="Print the claims and summary as JSON.")
+@click.option("-q", "--quiet", is_flag=True)
+def reproduce(out, quick, seeds, jobs, as_json, quiet):
+    """The paper's whole evaluation: every method on the four scenarios, figures, tables, report."""
+    from rich.progress import Progress
+
+    from experiments.reproduce import EVAL_SCENARIOS
+    from experiments.reproduce import reproduce as run_reproduce
+    from policies.registry import METHODS
+
+    out_dir = _out_dir(out)
+    n = (seeds or (2 if quick else 10)) * len(METHODS) * len(EVAL_SCENARIOS)
+    with Progress(disable=quiet or as_json, transient=False) as progress:
+        task = progress.add_task("episodes", total=n)
+        res = run_reproduce(out_dir, quick=quick, seeds=seeds, workers=jobs, progress=_progress_cb(progress, task))
+    if as_json:
+        click.echo(json.dumps({"summary": res["summary"], "claims": res["claims"]}, indent=1, default=str))
+        return
+    for c in res["claims"]:
+        v = "n/a" if c["holds"] is None else ("holds" if c["holds"] else "DOES NOT HOLD")
+        click.echo(f"- {c['claim']}: {v} -- {c['detail']}")
+    click.echo(f"wrote {out_dir}/REPORT.md and {out_dir}/report.html")
+
+
+@main.command()
+@click.option("-s", "--scenario", "scenario", required=True, callback=_check_scenario, help="Scenario preset or .toml path.")
+@click.option("-m", "--method", required=True, callback=_check_method, help="Method name.")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("-o", "--out", "out", required=True, help="Output file, .gif (or .mp4 when ffmpeg is installed).")
+@click.option("--every", default=10, show_default=True, type=click.IntRange(min=1), help="Draw every N-th control step.")
+@click.option("--steps", default=None, type=click.IntRange(min=1), help="Stop after this many control steps.")
+def render(scenario, method, seed, out, every, steps):
+    """An animation of one episode (top view)."""
+    import shutil
+
+    from matplotlib.animation import FFMpegWriter, PillowWriter
+
+    from auv_marl.env import FormationEnv
+    from policies.registry import make_team
+
+    path = Path(out)
+    if path.suffix not in (".gif", ".mp4"):
+        raise click.BadParameter(f"{out!r}: the output must end in .gif or .mp4", param_hint="--out")
+    if path.suffix == ".mp4" and shutil.which("ffmpeg") is None:
+        raise click.UsageError("writing .mp4 needs ffmpeg on PATH (apt-get install ffmpeg); use .gif instead")
+    _out_dir(str(path.parent) if str(path.parent) else ".")
+    env = FormationEnv(scenario, render_mode="rgb_array", max_cycles=steps)
+    team = make_team(method, scenario, env.layout)
+    obs, _ = env.reset(seed=seed)
+    team.reset(seed)
+    frames = [env.render()]
+    k = 0
+    while env.agents:
+        obs, *_ = env.step(team.act(obs))
+        k += 1
+        if k % every == 0 or not env.agents:
+            frames.append(env.render())
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(frames[0].shape[1] / 100, frames[0].shape[0] / 100), dpi=100)
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.set_axis_off()
+    im = ax.imshow(frames[0])
+    fps = max(1, int(round(1.0 / (scenario.dt * every))))
+    writer = PillowWriter(fps=fps) if path.suffix == ".gif" else FFMpegWriter(fps=fps)
+    with writer.saving(fig, str(path), dpi=100):
+        for fr in frames:
+            im.set_data(fr)
+            writer.grab_frame()
+    plt.close(fig)
+    click.echo(f"wrote {path} ({len(frames)} frames, {fps} fps)")
+
+
+@main.command()
+@click.argument("which", type=click.Choice(["env", "mpc", "all"]))
+@click.option("--quick", is_flag=True, help="Fewer steps.")
+@click.option("--json", "as_json", is_flag=True)
+def bench(which, quick, as_json):
+    """Benchmarks: env steps/s against mpe2, MPC solve latency, episode wall time per method."""
+    from experiments import bench as b
+
+    args = [which] + (["--quick"] if quick else []) + (["--json"] if as_json else [])
+    raise SystemExit(b.main(args))
+
+
+@main.command()
+@click.option("-m", "--method", "methods", multiple=True, help="Method to tune (repeatable; default: all tunable).")
+@click.option("--budget", default=20, show_default=True, type=click.IntRange(min=0), help="Random candidates besides the defaults.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the search.")
+@click.option("-j", "--jobs", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel episodes.")
+@click.option("-q", "--quiet", is_flag=True)
+def tune(methods, budget, seed, jobs, quiet):
+    """Tune gains and thresholds on the `tuning` scenario (same budget and objective for every
+    method) and store them in policies/tuned/METHOD.toml."""
+    from rich.progress import Progress
+
+    from experiments.tune import SPACES
+    from experiments.tune import tune as run_tune
+
+    methods = methods or tuple(SPACES)
+    for m in methods:
+        if m not in SPACES:
+            raise click.BadParameter(f"unknown method {m!r}; tunable methods: {', '.join(SPACES)}", param_hint="--method")
+    for m in methods:
+        with Progress(disable=quiet, transient=True) as progress:
+            task = progress.add_task(f"tuning {m}", total=budget + 1)
+            res = run_tune(m, budget=budget, seed=seed, jobs=jobs, progress=lambda: progress.advance(task))
+        meta = res["meta"]
+        click.echo(f"{m:<16} objective {meta['default_value']:.4f} (defaults) -> {meta['best_value']:.4f} (trial {meta['best_trial']})")
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

@@ -1,4 +1,9 @@
-"""Figures drawn from stored runs (matplotlib, Agg)."""
+"""The paper's figures, drawn from stored runs (matplotlib, Agg).
+
+Every function takes :class:`~experiments.runner.Trajectory` objects (and the scenario), returns
+the matplotlib ``Figure`` (so tests can read back what was plotted) and saves it when ``path`` is
+given. Colours: one per AUV (:data:`auv_marl.render.AGENT_COLOURS`), one per method (:data:`METHOD_COLOURS`).
+"""
 
 from __future__ import annotations
 
@@ -13,42 +18,150 @@ from matplotlib.patches import Circle  # noqa: E402
 
 from auv_marl.render import AGENT_COLOURS  # noqa: E402
 
-__all__ = ["top_view"]
+__all__ = ["top_view", "fig_paths", "fig_states", "fig_disturbance", "fig_triggers", "METHOD_COLOURS", "DPI"]
+
+DPI = 200
+METHOD_COLOURS = {
+    "etm_mpc": "#d62728", "etm_mpc_dynamic": "#ff9896", "rbfnn": "#1f77b4", "detm": "#2ca02c",
+    "backstepping": "#9467bd", "mpc": "#ff7f0e", "pd": "#7f7f7f",
+}
 
 
 def _agent_label(i: int) -> str:
     return f"AUV{i + 1} (leader)" if i == 0 else f"AUV{i + 1}"
 
 
-def top_view(traj, scenario, path, obstacles=None, title: str | None = None):
-    """Paths of every AUV in the horizontal plane (east right, north up) with the leader's
-    reference and each follower's desired path (leader's actual path + offset), obstacles shaded."""
-    fig, ax = plt.subplots(figsize=(6.5, 6.0), dpi=150)
-    if obstacles is not None:
-        for k in range(len(obstacles)):
-            c = obstacles.center[k]
-            cyl = obstacles.kind[k] == 1
-            ax.add_patch(Circle((c[1], c[0]), obstacles.radius[k], facecolor="0.6" if cyl else "0.8",
-                                edgecolor="0.3", hatch="//" if cyl else None, zorder=1))
+def _colour(i):
+    return AGENT_COLOURS[i % len(AGENT_COLOURS)]
+
+
+def _save(fig, path):
+    if path is not None:
+        fig.savefig(Path(path), dpi=DPI)
+    return fig
+
+
+def _draw_obstacles(ax, obstacles):
+    if obstacles is None:
+        return
+    for k in range(len(obstacles)):
+        c = obstacles.center[k]
+        cyl = obstacles.kind[k] == 1
+        ax.add_patch(Circle((c[1], c[0]), obstacles.radius[k], facecolor="0.6" if cyl else "0.8",
+                            edgecolor="0.3", hatch="//" if cyl else None, zorder=1))
+
+
+def top_view(traj, scenario, path=None, obstacles=None, title: str | None = None, ax=None):
+    """Paths of every AUV in the horizontal plane (east right, north up): solid the actual paths
+    (AUVkA in the paper), dashed the leader's reference, dotted each follower's desired path
+    (leader's actual path + offset; AUVkB)."""
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(6.5, 6.0))
+    else:
+        fig = ax.figure
+    _draw_obstacles(ax, obstacles)
     ax.plot(traj.ref_pos[:, 1], traj.ref_pos[:, 0], "k--", lw=1.0, label="leader reference", zorder=2)
     offsets = np.vstack([np.zeros((1, 3)), np.asarray(scenario.formation.offsets, dtype=float).reshape(-1, 3)])
-    n = traj.eta.shape[1]
-    for i in range(n):
-        col = AGENT_COLOURS[i % len(AGENT_COLOURS)]
+    for i in range(traj.eta.shape[1]):
         p = traj.eta[:, i, :3]
-        ax.plot(p[:, 1], p[:, 0], color=col, lw=1.4, label=_agent_label(i), zorder=3)
-        ax.plot(p[0, 1], p[0, 0], "o", color=col, ms=5, zorder=4)
+        ax.plot(p[:, 1], p[:, 0], color=_colour(i), lw=1.4, label=_agent_label(i), zorder=3)
+        ax.plot(p[0, 1], p[0, 0], "o", color=_colour(i), ms=5, zorder=4)
         if i > 0:
             d = traj.eta[:, 0, :3] + offsets[i]
-            ax.plot(d[:, 1], d[:, 0], ":", color=col, lw=0.9, zorder=2)
+            ax.plot(d[:, 1], d[:, 0], ":", color=_colour(i), lw=0.9, zorder=2)
     ax.set_xlabel("east y [m]")
     ax.set_ylabel("north x [m]")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title(title or f"{scenario.name}: paths (dotted: desired follower paths)")
-    ax.legend(fontsize=7, loc="best")
+    ax.set_title(title or f"{scenario.name}: paths (dotted: desired follower paths)", fontsize=9)
+    ax.legend(fontsize=6, loc="best")
     ax.grid(alpha=0.3)
+    if own:
+        fig.tight_layout()
+        _save(fig, path)
+    return fig
+
+
+def fig_paths(trajs: dict, scenario, obstacles, path=None, title=""):
+    """Fig. 5 / Fig. 12: one top view per method."""
+    n = len(trajs)
+    cols = min(n, 3)
+    rows = int(np.ceil(n / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 4.4 * rows), squeeze=False)
+    for ax, (m, tr) in zip(axes.flat, trajs.items()):
+        top_view(tr, scenario, obstacles=obstacles, title=m, ax=ax)
+    for ax in list(axes.flat)[n:]:
+        ax.set_axis_off()
+    fig.suptitle(title or f"{scenario.name}: paths among obstacles", fontsize=10)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
+
+
+def fig_states(traj, kind: str, path=None, title=""):
+    """Fig. 6 (kind="position"), 7 ("position_error"), 8 ("velocity"), 9 ("velocity_error"):
+    one panel per component, one line per AUV."""
+    t = traj.t
+    if kind == "position":
+        data, names, unit = traj.eta[:, :, :3], ("x", "y", "z"), "m"
+    elif kind == "position_error":
+        data, names, unit = traj.z1, ("$z_{1x}$", "$z_{1y}$", "$z_{1z}$"), "m"
+    elif kind == "velocity":
+        data, names, unit = traj.nu[:, :, :3], ("u", "v", "w"), "m/s"
+    elif kind == "velocity_error":
+        data, names, unit = traj.z2, ("$z_{2u}$", "$z_{2v}$", "$z_{2w}$"), "m/s"
+    else:
+        raise ValueError(f"kind: one of position, position_error, velocity, velocity_error; got {kind!r}")
+    fig, axes = plt.subplots(3, 1, figsize=(7.0, 6.5), sharex=True)
+    for c, ax in enumerate(axes):
+        for i in range(data.shape[1]):
+            ax.plot(t, data[:, i, c], color=_colour(i), lw=1.0, label=_agent_label(i))
+        ax.set_ylabel(f"{names[c]} [{unit}]")
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("time t [s]")
+    axes[0].legend(fontsize=6, ncol=5, loc="best")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def fig_disturbance(traj, path=None, title=""):
+    """Fig. 10: the composite disturbance (the lumped unknown NED acceleration the env reports)
+    and the controller's estimate, per AUV (rows) and axis (columns)."""
+    t = traj.t[: traj.lumped.shape[0]]
+    n = traj.lumped.shape[1]
+    fig, axes = plt.subplots(n, 3, figsize=(9.0, 1.5 * n + 1.0), sharex=True, squeeze=False)
+    for i in range(n):
+        for c in range(3):
+            ax = axes[i, c]
+            ax.plot(t, traj.lumped[:, i, c], color="0.3", lw=0.8, label="true (lumped)")
+            if not np.all(np.isnan(traj.estimate[:, i, c])):
+                ax.plot(t, traj.estimate[:, i, c], color=_colour(i), lw=0.9, label="estimate")
+            ax.grid(alpha=0.3)
+            if c == 0:
+                ax.set_ylabel(f"AUV{i + 1}\n[m/s²]", fontsize=7)
+            if i == 0:
+                ax.set_title(("north", "east", "down")[c], fontsize=8)
+    for c in range(3):
+        axes[-1, c].set_xlabel("time t [s]")
+    axes[0, 0].legend(fontsize=6)
+    fig.suptitle(title or "composite disturbance (true lumped term) and its estimate", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def fig_triggers(trajs: dict, path=None, title=""):
+    """Fig. 11: event-trigger timing, one panel per method, one row of ticks per AUV."""
+    n = len(trajs)
+    fig, axes = plt.subplots(n, 1, figsize=(8.0, 1.3 * n + 0.8), sharex=True, squeeze=False)
+    for ax, (m, tr) in zip(axes[:, 0], trajs.items()):
+        t = tr.t[: tr.trig.shape[0]]
+        for i in range(tr.trig.shape[1]):
+            ti = t[tr.trig[:, i]]
+            ax.vlines(ti, i + 0.6, i + 1.4, color=_colour(i), lw=0.4)
+        ax.set_yticks(range(1, tr.trig.shape[1] + 1), [f"AUV{i + 1}" for i in range(tr.trig.shape[1])], fontsize=6)
+        ax.set_ylabel(m, fontsize=7, color=METHOD_COLOURS.get(m, "k"))
+        ax.set_ylim(0.4, tr.trig.shape[1] + 0.6)
+    axes[-1, 0].set_xlabel("time t [s]")
+    fig.suptitle(title or "event-trigger instants", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)

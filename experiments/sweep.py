@@ -1,0 +1,131 @@
+"""Sweeps: many (scenario, method, seed) episodes, resumable, in a local process pool.
+
+Each job is a plain function call that returns plain data (:func:`run_job`), so the same jobs run
+unchanged as Ray tasks when one machine is not enough. A job's result is complete when its JSON
+(written last, atomically) parses and its ``.npz`` loads with every array; rerunning a sweep skips
+complete jobs and recomputes missing, truncated or corrupt ones. An interrupted sweep loses at most
+the jobs in flight.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import zipfile
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+__all__ = ["Job", "run_job", "is_complete", "sweep", "load_records", "RUN_LOG"]
+
+#: One line per episode actually run (appended by the parent process), for auditing resumption.
+RUN_LOG = "runs.log.jsonl"
+
+
+@dataclass(frozen=True)
+class Job:
+    scenario: str
+    method: str
+    seed: int
+    duration: float | None = None
+    """Override of the scenario's duration, s (``--quick``)."""
+
+    @property
+    def stem(self) -> str:
+        d = "" if self.duration is None else f"__{self.duration:g}s"
+        return f"{self.scenario}__{self.method}__seed{self.seed}{d}"
+
+
+def _scenario(job: Job):
+    from auv_marl.scenarios import load_scenario
+
+    sc = load_scenario(job.scenario)
+    return sc if job.duration is None else sc.replace(duration=job.duration)
+
+
+def run_job(job: Job, out_dir: str) -> dict:
+    """Run one episode, store it, return its record without the config (picklable, small)."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    from experiments.runner import run_episode, save_run
+
+    traj, record = run_episode(_scenario(job), job.method, job.seed)
+    record["job"] = asdict(job)
+    save_run(out_dir, job.stem, traj, record)
+    return {k: v for k, v in record.items() if k != "config"}
+
+
+def is_complete(out_dir: str | Path, job: Job) -> bool:
+    """The job's JSON parses and names it, and its npz opens with the expected arrays."""
+    d = Path(out_dir)
+    js, npz = d / f"{job.stem}.json", d / f"{job.stem}.npz"
+    if not (js.is_file() and npz.is_file()):
+        return False
+    try:
+        rec = json.loads(js.read_text())
+        if rec.get("job") != asdict(job) or "metrics" not in rec:
+            return False
+        with np.load(npz) as z:
+            needed = {"t", "eta", "nu", "z1", "z2", "trig", "tau", "tau_d", "lumped"}
+            if not needed <= set(z.files):
+                return False
+            for k in needed:
+                z[k]  # reads and checks the compressed member's CRC
+        return True
+    except (OSError, ValueError, KeyError, json.JSONDecodeError, zipfile.BadZipFile, EOFError):
+        return False
+
+
+def sweep(jobs: Iterable[Job], out_dir: str | Path, workers: int = 1,
+          progress: Callable[[Job, dict | None], None] | None = None) -> tuple[list[dict], int]:
+    """Run every job whose result is not complete; returns (records of all jobs, episodes run)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = list(dict.fromkeys(jobs))
+    todo = [j for j in jobs if not is_complete(out, j)]
+    done_before = [j for j in jobs if j not in set(todo)]
+    for j in done_before:
+        if progress:
+            progress(j, None)
+    log = out / RUN_LOG
+    ran = 0
+
+    def finished(job, rec):
+        nonlocal ran
+        ran += 1
+        with open(log, "a") as fh:
+            fh.write(json.dumps({"stem": job.stem, "wall_time_s": rec.get("wall_time_s"), "time": time.time()}) + "\n")
+        if progress:
+            progress(job, rec)
+
+    if workers <= 1:
+        for j in todo:
+            finished(j, run_job(j, str(out)))
+    else:
+        pool = ProcessPoolExecutor(max_workers=workers)
+        try:
+            pending = {pool.submit(run_job, j, str(out)): j for j in todo}
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    job = pending.pop(fut)
+                    finished(job, fut.result())
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown()
+    return load_records(out, jobs), ran
+
+
+def load_records(out_dir: str | Path, jobs: Iterable[Job]) -> list[dict]:
+    out = Path(out_dir)
+    recs = []
+    for j in jobs:
+        p = out / f"{j.stem}.json"
+        if p.is_file():
+            recs.append(json.loads(p.read_text()))
+    return recs

@@ -1,0 +1,140 @@
+"""The paper's Table 2 and Table 3, computed from stored runs, beside the values as printed.
+
+Every number here is recomputed from the stored records' metrics (which are themselves pure
+functions of the stored trajectories, :mod:`auv_marl.metrics`): mean and 95 % confidence interval
+(Student t) over seeds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+
+import numpy as np
+from scipy import stats
+
+__all__ = ["PAPER_TABLE2", "PAPER_TABLE3", "PAPER_METHODS", "mean_ci", "table2", "table3", "to_markdown"]
+
+#: Our method -> the paper's column name.
+PAPER_METHODS = {"etm_mpc": "This paper", "rbfnn": "Method 1", "detm": "Method 2", "backstepping": "Backstepping"}
+COMPONENTS = ("z1_x", "z1_y", "z1_z", "z2_u", "z2_v", "z2_w")
+_PAPER_ROWS = ("z1i_x", "z1i_y", "z1i_z", "z2i_u", "z2i_v", "z2i_w")
+
+#: Table 2 as printed: "MSE" (we read: max over agents) and "Average MSE" (mean over agents).
+PAPER_TABLE2 = {
+    "max": {
+        "This paper": (1.8244, 1.0671, 0.5906, 0.7306, 1.4694, 2.4233),
+        "Method 1": (1.9175, 1.1215, 0.6208, 0.7679, 1.5444, 2.5469),
+        "Method 2": (2.6898, 2.0024, 1.0846, 1.7863, 1.7791, 2.9532),
+        "Backstepping": (2.7447, 2.0433, 1.1067, 1.8228, 1.8155, 3.0135),
+    },
+    "mean": {
+        "This paper": (1.0486, 0.6640, 0.5957, 0.5192, 0.8731, 1.4015),
+        "Method 1": (1.0800, 0.6839, 0.6136, 0.5348, 0.8993, 1.4435),
+        "Method 2": (1.8656, 1.5892, 1.0741, 1.4504, 1.2923, 2.3939),
+        "Backstepping": (1.8096, 1.5415, 1.0418, 1.4069, 1.2536, 2.3221),
+    },
+}
+#: Table 3 as printed: triggers per AUV in a 50 s run.
+PAPER_TABLE3 = {
+    "paper_wc1": {
+        "This paper": (1002, 1287, 1379, 1314, 1385), "Method 1": (1242, 1595, 1709, 1629, 1717),
+        "Method 2": (1302, 1673, 1792, 1708, 1800), "Backstepping": (1503, 1930, 2068, 1971, 2075),
+    },
+    "paper_wc2": {
+        "This paper": (701, 900, 965, 919, 969), "Method 1": (841, 1070, 1158, 1092, 1163),
+        "Method 2": (833, 1081, 1146, 1103, 1151), "Backstepping": (999, 1297, 1376, 1324, 1382),
+    },
+}
+
+
+def mean_ci(values) -> tuple[float, float]:
+    """Mean and half-width of the 95 % Student-t confidence interval (0 for a single value)."""
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return math.nan, math.nan
+    if v.size == 1:
+        return float(v[0]), 0.0
+    return float(v.mean()), float(stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
+
+
+def _group(records, scenario):
+    g = defaultdict(list)
+    for r in records:
+        if r["scenario"] == scenario:
+            g[r["method"]].append(r)
+    return g
+
+
+def table2(records, scenario: str = "paper_wc1", methods=None) -> dict:
+    """{kind: {method: {component: (mean, ci)}}} with kind "max" (the paper's "MSE") and "mean"
+    (its "Average MSE"), plus the seed count per method."""
+    g = _group(records, scenario)
+    methods = methods or list(g)
+    out = {"max": {}, "mean": {}, "seeds": {}}
+    for m in methods:
+        rs = g.get(m, [])
+        out["seeds"][m] = len(rs)
+        for kind, key in (("max", "mse_max"), ("mean", "mse_mean")):
+            out[kind][m] = {c: mean_ci([r["metrics"][key][c] for r in rs]) for c in COMPONENTS}
+    return out
+
+
+def table3(records, scenario: str, methods=None) -> dict:
+    """{method: {"count": [(mean, ci) per AUV], "fraction": [...], "seeds": n}}."""
+    g = _group(records, scenario)
+    methods = methods or list(g)
+    out = {}
+    for m in methods:
+        rs = g.get(m, [])
+        if not rs:
+            continue
+        n = len(rs[0]["metrics"]["triggers"])
+        out[m] = {
+            "count": [mean_ci([r["metrics"]["triggers"][i] for r in rs]) for i in range(n)],
+            "fraction": [mean_ci([r["metrics"]["trigger_fraction"][i] for r in rs]) for i in range(n)],
+            "seeds": len(rs),
+        }
+    return out
+
+
+def _fmt(mc, digits=4) -> str:
+    m, c = mc
+    if not math.isfinite(m):
+        return "–"
+    return f"{m:.{digits}f} ± {c:.{digits}f}"
+
+
+def to_markdown(t2: dict | None = None, t3: dict | None = None, scenario: str = "") -> str:
+    """Markdown for a Table 2 and/or a Table 3 analogue with the printed values beside ours."""
+    lines = []
+    if t2 is not None:
+        methods = list(t2["max"])
+        for kind, title in (("max", "MSE (max over AUVs)"), ("mean", "Average MSE (mean over AUVs)")):
+            hdr = ["component"] + [f"{m} (n={t2['seeds'][m]})" for m in methods]
+            printed = [m for m in methods if m in PAPER_METHODS]
+            hdr += [f"{PAPER_METHODS[m]} as printed" for m in printed]
+            lines += [f"**{title}, {scenario}** (ours: mean ± 95 % CI over seeds)", "", "| " + " | ".join(hdr) + " |",
+                      "|" + "---|" * len(hdr)]
+            for c, pr in zip(COMPONENTS, _PAPER_ROWS):
+                row = [c] + [_fmt(t2[kind][m][c]) for m in methods]
+                row += [f"{PAPER_TABLE2[kind][PAPER_METHODS[m]][COMPONENTS.index(c)]:.4f}" for m in printed]
+                lines.append("| " + " | ".join(row) + " |")
+            lines.append("")
+    if t3 is not None:
+        methods = list(t3)
+        printed = [m for m in methods if m in PAPER_METHODS]
+        hdr = ["AUV"] + [f"{m} (n={t3[m]['seeds']})" for m in methods] + [f"{PAPER_METHODS[m]} as printed" for m in printed]
+        lines += [f"**Triggers per AUV, {scenario}** (count, and share of the episode's steps; mean ± 95 % CI)", "",
+                  "| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
+        n = len(next(iter(t3.values()))["count"]) if t3 else 0
+        for i in range(n):
+            row = [f"AUV{i + 1}"]
+            for m in methods:
+                c, f = t3[m]["count"][i], t3[m]["fraction"][i]
+                row.append(f"{c[0]:.0f} ± {c[1]:.0f} ({100 * f[0]:.1f} %)")
+            pt = PAPER_TABLE3.get(scenario, {})
+            row += [str(pt[PAPER_METHODS[m]][i]) if PAPER_METHODS[m] in pt and i < 5 else "–" for m in printed]
+            lines.append("| " + " | ".join(row) + " |")
+        lines.append("")
+    return "\n".join(lines)
