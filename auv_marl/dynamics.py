@@ -201,11 +201,15 @@ def rhs_reference(x, tau, params, tau_d=None, v_current=None):
     kernel). Arguments as :func:`rhs`."""
     x = np.asarray(x, dtype=float)
     p = _as_params(params)
-    lead = np.broadcast_shapes(x.shape[:-1], p.shape[:-1])
+    tau = np.asarray(tau, dtype=float)
+    tau_d = np.zeros(6) if tau_d is None else np.asarray(tau_d, dtype=float)
+    v_c = np.zeros(3) if v_current is None else np.asarray(v_current, dtype=float)
+    lead = np.broadcast_shapes(x.shape[:-1], p.shape[:-1], tau.shape[:-1], tau_d.shape[:-1], v_c.shape[:-1])
     x = np.broadcast_to(x, lead + (12,))
     p = np.broadcast_to(p, lead + (_NP,))
-    tau_d = np.zeros(lead + (6,)) if tau_d is None else np.broadcast_to(tau_d, lead + (6,))
-    v_c = np.zeros(lead + (3,)) if v_current is None else np.broadcast_to(v_current, lead + (3,))
+    tau = np.broadcast_to(tau, lead + (6,))
+    tau_d = np.broadcast_to(tau_d, lead + (6,))
+    v_c = np.broadcast_to(v_c, lead + (3,))
     phi, theta, psi = x[..., 3], x[..., 4], x[..., 5]
     nu = x[..., 6:]
     R = Rzyx(phi, theta, psi)
@@ -360,7 +364,9 @@ def _flat_inputs(x, tau, params, tau_d, v_current):
     if parts[3].shape[-1:] != (6,) or parts[4].shape[-1:] != (3,):
         raise ValueError("tau_d must end in 6 and v_current in 3")
     lead = np.broadcast_shapes(lead, parts[3].shape[:-1], parts[4].shape[:-1])
-    flat = [np.ascontiguousarray(np.broadcast_to(a, lead + a.shape[-1:]).reshape(-1, a.shape[-1])) for a in parts]
+    # always fresh, writable, C-contiguous float64 copies: one compiled signature for numba
+    flat = [np.array(np.broadcast_to(a, lead + a.shape[-1:]).reshape(-1, a.shape[-1]), dtype=np.float64, order="C")
+            for a in parts]
     return lead, flat
 
 

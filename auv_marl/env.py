@@ -215,7 +215,7 @@ class FormationEnv(ParallelEnv):
             self._triggers[trig] += 1
 
         tau_d = sc.force.sample(self._force_state, self._t, rng)
-        v_c = np.broadcast_to(self._v_current, (n, 3))
+        v_c = np.tile(self._v_current, (n, 1))
         acc_ned, lumped = np.empty((n, 3)), np.empty((n, 3))
         dynamics._diagnostics_batch(self._x, self._held, tau_d, v_c, self._p_true, self._p_nom, acc_ned, lumped)
 

@@ -108,6 +108,8 @@ class ObsLayout:
         obs = np.asarray(obs)
         if obs.shape[-1] != self.size:
             raise ValueError(f"observation: expected a trailing axis of {self.size}, got shape {obs.shape}")
+        if obs.ndim == 1:  # the per-agent hot path
+            return {name: (obs[sl.start] if shape == (1,) else obs[sl].reshape(shape)) for name, (sl, shape) in self._slices.items()}
         lead = obs.shape[:-1]
         out = {}
         for name, (sl, shape) in self._slices.items():

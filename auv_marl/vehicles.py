@@ -19,6 +19,7 @@ plant that differs from the controllers' nominal model) are just different rows.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
@@ -85,14 +86,12 @@ class Vehicle:
             object.__setattr__(self, f, _tuple(getattr(self, f), 3, f))
         for f in ("added_mass", "linear_damping", "quadratic_damping", "tau_max"):
             object.__setattr__(self, f, _tuple(getattr(self, f), 6, f))
-        for f in ("mass", "volume", "rho", "gravity", "radius"):
+        for f in ("mass", "volume", "rho", "gravity", "radius", "stabiliser_wn", "stabiliser_zeta"):
             v = getattr(self, f)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"vehicle.{f}: must be a positive finite number, got {v!r}")
-        for f in ("stabiliser_wn", "stabiliser_zeta"):
-            v = getattr(self, f)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"vehicle.{f}: must be a non-negative finite number, got {v!r}")
+            positive = not f.startswith("stabiliser")
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v < 0 or (positive and v == 0):
+                raise ValueError(f"vehicle.{f}: must be a {'positive' if positive else 'non-negative'} finite number, got {v!r}")
+            object.__setattr__(self, f, float(v))
         for f in ("inertia", "tau_max"):
             if min(getattr(self, f)) <= 0:
                 raise ValueError(f"vehicle.{f}: all entries must be positive, got {getattr(self, f)}")

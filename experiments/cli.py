@@ -167,8 +167,8 @@ def compare(scenarios, methods, seeds, jobs, out, duration, as_json, quiet):
 
 @main.command()
 @click.option("-o", "--out", "out", default="results/reproduce", show_default=True, help="Output directory (resumable).")
-@click.option("--quick", is_flag=True, help="2 seeds, 20 s episodes: a first look in a few minutes.")
-@click.option("--seeds", default=None, type=click.IntRange(min=1), help="Seeds per pair (default 10, quick 2).")
+@click.option("--quick", is_flag=True, help="1 seed, 40 s episodes: a first look in a few minutes.")
+@click.option("--seeds", default=None, type=click.IntRange(min=1), help="Seeds per pair (default 10, quick 1).")
 @click.option("-j", "--jobs", default=2, show_default=True, type=click.IntRange(min=1), help="Parallel episodes.")
 @click.option("--json", "as_json", is_flag=True, help="Print the claims and summary as JSON.")
 @click.option("-q", "--quiet", is_flag=True)
@@ -181,7 +181,7 @@ def reproduce(out, quick, seeds, jobs, as_json, quiet):
     from policies.registry import METHODS
 
     out_dir = _out_dir(out)
-    n = (seeds or (2 if quick else 10)) * len(METHODS) * len(EVAL_SCENARIOS)
+    n = (seeds or (1 if quick else 10)) * len(METHODS) * len(EVAL_SCENARIOS)
     with Progress(disable=quiet or as_json, transient=False) as progress:
         task = progress.add_task("episodes", total=n)
         res = run_reproduce(out_dir, quick=quick, seeds=seeds, workers=jobs, progress=_progress_cb(progress, task))

@@ -26,6 +26,8 @@ __all__ = ["EVAL_SCENARIOS", "plan_jobs", "reproduce", "claims"]
 
 EVAL_SCENARIOS = ("paper_wc1", "paper_wc2", "obstacles", "cluttered")
 PAPER_ORDER = ("etm_mpc", "rbfnn", "detm", "backstepping")
+#: ``--quick``: one seed of 40 s episodes (long enough for the formation to reach the obstacles).
+QUICK_DURATION = 40.0
 
 
 def plan_jobs(methods, scenarios=EVAL_SCENARIOS, seeds=10, duration=None) -> list[Job]:
@@ -98,14 +100,19 @@ def claims(records, methods) -> list[dict]:
     if rs:
         sc = load_scenario("paper_wc1")
         bound = _initial_error_bound(sc)
-        conv = [max(r["metrics"]["convergence_time"]) for r in rs]
+        conv = [max(float(c) for c in r["metrics"]["convergence_time"]) for r in rs]
+        never = sum(not math.isfinite(c) for c in conv)
         conv_m = tables.mean_ci(conv)
         tol = rs[0]["metrics"]["convergence_tol"]
+        when = (f"after {conv_m[0]:.1f} ± {conv_m[1]:.1f} s" if math.isfinite(conv_m[0]) else "never")
+        if never:
+            when += f" ({never} of {len(conv)} runs never settle below it)"
         out.append({
             "claim": "errors converge within about 3 s (paper: position errors only in the first 3 s)",
-            "holds": bool(conv_m[0] <= 3.0),
-            "detail": f"ETM-MPC, paper_wc1: |z1| stays below {tol} m for every AUV after {conv_m[0]:.1f} ± {conv_m[1]:.1f} s; "
-            f"the force limits (bang-bang along the worst axis, with drag) allow no less than {bound:.1f} s for the initial error",
+            "holds": bool(never == 0 and conv_m[0] <= 3.0),
+            "detail": f"ETM-MPC, paper_wc1: |z1| stays below {tol} m for every AUV {when}; the force limits "
+            f"(bang-bang along the worst axis, with drag) allow no less than {bound:.1f} s for the initial error, "
+            "so 3 s is out of this vehicle's reach",
         })
         emax = tables.mean_ci([r["metrics"]["max_position_error"] for r in rs])
         vmax = tables.mean_ci([r["metrics"]["max_velocity_error"] for r in rs])
@@ -129,8 +136,8 @@ def reproduce(out_dir, quick: bool = False, seeds: int | None = None, workers: i
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     methods = list(methods or METHODS)
-    seeds = seeds if seeds is not None else (2 if quick else 10)
-    duration = 20.0 if quick else None
+    seeds = seeds if seeds is not None else (1 if quick else 10)
+    duration = QUICK_DURATION if quick else None
     jobs = plan_jobs(methods, EVAL_SCENARIOS, seeds, duration)
     t0 = time.perf_counter()
     records, ran = sweep(jobs, run_dir, workers, progress)

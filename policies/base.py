@@ -64,7 +64,7 @@ class EventTriggered:
         self._command = np.zeros(4)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        f = self.layout.unpack(obs)
+        f = self.layout.unpack(np.asarray(obs, dtype=np.float64))
         info = dict(self.controller.observe(f, self.dt))
         trig = bool(self.rule.should_trigger(f, self.dt, info))
         if trig:

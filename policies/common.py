@@ -25,6 +25,26 @@ __all__ = [
 ]
 
 
+def rotation(phi: float, theta: float, psi: float) -> np.ndarray:
+    """Rzyx for scalars (the same matrix as :func:`auv_marl.dynamics.Rzyx`, without its
+    broadcasting overhead)."""
+    cphi, sphi = math.cos(phi), math.sin(phi)
+    cth, sth = math.cos(theta), math.sin(theta)
+    cpsi, spsi = math.cos(psi), math.sin(psi)
+    return np.array([
+        [cpsi * cth, -spsi * cphi + cpsi * sth * sphi, spsi * sphi + cpsi * cphi * sth],
+        [spsi * cth, cpsi * cphi + sphi * sth * spsi, -cpsi * sphi + sth * spsi * cphi],
+        [-sth, cth * sphi, cth * cphi],
+    ])
+
+
+def _cross(a, b) -> np.ndarray:
+    """a x b for 3-vectors (np.cross costs ~10x more on tiny arrays)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def sig(z, p):
     """sig^p(z) = |z|^p sign(z), elementwise (the paper's z^p in Eq. 14)."""
     z = np.asarray(z, dtype=float)
@@ -47,6 +67,10 @@ class NominalModel:
         self._z6, self._z3 = np.zeros((1, 6)), np.zeros((1, 3))
         self._out = np.zeros((1, 12))
         self._p = self.params[None, :].copy()
+        self.W_minus_B = vehicle.weight - vehicle.buoyancy
+        if any(vehicle.r_g) or np.count_nonzero(vehicle.M - np.diag(np.diag(vehicle.M))):
+            raise ValueError("NominalModel.force_map assumes r_g = 0 and a diagonal M (the BlueROV2's); "
+                             f"got r_g={vehicle.r_g}")
 
     @staticmethod
     def state(f: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -55,17 +79,20 @@ class NominalModel:
 
     def force_map(self, f: Mapping[str, np.ndarray], f_hat=None) -> tuple[np.ndarray, np.ndarray]:
         """(A, b) with tau_xyz = A u + b giving NED acceleration u under the nominal model plus the
-        estimate f_hat of the unknown term (translational inertia, Coriolis, damping, restoring)."""
+        estimate f_hat of the unknown term (translational inertia, Coriolis, damping, restoring:
+        the translational rows of Fossen's model with M, D diagonal and r_g = 0, as the BlueROV2's)."""
         phi, theta, psi = (float(a) for a in f["euler"])
-        nu = np.asarray(f["nu"], dtype=float)
-        v, w = nu[:3], nu[3:]
-        R = dynamics.Rzyx(phi, theta, psi)
+        nu = f["nu"]
+        v = np.array(nu[:3], dtype=float)
+        w = np.array(nu[3:6], dtype=float)
+        R = rotation(phi, theta, psi)
         A = self.m[:, None] * R.T
-        fh = np.zeros(3) if f_hat is None else np.asarray(f_hat, dtype=float)
-        vb = self.vehicle
-        g = dynamics.gvect(vb.weight, vb.buoyancy, theta, phi, vb.r_g, vb.r_b)[:3]
-        b = (-self.m * (R.T @ fh + np.cross(w, v)) + np.cross(w, self.m * v)
-             + self.dl[:3] * v + self.dq[:3] * np.abs(v) * v + g)
+        m = self.m
+        acc_b = _cross(w, v) if f_hat is None else R.T @ np.asarray(f_hat, dtype=float) + _cross(w, v)
+        wb = self.W_minus_B
+        cth = math.cos(theta)
+        g = np.array([wb * math.sin(theta), -wb * cth * math.sin(phi), -wb * cth * math.cos(phi)])
+        b = -m * acc_b + _cross(w, m * v) + self.dl[:3] * v + self.dq[:3] * np.abs(v) * v + g
         return A, b
 
     def body_force(self, f, u, f_hat=None) -> np.ndarray:
@@ -107,8 +134,12 @@ def extrapolate_packet(pos, vel, acc, tau, tau_a: float = 1.0):
     """A leader packet extrapolated ``tau`` seconds ahead (scalar or array), with the packet's
     acceleration decaying as exp(-t / tau_a): constant acceleration over a short horizon, constant
     velocity over a long one, so a 4 s MPC horizon does not fly off along a momentary curvature."""
-    tau = np.asarray(tau, dtype=float)[..., None]
-    e = np.exp(-tau / tau_a)
+    if np.ndim(tau) == 0:
+        tau = float(tau)
+        e = math.exp(-tau / tau_a)
+    else:
+        tau = np.asarray(tau, dtype=float)[..., None]
+        e = np.exp(-tau / tau_a)
     v = vel + acc * tau_a * (1 - e)
     p = pos + vel * tau + acc * tau_a * (tau - tau_a * (1 - e))
     a = acc * e
@@ -117,7 +148,18 @@ def extrapolate_packet(pos, vel, acc, tau, tau_a: float = 1.0):
 
 def desired_motion(f: Mapping[str, np.ndarray]) -> DesiredMotion:
     """What the agent should do now: the reference (leader) or the leader's last packet
-    extrapolated over its age plus the formation offset (follower); hold position without any."""
+    extrapolated over its age plus the formation offset (follower); hold position without any.
+    Memoised in ``f`` (a fresh dict every step), since controller and trigger rule both ask."""
+    cached = f.get("_desired") if isinstance(f, dict) else None
+    if cached is not None:
+        return cached
+    d = _desired_motion(f)
+    if isinstance(f, dict):
+        f["_desired"] = d
+    return d
+
+
+def _desired_motion(f) -> DesiredMotion:
     if f["ref_valid"] < 0.5:
         return DesiredMotion(np.asarray(f["pos"], float), np.zeros(3), np.zeros(3), float(f["euler"][2]), False)
     if f["role"] > 0.5:

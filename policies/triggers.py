@@ -17,7 +17,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .base import TriggerRule
-from .common import NominalModel, desired_motion
+from .common import NominalModel, desired_motion, rotation
 
 __all__ = ["Periodic", "StaticETM", "DynamicETM", "PredictionErrorETM", "error_state"]
 
@@ -173,9 +173,7 @@ class PredictionErrorETM(_Timed):
     def prediction_error(self, f) -> float:
         xp = self._x_pred
         dp = np.asarray(f["pos"], float) - xp[:3]
-        from auv_marl.dynamics import Rzyx
-
-        vp = Rzyx(xp[3], xp[4], xp[5]) @ xp[6:9]
+        vp = rotation(xp[3], xp[4], xp[5]) @ xp[6:9]
         dv = np.asarray(f["vel_ned"], float) - vp
         return float(np.sqrt(dp @ dp + self.vw * (dv @ dv)))
 
@@ -190,7 +188,5 @@ class PredictionErrorETM(_Timed):
         est = info.get("estimate")
         self._td = np.zeros(6)
         if est is not None:
-            from auv_marl.dynamics import Rzyx
-
-            R = Rzyx(*[float(a) for a in f["euler"]])
+            R = rotation(*[float(a) for a in f["euler"]])
             self._td[:3] = self.model.m * (R.T @ np.asarray(est, float))

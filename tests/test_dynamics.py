@@ -664,30 +664,79 @@ def test_spinning_vehicle_in_current_still_drifts_with_current():
 
 
 def test_stabiliser_levels_the_vehicle():
-    on = _neutral()
+    on = _neutral()  # default stabiliser_wn / stabiliser_zeta
     off = _neutral(stabiliser_wn=0.0)
+    wn, zeta = on.stabiliser_wn, on.stabiliser_zeta
+    assert wn > 0
     x0 = np.zeros(12)
     x0[3], x0[4] = 0.3, -0.2
     n, dt = 100, 0.05  # 5 s
-    tr_on = _simulate(x0, np.zeros(6), on.params(), dt, n, substeps=2)
-    tr_off = _simulate(x0, np.zeros(6), off.params(), dt, n, substeps=2)
+    tr_on = _simulate(x0, np.zeros(6), on.params(), dt, n, substeps=4)
+    tr_off = _simulate(x0, np.zeros(6), off.params(), dt, n, substeps=4)
     assert abs(tr_on[-1, 3]) < 1e-3 and abs(tr_on[-1, 4]) < 1e-3
-    # wn = 8, zeta = 0.9: level within 1e-3 by t = 2 s, and to 1e-8 by 5 s
-    assert np.abs(tr_on[40, 3:5]).max() < 1e-3 and np.abs(tr_on[-1, 3:5]).max() < 1e-8
-    assert np.abs(tr_on[-1, 9:11]).max() < 1e-6
+    # and at least as fast as half the closed-loop decay rate zeta * wn
+    bound = 0.3 * np.exp(-0.5 * zeta * wn * 5.0) + 1e-12
+    assert np.abs(tr_on[-1, 3:5]).max() < bound and np.abs(tr_on[-1, 9:11]).max() < wn * bound
+    # well damped (zeta = 0.9 gives ~0.2 % overshoot): roll never swings far past level
+    assert tr_on[:, 3].min() > -0.03 and tr_on[:, 4].max() < 0.02
     # without it, only the 1 cm BG righting moment acts: roll keeps oscillating (period ~3 s) with a
     # slowly decaying amplitude (roll has quadratic damping only)
     assert abs(tr_off[-1, 3]) > 1e-2
     assert np.abs(tr_off[-40:, 3]).max() > 0.05
     assert tr_off[:, 3].min() < -0.1  # it swings through level rather than settling
-    # with it, roll converges monotonically-ish (zeta = 0.9): tiny overshoot
-    assert tr_on[:, 3].min() > -0.03
     # stabiliser gains place the linearised roll/pitch inertia's poles at wn, zeta
     kp_r, kd_r, kp_p, kd_p = on.stabiliser_gains
     M = on.M
-    assert kp_r == pytest.approx(M[3, 3] * 64.0) and kd_r == pytest.approx(2 * 0.9 * 8.0 * M[3, 3])
-    assert kp_p == pytest.approx(M[4, 4] * 64.0) and kd_p == pytest.approx(2 * 0.9 * 8.0 * M[4, 4])
+    assert kp_r == pytest.approx(M[3, 3] * wn**2) and kd_r == pytest.approx(2 * zeta * wn * M[3, 3])
+    assert kp_p == pytest.approx(M[4, 4] * wn**2) and kd_p == pytest.approx(2 * zeta * wn * M[4, 4])
     assert off.stabiliser_gains == (0.0, 0.0, 0.0, 0.0)
+
+
+def test_galilean_invariance_in_uniform_current():
+    """Hydrodynamics see only nu_r and restoring forces only the attitude, so in a uniform constant
+    current v_c a trajectory is the still-water one carried along: eta_c(t) = eta(t) + (v_c t, 0),
+    nu_c(t) = nu(t) + (R(t)^T v_c, 0), started from nu_c(0) = nu(0) + (R(0)^T v_c, 0)."""
+    vehicles = [Vehicle(), OFFSET_CG]
+    P = np.stack([v.params() for v in vehicles])
+    rng = _rng(33)
+    x0 = _random_states(rng, (2,), vel=0.5, ang=0.4)
+    tau = rng.uniform(-1.0, 1.0, (2, 6)) * [30.0, 30.0, 30.0, 2.0, 2.0, 2.0]
+    tau_d = rng.normal(0.0, 3.0, (2, 6))
+    v_c = np.array([[0.6, -0.4, 0.15], [-0.3, 0.5, -0.1]])
+    xc0 = x0.copy()
+    xc0[:, 6:9] += np.einsum("nji,nj->ni", d.Rzyx(x0[:, 3], x0[:, 4], x0[:, 5]), v_c)
+    T, n = 6.0, 30  # RK4 h = 1/320 s: the two discretisations agree to ~1e-9
+    still = _simulate(x0, tau, P, T / n, n, substeps=64, tau_d=tau_d)
+    moving = _simulate(xc0, tau, P, T / n, n, substeps=64, tau_d=tau_d, v_current=v_c)
+    t = (T / n) * np.arange(n + 1)[:, None, None]
+    np.testing.assert_allclose(moving[..., :3], still[..., :3] + t * v_c, atol=5e-9)
+    np.testing.assert_allclose(moving[..., 3:6], still[..., 3:6], atol=5e-9)
+    R = d.Rzyx(still[..., 3], still[..., 4], still[..., 5])
+    np.testing.assert_allclose(moving[..., 6:9], still[..., 6:9] + np.einsum("...ji,...j->...i", R, v_c),
+                               atol=5e-9)
+    np.testing.assert_allclose(moving[..., 9:], still[..., 9:], atol=5e-9)
+    assert np.abs(still[-1, :, 9:]).max() > 1e-2  # the motion is genuinely 6-DOF
+
+
+def test_yaw_and_translation_invariance_without_current():
+    """With no current, rotating the initial heading by a and the initial position about the NED
+    z-axis by a (and translating it) rotates and translates the whole trajectory; nu is unchanged."""
+    v = OFFSET_CG
+    p = v.params()
+    rng = _rng(34)
+    x0 = _random_states(rng, (3,), vel=0.5, ang=0.4)
+    tau = rng.uniform(-1.0, 1.0, (3, 6)) * [30.0, 30.0, 30.0, 2.0, 2.0, 2.0]
+    a, shift = 1.3, np.array([4.0, -7.0, 2.0])
+    Rz = d.Rzyx(0.0, 0.0, a)
+    xr0 = x0.copy()
+    xr0[:, :3] = x0[:, :3] @ Rz.T + shift
+    xr0[:, 5] += a
+    ref = _simulate(x0, tau, p, 0.1, 40, substeps=2)
+    rot = _simulate(xr0, tau, p, 0.1, 40, substeps=2)
+    np.testing.assert_allclose(rot[..., :3], ref[..., :3] @ Rz.T + shift, atol=1e-9)
+    np.testing.assert_allclose(rot[..., 3:5], ref[..., 3:5], atol=1e-10)
+    np.testing.assert_allclose(d.wrap_angle(rot[..., 5] - ref[..., 5] - a), 0.0, atol=1e-10)
+    np.testing.assert_allclose(rot[..., 6:], ref[..., 6:], atol=1e-10)
 
 
 # =========================================================================== derived quantities

@@ -80,8 +80,10 @@ def test_stabiliser_gains():
     jx, jy = v.M[3, 3], v.M[4, 4]
     kp_r, kd_r, kp_p, kd_p = v.stabiliser_gains
     # closed loop J s^2 + kd s + kp has natural frequency wn and damping zeta
-    assert math.sqrt(kp_r / jx) == pytest.approx(8.0) and kd_r / (2 * math.sqrt(kp_r * jx)) == pytest.approx(0.9)
-    assert math.sqrt(kp_p / jy) == pytest.approx(8.0) and kd_p / (2 * math.sqrt(kp_p * jy)) == pytest.approx(0.9)
+    wn, zeta = v.stabiliser_wn, v.stabiliser_zeta
+    assert wn > 0 and 0 < zeta  # on by default (ArduSub Stabilize mode)
+    assert math.sqrt(kp_r / jx) == pytest.approx(wn) and kd_r / (2 * math.sqrt(kp_r * jx)) == pytest.approx(zeta)
+    assert math.sqrt(kp_p / jy) == pytest.approx(wn) and kd_p / (2 * math.sqrt(kp_p * jy)) == pytest.approx(zeta)
     assert Vehicle(stabiliser_wn=0.0).stabiliser_gains == (0.0, 0.0, 0.0, 0.0)
     w = Vehicle(stabiliser_wn=3.0, stabiliser_zeta=0.5)
     assert w.stabiliser_gains == pytest.approx((jx * 9, 2 * 0.5 * 3 * jx, jy * 9, 2 * 0.5 * 3 * jy))
