@@ -10,7 +10,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 export NUMBA_NUM_THREADS ?= 1
 
-.PHONY: run test bench clean
+.PHONY: run reproduce test bench tune clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,13 +19,19 @@ $(BIN)/.installed: pyproject.toml
 	touch $@
 
 run: $(BIN)/.installed
-	$(BIN)/auv-marl run -s paper_wc1 -m pd -o $(OUT)/paper_wc1_pd
+	$(BIN)/auv-marl reproduce --quick -o $(OUT)/quick
+
+reproduce: $(BIN)/.installed
+	$(BIN)/auv-marl reproduce -o $(OUT)/full
+
+tune: $(BIN)/.installed
+	$(BIN)/auv-marl tune --budget 16 -j 2
 
 test: $(BIN)/.installed
 	$(BIN)/python -m pytest -q -n 2
 
 bench: $(BIN)/.installed
-	$(BIN)/python -m experiments.bench all
+	$(BIN)/auv-marl bench all
 
 clean:
 	rm -rf $(VENV) $(OUT)

@@ -86,7 +86,7 @@ def run(scenario, method, seed, out, steps, as_json, quiet):
     """Run one episode and print its summary metrics."""
     from auv_marl.env import FormationEnv
     from experiments.figures import top_view
-    from experiments.runner import episode_metrics, rollout, save_run, _versions
+    from experiments.runner import _versions, dumps, episode_metrics, rollout, save_run
     from auv_marl.scenarios import scenario_to_dict
     from policies.registry import make_team
     from rich.progress import Progress
@@ -111,7 +111,7 @@ def run(scenario, method, seed, out, steps, as_json, quiet):
         save_run(out_dir, stem, traj, record)
         top_view(traj, scenario, out_dir / f"{stem}_top.png", obstacles=env.obstacles)
     if as_json:
-        click.echo(json.dumps({k: v for k, v in record.items() if k != "config"}, indent=1, default=str))
+        click.echo(dumps({k: v for k, v in record.items() if k != "config"}, indent=1))
         return
     click.echo(f"{scenario.name} / {method} / seed {seed}: {record['steps']} steps in {wall:.1f} s")
     click.echo(f"{'agent':<8}{'MSE z1 [m^2]':>14}{'final |z1| [m]':>16}{'conv. t [s]':>13}{'triggers':>10}{'min clear [m]':>15}")
@@ -131,8 +131,8 @@ def _progress_cb(progress, task):
 
 
 @main.command()
-@click.option("-s", "--scenario", "scenarios", multiple=True, required=True, callback=lambda c, p, v: [_check_scenario(c, p, x).name for x in v],
-              help="Scenario preset (repeatable).")
+@click.option("-s", "--scenario", "scenarios", multiple=True, required=True, callback=lambda c, p, v: [(x, _check_scenario(c, p, x).name) for x in v],
+              help="Scenario preset or .toml path (repeatable).")
 @click.option("-m", "--method", "methods", multiple=True, required=True, callback=lambda c, p, v: [_check_method(c, p, x) for x in v],
               help="Method (repeatable).")
 @click.option("--seeds", default=3, show_default=True, type=click.IntRange(min=1), help="Seeds 0..N-1 per pair.")
@@ -149,17 +149,19 @@ def compare(scenarios, methods, seeds, jobs, out, duration, as_json, quiet):
     from experiments.sweep import Job, sweep
 
     out_dir = _out_dir(out)
-    todo = [Job(s, m, k, duration) for s in scenarios for k in range(seeds) for m in methods]
+    todo = [Job(spec, m, k, duration) for spec, _ in scenarios for k in range(seeds) for m in methods]
     with Progress(disable=quiet or as_json, transient=True) as progress:
         task = progress.add_task("episodes", total=len(todo))
         records, ran = sweep(todo, out_dir / "runs", jobs, _progress_cb(progress, task))
     result = {s: {"table2": tables.table2(records, s, list(methods)), "table3": tables.table3(records, s, list(methods))}
-              for s in scenarios}
+              for _, s in scenarios}
     md = "\n".join(tables.to_markdown(r["table2"], r["table3"], s) for s, r in result.items())
     (out_dir / "tables.md").write_text(md)
-    (out_dir / "tables.json").write_text(json.dumps(result, indent=1))
+    from experiments.runner import dumps
+
+    (out_dir / "tables.json").write_text(dumps(result, indent=1))
     if as_json:
-        click.echo(json.dumps({"episodes": len(todo), "run_now": ran, "tables": result}, indent=1))
+        click.echo(dumps({"episodes": len(todo), "run_now": ran, "tables": result}, indent=1))
     else:
         click.echo(md)
         click.echo(f"{len(todo)} episodes ({ran} run now); wrote {out_dir}/tables.md and tables.json")
@@ -186,7 +188,9 @@ def reproduce(out, quick, seeds, jobs, as_json, quiet):
         task = progress.add_task("episodes", total=n)
         res = run_reproduce(out_dir, quick=quick, seeds=seeds, workers=jobs, progress=_progress_cb(progress, task))
     if as_json:
-        click.echo(json.dumps({"summary": res["summary"], "claims": res["claims"]}, indent=1, default=str))
+        from experiments.runner import dumps
+
+        click.echo(dumps({"summary": res["summary"], "claims": res["claims"]}, indent=1))
         return
     for c in res["claims"]:
         v = "n/a" if c["holds"] is None else ("holds" if c["holds"] else "DOES NOT HOLD")

@@ -35,6 +35,14 @@ def _colour(i):
     return AGENT_COLOURS[i % len(AGENT_COLOURS)]
 
 
+def _offset_ned(o, psi, rotate: bool):
+    """A formation offset in NED over time: fixed, or rotated with the leader's heading psi (T,)."""
+    if not rotate:
+        return o
+    c, s = np.cos(psi), np.sin(psi)
+    return np.stack([c * o[0] - s * o[1], s * o[0] + c * o[1], np.full_like(psi, o[2])], -1)
+
+
 def _save(fig, path):
     if path is not None:
         fig.savefig(Path(path), dpi=DPI)
@@ -68,7 +76,7 @@ def top_view(traj, scenario, path=None, obstacles=None, title: str | None = None
         ax.plot(p[:, 1], p[:, 0], color=_colour(i), lw=1.4, label=_agent_label(i), zorder=3)
         ax.plot(p[0, 1], p[0, 0], "o", color=_colour(i), ms=5, zorder=4)
         if i > 0:
-            d = traj.eta[:, 0, :3] + offsets[i]
+            d = traj.eta[:, 0, :3] + _offset_ned(offsets[i], traj.eta[:, 0, 5], scenario.formation.rotate_with_leader)
             ax.plot(d[:, 1], d[:, 0], ":", color=_colour(i), lw=0.9, zorder=2)
     ax.set_xlabel("east y [m]")
     ax.set_ylabel("north x [m]")

@@ -100,7 +100,7 @@ def claims(records, methods) -> list[dict]:
     if rs:
         sc = load_scenario("paper_wc1")
         bound = _initial_error_bound(sc)
-        conv = [max(float(c) for c in r["metrics"]["convergence_time"]) for r in rs]
+        conv = [max(math.inf if c is None else float(c) for c in r["metrics"]["convergence_time"]) for r in rs]
         never = sum(not math.isfinite(c) for c in conv)
         conv_m = tables.mean_ci(conv)
         tol = rs[0]["metrics"]["convergence_tol"]
@@ -179,7 +179,9 @@ def reproduce(out_dir, quick: bool = False, seeds: int | None = None, workers: i
     md = _report_md(summary, methods, t2, t3, cl, figs, tuned, out)
     (out / "REPORT.md").write_text(md)
     (out / "report.html").write_text(_html(md, out))
-    (out / "summary.json").write_text(json.dumps({"summary": summary, "claims": cl}, indent=1, default=str))
+    from .runner import dumps
+
+    (out / "summary.json").write_text(dumps({"summary": summary, "claims": cl}, indent=1))
     return {"summary": summary, "claims": cl, "tables": {"table2": t2, "table3": t3}, "figures": {k: str(v) for k, v in figs.items()}}
 
 

@@ -9,6 +9,7 @@ dict), which is what a process pool or a Ray task can ship back.
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import tempfile
@@ -156,6 +157,7 @@ def _atomic_write(path: Path, write: Callable) -> None:
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; results are ordinary files
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -174,7 +176,7 @@ def save_run(directory: str | Path, stem: str, traj: Trajectory, record: dict) -
             np.savez_compressed(fh, **traj.arrays())
 
     _atomic_write(npz, write_npz)
-    _atomic_write(js, lambda tmp: Path(tmp).write_text(json.dumps(record, indent=1, default=_json_default)))
+    _atomic_write(js, lambda tmp: Path(tmp).write_text(dumps(record, indent=1)))
     return npz, js
 
 
@@ -186,11 +188,22 @@ def load_run(directory: str | Path, stem: str) -> tuple[Trajectory, dict]:
     return traj, record
 
 
-def _json_default(o):
+def strict(o):
+    """Plain, strictly JSON-serialisable data: arrays to lists, numpy scalars to Python, and
+    non-finite floats (a convergence time that never came, an unlimited range) to null."""
+    if isinstance(o, dict):
+        return {str(k): strict(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [strict(v) for v in o]
     if isinstance(o, np.ndarray):
-        return o.tolist()
+        return strict(o.tolist())
     if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, float) and not np.isfinite(o):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+        o = o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
+def dumps(obj, **kw) -> str:
+    """Strict JSON (no NaN/Infinity tokens, which jq and other parsers reject)."""
+    return json.dumps(strict(obj), allow_nan=False, **kw)

@@ -37,7 +37,12 @@ class Job:
     @property
     def stem(self) -> str:
         d = "" if self.duration is None else f"__{self.duration:g}s"
-        return f"{self.scenario}__{self.method}__seed{self.seed}{d}"
+        s = self.scenario
+        if s.endswith(".toml"):  # a scenario file: its stem plus a digest of its path
+            import hashlib
+
+            s = f"{Path(s).stem}-{hashlib.sha1(str(Path(s).resolve()).encode()).hexdigest()[:8]}"
+        return f"{s}__{self.method}__seed{self.seed}{d}"
 
 
 def _scenario(job: Job):
@@ -67,7 +72,7 @@ def is_complete(out_dir: str | Path, job: Job) -> bool:
         return False
     try:
         rec = json.loads(js.read_text())
-        if rec.get("job") != asdict(job) or "metrics" not in rec:
+        if not isinstance(rec, dict) or rec.get("job") != asdict(job) or "metrics" not in rec:
             return False
         with np.load(npz) as z:
             needed = {"t", "eta", "nu", "z1", "z2", "trig", "tau", "tau_d", "lumped"}
@@ -85,6 +90,8 @@ def sweep(jobs: Iterable[Job], out_dir: str | Path, workers: int = 1,
     """Run every job whose result is not complete; returns (records of all jobs, episodes run)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob(".*.tmp"):  # left by a process killed mid-write
+        stale.unlink(missing_ok=True)
     jobs = list(dict.fromkeys(jobs))
     todo = [j for j in jobs if not is_complete(out, j)]
     done_before = [j for j in jobs if j not in set(todo)]

@@ -8,6 +8,7 @@ k (1/d - 1/d0) / d^2, capped at ``v_max``. The backstepping laws add it to their
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -39,7 +40,7 @@ def _push(d, n, cfg: APF):
 def apf_velocity(f: Mapping[str, np.ndarray], cfg: APF) -> np.ndarray:
     """The total push (NED, m/s) from the obstacles and neighbours in the observation."""
     v = np.zeros(3)
-    valid = f["obs_valid"] > 0.5
+    valid = (f["obs_valid"] > 0.5) & (f["obs_distance"] - cfg.vehicle_radius < cfg.influence)
     if valid.any():
         rel = f["obs_rel"][valid]  # centre - own (cylinders: horizontal)
         dist = np.linalg.norm(rel, axis=-1)
@@ -54,5 +55,5 @@ def apf_velocity(f: Mapping[str, np.ndarray], cfg: APF) -> np.ndarray:
             dist = np.linalg.norm(rel, axis=-1)
             n = rel / np.maximum(dist, 1e-9)[:, None]
             v += _push(dist - 2 * cfg.vehicle_radius, n, cfg)
-    norm = np.linalg.norm(v)
+    norm = math.sqrt(float(v @ v))
     return v if norm <= cfg.v_max else v * (cfg.v_max / norm)

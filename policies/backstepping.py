@@ -82,7 +82,7 @@ class BacksteppingGains:
     """varpi of Eq. (15), m."""
     consensus: float = 0.0
     """Weight of the neighbour-consensus error in z1 (distributed formation), 0..1."""
-    heading_wn: float = 1.0
+    heading_wn: float = 2.5
     """Natural frequency of the shared heading law, rad/s."""
 
     def __post_init__(self):
@@ -150,7 +150,8 @@ class BacksteppingController(Controller):
             self.x_c = self.x_c + dt * self.x_c_dot
         if self.filter is not None:
             filt_err = self.x_c - mu1
-            if np.linalg.norm(self.xi) > g.deadzone or np.linalg.norm(filt_err) > g.deadzone:
+            dz2 = g.deadzone * g.deadzone
+            if float(self.xi @ self.xi) > dz2 or float(filt_err @ filt_err) > dz2:
                 xi_dot = -g.k1 * self.xi + filt_err
                 if g.alpha2 > 0:
                     xi_dot -= g.alpha2 * sig(self.xi, g.p) + g.beta2 * sig(self.xi, g.q)
@@ -175,7 +176,7 @@ class BacksteppingController(Controller):
             u = u - g.alpha1 * sig(z2, g.p) - g.beta1 * sig(z2, g.q)
         f_hat = self.estimator.estimate if self.estimator is not None else None
         tau = self.model.body_force(f, u, f_hat)
-        n_yaw = heading_command(self.model, float(f["euler"][2]), float(f["nu"][5]), self._d.psi, g.heading_wn)
+        n_yaw = heading_command(self.model, float(f["euler"][2]), float(f["nu"][5]), self._d.psi, self._d.r, g.heading_wn)
         raw = self.model.command(tau, n_yaw)
         cmd = np.tanh(raw)  # smooth saturation: tau_max tanh(tau / tau_max)
         return cmd, {"V": 0.5 * float(z1 @ z1 + z2 @ z2), "saturated": bool(np.any(np.abs(raw) > 1)),

@@ -68,6 +68,7 @@ class NominalModel:
         self._out = np.zeros((1, 12))
         self._p = self.params[None, :].copy()
         self.W_minus_B = vehicle.weight - vehicle.buoyancy
+        self.jz = float(vehicle.M[5, 5])
         if any(vehicle.r_g) or np.count_nonzero(vehicle.M - np.diag(np.diag(vehicle.M))):
             raise ValueError("NominalModel.force_map assumes r_g = 0 and a diagonal M (the BlueROV2's); "
                              f"got r_g={vehicle.r_g}")
@@ -128,6 +129,14 @@ class DesiredMotion:
     a: np.ndarray
     psi: float
     valid: bool
+    r: float = 0.0
+    """Desired yaw rate, rad/s (the heading rate of the reference path)."""
+
+
+def _heading_rate(v, a) -> float:
+    """psi_dot of a path with NED velocity v and acceleration a: (v_x a_y - v_y a_x) / |v_h|^2."""
+    h2 = float(v[0] * v[0] + v[1] * v[1])
+    return 0.0 if h2 < 1e-6 else float(v[0] * a[1] - v[1] * a[0]) / h2
 
 
 def extrapolate_packet(pos, vel, acc, tau, tau_a: float = 1.0):
@@ -163,10 +172,11 @@ def _desired_motion(f) -> DesiredMotion:
     if f["ref_valid"] < 0.5:
         return DesiredMotion(np.asarray(f["pos"], float), np.zeros(3), np.zeros(3), float(f["euler"][2]), False)
     if f["role"] > 0.5:
-        return DesiredMotion(np.asarray(f["ref_pos"], float), np.asarray(f["ref_vel"], float),
-                             np.asarray(f["ref_acc"], float), float(f["ref_psi"]), True)
+        v, a = np.asarray(f["ref_vel"], float), np.asarray(f["ref_acc"], float)
+        return DesiredMotion(np.asarray(f["ref_pos"], float), v, a, float(f["ref_psi"]), True, _heading_rate(v, a))
     p, v, a = extrapolate_packet(f["ref_pos"], f["ref_vel"], f["ref_acc"], float(f["ref_age"]))
-    return DesiredMotion(p + f["offset"], v, a, float(f["ref_psi"]), True)
+    r = _heading_rate(v, a)
+    return DesiredMotion(p + f["offset"], v, a, float(f["ref_psi"]) + r * float(f["ref_age"]), True, r)
 
 
 def leader_preview(f: Mapping[str, np.ndarray], times: np.ndarray, preview_dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -194,12 +204,13 @@ def leader_preview(f: Mapping[str, np.ndarray], times: np.ndarray, preview_dt: f
     return p + f["offset"], v, a
 
 
-def heading_command(model: NominalModel, psi: float, r: float, psi_d: float, wn: float = 1.0, zeta: float = 1.0) -> float:
+def heading_command(model: NominalModel, psi: float, r: float, psi_d: float, r_d: float = 0.0,
+                    wn: float = 2.5, zeta: float = 1.0) -> float:
     """Yaw moment N of the heading law every method shares: inertia-scaled PD on the wrapped
-    heading error with yaw-damping compensation."""
-    jz = model.vehicle.M[5, 5]
-    e = float(dynamics.wrap_angle(psi_d - psi))
-    return jz * (wn * wn * e - 2 * zeta * wn * r) + model.dq[5] * abs(r) * r + model.dl[5] * r
+    heading error and on the yaw-rate error against the path's heading rate r_d, with yaw-damping
+    compensation (computed-torque on the nominal yaw axis, closed-loop poles at wn, zeta)."""
+    e = (psi_d - psi + math.pi) % (2 * math.pi) - math.pi
+    return model.jz * (wn * wn * e + 2 * zeta * wn * (r_d - r)) + model.dq[5] * abs(r) * r + model.dl[5] * r
 
 
 class CommandFilter:

@@ -82,7 +82,7 @@ class MPCConfig:
     into the MPC's reference (0: no filter), rad/s."""
     use_estimator: bool = True
     """Compensate the RBFNN estimate of the unknown term."""
-    heading_wn: float = 1.0
+    heading_wn: float = 2.5
     """Shared heading law, rad/s."""
 
     def __post_init__(self):
@@ -311,8 +311,9 @@ class MPCProblem:
             cons += [cp.sum(cp.multiply(par["normals"][j], p), axis=1) + s[j] >= par["rhs"][j]]
         cost = (cfg.q_pos * cp.sum_squares(p[:-1] - par["pr"][:-1]) + cfg.q_vel * cp.sum_squares(v[:-1] - par["vr"][:-1])
                 + cfg.r_acc * cp.sum_squares(u - par["ar"]))
+        Lf = np.linalg.cholesky(self.Pf)  # P_f = L L^T: x^T P_f x = |L^T x|^2, DPP on cvxpy's QP path too
         for i in range(3):
-            cost += cp.quad_form(cp.hstack([p[-1, i] - par["pr"][-1, i], v[-1, i] - par["vr"][-1, i]]), self.Pf)
+            cost += cp.sum_squares(Lf.T @ cp.hstack([p[-1, i] - par["pr"][-1, i], v[-1, i] - par["vr"][-1, i]]))
         if ns:
             cost += (cfg.slack_penalty if cfg.slack_penalty > 0 else 0.0) * cp.sum(s)
             if cfg.slack_penalty <= 0:
@@ -322,7 +323,9 @@ class MPCProblem:
 
 class MPCController(Controller):
     """Per-agent MPC on the nominal double integrator with the RBFNN estimate and a reference
-    command filter; falls back to ``fallback`` (a backstepping controller) when the QP fails."""
+    command filter; falls back to ``fallback`` (a backstepping controller) when the QP fails. The
+    fallback's internal filter runs only while it is in use (cold-started at the first failure),
+    so the MPC's per-step cost does not carry a second controller."""
 
     def __init__(self, model: NominalModel, cfg: MPCConfig, scenario, estimator: RBFConfig | None = RBFConfig(),
                  fallback=None):
@@ -348,6 +351,7 @@ class MPCController(Controller):
         self._xc = None
         self.fallbacks = 0
         self.shortcuts = 0
+        self._fallback_active = False
 
     def observe(self, f, dt):
         self._dt = dt
@@ -357,14 +361,20 @@ class MPCController(Controller):
         if wn > 0:
             if self._xc is None:
                 self._xc, self._xcd = np.asarray(f["pos"], float).copy(), np.asarray(f["vel_ned"], float).copy()
-            else:  # critically damped 2nd-order filter of the desired point, exact for a held input
-                e, ed = self._xc - d.p, self._xcd - d.v
+            else:
+                # critically damped 2nd-order filter x_c of the desired point r, exact over the step
+                # for r moving as the ramp r_prev + v_prev t that the last observation predicted: the
+                # filter error e = x_c - r then obeys e_ddot = -2 wn e_dot - wn^2 e; a jump of r
+                # (a new leader packet) is absorbed by e instead of passing through.
+                e, ed = self._xc - self._r, self._xcd - self._rv
                 ex = math.exp(-wn * dt)
                 e_new = (e + (ed + wn * e) * dt) * ex
                 ed_new = (ed - wn * (ed + wn * e) * dt) * ex
-                self._xc, self._xcd = d.p + e_new, d.v + ed_new
+                self._xc = self._r + self._rv * dt + e_new
+                self._xcd = self._rv + ed_new
+            self._r, self._rv = d.p.copy(), d.v.copy()
         info = {}
-        if self.fallback is not None:
+        if self._fallback_active and self.fallback is not None:
             self.fallback.observe(f, dt)
         if self.estimator is not None:
             info["estimate"] = self.estimator.correct(f["vel_ned"], dt).copy()
@@ -470,12 +480,20 @@ class MPCController(Controller):
         info = {"solver_status": status, "solve_time": secs, "iterations": iters, "V": V}
         if not ok:
             self.fallbacks += 1
-            cmd, finfo = self.fallback.law(f) if self.fallback is not None else (np.zeros(4), {})
+            if self.fallback is not None:
+                if not self._fallback_active:  # cold start: its filter begins at the current virtual control
+                    self.fallback.reset(None)
+                    self.fallback.observe(f, self._dt)
+                    self._fallback_active = True
+                cmd, finfo = self.fallback.law(f)
+            else:
+                cmd = np.zeros(4)
             info.update({"fallback": True, "fallbacks": self.fallbacks})
             self._plan = None
             return cmd, info
+        self._fallback_active = False  # the backstepping law runs only while the MPC is failing
         tau = A_f @ u[0] + b_f
-        n_yaw = heading_command(self.model, float(f["euler"][2]), float(f["nu"][5]), d.psi, cfg.heading_wn)
+        n_yaw = heading_command(self.model, float(f["euler"][2]), float(f["nu"][5]), d.psi, d.r, cfg.heading_wn)
         cmd = self.model.command(tau, n_yaw)
         self._plan = (self._t, pp, pv)
         info.update({"fallback": False, "fallbacks": self.fallbacks, "command_raw": cmd.copy(),

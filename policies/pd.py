@@ -24,7 +24,7 @@ __all__ = ["PDController", "pd_team"]
 class PDController(Controller):
     """PD on position/velocity with nominal-model feedforward; natural frequency ``wn`` (rad/s)."""
 
-    def __init__(self, model: NominalModel, wn: float = 0.8, zeta: float = 1.0, heading_wn: float = 1.0):
+    def __init__(self, model: NominalModel, wn: float = 0.8, zeta: float = 1.0, heading_wn: float = 2.5):
         self.model, self.wn, self.zeta, self.heading_wn = model, wn, zeta, heading_wn
 
     def compute(self, f):
@@ -32,7 +32,7 @@ class PDController(Controller):
         kp, kd = self.wn**2, 2 * self.zeta * self.wn
         a_star = d.a + kp * (d.p - f["pos"]) + kd * (d.v - f["vel_ned"])
         tau = self.model.body_force(f, a_star)
-        n_yaw = heading_command(self.model, float(f["euler"][2]), float(f["nu"][5]), d.psi, self.heading_wn)
+        n_yaw = heading_command(self.model, float(f["euler"][2]), float(f["nu"][5]), d.psi, d.r, self.heading_wn)
         cmd = self.model.command(tau, n_yaw)
         return cmd, {"valid_reference": d.valid, "saturated": bool(np.any(np.abs(cmd) > 1))}
 

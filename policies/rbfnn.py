@@ -100,7 +100,7 @@ class RBFNNEstimator:
         self.error = np.asarray(v_meas, dtype=float) - self.v_hat
         W = self.net.W
         W += dt * c.gain * (np.outer(self._S, self.error) - c.leakage * W)
-        norms = np.linalg.norm(W, axis=0)
+        norms = np.sqrt(np.einsum("ij,ij->j", W, W))
         over = norms > c.w_max
         if over.any():
             W[:, over] *= c.w_max / norms[over]

@@ -4,9 +4,9 @@ Every rule triggers on the first step of an episode, never sooner than ``min_int
 last trigger (no Zeno behaviour: the inter-event time is bounded below by construction) and always
 once ``max_interval`` has passed (a heartbeat, so neighbours keep hearing from it).
 
-The event-triggered rules watch the agent's *error-system state* x~ = (p - p_d, v - v_d), the state
-the controllers drive to the origin (p_d, v_d: :func:`policies.common.desired_motion`), with
-e = x~(t_k) - x~(t) the change since the last trigger t_k and z = x~(t).
+The event-triggered rules watch the agent's *error-system state* x~ = (p - p_d, v - v_d, psi - psi_d,
+r - r_d), the state the controllers drive to the origin (:func:`policies.common.desired_motion`),
+with e = x~(t_k) - x~(t) the change since the last trigger t_k and z = x~(t).
 """
 
 from __future__ import annotations
@@ -23,8 +23,12 @@ __all__ = ["Periodic", "StaticETM", "DynamicETM", "PredictionErrorETM", "error_s
 
 
 def error_state(f: Mapping[str, np.ndarray]) -> np.ndarray:
+    """(p - p_d, v - v_d, psi - psi_d (wrapped), r - r_d): the error state of translation and heading
+    (m, m/s, rad, rad/s weighted alike)."""
     d = desired_motion(f)
-    return np.concatenate([np.asarray(f["pos"], float) - d.p, np.asarray(f["vel_ned"], float) - d.v])
+    e_psi = (float(f["euler"][2]) - d.psi + math.pi) % (2 * math.pi) - math.pi
+    return np.concatenate([np.asarray(f["pos"], float) - d.p, np.asarray(f["vel_ned"], float) - d.v,
+                           [e_psi, float(f["nu"][5]) - d.r]])
 
 
 class _Timed(TriggerRule):
@@ -99,7 +103,7 @@ class StaticETM(_Timed):
     def _event(self, f, dt, info) -> bool:
         x = error_state(f)
         e = self._x_k - x
-        return bool(np.linalg.norm(e) >= self.sigma * np.linalg.norm(x) + self.eps)
+        return bool(math.sqrt(float(e @ e)) >= self.sigma * math.sqrt(float(x @ x)) + self.eps)
 
     def _on_trigger(self, f, command, info) -> None:
         self._x_k = error_state(f)
@@ -145,23 +149,29 @@ class DynamicETM(_Timed):
 
 
 class PredictionErrorETM(_Timed):
-    """For MPC: trigger when the measured position leaves the one predicted by the nominal model
-    under the held command since the last trigger by more than ``delta`` (m), or when the plan's
-    horizon is used up. The prediction runs the nominal 6-DOF model (the controller's estimate of
-    the unknown term added as a body-frame force) with the same RK4 kernel as the env."""
+    """For MPC: trigger when the measured state leaves the one predicted by the nominal model
+    under the held command since the last trigger by more than ``delta`` (a disturbance or model
+    error acts), when that prediction leaves the MPC's own plan by more than ``delta`` (the plan no
+    longer wants the held command: the MPC does not model the hold, so this is what re-solves on
+    schedule), or when the plan's horizon is used up. The prediction runs the nominal 6-DOF model
+    (the controller's estimate of the unknown term added as a body-frame force) with the same RK4
+    kernel as the env. Distances: sqrt(|dp|^2 + w_v |dv|^2 + w_psi dpsi^2)."""
 
     def __init__(self, model: NominalModel, delta: float = 0.05, horizon: float = 4.0,
-                 min_interval: float = 0.0, max_interval: float = math.inf, velocity_weight: float = 0.5):
+                 min_interval: float = 0.0, max_interval: float = math.inf, velocity_weight: float = 0.5,
+                 heading_weight: float = 1.0):
         super().__init__(min_interval, min(max_interval, horizon))
         if delta <= 0 or horizon <= 0:
             raise ValueError(f"PredictionErrorETM: need delta > 0 and horizon > 0, got {delta}, {horizon}")
-        self.model, self.delta, self.horizon, self.vw = model, float(delta), float(horizon), float(velocity_weight)
+        self.model, self.delta, self.horizon = model, float(delta), float(horizon)
+        self.vw, self.hw = float(velocity_weight), float(heading_weight)
 
     def reset(self) -> None:
         super().reset()
         self._x_pred = None
         self._tau = np.zeros(6)
         self._td = np.zeros(6)
+        self._plan = None
 
     def _advance(self, dt) -> None:
         if self._x_pred is not None:
@@ -170,16 +180,28 @@ class PredictionErrorETM(_Timed):
     def _tick(self, f, dt, info) -> None:
         self._advance(dt)
 
+    def _distance(self, p, v, psi, xp) -> float:
+        dp = p - xp[:3]
+        dv = v - rotation(xp[3], xp[4], xp[5]) @ xp[6:9]
+        dpsi = (psi - xp[5] + math.pi) % (2 * math.pi) - math.pi
+        return math.sqrt(float(dp @ dp) + self.vw * float(dv @ dv) + self.hw * dpsi * dpsi)
+
     def prediction_error(self, f) -> float:
-        xp = self._x_pred
-        dp = np.asarray(f["pos"], float) - xp[:3]
-        vp = rotation(xp[3], xp[4], xp[5]) @ xp[6:9]
-        dv = np.asarray(f["vel_ned"], float) - vp
-        return float(np.sqrt(dp @ dp + self.vw * (dv @ dv)))
+        """Measured state against the held-command prediction."""
+        return self._distance(np.asarray(f["pos"], float), np.asarray(f["vel_ned"], float), float(f["euler"][2]), self._x_pred)
+
+    def plan_deviation(self) -> float:
+        """Held-command prediction against the MPC's planned positions (0 without a plan)."""
+        if self._plan is None:
+            return 0.0
+        times, pos = self._plan
+        p = np.array([np.interp(self._since, times, pos[:, i]) for i in range(3)])
+        d = self._x_pred[:3] - p
+        return math.sqrt(float(d @ d))
 
     def _event(self, f, dt, info) -> bool:
         self._advance(dt)
-        return self.prediction_error(f) > self.delta
+        return self.prediction_error(f) > self.delta or self.plan_deviation() > self.delta
 
     def _on_trigger(self, f, command, info) -> None:
         self._x_pred = NominalModel.state(f)
@@ -190,3 +212,9 @@ class PredictionErrorETM(_Timed):
         if est is not None:
             R = rotation(*[float(a) for a in f["euler"]])
             self._td[:3] = self.model.m * (R.T @ np.asarray(est, float))
+        plan = info.get("plan_pos")
+        if plan is not None:
+            plan = np.asarray(plan, float)
+            self._plan = (np.linspace(0.0, self.horizon, plan.shape[0]), plan)
+        else:
+            self._plan = None

@@ -1,0 +1,748 @@
+"""Tests of the experiments package: the ``auv-marl`` CLI end to end (as a subprocess), resumable
+sweeps (including a killed ``compare``), the figures (read back from the returned Figures), the
+Table 2/3 analogues (against metrics recomputed from the stored runs) and the report's claims.
+
+Workloads are tiny on purpose (``pd``/``backstepping``, ``paper_wc1``, 1-8 s episodes, 1-3 seeds).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg", force=True)
+
+import matplotlib.image as mpimg  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from scipy import optimize, stats  # noqa: E402
+
+from auv_marl import metrics  # noqa: E402
+from auv_marl.scenarios import PRESETS, load_scenario  # noqa: E402
+from experiments import figures, reproduce, tables  # noqa: E402
+from experiments import runner  # noqa: E402
+from experiments.runner import load_run, run_episode, save_run  # noqa: E402
+from experiments.sweep import RUN_LOG, Job, is_complete, sweep  # noqa: E402
+from policies.registry import METHODS  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+       "PYTHONUNBUFFERED": "1"}
+CHEAP = ("pd", "backstepping")
+SUBCOMMANDS = ("list", "run", "compare", "reproduce", "render", "bench", "tune")
+
+
+def cli_cmd(*args) -> list[str]:
+    return [sys.executable, "-m", "experiments.cli", *map(str, args)]
+
+
+def cli(*args, env=None, timeout=120) -> subprocess.CompletedProcess:
+    return subprocess.run(cli_cmd(*args), cwd=REPO, env=env or ENV, capture_output=True, text=True, timeout=timeout)
+
+
+def log_stems(run_dir: Path) -> list[str]:
+    p = Path(run_dir) / RUN_LOG
+    if not p.exists():
+        return []
+    return [json.loads(line)["stem"] for line in p.read_text().splitlines() if line.strip()]
+
+
+def tmp_files(d: Path) -> list[Path]:
+    return [p for p in Path(d).rglob("*") if p.name.endswith(".tmp") or ".tmp" in p.name]
+
+
+def assert_png(path: Path, min_px: int = 100):
+    assert path.is_file() and path.stat().st_size > 1000
+    img = mpimg.imread(path)
+    assert img.ndim == 3 and img.shape[0] >= min_px and img.shape[1] >= min_px
+    assert float(np.std(img)) > 0.01, "the PNG is blank"
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    yield
+    plt.close("all")
+
+
+@pytest.fixture
+def low_dpi(monkeypatch):
+    """Saving at the library's 200 dpi is the slow part of a figure test; 40 dpi is as readable."""
+    monkeypatch.setattr(figures, "DPI", 40)
+
+
+# =============================================================================== CLI end to end
+def test_list_text_and_json():
+    r = cli("list")
+    assert r.returncode == 0, r.stderr
+    for name in (*PRESETS, *METHODS):
+        assert name in r.stdout
+    r = cli("list", "--json")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert {"paper_wc1", "paper_wc2", "obstacles", "cluttered", "tuning"} <= set(d["scenarios"])
+    assert set(d["methods"]) == set(METHODS)
+    assert {"etm_mpc", "rbfnn", "detm", "backstepping", "mpc", "pd"} <= set(d["methods"])
+    assert all(isinstance(v, str) and v for v in [*d["scenarios"].values(), *d["methods"].values()])
+
+
+@pytest.mark.parametrize("sub", ("", *SUBCOMMANDS))
+def test_every_subcommand_has_help(sub):
+    r = cli(*([sub] if sub else []), "--help")
+    assert r.returncode == 0, r.stderr
+    assert "Usage" in r.stdout and "--help" in r.stdout
+    expected = {"": SUBCOMMANDS, "bench": ("--quick", "env", "mpc", "all"), "tune": ("--budget", "--method", "--jobs"),
+                "compare": ("--seeds", "--duration", "--jobs"), "render": ("--every", ".gif")}.get(sub, ())
+    for word in expected:
+        assert word in r.stdout
+
+
+def test_run_writes_files_and_json(tmp_path):
+    out = tmp_path / "run"
+    r = cli("run", "-s", "paper_wc1", "-m", "pd", "--steps", 50, "-o", out, "--json", "-q")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert (d["scenario"], d["method"], d["seed"], d["steps"]) == ("paper_wc1", "pd", 0, 50)
+    assert "config" not in d
+    m = d["metrics"]
+    for key in ("mse_max", "mse_mean", "triggers", "trigger_fraction", "max_position_error", "convergence_time"):
+        assert key in m
+    assert set(m["mse_max"]) == set(tables.COMPONENTS)
+    assert m["triggers"] == [50] * 5  # pd triggers every step
+
+    stem = "paper_wc1__pd__seed0"
+    for suffix in (".npz", ".json", "_top.png"):
+        assert (out / f"{stem}{suffix}").is_file(), suffix
+    assert_png(out / f"{stem}_top.png")
+    traj, rec = load_run(out, stem)
+    assert traj.trig.shape == (50, 5) and traj.z1.shape == (51, 5, 3) and traj.t.shape == (51,)
+    assert rec["metrics"]["mse_mean"] == pytest.approx(m["mse_mean"], rel=1e-12)
+    # the stored metrics are a pure function of the stored arrays
+    row = metrics.table2_row(traj.z1, traj.z2)
+    assert rec["metrics"]["mse_max"] == pytest.approx(row["max"], rel=1e-12)
+    assert rec["metrics"]["triggers"] == metrics.trigger_counts(traj.trig).tolist()
+    assert not tmp_files(out) and not (out / ".write_test").exists()
+
+
+def test_run_text_output():
+    r = cli("run", "-s", "paper_wc1", "-m", "backstepping", "--steps", 50, "-q")
+    assert r.returncode == 0, r.stderr
+    assert "paper_wc1 / backstepping / seed 0: 50 steps" in r.stdout
+    for i in range(5):
+        assert f"auv_{i}" in r.stdout
+    assert "wrote" not in r.stdout  # no -o: nothing written
+
+
+def test_compare_writes_tables_and_resumes(tmp_path):
+    out = tmp_path / "cmp"
+    args = ("compare", "-s", "paper_wc1", "-m", "pd", "-m", "backstepping", "--seeds", 2, "--duration", 2,
+            "-o", out, "--json", "-q")
+    r = cli(*args)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["episodes"] == 4 and d["run_now"] == 4
+    t = d["tables"]["paper_wc1"]
+    assert t["table2"]["seeds"] == {"pd": 2, "backstepping": 2}
+    assert set(t["table3"]) == {"pd", "backstepping"}
+    assert t["table3"]["pd"]["count"][0][0] == 100  # 2 s at dt 0.02, periodic
+    md = (out / "tables.md").read_text()
+    assert "pd (n=2)" in md and "backstepping (n=2)" in md and "Backstepping as printed" in md
+    assert json.loads((out / "tables.json").read_text()) == d["tables"]
+    stems = sorted(log_stems(out / "runs"))
+    assert stems == sorted(f"paper_wc1__{m}__seed{k}__2s" for m in CHEAP for k in range(2))
+
+    r2 = cli(*args)  # everything is complete: nothing rerun, same tables
+    assert r2.returncode == 0, r2.stderr
+    d2 = json.loads(r2.stdout)
+    assert d2["run_now"] == 0 and d2["tables"] == d["tables"]
+    assert len(log_stems(out / "runs")) == 4
+
+
+def test_render_gif(tmp_path):
+    from PIL import Image
+
+    gif = tmp_path / "anim" / "x.gif"
+    r = cli("render", "-s", "paper_wc1", "-m", "pd", "--steps", 40, "--every", 20, "-o", gif)
+    assert r.returncode == 0, r.stderr
+    assert gif.is_file()
+    with Image.open(gif) as im:
+        assert im.format == "GIF"
+        assert getattr(im, "n_frames", 1) >= 2
+        assert im.size[0] >= 100 and im.size[1] >= 100
+    assert "3 frames" in r.stdout  # t0, step 20, step 40
+
+
+def test_render_rejects_other_extensions(tmp_path):
+    r = cli("render", "-s", "paper_wc1", "-m", "pd", "--steps", 5, "-o", tmp_path / "x.txt")
+    assert r.returncode != 0
+    assert ".gif" in r.stderr and ".mp4" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "x.txt").exists()
+
+
+def test_render_mp4_without_ffmpeg(tmp_path):
+    empty = tmp_path / "bin"
+    empty.mkdir()
+    r = cli("render", "-s", "paper_wc1", "-m", "pd", "--steps", 5, "-o", tmp_path / "x.mp4",
+            env={**ENV, "PATH": str(empty)})
+    assert r.returncode != 0
+    assert "ffmpeg" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "x.mp4").exists()
+
+
+# =============================================================================== CLI errors
+@pytest.mark.parametrize("sub", ("run", "compare", "render"))
+def test_bad_scenario_lists_valid_names(sub, tmp_path):
+    extra = ("-o", tmp_path / "x.gif") if sub == "render" else ("-o", tmp_path / "o")
+    r = cli(sub, "-s", "no_such_scenario", "-m", "pd", *extra)
+    assert r.returncode != 0
+    assert "no_such_scenario" in r.stderr and "Traceback" not in r.stderr
+    for name in PRESETS:
+        assert name in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("sub", ("run", "compare", "render"))
+def test_bad_method_lists_valid_names(sub, tmp_path):
+    extra = ("-o", tmp_path / "x.gif") if sub == "render" else ("-o", tmp_path / "o")
+    r = cli(sub, "-s", "paper_wc1", "-m", "no_such_method", *extra)
+    assert r.returncode != 0
+    assert "no_such_method" in r.stderr and "Traceback" not in r.stderr
+    for name in ("etm_mpc", "rbfnn", "detm", "backstepping", "pd"):
+        assert name in r.stderr
+
+
+def test_tune_bad_method_is_rejected_before_running():
+    r = cli("tune", "-m", "no_such_method", "--budget", 0)
+    assert r.returncode != 0 and "no_such_method" in r.stderr and "pd" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("sub", ("run", "compare", "render"))
+def test_unwritable_output_directory(sub, tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    target = blocker / "sub"
+    args = {"run": ("run", "-s", "paper_wc1", "-m", "pd", "--steps", 5, "-o", target),
+            "compare": ("compare", "-s", "paper_wc1", "-m", "pd", "--seeds", 1, "--duration", 1, "-o", target),
+            "render": ("render", "-s", "paper_wc1", "-m", "pd", "--steps", 5, "-o", target / "x.gif")}[sub]
+    r = cli(*args)
+    assert r.returncode != 0
+    assert "Traceback" not in r.stderr
+    assert str(target) in r.stderr
+    assert "output directory" in r.stderr
+    assert blocker.read_text() == "not a directory"
+
+
+def test_compare_with_scenario_file(tmp_path):
+    text = (REPO / "auv_marl" / "scenario_files" / "paper_wc1.toml").read_text()
+    assert 'name = "paper_wc1"' in text
+    f = tmp_path / "mine.toml"
+    f.write_text(text.replace('name = "paper_wc1"', 'name = "mine"'))
+    r = cli("compare", "-s", f, "-m", "pd", "--seeds", 1, "--duration", 1, "-o", tmp_path / "o", "-q", "--json")
+    assert "Traceback" not in r.stderr
+    if r.returncode == 0:  # accepted: it must have run the file's scenario
+        assert json.loads(r.stdout)["tables"]["mine"]["table2"]["seeds"]["pd"] == 1
+    else:  # or rejected cleanly
+        assert "preset" in r.stderr
+
+
+# =============================================================================== sweeps, resumption
+def _jobs4(duration=1.0):
+    return [Job("paper_wc1", m, k, duration) for k in range(2) for m in CHEAP]
+
+
+def test_sweep_in_process_resume_and_corruption(tmp_path):
+    out = tmp_path / "runs"
+    jobs = _jobs4()
+    seen = []
+    records, ran = sweep(jobs, out, workers=1, progress=lambda j, r: seen.append((j, r is None)))
+    assert ran == 4 and len(records) == 4
+    assert [j for j, _ in seen] == jobs and not any(skipped for _, skipped in seen)
+    assert all(is_complete(out, j) for j in jobs)
+    assert collections.Counter(log_stems(out)) == {j.stem: 1 for j in jobs}
+    assert {(r["method"], r["seed"]) for r in records} == {(j.method, j.seed) for j in jobs}
+    assert all(r["steps"] == 50 and r["job"]["duration"] == 1.0 for r in records)
+
+    # complete: nothing reruns (duplicates are run once)
+    records2, ran2 = sweep(jobs + jobs[:1], out, workers=1)
+    assert ran2 == 0 and len(records2) == 4
+    assert len(log_stems(out)) == 4
+
+    # corrupt two results, remove one file of a third
+    a, b, c, ok = jobs
+    npz = out / f"{a.stem}.npz"
+    data = npz.read_bytes()
+    npz.write_bytes(data[: len(data) // 2])
+    (out / f"{b.stem}.json").write_text("{ garbage, not json")
+    (out / f"{c.stem}.npz").unlink()
+    assert not is_complete(out, a) and not is_complete(out, b) and not is_complete(out, c)
+    assert is_complete(out, ok)
+
+    records3, ran3 = sweep(jobs, out, workers=1)
+    assert ran3 == 3 and len(records3) == 4
+    assert all(is_complete(out, j) for j in jobs)
+    counts = collections.Counter(log_stems(out))
+    assert counts == {a.stem: 2, b.stem: 2, c.stem: 2, ok.stem: 1}
+    traj, rec = load_run(out, a.stem)
+    assert traj.trig.shape == (50, 5) and rec["job"] == dataclasses.asdict(a)
+    assert not tmp_files(out)
+
+
+def test_is_complete_rejects_wrong_or_partial_results(tmp_path):
+    out = tmp_path / "runs"
+    job = Job("paper_wc1", "pd", 0, 1.0)
+    sweep([job], out)
+    assert is_complete(out, job)
+    assert not is_complete(out, Job("paper_wc1", "pd", 1, 1.0))  # absent
+    js = out / f"{job.stem}.json"
+    rec = json.loads(js.read_text())
+
+    js.write_text(json.dumps({**rec, "job": {**rec["job"], "seed": 7}}))  # names another job
+    assert not is_complete(out, job)
+    js.write_text(json.dumps({k: v for k, v in rec.items() if k != "metrics"}))
+    assert not is_complete(out, job)
+    js.write_text(json.dumps(rec))
+    assert is_complete(out, job)
+
+    npz = out / f"{job.stem}.npz"
+    good = npz.read_bytes()
+    npz.write_bytes(good[: len(good) // 2])
+    assert not is_complete(out, job)
+    npz.write_bytes(b"")
+    assert not is_complete(out, job)
+    # a zip missing a needed array
+    npz.write_bytes(good)
+    traj, _ = load_run(out, job.stem)
+    arrays = {k: v for k, v in traj.arrays().items() if k != "z2"}
+    with open(npz, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+    assert not is_complete(out, job)
+    # flipped bytes inside a compressed member (CRC / zlib error)
+    b = bytearray(good)
+    for k in range(len(b) // 3, len(b) // 3 + 64):
+        b[k] ^= 0xFF
+    npz.write_bytes(bytes(b))
+    assert not is_complete(out, job)
+
+
+def test_save_run_is_atomic(tmp_path, monkeypatch):
+    """A write that dies midway leaves nothing under the final name and no temporary file."""
+    traj, rec = run_episode(load_scenario("paper_wc1"), "pd", 0, max_steps=5)
+
+    def dying_savez(fh, **arrays):
+        fh.write(b"PK\x03\x04 half a zip")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner.np, "savez_compressed", dying_savez)
+    with pytest.raises(KeyboardInterrupt):
+        save_run(tmp_path, "s", traj, rec)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    monkeypatch.undo()
+
+    # an existing complete result survives a failed rewrite of its npz
+    save_run(tmp_path, "s", traj, rec)
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    monkeypatch.setattr(runner.np, "savez_compressed", dying_savez)
+    with pytest.raises(KeyboardInterrupt):
+        save_run(tmp_path, "s", traj, {**rec, "seed": 99})
+    monkeypatch.undo()
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    t2, r2 = load_run(tmp_path, "s")
+    np.testing.assert_array_equal(t2.z1, traj.z1)
+    assert r2["seed"] == 0
+
+
+@pytest.mark.parametrize("sig", (signal.SIGINT, signal.SIGKILL), ids=("SIGINT", "SIGKILL"))
+def test_killed_compare_resumes(tmp_path, sig):
+    out = tmp_path / "cmp"
+    runs = out / "runs"
+    seeds, duration = 3, 8  # 6 jobs of 400 steps, -j 1
+    args = ("compare", "-s", "paper_wc1", "-m", "pd", "-m", "backstepping", "--seeds", seeds, "--duration", duration,
+            "-j", 1, "-o", out, "-q", "--json")
+    jobs = [Job("paper_wc1", m, k, float(duration)) for k in range(seeds) for m in CHEAP]
+    p = subprocess.Popen(cli_cmd(*args), cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (runs.is_dir() and any(runs.glob("*.json"))):
+            assert p.poll() is None, f"compare ended before any result: {p.communicate()}"
+            assert time.monotonic() < deadline, "no result within 60 s"
+            time.sleep(0.01)
+        p.send_signal(sig)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode != 0, "compare finished before the signal: the test did not interrupt anything"
+    done_first = [j for j in jobs if is_complete(runs, j)]
+    assert 1 <= len(done_first) < len(jobs)
+    first_log = log_stems(runs)
+    assert set(first_log) <= {j.stem for j in done_first}
+    if sig == signal.SIGINT:
+        assert "Traceback" not in err and "Aborted" in err
+        assert not tmp_files(out), "an interrupted write left its temporary file"
+    # every file under a final name is either complete or absent
+    for f in runs.glob("*.json"):
+        assert is_complete(runs, next(j for j in jobs if j.stem == f.stem))
+
+    r = cli(*args)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["episodes"] == len(jobs)
+    assert d["run_now"] == len(jobs) - len(done_first)
+    assert all(is_complete(runs, j) for j in jobs)
+    assert d["tables"]["paper_wc1"]["table2"]["seeds"] == {"pd": seeds, "backstepping": seeds}
+    counts = collections.Counter(log_stems(runs))
+    assert set(counts) <= {j.stem for j in jobs}
+    assert len(log_stems(runs)) - len(first_log) == d["run_now"]
+    workers = 1
+    odd = [j.stem for j in jobs if counts[j.stem] != 1]
+    assert len(odd) <= workers, counts  # only a job in flight at the kill may be off
+    assert len(jobs) - workers <= sum(counts.values()) <= len(jobs) + workers
+    if sig == signal.SIGINT:
+        assert not tmp_files(out)
+
+
+# =============================================================================== figures
+@pytest.fixture(scope="module")
+def wc1():
+    return load_scenario("paper_wc1")
+
+
+@pytest.fixture(scope="module")
+def trajs(wc1):
+    """Two short episodes (100 steps, 2 s)."""
+    return {m: run_episode(wc1, m, 0, max_steps=100)[0] for m in CHEAP}
+
+
+def _agent_lines(ax):
+    return [ln for ln in ax.lines if ln.get_label().startswith("AUV")]
+
+
+def test_top_view_plots_the_recorded_paths(trajs, wc1, tmp_path, low_dpi):
+    tr = trajs["pd"]
+    obst = load_scenario("obstacles").obstacle_set()
+    png = tmp_path / "top.png"
+    fig = figures.top_view(tr, wc1, png, obstacles=obst)
+    ax = fig.axes[0]
+    lines = _agent_lines(ax)
+    assert [ln.get_label() for ln in lines] == ["AUV1 (leader)", "AUV2", "AUV3", "AUV4", "AUV5"]
+    for i, ln in enumerate(lines):  # east right, north up
+        np.testing.assert_array_equal(ln.get_xdata(), tr.eta[:, i, 1])
+        np.testing.assert_array_equal(ln.get_ydata(), tr.eta[:, i, 0])
+    (ref,) = [ln for ln in ax.lines if ln.get_label() == "leader reference"]
+    np.testing.assert_array_equal(ref.get_xdata(), tr.ref_pos[:, 1])
+    np.testing.assert_array_equal(ref.get_ydata(), tr.ref_pos[:, 0])
+    dotted = [ln for ln in ax.lines if ln.get_linestyle() == ":"]
+    assert len(dotted) == 4
+    for i, ln in enumerate(dotted, start=1):  # desired follower path: the actual one minus its error z1
+        np.testing.assert_allclose(tr.eta[:, i, 1] - ln.get_xdata(), tr.z1[:, i, 1], atol=1e-9)
+        np.testing.assert_allclose(tr.eta[:, i, 0] - ln.get_ydata(), tr.z1[:, i, 0], atol=1e-9)
+    circles = [p for p in ax.patches if isinstance(p, matplotlib.patches.Circle)]
+    assert len(circles) == len(obst)
+    for k, cp in enumerate(circles):
+        assert cp.center == pytest.approx((obst.center[k, 1], obst.center[k, 0]))
+        assert cp.radius == pytest.approx(obst.radius[k])
+    assert "[m]" in ax.get_xlabel() and "[m]" in ax.get_ylabel()
+    assert_png(png)
+
+
+def test_fig_paths_one_axes_per_method(trajs, wc1, tmp_path, low_dpi):
+    png = tmp_path / "paths.png"
+    fig = figures.fig_paths(trajs, wc1, None, png)
+    assert [ax.get_title() for ax in fig.axes] == list(trajs)
+    for ax, (m, tr) in zip(fig.axes, trajs.items()):
+        lines = _agent_lines(ax)
+        assert len(lines) == 5
+        for i, ln in enumerate(lines):
+            np.testing.assert_array_equal(ln.get_xdata(), tr.eta[:, i, 1])
+            np.testing.assert_array_equal(ln.get_ydata(), tr.eta[:, i, 0])
+        assert "[m]" in ax.get_xlabel()
+    assert_png(png)
+    four = {f"{m}{k}": tr for k in range(2) for m, tr in trajs.items()}
+    fig = figures.fig_paths(four, wc1, None)
+    visible = [ax for ax in fig.axes if ax.axison]
+    assert [ax.get_title() for ax in visible] == list(four)
+    assert len(fig.axes) - len(visible) == 2  # a 2x3 grid with two empty cells switched off
+
+
+@pytest.mark.parametrize("kind,getter,unit", [
+    ("position", lambda tr: tr.eta[:, :, :3], "[m]"),
+    ("position_error", lambda tr: tr.z1, "[m]"),
+    ("velocity", lambda tr: tr.nu[:, :, :3], "[m/s]"),
+    ("velocity_error", lambda tr: tr.z2, "[m/s]"),
+])
+def test_fig_states_plots_the_recorded_arrays(trajs, kind, getter, unit, tmp_path, low_dpi):
+    tr = trajs["backstepping"]
+    png = tmp_path / f"{kind}.png"
+    fig = figures.fig_states(tr, kind, png, title=kind)
+    data = getter(tr)
+    assert len(fig.axes) == 3
+    for c, ax in enumerate(fig.axes):
+        assert len(ax.lines) == 5
+        assert [ln.get_label() for ln in ax.lines] == ["AUV1 (leader)", "AUV2", "AUV3", "AUV4", "AUV5"]
+        for i, ln in enumerate(ax.lines):
+            np.testing.assert_array_equal(ln.get_xdata(), tr.t)
+            np.testing.assert_array_equal(ln.get_ydata(), data[:, i, c])
+        assert ax.get_ylabel().endswith(unit)
+    assert "[s]" in fig.axes[-1].get_xlabel()
+    assert_png(png)
+
+
+def test_fig_states_bad_kind(trajs):
+    with pytest.raises(ValueError, match="kind"):
+        figures.fig_states(trajs["pd"], "acceleration")
+
+
+def test_fig_disturbance_plots_lumped_and_estimate(trajs, tmp_path, low_dpi):
+    tr = trajs["pd"]
+    T, n = tr.lumped.shape[:2]
+    png = tmp_path / "dist.png"
+    fig = figures.fig_disturbance(tr, png)
+    assert len(fig.axes) == 3 * n
+    assert np.all(np.isnan(tr.estimate))  # pd has no estimator: only the true term is drawn
+    for i in range(n):
+        for c in range(3):
+            ax = fig.axes[3 * i + c]
+            assert len(ax.lines) == 1
+            np.testing.assert_array_equal(ax.lines[0].get_xdata(), tr.t[:T])
+            np.testing.assert_array_equal(ax.lines[0].get_ydata(), tr.lumped[:, i, c])
+        assert "[m/s²]" in fig.axes[3 * i].get_ylabel() and f"AUV{i + 1}" in fig.axes[3 * i].get_ylabel()
+    assert all("[s]" in ax.get_xlabel() for ax in fig.axes[-3:])
+    assert_png(png)
+
+    est = np.random.default_rng(0).normal(size=tr.lumped.shape)
+    est[:, 2] = np.nan  # AUV3 has no estimate
+    fig = figures.fig_disturbance(dataclasses.replace(tr, estimate=est))
+    for i in range(n):
+        for c in range(3):
+            ax = fig.axes[3 * i + c]
+            if i == 2:
+                assert len(ax.lines) == 1
+            else:
+                assert [ln.get_label() for ln in ax.lines] == ["true (lumped)", "estimate"]
+                np.testing.assert_array_equal(ax.lines[1].get_ydata(), est[:, i, c])
+
+
+def test_fig_triggers_one_panel_per_method(trajs, tmp_path, low_dpi):
+    png = tmp_path / "trig.png"
+    fig = figures.fig_triggers(trajs, png)
+    assert len(fig.axes) == len(trajs)
+    for ax, (m, tr) in zip(fig.axes, trajs.items()):
+        assert ax.get_ylabel() == m
+        assert [t.get_text() for t in ax.get_yticklabels()] == [f"AUV{i + 1}" for i in range(5)]
+        assert len(ax.collections) == 5
+        t = tr.t[: tr.trig.shape[0]]
+        for i, coll in enumerate(ax.collections):
+            segs = coll.get_segments()
+            xs = np.array([s[0, 0] for s in segs])
+            np.testing.assert_array_equal(xs, t[tr.trig[:, i]])
+            assert all(s[0, 1] == pytest.approx(i + 0.6) and s[1, 1] == pytest.approx(i + 1.4) for s in segs)
+    assert "[s]" in fig.axes[-1].get_xlabel()
+    # pd triggers every step, backstepping (ETM) less often
+    assert len(fig.axes[0].collections[0].get_segments()) == trajs["pd"].trig.shape[0]
+    assert len(fig.axes[1].collections[0].get_segments()) < trajs["backstepping"].trig.shape[0]
+    assert_png(png)
+
+
+# =============================================================================== tables
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory):
+    out = tmp_path_factory.mktemp("swept") / "runs"
+    jobs = [Job("paper_wc1", m, k, 2.0) for k in range(2) for m in CHEAP]
+    records, ran = sweep(jobs, out, workers=1)
+    assert ran == 4
+    return records, out, jobs
+
+
+def _mean_ci(v):
+    v = np.asarray(v, float)
+    return v.mean(), stats.t.ppf(0.975, v.size - 1) * np.std(v, ddof=1) / np.sqrt(v.size)
+
+
+def test_tables_equal_metrics_recomputed_from_stored_runs(swept):
+    records, out, jobs = swept
+    t2 = tables.table2(records, "paper_wc1")
+    t3 = tables.table3(records, "paper_wc1")
+    assert set(t2["max"]) == set(CHEAP) and t2["seeds"] == {"pd": 2, "backstepping": 2}
+    for m in CHEAP:
+        rows, counts, fracs = [], [], []
+        for j in (j for j in jobs if j.method == m):
+            traj, _ = load_run(out, j.stem)
+            rows.append(metrics.table2_row(traj.z1, traj.z2))
+            counts.append(metrics.trigger_counts(traj.trig))
+            fracs.append(metrics.trigger_counts(traj.trig) / traj.trig.shape[0])
+        for kind in ("max", "mean"):
+            for c in tables.COMPONENTS:
+                mean, ci = _mean_ci([r[kind][c] for r in rows])
+                got = t2[kind][m][c]
+                assert got[0] == pytest.approx(mean, rel=1e-10, abs=1e-14)
+                assert got[1] == pytest.approx(ci, rel=1e-9, abs=1e-14)
+                assert got[1] >= 0
+        assert t3[m]["seeds"] == 2 and len(t3[m]["count"]) == 5
+        for i in range(5):
+            mean, ci = _mean_ci([c[i] for c in counts])
+            assert t3[m]["count"][i] == pytest.approx((mean, ci), abs=1e-9)
+            mean, ci = _mean_ci([f[i] for f in fracs])
+            assert t3[m]["fraction"][i] == pytest.approx((mean, ci), abs=1e-12)
+    assert all(c == (100.0, 0.0) for c in t3["pd"]["count"])
+
+
+def test_tables_edge_cases(swept):
+    records = swept[0]
+    t2 = tables.table2(records, "paper_wc1", ["pd", "etm_mpc"])
+    assert t2["seeds"] == {"pd": 2, "etm_mpc": 0}
+    assert all(math.isnan(t2["max"]["etm_mpc"][c][0]) for c in tables.COMPONENTS)
+    assert "etm_mpc" not in tables.table3(records, "paper_wc1", ["pd", "etm_mpc"])
+    assert tables.table3(records, "paper_wc2") == {}
+    assert tables.table2(records, "paper_wc2")["seeds"] == {}
+    md = tables.to_markdown(t2=t2, scenario="paper_wc1")
+    assert "etm_mpc (n=0)" in md and "–" in md
+    # one seed: CI 0; non-finite values are dropped
+    assert tables.mean_ci([2.5]) == (2.5, 0.0)
+    assert tables.mean_ci([1.0, 3.0, math.inf, None]) == pytest.approx(_mean_ci([1.0, 3.0]))
+    assert all(math.isnan(x) for x in tables.mean_ci([]))
+
+
+def _md_tables(md: str) -> list[list[list[str]]]:
+    out, cur = [], []
+    for line in md.splitlines():
+        if line.startswith("|"):
+            if not line.startswith("|---"):
+                cur.append([c.strip() for c in line.strip().strip("|").split("|")])
+        elif cur:
+            out.append(cur)
+            cur = []
+    if cur:
+        out.append(cur)
+    return out
+
+
+def test_to_markdown_shows_printed_values_beside_ours(swept):
+    records = swept[0]
+    relabelled = [{**r, "method": "etm_mpc"} if r["method"] == "pd" else r for r in records]
+    t2 = tables.table2(relabelled, "paper_wc1")
+    t3 = tables.table3(relabelled, "paper_wc1")
+    md = tables.to_markdown(t2, t3, "paper_wc1")
+    mse, avg, trig = _md_tables(md)
+    for tab, kind, ours_first, printed in ((mse, "max", None, "1.8244"), (avg, "mean", None, "1.0486")):
+        hdr = tab[0]
+        assert "This paper as printed" in hdr and "Backstepping as printed" in hdr
+        row = next(r for r in tab if r[0] == "z1_x")
+        assert row[hdr.index("This paper as printed")] == printed
+        mean, ci = t2[kind]["etm_mpc"]["z1_x"]
+        assert row[hdr.index("etm_mpc (n=2)")] == f"{mean:.4f} ± {ci:.4f}"
+    bs_row = next(r for r in mse if r[0] == "z2_w")
+    assert bs_row[mse[0].index("Backstepping as printed")] == "3.0135"
+    hdr = trig[0]
+    assert [r[0] for r in trig[1:]] == [f"AUV{i}" for i in range(1, 6)]
+    assert trig[1][hdr.index("This paper as printed")] == "1002"
+    assert trig[5][hdr.index("This paper as printed")] == "1385"
+    assert trig[1][hdr.index("Backstepping as printed")] == "1503"
+    assert trig[1][hdr.index("etm_mpc (n=2)")] == "100 ± 0 (100.0 %)"
+    # other scenarios: working condition 2's printed counts, none for the obstacle scenarios
+    t3b = tables.table3([{**r, "scenario": "paper_wc2"} for r in relabelled], "paper_wc2")
+    assert _md_tables(tables.to_markdown(t3=t3b, scenario="paper_wc2"))[0][1][-2] == "701"
+    t3c = tables.table3([{**r, "scenario": "obstacles"} for r in relabelled], "obstacles")
+    assert _md_tables(tables.to_markdown(t3=t3c, scenario="obstacles"))[0][1][-1] == "–"
+
+
+# =============================================================================== report pieces
+def _rec(scenario, method, mse, triggers=(10, 10, 10, 10, 10), conv=(1.0,) * 5, coll=(0,) * 5, clear=(1.0,) * 5):
+    return {"scenario": scenario, "method": method, "seed": 0,
+            "metrics": {"mse_mean": {c: mse for c in tables.COMPONENTS}, "triggers": list(triggers),
+                        "convergence_time": list(conv), "convergence_tol": 0.2, "max_position_error": 2.0,
+                        "max_velocity_error": 0.5, "collision_steps": list(coll), "min_clearance": list(clear)}}
+
+
+def _claim(cl, start):
+    hits = [c for c in cl if c["claim"].startswith(start)]
+    assert len(hits) == 1, [c["claim"] for c in cl]
+    return hits[0]
+
+
+def test_claims_follow_the_numbers():
+    methods = ["etm_mpc", "rbfnn", "backstepping", "pd"]
+    s = "paper_wc2"
+    recs = [_rec(s, "etm_mpc", 0.10 + 0.01 * k, triggers=(5, 8, 8, 8, 8)) for k in range(2)]
+    recs += [_rec(s, "rbfnn", 0.50 + 0.01 * k, triggers=(9, 9, 9, 9, 9)) for k in range(2)]
+    recs += [_rec(s, "backstepping", 0.90, triggers=(20,) * 5) for _ in range(2)]
+    recs += [_rec(s, "pd", 0.0, triggers=(1,) * 5) for _ in range(2)]  # not one of the paper's methods
+    cl = reproduce.claims(recs, methods)
+    mse = _claim(cl, "ETM-MPC has the lowest MSE (paper_wc2")
+    assert mse["holds"] is True and mse["detail"].startswith("etm_mpc 0.1050") and "pd" not in mse["detail"]
+    assert "overlap" not in mse["detail"]
+    assert _claim(cl, "ETM-MPC needs the fewest triggers (paper_wc2")["holds"] is True
+    assert _claim(cl, "the leader AUV1 triggers least (paper_wc2")["holds"] is True
+    assert not [c for c in cl if "paper_wc1" in c["claim"] or "obstacles" in c["claim"]]
+
+    recs2 = [_rec(s, "etm_mpc", 0.60, triggers=(9, 5, 9, 9, 30)), _rec(s, "etm_mpc", 0.62, triggers=(9, 5, 9, 9, 30))]
+    recs2 += [r for r in recs if r["method"] != "etm_mpc"]
+    cl2 = reproduce.claims(recs2, methods)
+    mse2 = _claim(cl2, "ETM-MPC has the lowest MSE (paper_wc2")
+    assert mse2["holds"] is False and mse2["detail"].startswith("rbfnn")
+    assert _claim(cl2, "ETM-MPC needs the fewest triggers (paper_wc2")["holds"] is False  # 62 against rbfnn's 45
+    assert _claim(cl2, "the leader AUV1 triggers least (paper_wc2")["holds"] is False
+
+    # overlapping CIs are flagged
+    recs3 = [_rec(s, "etm_mpc", v) for v in (0.1, 0.9)] + [_rec(s, "rbfnn", v) for v in (0.2, 0.8)]
+    assert "overlap" in _claim(reproduce.claims(recs3, ["etm_mpc", "rbfnn"]), "ETM-MPC has the lowest MSE")["detail"]
+
+    # obstacle avoidance: any collision step of ETM-MPC breaks it
+    for coll, holds in (((0,) * 5, True), ((0, 0, 3, 0, 0), False)):
+        recs4 = [_rec("obstacles", "etm_mpc", 0.1, coll=coll, clear=(0.4, 0.5, 0.6, 0.7, 0.8)),
+                 _rec("obstacles", "pd", 0.1, coll=(1,) * 5)]
+        c = _claim(reproduce.claims(recs4, ["etm_mpc", "pd"]), "the formation avoids the obstacles (obstacles)")
+        assert c["holds"] is holds and "0.40 m" in c["detail"] and "pd 5" in c["detail"]
+    assert reproduce.claims([], methods) == []
+
+
+def test_claims_convergence(monkeypatch):
+    recs = [_rec("paper_wc1", "etm_mpc", 0.1, conv=(0.5, 1.0, 2.0, 2.5, 1.5)) for _ in range(2)]
+    cl = reproduce.claims(recs, ["etm_mpc"])
+    conv = _claim(cl, "errors converge within about 3 s")
+    assert conv["holds"] is True and "after 2.5 ± 0.0 s" in conv["detail"]
+    assert _claim(cl, "maximum position error 3.8 m")["holds"] is None
+    monkeypatch.setattr(reproduce, "_initial_error_bound", lambda sc: 4.3)  # slow bisection, checked above
+    late = [_rec("paper_wc1", "etm_mpc", 0.1, conv=(0.5, 1.0, 5.0, 2.5, 1.5))] * 2
+    assert _claim(reproduce.claims(late, ["etm_mpc"]), "errors converge")["holds"] is False
+    never = [_rec("paper_wc1", "etm_mpc", 0.1, conv=(0.5, math.inf, 1.0, 1.0, 1.0)), recs[0]]
+    c = _claim(reproduce.claims(never, ["etm_mpc"]), "errors converge")
+    assert c["holds"] is False and "1 of 2 runs never settle" in c["detail"]
+
+
+def test_minimum_time():
+    m, F = 20.0, 40.0
+    free = [metrics.minimum_time(d, F, m, 0.0, 0.0) for d in (0.5, 1.0, 2.0, 4.0)]
+    assert all(a < b for a, b in zip(free, free[1:]))
+    for d, t in zip((0.5, 1.0, 2.0, 4.0), free):
+        assert t == pytest.approx(2 * math.sqrt(d * m / F), rel=0.01)
+    drag = [metrics.minimum_time(d, F, m, 5.0, 10.0) for d in (0.5, 2.0, 4.0)]
+    assert all(a < b for a, b in zip(drag, drag[1:]))
+    assert all(td > tf for td, tf in zip(drag, (free[0], free[2], free[3])))
+    assert metrics.minimum_time(0.0, F, m, 5.0, 10.0) == 0.0
+    # linear drag only has a closed form: full thrust to t_s, then full reverse thrust to rest
+    lin = 40.0  # strong: drag-dominated (terminal speed 1 m/s)
+    V, tc = F / lin, m / lin  # terminal speed, time constant
+
+    def rest_to_rest(ts):
+        v1 = V * (1 - math.exp(-ts / tc))
+        t2 = tc * math.log((v1 + V) / V)
+        return V * ts - V * tc * (1 - math.exp(-ts / tc)) + tc * v1 - V * t2, ts + t2
+
+    for d in (1.0, 3.0):
+        ts = optimize.brentq(lambda s: rest_to_rest(s)[0] - d, 1e-6, 100.0)
+        t_lin = metrics.minimum_time(d, F, m, lin, 0.0)
+        assert t_lin == pytest.approx(rest_to_rest(ts)[1], rel=0.01)
+        assert t_lin > 2 * math.sqrt(d * m / F)
+        assert metrics.minimum_time(d, F, m, lin, 10.0) > t_lin
+    assert metrics.minimum_time(-2.0, F, m, 5.0, 10.0) == pytest.approx(drag[1])
