@@ -25,7 +25,8 @@ import tomli_w
 __all__ = ["SPACES", "objective", "evaluate", "tune", "sample"]
 
 #: name -> parameter -> (scale, low, high); "log" draws log-uniformly, "lin" uniformly.
-_BS = {"bs.k1": ("log", 0.2, 2.0), "bs.k2": ("log", 0.5, 5.0), "bs.filter_wn": ("log", 2.0, 20.0)}
+_BS = {"bs.k1": ("log", 0.2, 2.0), "bs.k2": ("log", 0.5, 5.0), "bs.filter_wn": ("log", 2.0, 20.0),
+       "apf.gain": ("log", 0.1, 3.0), "apf.influence": ("lin", 1.0, 4.0), "apf.v_max": ("lin", 0.3, 1.0)}
 _FT = {"bs.alpha1": ("log", 0.02, 0.5), "bs.beta1": ("log", 0.01, 0.3)}
 _NN = {"nn.gain": ("log", 5.0, 100.0), "nn.observer_gain": ("log", 2.0, 30.0)}
 _MPC = {"mpc.q_pos": ("log", 0.5, 20.0), "mpc.q_vel": ("log", 0.2, 5.0), "mpc.filter_wn": ("log", 0.5, 5.0)}

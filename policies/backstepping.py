@@ -82,7 +82,7 @@ class BacksteppingGains:
     """varpi of Eq. (15), m."""
     consensus: float = 0.0
     """Weight of the neighbour-consensus error in z1 (distributed formation), 0..1."""
-    heading_wn: float = 2.5
+    heading_wn: float = 4.0
     """Natural frequency of the shared heading law, rad/s."""
 
     def __post_init__(self):

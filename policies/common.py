@@ -205,7 +205,7 @@ def leader_preview(f: Mapping[str, np.ndarray], times: np.ndarray, preview_dt: f
 
 
 def heading_command(model: NominalModel, psi: float, r: float, psi_d: float, r_d: float = 0.0,
-                    wn: float = 2.5, zeta: float = 1.0) -> float:
+                    wn: float = 4.0, zeta: float = 1.0) -> float:
     """Yaw moment N of the heading law every method shares: inertia-scaled PD on the wrapped
     heading error and on the yaw-rate error against the path's heading rate r_d, with yaw-damping
     compensation (computed-torque on the nominal yaw axis, closed-loop poles at wn, zeta)."""

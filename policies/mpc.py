@@ -74,7 +74,9 @@ class MPCConfig:
     separation_margin: float = 0.6
     """Clearance kept between vehicle spheres, m."""
     slack_penalty: float = 500.0
-    """rho of the exact L1 penalty on the avoidance slacks; <= 0 makes those constraints hard."""
+    """Exact L1 penalty on the avoidance slacks, relative to the largest cost weight (rho =
+    slack_penalty * max(q_pos, q_vel, r_acc): an exact penalty must exceed the constraint's
+    multiplier, which grows with the weights); <= 0 makes those constraints hard."""
     force_fraction: float = 0.95
     """f: the QP keeps X, Y, Z within this fraction of the limits."""
     filter_wn: float = 1.5
@@ -82,7 +84,7 @@ class MPCConfig:
     into the MPC's reference (0: no filter), rad/s."""
     use_estimator: bool = True
     """Compensate the RBFNN estimate of the unknown term."""
-    heading_wn: float = 2.5
+    heading_wn: float = 4.0
     """Shared heading law, rad/s."""
 
     def __post_init__(self):
@@ -119,6 +121,8 @@ class MPCProblem:
         self.ip = lambda k: nu + 6 * (k - 1)      # k = 1..N
         self.iv = lambda k: nu + 6 * (k - 1) + 3
         self.Pf = terminal_weight(h, cfg.q_pos, cfg.q_vel, cfg.r_acc)
+        wmax = max(cfg.q_pos, cfg.q_vel, cfg.r_acc)
+        self.rho = cfg.slack_penalty * wmax if cfg.slack_penalty > 0 else _HARD_PENALTY * wmax
 
         # ---- cost P (constant)
         P = sp.lil_matrix((self.nz, self.nz))
@@ -237,7 +241,7 @@ class MPCProblem:
         t = -2 * self.Pf @ np.stack([pr[N - 1], vr[N - 1]])
         q[self.ip(N): self.ip(N) + 3] = t[0]
         q[self.iv(N): self.iv(N) + 3] = t[1]
-        q[3 * N + 6 * N:] = cfg.slack_penalty if cfg.slack_penalty > 0 else _HARD_PENALTY
+        q[3 * N + 6 * N:] = self.rho
         b = np.zeros(self.m)
         b[0:3] = p0 + h * np.asarray(v0)
         b[3:6] = v0
@@ -315,7 +319,7 @@ class MPCProblem:
         for i in range(3):
             cost += cp.sum_squares(Lf.T @ cp.hstack([p[-1, i] - par["pr"][-1, i], v[-1, i] - par["vr"][-1, i]]))
         if ns:
-            cost += (cfg.slack_penalty if cfg.slack_penalty > 0 else 0.0) * cp.sum(s)
+            cost += (self.rho if cfg.slack_penalty > 0 else 0.0) * cp.sum(s)
             if cfg.slack_penalty <= 0:
                 cons += [s == 0]
         return cp.Problem(cp.Minimize(cost), cons), par, {"u": u, "p": p, "v": v, "s": s}

@@ -63,7 +63,7 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
 
     P = dict(params or {})
     model = NominalModel(scenario.vehicle)
-    apf = APF(vehicle_radius=scenario.vehicle.radius)
+    apf = APF(**{"vehicle_radius": scenario.vehicle.radius, **{k[4:]: v for k, v in P.items() if k.startswith("apf.")}})
 
     def take(prefix, cls):
         keys = {k[len(prefix):]: v for k, v in P.items() if k.startswith(prefix)}

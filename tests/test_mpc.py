@@ -1,0 +1,389 @@
+"""Tests of the MPC (policies/mpc.py): the cvxpy statement is DPP, the direct Clarabel path solves
+the same QP, the unconstrained problem is the finite-horizon LQ of a Riccati recursion, the command
+stays within the force limits, infeasibility and solver failures fall back without raising, no
+collision among the obstacles, solver diagnostics on trigger steps.
+
+Closed-loop episodes come from the session-wide run cache of ``tests/test_policies.py`` (the
+paper_wc1 mpc episode is shared with the formation tests there).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from auv_marl.env import FormationEnv
+from auv_marl.obstacles import Sphere
+from auv_marl.reference import Line
+from auv_marl.vehicles import Vehicle
+from policies.base import EventTriggered
+from policies.common import NominalModel
+from policies.mpc import MPCConfig, MPCController, MPCProblem, terminal_weight
+from policies.registry import build, load_tuned, make_team
+from policies.triggers import Periodic
+
+from .test_policies import SEED, runs, single  # noqa: F401  (runs: the session-wide run cache fixture)
+
+# ============================================================================ the QP itself
+@pytest.mark.parametrize("cfg", [
+    MPCConfig(), MPCConfig(slack_penalty=0.0), MPCConfig(n_obstacles=0, n_neighbours=0), MPCConfig(horizon=5, step=0.5),
+], ids=["default", "hard", "no-slots", "short"])
+def test_cvxpy_statement_is_dpp(cfg):
+    prob, par, var = MPCProblem(cfg).cvxpy_problem()
+    assert prob.is_dpp()
+    assert prob.is_dcp()
+    assert var["u"].shape == (cfg.horizon, 3)
+
+
+def test_cvxpy_statement_is_dpp_on_the_clarabel_path():
+    """``is_dpp()`` checks the conic path; Clarabel takes quadratic objectives, and on that path
+    cvxpy (1.9) wants quad_form's argument parameter-free (a parameter-affine one made the solve
+    warn 'not DPP' and re-canonicalise every time). ``enforce_dpp=True`` raises instead of warning."""
+    cfg = MPCConfig()
+    prob, par, _ = MPCProblem(cfg).cvxpy_problem()
+    data = _case(np.random.default_rng(0), "free", cfg)
+    _set_parameters(par, data)
+    prob.solve(solver=cp.CLARABEL, enforce_dpp=True)
+    assert prob.status == cp.OPTIMAL
+
+
+def _case(rng, kind: str, cfg: MPCConfig):
+    """Random data of one solve: (p0, v0, pr, vr, ar, A_f, b_f, tau_hi, normals, centres, dists).
+
+    A_f, b_f come from the nominal force map at a random attitude (roll, pitch small, any yaw) and
+    body velocity, with a random estimate of the unknown term. ``kind``:
+    free      reference close by, no avoidance slot active: the unconstrained optimum is feasible
+    force     reference 6-12 m away: the force limits bind
+    obstacle  an obstacle (and a moving neighbour) across the straight path to the reference
+    random    a bit of everything
+    """
+    N, h = cfg.horizon, cfg.step
+    ns = cfg.n_obstacles + cfg.n_neighbours
+    model = NominalModel(Vehicle())
+    euler = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(-math.pi, math.pi)])
+    nu = np.r_[rng.normal(scale=0.2, size=3), rng.normal(scale=0.05, size=3)]
+    A_f, b_f = model.force_map({"euler": euler, "nu": nu}, f_hat=rng.normal(scale=0.2, size=3))
+    tau_hi = cfg.force_fraction * model.tau_max[:3]
+    t = h * np.arange(1, N + 1)[:, None]
+    p0 = rng.normal(scale=3.0, size=3)
+    v0 = rng.normal(scale=0.15, size=3)
+    vref = rng.normal(scale=0.15, size=3)
+    if kind == "free":
+        target = p0 + rng.normal(scale=0.1, size=3)
+    elif kind == "force":
+        d = rng.normal(size=3)
+        target = p0 + d / np.linalg.norm(d) * rng.uniform(6.0, 12.0)
+    else:
+        d = rng.normal(size=3)
+        target = p0 + d / np.linalg.norm(d) * rng.uniform(3.0, 5.0)
+    pr = target + t * vref
+    vr = np.broadcast_to(vref, (N, 3)).copy()
+    ar = rng.normal(scale=0.02, size=(N, 3))
+    normals, centres, dists = np.zeros((ns, N, 3)), np.zeros((ns, N, 3)), np.full(ns, -1e3)
+    if kind in ("obstacle", "random") and ns:
+        lin = p0 + (pr - p0) * np.linspace(0.0, 1.0, N)[:, None]     # a straight-line "previous plan"
+        mid = p0 + 0.5 * (target - p0)
+        side = np.cross(target - p0, rng.normal(size=3))
+        c = mid + 0.1 * side / np.linalg.norm(side)                   # almost on the path
+        n = lin - c
+        normals[0] = n / np.linalg.norm(n, axis=1, keepdims=True)
+        centres[0] = c
+        dists[0] = 1.0
+        if cfg.n_neighbours:                                          # a neighbour moving across
+            j = cfg.n_obstacles
+            cj = mid + np.outer(t[:, 0] - t[-1, 0] / 2, np.cross(target - p0, [0, 0, 1.0]) / 10)
+            n = lin - cj
+            normals[j] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
+            centres[j] = cj
+            dists[j] = 0.8
+    if kind == "random":
+        pr += rng.normal(scale=2.0, size=3)
+        if cfg.n_obstacles > 1:   # an active slot far away (satisfied) next to the binding one
+            normals[1] = np.broadcast_to([1.0, 0.0, 0.0], (N, 3))
+            centres[1] = p0 - [30.0, 0.0, 0.0]
+            dists[1] = 1.0
+    return p0, v0, pr, vr, ar, A_f, b_f, tau_hi, normals, centres, dists
+
+
+def _set_parameters(par, data):
+    p0, v0, pr, vr, ar, A_f, b_f, tau_hi, normals, centres, dists = data
+    par["p0"].value, par["v0"].value = p0, v0
+    par["pr"].value, par["vr"].value, par["ar"].value = pr, vr, ar
+    par["A_f"].value, par["b_f"].value, par["tau_hi"].value = A_f, b_f, tau_hi
+    for j in range(len(dists)):
+        par["normals"][j].value = normals[j]
+        par["rhs"][j].value = dists[j] + np.einsum("ki,ki->k", normals[j], centres[j])
+
+
+def _cvxpy_solve(cvx, data, cfg):
+    prob, par, var = cvx
+    _set_parameters(par, data)
+    prob.solve(solver=cp.CLARABEL)
+    assert prob.status == cp.OPTIMAL, prob.status
+    return var["u"].value, var["p"].value, var["v"].value
+
+
+def _direct_solve(prob: MPCProblem, data):
+    q, b, Av = prob.data(*data)
+    z, status, iters, secs = prob.solve(q, b, Av)
+    assert status.startswith("Solved"), status
+    N = prob.N
+    x = z[3 * N: 9 * N].reshape(N, 6)
+    return z[: 3 * N].reshape(N, 3), x[:, :3], x[:, 3:], z[9 * N:]
+
+
+@pytest.mark.parametrize("cfg", [MPCConfig(), MPCConfig(slack_penalty=0.0)], ids=["soft", "hard"])
+def test_direct_clarabel_path_equals_the_cvxpy_formulation(cfg):
+    """Same u and states to ~1e-4 (relative to the values' size, which reach ~6 m/s^2 and ~10 m):
+    Clarabel's own tolerance is 1e-8 on a problem whose hard-constraint variant carries a 1e6
+    slack penalty, which costs a few digits."""
+    prob = MPCProblem(cfg)   # one instance for every data set: the first solve builds, the rest update
+    cvx = prob.cvxpy_problem()
+    rng = np.random.default_rng(42)
+    seen = {"feasible": 0, "binding": 0}
+    for kind in ["free", "force", "obstacle", "random", "free", "force", "obstacle", "random"]:
+        data = _case(rng, kind, cfg)
+        u1, p1, v1, s1 = _direct_solve(prob, data)
+        u2, p2, v2 = _cvxpy_solve(cvx, data, cfg)
+        np.testing.assert_allclose(u1, u2, rtol=1e-4, atol=1e-4, err_msg=kind)
+        np.testing.assert_allclose(p1, p2, rtol=1e-4, atol=1e-4, err_msg=kind)
+        np.testing.assert_allclose(v1, v2, rtol=1e-4, atol=1e-4, err_msg=kind)
+        if cfg.slack_penalty <= 0:
+            assert np.all(s1 < 1e-6)
+        p0, v0, pr, vr, ar, A_f, b_f, tau_hi, normals, centres, dists = data
+        uu, pu, vu = prob.unconstrained(p0, v0, pr, vr, ar)
+        if prob.feasible(uu, pu, A_f, b_f, tau_hi, normals, centres, dists):
+            seen["feasible"] += 1
+            np.testing.assert_allclose(uu, u1, atol=1e-5)
+            np.testing.assert_allclose(uu, u2, rtol=1e-4, atol=1e-4)
+            np.testing.assert_allclose(pu, p2, rtol=1e-4, atol=1e-4)
+            np.testing.assert_allclose(vu, v2, rtol=1e-4, atol=1e-4)
+        else:
+            assert kind != "free"
+            seen["binding"] += 1
+            assert np.abs(uu - u1).max() > 1e-3  # a constraint really binds in this case
+        # and the optimum respects what it must (up to the solver's tolerance)
+        force = u1 @ A_f.T + b_f
+        assert np.all(np.abs(force) <= tau_hi + 1e-5)
+    assert seen["feasible"] >= 2 and seen["binding"] >= 4, seen
+
+
+def test_a_fresh_problem_and_an_updated_one_agree():
+    """The data-update path (values of A under the fixed pattern, q, b) solves the new problem,
+    not a mix with the old one (agreement to the solver's tolerance; the update keeps the first
+    set-up's equilibration, so the iterates are not bit-identical)."""
+    cfg = MPCConfig()
+    reused = MPCProblem(cfg)
+    rng = np.random.default_rng(5)
+    for kind in ["obstacle", "force", "random"]:
+        data = _case(rng, kind, cfg)
+        a = _direct_solve(reused, data)[0]
+        b = _direct_solve(MPCProblem(cfg), data)[0]
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def _riccati_gains(h, q_pos, q_vel, r, N, Pf):
+    """Backward recursion of  min sum_{k=0}^{N-1} r u_k^2 + sum_{k=1}^{N-1} x_k' Q x_k + x_N' Pf x_N
+    for one axis x = (p, v), x_{k+1} = A x_k + B u_k; gains K_0..K_{N-1} with u_k = -K_k x_k."""
+    A = np.array([[1.0, h], [0.0, 1.0]])
+    B = np.array([[h * h / 2], [h]])
+    Q = np.diag([q_pos, q_vel])
+    P = Pf
+    K = [None] * N
+    for k in range(N - 1, -1, -1):
+        K[k] = np.linalg.solve(r + B.T @ P @ B, B.T @ P @ A)
+        P = (Q if k >= 1 else np.zeros((2, 2))) + A.T @ P @ (A - B @ K[k])
+    return A, B, K
+
+
+@pytest.mark.parametrize("cfg", [MPCConfig(), MPCConfig(horizon=8, step=0.3, q_pos=2.0, q_vel=0.5, r_acc=3.0)],
+                         ids=["default", "other"])
+def test_unconstrained_mpc_is_the_finite_horizon_lq_solution(cfg):
+    N, h = cfg.horizon, cfg.step
+    Pf = terminal_weight(h, cfg.q_pos, cfg.q_vel, cfg.r_acc)
+    A, B, K = _riccati_gains(h, cfg.q_pos, cfg.q_vel, cfg.r_acc, N, Pf)
+    rng = np.random.default_rng(3)
+    prob = MPCProblem(cfg)
+    ns = prob.ns
+    zero = np.zeros((N, 3))
+    for _ in range(3):
+        p0, v0 = rng.normal(scale=0.5, size=3), rng.normal(scale=0.2, size=3)
+        # expected: roll the time-varying LQ law forward, per axis
+        u_lq = np.zeros((N, 3))
+        for i in range(3):
+            x = np.array([p0[i], v0[i]])
+            for k in range(N):
+                u_lq[k, i] = float(-(K[k] @ x)[0])
+                x = A @ x + B[:, 0] * u_lq[k, i]
+        u_unc = prob.unconstrained(p0, v0, zero, zero, zero)[0]
+        data = (p0, v0, zero, zero, zero, np.eye(3), np.zeros(3), np.full(3, 1e6),
+                np.zeros((ns, N, 3)), np.zeros((ns, N, 3)), np.full(ns, -1e3))
+        u_qp = _direct_solve(prob, data)[0]
+        np.testing.assert_allclose(u_unc[0], u_lq[0], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(u_qp[0], u_lq[0], atol=1e-6)
+        np.testing.assert_allclose(u_unc, u_lq, rtol=1e-8, atol=1e-12)
+    # with the DARE terminal weight the recursion stays at P_f: the first gain is the LQR gain
+    K_inf = np.linalg.solve(cfg.r_acc + B.T @ Pf @ B, B.T @ Pf @ A)
+    np.testing.assert_allclose(K[0], K_inf, rtol=1e-8)
+
+
+def test_terminal_weight_solves_the_dare():
+    h, qp, qv, r = 0.2, 4.0, 1.0, 1.0
+    P = terminal_weight(h, qp, qv, r)
+    A = np.array([[1.0, h], [0.0, 1.0]])
+    B = np.array([[h * h / 2], [h]])
+    rhs = A.T @ P @ A - A.T @ P @ B @ np.linalg.solve(r + B.T @ P @ B, B.T @ P @ A) + np.diag([qp, qv])
+    np.testing.assert_allclose(P, rhs, rtol=1e-9)
+    assert np.all(np.linalg.eigvalsh(P) > 0)
+
+
+# ============================================================================ closed loop
+CLOSED = [("wc1", "mpc"), ("obstacles", "mpc"), ("obstacles", "etm_mpc")]
+
+
+def _force_fraction(method, scenario_key):
+    from .test_policies import SCENARIOS
+
+    sc = SCENARIOS[scenario_key]()
+    return make_team(method, sc, FormationEnv(sc).layout).policies["auv_0"].controller.cfg.force_fraction
+
+
+@pytest.mark.parametrize("scenario_key,method", CLOSED, ids=[f"{s}-{m}" for s, m in CLOSED])
+def test_mpc_own_command_never_leaves_the_force_limits(runs, scenario_key, method):
+    traj = runs.get(scenario_key, method)
+    raw = traj.extra["command_raw"][: traj.trig.shape[0]]
+    trig = traj.extra["policy_trig"][: traj.trig.shape[0]]
+    fb = traj.extra["fallback"][: traj.trig.shape[0]]
+    have = np.isfinite(raw).all(-1)
+    np.testing.assert_array_equal(have, trig & ~fb)   # a raw command on every MPC solve
+    xyz = np.abs(raw[have][:, :3])
+    ff = _force_fraction(method, scenario_key)
+    assert xyz.max() <= 1.0 + 1e-6, f"|X, Y, Z| / tau_max up to {xyz.max():.6f}"
+    assert xyz.max() <= ff + 1e-5, "the QP keeps the force within force_fraction of the limits"
+    assert xyz.max() > 0.9 * ff, "the limits were reached at some point (the test is not vacuous)"
+
+
+@pytest.mark.parametrize("method", ["mpc", "etm_mpc"])
+def test_no_collision_among_obstacles(runs, method):
+    traj = runs.get("obstacles", method)
+    assert traj.trig.shape[0] == 2500, "the full episode"
+    assert not traj.collided.any(), f"collided at steps {np.flatnonzero(traj.collided.any(1))[:10]}"
+    assert traj.clearance.min() > 0.0
+
+
+@pytest.mark.parametrize("method", ["mpc", "etm_mpc"])
+def test_solver_diagnostics_on_trigger_steps(runs, method):
+    traj = runs.get("obstacles", method)
+    ex = traj.extra
+    trig = ex["policy_trig"]
+    np.testing.assert_array_equal(trig, traj.trig)  # the policy's decision is what the env did
+    assert ex["has_diag"][trig].all(), "solve_time, solver_status, iterations on every trigger step"
+    assert np.all(ex["solve_time"][trig] >= 0) and np.all(np.isfinite(ex["solve_time"][trig]))
+    assert np.all(ex["iterations"][trig] >= 0)
+    status = ex["status"][trig]
+    assert np.all(status != "")
+    clarabel = ex["iterations"][trig] > 0
+    assert clarabel.any(), "the obstacles make Clarabel run (not only the unconstrained shortcut)"
+    assert np.all(np.char.startswith(status[clarabel], "Solved") | (status[clarabel] == "AlmostSolved"))
+
+
+def _inside_obstacle_scenario():
+    """One AUV started 0.2 m from the centre of a 1.5 m sphere (clearance -1.7 m), reference a
+    slow line: the hard-constrained QP cannot keep 1.5 + 0.4 + margin from the centre at step 1."""
+    return single(Line(start=(0.0, 0.0, 5.0), velocity=(0.1, 0.0, 0.0)), duration=1.0,
+                  obstacles=(Sphere(center=(0.2, 0.0, 5.0), radius=1.5),))
+
+
+@pytest.mark.parametrize("hard", [True, False], ids=["hard", "soft"])
+def test_infeasible_start_falls_back_without_raising(hard):
+    sc = _inside_obstacle_scenario()
+    env = FormationEnv(sc)
+    params = dict(load_tuned("mpc"))
+    if hard:
+        params["mpc.slack_penalty"] = 0.0
+    team = build("mpc", sc, env.layout, params)
+    ctrl = team.policies["auv_0"].controller
+    assert ctrl.problem.hard_constraints() == hard
+    obs, infos = env.reset(seed=SEED)
+    assert infos["auv_0"]["clearance"] < -1.5
+    team.reset(SEED)
+    fallback_steps, steps = 0, 0
+    while env.agents:
+        act = team.act(obs)["auv_0"]
+        info = team.infos["auv_0"]
+        assert np.all(np.isfinite(act)) and act.shape == (5,)
+        assert info["triggered"] and "fallback" in info
+        fallback_steps += bool(info["fallback"])
+        assert info["fallbacks"] == fallback_steps
+        obs, _, _, _, infos = env.step({"auv_0": act})
+        steps += 1
+        assert not infos["auv_0"]["diverged"]
+    assert steps == sc.steps, "the env kept running"
+    assert ctrl.fallbacks == fallback_steps
+    if hard:
+        assert fallback_steps >= 1
+        assert ctrl.fallbacks >= 1
+    else:
+        assert fallback_steps == 0, "soft constraints: always feasible, the slack takes the violation"
+
+
+@pytest.mark.parametrize("failure", ["raise", "status", "nan"])
+@pytest.mark.parametrize("with_fallback", [True, False], ids=["backstepping", "none"])
+def test_solver_failure_falls_back_without_raising(failure, with_fallback):
+    sc = _inside_obstacle_scenario()
+    env = FormationEnv(sc)
+    team = build("mpc", sc, env.layout, load_tuned("mpc"))
+    ctrl = team.policies["auv_0"].controller
+    if not with_fallback:
+        ctrl.fallback = None
+    ctrl.shortcut = False  # force the Clarabel path
+
+    def broken(q, b, A):
+        if failure == "raise":
+            raise RuntimeError("solver exploded")
+        z = np.full(ctrl.problem.nz, np.nan if failure == "nan" else 0.0)
+        return z, ("Solved" if failure == "nan" else "MaxIterations"), 100, 0.01
+
+    ctrl.problem.solve = broken
+    obs, _ = env.reset(seed=SEED)
+    team.reset(SEED)
+    for k in range(3):
+        act = team.act(obs)["auv_0"]
+        info = team.infos["auv_0"]
+        assert np.all(np.isfinite(act))
+        assert info["fallback"] is True and info["fallbacks"] == k + 1
+        assert "solver_status" in info and "solve_time" in info and "iterations" in info
+        if failure == "raise":
+            assert "solver exploded" in info["solver_status"]
+        if not with_fallback:
+            np.testing.assert_array_equal(act[:4], 0.0)
+        obs, *_ = env.step({"auv_0": act})
+    assert ctrl.fallbacks == 3
+
+
+@pytest.mark.parametrize("filter_wn", [1.5, 4.0, 0.0])
+def test_mpc_commands_nothing_to_an_auv_exactly_on_a_steady_line(filter_wn):
+    """A leader moving exactly along a 0.25 m/s line (position, velocity and the preview all on
+    the reference, nominal model, no estimator): after the reference filter has settled, the
+    MPC's first input must be ~0 -- there is nothing to correct. (A filter that propagated its
+    error as if the desired point were held, then re-added the moved point, settled 2 v / wn
+    behind the reference while reporting a velocity of 2 v: u0 = -0.149 m/s^2 at wn = 1.5.)"""
+    sc = single(Line(start=(0.0, 0.0, 5.0), velocity=(0.25, 0.0, 0.0)), duration=30.0)
+    layout = FormationEnv(sc).layout
+    model = NominalModel(sc.vehicle)
+    ctrl = MPCController(model, MPCConfig(filter_wn=filter_wn), sc, None)
+    pol = EventTriggered(ctrl, Periodic(1), layout, sc.dt)
+    pol.reset(np.random.default_rng(0))
+    o = sc.observation
+    for k in range(750):  # 15 s: ten filter time constants at 1.5 rad/s
+        t = k * sc.dt
+        p, v, _ = sc.reference.evaluate(t)
+        pp, pv, _ = sc.reference.evaluate(t + o.preview_dt * np.arange(1, o.preview_points + 1))
+        obs = layout.pack(pos=p, vel_ned=v, nu=np.r_[v, 0, 0, 0], role=1.0, ref_valid=1.0, ref_pos=p, ref_vel=v,
+                          ref_psi=0.0, time=t, preview_pos=pp, preview_vel=pv)
+        pol.act(obs)
+    u0 = pol.info["u0"]
+    assert np.linalg.norm(u0) < 1e-3, f"u0 = {u0} m/s^2 for an AUV exactly on its reference"
