@@ -133,10 +133,14 @@ class DesiredMotion:
     """Desired yaw rate, rad/s (the heading rate of the reference path)."""
 
 
-def _heading_rate(v, a) -> float:
-    """psi_dot of a path with NED velocity v and acceleration a: (v_x a_y - v_y a_x) / |v_h|^2."""
-    h2 = float(v[0] * v[0] + v[1] * v[1])
-    return 0.0 if h2 < 1e-6 else float(v[0] * a[1] - v[1] * a[0]) / h2
+def _heading_rate(v, a, v_min: float = 0.1, r_max: float = 0.5) -> float:
+    """psi_dot of a path with NED velocity v and acceleration a, (v_x a_y - v_y a_x) / |v_h|^2,
+    regularised below the horizontal speed v_min (m/s) and clipped to +-r_max (rad/s): at rest the
+    heading rate of a path is undefined, and noisy packets of a slow leader would otherwise ask for
+    wild yaw rates."""
+    h2 = max(float(v[0] * v[0] + v[1] * v[1]), v_min * v_min)
+    r = float(v[0] * a[1] - v[1] * a[0]) / h2
+    return max(-r_max, min(r_max, r))
 
 
 def extrapolate_packet(pos, vel, acc, tau, tau_a: float = 1.0):
