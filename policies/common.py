@@ -117,6 +117,17 @@ class NominalModel:
         dynamics._rk4_batch(self._x, self._tau, td, self._z3, self._p, float(dt), 1, self._out)
         return self._out[0].copy()
 
+    def tau6(self, command) -> np.ndarray:
+        """The body command (X, Y, Z, 0, 0, N) the actuator holds for a normalised command (4,);
+        K and M come from the vehicle's stabiliser."""
+        s = self.cmd_scale
+        return np.array([command[0] * s[0], command[1] * s[1], command[2] * s[2], 0.0, 0.0, command[3] * s[3]])
+
+    def track_estimate(self, estimator, f, command, dt) -> None:
+        """Propagate an RBFNN identifier over the coming step under the held command."""
+        a_nom = self.ned_acceleration(self.state(f), self.tau6(command))
+        estimator.predict(f["vel_ned"], a_nom, f["vel_ned"], dt)
+
     def command(self, tau_xyz, n_yaw) -> np.ndarray:
         """Normalised (X, Y, Z, N) command, not yet clipped."""
         return np.array([tau_xyz[0], tau_xyz[1], tau_xyz[2], n_yaw]) / self.cmd_scale

@@ -506,7 +506,4 @@ class MPCController(Controller):
 
     def commit(self, f, command, triggered) -> None:
         if self.estimator is not None:
-            s = self.model.cmd_scale
-            tau6 = np.array([command[0] * s[0], command[1] * s[1], command[2] * s[2], 0.0, 0.0, command[3] * s[3]])
-            a_nom = self.model.ned_acceleration(NominalModel.state(f), tau6)
-            self.estimator.predict(f["vel_ned"], a_nom, f["vel_ned"], self._dt)
+            self.model.track_estimate(self.estimator, f, command, self._dt)

@@ -205,8 +205,7 @@ class PredictionErrorETM(_Timed):
 
     def _on_trigger(self, f, command, info) -> None:
         self._x_pred = NominalModel.state(f)
-        s = self.model.cmd_scale
-        self._tau = np.array([command[0] * s[0], command[1] * s[1], command[2] * s[2], 0.0, 0.0, command[3] * s[3]])
+        self._tau = self.model.tau6(command)
         est = info.get("estimate")
         self._td = np.zeros(6)
         if est is not None:

@@ -634,7 +634,9 @@ DIVERGE = {
     "far": _force((0, 0), 1e9),
     "nan-velocity": _force((2, 7), np.nan),
     "inf-depth": _force((3, 2), -np.inf),
-    "spinning": _force((1, 9), 55.0),  # stays finite and in the arena: only the rate bound catches it
+    # stays finite and in the arena: only the rate bound catches it (the roll damping and stabiliser
+    # slow 500 rad/s down within the step, but not below the 50 rad/s bound)
+    "spinning": _force((1, 9), 500.0),
     "fast": _force((4, 6), 80.0),
 }
 
