@@ -15,7 +15,6 @@ import dataclasses
 import math
 import sys
 import types
-import typing
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal, Union, get_args, get_origin, get_type_hints

@@ -86,8 +86,7 @@ def run(scenario, method, seed, out, steps, as_json, quiet):
     """Run one episode and print its summary metrics."""
     from auv_marl.env import FormationEnv
     from experiments.figures import top_view
-    from experiments.runner import _versions, dumps, episode_metrics, rollout, save_run
-    from auv_marl.scenarios import scenario_to_dict
+    from experiments.runner import dumps, make_record, rollout, save_run
     from policies.registry import make_team
     from rich.progress import Progress
 
@@ -102,10 +101,8 @@ def run(scenario, method, seed, out, steps, as_json, quiet):
         task = progress.add_task(f"{scenario.name} / {method}", total=total)
         traj = rollout(env, team, seed, max_steps=steps, on_step=lambda k: progress.update(task, completed=k))
     wall = time.perf_counter() - t0
-    m = episode_metrics(traj, scenario)
-    record = {"scenario": scenario.name, "method": method, "seed": seed, "wall_time_s": wall,
-              "steps": int(traj.trig.shape[0]), "metrics": m, "config": scenario_to_dict(scenario),
-              "versions": _versions()}
+    record = make_record(traj, scenario, method, seed, wall)
+    m = record["metrics"]
     if out_dir:
         stem = f"{scenario.name}__{method}__seed{seed}"
         save_run(out_dir, stem, traj, record)

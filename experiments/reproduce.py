@@ -8,7 +8,6 @@ self-contained ``DIR/report.html``.
 from __future__ import annotations
 
 import base64
-import json
 import math
 import time
 from pathlib import Path

@@ -136,12 +136,16 @@ def run_episode(scenario: Scenario | str, method: str, seed: int, team_factory: 
     t0 = time.perf_counter()
     traj = rollout(env, team, seed, max_steps=max_steps)
     wall = time.perf_counter() - t0
-    record = {
+    return traj, make_record(traj, sc, method, seed, wall)
+
+
+def make_record(traj: Trajectory, sc: Scenario, method: str, seed: int, wall: float) -> dict:
+    """The JSON side of a stored run: what ran, its metrics, its full config and versions."""
+    return {
         "scenario": sc.name, "method": method, "seed": seed, "wall_time_s": wall,
         "steps": int(traj.trig.shape[0]), "metrics": episode_metrics(traj, sc),
         "config": scenario_to_dict(sc), "versions": _versions(),
     }
-    return traj, record
 
 
 def _versions() -> dict:

@@ -34,9 +34,7 @@ system and no fixed-time terms unless given.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
-from typing import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 

@@ -12,7 +12,7 @@ with e = x~(t_k) - x~(t) the change since the last trigger t_k and z = x~(t).
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from typing import Mapping
 
 import numpy as np
 
