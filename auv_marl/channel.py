@@ -41,6 +41,7 @@ __all__ = [
     "PKT_VEL",
     "PKT_ACC",
     "PKT_PSI",
+    "PKT_R",
     "PKT_STAMP",
     "GRAPHS",
     "make_packets",
@@ -52,7 +53,7 @@ __all__ = [
 # --------------------------------------------------------------------------
 # Packet layout
 # --------------------------------------------------------------------------
-PACKET_SIZE: int = 12
+PACKET_SIZE: int = 13
 """Length of one packet (float64 entries)."""
 PKT_SENDER: int = 0
 """Index of the sender id (agent index, stored as a float)."""
@@ -64,7 +65,9 @@ PKT_ACC: slice = slice(7, 10)
 """NED acceleration of the sender (m/s^2)."""
 PKT_PSI: int = 10
 """Heading psi of the sender (rad)."""
-PKT_STAMP: int = 11
+PKT_R: int = 11
+"""Yaw rate r of the sender (rad/s)."""
+PKT_STAMP: int = 12
 """Send time stamp (s)."""
 
 GRAPHS: tuple[str, ...] = ("leader", "leader+neighbours", "all")
@@ -81,6 +84,7 @@ def make_packets(
     acc: np.ndarray,
     psi: np.ndarray,
     stamp: float,
+    r: np.ndarray | None = None,
 ) -> np.ndarray:
     """Assemble ``(N, PACKET_SIZE)`` packets from per-agent state.
 
@@ -90,6 +94,7 @@ def make_packets(
     pos, vel, acc : (N, 3) NED position (m), velocity (m/s), acceleration (m/s^2).
     psi : (N,) heading (rad).
     stamp : send time (s), the same for every packet.
+    r : (N,) yaw rate (rad/s); zeros when omitted.
     """
     ids = np.asarray(ids, dtype=np.float64)
     if ids.ndim != 1:
@@ -106,8 +111,12 @@ def make_packets(
         raise ValueError(f"make_packets: psi must have shape ({n},), got {psi.shape}")
     if np.ndim(stamp) != 0:
         raise ValueError(f"make_packets: stamp must be a scalar (s), got shape {np.shape(stamp)}")
+    r = np.zeros(n) if r is None else np.asarray(r, dtype=np.float64)
+    if r.shape != (n,):
+        raise ValueError(f"make_packets: r must have shape ({n},), got {r.shape}")
     out[:, PKT_SENDER] = ids
     out[:, PKT_PSI] = psi
+    out[:, PKT_R] = r
     out[:, PKT_STAMP] = float(stamp)
     return out
 

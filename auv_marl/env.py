@@ -43,7 +43,7 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from . import dynamics
-from .channel import PKT_ACC, PKT_POS, PKT_PSI, PKT_STAMP, PKT_VEL, AcousticChannel, make_packets
+from .channel import PKT_ACC, PKT_POS, PKT_PSI, PKT_R, PKT_STAMP, PKT_VEL, AcousticChannel, make_packets
 from .layout import ObsLayout
 from .obstacles import clearance as obstacle_clearance
 from .obstacles import min_separation, nearest
@@ -222,7 +222,7 @@ class FormationEnv(ParallelEnv):
         sent = np.zeros(n, np.int64)
         if trig.any():
             m = self._meas
-            packets = make_packets(np.arange(n), m[:, :3], self._meas_vel_ned, acc_ned, m[:, 5], self._t)
+            packets = make_packets(np.arange(n), m[:, :3], self._meas_vel_ned, acc_ned, m[:, 5], self._t, r=m[:, 11])
             self.channel.transmit(self._k, trig, packets, self._x[:, :3], rng)
             sent[trig] = 1
 
@@ -308,12 +308,15 @@ class FormationEnv(ParallelEnv):
         buf[:, L["ref_vel"]] = lead_pkt[:, PKT_VEL]
         buf[:, L["ref_acc"]] = lead_pkt[:, PKT_ACC]
         buf[:, L["ref_psi"]] = lead_pkt[:, PKT_PSI, None]
+        buf[:, L["ref_r"]] = lead_pkt[:, PKT_R, None]
         buf[:, L["ref_age"]] = np.where(has_lead, t - lead_pkt[:, PKT_STAMP], self.layout.horizon)[:, None]
         buf[:, L["ref_valid"]] = has_lead[:, None]
         buf[0, L["ref_pos"]] = ref_p
         buf[0, L["ref_vel"]] = ref_v
         buf[0, L["ref_acc"]] = ref_a
         buf[0, L["ref_psi"]] = math.atan2(ref_v[1], ref_v[0]) if math.hypot(ref_v[0], ref_v[1]) > 1e-6 else sc.reference.heading(t)
+        vh2 = ref_v[0] * ref_v[0] + ref_v[1] * ref_v[1]
+        buf[0, L["ref_r"]] = (ref_v[0] * ref_a[1] - ref_v[1] * ref_a[0]) / vh2 if vh2 > 1e-12 else 0.0
         buf[0, L["ref_age"]] = 0.0
         buf[0, L["ref_valid"]] = 1.0
         buf[:, L["preview_pos"]] = 0.0

@@ -27,6 +27,7 @@ FIELD_DOCS = {
     "ref_vel": "the same for velocity, m/s",
     "ref_acc": "the same for acceleration, m/s^2",
     "ref_psi": "leader: reference heading now; follower: heading in the last leader packet, rad",
+    "ref_r": "leader: heading rate of the reference path now; follower: yaw rate in the last leader packet, rad/s",
     "ref_age": "age of that information (leader: 0), s",
     "ref_valid": "1 if there is any (a follower before the leader's first packet: 0)",
     "preview_pos": "leader only: reference positions at t + k * preview_dt, k = 1..P (follower: 0), m",
@@ -63,7 +64,7 @@ class ObsLayout:
         shapes = {
             "pos": (3,), "euler": (3,), "nu": (6,), "vel_ned": (3,),
             "role": (1,), "index": (1,), "offset": (3,), "time": (1,),
-            "ref_pos": (3,), "ref_vel": (3,), "ref_acc": (3,), "ref_psi": (1,), "ref_age": (1,), "ref_valid": (1,),
+            "ref_pos": (3,), "ref_vel": (3,), "ref_acc": (3,), "ref_psi": (1,), "ref_r": (1,), "ref_age": (1,), "ref_valid": (1,),
             "preview_pos": (P, 3), "preview_vel": (P, 3),
             "nb_valid": (K,), "nb_id": (K,), "nb_offset": (K, 3), "nb_pos": (K, 3), "nb_vel": (K, 3), "nb_age": (K,),
             "obs_valid": (O,), "obs_kind": (O,), "obs_rel": (O, 3), "obs_radius": (O,), "obs_distance": (O,),
@@ -72,7 +73,7 @@ class ObsLayout:
         a, T, V, ANG, ACC = self.arena, self.horizon, 10.0, np.pi, 50.0
         bounds = {
             "pos": a, "euler": ANG, "nu": V, "vel_ned": V, "role": (0, 1), "index": (0, 1), "offset": a,
-            "time": (0, T), "ref_pos": a, "ref_vel": V, "ref_acc": ACC, "ref_psi": ANG, "ref_age": (0, T),
+            "time": (0, T), "ref_pos": a, "ref_vel": V, "ref_acc": ACC, "ref_psi": ANG, "ref_r": V, "ref_age": (0, T),
             "ref_valid": (0, 1), "preview_pos": a, "preview_vel": V, "nb_valid": (0, 1),
             "nb_id": (0, max(self.n_agents - 1, 0)), "nb_offset": a, "nb_pos": a, "nb_vel": V, "nb_age": (0, T),
             "obs_valid": (0, 1), "obs_kind": (0, 1), "obs_rel": 2 * a, "obs_radius": (0, a), "obs_distance": (-a, a),

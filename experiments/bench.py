@@ -114,8 +114,11 @@ def bench_env(quick: bool = False) -> dict:
     return out
 
 
-def _solve_times(scenario_name: str, steps: int, shortcut: bool) -> dict:
-    """Per-solve latency of the `mpc` team (every agent solves every step) in closed loop."""
+def _solve_times(scenario_name: str, steps: int, shortcut: bool, solver: str = "daqp") -> dict:
+    """Per-solve latency of the `mpc` team (every agent solves every step) in closed loop, with
+    ``solver`` ("daqp" or "clarabel") for the QP."""
+    import dataclasses
+
     from auv_marl.env import FormationEnv
     from auv_marl.scenarios import load_scenario
     from policies.registry import make_team
@@ -124,6 +127,7 @@ def _solve_times(scenario_name: str, steps: int, shortcut: bool) -> dict:
     team = make_team("mpc", env.scenario, env.layout)
     for pol in team.policies.values():
         pol.controller.shortcut = shortcut
+        pol.controller.cfg = dataclasses.replace(pol.controller.cfg, qp_solver=solver)
     obs, _ = env.reset(seed=0)
     team.reset(0)
     times, clarabel, env_time = [], [], 0.0
@@ -140,8 +144,8 @@ def _solve_times(scenario_name: str, steps: int, shortcut: bool) -> dict:
     t = np.array(times) * 1e3
     c = np.array(clarabel) * 1e3 if clarabel else np.array([np.nan])
     return {"solves": len(t), "median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
-            "clarabel_solves": len(clarabel), "clarabel_median_ms": float(np.median(c)),
-            "clarabel_p95_ms": float(np.percentile(c, 95)), "env_step_ms": env_time / steps * 1e3}
+            "qp_solves": len(clarabel), "qp_median_ms": float(np.median(c)),
+            "qp_p95_ms": float(np.percentile(c, 95)), "env_step_ms": env_time / steps * 1e3}
 
 
 def bench_mpc(quick: bool = False) -> dict:
@@ -155,8 +159,9 @@ def bench_mpc(quick: bool = False) -> dict:
     steps = 200 if quick else 500
     out = {"solve": {}}
     for scen, label in (("paper_wc1", "without obstacles"), ("obstacles", "with obstacles")):
-        for shortcut in (False, True):
-            out["solve"][f"{label}, {'shortcut' if shortcut else 'clarabel always'}"] = _solve_times(scen, steps, shortcut)
+        for solver, shortcut in (("clarabel", False), ("daqp", False), ("daqp", True)):
+            case = f"{label}, {solver}" + (" + shortcut (default)" if shortcut else " every solve")
+            out["solve"][case] = _solve_times(scen, steps, shortcut, solver)
     episodes = {}
     sc = load_scenario("paper_wc1")
     for m in METHODS:
@@ -172,10 +177,10 @@ def bench_mpc(quick: bool = False) -> dict:
 
 def _print_mpc(r: dict) -> None:
     print("MPC solve latency in closed loop (5 AUVs, every agent solving every step):")
-    print(f"{'case':<44}{'solves':>7}{'median ms':>11}{'p95 ms':>9}{'Clarabel solves':>17}{'median':>8}{'p95':>7}{'env step ms':>13}")
+    print(f"{'case':<52}{'solves':>7}{'median ms':>11}{'p95 ms':>9}{'QP solves':>11}{'median':>8}{'p95':>7}{'env step ms':>13}")
     for k, v in r["solve"].items():
-        print(f"{k:<44}{v['solves']:>7}{v['median_ms']:>11.3f}{v['p95_ms']:>9.3f}{v['clarabel_solves']:>17}"
-              f"{v['clarabel_median_ms']:>8.3f}{v['clarabel_p95_ms']:>7.3f}{v['env_step_ms']:>13.3f}")
+        print(f"{k:<52}{v['solves']:>7}{v['median_ms']:>11.3f}{v['p95_ms']:>9.3f}{v['qp_solves']:>11}"
+              f"{v['qp_median_ms']:>8.3f}{v['qp_p95_ms']:>7.3f}{v['env_step_ms']:>13.3f}")
     print(f"episode wall time, paper_wc1, {r['episode_steps']} steps:")
     for m, s in r["episode_wall_s"].items():
         print(f"  {m:<16} {s:7.1f} s")

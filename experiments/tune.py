@@ -30,15 +30,18 @@ _BS = {"bs.k1": ("log", 0.2, 2.0), "bs.k2": ("log", 0.5, 5.0), "bs.filter_wn": (
 _FT = {"bs.alpha1": ("log", 0.02, 0.5), "bs.beta1": ("log", 0.01, 0.3)}
 _NN = {"nn.gain": ("log", 5.0, 100.0), "nn.observer_gain": ("log", 2.0, 30.0)}
 _MPC = {"mpc.q_pos": ("log", 0.5, 20.0), "mpc.q_vel": ("log", 0.2, 5.0), "mpc.filter_wn": ("log", 0.5, 5.0)}
+_HEADING = ("log", 2.0, 6.0)  # the shared heading law's natural frequency, rad/s, tuned per method like the rest
 SPACES: dict[str, dict[str, tuple[str, float, float]]] = {
-    "pd": {"pd.wn": ("log", 0.3, 2.0)},
-    "backstepping": {**_BS, "etm.eps": ("log", 0.01, 0.3)},
-    "detm": {**_BS, **_FT, "bs.consensus": ("lin", 0.0, 0.6), "etm.sigma": ("log", 0.01, 0.5), "etm.eps": ("log", 0.005, 0.2)},
-    "rbfnn": {**_BS, **_FT, **_NN, "etm.sigma": ("log", 0.01, 0.5), "etm.eps": ("log", 0.005, 0.2)},
-    "mpc": {**_MPC, **_NN},
-    "etm_mpc": {**_MPC, **_NN, "etm.delta": ("log", 0.01, 0.2), "etm.max_interval": ("log", 0.5, 4.0)},
-    "etm_mpc_dynamic": {**_MPC, **_NN, "etm.sigma": ("log", 0.01, 0.5), "etm.lam": ("log", 0.1, 10.0),
-                        "etm.theta": ("log", 0.1, 10.0), "etm.eps": ("log", 0.005, 0.2)},
+    "pd": {"pd.wn": ("log", 0.3, 2.0), "pd.heading_wn": _HEADING},
+    "backstepping": {**_BS, "bs.heading_wn": _HEADING, "etm.eps": ("log", 0.01, 0.3)},
+    "detm": {**_BS, **_FT, "bs.heading_wn": _HEADING, "bs.consensus": ("lin", 0.0, 0.6), "etm.sigma": ("log", 0.01, 0.5),
+             "etm.eps": ("log", 0.005, 0.2)},
+    "rbfnn": {**_BS, **_FT, **_NN, "bs.heading_wn": _HEADING, "etm.sigma": ("log", 0.01, 0.5), "etm.eps": ("log", 0.005, 0.2)},
+    "mpc": {**_MPC, **_NN, "mpc.heading_wn": _HEADING},
+    "etm_mpc": {**_MPC, **_NN, "mpc.heading_wn": _HEADING, "etm.delta": ("log", 0.01, 0.2),
+                "etm.max_interval": ("log", 0.5, 4.0), "etm.residual_filter": ("log", 0.02, 0.3)},
+    "etm_mpc_dynamic": {**_MPC, **_NN, "mpc.heading_wn": _HEADING, "etm.sigma": ("log", 0.01, 0.5),
+                        "etm.lam": ("log", 0.1, 10.0), "etm.theta": ("log", 0.1, 10.0), "etm.eps": ("log", 0.005, 0.2)},
 }
 
 
@@ -49,10 +52,23 @@ def sample(space, rng: np.random.Generator) -> dict[str, float]:
     return out
 
 
+#: Weight of the squared heading error (rad^2) relative to the reward's z1 weight (per m^2): a heading
+#: 1 rad off the reference's costs as much as being 1 m out of formation (5 deg as 9 cm). Without
+#: it the tuning let event-triggered methods hold yaw moments until the heading drifted 8 deg.
+HEADING_WEIGHT = 1.0
+
+
+def heading_error(traj, scenario) -> np.ndarray:
+    """wrap(psi - psi_ref(t)), (T+1, N) rad: every vehicle against the reference path's heading."""
+    ref = np.asarray(scenario.reference.heading(traj.t), dtype=float)[:, None]
+    return (traj.eta[:, :, 5] - ref + np.pi) % (2 * np.pi) - np.pi
+
+
 def objective(traj, scenario) -> float:
     w = scenario.reward
     z1 = np.sum(np.square(traj.z1[1:]), axis=-1)
-    return float(np.mean(w.z1 * z1 + w.trigger * traj.trig + w.collision * traj.collided[1:]))
+    psi = np.square(heading_error(traj, scenario)[1:])
+    return float(np.mean(w.z1 * (z1 + HEADING_WEIGHT * psi) + w.trigger * traj.trig + w.collision * traj.collided[1:]))
 
 
 def evaluate(method: str, params: dict, scenario_name: str = "tuning", seeds=(1000,), max_steps=None) -> float:
@@ -108,7 +124,7 @@ def tune(method: str, budget: int = 20, seed: int = 0, jobs: int = 1, scenario: 
     result = {
         "meta": {
             "method": method, "description": METHODS[method], "scenario": scenario, "budget": budget, "seed": seed,
-            "episode_seeds": list(seeds), "objective": "mean_t,i( w_z1 |z1|^2 + w_trigger trig + w_collision coll )",
+            "episode_seeds": list(seeds), "objective": "mean_t,i( w_z1 (|z1|^2 + e_psi^2) + w_trigger trig + w_collision coll )",
             "best_value": values[best], "default_value": values[0], "best_trial": best,
             "command": f"auv-marl tune -m {method} --budget {budget} --seed {seed}",
             "date": datetime.date.today().isoformat(),

@@ -38,9 +38,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .avoidance import APF, apf_velocity
+from .avoidance import APF, apf_velocity, safety_filter, safety_filter_acceleration
 from .base import Controller
-from .common import CommandFilter, NominalModel, desired_motion, heading_command, sig
+from .common import CommandFilter, HeadingLaw, NominalModel, desired_motion, sig
 from .rbfnn import RBFConfig, RBFNNEstimator
 
 __all__ = ["BacksteppingGains", "BacksteppingController", "fixed_time_bound"]
@@ -82,6 +82,8 @@ class BacksteppingGains:
     """Weight of the neighbour-consensus error in z1 (distributed formation), 0..1."""
     heading_wn: float = 4.0
     """Natural frequency of the shared heading law, rad/s."""
+    heading_observer_wn: float = 3.0
+    """Bandwidth of the heading law's yaw disturbance observer, rad/s (0: none)."""
 
     def __post_init__(self):
         if self.filter not in ("second_order", "first_order"):
@@ -100,8 +102,11 @@ class BacksteppingController(Controller):
         self.model, self.g, self.avoidance = model, gains, avoidance
         self.estimator = RBFNNEstimator(estimator) if estimator is not None else None
         self.filter = CommandFilter(gains.filter_wn, gains.filter_zeta) if gains.filter == "second_order" else None
+        self.heading = self._own_heading = HeadingLaw(model, gains.heading_wn, 1.0, gains.heading_observer_wn)
 
     def reset(self, rng) -> None:
+        if self.heading is self._own_heading:  # an MPC that uses this law as its fallback shares its own
+            self.heading.reset()
         self._started = False
         self.xi = np.zeros(3)
         self.x_c = np.zeros(3)
@@ -127,7 +132,7 @@ class BacksteppingController(Controller):
         if g.alpha1 > 0:
             mu = mu - g.alpha1 * sig(z1, g.p) - g.beta1 * sig(z1, g.q)
         if self.avoidance is not None:
-            mu = mu + apf_velocity(f, self.avoidance)
+            mu = safety_filter(mu + apf_velocity(f, self.avoidance), f, self.avoidance)
         return mu
 
     def observe(self, f, dt):
@@ -158,7 +163,7 @@ class BacksteppingController(Controller):
                 self.xi = np.zeros(3)
         self._dt = dt
         self._d, self._z1v, self._mu1v = d, z1, mu1
-        info = {"V": 0.5 * float(z1 @ z1)}
+        info = {"V": 0.5 * float(z1 @ z1), "yaw_estimate": self.heading.observe(f, dt)}
         if self.estimator is not None:
             info["estimate"] = self.estimator.correct(f["vel_ned"], dt).copy()
         return info
@@ -172,9 +177,11 @@ class BacksteppingController(Controller):
         u = -g.k2 * z2 - v1 + self.x_c_dot
         if g.alpha1 > 0:
             u = u - g.alpha1 * sig(z2, g.p) - g.beta1 * sig(z2, g.q)
+        if self.avoidance is not None:
+            u = safety_filter_acceleration(u, f, self.avoidance)
         f_hat = self.estimator.estimate if self.estimator is not None else None
         tau = self.model.body_force(f, u, f_hat)
-        n_yaw = heading_command(self.model, float(f["euler"][2]), float(f["nu"][5]), self._d.psi, self._d.r, g.heading_wn)
+        n_yaw = self.heading.command(float(f["euler"][2]), float(f["nu"][5]), self._d.psi, self._d.r)
         raw = self.model.command(tau, n_yaw)
         cmd = np.tanh(raw)  # smooth saturation: tau_max tanh(tau / tau_max)
         return cmd, {"V": 0.5 * float(z1 @ z1 + z2 @ z2), "saturated": bool(np.any(np.abs(raw) > 1)),
@@ -184,5 +191,6 @@ class BacksteppingController(Controller):
         return self.law(f)
 
     def commit(self, f, command, triggered) -> None:
+        self.heading.commit(command)
         if self.estimator is not None:
             self.model.track_estimate(self.estimator, f, command, self._dt)

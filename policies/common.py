@@ -21,7 +21,7 @@ from auv_marl.vehicles import Vehicle
 
 __all__ = [
     "NominalModel", "DesiredMotion", "desired_motion", "leader_preview", "extrapolate_packet",
-    "heading_command", "CommandFilter", "sig",
+    "heading_command", "HeadingLaw", "CommandFilter", "sig",
 ]
 
 
@@ -144,7 +144,11 @@ class DesiredMotion:
     """Desired yaw rate, rad/s (the heading rate of the reference path)."""
 
 
-def _heading_rate(v, a, v_min: float = 0.1, r_max: float = 0.5) -> float:
+_R_MAX = 0.5
+"""Bound on the desired heading rate, rad/s."""
+
+
+def _heading_rate(v, a, v_min: float = 0.1, r_max: float = _R_MAX) -> float:
     """psi_dot of a path with NED velocity v and acceleration a, (v_x a_y - v_y a_x) / |v_h|^2,
     regularised below the horizontal speed v_min (m/s) and clipped to +-r_max (rad/s): at rest the
     heading rate of a path is undefined, and noisy packets of a slow leader would otherwise ask for
@@ -190,8 +194,18 @@ def _desired_motion(f) -> DesiredMotion:
         v, a = np.asarray(f["ref_vel"], float), np.asarray(f["ref_acc"], float)
         return DesiredMotion(np.asarray(f["ref_pos"], float), v, a, float(f["ref_psi"]), True, _heading_rate(v, a))
     p, v, a = extrapolate_packet(f["ref_pos"], f["ref_vel"], f["ref_acc"], float(f["ref_age"]))
-    r = _heading_rate(v, a)
-    return DesiredMotion(p + f["offset"], v, a, float(f["ref_psi"]) + r * float(f["ref_age"]), True, r)
+    psi, r = _follower_heading(f, v)
+    return DesiredMotion(p + f["offset"], v, a, psi, True, r)
+
+
+def _follower_heading(f, v) -> tuple[float, float]:
+    """A follower's desired heading and rate: the leader's heading and yaw rate as it measured and
+    sent them, the heading advanced over the packet's age. (A rate taken from the packet's
+    acceleration, the leader's instantaneous one and jerky under held commands, swung by +-0.5
+    rad/s and cost followers 20 deg; the course of the leader's velocity strays from the path
+    heading whenever the leader corrects a position error.)"""
+    r = max(-_R_MAX, min(_R_MAX, float(f["ref_r"])))
+    return float(f["ref_psi"]) + r * float(f["ref_age"]), r
 
 
 def leader_preview(f: Mapping[str, np.ndarray], times: np.ndarray, preview_dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -226,6 +240,61 @@ def heading_command(model: NominalModel, psi: float, r: float, psi_d: float, r_d
     compensation (computed-torque on the nominal yaw axis, closed-loop poles at wn, zeta)."""
     e = (psi_d - psi + math.pi) % (2 * math.pi) - math.pi
     return model.jz * (wn * wn * e + 2 * zeta * wn * (r_d - r)) + model.dq[5] * abs(r) * r + model.dl[5] * r
+
+
+class HeadingLaw:
+    """The heading law every method shares, with a yaw disturbance observer.
+
+    The nominal yaw axis is J_z r_dot = N - d_l r - d_q |r| r + J_z delta, with delta the unknown yaw
+    acceleration (external moment, model mismatch, coupling). A nonlinear disturbance observer
+    (Chen 2000, "A nonlinear disturbance observer for robotic manipulators", IEEE TIE 47(4)):
+    delta_hat = z + L r, z_dot = -L z - L (L r + (N - d_l r - d_q |r| r) / J_z), so that
+    delta_hat_dot = L (delta - delta_hat) without differentiating the measured rate. The moment is
+    :func:`heading_command` minus J_z delta_hat. N is the moment actually held over the last step
+    (:meth:`commit`), so event-triggered holds are accounted for. ``observer_wn = 0`` disables the
+    observer (the PD law alone). Updating twice at the same time stamp is a no-op, so a controller
+    and its fallback may share one law."""
+
+    def __init__(self, model: "NominalModel", wn: float = 4.0, zeta: float = 1.0, observer_wn: float = 3.0):
+        if wn <= 0 or zeta <= 0 or observer_wn < 0:
+            raise ValueError(f"HeadingLaw: need wn, zeta > 0 and observer_wn >= 0, got {wn}, {zeta}, {observer_wn}")
+        self.model, self.wn, self.zeta, self.L = model, float(wn), float(zeta), float(observer_wn)
+        self.reset()
+
+    def reset(self) -> None:
+        self._z = None
+        self._t = None
+        self._n = 0.0
+        self.estimate = 0.0
+        """delta_hat, rad/s^2."""
+
+    def _known(self, r: float, n: float) -> float:
+        m = self.model
+        return (n - m.dq[5] * abs(r) * r - m.dl[5] * r) / m.jz
+
+    def observe(self, f: Mapping[str, np.ndarray], dt: float) -> float:
+        """Update the estimate with the measured yaw rate now (the moment of the last step acted)."""
+        t = float(f["time"])
+        if self._t is not None and t == self._t:
+            return self.estimate
+        r = float(f["nu"][5])
+        if self.L > 0:
+            if self._z is None or self._t is None:
+                self._z = -self.L * r  # delta_hat = 0 at the start
+            else:
+                L = self.L
+                self._z += dt * (-L * self._z - L * (L * self._r + self._known(self._r, self._n)))
+            self.estimate = self._z + self.L * r
+        self._t, self._r = t, r
+        return self.estimate
+
+    def command(self, psi: float, r: float, psi_d: float, r_d: float = 0.0) -> float:
+        """Yaw moment N for the current estimate."""
+        return heading_command(self.model, psi, r, psi_d, r_d, self.wn, self.zeta) - self.model.jz * self.estimate
+
+    def commit(self, command) -> None:
+        """The normalised command the actuator holds over the coming step."""
+        self._n = float(np.clip(command[3], -1.0, 1.0)) * float(self.model.cmd_scale[3])
 
 
 class CommandFilter:

@@ -1,4 +1,4 @@
-"""Model predictive control of each vehicle's translation, solved as a QP with Clarabel.
+"""Model predictive control of each vehicle's translation, solved as a QP (DAQP or Clarabel).
 
 The model is the paper's Eq. (6): through the nominal inverse dynamics (plus the RBFNN estimate f_hat
 of the unknown term) each vehicle's NED translation is a double integrator p_ddot = u. Over a
@@ -6,7 +6,8 @@ horizon of N steps of length h, with u held over each step (exact discretisation
 
     minimise   sum_{k=1}^{N-1} q_p |p_k - p_ref,k|^2 + q_v |v_k - v_ref,k|^2      (stage)
              + sum_axes [p_N - p_ref,N; v_N - v_ref,N]^T P_f [.]                    (terminal, DARE)
-             + sum_{k=0}^{N-1} r |u_k - a_ref,k|^2 + rho sum_j s_j                  (effort, exact penalty)
+             + sum_{k=0}^{N-1} r |u_k - a_ref,k|^2                                  (effort)
+             + rho sum_j s_j + rho_q/2 sum_j s_j^2                                   (exact penalty)
     subject to p_{k+1} = p_k + h v_k + h^2/2 u_k,  v_{k+1} = v_k + h u_k,  (p_0, v_0) measured
                -f tau_max <= A u_k + b <= f tau_max                    (body-frame force limits)
                n_jk^T (p_k - c_jk) >= d_j - s_j,  s_j >= 0               (obstacles, neighbours)
@@ -19,10 +20,18 @@ the outward normal of the obstacle at the shifted plan's point. P_f is the solut
 algebraic Riccati equation of one axis (so the unconstrained problem is the infinite-horizon LQR
 beyond N).
 
-Two statements of the one problem: :meth:`MPCProblem.cvxpy_problem` is the readable one, with cvxpy
-``Parameter`` s (DPP, checked in the tests); :class:`MPCProblem` solves the same QP by giving Clarabel
-the sparse matrices once and updating only what changes (q, b, and the values of A under a fixed
-sparsity pattern, which Clarabel allows with presolve off). Tests hold the two solutions equal.
+Three statements of the one problem: :meth:`MPCProblem.cvxpy_problem` is the readable one, with
+cvxpy ``Parameter`` s (DPP, checked in the tests); :meth:`MPCProblem.solve` gives Clarabel the sparse
+matrices once and updates only what changes (q, b, and the values of A under a fixed sparsity
+pattern, which Clarabel allows with presolve off); :meth:`MPCProblem.solve_daqp` eliminates the states
+(p = p_free + S_p u, the condensed QP in u and s alone, whose Hessian never changes) and solves it with
+DAQP's dual active-set method (Arnstrom, Bemporad & Axehill 2022, "A dual active-set solver for
+embedded quadratic programming using recursive LDL' updates", IEEE TAC 67(8)), warm started from the
+previous solve's working set. Tests hold all three solutions equal. DAQP is the default: on this
+problem (5 avoidance slots, 20 steps) it needs a few active-set changes a solve where Clarabel needs
+~10 interior-point iterations on a 530-row KKT system (``auv-marl bench mpc``); Clarabel stays the
+reference and the retry when DAQP fails. A small quadratic weight on the slacks keeps the condensed
+Hessian positive definite; the L1 penalty stays exact.
 
 Design choices: the first input becomes the held command until the next trigger; the QP does not
 model the hold (no move blocking): the prediction-error trigger rule re-solves when the held command
@@ -42,7 +51,7 @@ import scipy.linalg
 import scipy.sparse as sp
 
 from .base import Controller
-from .common import NominalModel, desired_motion, heading_command, leader_preview
+from .common import HeadingLaw, NominalModel, desired_motion, leader_preview
 from .rbfnn import RBFConfig, RBFNNEstimator
 
 __all__ = ["MPCConfig", "MPCProblem", "MPCController", "terminal_weight"]
@@ -50,6 +59,10 @@ __all__ = ["MPCConfig", "MPCProblem", "MPCController", "terminal_weight"]
 #: With ``slack_penalty <= 0`` the avoidance constraints are hard: the slacks get this penalty and
 #: any slack left above 1e-6 in the solution is reported as infeasible.
 _HARD_PENALTY = 1e6
+
+#: DAQP exit flags (https://darnstrom.github.io/daqp/parameters), in Clarabel's words where they match.
+_DAQP_STATUS = {1: "Solved", 2: "Solved (soft)", -1: "PrimalInfeasible", -2: "Cycling", -3: "DualInfeasible",
+                -4: "MaxIterations", -5: "NonConvex", -6: "OverdeterminedInitialSet"}
 
 
 @dataclass(frozen=True)
@@ -81,16 +94,25 @@ class MPCConfig:
     filter_wn: float = 1.5
     """Natural frequency of the critically damped command filter that smooths the desired point
     into the MPC's reference (0: no filter), rad/s."""
+    qp_solver: str = "daqp"
+    """``"daqp"``: the condensed QP (inputs and slacks only) by DAQP's dual active-set method, warm
+    started from the previous solve's working set; ``"clarabel"``: the sparse QP by Clarabel's
+    interior-point method with data updates. The two solve the same problem (tests hold both equal
+    to the cvxpy statement); when DAQP fails the controller tries Clarabel before falling back."""
     use_estimator: bool = True
     """Compensate the RBFNN estimate of the unknown term."""
     heading_wn: float = 4.0
     """Shared heading law, rad/s."""
+    heading_observer_wn: float = 3.0
+    """Bandwidth of the heading law's yaw disturbance observer, rad/s (0: none)."""
 
     def __post_init__(self):
         if self.horizon < 1 or self.step <= 0:
             raise ValueError(f"MPCConfig: horizon >= 1 and step > 0 required, got {self.horizon}, {self.step}")
         if min(self.q_pos, self.q_vel, self.r_acc) <= 0:
             raise ValueError("MPCConfig: q_pos, q_vel, r_acc must be > 0")
+        if self.qp_solver not in ("daqp", "clarabel"):
+            raise ValueError(f"MPCConfig.qp_solver: 'daqp' or 'clarabel', got {self.qp_solver!r}")
         if not 0 < self.force_fraction <= 1:
             raise ValueError(f"MPCConfig.force_fraction: must be in (0, 1], got {self.force_fraction}")
 
@@ -108,20 +130,19 @@ class MPCProblem:
     Variable order: z = [u_0..u_{N-1} (3N), x_1..x_N with x_k = (p_k, v_k) (6N), s (n_s)]."""
 
     def __init__(self, cfg: MPCConfig):
-        import clarabel
-
         self.cfg = cfg
         N, h = cfg.horizon, cfg.step
         self.N, self.h = N, h
         self.ns = cfg.n_obstacles + cfg.n_neighbours
         nu, nx = 3 * N, 6 * N
         self.nz = nu + nx + self.ns
-        self.iu = lambda k: 3 * k
-        self.ip = lambda k: nu + 6 * (k - 1)      # k = 1..N
-        self.iv = lambda k: nu + 6 * (k - 1) + 3
         self.Pf = terminal_weight(h, cfg.q_pos, cfg.q_vel, cfg.r_acc)
         wmax = max(cfg.q_pos, cfg.q_vel, cfg.r_acc)
         self.rho = cfg.slack_penalty * wmax if cfg.slack_penalty > 0 else _HARD_PENALTY * wmax
+        self.rho_q = wmax
+        """Quadratic weight on the slacks (cost 0.5 rho_q s^2): it makes the QP strictly convex, as
+        an active-set method needs; the penalty stays exact (a slack is zero whenever the
+        constraint's multiplier is below rho)."""
 
         # ---- cost P (constant)
         P = sp.lil_matrix((self.nz, self.nz))
@@ -132,6 +153,8 @@ class MPCProblem:
             for i in range(3):
                 P[self.ip(k) + i, self.ip(k) + i] = 2 * cfg.q_pos
                 P[self.iv(k) + i, self.iv(k) + i] = 2 * cfg.q_vel
+        for j in range(self.ns if cfg.slack_penalty > 0 else 0):  # hard: s = 0 at the optimum anyway, and
+            P[nu + nx + j, nu + nx + j] = self.rho_q                 # Clarabel is more accurate without it
         for i in range(3):
             a, b = self.ip(N) + i, self.iv(N) + i
             P[a, a] = 2 * self.Pf[0, 0]
@@ -194,15 +217,7 @@ class MPCProblem:
         self._csc_of_triplet = order.data.astype(np.int64) - 1  # CSC slot m holds triplet number [m]
         self._triplet_vals = np.asarray(vals, dtype=float)
         self.A = A
-        self.cones = [clarabel.ZeroConeT(self.n_eq), clarabel.NonnegativeConeT(self.m - self.n_eq)]
-        st = clarabel.DefaultSettings()
-        st.verbose = False
-        st.presolve_enable = False
-        st.input_sparse_dropzeros = False
-        st.max_iter = 100
-        self.settings = st
-        self._solver = None
-        self._clarabel = clarabel
+        self._clarabel_setup()
         self._fpos = np.array([p for p, _, _, _ in self.force_pos])
         self._fsign = np.array([s for _, s, _, _ in self.force_pos])
         self._fi = np.array([i for _, _, i, _ in self.force_pos])
@@ -223,10 +238,49 @@ class MPCProblem:
             + self.Pf[0, 1] * (np.outer(sp_N, sv_N) + np.outer(sv_N, sp_N))
         self._Qp, self._Qv = Qp, Qv
         self._H_cho = scipy.linalg.cho_factor(H)
+        # condensed QP for DAQP, variables w = [s (ns), u_0..u_{N-1} (3N, u_k at ns + 3k)]:
+        # 0.5 w' Hc w + fc' w with Hc = 2 H (x) I3 on u and rho_q on s
+        Hc = np.zeros((self.ns + nu, self.ns + nu))
+        Hc[self.ns:, self.ns:] = 2 * np.kron(H, np.eye(3))
+        Hc[: self.ns, : self.ns] = self.rho_q * np.eye(self.ns)
+        self._Hc = Hc
+        # constraint rows: force (3N: A_f u_k, two-sided), then avoidance (ns N: n_jk' p_k + s_j >= ...)
+        self._Ac = np.zeros((nu + self.ns * N, self.ns + nu))
+        for j in range(self.ns):
+            self._Ac[nu + j * N: nu + (j + 1) * N, j] = 1.0
+        self._bu = np.full(self.ns + nu + self.ns * N, 1e30)
+        self._bl = np.full(self.ns + nu + self.ns * N, -1e30)
+        self._bl[: self.ns] = 0.0   # simple bounds s >= 0
+        self._daqp = None
         self._kh = h * np.arange(1, N + 1)
         # index arrays for the vectorised q and b
         self._ip = np.array([self.ip(k) for k in range(1, N)])
         self._iv = np.array([self.iv(k) for k in range(1, N)])
+
+    def iu(self, k):
+        """Index of u_k (k = 0..N-1) in the sparse variable vector."""
+        return 3 * k
+
+    def ip(self, k):
+        """Index of p_k (k = 1..N)."""
+        return 3 * self.N + 6 * (k - 1)
+
+    def iv(self, k):
+        """Index of v_k (k = 1..N)."""
+        return 3 * self.N + 6 * (k - 1) + 3
+
+    def _clarabel_setup(self):
+        import clarabel
+
+        self.cones = [clarabel.ZeroConeT(self.n_eq), clarabel.NonnegativeConeT(self.m - self.n_eq)]
+        st = clarabel.DefaultSettings()
+        st.verbose = False
+        st.presolve_enable = False
+        st.input_sparse_dropzeros = False
+        st.max_iter = 100
+        self.settings = st
+        self._clarabel = clarabel
+        self._solver = None
 
     # ------------------------------------------------------------------ data
     def data(self, p0, v0, pr, vr, ar, A_f, b_f, tau_hi, normals, centres, dists):
@@ -258,14 +312,16 @@ class MPCProblem:
         cfg, N = self.cfg, self.N
         p_free = p0 + np.outer(self._kh, v0)       # positions with u = 0
         v_free = np.broadcast_to(v0, (N, 3))
-        ep = p_free - pr
-        ev = v_free - vr
-        g = self.Sp.T @ (self._Qp[:, None] * ep) + self.Sv.T @ (self._Qv[:, None] * ev) - cfg.r_acc * ar
-        eN = np.stack([ep[-1], ev[-1]])            # (2, 3) terminal error with u = 0
-        tN = self.Pf @ eN
-        g += np.outer(self.Sp[-1], tN[0]) + np.outer(self.Sv[-1], tN[1])
+        g = self._gradient(p_free - pr, v_free - vr, ar)
         u = -scipy.linalg.cho_solve(self._H_cho, g)
         return u, p_free + self.Sp @ u, v_free + self.Sv @ u
+
+    def _gradient(self, ep, ev, ar):
+        """g (N, 3) of the condensed cost u' H u + 2 g' u (per axis), from the errors with u = 0."""
+        g = self.Sp.T @ (self._Qp[:, None] * ep) + self.Sv.T @ (self._Qv[:, None] * ev) - self.cfg.r_acc * ar
+        tN = self.Pf @ np.stack([ep[-1], ev[-1]])  # (2, 3): terminal weight times the terminal error
+        g += np.outer(self.Sp[-1], tN[0]) + np.outer(self.Sv[-1], tN[1])
+        return g
 
     def feasible(self, u, p, A_f, b_f, tau_hi, normals, centres, dists, tol=1e-9) -> bool:
         """Whether (u, p, s = 0) satisfies every inequality."""
@@ -287,6 +343,59 @@ class MPCProblem:
         sol = self._solver.solve()
         dt = time.perf_counter() - t0
         return np.asarray(sol.x), str(sol.status), int(sol.iterations), dt
+
+    def solve_daqp(self, p0, v0, pr, vr, ar, A_f, b_f, tau_hi, normals, centres, dists):
+        """The condensed QP by DAQP (warm started from the last working set). Returns
+        (u (N,3), p (N,3), v (N,3), s (ns,), status string, iterations, solve seconds); the time
+        covers building the condensed data and the solve."""
+        import daqp
+
+        t0 = time.perf_counter()
+        N, ns, nu = self.N, self.ns, 3 * self.N
+        p0, v0 = np.asarray(p0, float), np.asarray(v0, float)
+        p_free = p0 + np.outer(self._kh, v0)
+        v_free = np.broadcast_to(v0, (N, 3))
+        g = self._gradient(p_free - pr, v_free - vr, ar)
+        f = np.empty(ns + nu)
+        f[:ns] = self.rho
+        f[ns:] = 2 * g.reshape(-1)
+        A = self._Ac
+        for k in range(N):
+            A[3 * k: 3 * k + 3, ns + 3 * k: ns + 3 * k + 3] = A_f
+        if ns:
+            # n_jk' p_k = n_jk' p_free_k + sum_l Sp[k, l] n_jk' u_l
+            A[nu:, ns:] = np.einsum("jki,kl->jkli", normals, self.Sp).reshape(ns * N, nu)
+            lo = dists[:, None] + np.einsum("jki,jki->jk", normals, centres - p_free)
+        bu, bl = self._bu, self._bl
+        bu[ns: ns + nu] = np.tile(tau_hi - b_f, N)
+        bl[ns: ns + nu] = np.tile(-tau_hi - b_f, N)
+        if ns:
+            bl[ns + nu:] = lo.reshape(-1)
+        if self._daqp is None:
+            self._daqp = daqp.Model()
+            flag, _ = self._daqp.setup(self._Hc, f, A, bu, bl)
+            if flag < 0:
+                raise RuntimeError(f"DAQP setup failed (exit flag {flag})")
+        else:
+            self._daqp.update(f=f, A=A, bupper=bu, blower=bl)
+        x, _, flag, info = self._daqp.solve()
+        secs = time.perf_counter() - t0
+        x = np.asarray(x)
+        u = x[ns:].reshape(N, 3)
+        status = _DAQP_STATUS.get(int(flag), f"DAQP exit flag {int(flag)}")
+        if flag < 1:
+            self._daqp = None  # start the next solve from an empty working set
+        return u, p_free + self.Sp @ u, v_free + self.Sv @ u, x[:ns], status, int(info["iterations"]), secs
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_solver"] = state["_daqp"] = None  # solver workspaces are rebuilt on the next solve
+        state["cones"] = state["settings"] = state["_clarabel"] = None
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._clarabel_setup()
 
     def hard_constraints(self) -> bool:
         return self.cfg.slack_penalty <= 0
@@ -318,7 +427,7 @@ class MPCProblem:
         for i in range(3):
             cost += cp.sum_squares(Lf.T @ cp.hstack([p[-1, i] - par["pr"][-1, i], v[-1, i] - par["vr"][-1, i]]))
         if ns:
-            cost += (self.rho if cfg.slack_penalty > 0 else 0.0) * cp.sum(s)
+            cost += (self.rho if cfg.slack_penalty > 0 else 0.0) * cp.sum(s) + 0.5 * self.rho_q * cp.sum_squares(s)
             if cfg.slack_penalty <= 0:
                 cons += [s == 0]
         return cp.Problem(cp.Minimize(cost), cons), par, {"u": u, "p": p, "v": v, "s": s}
@@ -336,6 +445,9 @@ class MPCController(Controller):
         self.problem = MPCProblem(cfg)
         self.estimator = RBFNNEstimator(estimator) if (estimator is not None and cfg.use_estimator) else None
         self.fallback = fallback
+        self.heading = HeadingLaw(model, cfg.heading_wn, 1.0, cfg.heading_observer_wn)
+        if fallback is not None:
+            fallback.heading = self.heading  # one yaw observer, fed every step by whichever computes
         self.preview_dt = scenario.observation.preview_dt
         self.radius = scenario.vehicle.radius
         self.times = cfg.step * np.arange(1, cfg.horizon + 1)
@@ -349,11 +461,13 @@ class MPCController(Controller):
             self.estimator.reset()
         if self.fallback is not None:
             self.fallback.reset(rng)
+        self.heading.reset()
         self._t = 0.0
         self._plan = None  # (time made, positions (N+1, 3), velocities)
         self._xc = None
         self.fallbacks = 0
         self.shortcuts = 0
+        self.solver_retries = 0
         self._fallback_active = False
 
     def observe(self, f, dt):
@@ -376,7 +490,7 @@ class MPCController(Controller):
                 self._xc = self._r + self._rv * dt + e_new
                 self._xcd = self._rv + ed_new
             self._r, self._rv = d.p.copy(), d.v.copy()
-        info = {}
+        info = {"yaw_estimate": self.heading.observe(f, dt)}
         if self._fallback_active and self.fallback is not None:
             self.fallback.observe(f, dt)
         if self.estimator is not None:
@@ -460,13 +574,20 @@ class MPCController(Controller):
                 self.shortcuts += 1
                 return (u, np.vstack([p0, p]), np.vstack([v0, v]), "Solved (unconstrained optimum feasible)", 0, secs,
                         (A_f, b_f), np.zeros(prob.ns))
-        q, b, Av = prob.data(p0, v0, pr, vr, ar, A_f, b_f, self.tau_hi, normals, centres, dists)
-        z, status, iters, secs = prob.solve(q, b, Av)
+        data = (p0, v0, pr, vr, ar, A_f, b_f, self.tau_hi, normals, centres, dists)
+        secs = 0.0
+        if self.cfg.qp_solver == "daqp":
+            u, p, v, s, status, iters, secs = prob.solve_daqp(*data)
+            if status.startswith("Solved") and np.all(np.isfinite(u)):
+                return u, np.vstack([p0, p]), np.vstack([v0, v]), status, iters, secs, (A_f, b_f), s
+            self.solver_retries += 1  # DAQP failed: the same QP by Clarabel
+        q, b, Av = prob.data(*data)
+        z, status, iters, secs2 = prob.solve(q, b, Av)
         u = z[: 3 * N].reshape(N, 3)
         x = z[3 * N: 9 * N].reshape(N, 6)
         pp = np.vstack([p0, x[:, :3]])
         pv = np.vstack([v0, x[:, 3:]])
-        return u, pp, pv, status, iters, secs, (A_f, b_f), z[9 * N:]
+        return u, pp, pv, status, iters, secs + secs2, (A_f, b_f), z[9 * N:]
 
     def compute(self, f):
         cfg = self.cfg
@@ -480,7 +601,8 @@ class MPCController(Controller):
             status, iters, secs, ok = f"error: {type(e).__name__}: {e}", 0, 0.0, False
         d = desired_motion(f)
         V = 0.5 * float(np.sum((np.asarray(f["pos"], float) - d.p) ** 2) + np.sum((np.asarray(f["vel_ned"], float) - d.v) ** 2))
-        info = {"solver_status": status, "solve_time": secs, "iterations": iters, "V": V}
+        info = {"solver_status": status, "solve_time": secs, "iterations": iters, "V": V,
+                "solver_retries": self.solver_retries}
         if not ok:
             self.fallbacks += 1
             if self.fallback is not None:
@@ -496,7 +618,7 @@ class MPCController(Controller):
             return cmd, info
         self._fallback_active = False  # the backstepping law runs only while the MPC is failing
         tau = A_f @ u[0] + b_f
-        n_yaw = heading_command(self.model, float(f["euler"][2]), float(f["nu"][5]), d.psi, d.r, cfg.heading_wn)
+        n_yaw = self.heading.command(float(f["euler"][2]), float(f["nu"][5]), d.psi, d.r)
         cmd = self.model.command(tau, n_yaw)
         self._plan = (self._t, pp, pv)
         info.update({"fallback": False, "fallbacks": self.fallbacks, "command_raw": cmd.copy(),
@@ -504,5 +626,6 @@ class MPCController(Controller):
         return cmd, info
 
     def commit(self, f, command, triggered) -> None:
+        self.heading.commit(command)
         if self.estimator is not None:
             self.model.track_estimate(self.estimator, f, command, self._dt)

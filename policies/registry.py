@@ -34,6 +34,10 @@ __all__ = ["make_team", "list_methods", "METHODS", "TUNED_DIR", "load_tuned"]
 
 TUNED_DIR = Path(__file__).with_name("tuned")
 
+SAFETY_RATE = 1.0
+"""Barrier rate (1/s) of the safety event every event-triggered rule carries, and of the
+backstepping laws' safety filter (``apf.barrier_rate`` defaults to the same)."""
+
 
 def load_tuned(name: str) -> dict[str, Any]:
     """The tuned parameters of a method (empty when none are stored)."""
@@ -65,9 +69,12 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
     model = NominalModel(scenario.vehicle)
     apf = APF(**{"vehicle_radius": scenario.vehicle.radius, **{k[4:]: v for k, v in P.items() if k.startswith("apf.")}})
 
-    def take(prefix, cls):
+    def take(prefix, cls, **defaults):
         keys = {k[len(prefix):]: v for k, v in P.items() if k.startswith(prefix)}
-        return cls(**keys)
+        return cls(**{**defaults, **keys})
+
+    # every event-triggered rule also fires on the obstacle barrier condition (triggers._Timed)
+    safety = {"safety_rate": SAFETY_RATE, "radius": scenario.vehicle.radius}
 
     if name == "pd":
         return _team(scenario, layout, lambda: (PDController(model, **{k[3:]: v for k, v in P.items() if k.startswith("pd.")}), Periodic(1)))
@@ -81,9 +88,9 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
         gains = take("bs.", BacksteppingGains)
         est = take("nn.", RBFConfig) if name == "rbfnn" else None
         if name == "backstepping":
-            rule = lambda: StaticETM(sigma=0.0, **{"eps": 0.05, **{k[4:]: v for k, v in P.items() if k.startswith("etm.")}})
+            rule = lambda: take("etm.", StaticETM, sigma=0.0, eps=0.05, **safety)
         else:
-            rule = lambda: take("etm.", StaticETM)
+            rule = lambda: take("etm.", StaticETM, **safety)
         return _team(scenario, layout, lambda: (BacksteppingController(model, gains, est, apf), rule()))
     if name in ("etm_mpc", "etm_mpc_dynamic", "mpc"):
         from .mpc import MPCConfig, MPCController
@@ -97,9 +104,9 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
             if name == "mpc":
                 return ctrl, Periodic(1)
             if name == "etm_mpc_dynamic":
-                return ctrl, take("etm.", DynamicETM)
-            return ctrl, PredictionErrorETM(model, horizon=cfg.horizon * cfg.step,
-                                            **{k[4:]: v for k, v in P.items() if k.startswith("etm.")})
+                return ctrl, take("etm.", DynamicETM, **safety)
+            return ctrl, PredictionErrorETM(model, **{"horizon": cfg.horizon * cfg.step, "heading_wn": cfg.heading_wn,
+                                                      **safety, **{k[4:]: v for k, v in P.items() if k.startswith("etm.")}})
         return _team(scenario, layout, make)
     raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
 

@@ -19,7 +19,7 @@ import numpy as np
 from .base import TriggerRule
 from .common import NominalModel, desired_motion, rotation
 
-__all__ = ["Periodic", "StaticETM", "DynamicETM", "PredictionErrorETM", "error_state"]
+__all__ = ["Periodic", "StaticETM", "DynamicETM", "PredictionErrorETM", "error_state", "barrier_violated"]
 
 
 def error_state(f: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -31,14 +31,39 @@ def error_state(f: Mapping[str, np.ndarray]) -> np.ndarray:
                            [e_psi, float(f["nu"][5]) - d.r]])
 
 
-class _Timed(TriggerRule):
-    """Shared bookkeeping: first-step trigger, minimum and maximum inter-event times."""
+def barrier_violated(f: Mapping[str, np.ndarray], radius: float, rate: float, margin: float) -> bool:
+    """Whether the agent closes on an obstacle in its observation faster than the first-order
+    barrier condition allows: h_dot < -rate h, with h the surface clearance minus ``margin`` and
+    h_dot the measured velocity along the obstacle's outward normal."""
+    valid = np.flatnonzero(f["obs_valid"] > 0.5)
+    if valid.size == 0:
+        return False
+    rel = np.asarray(f["obs_rel"][valid], float)          # centre - own (cylinders: horizontal)
+    dist = np.linalg.norm(rel, axis=-1)
+    h = np.asarray(f["obs_distance"][valid], float) - radius - margin
+    h_dot = -(rel @ np.asarray(f["vel_ned"], float)) / np.maximum(dist, 1e-9)
+    return bool(np.any(h_dot < -rate * h))
 
-    def __init__(self, min_interval: float = 0.0, max_interval: float = math.inf):
+
+class _Timed(TriggerRule):
+    """Shared bookkeeping: first-step trigger, minimum and maximum inter-event times, and the
+    safety event.
+
+    The safety event (``safety_rate > 0``) fires whenever the held command lets the vehicle close on
+    an obstacle faster than the barrier condition h_dot >= -safety_rate h allows
+    (:func:`barrier_violated`): a rule that watches the tracking error alone holds a command while
+    the vehicle drifts into an obstacle (measured: detm on ``obstacles`` held one for 1.2 s up to the
+    collision). Every rule of the registry's methods has it, with the same rate and margin."""
+
+    def __init__(self, min_interval: float = 0.0, max_interval: float = math.inf, safety_rate: float = 0.0,
+                 safety_margin: float = 0.2, radius: float = 0.4):
         if not (min_interval >= 0 and max_interval > 0 and max_interval >= min_interval):
             raise ValueError(f"{type(self).__name__}: need 0 <= min_interval <= max_interval, "
                              f"got {min_interval}, {max_interval}")
+        if safety_rate < 0 or safety_margin < 0 or radius < 0:
+            raise ValueError(f"{type(self).__name__}: need safety_rate, safety_margin, radius >= 0")
         self.min_interval, self.max_interval = float(min_interval), float(max_interval)
+        self.safety_rate, self.safety_margin, self.radius = float(safety_rate), float(safety_margin), float(radius)
 
     def reset(self) -> None:
         self._since = math.inf
@@ -52,6 +77,9 @@ class _Timed(TriggerRule):
             self._tick(f, dt, info)
             return False
         if self._since + 1e-9 >= self.max_interval:
+            return True
+        if self.safety_rate > 0 and barrier_violated(f, self.radius, self.safety_rate, self.safety_margin):
+            self._tick(f, dt, info)
             return True
         return self._event(f, dt, info)
 
@@ -90,8 +118,9 @@ class StaticETM(_Timed):
     """Relative-threshold static rule: trigger when ||e|| >= sigma ||z|| + eps (sigma = 0: a
     fixed-threshold rule). Distributed: each agent decides from its own observation only."""
 
-    def __init__(self, sigma: float = 0.1, eps: float = 0.02, min_interval: float = 0.0, max_interval: float = 1.0):
-        super().__init__(min_interval, max_interval)
+    def __init__(self, sigma: float = 0.1, eps: float = 0.02, min_interval: float = 0.0, max_interval: float = 1.0,
+                 **safety):
+        super().__init__(min_interval, max_interval, **safety)
         if sigma < 0 or eps < 0 or (sigma == 0 and eps == 0):
             raise ValueError(f"StaticETM: need sigma, eps >= 0, not both 0; got {sigma}, {eps}")
         self.sigma, self.eps = float(sigma), float(eps)
@@ -117,8 +146,8 @@ class DynamicETM(_Timed):
     absolute floor eps^2 keeps the rule from firing on measurement noise at the origin."""
 
     def __init__(self, sigma: float = 0.1, lam: float = 1.0, theta: float = 1.0, eta0: float = 0.01,
-                 eps: float = 0.01, min_interval: float = 0.0, max_interval: float = 1.0):
-        super().__init__(min_interval, max_interval)
+                 eps: float = 0.01, min_interval: float = 0.0, max_interval: float = 1.0, **safety):
+        super().__init__(min_interval, max_interval, **safety)
         if sigma <= 0 or lam <= 0 or theta <= 0 or eta0 < 0 or eps < 0:
             raise ValueError(f"DynamicETM: need sigma, lam, theta > 0 and eta0, eps >= 0; got {sigma}, {lam}, {theta}, {eta0}, {eps}")
         self.sigma, self.lam, self.theta, self.eta0, self.eps = map(float, (sigma, lam, theta, eta0, eps))
@@ -153,22 +182,28 @@ class PredictionErrorETM(_Timed):
     under the held command since the last trigger by more than ``delta`` (a disturbance or model
     error acts), when that prediction leaves the MPC's own plan by more than ``delta`` (the plan no
     longer wants the held command: the MPC does not model the hold, so this is what re-solves on
-    schedule), or when the plan's horizon is used up. The prediction runs the nominal 6-DOF model
-    (the controller's estimate of the unknown term added as a body-frame force) with the same RK4
-    kernel as the env. Distances: sqrt(|dp|^2 + w_v |dv|^2 + w_psi dpsi^2)."""
+    schedule; the plan's heading is the desired heading at the trigger advanced at the desired
+    rate, so a held yaw moment that turns the vehicle away re-solves), or when the plan's horizon is
+    used up. The prediction runs the nominal 6-DOF model (the controller's estimate of the unknown
+    translational term added as a body-frame force; not the heading law's yaw estimate, which is
+    taken against the yaw axis alone and holds the 6-DOF coupling this model already has) with the
+    same RK4 kernel as the env. Distances: sqrt(|dp|^2 + w_v |dv|^2 + w_psi dpsi^2)."""
 
     def __init__(self, model: NominalModel, delta: float = 0.05, horizon: float = 4.0,
                  min_interval: float = 0.0, max_interval: float = math.inf, velocity_weight: float = 0.5,
-                 heading_weight: float = 1.0):
-        super().__init__(min_interval, min(max_interval, horizon))
-        if delta <= 0 or horizon <= 0:
-            raise ValueError(f"PredictionErrorETM: need delta > 0 and horizon > 0, got {delta}, {horizon}")
+                 heading_weight: float = 1.0, heading_wn: float = 4.0, residual_filter: float = 0.1, **safety):
+        super().__init__(min_interval, min(max_interval, horizon), **safety)
+        if delta <= 0 or horizon <= 0 or residual_filter < 0:
+            raise ValueError(f"PredictionErrorETM: need delta > 0, horizon > 0, residual_filter >= 0; "
+                             f"got {delta}, {horizon}, {residual_filter}")
         self.model, self.delta, self.horizon = model, float(delta), float(horizon)
-        self.vw, self.hw = float(velocity_weight), float(heading_weight)
+        self.residual_filter = float(residual_filter)
+        self.vw, self.hw, self.heading_wn = float(velocity_weight), float(heading_weight), float(heading_wn)
 
     def reset(self) -> None:
         super().reset()
         self._x_pred = None
+        self._res = np.zeros(7)
         self._tau = np.zeros(6)
         self._td = np.zeros(6)
         self._plan = None
@@ -179,38 +214,84 @@ class PredictionErrorETM(_Timed):
 
     def _tick(self, f, dt, info) -> None:
         self._advance(dt)
+        if self._x_pred is not None:
+            self._filter(f, dt)
 
-    def _distance(self, p, v, psi, xp) -> float:
-        dp = p - xp[:3]
-        dv = v - rotation(xp[3], xp[4], xp[5]) @ xp[6:9]
-        dpsi = (psi - xp[5] + math.pi) % (2 * math.pi) - math.pi
+    def _residual(self, f) -> np.ndarray:
+        """Measured minus predicted (dp, dv, dpsi), (7,)."""
+        xp = self._x_pred
+        dp = np.asarray(f["pos"], float) - xp[:3]
+        dv = np.asarray(f["vel_ned"], float) - rotation(xp[3], xp[4], xp[5]) @ xp[6:9]
+        dpsi = (float(f["euler"][2]) - xp[5] + math.pi) % (2 * math.pi) - math.pi
+        return np.concatenate([dp, dv, [dpsi]])
+
+    def _norm(self, res) -> float:
+        dp, dv, dpsi = res[:3], res[3:6], res[6]
         return math.sqrt(float(dp @ dp) + self.vw * float(dv @ dv) + self.hw * dpsi * dpsi)
 
-    def prediction_error(self, f) -> float:
-        """Measured state against the held-command prediction."""
-        return self._distance(np.asarray(f["pos"], float), np.asarray(f["vel_ned"], float), float(f["euler"][2]), self._x_pred)
+    def _filter(self, f, dt) -> None:
+        """Exponentially weighted residual (time constant ``residual_filter``): white sensor noise
+        is averaged over ~2 tau / dt samples (tau = 0.1 s, dt = 0.02 s: its std falls 3x) while a
+        drift passes with a lag tau, so the rule fires on disturbances and model error rather than
+        on measurement noise (residual evaluation as in fault detection: Gertler 1998, "Fault
+        Detection and Diagnosis in Engineering Systems", ch. 2)."""
+        res = self._residual(f)
+        if self.residual_filter <= 0:
+            self._res = res
+        else:
+            a = min(1.0, dt / self.residual_filter)
+            self._res = self._res + a * (res - self._res)
+
+    def prediction_error(self, f=None) -> float:
+        """Measured state against the held-command prediction (the filtered residual)."""
+        return self._norm(self._res)
 
     def plan_deviation(self) -> float:
-        """Held-command prediction against the MPC's planned positions (0 without a plan)."""
-        if self._plan is None:
+        """Held-command prediction against the plan: the MPC's planned positions (when it made
+        one) and the heading the heading law plans, psi_d(t_k) + r_d (t - t_k) plus the heading
+        error decaying as the law's critically damped response at ``heading_wn``."""
+        if self._x_pred is None:
             return 0.0
-        times, pos = self._plan
-        p = np.array([np.interp(self._since, times, pos[:, i]) for i in range(3)])
-        d = self._x_pred[:3] - p
-        return math.sqrt(float(d @ d))
+        tau = self._since
+        e0, ed0, wn = self._e_psi0, self._ed_psi0, self.heading_wn
+        e_plan = (e0 + (ed0 + wn * e0) * tau) * math.exp(-wn * tau)  # the heading law's own response
+        psi_plan = self._psi_plan + self._r_plan * tau + e_plan
+        dpsi = (self._x_pred[5] - psi_plan + math.pi) % (2 * math.pi) - math.pi
+        d2 = self.hw * dpsi * dpsi
+        if self._plan is not None:
+            times, pos = self._plan
+            p = np.array([np.interp(self._since, times, pos[:, i]) for i in range(3)])
+            d = self._x_pred[:3] - p
+            d2 += float(d @ d)
+        return math.sqrt(d2)
 
     def _event(self, f, dt, info) -> bool:
         self._advance(dt)
-        return self.prediction_error(f) > self.delta or self.plan_deviation() > self.delta
+        self._filter(f, dt)
+        return self.prediction_error() > self.delta or self.plan_deviation() > self.delta
 
     def _on_trigger(self, f, command, info) -> None:
-        self._x_pred = NominalModel.state(f)
+        x = NominalModel.state(f)
+        if self._x_pred is not None and self.residual_filter > 0:
+            # restart the prediction from the old one moved by the filtered residual, not from the
+            # raw measurement: a noisy start would stay in every later residual as an offset
+            xp, res = self._x_pred, self._res
+            x[:3] = xp[:3] + res[:3]
+            x[5] = xp[5] + res[6]
+            v_ned = rotation(xp[3], xp[4], xp[5]) @ xp[6:9] + res[3:6]
+            x[6:9] = rotation(x[3], x[4], x[5]).T @ v_ned
+        self._x_pred = x
+        self._res = np.zeros(7)
         self._tau = self.model.tau6(command)
         est = info.get("estimate")
         self._td = np.zeros(6)
         if est is not None:
             R = rotation(*[float(a) for a in f["euler"]])
             self._td[:3] = self.model.m * (R.T @ np.asarray(est, float))
+        d = desired_motion(f)
+        self._psi_plan, self._r_plan = d.psi, d.r
+        self._e_psi0 = (float(f["euler"][2]) - d.psi + math.pi) % (2 * math.pi) - math.pi
+        self._ed_psi0 = float(f["nu"][5]) - d.r
         plan = info.get("plan_pos")
         if plan is not None:
             plan = np.asarray(plan, float)

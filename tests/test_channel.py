@@ -14,6 +14,7 @@ from auv_marl.channel import (
     PKT_ACC,
     PKT_POS,
     PKT_PSI,
+    PKT_R,
     PKT_SENDER,
     PKT_STAMP,
     PKT_VEL,
@@ -80,28 +81,31 @@ def test_make_packets_layout() -> None:
     vel = pos + 100.0
     acc = pos + 200.0
     psi = np.array([0.1, 0.2, 0.3])
-    p = make_packets(ids, pos, vel, acc, psi, 1.25)
-    assert p.shape == (n, PACKET_SIZE) and PACKET_SIZE == 12 and p.dtype == np.float64
+    r = np.array([-0.05, 0.0, 0.07])
+    p = make_packets(ids, pos, vel, acc, psi, 1.25, r=r)
+    assert p.shape == (n, PACKET_SIZE) and PACKET_SIZE == 13 and p.dtype == np.float64
     np.testing.assert_array_equal(p[:, PKT_SENDER], ids)
     np.testing.assert_array_equal(p[:, PKT_POS], pos)
     np.testing.assert_array_equal(p[:, PKT_VEL], vel)
     np.testing.assert_array_equal(p[:, PKT_ACC], acc)
     np.testing.assert_array_equal(p[:, PKT_PSI], psi)
+    np.testing.assert_array_equal(p[:, PKT_R], r)
     np.testing.assert_array_equal(p[:, PKT_STAMP], 1.25)
+    np.testing.assert_array_equal(make_packets(ids, pos, vel, acc, psi, 1.25)[:, PKT_R], 0.0)
     # The named fields tile the packet exactly once.
     cover = np.zeros(PACKET_SIZE, dtype=int)
-    for f in (PKT_SENDER, PKT_POS, PKT_VEL, PKT_ACC, PKT_PSI, PKT_STAMP):
+    for f in (PKT_SENDER, PKT_POS, PKT_VEL, PKT_ACC, PKT_PSI, PKT_R, PKT_STAMP):
         cover[f] += 1
     np.testing.assert_array_equal(cover, 1)
 
 
-@pytest.mark.parametrize("bad", ["pos", "vel", "acc", "psi"])
+@pytest.mark.parametrize("bad", ["pos", "vel", "acc", "psi", "r"])
 def test_make_packets_bad_shape_names_field(bad: str) -> None:
     args = dict(
         ids=np.arange(2), pos=np.zeros((2, 3)), vel=np.zeros((2, 3)),
         acc=np.zeros((2, 3)), psi=np.zeros(2), stamp=0.0,
     )
-    args[bad] = np.zeros((3, 3)) if bad != "psi" else np.zeros(3)
+    args[bad] = np.zeros(3) if bad in ("psi", "r") else np.zeros((3, 3))
     with pytest.raises(ValueError, match=bad):
         make_packets(**args)
 

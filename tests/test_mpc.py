@@ -171,6 +171,81 @@ def test_direct_clarabel_path_equals_the_cvxpy_formulation(cfg):
     assert seen["feasible"] >= 2 and seen["binding"] >= 4, seen
 
 
+def _daqp_solve(prob: MPCProblem, data):
+    u, p, v, s, status, iters, secs = prob.solve_daqp(*data)
+    assert status.startswith("Solved"), status
+    return u, p, v, s
+
+
+@pytest.mark.parametrize("cfg", [
+    MPCConfig(), MPCConfig(slack_penalty=0.0), MPCConfig(n_obstacles=0, n_neighbours=0), MPCConfig(horizon=5, step=0.5),
+], ids=["soft", "hard", "no-slots", "short"])
+def test_condensed_daqp_path_equals_the_cvxpy_formulation(cfg):
+    """The condensed QP (states eliminated) solved by DAQP, warm started across the data sets of one
+    instance, gives the cvxpy statement's u, p, v, and the slacks (which bind in the obstacle cases
+    of the soft problem only if the penalty is not exact)."""
+    prob = MPCProblem(cfg)
+    cvx = prob.cvxpy_problem()
+    rng = np.random.default_rng(42)
+    binding = 0
+    for kind in ["free", "force", "obstacle", "random", "free", "force", "obstacle", "random"]:
+        data = _case(rng, kind, cfg)
+        u1, p1, v1, s1 = _daqp_solve(prob, data)
+        u2, p2, v2 = _cvxpy_solve(cvx, data, cfg)
+        np.testing.assert_allclose(u1, u2, rtol=1e-4, atol=1e-4, err_msg=kind)
+        np.testing.assert_allclose(p1, p2, rtol=1e-4, atol=1e-4, err_msg=kind)
+        np.testing.assert_allclose(v1, v2, rtol=1e-4, atol=1e-4, err_msg=kind)
+        assert np.all(s1 >= -1e-9) and (cfg.slack_penalty > 0 or np.all(s1 < 1e-6))
+        p0, v0, pr, vr, ar, A_f, b_f, tau_hi, normals, centres, dists = data
+        assert np.all(np.abs(u1 @ A_f.T + b_f) <= tau_hi + 1e-6)
+        lhs = np.einsum("jki,ki->jk", normals, p1) - np.einsum("jki,jki->jk", normals, centres)
+        assert np.all(lhs + s1[:, None] >= dists[:, None] - 1e-6)
+        uu, pu, _ = prob.unconstrained(p0, v0, pr, vr, ar)
+        binding += not prob.feasible(uu, pu, A_f, b_f, tau_hi, normals, centres, dists)
+    assert binding >= 4
+
+
+def test_daqp_failure_is_retried_by_clarabel():
+    """A DAQP failure is not a fallback: the same QP goes to Clarabel, and the step keeps the MPC's
+    command (counted in solver_retries)."""
+    sc = _inside_obstacle_scenario()
+    env = FormationEnv(sc)
+    team = build("mpc", sc, env.layout, load_tuned("mpc"))
+    ctrl = team.policies["auv_0"].controller
+    ctrl.shortcut = False
+    assert ctrl.cfg.qp_solver == "daqp"
+    N = ctrl.problem.N
+
+    def failing(*data):
+        u = np.zeros((N, 3))
+        return u, u, u, np.zeros(ctrl.problem.ns), "MaxIterations", 1000, 0.01
+
+    ctrl.problem.solve_daqp = failing
+    obs, _ = env.reset(seed=SEED)
+    team.reset(SEED)
+    for k in range(3):
+        actions = team.act(obs)
+        info = team.infos["auv_0"]
+        assert info["fallback"] is False and info["solver_status"].startswith("Solved"), info["solver_status"]
+        obs, *_ = env.step(actions)
+    assert ctrl.solver_retries >= 3 and ctrl.fallbacks == 0
+
+
+def test_a_used_problem_pickles_and_solves_the_same_after():
+    """Solver workspaces (Clarabel's, DAQP's) are dropped on pickling and rebuilt at the next solve:
+    a team can be sent to a worker process mid-run."""
+    import pickle
+
+    cfg = MPCConfig()
+    prob = MPCProblem(cfg)
+    rng = np.random.default_rng(9)
+    first, second = _case(rng, "obstacle", cfg), _case(rng, "random", cfg)
+    _daqp_solve(prob, first), _direct_solve(prob, first)
+    copy = pickle.loads(pickle.dumps(prob))
+    for solve in (_daqp_solve, _direct_solve):
+        np.testing.assert_allclose(solve(copy, second)[0], solve(prob, second)[0], atol=1e-6)
+
+
 def test_a_fresh_problem_and_an_updated_one_agree():
     """The data-update path (values of A under the fixed pattern, q, b) solves the new problem,
     not a mix with the old one (agreement to the solver's tolerance; the update keeps the first
@@ -339,7 +414,7 @@ def test_solver_failure_falls_back_without_raising(failure, with_fallback):
     ctrl = team.policies["auv_0"].controller
     if not with_fallback:
         ctrl.fallback = None
-    ctrl.shortcut = False  # force the Clarabel path
+    ctrl.shortcut = False  # force the QP path (DAQP, then Clarabel: both broken here)
 
     def broken(q, b, A):
         if failure == "raise":
@@ -347,7 +422,15 @@ def test_solver_failure_falls_back_without_raising(failure, with_fallback):
         z = np.full(ctrl.problem.nz, np.nan if failure == "nan" else 0.0)
         return z, ("Solved" if failure == "nan" else "MaxIterations"), 100, 0.01
 
+    def broken_daqp(*data):
+        if failure == "raise":
+            raise RuntimeError("solver exploded")
+        N = ctrl.problem.N
+        u = np.full((N, 3), np.nan if failure == "nan" else 0.0)
+        return u, u, u, np.zeros(ctrl.problem.ns), ("Solved" if failure == "nan" else "MaxIterations"), 100, 0.01
+
     ctrl.problem.solve = broken
+    ctrl.problem.solve_daqp = broken_daqp
     obs, _ = env.reset(seed=SEED)
     team.reset(SEED)
     for k in range(3):

@@ -38,23 +38,19 @@ SEED = 0
 #: the six methods the issue asks about (etm_mpc_dynamic is a variant, not covered here)
 SIX = ("pd", "backstepping", "detm", "rbfnn", "mpc", "etm_mpc")
 
-ETM_MPC_YAW_HOLD = (
-    "etm_mpc holds the yaw moment between triggers, and its prediction-error rule re-solves on a "
-    "heading drift only through the state prediction, which is exact on the nominal plant: the "
-    "heading law then runs sampled at the event instants (wn = 4 rad/s) and limit-cycles by "
-    "about +-4 deg (N switching +-1.2 N m) at a set-point"
-)
 ETM_YAW_HOLD = (
     "the static ETMs hold the yaw moment between triggers, and their tuned thresholds (backstepping eps "
     "0.28, detm eps 0.10 + sigma 0.39 on the error state that includes the heading error in rad) let the "
     "heading drift: measured limit cycles at a set-point up to 7.7 deg (backstepping) and 4.2 deg (detm); the "
     "tuning objective weighs formation error and triggers, not heading"
 )
-HEADING_BUG = (
-    "the shared heading law (policies.common.heading_command: PD with path heading-rate feed-forward, "
-    "wn = 4 rad/s) has no disturbance rejection: its stiffness Jz wn^2 = 9.5 N m/rad meets a 1.1 N m peak "
-    "yaw disturbance on paper_wc1, and followers track the leader's measured, lagging heading: measured "
-    "after 10 s, pd 6-13 deg, rbfnn 7-21 deg (event-triggered holds of the yaw moment add to it)"
+HEADING_ETM = (
+    "with the yaw disturbance observer in the shared heading law (policies.common.HeadingLaw) the "
+    "periodic methods hold the reference heading within 2.4 deg on paper_wc1 after 10 s; the "
+    "event-triggered ones hold the yaw moment between events, and the leader's heading wanders by "
+    "its hold (measured: rbfnn 2.8 deg leader, 5.3 deg followers; backstepping 6.5 / 11.9; detm 7.0 / "
+    "11.8; etm_mpc 5.8 / 20 deg): followers take the leader's heading and yaw rate from its packets, "
+    "so they inherit and extrapolate its wander"
 )
 
 
@@ -565,7 +561,9 @@ def test_prediction_rule_is_silent_on_the_nominal_plant_and_fires_under_disturba
     def episode(sc):
         env = FormationEnv(sc)
         model = NominalModel(sc.vehicle)
-        rule = PredictionErrorETM(model, delta=delta, horizon=horizon)
+        # heading_weight 0: no heading plan to leave (the held PD yaw moment turns a coupled vehicle
+        # by a fraction of a degree, which the heading plan deviation rightly re-solves on)
+        rule = PredictionErrorETM(model, delta=delta, horizon=horizon, heading_weight=0.0)
         pol = EventTriggered(PDController(model), rule, env.layout, sc.dt)
         obs, _ = env.reset(seed=SEED)
         pol.reset(np.random.default_rng(0))
@@ -573,7 +571,7 @@ def test_prediction_rule_is_silent_on_the_nominal_plant_and_fires_under_disturba
         while env.agents:
             a = pol.act(obs["auv_0"])
             trig.append(bool(a[4] > 0))
-            err.append(rule.prediction_error(env.layout.unpack(obs["auv_0"])))  # after the decision
+            err.append(rule.prediction_error())  # the filtered residual, after the decision
             obs, *_ = env.step({"auv_0": a})
         return np.array(trig), np.array(err)
 
@@ -764,7 +762,6 @@ def test_etm_mpc_resolves_before_the_horizon_without_a_heartbeat(ref):
 
 @pytest.mark.parametrize("case", ["single_setpoint", "single_line"])
 @pytest.mark.parametrize("method", [
-    pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=ETM_MPC_YAW_HOLD)) if m == "etm_mpc" else
     pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=ETM_YAW_HOLD)) if m in ("backstepping", "detm") else m
     for m in SIX])
 def test_single_auv_holds_its_heading(runs, method, case):
@@ -841,7 +838,8 @@ def test_formation_error_under_disturbance_stays_within_the_disturbance_bound(ru
     assert worst < bound, f"{method}: max |z1| after 20 s = {worst:.3f} m > bound {bound:.3f} m (d={d_peak:.3f}, K={K:.2f})"
 
 
-@pytest.mark.parametrize("method", [pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=HEADING_BUG)) for m in SIX])
+@pytest.mark.parametrize("method", [
+    pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=HEADING_ETM)) if m not in ("pd", "mpc") else m for m in SIX])
 def test_heading_holds_the_reference_heading(runs, method):
     sc = load_scenario("paper_wc1")
     traj = runs.get("wc1", method)
