@@ -77,6 +77,7 @@ class _Timed(TriggerRule):
             self._tick(f, dt, info)
             return False
         if self._since + 1e-9 >= self.max_interval:
+            self._tick(f, dt, info)  # the prediction (and eta) must reach this step before a restart
             return True
         if self.safety_rate > 0 and barrier_violated(f, self.radius, self.safety_rate, self.safety_margin):
             self._tick(f, dt, info)
