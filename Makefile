@@ -25,7 +25,7 @@ reproduce: $(BIN)/.installed
 	$(BIN)/auv-marl reproduce -o $(OUT)/full
 
 tune: $(BIN)/.installed
-	$(BIN)/auv-marl tune --budget 16 -j 2
+	$(BIN)/auv-marl tune --budget 32 -j 2
 
 test: $(BIN)/.installed
 	$(BIN)/python -m pytest -q -n 2

@@ -149,8 +149,9 @@ def _solve_times(scenario_name: str, steps: int, shortcut: bool, solver: str = "
 
 
 def bench_mpc(quick: bool = False) -> dict:
-    """MPC solve latency (Clarabel always, and with the exact unconstrained shortcut), with and
-    without obstacle constraints, beside an env step; and a 50 s paper_wc1 episode per method."""
+    """MPC solve latency (Clarabel every solve, DAQP every solve, and DAQP with the exact
+    unconstrained shortcut, the controller's default), with and without obstacle constraints,
+    beside an env step; and a 50 s paper_wc1 episode per method."""
     from auv_marl.env import FormationEnv
     from auv_marl.scenarios import load_scenario
     from experiments.runner import rollout

@@ -32,7 +32,7 @@ _NN = {"nn.gain": ("log", 5.0, 100.0), "nn.observer_gain": ("log", 2.0, 30.0)}
 _MPC = {"mpc.q_pos": ("log", 0.5, 20.0), "mpc.q_vel": ("log", 0.2, 5.0), "mpc.filter_wn": ("log", 0.5, 5.0)}
 _HEADING = ("log", 2.0, 6.0)  # the shared heading law's natural frequency, rad/s, tuned per method like the rest
 SPACES: dict[str, dict[str, tuple[str, float, float]]] = {
-    "pd": {"pd.wn": ("log", 0.3, 2.0), "pd.heading_wn": _HEADING},
+    "pd": {"pd.wn": ("log", 0.3, 4.0), "pd.heading_wn": _HEADING},
     "backstepping": {**_BS, "bs.heading_wn": _HEADING, "etm.eps": ("log", 0.01, 0.3)},
     "detm": {**_BS, **_FT, "bs.heading_wn": _HEADING, "bs.consensus": ("lin", 0.0, 0.6), "etm.sigma": ("log", 0.01, 0.5),
              "etm.eps": ("log", 0.005, 0.2)},

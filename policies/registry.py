@@ -113,7 +113,7 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
 
 #: name -> one-line description
 METHODS: dict[str, str] = {
-    "etm_mpc": "This paper: MPC (cvxpy/Clarabel) + RBFNN estimate + command filter, prediction-error ETM",
+    "etm_mpc": "This paper: MPC (QP stated in cvxpy, solved by DAQP/Clarabel) + RBFNN estimate + command filter, prediction-error ETM",
     "etm_mpc_dynamic": "This paper's controller with the dynamic ETM of Girard 2015",
     "rbfnn": "Method 1: adaptive RBFNN command-filtered fixed-time backstepping, static ETM",
     "detm": "Method 2: command-filtered fixed-time backstepping, distributed static ETM",
