@@ -39,18 +39,18 @@ SEED = 0
 SIX = ("pd", "backstepping", "detm", "rbfnn", "mpc", "etm_mpc")
 
 ETM_YAW_HOLD = (
-    "the static ETMs hold the yaw moment between triggers, and their tuned thresholds (backstepping eps "
-    "0.28, detm eps 0.10 + sigma 0.39 on the error state that includes the heading error in rad) let the "
-    "heading drift: measured limit cycles at a set-point up to 7.7 deg (backstepping) and 4.2 deg (detm); the "
-    "tuning objective weighs formation error and triggers, not heading"
+    "detm's static ETM holds the yaw moment between triggers, and its tuned thresholds (sigma 0.03, eps "
+    "0.12 on the error state that includes the heading error in rad) let the heading drift: measured "
+    "2.6 deg at the set-point and 3.2 deg on the line (backstepping, tuned with the heading in the "
+    "objective, now holds 2 deg)"
 )
 HEADING_ETM = (
     "with the yaw disturbance observer in the shared heading law (policies.common.HeadingLaw) the "
-    "periodic methods hold the reference heading within 2.4 deg on paper_wc1 after 10 s; the "
-    "event-triggered ones hold the yaw moment between events, and the leader's heading wanders by "
-    "its hold (measured: rbfnn 2.8 deg leader, 5.3 deg followers; backstepping 6.5 / 11.9; detm 7.0 / "
-    "11.8; etm_mpc 5.8 / 20 deg): followers take the leader's heading and yaw rate from its packets, "
-    "so they inherit and extrapolate its wander"
+    "periodic methods hold the reference heading within 2 deg on paper_wc1 after 10 s; the "
+    "event-triggered ones hold the yaw moment between events, so the leader's heading wanders with "
+    "its holds, and followers, which take the leader's heading and yaw rate from its packets, inherit "
+    "and extrapolate that wander (measured, seed 0, leader / worst follower: backstepping 2.7 / 5.5 deg, "
+    "detm 2.8 / 5.4, rbfnn 4.5 / 6.5, etm_mpc 1.8 / 6.2)"
 )
 
 
@@ -762,7 +762,7 @@ def test_etm_mpc_resolves_before_the_horizon_without_a_heartbeat(ref):
 
 @pytest.mark.parametrize("case", ["single_setpoint", "single_line"])
 @pytest.mark.parametrize("method", [
-    pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=ETM_YAW_HOLD)) if m in ("backstepping", "detm") else m
+    pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=ETM_YAW_HOLD)) if m == "detm" else m
     for m in SIX])
 def test_single_auv_holds_its_heading(runs, method, case):
     """Nominal plant, constant reference heading (0 at the set-point; 0.5 rad along the line, so the
