@@ -38,8 +38,10 @@ def _mean_sum_mse(rec):
 
 
 def _initial_error_bound(scenario) -> float:
-    """Least time the force limits allow any agent to remove its initial formation error (max over
-    agents and axes of the bang-bang minimum time along that body axis, heading north)."""
+    """Time one vehicle alone needs to remove its initial formation error at full thrust (max over
+    agents and axes of the bang-bang rest-to-rest minimum time along that body axis, heading north).
+    Context for the convergence claim, not a lower bound on it: a follower's error also closes by the
+    leader's motion, and converging means reaching a tolerance, not zero."""
     v = scenario.vehicle
     m = np.diag(v.M)[:3]
     start = np.asarray(scenario.initial.positions, float)
@@ -109,9 +111,10 @@ def claims(records, methods) -> list[dict]:
         out.append({
             "claim": "errors converge within about 3 s (paper: position errors only in the first 3 s)",
             "holds": bool(never == 0 and conv_m[0] <= 3.0),
-            "detail": f"ETM-MPC, paper_wc1: |z1| stays below {tol} m for every AUV {when}; the force limits "
-            f"(bang-bang along the worst axis, with drag) allow no less than {bound:.1f} s for the initial error, "
-            "so 3 s is out of this vehicle's reach",
+            "detail": f"ETM-MPC, paper_wc1: |z1| stays below {tol} m for every AUV {when}; for scale, one vehicle "
+            f"alone needs {bound:.1f} s at full thrust (bang-bang along its worst axis, with drag, rest to rest) to "
+            "remove its whole initial error, which is not a bound on the formation error: a follower's error also "
+            "closes by the leader's motion, and need only fall to the tolerance",
         })
         emax = tables.mean_ci([r["metrics"]["max_position_error"] for r in rs])
         vmax = tables.mean_ci([r["metrics"]["max_velocity_error"] for r in rs])

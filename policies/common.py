@@ -294,7 +294,7 @@ class HeadingLaw:
 
     def commit(self, command) -> None:
         """The normalised command the actuator holds over the coming step."""
-        self._n = float(np.clip(command[3], -1.0, 1.0)) * float(self.model.cmd_scale[3])
+        self._n = max(-1.0, min(1.0, float(command[3]))) * float(self.model.cmd_scale[3])
 
 
 class CommandFilter:
