@@ -7,6 +7,10 @@ once ``max_interval`` has passed (a heartbeat, so neighbours keep hearing from i
 The event-triggered rules watch the agent's *error-system state* x~ = (p - p_d, v - v_d, psi - psi_d,
 r - r_d), the state the controllers drive to the origin (:func:`policies.common.desired_motion`),
 with e = x~(t_k) - x~(t) the change since the last trigger t_k and z = x~(t).
+
+Every event-triggered rule also carries a safety event (:class:`_Timed`): it fires when the held
+command lets the vehicle close on an obstacle faster than the barrier condition allows, since a
+rule that watches tracking errors alone cannot see an obstacle coming.
 """
 
 from __future__ import annotations

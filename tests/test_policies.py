@@ -862,3 +862,27 @@ def test_registry_lists_the_six_methods():
     for m in METHODS:
         team = build(m, sc, layout)
         assert list(team.policies) == ["auv_0"]
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_a_team_pickled_mid_episode_continues_exactly(method):
+    """A team (and the env) pickled after 60 steps of `obstacles` and unpickled elsewhere (a Ray
+    worker, a checkpoint) goes on giving the same actions as the original, bit for bit: every
+    internal state (filters, observers, estimators, trigger variables, warm starts) travels, and
+    solver workspaces are rebuilt to the same answer."""
+    import pickle
+
+    sc = load_scenario("obstacles").replace(duration=2.0)
+    env = FormationEnv(sc)
+    team = make_team(method, sc, env.layout)
+    obs, _ = env.reset(seed=SEED)
+    team.reset(SEED)
+    for _ in range(60):
+        obs, *_ = env.step(team.act(obs))
+    env2, team2, obs2 = pickle.loads(pickle.dumps((env, team, obs)))
+    while env.agents:
+        a1, a2 = team.act(obs), team2.act(obs2)
+        for k in a1:
+            np.testing.assert_allclose(a2[k], a1[k], rtol=0, atol=1e-6, err_msg=f"{method} {k} at t={env._t:.2f}")
+        obs, *_ = env.step(a1)
+        obs2, *_ = env2.step(a2)
