@@ -28,7 +28,7 @@ from typing import Mapping
 
 import numpy as np
 
-__all__ = ["APF", "apf_velocity", "safety_filter", "safety_filter_acceleration"]
+__all__ = ["APF", "apf_velocity", "obstacle_barriers", "safety_filter", "safety_filter_acceleration"]
 
 
 @dataclass(frozen=True)
@@ -91,15 +91,24 @@ def safety_filter(mu: np.ndarray, f: Mapping[str, np.ndarray], cfg: APF) -> np.n
     return mu
 
 
+def obstacle_barriers(f: Mapping[str, np.ndarray], radius: float, margin: float,
+                      influence: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
+    """Outward unit normals (k, 3) and barriers h = surface clearance - radius - margin (k,) of the
+    valid obstacles in the observation whose clearance is below ``influence`` (an obstacle whose
+    centre coincides with the vehicle's has no normal and is left out)."""
+    valid = (f["obs_valid"] > 0.5) & (f["obs_distance"] - radius < influence)
+    rel = np.asarray(f["obs_rel"], float)[valid]           # centre - own (cylinders: horizontal)
+    dist = np.linalg.norm(rel, axis=-1)
+    keep = dist > 1e-9
+    n = -rel[keep] / dist[keep, None]
+    h = np.asarray(f["obs_distance"], float)[valid][keep] - radius - margin
+    return n, h
+
+
 def _barrier_rows(f, cfg: APF):
     """(outward normal, h, velocity of the other body) for the obstacles and neighbours in range."""
-    rows = []
-    valid = (f["obs_valid"] > 0.5) & (f["obs_distance"] - cfg.vehicle_radius < cfg.influence)
-    for j in np.flatnonzero(valid):
-        rel = np.asarray(f["obs_rel"][j], float)
-        dist = float(np.linalg.norm(rel))
-        if dist > 1e-9:
-            rows.append((-rel / dist, float(f["obs_distance"][j]) - cfg.vehicle_radius - cfg.barrier_margin, np.zeros(3)))
+    normals, hs = obstacle_barriers(f, cfg.vehicle_radius, cfg.barrier_margin, cfg.influence)
+    rows = [(n, float(h), np.zeros(3)) for n, h in zip(normals, hs)]
     if cfg.neighbours:
         for j in np.flatnonzero(f["nb_valid"] > 0.5):
             vj = np.asarray(f["nb_vel"][j], float)

@@ -20,6 +20,7 @@ from typing import Mapping
 
 import numpy as np
 
+from .avoidance import obstacle_barriers
 from .base import TriggerRule
 from .common import NominalModel, desired_motion, rotation
 
@@ -39,14 +40,8 @@ def barrier_violated(f: Mapping[str, np.ndarray], radius: float, rate: float, ma
     """Whether the agent closes on an obstacle in its observation faster than the first-order
     barrier condition allows: h_dot < -rate h, with h the surface clearance minus ``margin`` and
     h_dot the measured velocity along the obstacle's outward normal."""
-    valid = np.flatnonzero(f["obs_valid"] > 0.5)
-    if valid.size == 0:
-        return False
-    rel = np.asarray(f["obs_rel"][valid], float)          # centre - own (cylinders: horizontal)
-    dist = np.linalg.norm(rel, axis=-1)
-    h = np.asarray(f["obs_distance"][valid], float) - radius - margin
-    h_dot = -(rel @ np.asarray(f["vel_ned"], float)) / np.maximum(dist, 1e-9)
-    return bool(np.any(h_dot < -rate * h))
+    n, h = obstacle_barriers(f, radius, margin)
+    return bool(np.any(n @ np.asarray(f["vel_ned"], float) < -rate * h))
 
 
 class _Timed(TriggerRule):

@@ -22,9 +22,7 @@ from auv_marl.scenarios import load_scenario
 from auv_marl.vehicles import Vehicle, bluerov2_heavy
 from experiments.runner import rollout
 from policies.avoidance import APF, safety_filter, safety_filter_acceleration
-from policies.base import EventTriggered
 from policies.common import HeadingLaw, NominalModel
-from policies.pd import PDController
 from policies.registry import build, load_tuned
 from policies.triggers import (
     DynamicETM,
@@ -40,6 +38,7 @@ from .test_policies import (
     drive,
     fields,
     heading_error_deg,
+    held_pd_episode,
     nominal,
     single,
     step_index,
@@ -416,20 +415,8 @@ HORIZON = 4.0  # s: the rule's heartbeat
 
 
 def _prediction_triggers(sc, residual_filter) -> int:
-    """PD commands held by the prediction-error rule (as in
-    test_policies.test_prediction_rule_is_silent_on_the_nominal_plant_and_fires_under_disturbance)."""
-    env = FormationEnv(sc)
-    model = NominalModel(sc.vehicle)
-    rule = PredictionErrorETM(model, horizon=HORIZON, heading_weight=0.0, residual_filter=residual_filter)
-    pol = EventTriggered(PDController(model), rule, env.layout, sc.dt)
-    obs, _ = env.reset(seed=SEED)
-    pol.reset(np.random.default_rng(0))
-    n = 0
-    while env.agents:
-        a = pol.act(obs["auv_0"])
-        n += bool(a[4] > 0)
-        obs, *_ = env.step({"auv_0": a})
-    return n
+    """Triggers of PD commands held by the prediction-error rule."""
+    return int(held_pd_episode(sc, horizon=HORIZON, residual_filter=residual_filter)[0].sum())
 
 
 def test_residual_filter_keeps_the_prediction_rule_quiet_on_sensor_noise():
@@ -457,20 +444,7 @@ def test_residual_filter_must_be_nonnegative():
 def test_prediction_stays_exact_across_the_heartbeat_on_the_nominal_plant():
     """Nominal plant, no noise, a moving reference: the held-command prediction is the plant, so
     the (filtered) residual stays ~0 between triggers, also after the horizon heartbeats."""
-    sc = nominal(single(LINE, duration=8.2))
-    env = FormationEnv(sc)
-    model = NominalModel(sc.vehicle)
-    rule = PredictionErrorETM(model, horizon=HORIZON, heading_weight=0.0)
-    pol = EventTriggered(PDController(model), rule, env.layout, sc.dt)
-    obs, _ = env.reset(seed=SEED)
-    pol.reset(np.random.default_rng(0))
-    trig, err = [], []
-    while env.agents:
-        a = pol.act(obs["auv_0"])
-        trig.append(bool(a[4] > 0))
-        err.append(rule.prediction_error())
-        obs, *_ = env.step({"auv_0": a})
-    trig, err = np.array(trig), np.array(err)
+    trig, err = held_pd_episode(nominal(single(LINE, duration=8.2)), horizon=HORIZON)
     assert list(np.flatnonzero(trig)) == [0, 200, 400]  # the first step and the 4 s heartbeats only
     assert err[1:200].max() < 1e-5, "before the first heartbeat the prediction is exact"
     assert err[201:].max() < 1e-5, f"after a heartbeat the residual reaches {err[201:].max():.3f}"

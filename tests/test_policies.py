@@ -551,6 +551,26 @@ def test_dynamic_etm_triggers_no_more_often_than_static_in_closed_loop(etm_close
     assert z_dyn < 0.5 and z_static < 0.5  # and both still hold the formation (disturbed preset)
 
 
+def held_pd_episode(sc: Scenario, **rule_kwargs) -> tuple[np.ndarray, np.ndarray]:
+    """One AUV: PD commands, held by a PredictionErrorETM(**rule_kwargs); per step whether it
+    triggered and the rule's (filtered) residual after the decision. heading_weight defaults to 0:
+    no heading plan to leave (the held PD yaw moment turns a coupled vehicle by a fraction of a
+    degree, which the heading plan deviation rightly re-solves on)."""
+    env = FormationEnv(sc)
+    model = NominalModel(sc.vehicle)
+    rule = PredictionErrorETM(model, **{"heading_weight": 0.0, **rule_kwargs})
+    pol = EventTriggered(PDController(model), rule, env.layout, sc.dt)
+    obs, _ = env.reset(seed=SEED)
+    pol.reset(np.random.default_rng(0))
+    trig, err = [], []
+    while env.agents:
+        a = pol.act(obs["auv_0"])
+        trig.append(bool(a[4] > 0))
+        err.append(rule.prediction_error())
+        obs, *_ = env.step({"auv_0": a})
+    return np.array(trig), np.array(err)
+
+
 def test_prediction_rule_is_silent_on_the_nominal_plant_and_fires_under_disturbance():
     """PD commands, the prediction-error rule decides; the plant is the nominal model (no
     disturbance, no mismatch, no noise): the held-command prediction is exact, nothing fires after
@@ -559,21 +579,7 @@ def test_prediction_rule_is_silent_on_the_nominal_plant_and_fires_under_disturba
     delta, horizon = 0.01, 4.0
 
     def episode(sc):
-        env = FormationEnv(sc)
-        model = NominalModel(sc.vehicle)
-        # heading_weight 0: no heading plan to leave (the held PD yaw moment turns a coupled vehicle
-        # by a fraction of a degree, which the heading plan deviation rightly re-solves on)
-        rule = PredictionErrorETM(model, delta=delta, horizon=horizon, heading_weight=0.0)
-        pol = EventTriggered(PDController(model), rule, env.layout, sc.dt)
-        obs, _ = env.reset(seed=SEED)
-        pol.reset(np.random.default_rng(0))
-        trig, err = [], []
-        while env.agents:
-            a = pol.act(obs["auv_0"])
-            trig.append(bool(a[4] > 0))
-            err.append(rule.prediction_error())  # the filtered residual, after the decision
-            obs, *_ = env.step({"auv_0": a})
-        return np.array(trig), np.array(err)
+        return held_pd_episode(sc, delta=delta, horizon=horizon)
 
     quiet = nominal(single(SETPOINT, duration=3.8))
     assert not quiet.noise.active and quiet.plant == quiet.vehicle
