@@ -8,7 +8,7 @@ costs something.
 
 from __future__ import annotations
 
-from .env import INFO_KEYS, FormationEnv
+from .formation import INFO_KEYS, FormationEnv
 from .layout import ObsLayout
 from .scenarios import Scenario, ScenarioError, list_scenarios, load_scenario
 from .vehicles import Vehicle, bluerov2_heavy

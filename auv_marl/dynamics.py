@@ -35,13 +35,7 @@ from __future__ import annotations
 
 import numpy as np
 
-try:  # numba is a declared dependency; the fallback only keeps the module importable without it
-    from numba import njit
-except ImportError:  # pragma: no cover
-    def njit(*args, **kwargs):
-        if args and callable(args[0]):
-            return args[0]
-        return lambda f: f
+from .jit import kernel
 
 __all__ = [
     "Smtrx", "Hmtrx", "Rzyx", "Tzyx", "eulerang", "m2c", "gvect",
@@ -229,7 +223,7 @@ def rhs_reference(x, tau, params, tau_d=None, v_current=None):
 
 
 # --------------------------------------------------------------------------- compiled kernel
-@njit(cache=True)
+@kernel
 def _rhs_one(x, tau, taud, vc, p, out):  # pragma: no cover - compiled
     phi, theta, psi = x[3], x[4], x[5]
     u, v, w, pp, q, r = x[6], x[7], x[8], x[9], x[10], x[11]
@@ -315,13 +309,13 @@ def _rhs_one(x, tau, taud, vc, p, out):  # pragma: no cover - compiled
     out[5] = (sphi * q + cphi * r) / cth
 
 
-@njit(cache=True)
+@kernel
 def _rhs_batch(x, tau, taud, vc, p, out):  # pragma: no cover - compiled
     for k in range(x.shape[0]):
         _rhs_one(x[k], tau[k], taud[k], vc[k], p[k], out[k])
 
 
-@njit(cache=True)
+@kernel
 def _rk4_batch(x, tau, taud, vc, p, h, n_sub, out):  # pragma: no cover - compiled
     k1 = np.empty(12)
     k2 = np.empty(12)
@@ -444,7 +438,7 @@ def potential_energy(x, params):
 
 
 # --------------------------------------------------------------------------- env fast paths
-@njit(cache=True)
+@kernel
 def _rotation_batch(x, R):  # pragma: no cover - compiled
     """R[k] = Rzyx(x[k, 3:6]) for every row (the compiled twin of :func:`Rzyx`)."""
     for k in range(x.shape[0]):
@@ -462,7 +456,7 @@ def _rotation_batch(x, R):  # pragma: no cover - compiled
         R[k, 2, 2] = cth * cphi
 
 
-@njit(cache=True)
+@kernel
 def _diagnostics_batch(x, tau, taud, vc, p_true, p_nom, acc_true, lumped):  # pragma: no cover - compiled
     """Per row: the true NED acceleration R(v_dot + omega x v) and the lumped unknown term, the
     true minus the nominal model's NED acceleration (no disturbance, no current) at the same state

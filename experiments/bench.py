@@ -1,9 +1,11 @@
-"""Benchmarks (``python -m experiments.bench {env,mpc,all}``; later ``auv-marl bench``).
+"""Benchmarks (``python -m auv_marl.experiments.bench {env,mpc,all}``; later ``auv-marl bench``).
 
 ``env``: env steps/s of ``paper_wc1`` with random actions (sampled before the timed loop), the
 per-step cost for 5, 50 and 500 agents (whole env step and the physics call alone), and, on the
-same machine in the same run, the steps/s of the ``mpe2`` package's ``simple_spread_v3`` parallel
-env with 5 agents as a peer reference.
+same machine in the same run, the steps/s of the ``mpe2`` package's ``simple_spread`` parallel env
+(``simple_spread_v4`` since mpe2 1.2, ``simple_spread_v3`` before) with 5 agents as the peer
+reference. A benchmark without its peer is a number without a scale: a missing peer is an error
+(:class:`PeerMissing`, exit status 2) unless the caller asks to skip it (``--no-peer``).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import argparse
 import json
 import os
 import statistics
+import sys
 import time
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -19,7 +22,31 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
-__all__ = ["bench_env", "scaled_scenario", "main"]
+__all__ = ["bench_env", "scaled_scenario", "load_peer", "PeerMissing", "PEER_MODULES", "main"]
+
+#: The peer env's module, newest name first (mpe2 1.2 renamed ``simple_spread_v3`` to ``_v4``).
+PEER_MODULES = ("mpe2.simple_spread_v4", "mpe2.simple_spread_v3")
+
+
+class PeerMissing(RuntimeError):
+    """The benchmark's peer reference (mpe2's ``simple_spread``) cannot be imported."""
+
+
+def load_peer(modules: tuple[str, ...] | None = None):
+    """``(name, parallel_env factory)`` of the first importable module of ``modules`` (default
+    :data:`PEER_MODULES`)."""
+    import importlib
+
+    errors = []
+    for name in PEER_MODULES if modules is None else modules:
+        try:
+            return name.rpartition(".")[2], importlib.import_module(name).parallel_env
+        except ImportError as e:
+            errors.append(f"{name}: {e}")
+    raise PeerMissing(
+        "the benchmark peer is missing (" + "; ".join(errors) + "): install it with "
+        "pip install -e '.[bench]', or pass --no-peer to run without it"
+    )
 
 
 def _steps_per_second(env, n_steps: int, seed: int = 0, repeats: int = 3) -> float:
@@ -82,10 +109,13 @@ def _physics_cost_us(n_agents: int, repeats: int = 200) -> float:
     return (time.perf_counter() - t0) / repeats * 1e6
 
 
-def bench_env(quick: bool = False) -> dict:
+def bench_env(quick: bool = False, peer: bool = True) -> dict:
+    """The env benchmark; ``peer=False`` skips the mpe2 reference, otherwise a missing peer raises
+    :class:`PeerMissing` before anything is timed."""
     from auv_marl import parallel_env
-    from auv_marl.env import FormationEnv
+    from auv_marl.formation import FormationEnv
 
+    peer_name, peer_factory = load_peer() if peer else (None, None)
     n_steps = 500 if quick else 2500
     out: dict = {}
     env = parallel_env("paper_wc1")
@@ -103,14 +133,11 @@ def bench_env(quick: bool = False) -> dict:
             "physics_us_per_agent": _physics_cost_us(n) / n,
         }
     out["scaling_leader_graph"] = scaling
-    try:
-        from mpe2 import simple_spread_v3
-
-        peer = simple_spread_v3.parallel_env(N=5, max_cycles=10**9, continuous_actions=True)
-        out["mpe2_simple_spread_v3_5_agents_steps_per_s"] = _steps_per_second(peer, n_steps)
-        out["ratio_ours_to_mpe2"] = out["paper_wc1_steps_per_s"] / out["mpe2_simple_spread_v3_5_agents_steps_per_s"]
-    except ImportError:
-        out["mpe2_simple_spread_v3_5_agents_steps_per_s"] = None
+    out["peer"] = peer_name
+    if peer_factory is not None:
+        env = peer_factory(N=5, max_cycles=10**9, continuous_actions=True)
+        out["peer_5_agents_steps_per_s"] = _steps_per_second(env, n_steps)
+        out["ratio_ours_to_peer"] = out["paper_wc1_steps_per_s"] / out["peer_5_agents_steps_per_s"]
     return out
 
 
@@ -119,9 +146,9 @@ def _solve_times(scenario_name: str, steps: int, shortcut: bool, solver: str = "
     ``solver`` ("daqp" or "clarabel") for the QP."""
     import dataclasses
 
-    from auv_marl.env import FormationEnv
+    from auv_marl.formation import FormationEnv
     from auv_marl.scenarios import load_scenario
-    from policies.registry import make_team
+    from auv_marl.policies.registry import make_team
 
     env = FormationEnv(load_scenario(scenario_name), max_cycles=steps)
     team = make_team("mpc", env.scenario, env.layout)
@@ -152,10 +179,10 @@ def bench_mpc(quick: bool = False) -> dict:
     """MPC solve latency (Clarabel every solve, DAQP every solve, and DAQP with the exact
     unconstrained shortcut, the controller's default), with and without obstacle constraints,
     beside an env step; and a 50 s paper_wc1 episode per method."""
-    from auv_marl.env import FormationEnv
+    from auv_marl.formation import FormationEnv
     from auv_marl.scenarios import load_scenario
-    from experiments.runner import rollout
-    from policies.registry import METHODS, make_team
+    from auv_marl.experiments.runner import rollout
+    from auv_marl.policies.registry import METHODS, make_team
 
     steps = 200 if quick else 500
     out = {"solve": {}}
@@ -189,25 +216,30 @@ def _print_mpc(r: dict) -> None:
 
 def _print_env(r: dict) -> None:
     print(f"paper_wc1 (5 AUVs, RK4 x{r['paper_wc1_substeps']} substep): {r['paper_wc1_steps_per_s']:8.0f} env steps/s")
-    peer = r.get("mpe2_simple_spread_v3_5_agents_steps_per_s")
-    if peer:
-        print(f"mpe2 simple_spread_v3 (5 agents):          {peer:8.0f} env steps/s   ratio ours/peer = {r['ratio_ours_to_mpe2']:.2f}")
+    if r.get("peer"):
+        print(f"mpe2 {r['peer']} (5 agents):          {r['peer_5_agents_steps_per_s']:8.0f} env steps/s   "
+              f"ratio ours/peer = {r['ratio_ours_to_peer']:.2f}")
     else:
-        print("mpe2 not installed: pip install -e '.[bench]' for the peer reference")
+        print("peer reference skipped (--no-peer)")
     print("agents | env step [us] | per agent [us] | physics [us] | physics per agent [us]   (leader listening graph)")
     for n, s in r["scaling_leader_graph"].items():
         print(f"{n:6d} | {s['env_step_us']:13.1f} | {s['env_step_us_per_agent']:14.2f} | {s['physics_us']:12.1f} | {s['physics_us_per_agent']:10.3f}")
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m auv_marl.experiments.bench", description=__doc__.splitlines()[0])
     ap.add_argument("which", choices=["env", "mpc", "all"], help="which benchmark")
     ap.add_argument("--quick", action="store_true", help="fewer steps")
     ap.add_argument("--json", action="store_true", help="print JSON")
+    ap.add_argument("--no-peer", action="store_true", help="run the env benchmark without its mpe2 peer")
     args = ap.parse_args(argv)
     results = {}
     if args.which in ("env", "all"):
-        results["env"] = bench_env(args.quick)
+        try:
+            results["env"] = bench_env(args.quick, peer=not args.no_peer)
+        except PeerMissing as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     if args.which in ("mpc", "all"):
         results["mpc"] = bench_mpc(args.quick)
     if args.json:

@@ -29,7 +29,7 @@ def _check_scenario(ctx, param, value):
 
 
 def _check_method(ctx, param, value):
-    from policies.registry import METHODS
+    from auv_marl.policies.registry import METHODS
 
     if value not in METHODS:
         raise click.BadParameter(f"unknown method {value!r}; valid methods: {', '.join(METHODS)}")
@@ -59,7 +59,7 @@ def main():
 def list_cmd(as_json):
     """List the scenarios and methods, one line each."""
     from auv_marl.scenarios import list_scenarios
-    from policies.registry import list_methods
+    from auv_marl.policies.registry import list_methods
 
     scen, meth = list_scenarios(), list_methods()
     if as_json:
@@ -84,10 +84,10 @@ def list_cmd(as_json):
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
 def run(scenario, method, seed, out, steps, as_json, quiet):
     """Run one episode and print its summary metrics."""
-    from auv_marl.env import FormationEnv
-    from experiments.figures import top_view
-    from experiments.runner import dumps, make_record, rollout, save_run
-    from policies.registry import make_team
+    from auv_marl.formation import FormationEnv
+    from auv_marl.experiments.figures import top_view
+    from auv_marl.experiments.runner import dumps, make_record, rollout, save_run
+    from auv_marl.policies.registry import make_team
     from rich.progress import Progress
 
     out_dir = _out_dir(out) if out else None
@@ -142,8 +142,8 @@ def compare(scenarios, methods, seeds, jobs, out, duration, as_json, quiet):
     """Run every (scenario, method, seed) and write the Table 2/3 analogues."""
     from rich.progress import Progress
 
-    from experiments import tables
-    from experiments.sweep import Job, sweep
+    from auv_marl.experiments import tables
+    from auv_marl.experiments.sweep import Job, sweep
 
     out_dir = _out_dir(out)
     todo = [Job(spec, m, k, duration) for spec, _ in scenarios for k in range(seeds) for m in methods]
@@ -154,7 +154,7 @@ def compare(scenarios, methods, seeds, jobs, out, duration, as_json, quiet):
               for _, s in scenarios}
     md = "\n".join(tables.to_markdown(r["table2"], r["table3"], s) for s, r in result.items())
     (out_dir / "tables.md").write_text(md)
-    from experiments.runner import dumps
+    from auv_marl.experiments.runner import dumps
 
     (out_dir / "tables.json").write_text(dumps(result, indent=1))
     if as_json:
@@ -175,9 +175,9 @@ def reproduce(out, quick, seeds, jobs, as_json, quiet):
     """The paper's whole evaluation: every method on the four scenarios, figures, tables, report."""
     from rich.progress import Progress
 
-    from experiments.reproduce import EVAL_SCENARIOS
-    from experiments.reproduce import reproduce as run_reproduce
-    from policies.registry import METHODS
+    from auv_marl.experiments.reproduce import EVAL_SCENARIOS
+    from auv_marl.experiments.reproduce import reproduce as run_reproduce
+    from auv_marl.policies.registry import METHODS
 
     out_dir = _out_dir(out)
     n = (seeds or (1 if quick else 10)) * len(METHODS) * len(EVAL_SCENARIOS)
@@ -185,7 +185,7 @@ def reproduce(out, quick, seeds, jobs, as_json, quiet):
         task = progress.add_task("episodes", total=n)
         res = run_reproduce(out_dir, quick=quick, seeds=seeds, workers=jobs, progress=_progress_cb(progress, task))
     if as_json:
-        from experiments.runner import dumps
+        from auv_marl.experiments.runner import dumps
 
         click.echo(dumps({"summary": res["summary"], "claims": res["claims"]}, indent=1))
         return
@@ -208,8 +208,8 @@ def render(scenario, method, seed, out, every, steps):
 
     from matplotlib.animation import FFMpegWriter, PillowWriter
 
-    from auv_marl.env import FormationEnv
-    from policies.registry import make_team
+    from auv_marl.formation import FormationEnv
+    from auv_marl.policies.registry import make_team
 
     path = Path(out)
     if path.suffix not in (".gif", ".mp4"):
@@ -251,11 +251,12 @@ def render(scenario, method, seed, out, every, steps):
 @click.argument("which", type=click.Choice(["env", "mpc", "all"]))
 @click.option("--quick", is_flag=True, help="Fewer steps.")
 @click.option("--json", "as_json", is_flag=True)
-def bench(which, quick, as_json):
+@click.option("--no-peer", is_flag=True, help="Run the env benchmark without its mpe2 peer (else a missing peer is an error).")
+def bench(which, quick, as_json, no_peer):
     """Benchmarks: env steps/s against mpe2, MPC solve latency, episode wall time per method."""
-    from experiments import bench as b
+    from auv_marl.experiments import bench as b
 
-    args = [which] + (["--quick"] if quick else []) + (["--json"] if as_json else [])
+    args = [which] + (["--quick"] if quick else []) + (["--json"] if as_json else []) + (["--no-peer"] if no_peer else [])
     raise SystemExit(b.main(args))
 
 
@@ -270,8 +271,8 @@ def tune(methods, budget, seed, jobs, quiet):
     method) and store them in policies/tuned/METHOD.toml."""
     from rich.progress import Progress
 
-    from experiments.tune import SPACES
-    from experiments.tune import tune as run_tune
+    from auv_marl.experiments.tune import SPACES
+    from auv_marl.experiments.tune import tune as run_tune
 
     methods = methods or tuple(SPACES)
     for m in methods:

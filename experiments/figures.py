@@ -1,6 +1,6 @@
 """The paper's figures, drawn from stored runs (matplotlib, Agg).
 
-Every function takes :class:`~experiments.runner.Trajectory` objects (and the scenario), returns
+Every function takes :class:`~auv_marl.experiments.runner.Trajectory` objects (and the scenario), returns
 the matplotlib ``Figure`` (so tests can read back what was plotted) and saves it when ``path`` is
 given. Colours: one per AUV (:data:`auv_marl.render.AGENT_COLOURS`), one per method (:data:`METHOD_COLOURS`).
 """

@@ -1,6 +1,6 @@
 """The paper's whole evaluation from our own runs: sweep, figures, tables, claims, report.
 
-``auv-marl reproduce [-o DIR] [--quick]`` runs every method of :mod:`policies.registry` on the four
+``auv-marl reproduce [-o DIR] [--quick]`` runs every method of :mod:`auv_marl.policies.registry` on the four
 evaluation scenarios with several seeds (resumable), then writes ``DIR/REPORT.md`` and a
 self-contained ``DIR/report.html``.
 """
@@ -131,7 +131,7 @@ def _load_traj(run_dir, job):
 
 def reproduce(out_dir, quick: bool = False, seeds: int | None = None, workers: int = 2, methods=None,
               progress=None, log=print) -> dict:
-    from policies.registry import METHODS, TUNED_DIR
+    from auv_marl.policies.registry import METHODS, TUNED_DIR
 
     out = Path(out_dir)
     run_dir = out / "runs"
@@ -189,7 +189,7 @@ def reproduce(out_dir, quick: bool = False, seeds: int | None = None, workers: i
 
 def _report_md(summary, methods, t2, t3, cl, figs, tuned, out) -> str:
     from auv_marl.scenarios import list_scenarios
-    from policies.registry import METHODS
+    from auv_marl.policies.registry import METHODS
 
     L = ["# auv-marl: the paper's evaluation, reproduced", ""]
     L += [f"{summary['episodes']} episodes ({summary['seeds']} seeds × {len(methods)} methods × {len(EVAL_SCENARIOS)} scenarios, "

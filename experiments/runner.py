@@ -22,7 +22,7 @@ import numpy as np
 
 import auv_marl
 from auv_marl import metrics
-from auv_marl.env import FormationEnv
+from auv_marl.formation import FormationEnv
 from auv_marl.scenarios import Scenario, load_scenario, scenario_to_dict
 
 __all__ = ["Trajectory", "rollout", "run_episode", "save_run", "load_run"]
@@ -128,7 +128,7 @@ def run_episode(scenario: Scenario | str, method: str, seed: int, team_factory: 
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
     env = FormationEnv(sc)
     if team_factory is None:
-        from policies.registry import make_team
+        from auv_marl.policies.registry import make_team
 
         team = make_team(method, sc, env.layout)
     else:

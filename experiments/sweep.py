@@ -56,7 +56,7 @@ def run_job(job: Job, out_dir: str) -> dict:
     """Run one episode, store it, return its record without the config (picklable, small)."""
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-    from experiments.runner import run_episode, save_run
+    from auv_marl.experiments.runner import run_episode, save_run
 
     traj, record = run_episode(_scenario(job), job.method, job.seed)
     record["job"] = asdict(job)

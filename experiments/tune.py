@@ -74,10 +74,10 @@ def objective(traj, scenario) -> float:
 def evaluate(method: str, params: dict, scenario_name: str = "tuning", seeds=(1000,), max_steps=None) -> float:
     """Mean objective of ``method`` with ``params`` over the episode seeds (diverged runs: inf)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from auv_marl.env import FormationEnv
+    from auv_marl.formation import FormationEnv
     from auv_marl.scenarios import load_scenario
-    from experiments.runner import rollout
-    from policies.registry import build
+    from auv_marl.experiments.runner import rollout
+    from auv_marl.policies.registry import build
 
     sc = load_scenario(scenario_name)
     values = []
@@ -99,7 +99,7 @@ def _eval_star(args):
 def tune(method: str, budget: int = 20, seed: int = 0, jobs: int = 1, scenario: str = "tuning",
          seeds=(1000,), out_dir: Path | None = None, progress=None) -> dict:
     """Run the search; write and return the result."""
-    from policies.registry import METHODS, TUNED_DIR
+    from auv_marl.policies.registry import METHODS, TUNED_DIR
 
     if method not in SPACES:
         raise ValueError(f"unknown method {method!r}; tunable methods: {', '.join(SPACES)}")

@@ -13,7 +13,7 @@ horizon of N steps of length h, with u held over each step (exact discretisation
                n_jk^T (p_k - c_jk) >= d_j - s_j,  s_j >= 0               (obstacles, neighbours)
 
 where tau_xyz = A u + b is the nominal force map at the current attitude and velocity
-(:meth:`policies.common.NominalModel.force_map`), and each obstacle (or neighbour) j is a
+(:meth:`auv_marl.policies.common.NominalModel.force_map`), and each obstacle (or neighbour) j is a
 half-space linearised about the previous plan shifted by the time since it was made (that is the
 warm start: Clarabel is an interior-point solver and takes no primal warm start); its normal n_jk is
 the outward normal of the obstacle at the shifted plan's point. P_f is the solution of the discrete

@@ -2,7 +2,7 @@
 step.
 
 Desired motion: the leader tracks its reference; a follower tracks the leader's last packet,
-extrapolated over its age, plus its formation offset (:func:`policies.common.desired_motion`).
+extrapolated over its age, plus its formation offset (:func:`auv_marl.policies.common.desired_motion`).
 The desired NED acceleration a* = a_d + kp (p_d - p) + kd (v_d - v) is mapped to a body-frame force
 through the *nominal* model, the heading follows the shared heading law, and the command is
 normalised by the force limits.

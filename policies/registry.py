@@ -25,10 +25,7 @@ from auv_marl.scenarios import Scenario
 
 from .base import EventTriggered, Team
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+import tomllib
 
 __all__ = ["make_team", "list_methods", "METHODS", "TUNED_DIR", "load_tuned"]
 

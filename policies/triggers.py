@@ -5,7 +5,7 @@ last trigger (no Zeno behaviour: the inter-event time is bounded below by constr
 once ``max_interval`` has passed (a heartbeat, so neighbours keep hearing from it).
 
 The event-triggered rules watch the agent's *error-system state* x~ = (p - p_d, v - v_d, psi - psi_d,
-r - r_d), the state the controllers drive to the origin (:func:`policies.common.desired_motion`),
+r - r_d), the state the controllers drive to the origin (:func:`auv_marl.policies.common.desired_motion`),
 with e = x~(t_k) - x~(t) the change since the last trigger t_k and z = x~(t).
 
 Every event-triggered rule also carries a safety event (:class:`_Timed`): it fires when the held

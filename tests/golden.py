@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 import auv_marl
-from policies.pd import pd_team
+from auv_marl.policies.pd import pd_team
 
 GOLDEN = Path(__file__).with_name("data") / "golden_paper_wc2_pd_seed3.npz"
 STEPS, EVERY, SEED = 300, 10, 3

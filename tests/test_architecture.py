@@ -1,28 +1,132 @@
-"""The layering the README promises: auv_marl never imports policies or experiments, and
-policies never imports experiments (checked on the source, so a lazy import counts too)."""
+"""The layering the README promises, on full dotted module names.
+
+The repository's folders ``auv_marl/``, ``policies/`` and ``experiments/`` install as the packages
+``auv_marl``, ``auv_marl.policies`` and ``auv_marl.experiments`` (``package-dir`` in
+``pyproject.toml``). The rules, checked on the source (so a lazy import inside a function counts):
+
+- the env (``auv_marl`` outside its two subpackages) never imports ``auv_marl.policies`` or
+  ``auv_marl.experiments``; ``auv_marl.policies`` never imports ``auv_marl.experiments``;
+- nothing imports the bare names ``policies`` or ``experiments``: they are not what the project
+  installs, and in a user's project they are the user's own packages.
+"""
+
+from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+#: repository folder -> the dotted package it installs as
+PACKAGES = {"auv_marl": "auv_marl", "policies": "auv_marl.policies", "experiments": "auv_marl.experiments"}
+BARE = ("policies", "experiments")
 
 
-def _imports(path: Path) -> set[str]:
-    tree = ast.parse(path.read_text())
-    names = set()
-    for node in ast.walk(tree):
+def module_name(path: Path) -> str:
+    """The dotted name ``path`` (a .py file of the repository) installs or imports as."""
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = list(rel.parts)
+    parts[0] = PACKAGES.get(parts[0], parts[0])
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def imported_modules(path: Path, name: str | None = None) -> set[str]:
+    """Every module ``path`` (whose dotted name is ``name``, by default :func:`module_name`)
+    imports, relative imports resolved to full dotted names (``from m import x`` yields ``m`` and
+    ``m.x``, since x may be a submodule)."""
+    name = name or module_name(path)
+    is_pkg = path.name == "__init__.py"
+    package = name if is_pkg else name.rpartition(".")[0]
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
-            names |= {a.name.split(".")[0] for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            names.add(node.module.split(".")[0])
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - (node.level - 1)]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            names.add(mod)
+            names |= {f"{mod}.{a.name}" for a in node.names}
     return names
 
 
-@pytest.mark.parametrize("package, forbidden", [("auv_marl", {"policies", "experiments"}), ("policies", {"experiments"})])
-def test_layering(package, forbidden):
-    files = sorted((ROOT / package).rglob("*.py"))
-    assert files
-    bad = {str(f.relative_to(ROOT)): sorted(_imports(f) & forbidden) for f in files if _imports(f) & forbidden}
+def sources(folder: str) -> list[Path]:
+    files = sorted((ROOT / folder).rglob("*.py"))
+    assert files, folder
+    return files
+
+
+def _within(mod: str, package: str) -> bool:
+    return mod == package or mod.startswith(package + ".")
+
+
+def test_module_names():
+    assert module_name(ROOT / "policies" / "mpc.py") == "auv_marl.policies.mpc"
+    assert module_name(ROOT / "experiments" / "__init__.py") == "auv_marl.experiments"
+    assert module_name(ROOT / "auv_marl" / "formation.py") == "auv_marl.formation"
+    rel = imported_modules(ROOT / "policies" / "registry.py")
+    assert "auv_marl.policies.base" in rel  # `from .base import ...` resolved
+
+
+@pytest.mark.parametrize(
+    "folder, forbidden",
+    [
+        ("auv_marl", ("auv_marl.policies", "auv_marl.experiments")),
+        ("policies", ("auv_marl.experiments",)),
+    ],
+)
+def test_layering(folder, forbidden):
+    bad = {}
+    for f in sources(folder):
+        hits = sorted(m for m in imported_modules(f) if any(_within(m, p) for p in forbidden))
+        if hits:
+            bad[str(f.relative_to(ROOT))] = hits
     assert not bad, f"layering violated: {bad}"
+
+
+def bare_imports(path: Path, name: str | None = None) -> list[str]:
+    return sorted(m for m in imported_modules(path, name) if any(_within(m, b) for b in BARE))
+
+
+@pytest.mark.parametrize("folder", ["auv_marl", "policies", "experiments", "tests"])
+def test_no_bare_package_names(folder):
+    bad = {str(f.relative_to(ROOT)): bare_imports(f) for f in sources(folder) if bare_imports(f)}
+    assert not bad, f"imports of names the project does not install (use auv_marl.policies / auv_marl.experiments): {bad}"
+
+
+@pytest.mark.parametrize(
+    "line, caught",
+    [
+        ("import policies", True),
+        ("import policies.registry", True),
+        ("from policies import registry", True),
+        ("from experiments.cli import main", True),
+        ("from auv_marl.policies import registry", False),
+        ("from . import registry", False),  # inside auv_marl.experiments: auv_marl.experiments.registry
+        ("import policies_of_mine", False),
+    ],
+)
+def test_checker_catches_a_bare_import(tmp_path, line, caught):
+    """The rule above is not vacuous: it catches every spelling of a bare import, and only those."""
+    f = tmp_path / "probe.py"
+    f.write_text(line + "\n")
+    assert bool(bare_imports(f, "auv_marl.experiments.probe")) == caught
+
+
+def test_bare_names_are_not_installed(tmp_path):
+    """From a directory of the user's, the installed project exposes only ``auv_marl``."""
+    code = (
+        "import importlib.util, auv_marl.policies, auv_marl.experiments\n"
+        "print(importlib.util.find_spec('policies'), importlib.util.find_spec('experiments'))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["None", "None"]

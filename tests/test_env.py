@@ -71,7 +71,7 @@ def assert_steps_equal(out1, out2):
 
 def run_team(env, seed: int):
     """Run the PD team over the whole episode; yield (obs, infos) after every step."""
-    from policies.pd import pd_team
+    from auv_marl.policies.pd import pd_team
 
     obs, _ = env.reset(seed=seed)
     team = pd_team(env.scenario, env.layout)

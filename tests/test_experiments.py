@@ -30,11 +30,11 @@ from scipy import optimize, stats  # noqa: E402
 
 from auv_marl import metrics  # noqa: E402
 from auv_marl.scenarios import PRESETS, load_scenario  # noqa: E402
-from experiments import figures, reproduce, tables  # noqa: E402
-from experiments import runner  # noqa: E402
-from experiments.runner import load_run, run_episode, save_run  # noqa: E402
-from experiments.sweep import RUN_LOG, Job, is_complete, sweep  # noqa: E402
-from policies.registry import METHODS  # noqa: E402
+from auv_marl.experiments import figures, reproduce, tables  # noqa: E402
+from auv_marl.experiments import runner  # noqa: E402
+from auv_marl.experiments.runner import load_run, run_episode, save_run  # noqa: E402
+from auv_marl.experiments.sweep import RUN_LOG, Job, is_complete, sweep  # noqa: E402
+from auv_marl.policies.registry import METHODS  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
@@ -43,8 +43,17 @@ CHEAP = ("pd", "backstepping")
 SUBCOMMANDS = ("list", "run", "compare", "reproduce", "render", "bench", "tune")
 
 
+def default_signals() -> None:
+    """In the child before exec: SIGINT and SIGTERM at their default disposition. A process started
+    with SIGINT ignored (a background job of a non-interactive shell, as CI may start pytest) passes
+    the ignore on to its children, and Python then installs no KeyboardInterrupt handler: the
+    interrupt the test sends would be dropped. Ctrl-C reaches a foreground CLI with the default."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def cli_cmd(*args) -> list[str]:
-    return [sys.executable, "-m", "experiments.cli", *map(str, args)]
+    return [sys.executable, "-m", "auv_marl.experiments.cli", *map(str, args)]
 
 
 def cli(*args, env=None, timeout=120) -> subprocess.CompletedProcess:
@@ -369,7 +378,8 @@ def test_killed_compare_resumes(tmp_path, sig):
     args = ("compare", "-s", "paper_wc1", "-m", "pd", "-m", "backstepping", "--seeds", seeds, "--duration", duration,
             "-j", 1, "-o", out, "-q", "--json")
     jobs = [Job("paper_wc1", m, k, float(duration)) for k in range(seeds) for m in CHEAP]
-    p = subprocess.Popen(cli_cmd(*args), cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(cli_cmd(*args), cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=default_signals)
     try:
         deadline = time.monotonic() + 60
         while not (runs.is_dir() and any(runs.glob("*.json"))):
@@ -746,3 +756,28 @@ def test_minimum_time():
         assert t_lin > 2 * math.sqrt(d * m / F)
         assert metrics.minimum_time(d, F, m, lin, 10.0) > t_lin
     assert metrics.minimum_time(-2.0, F, m, 5.0, 10.0) == pytest.approx(drag[1])
+
+
+# =============================================================================== bench peer
+def test_bench_peer_is_found():
+    """The installed mpe2 provides the peer under its current name (``simple_spread_v4`` since 1.2)."""
+    from auv_marl.experiments import bench
+
+    name, factory = bench.load_peer()
+    assert name in ("simple_spread_v4", "simple_spread_v3")
+    peer = factory(N=5, max_cycles=10, continuous_actions=True)
+    peer.reset(seed=0)
+    assert len(peer.agents) == 5
+
+
+def test_bench_without_peer_fails_loudly(monkeypatch, capsys):
+    """A missing peer is an error (exit 2, naming the fix) before anything is timed, not a silently
+    shorter table; ``--no-peer`` is the explicit way to skip it."""
+    from auv_marl.experiments import bench
+
+    monkeypatch.setattr(bench, "PEER_MODULES", ("mpe2.no_such_env_v9",))
+    with pytest.raises(bench.PeerMissing, match="no-peer"):
+        bench.load_peer()
+    assert bench.main(["env", "--quick"]) == 2
+    err = capsys.readouterr().err
+    assert "mpe2.no_such_env_v9" in err and "--no-peer" in err

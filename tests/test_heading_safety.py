@@ -1,8 +1,8 @@
 """Tests of the heading and safety features of commit 7bb3102: the heading law's yaw disturbance
-observer (``policies.common.HeadingLaw``), the yaw rate in the leader's packets (``ref_r``), the
-backstepping laws' barrier safety filters (``policies.avoidance.safety_filter`` and
+observer (``auv_marl.policies.common.HeadingLaw``), the yaw rate in the leader's packets (``ref_r``), the
+backstepping laws' barrier safety filters (``auv_marl.policies.avoidance.safety_filter`` and
 ``safety_filter_acceleration``), the ETM rules' barrier safety event
-(``policies.triggers.barrier_violated``) and the prediction-error rule's residual filter.
+(``auv_marl.policies.triggers.barrier_violated``) and the prediction-error rule's residual filter.
 
 The closed-loop episodes are shortened to what still shows the effect (runtime: ~35 s on one core).
 """
@@ -16,15 +16,15 @@ import pytest
 
 from auv_marl.channel import ChannelConfig
 from auv_marl.disturbances import OceanCurrent, SensorNoise
-from auv_marl.env import FormationEnv
+from auv_marl.formation import FormationEnv
 from auv_marl.obstacles import Sphere
 from auv_marl.scenarios import load_scenario
 from auv_marl.vehicles import Vehicle, bluerov2_heavy
-from experiments.runner import rollout
-from policies.avoidance import APF, safety_filter, safety_filter_acceleration
-from policies.common import HeadingLaw, NominalModel
-from policies.registry import build, load_tuned
-from policies.triggers import (
+from auv_marl.experiments.runner import rollout
+from auv_marl.policies.avoidance import APF, safety_filter, safety_filter_acceleration
+from auv_marl.policies.common import HeadingLaw, NominalModel
+from auv_marl.policies.registry import build, load_tuned
+from auv_marl.policies.triggers import (
     DynamicETM,
     PredictionErrorETM,
     StaticETM,

@@ -15,15 +15,15 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from auv_marl.env import FormationEnv
+from auv_marl.formation import FormationEnv
 from auv_marl.obstacles import Sphere
 from auv_marl.reference import Line
 from auv_marl.vehicles import Vehicle
-from policies.base import EventTriggered
-from policies.common import NominalModel
-from policies.mpc import MPCConfig, MPCController, MPCProblem, terminal_weight
-from policies.registry import build, load_tuned, make_team
-from policies.triggers import Periodic
+from auv_marl.policies.base import EventTriggered
+from auv_marl.policies.common import NominalModel
+from auv_marl.policies.mpc import MPCConfig, MPCController, MPCProblem, terminal_weight
+from auv_marl.policies.registry import build, load_tuned, make_team
+from auv_marl.policies.triggers import Periodic
 
 from .test_policies import SEED, runs, single  # noqa: F401  (runs: the session-wide run cache fixture)
 

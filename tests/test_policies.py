@@ -19,20 +19,20 @@ import numpy as np
 import pytest
 
 from auv_marl.disturbances import CompositeForce, OceanCurrent
-from auv_marl.env import FormationEnv
+from auv_marl.formation import FormationEnv
 from auv_marl.reference import Line
 from auv_marl.scenarios import Formation, Initial, Mismatch, Scenario, load_scenario
 from auv_marl.vehicles import Vehicle
-from experiments.runner import load_run, rollout, save_run
-from policies.avoidance import APF
-from policies.backstepping import BacksteppingController, BacksteppingGains, fixed_time_bound
-from policies.base import Controller, EventTriggered, Team, TriggerRule
-from policies.common import CommandFilter, NominalModel, sig
-from policies.mpc import MPCConfig, MPCController, terminal_weight
-from policies.pd import PDController
-from policies.rbfnn import RBFConfig, RBFNNEstimator
-from policies.registry import METHODS, build, load_tuned, make_team
-from policies.triggers import DynamicETM, Periodic, PredictionErrorETM, StaticETM
+from auv_marl.experiments.runner import load_run, rollout, save_run
+from auv_marl.policies.avoidance import APF
+from auv_marl.policies.backstepping import BacksteppingController, BacksteppingGains, fixed_time_bound
+from auv_marl.policies.base import Controller, EventTriggered, Team, TriggerRule
+from auv_marl.policies.common import CommandFilter, NominalModel, sig
+from auv_marl.policies.mpc import MPCConfig, MPCController, terminal_weight
+from auv_marl.policies.pd import PDController
+from auv_marl.policies.rbfnn import RBFConfig, RBFNNEstimator
+from auv_marl.policies.registry import METHODS, build, load_tuned, make_team
+from auv_marl.policies.triggers import DynamicETM, Periodic, PredictionErrorETM, StaticETM
 
 SEED = 0
 #: the six methods the issue asks about (etm_mpc_dynamic is a variant, not covered here)
@@ -45,7 +45,7 @@ ETM_YAW_HOLD = (
     "objective, now holds 2 deg)"
 )
 HEADING_ETM = (
-    "with the yaw disturbance observer in the shared heading law (policies.common.HeadingLaw) the "
+    "with the yaw disturbance observer in the shared heading law (auv_marl.policies.common.HeadingLaw) the "
     "periodic methods hold the reference heading within 2 deg on paper_wc1 after 10 s; the "
     "event-triggered ones hold the yaw moment between events, so the leader's heading wanders with "
     "its holds, and followers, which take the leader's heading and yaw rate from its packets, inherit "
@@ -80,7 +80,7 @@ SCENARIOS = {
 
 
 def recorded_rollout(env, team, seed):
-    """:func:`experiments.runner.rollout`, plus per-step controller diagnostics from ``team.infos``
+    """:func:`auv_marl.experiments.runner.rollout`, plus per-step controller diagnostics from ``team.infos``
     in ``traj.extra``: the MPC's unclipped command, fallback flags and the solver diagnostics."""
     T, n = env.max_cycles, env.n
     ex = {
@@ -211,7 +211,7 @@ def random_walk(layout, n, step, seed=0, rho=1.0):
 
 
 class QuadraticStaticETM(TriggerRule):
-    """Reference implementation for the tests (independent of policies.triggers): the static rule
+    """Reference implementation for the tests (independent of auv_marl.policies.triggers): the static rule
     with an eps^2 floor, ||e||^2 >= sigma ||z||^2 + eps^2, with a first-step trigger and
     min / max inter-event times, on the same error state (p - p_d, v - v_d)."""
 
@@ -229,14 +229,14 @@ class QuadraticStaticETM(TriggerRule):
             return False
         if self._since + 1e-9 >= self.max_interval:
             return True
-        from policies.triggers import error_state  # the same error state as the rules under test
+        from auv_marl.policies.triggers import error_state  # the same error state as the rules under test
 
         x = error_state(f)
         e = self._xk - x
         return bool(e @ e >= self.sigma * (x @ x) + self.eps**2)
 
     def triggered(self, f, command, info):
-        from policies.triggers import error_state
+        from auv_marl.policies.triggers import error_state
 
         self._since, self._xk = 0.0, error_state(f)
 
