@@ -16,8 +16,19 @@ from .vehicles import Vehicle, bluerov2_heavy
 __version__ = "0.1.0"
 
 __all__ = [
-    "FormationEnv", "parallel_env", "env", "raw_env", "Scenario", "ScenarioError", "load_scenario",
-    "list_scenarios", "ObsLayout", "INFO_KEYS", "Vehicle", "bluerov2_heavy", "__version__",
+    "FormationEnv",
+    "parallel_env",
+    "env",
+    "raw_env",
+    "Scenario",
+    "ScenarioError",
+    "load_scenario",
+    "list_scenarios",
+    "ObsLayout",
+    "INFO_KEYS",
+    "Vehicle",
+    "bluerov2_heavy",
+    "__version__",
 ]
 
 

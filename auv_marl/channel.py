@@ -351,9 +351,7 @@ class AcousticChannel:
         if sent.shape != (n,):
             raise ValueError(f"transmit: sent must have shape ({n},), got {sent.shape}")
         if packets.shape != (n, PACKET_SIZE):
-            raise ValueError(
-                f"transmit: packets must have shape ({n}, {PACKET_SIZE}), got {packets.shape}"
-            )
+            raise ValueError(f"transmit: packets must have shape ({n}, {PACKET_SIZE}), got {packets.shape}")
         if not self.n_edges:
             return 0
         if self._all_from_leader:
@@ -465,8 +463,10 @@ class AcousticChannel:
         ``has (N,)`` bool (False where nothing was received or there is no
         edge from ``sender`` to that listener).
         """
-        if isinstance(sender, bool) or not isinstance(sender, numbers.Integral) or not (
-            0 <= sender < self.n_agents
+        if (
+            isinstance(sender, bool)
+            or not isinstance(sender, numbers.Integral)
+            or not (0 <= sender < self.n_agents)
         ):
             raise ValueError(f"latest_from: sender must be in [0, {self.n_agents}), got {sender!r}")
         e = self._by_sender[self._sender_ptr[sender] : self._sender_ptr[sender + 1]]
@@ -477,9 +477,7 @@ class AcousticChannel:
         has[lst] = self._has[e]
         return out, has
 
-    def neighbour_table(
-        self, k: int, own_pos: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def neighbour_table(self, k: int, own_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Up to ``k`` received packets per listener from non-leader senders,
         nearest first by distance between the packet's position and the
         listener's ``own_pos`` (ties broken by sender id).

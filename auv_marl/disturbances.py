@@ -57,7 +57,11 @@ class OceanCurrent:
 
     def reset(self, rng: np.random.Generator) -> np.ndarray:
         """Initial (speed deviation, direction deviation), drawn from the stationary law."""
-        return rng.normal(size=2) * np.array([self.speed_std, self.direction_std]) if self.varying else np.zeros(2)
+        return (
+            rng.normal(size=2) * np.array([self.speed_std, self.direction_std])
+            if self.varying
+            else np.zeros(2)
+        )
 
     def velocity_of(self, state: np.ndarray) -> np.ndarray:
         """NED current velocity for a state, (3,)."""
@@ -70,7 +74,9 @@ class OceanCurrent:
         """Advance by dt; returns (new state, NED current velocity (3,))."""
         if self.varying:
             a = math.exp(-dt / self.time_constant)
-            state = a * state + math.sqrt(1 - a * a) * rng.normal(size=2) * np.array([self.speed_std, self.direction_std])
+            state = a * state + math.sqrt(1 - a * a) * rng.normal(size=2) * np.array(
+                [self.speed_std, self.direction_std]
+            )
         return state, self.velocity_of(state)
 
 

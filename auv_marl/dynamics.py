@@ -38,22 +38,35 @@ import numpy as np
 from .jit import kernel
 
 __all__ = [
-    "Smtrx", "Hmtrx", "Rzyx", "Tzyx", "eulerang", "m2c", "gvect",
-    "rhs", "rhs_reference", "rk4_step", "rk4", "ned_velocity", "ned_acceleration",
-    "kinetic_energy", "potential_energy", "wrap_angle",
+    "Smtrx",
+    "Hmtrx",
+    "Rzyx",
+    "Tzyx",
+    "eulerang",
+    "m2c",
+    "gvect",
+    "rhs",
+    "rhs_reference",
+    "rk4_step",
+    "rk4",
+    "ned_velocity",
+    "ned_acceleration",
+    "kinetic_energy",
+    "potential_energy",
+    "wrap_angle",
 ]
 
 # --------------------------------------------------------------------------- parameter layout
 # Offsets into the flat parameter vector built by ``Vehicle.params()`` (auv_marl.vehicles).
-P_M = slice(0, 36)          # M = M_RB + M_A, row-major 6x6
-P_MINV = slice(36, 72)      # M^-1
-P_DL = slice(72, 78)        # linear damping magnitudes
-P_DQ = slice(78, 84)        # quadratic damping magnitudes
-P_W, P_B = 84, 85           # weight, buoyancy (N)
-P_RG = slice(86, 89)        # r_g (m)
-P_RB = slice(89, 92)        # r_b (m)
-P_STAB = slice(92, 96)      # kp_roll, kd_roll, kp_pitch, kd_pitch
-P_TMAX = slice(96, 102)     # generalised force limits
+P_M = slice(0, 36)  # M = M_RB + M_A, row-major 6x6
+P_MINV = slice(36, 72)  # M^-1
+P_DL = slice(72, 78)  # linear damping magnitudes
+P_DQ = slice(78, 84)  # quadratic damping magnitudes
+P_W, P_B = 84, 85  # weight, buoyancy (N)
+P_RG = slice(86, 89)  # r_g (m)
+P_RB = slice(89, 92)  # r_b (m)
+P_STAB = slice(92, 96)  # kp_roll, kd_roll, kp_pitch, kd_pitch
+P_TMAX = slice(96, 102)  # generalised force limits
 _NP = 102
 
 
@@ -359,8 +372,12 @@ def _flat_inputs(x, tau, params, tau_d, v_current):
         raise ValueError("tau_d must end in 6 and v_current in 3")
     lead = np.broadcast_shapes(lead, parts[3].shape[:-1], parts[4].shape[:-1])
     # always fresh, writable, C-contiguous float64 copies: one compiled signature for numba
-    flat = [np.array(np.broadcast_to(a, lead + a.shape[-1:]).reshape(-1, a.shape[-1]), dtype=np.float64, order="C")
-            for a in parts]
+    flat = [
+        np.array(
+            np.broadcast_to(a, lead + a.shape[-1:]).reshape(-1, a.shape[-1]), dtype=np.float64, order="C"
+        )
+        for a in parts
+    ]
     return lead, flat
 
 
@@ -469,7 +486,7 @@ def _diagnostics_batch(x, tau, taud, vc, p_true, p_nom, acc_true, lumped):  # pr
     for k in range(x.shape[0]):
         _rhs_one(x[k], tau[k], taud[k], vc[k], p_true[k], xd_t)
         _rhs_one(x[k], tau[k], zero6, zero3, p_nom[k], xd_n)
-        _rotation_batch(x[k:k + 1], R)
+        _rotation_batch(x[k : k + 1], R)
         u, v, w, p, q, r = x[k, 6], x[k, 7], x[k, 8], x[k, 9], x[k, 10], x[k, 11]
         ab0 = xd_t[6] + q * w - r * v
         ab1 = xd_t[7] + r * u - p * w

@@ -54,8 +54,20 @@ __all__ = ["FormationEnv", "INFO_KEYS"]
 
 #: The keys of every agent's info dict, at reset and at every step.
 INFO_KEYS = (
-    "z1", "z2", "triggered", "collided", "clearance", "tau_d", "lumped", *REWARD_TERMS,
-    "packets_sent", "packets_received", "triggers", "tau", "t", "diverged",
+    "z1",
+    "z2",
+    "triggered",
+    "collided",
+    "clearance",
+    "tau_d",
+    "lumped",
+    *REWARD_TERMS,
+    "packets_sent",
+    "packets_received",
+    "triggers",
+    "tau",
+    "t",
+    "diverged",
 )
 
 _V_BOUND = 50.0  # m/s or rad/s beyond which the state is not sane
@@ -71,8 +83,12 @@ class FormationEnv(ParallelEnv):
         "is_parallelizable": True,
     }
 
-    def __init__(self, scenario: Scenario | str = "paper_wc1", render_mode: str | None = None,
-                 max_cycles: int | None = None):
+    def __init__(
+        self,
+        scenario: Scenario | str = "paper_wc1",
+        render_mode: str | None = None,
+        max_cycles: int | None = None,
+    ):
         if isinstance(scenario, str):
             scenario = load_scenario(scenario)
         if not isinstance(scenario, Scenario):
@@ -98,7 +114,9 @@ class FormationEnv(ParallelEnv):
         self._cmd_scale = self._tau_max[:, [0, 1, 2, 5]]
         self._radius = self.plant.radius
         self.obstacles = scenario.obstacle_set()
-        self._offsets_body = np.vstack([np.zeros((1, 3)), np.asarray(scenario.formation.offsets, float).reshape(-1, 3)])
+        self._offsets_body = np.vstack(
+            [np.zeros((1, 3)), np.asarray(scenario.formation.offsets, float).reshape(-1, 3)]
+        )
         self._x0 = np.zeros((n, 12))
         self._x0[:, :3] = np.asarray(scenario.initial.positions, dtype=float)
         if scenario.initial.headings:
@@ -111,8 +129,12 @@ class FormationEnv(ParallelEnv):
         self._obs_space = gymnasium.spaces.Box(self.layout.low, self.layout.high, dtype=np.float32)
         self._act_space = gymnasium.spaces.Box(-1.0, 1.0, (5,), dtype=np.float32)
         a, V = scenario.arena, 10.0
-        s_lo = np.concatenate([np.tile(np.r_[[-a] * 3, [-np.pi] * 3, [-V] * 6, [-1] * 4], n), [0.0], [-a] * 3, [-V] * 3])
-        self._state_space = gymnasium.spaces.Box(s_lo.astype(np.float32), -s_lo.astype(np.float32), dtype=np.float32)
+        s_lo = np.concatenate(
+            [np.tile(np.r_[[-a] * 3, [-np.pi] * 3, [-V] * 6, [-1] * 4], n), [0.0], [-a] * 3, [-V] * 3]
+        )
+        self._state_space = gymnasium.spaces.Box(
+            s_lo.astype(np.float32), -s_lo.astype(np.float32), dtype=np.float32
+        )
         self._state_space.low[12 * n + 4 * n] = 0.0
         self._state_space.high[12 * n + 4 * n] = horizon
         self._ref_times = o.preview_dt * np.arange(0, o.preview_points + 1)  # now + the preview
@@ -165,8 +187,11 @@ class FormationEnv(ParallelEnv):
         self._started = True
         zeros3 = np.zeros((n, 3))
         step_info = dict(
-            triggered=np.zeros(n, bool), tau_d=np.zeros((n, 6)), lumped=zeros3,
-            packets_sent=np.zeros(n, np.int64), packets_received=np.zeros(n, np.int64),
+            triggered=np.zeros(n, bool),
+            tau_d=np.zeros((n, 6)),
+            lumped=zeros3,
+            packets_sent=np.zeros(n, np.int64),
+            packets_received=np.zeros(n, np.int64),
         )
         if self._renderer is not None:
             self._renderer.reset()
@@ -176,14 +201,18 @@ class FormationEnv(ParallelEnv):
     # ------------------------------------------------------------------ step
     def _parse_actions(self, actions) -> np.ndarray:
         if self._episode_over:
-            raise RuntimeError("step() called after the episode ended (or before reset()); call reset() first")
+            raise RuntimeError(
+                "step() called after the episode ended (or before reset()); call reset() first"
+            )
         if not isinstance(actions, dict):
             raise TypeError(f"actions: expected a dict agent -> action, got {type(actions).__name__}")
         A = np.zeros((self.n, 5))
         for agent, act in actions.items():
             i = self._index.get(agent)
             if i is None:
-                raise ValueError(f"actions: unknown agent {agent!r}; agents: {', '.join(self.possible_agents)}")
+                raise ValueError(
+                    f"actions: unknown agent {agent!r}; agents: {', '.join(self.possible_agents)}"
+                )
             if not self._alive[i]:
                 raise ValueError(f"actions: agent {agent!r} is no longer live (terminated or truncated)")
             try:
@@ -191,7 +220,9 @@ class FormationEnv(ParallelEnv):
             except (TypeError, ValueError) as e:
                 raise ValueError(f"actions[{agent!r}]: not a numeric array: {act!r}") from e
             if arr.shape != (5,):
-                raise ValueError(f"actions[{agent!r}]: expected shape (5,) [X, Y, Z, N, trigger], got {arr.shape}")
+                raise ValueError(
+                    f"actions[{agent!r}]: expected shape (5,) [X, Y, Z, N, trigger], got {arr.shape}"
+                )
             A[i] = arr
         bad = ~np.isfinite(A).all(axis=1)
         if bad.any():
@@ -217,24 +248,31 @@ class FormationEnv(ParallelEnv):
         tau_d = sc.force.sample(self._force_state, self._t, rng)
         v_c = np.tile(self._v_current, (n, 1))
         acc_ned, lumped = np.empty((n, 3)), np.empty((n, 3))
-        dynamics._diagnostics_batch(self._x, self._held, tau_d, v_c, self._p_true, self._p_nom, acc_ned, lumped)
+        dynamics._diagnostics_batch(
+            self._x, self._held, tau_d, v_c, self._p_true, self._p_nom, acc_ned, lumped
+        )
 
         sent = np.zeros(n, np.int64)
         if trig.any():
             m = self._meas
-            packets = make_packets(np.arange(n), m[:, :3], self._meas_vel_ned, acc_ned, m[:, 5], self._t, r=m[:, 11])
+            packets = make_packets(
+                np.arange(n), m[:, :3], self._meas_vel_ned, acc_ned, m[:, 5], self._t, r=m[:, 11]
+            )
             self.channel.transmit(self._k, trig, packets, self._x[:, :3], rng)
             sent[trig] = 1
 
         x_new = np.empty_like(self._x)
-        dynamics._rk4_batch(self._x, self._held, tau_d, v_c, self._p_true,
-                            sc.dt / sc.substeps, sc.substeps, x_new)
+        dynamics._rk4_batch(
+            self._x, self._held, tau_d, v_c, self._p_true, sc.dt / sc.substeps, sc.substeps, x_new
+        )
         self._x = x_new
         self._k += 1
         self._t = self._k * sc.dt
         self._current_state, self._v_current = sc.current.sample(self._current_state, sc.dt, rng)
         received = self.channel.deliver(self._k)
-        step_info = dict(triggered=trig, tau_d=tau_d, lumped=lumped, packets_sent=sent, packets_received=received)
+        step_info = dict(
+            triggered=trig, tau_d=tau_d, lumped=lumped, packets_sent=sent, packets_received=received
+        )
         obs, rewards, infos, collided = self._observe(step_info)
         term_mask = collided & self._alive if sc.terminate_on_collision else np.zeros(n, bool)
         trunc_all = self._k >= self.max_cycles or self._diverged
@@ -260,7 +298,11 @@ class FormationEnv(ParallelEnv):
     def _observe(self, step_info):
         sc, n, t = self.scenario, self.n, self._t
         x = self._x
-        if not np.all(np.isfinite(x)) or np.any(np.abs(x[:, :3]) > sc.arena) or np.any(np.abs(x[:, 6:]) > _V_BOUND):
+        if (
+            not np.all(np.isfinite(x))
+            or np.any(np.abs(x[:, :3]) > sc.arena)
+            or np.any(np.abs(x[:, 6:]) > _V_BOUND)
+        ):
             self._diverged = True
             x = np.clip(np.nan_to_num(x, nan=0.0, posinf=sc.arena, neginf=-sc.arena), -sc.arena, sc.arena)
             x[:, 6:] = np.clip(x[:, 6:], -_V_BOUND, _V_BOUND)
@@ -282,12 +324,23 @@ class FormationEnv(ParallelEnv):
         ref_p, ref_v, ref_a = ref_pv[0][0], ref_pv[1][0], ref_pv[2][0]
         offsets = self._offsets_ned(x[0, 5])
         z1, z2 = formation_errors(x[:, :3], vel_ned, x[:, 3:6], ref_p, ref_v, offsets, R=R)
-        clear = obstacle_clearance(x[:, :3], self._radius, self.obstacles) if len(self.obstacles) else np.full(n, np.inf)
+        clear = (
+            obstacle_clearance(x[:, :3], self._radius, self.obstacles)
+            if len(self.obstacles)
+            else np.full(n, np.inf)
+        )
         if n > 1:
             clear = np.minimum(clear, min_separation(x[:, :3], self._radius))
         collided = clear < 0.0
         terms = reward_terms(z1, z2, self._held_norm, step_info["triggered"], collided, clear, sc.reward)
-        total = terms["r_z1"] + terms["r_z2"] + terms["r_effort"] + terms["r_trigger"] + terms["r_collision"] + terms["r_barrier"]
+        total = (
+            terms["r_z1"]
+            + terms["r_z2"]
+            + terms["r_effort"]
+            + terms["r_trigger"]
+            + terms["r_collision"]
+            + terms["r_barrier"]
+        )
 
         # observations
         L, buf = self._sl, self._obs_buf
@@ -302,7 +355,11 @@ class FormationEnv(ParallelEnv):
         lead_pkt, has_lead = self.channel.latest_from(0)
         psi_known = np.where(has_lead, lead_pkt[:, PKT_PSI], 0.0)
         psi_known[0] = meas[0, 5]
-        own_offsets = self._offsets_ned(psi_known) if sc.formation.rotate_with_leader else np.broadcast_to(offsets, (n, 3))
+        own_offsets = (
+            self._offsets_ned(psi_known)
+            if sc.formation.rotate_with_leader
+            else np.broadcast_to(offsets, (n, 3))
+        )
         buf[:, L["offset"]] = own_offsets
         buf[:, L["ref_pos"]] = lead_pkt[:, PKT_POS]
         buf[:, L["ref_vel"]] = lead_pkt[:, PKT_VEL]
@@ -314,7 +371,11 @@ class FormationEnv(ParallelEnv):
         buf[0, L["ref_pos"]] = ref_p
         buf[0, L["ref_vel"]] = ref_v
         buf[0, L["ref_acc"]] = ref_a
-        buf[0, L["ref_psi"]] = math.atan2(ref_v[1], ref_v[0]) if math.hypot(ref_v[0], ref_v[1]) > 1e-6 else sc.reference.heading(t)
+        buf[0, L["ref_psi"]] = (
+            math.atan2(ref_v[1], ref_v[0])
+            if math.hypot(ref_v[0], ref_v[1]) > 1e-6
+            else sc.reference.heading(t)
+        )
         vh2 = ref_v[0] * ref_v[0] + ref_v[1] * ref_v[1]
         buf[0, L["ref_r"]] = (ref_v[0] * ref_a[1] - ref_v[1] * ref_a[0]) / vh2 if vh2 > 1e-12 else 0.0
         buf[0, L["ref_age"]] = 0.0
@@ -367,10 +428,19 @@ class FormationEnv(ParallelEnv):
             obs[a] = buf[i].copy()
             rewards[a] = float(total[i])
             info = {
-                "z1": z1[i], "z2": z2[i], "triggered": bool(trig[i]), "collided": bool(collided[i]),
-                "clearance": float(clear[i]), "tau_d": tau_d[i], "lumped": lumped[i],
-                "packets_sent": int(sent[i]), "packets_received": int(recv[i]),
-                "triggers": int(self._triggers[i]), "tau": self._held[i].copy(), "t": t, "diverged": self._diverged,
+                "z1": z1[i],
+                "z2": z2[i],
+                "triggered": bool(trig[i]),
+                "collided": bool(collided[i]),
+                "clearance": float(clear[i]),
+                "tau_d": tau_d[i],
+                "lumped": lumped[i],
+                "packets_sent": int(sent[i]),
+                "packets_received": int(recv[i]),
+                "triggers": int(self._triggers[i]),
+                "tau": self._held[i].copy(),
+                "t": t,
+                "diverged": self._diverged,
             }
             for name in REWARD_TERMS:
                 info[name] = float(terms[name][i])
@@ -386,7 +456,14 @@ class FormationEnv(ParallelEnv):
         o = self._offsets_body
         if psi.ndim == 0:
             return np.stack([c * o[:, 0] - s * o[:, 1], s * o[:, 0] + c * o[:, 1], o[:, 2]], -1)
-        return np.stack([c * o[:, 0] - s * o[:, 1], s * o[:, 0] + c * o[:, 1], np.broadcast_to(o[:, 2], c.shape[:-1] + (o.shape[0],))], -1)
+        return np.stack(
+            [
+                c * o[:, 0] - s * o[:, 1],
+                s * o[:, 0] + c * o[:, 1],
+                np.broadcast_to(o[:, 2], c.shape[:-1] + (o.shape[0],)),
+            ],
+            -1,
+        )
 
     # ------------------------------------------------------------------ state, render, pickling
     def state(self) -> np.ndarray:
@@ -397,7 +474,9 @@ class FormationEnv(ParallelEnv):
         ref_p, ref_v, _ = self.scenario.reference.evaluate(self._t)
         x = self._x.copy()
         x[:, 3:6] = dynamics.wrap_angle(x[:, 3:6])
-        s = np.concatenate([np.hstack([x, self._held_norm]).reshape(-1), [self._t], ref_p, ref_v]).astype(np.float32)
+        s = np.concatenate([np.hstack([x, self._held_norm]).reshape(-1), [self._t], ref_p, ref_v]).astype(
+            np.float32
+        )
         return np.clip(s, self._state_space.low, self._state_space.high)
 
     @property
@@ -420,7 +499,9 @@ class FormationEnv(ParallelEnv):
 
     def render(self):
         if self.render_mode is None:
-            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            gymnasium.logger.warn(
+                "render() called without a render_mode; pass render_mode='rgb_array' or 'human'"
+            )
             return None
         if self._renderer is None:
             from .render import TopViewRenderer
@@ -443,4 +524,3 @@ class FormationEnv(ParallelEnv):
         state = self.__dict__.copy()
         state["_renderer"] = None
         return state
-

@@ -62,22 +62,69 @@ class ObsLayout:
     def __post_init__(self):
         P, K, O = self.preview, self.neighbours, self.obstacles
         shapes = {
-            "pos": (3,), "euler": (3,), "nu": (6,), "vel_ned": (3,),
-            "role": (1,), "index": (1,), "offset": (3,), "time": (1,),
-            "ref_pos": (3,), "ref_vel": (3,), "ref_acc": (3,), "ref_psi": (1,), "ref_r": (1,), "ref_age": (1,), "ref_valid": (1,),
-            "preview_pos": (P, 3), "preview_vel": (P, 3),
-            "nb_valid": (K,), "nb_id": (K,), "nb_offset": (K, 3), "nb_pos": (K, 3), "nb_vel": (K, 3), "nb_age": (K,),
-            "obs_valid": (O,), "obs_kind": (O,), "obs_rel": (O, 3), "obs_radius": (O,), "obs_distance": (O,),
-            "held_tau": (4,), "since_trigger": (1,),
+            "pos": (3,),
+            "euler": (3,),
+            "nu": (6,),
+            "vel_ned": (3,),
+            "role": (1,),
+            "index": (1,),
+            "offset": (3,),
+            "time": (1,),
+            "ref_pos": (3,),
+            "ref_vel": (3,),
+            "ref_acc": (3,),
+            "ref_psi": (1,),
+            "ref_r": (1,),
+            "ref_age": (1,),
+            "ref_valid": (1,),
+            "preview_pos": (P, 3),
+            "preview_vel": (P, 3),
+            "nb_valid": (K,),
+            "nb_id": (K,),
+            "nb_offset": (K, 3),
+            "nb_pos": (K, 3),
+            "nb_vel": (K, 3),
+            "nb_age": (K,),
+            "obs_valid": (O,),
+            "obs_kind": (O,),
+            "obs_rel": (O, 3),
+            "obs_radius": (O,),
+            "obs_distance": (O,),
+            "held_tau": (4,),
+            "since_trigger": (1,),
         }
         a, T, V, ANG, ACC = self.arena, self.horizon, 10.0, np.pi, 50.0
         bounds = {
-            "pos": a, "euler": ANG, "nu": V, "vel_ned": V, "role": (0, 1), "index": (0, 1), "offset": a,
-            "time": (0, T), "ref_pos": a, "ref_vel": V, "ref_acc": ACC, "ref_psi": ANG, "ref_r": V, "ref_age": (0, T),
-            "ref_valid": (0, 1), "preview_pos": a, "preview_vel": V, "nb_valid": (0, 1),
-            "nb_id": (0, max(self.n_agents - 1, 0)), "nb_offset": a, "nb_pos": a, "nb_vel": V, "nb_age": (0, T),
-            "obs_valid": (0, 1), "obs_kind": (0, 1), "obs_rel": 2 * a, "obs_radius": (0, a), "obs_distance": (-a, a),
-            "held_tau": 1.0, "since_trigger": (0, T),
+            "pos": a,
+            "euler": ANG,
+            "nu": V,
+            "vel_ned": V,
+            "role": (0, 1),
+            "index": (0, 1),
+            "offset": a,
+            "time": (0, T),
+            "ref_pos": a,
+            "ref_vel": V,
+            "ref_acc": ACC,
+            "ref_psi": ANG,
+            "ref_r": V,
+            "ref_age": (0, T),
+            "ref_valid": (0, 1),
+            "preview_pos": a,
+            "preview_vel": V,
+            "nb_valid": (0, 1),
+            "nb_id": (0, max(self.n_agents - 1, 0)),
+            "nb_offset": a,
+            "nb_pos": a,
+            "nb_vel": V,
+            "nb_age": (0, T),
+            "obs_valid": (0, 1),
+            "obs_kind": (0, 1),
+            "obs_rel": 2 * a,
+            "obs_radius": (0, a),
+            "obs_distance": (-a, a),
+            "held_tau": 1.0,
+            "since_trigger": (0, T),
         }
         slices, lo, hi, start = {}, [], [], 0
         for name, shape in shapes.items():
@@ -110,7 +157,10 @@ class ObsLayout:
         if obs.shape[-1] != self.size:
             raise ValueError(f"observation: expected a trailing axis of {self.size}, got shape {obs.shape}")
         if obs.ndim == 1:  # the per-agent hot path
-            return {name: (obs[sl.start] if shape == (1,) else obs[sl].reshape(shape)) for name, (sl, shape) in self._slices.items()}
+            return {
+                name: (obs[sl.start] if shape == (1,) else obs[sl].reshape(shape))
+                for name, (sl, shape) in self._slices.items()
+            }
         lead = obs.shape[:-1]
         out = {}
         for name, (sl, shape) in self._slices.items():

@@ -9,8 +9,15 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
-    "mse_components", "table2_row", "trigger_counts", "max_errors", "convergence_time",
-    "inter_event_times", "control_energy", "clearance_stats", "summary",
+    "mse_components",
+    "table2_row",
+    "trigger_counts",
+    "max_errors",
+    "convergence_time",
+    "inter_event_times",
+    "control_energy",
+    "clearance_stats",
+    "summary",
 ]
 
 Z1_NAMES = ("z1_x", "z1_y", "z1_z")
@@ -118,8 +125,9 @@ def summary(t, z1, z2, trig, tau, clearance, collided, dt, tau_max=None, tol: fl
     }
 
 
-def minimum_time(distance: float, force: float, mass: float, d_lin: float, d_quad: float,
-                 dt: float = 1e-3) -> float:
+def minimum_time(
+    distance: float, force: float, mass: float, d_lin: float, d_quad: float, dt: float = 1e-3
+) -> float:
     """Least time to move ``distance`` (m) from rest to rest along one body axis under
     m v_dot = u - d_lin v - d_quad |v| v with |u| <= force: bang-bang (full thrust, then full
     reverse thrust), the switch found by bisection. The bound a convergence claim is judged against."""

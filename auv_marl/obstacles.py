@@ -139,7 +139,13 @@ class ObstacleSet:
         # axis-major copies for the distance kernels; the z weight of cylinders is 0
         center_t = np.ascontiguousarray(center.T)
         weight_t = np.where(cylinder, _HORIZONTAL[:, None], 1.0)
-        arrays = {"kind": kind, "center": center, "radius": radius, "_center_t": center_t, "_weight_t": weight_t}
+        arrays = {
+            "kind": kind,
+            "center": center,
+            "radius": radius,
+            "_center_t": center_t,
+            "_weight_t": weight_t,
+        }
         for name, arr in arrays.items():
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)

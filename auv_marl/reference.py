@@ -94,7 +94,11 @@ class Line(_Trajectory):
     """Constant velocity in m/s, NED."""
 
     def __post_init__(self) -> None:
-        _set(self, start=_vector("Line.start", self.start, 3), velocity=_vector("Line.velocity", self.velocity, 3))
+        _set(
+            self,
+            start=_vector("Line.start", self.start, 3),
+            velocity=_vector("Line.velocity", self.velocity, 3),
+        )
 
     def evaluate(self, t):
         tt = _times(t)[..., None]
@@ -193,7 +197,9 @@ class Waypoints(_Trajectory):
         try:
             pts = np.asarray(self.points, dtype=float)
         except (TypeError, ValueError):
-            raise ValueError(f"Waypoints.points must be a sequence of (x, y, z), got {self.points!r}") from None
+            raise ValueError(
+                f"Waypoints.points must be a sequence of (x, y, z), got {self.points!r}"
+            ) from None
         if pts.ndim != 2 or pts.shape[0] < 2 or pts.shape[1] != 3:
             raise ValueError(f"Waypoints.points must be at least 2 points (x, y, z), got shape {pts.shape}")
         if not np.isfinite(pts).all():
@@ -238,7 +244,12 @@ class Waypoints(_Trajectory):
 
 Reference = Union[Line, Sinusoid, Helix, Waypoints]
 
-REFERENCE_KINDS: dict[str, type] = {"line": Line, "sinusoid": Sinusoid, "helix": Helix, "waypoints": Waypoints}
+REFERENCE_KINDS: dict[str, type] = {
+    "line": Line,
+    "sinusoid": Sinusoid,
+    "helix": Helix,
+    "waypoints": Waypoints,
+}
 """Scenario-file ``kind`` name -> trajectory class."""
 
 

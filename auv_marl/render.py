@@ -57,24 +57,57 @@ class TopViewRenderer:
         for k in range(len(ob)):
             c = ob.center[k]
             cyl = ob.kind[k] == 1
-            ax.add_patch(Circle((c[1], c[0]), ob.radius[k], facecolor="0.55" if cyl else "0.75",
-                                edgecolor="0.3", hatch="//" if cyl else None, zorder=1))
+            ax.add_patch(
+                Circle(
+                    (c[1], c[0]),
+                    ob.radius[k],
+                    facecolor="0.55" if cyl else "0.75",
+                    edgecolor="0.3",
+                    hatch="//" if cyl else None,
+                    zorder=1,
+                )
+            )
         ax.plot(self.ref_path[:, 1], self.ref_path[:, 0], "k--", lw=0.8, label="leader reference", zorder=2)
         x = env.true_states
         if self.trails:
             tr = np.asarray(self.trails)
             for i in range(x.shape[0]):
-                ax.plot(tr[:, i, 1], tr[:, i, 0], color=AGENT_COLOURS[i % len(AGENT_COLOURS)], lw=1.0, zorder=3)
+                ax.plot(
+                    tr[:, i, 1], tr[:, i, 0], color=AGENT_COLOURS[i % len(AGENT_COLOURS)], lw=1.0, zorder=3
+                )
         slots = x[0, :3] + env._offsets_ned(x[0, 5])
         for i in range(1, x.shape[0]):
             ax.plot([x[0, 1], x[i, 1]], [x[0, 0], x[i, 0]], color="0.6", lw=0.6, zorder=2)
-            ax.plot(slots[i, 1], slots[i, 0], "o", mfc="none", mec=AGENT_COLOURS[i % len(AGENT_COLOURS)], ms=7, zorder=3)
-        sc = ax.scatter(x[:, 1], x[:, 0], c=x[:, 2], cmap="viridis_r", vmin=self.depth_range[0],
-                        vmax=self.depth_range[1], s=60, edgecolors=[AGENT_COLOURS[i % len(AGENT_COLOURS)] for i in range(x.shape[0])],
-                        linewidths=2.0, zorder=4)
+            ax.plot(
+                slots[i, 1],
+                slots[i, 0],
+                "o",
+                mfc="none",
+                mec=AGENT_COLOURS[i % len(AGENT_COLOURS)],
+                ms=7,
+                zorder=3,
+            )
+        sc = ax.scatter(
+            x[:, 1],
+            x[:, 0],
+            c=x[:, 2],
+            cmap="viridis_r",
+            vmin=self.depth_range[0],
+            vmax=self.depth_range[1],
+            s=60,
+            edgecolors=[AGENT_COLOURS[i % len(AGENT_COLOURS)] for i in range(x.shape[0])],
+            linewidths=2.0,
+            zorder=4,
+        )
         for i in range(x.shape[0]):  # heading ticks
             psi = x[i, 5]
-            ax.plot([x[i, 1], x[i, 1] + 0.8 * np.sin(psi)], [x[i, 0], x[i, 0] + 0.8 * np.cos(psi)], "k-", lw=1, zorder=5)
+            ax.plot(
+                [x[i, 1], x[i, 1] + 0.8 * np.sin(psi)],
+                [x[i, 0], x[i, 0] + 0.8 * np.cos(psi)],
+                "k-",
+                lw=1,
+                zorder=5,
+            )
         if not hasattr(self, "_cbar"):
             self._cbar = self.fig.colorbar(sc, ax=ax, fraction=0.04, pad=0.02, label="depth z [m]")
         self.canvas.draw()

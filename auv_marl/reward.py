@@ -48,7 +48,9 @@ def reward_terms(z1, z2, tau_norm, triggered, collided, clearance, weights) -> d
     weights a :class:`auv_marl.scenarios.RewardWeights`.
     """
     w = weights
-    barrier = np.clip((w.safe_distance - np.asarray(clearance, dtype=float)) / w.safe_distance, 0.0, None) ** 2
+    barrier = (
+        np.clip((w.safe_distance - np.asarray(clearance, dtype=float)) / w.safe_distance, 0.0, None) ** 2
+    )
     return {
         "r_z1": -w.z1 * np.sum(np.square(z1), axis=-1),
         "r_z2": -w.z2 * np.sum(np.square(z2), axis=-1),

@@ -31,9 +31,20 @@ from .reference import Helix, Line, Sinusoid, Waypoints
 from .vehicles import Vehicle
 
 __all__ = [
-    "Scenario", "Initial", "Formation", "Mismatch", "RewardWeights", "ObservationConfig",
-    "ObstacleField", "ScenarioError", "load_scenario", "list_scenarios", "scenario_from_dict",
-    "scenario_to_dict", "save_scenario", "SCENARIO_DIR",
+    "Scenario",
+    "Initial",
+    "Formation",
+    "Mismatch",
+    "RewardWeights",
+    "ObservationConfig",
+    "ObstacleField",
+    "ScenarioError",
+    "load_scenario",
+    "list_scenarios",
+    "scenario_from_dict",
+    "scenario_to_dict",
+    "save_scenario",
+    "SCENARIO_DIR",
 ]
 
 SCENARIO_DIR = Path(__file__).with_name("scenario_files")
@@ -60,7 +71,9 @@ Vec3 = tuple[float, float, float]
 def _finite_positive(name: str, value: float, allow_zero: bool = False) -> None:
     ok = math.isfinite(value) and (value >= 0 if allow_zero else value > 0)
     if not ok:
-        raise ScenarioError(f"scenario.{name}: must be {'>= 0' if allow_zero else '> 0'} and finite, got {value!r}")
+        raise ScenarioError(
+            f"scenario.{name}: must be {'>= 0' if allow_zero else '> 0'} and finite, got {value!r}"
+        )
 
 
 @dataclass(frozen=True)
@@ -176,7 +189,9 @@ class Scenario:
     """True plant = nominal vehicle with these relative errors."""
     initial: Initial = field(default_factory=Initial)
     formation: Formation = field(default_factory=Formation)
-    reference: Reference = field(default_factory=lambda: Line(start=(0.0, 0.0, 5.0), velocity=(0.25, 0.0, 0.0)))
+    reference: Reference = field(
+        default_factory=lambda: Line(start=(0.0, 0.0, 5.0), velocity=(0.25, 0.0, 0.0))
+    )
     """The leader's pre-set trajectory."""
     obstacles: tuple[Obstacle, ...] = ()
     """Fixed obstacles."""
@@ -203,7 +218,9 @@ class Scenario:
             raise ScenarioError(f"scenario.substeps: must be a positive integer, got {self.substeps!r}")
         steps = self.duration / self.dt
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
-            raise ScenarioError(f"scenario.duration: must be a whole number of dt ({self.dt}), got {self.duration}")
+            raise ScenarioError(
+                f"scenario.duration: must be a whole number of dt ({self.dt}), got {self.duration}"
+            )
         n = len(self.initial.positions)
         if n < 1:
             raise ScenarioError("scenario.initial.positions: at least one agent (the leader) is needed")
@@ -213,8 +230,13 @@ class Scenario:
                 f"got {len(self.formation.offsets)}"
             )
         if self.initial.headings and len(self.initial.headings) != n:
-            raise ScenarioError(f"scenario.initial.headings: need {n} headings, got {len(self.initial.headings)}")
-        for key, arr in (("initial.positions", self.initial.positions), ("formation.offsets", self.formation.offsets)):
+            raise ScenarioError(
+                f"scenario.initial.headings: need {n} headings, got {len(self.initial.headings)}"
+            )
+        for key, arr in (
+            ("initial.positions", self.initial.positions),
+            ("formation.offsets", self.formation.offsets),
+        ):
             a = np.asarray(arr, dtype=float).reshape(-1, 3) if len(arr) else np.zeros((0, 3))
             if not np.all(np.isfinite(a)):
                 raise ScenarioError(f"scenario.{key}: values must be finite")
@@ -225,7 +247,9 @@ class Scenario:
         _finite_positive("observation.preview_dt", o.preview_dt)
         _finite_positive("observation.sensor_range", o.sensor_range)
         for f in fields(RewardWeights):
-            _finite_positive(f"reward.{f.name}", getattr(self.reward, f.name), allow_zero=f.name != "safe_distance")
+            _finite_positive(
+                f"reward.{f.name}", getattr(self.reward, f.name), allow_zero=f.name != "safe_distance"
+            )
         for f in fields(Mismatch):
             v = getattr(self.mismatch, f.name)
             if not (math.isfinite(v) and v > -1):
@@ -234,13 +258,19 @@ class Scenario:
         if of.count < 0:
             raise ScenarioError(f"scenario.obstacle_field.count: must be >= 0, got {of.count}")
         if of.count and not (0 < of.radius_range[0] <= of.radius_range[1]):
-            raise ScenarioError(f"scenario.obstacle_field.radius_range: need 0 < low <= high, got {of.radius_range}")
+            raise ScenarioError(
+                f"scenario.obstacle_field.radius_range: need 0 < low <= high, got {of.radius_range}"
+            )
         if of.count and np.any(np.asarray(of.low) > np.asarray(of.high)):
-            raise ScenarioError(f"scenario.obstacle_field.high: must be >= low componentwise, got low={of.low}, high={of.high}")
+            raise ScenarioError(
+                f"scenario.obstacle_field.high: must be >= low componentwise, got low={of.low}, high={of.high}"
+            )
         if not (math.isfinite(of.path_margin) and of.path_margin >= 0):
             raise ScenarioError(f"scenario.obstacle_field.path_margin: must be >= 0, got {of.path_margin!r}")
         if not 0 <= of.cylinder_fraction <= 1:
-            raise ScenarioError(f"scenario.obstacle_field.cylinder_fraction: must be in [0, 1], got {of.cylinder_fraction}")
+            raise ScenarioError(
+                f"scenario.obstacle_field.cylinder_fraction: must be in [0, 1], got {of.cylinder_fraction}"
+            )
 
     # ------------------------------------------------------------------ derived
     @property
@@ -267,8 +297,13 @@ class Scenario:
             path = np.asarray(self.reference.evaluate(t)[0])
             starts = np.asarray(self.initial.positions, dtype=float)
             field_set = random_field(
-                np.random.default_rng(of.seed), of.count, of.low, of.high, of.radius_range,
-                of.cylinder_fraction, keep_clear=[(path, of.path_margin), (starts, of.path_margin)],
+                np.random.default_rng(of.seed),
+                of.count,
+                of.low,
+                of.high,
+                of.radius_range,
+                of.cylinder_fraction,
+                keep_clear=[(path, of.path_margin), (starts, of.path_margin)],
             )
             shapes += list(field_set.shapes())
         return ObstacleSet.from_shapes(shapes)
@@ -406,7 +441,9 @@ def load_scenario(name_or_path: str | Path, **overrides) -> Scenario:
         if not path.is_file():
             raise ScenarioError(f"scenario file not found: {path}")
     else:
-        raise ScenarioError(f"unknown scenario {s!r}; valid scenarios: {', '.join(PRESETS)} (or a path to a .toml file)")
+        raise ScenarioError(
+            f"unknown scenario {s!r}; valid scenarios: {', '.join(PRESETS)} (or a path to a .toml file)"
+        )
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:

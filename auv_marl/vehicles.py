@@ -66,7 +66,14 @@ class Vehicle:
     (Table A1)."""
     linear_damping: tuple[float, float, float, float, float, float] = (13.7, 0.0, 33.0, 0.0, 0.8, 0.0)
     """Magnitudes of X_u, Y_v, Z_w (N s/m), K_p, M_q, N_r (N m s) (Table A1)."""
-    quadratic_damping: tuple[float, float, float, float, float, float] = (141.0, 217.0, 190.0, 1.19, 0.47, 1.5)
+    quadratic_damping: tuple[float, float, float, float, float, float] = (
+        141.0,
+        217.0,
+        190.0,
+        1.19,
+        0.47,
+        1.5,
+    )
     """Magnitudes of X_u|u|, Y_v|v|, Z_w|w| (N s^2/m^2), K_p|p|, M_q|q|, N_r|r| (N m s^2) (Table A1)."""
     tau_max: tuple[float, float, float, float, float, float] = (85.0, 85.0, 120.0, 26.0, 14.0, 22.0)
     """Generalised force limits |X|, |Y|, |Z| (N) and |K|, |M|, |N| (N m) (von Benzon 2022, Table 4)."""
@@ -89,8 +96,16 @@ class Vehicle:
         for f in ("mass", "volume", "rho", "gravity", "radius", "stabiliser_wn", "stabiliser_zeta"):
             v = getattr(self, f)
             positive = not f.startswith("stabiliser")
-            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v < 0 or (positive and v == 0):
-                raise ValueError(f"vehicle.{f}: must be a {'positive' if positive else 'non-negative'} finite number, got {v!r}")
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, numbers.Real)
+                or not math.isfinite(v)
+                or v < 0
+                or (positive and v == 0)
+            ):
+                raise ValueError(
+                    f"vehicle.{f}: must be a {'positive' if positive else 'non-negative'} finite number, got {v!r}"
+                )
             object.__setattr__(self, f, float(v))
         for f in ("inertia", "tau_max"):
             if min(getattr(self, f)) <= 0:

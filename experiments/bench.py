@@ -170,9 +170,15 @@ def _solve_times(scenario_name: str, steps: int, shortcut: bool, solver: str = "
         env_time += time.perf_counter() - t0
     t = np.array(times) * 1e3
     c = np.array(clarabel) * 1e3 if clarabel else np.array([np.nan])
-    return {"solves": len(t), "median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
-            "qp_solves": len(clarabel), "qp_median_ms": float(np.median(c)),
-            "qp_p95_ms": float(np.percentile(c, 95)), "env_step_ms": env_time / steps * 1e3}
+    return {
+        "solves": len(t),
+        "median_ms": float(np.median(t)),
+        "p95_ms": float(np.percentile(t, 95)),
+        "qp_solves": len(clarabel),
+        "qp_median_ms": float(np.median(c)),
+        "qp_p95_ms": float(np.percentile(c, 95)),
+        "env_step_ms": env_time / steps * 1e3,
+    }
 
 
 def bench_mpc(quick: bool = False) -> dict:
@@ -205,29 +211,43 @@ def bench_mpc(quick: bool = False) -> dict:
 
 def _print_mpc(r: dict) -> None:
     print("MPC solve latency in closed loop (5 AUVs, every agent solving every step):")
-    print(f"{'case':<52}{'solves':>7}{'median ms':>11}{'p95 ms':>9}{'QP solves':>11}{'median':>8}{'p95':>7}{'env step ms':>13}")
+    print(
+        f"{'case':<52}{'solves':>7}{'median ms':>11}{'p95 ms':>9}{'QP solves':>11}{'median':>8}{'p95':>7}{'env step ms':>13}"
+    )
     for k, v in r["solve"].items():
-        print(f"{k:<52}{v['solves']:>7}{v['median_ms']:>11.3f}{v['p95_ms']:>9.3f}{v['qp_solves']:>11}"
-              f"{v['qp_median_ms']:>8.3f}{v['qp_p95_ms']:>7.3f}{v['env_step_ms']:>13.3f}")
+        print(
+            f"{k:<52}{v['solves']:>7}{v['median_ms']:>11.3f}{v['p95_ms']:>9.3f}{v['qp_solves']:>11}"
+            f"{v['qp_median_ms']:>8.3f}{v['qp_p95_ms']:>7.3f}{v['env_step_ms']:>13.3f}"
+        )
     print(f"episode wall time, paper_wc1, {r['episode_steps']} steps:")
     for m, s in r["episode_wall_s"].items():
         print(f"  {m:<16} {s:7.1f} s")
 
 
 def _print_env(r: dict) -> None:
-    print(f"paper_wc1 (5 AUVs, RK4 x{r['paper_wc1_substeps']} substep): {r['paper_wc1_steps_per_s']:8.0f} env steps/s")
+    print(
+        f"paper_wc1 (5 AUVs, RK4 x{r['paper_wc1_substeps']} substep): {r['paper_wc1_steps_per_s']:8.0f} env steps/s"
+    )
     if r.get("peer"):
-        print(f"mpe2 {r['peer']} (5 agents):          {r['peer_5_agents_steps_per_s']:8.0f} env steps/s   "
-              f"ratio ours/peer = {r['ratio_ours_to_peer']:.2f}")
+        print(
+            f"mpe2 {r['peer']} (5 agents):          {r['peer_5_agents_steps_per_s']:8.0f} env steps/s   "
+            f"ratio ours/peer = {r['ratio_ours_to_peer']:.2f}"
+        )
     else:
         print("peer reference skipped (--no-peer)")
-    print("agents | env step [us] | per agent [us] | physics [us] | physics per agent [us]   (leader listening graph)")
+    print(
+        "agents | env step [us] | per agent [us] | physics [us] | physics per agent [us]   (leader listening graph)"
+    )
     for n, s in r["scaling_leader_graph"].items():
-        print(f"{n:6d} | {s['env_step_us']:13.1f} | {s['env_step_us_per_agent']:14.2f} | {s['physics_us']:12.1f} | {s['physics_us_per_agent']:10.3f}")
+        print(
+            f"{n:6d} | {s['env_step_us']:13.1f} | {s['env_step_us_per_agent']:14.2f} | {s['physics_us']:12.1f} | {s['physics_us_per_agent']:10.3f}"
+        )
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m auv_marl.experiments.bench", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m auv_marl.experiments.bench", description=__doc__.splitlines()[0]
+    )
     ap.add_argument("which", choices=["env", "mpc", "all"], help="which benchmark")
     ap.add_argument("--quick", action="store_true", help="fewer steps")
     ap.add_argument("--json", action="store_true", help="print JSON")

@@ -74,11 +74,21 @@ def list_cmd(as_json):
 
 
 @main.command()
-@click.option("-s", "--scenario", "scenario", required=True, callback=_check_scenario,
-              help=f"Preset name ({', '.join(_scenario_names())}) or a .toml path.")
-@click.option("-m", "--method", required=True, callback=_check_method, help="Method name (see `auv-marl list`).")
+@click.option(
+    "-s",
+    "--scenario",
+    "scenario",
+    required=True,
+    callback=_check_scenario,
+    help=f"Preset name ({', '.join(_scenario_names())}) or a .toml path.",
+)
+@click.option(
+    "-m", "--method", required=True, callback=_check_method, help="Method name (see `auv-marl list`)."
+)
 @click.option("--seed", default=0, show_default=True, type=int, help="Episode seed.")
-@click.option("-o", "--out", "out", default=None, help="Output directory for the run files and the top-view PNG.")
+@click.option(
+    "-o", "--out", "out", default=None, help="Output directory for the run files and the top-view PNG."
+)
 @click.option("--steps", default=None, type=click.IntRange(min=1), help="Stop after this many control steps.")
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics as JSON.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
@@ -111,12 +121,18 @@ def run(scenario, method, seed, out, steps, as_json, quiet):
         click.echo(dumps({k: v for k, v in record.items() if k != "config"}, indent=1))
         return
     click.echo(f"{scenario.name} / {method} / seed {seed}: {record['steps']} steps in {wall:.1f} s")
-    click.echo(f"{'agent':<8}{'MSE z1 [m^2]':>14}{'final |z1| [m]':>16}{'conv. t [s]':>13}{'triggers':>10}{'min clear [m]':>15}")
+    click.echo(
+        f"{'agent':<8}{'MSE z1 [m^2]':>14}{'final |z1| [m]':>16}{'conv. t [s]':>13}{'triggers':>10}{'min clear [m]':>15}"
+    )
     for i in range(len(m["triggers"])):
-        click.echo(f"auv_{i:<4}{m['mse_z1_per_agent'][i]:>14.4f}{m['final_position_error'][i]:>16.3f}"
-                   f"{m['convergence_time'][i]:>13.2f}{m['triggers'][i]:>10d}{m['min_clearance'][i]:>15.2f}")
-    click.echo(f"max |z1| {m['max_position_error']:.3f} m, max |z2| {m['max_velocity_error']:.3f} m/s "
-               f"(convergence: |z1| < {m['convergence_tol']} m for good)")
+        click.echo(
+            f"auv_{i:<4}{m['mse_z1_per_agent'][i]:>14.4f}{m['final_position_error'][i]:>16.3f}"
+            f"{m['convergence_time'][i]:>13.2f}{m['triggers'][i]:>10d}{m['min_clearance'][i]:>15.2f}"
+        )
+    click.echo(
+        f"max |z1| {m['max_position_error']:.3f} m, max |z2| {m['max_velocity_error']:.3f} m/s "
+        f"(convergence: |z1| < {m['convergence_tol']} m for good)"
+    )
     if out_dir:
         click.echo(f"wrote {out_dir}/{stem}.npz, .json and {stem}_top.png")
 
@@ -124,18 +140,49 @@ def run(scenario, method, seed, out, steps, as_json, quiet):
 def _progress_cb(progress, task):
     def cb(job, rec):
         progress.advance(task)
+
     return cb
 
 
 @main.command()
-@click.option("-s", "--scenario", "scenarios", multiple=True, required=True, callback=lambda c, p, v: [(x, _check_scenario(c, p, x).name) for x in v],
-              help="Scenario preset or .toml path (repeatable).")
-@click.option("-m", "--method", "methods", multiple=True, required=True, callback=lambda c, p, v: [_check_method(c, p, x) for x in v],
-              help="Method (repeatable).")
-@click.option("--seeds", default=3, show_default=True, type=click.IntRange(min=1), help="Seeds 0..N-1 per pair.")
-@click.option("-j", "--jobs", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel episodes (process pool).")
-@click.option("-o", "--out", "out", default="results/compare", show_default=True, help="Output directory (resumable).")
-@click.option("--duration", default=None, type=click.FloatRange(min=0, min_open=True), help="Override the episode length, s.")
+@click.option(
+    "-s",
+    "--scenario",
+    "scenarios",
+    multiple=True,
+    required=True,
+    callback=lambda c, p, v: [(x, _check_scenario(c, p, x).name) for x in v],
+    help="Scenario preset or .toml path (repeatable).",
+)
+@click.option(
+    "-m",
+    "--method",
+    "methods",
+    multiple=True,
+    required=True,
+    callback=lambda c, p, v: [_check_method(c, p, x) for x in v],
+    help="Method (repeatable).",
+)
+@click.option(
+    "--seeds", default=3, show_default=True, type=click.IntRange(min=1), help="Seeds 0..N-1 per pair."
+)
+@click.option(
+    "-j",
+    "--jobs",
+    default=1,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Parallel episodes (process pool).",
+)
+@click.option(
+    "-o", "--out", "out", default="results/compare", show_default=True, help="Output directory (resumable)."
+)
+@click.option(
+    "--duration",
+    default=None,
+    type=click.FloatRange(min=0, min_open=True),
+    help="Override the episode length, s.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the tables as JSON.")
 @click.option("-q", "--quiet", is_flag=True)
 def compare(scenarios, methods, seeds, jobs, out, duration, as_json, quiet):
@@ -150,8 +197,13 @@ def compare(scenarios, methods, seeds, jobs, out, duration, as_json, quiet):
     with Progress(disable=quiet or as_json, transient=True) as progress:
         task = progress.add_task("episodes", total=len(todo))
         records, ran = sweep(todo, out_dir / "runs", jobs, _progress_cb(progress, task))
-    result = {s: {"table2": tables.table2(records, s, list(methods)), "table3": tables.table3(records, s, list(methods))}
-              for _, s in scenarios}
+    result = {
+        s: {
+            "table2": tables.table2(records, s, list(methods)),
+            "table3": tables.table3(records, s, list(methods)),
+        }
+        for _, s in scenarios
+    }
     md = "\n".join(tables.to_markdown(r["table2"], r["table3"], s) for s, r in result.items())
     (out_dir / "tables.md").write_text(md)
     from auv_marl.experiments.runner import dumps
@@ -165,10 +217,16 @@ def compare(scenarios, methods, seeds, jobs, out, duration, as_json, quiet):
 
 
 @main.command()
-@click.option("-o", "--out", "out", default="results/reproduce", show_default=True, help="Output directory (resumable).")
+@click.option(
+    "-o", "--out", "out", default="results/reproduce", show_default=True, help="Output directory (resumable)."
+)
 @click.option("--quick", is_flag=True, help="1 seed, 40 s episodes: a first look in a few minutes.")
-@click.option("--seeds", default=None, type=click.IntRange(min=1), help="Seeds per pair (default 10, quick 1).")
-@click.option("-j", "--jobs", default=2, show_default=True, type=click.IntRange(min=1), help="Parallel episodes.")
+@click.option(
+    "--seeds", default=None, type=click.IntRange(min=1), help="Seeds per pair (default 10, quick 1)."
+)
+@click.option(
+    "-j", "--jobs", default=2, show_default=True, type=click.IntRange(min=1), help="Parallel episodes."
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the claims and summary as JSON.")
 @click.option("-q", "--quiet", is_flag=True)
 def reproduce(out, quick, seeds, jobs, as_json, quiet):
@@ -183,7 +241,9 @@ def reproduce(out, quick, seeds, jobs, as_json, quiet):
     n = (seeds or (1 if quick else 10)) * len(METHODS) * len(EVAL_SCENARIOS)
     with Progress(disable=quiet or as_json, transient=False) as progress:
         task = progress.add_task("episodes", total=n)
-        res = run_reproduce(out_dir, quick=quick, seeds=seeds, workers=jobs, progress=_progress_cb(progress, task))
+        res = run_reproduce(
+            out_dir, quick=quick, seeds=seeds, workers=jobs, progress=_progress_cb(progress, task)
+        )
     if as_json:
         from auv_marl.experiments.runner import dumps
 
@@ -196,11 +256,22 @@ def reproduce(out, quick, seeds, jobs, as_json, quiet):
 
 
 @main.command()
-@click.option("-s", "--scenario", "scenario", required=True, callback=_check_scenario, help="Scenario preset or .toml path.")
+@click.option(
+    "-s",
+    "--scenario",
+    "scenario",
+    required=True,
+    callback=_check_scenario,
+    help="Scenario preset or .toml path.",
+)
 @click.option("-m", "--method", required=True, callback=_check_method, help="Method name.")
 @click.option("--seed", default=0, show_default=True, type=int)
-@click.option("-o", "--out", "out", required=True, help="Output file, .gif (or .mp4 when ffmpeg is installed).")
-@click.option("--every", default=10, show_default=True, type=click.IntRange(min=1), help="Draw every N-th control step.")
+@click.option(
+    "-o", "--out", "out", required=True, help="Output file, .gif (or .mp4 when ffmpeg is installed)."
+)
+@click.option(
+    "--every", default=10, show_default=True, type=click.IntRange(min=1), help="Draw every N-th control step."
+)
 @click.option("--steps", default=None, type=click.IntRange(min=1), help="Stop after this many control steps.")
 def render(scenario, method, seed, out, every, steps):
     """An animation of one episode (top view)."""
@@ -251,20 +322,39 @@ def render(scenario, method, seed, out, every, steps):
 @click.argument("which", type=click.Choice(["env", "mpc", "all"]))
 @click.option("--quick", is_flag=True, help="Fewer steps.")
 @click.option("--json", "as_json", is_flag=True)
-@click.option("--no-peer", is_flag=True, help="Run the env benchmark without its mpe2 peer (else a missing peer is an error).")
+@click.option(
+    "--no-peer",
+    is_flag=True,
+    help="Run the env benchmark without its mpe2 peer (else a missing peer is an error).",
+)
 def bench(which, quick, as_json, no_peer):
     """Benchmarks: env steps/s against mpe2, MPC solve latency, episode wall time per method."""
     from auv_marl.experiments import bench as b
 
-    args = [which] + (["--quick"] if quick else []) + (["--json"] if as_json else []) + (["--no-peer"] if no_peer else [])
+    args = (
+        [which]
+        + (["--quick"] if quick else [])
+        + (["--json"] if as_json else [])
+        + (["--no-peer"] if no_peer else [])
+    )
     raise SystemExit(b.main(args))
 
 
 @main.command()
-@click.option("-m", "--method", "methods", multiple=True, help="Method to tune (repeatable; default: all tunable).")
-@click.option("--budget", default=20, show_default=True, type=click.IntRange(min=0), help="Random candidates besides the defaults.")
+@click.option(
+    "-m", "--method", "methods", multiple=True, help="Method to tune (repeatable; default: all tunable)."
+)
+@click.option(
+    "--budget",
+    default=20,
+    show_default=True,
+    type=click.IntRange(min=0),
+    help="Random candidates besides the defaults.",
+)
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the search.")
-@click.option("-j", "--jobs", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel episodes.")
+@click.option(
+    "-j", "--jobs", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel episodes."
+)
 @click.option("-q", "--quiet", is_flag=True)
 def tune(methods, budget, seed, jobs, quiet):
     """Tune gains and thresholds on the `tuning` scenario (same budget and objective for every
@@ -277,13 +367,17 @@ def tune(methods, budget, seed, jobs, quiet):
     methods = methods or tuple(SPACES)
     for m in methods:
         if m not in SPACES:
-            raise click.BadParameter(f"unknown method {m!r}; tunable methods: {', '.join(SPACES)}", param_hint="--method")
+            raise click.BadParameter(
+                f"unknown method {m!r}; tunable methods: {', '.join(SPACES)}", param_hint="--method"
+            )
     for m in methods:
         with Progress(disable=quiet, transient=True) as progress:
             task = progress.add_task(f"tuning {m}", total=budget + 1)
             res = run_tune(m, budget=budget, seed=seed, jobs=jobs, progress=lambda: progress.advance(task))
         meta = res["meta"]
-        click.echo(f"{m:<16} objective {meta['default_value']:.4f} (defaults) -> {meta['best_value']:.4f} (trial {meta['best_trial']})")
+        click.echo(
+            f"{m:<16} objective {meta['default_value']:.4f} (defaults) -> {meta['best_value']:.4f} (trial {meta['best_trial']})"
+        )
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -22,8 +22,13 @@ __all__ = ["top_view", "fig_paths", "fig_states", "fig_disturbance", "fig_trigge
 
 DPI = 200
 METHOD_COLOURS = {
-    "etm_mpc": "#d62728", "etm_mpc_dynamic": "#ff9896", "rbfnn": "#1f77b4", "detm": "#2ca02c",
-    "backstepping": "#9467bd", "mpc": "#ff7f0e", "pd": "#7f7f7f",
+    "etm_mpc": "#d62728",
+    "etm_mpc_dynamic": "#ff9896",
+    "rbfnn": "#1f77b4",
+    "detm": "#2ca02c",
+    "backstepping": "#9467bd",
+    "mpc": "#ff7f0e",
+    "pd": "#7f7f7f",
 }
 
 
@@ -55,8 +60,16 @@ def _draw_obstacles(ax, obstacles):
     for k in range(len(obstacles)):
         c = obstacles.center[k]
         cyl = obstacles.kind[k] == 1
-        ax.add_patch(Circle((c[1], c[0]), obstacles.radius[k], facecolor="0.6" if cyl else "0.8",
-                            edgecolor="0.3", hatch="//" if cyl else None, zorder=1))
+        ax.add_patch(
+            Circle(
+                (c[1], c[0]),
+                obstacles.radius[k],
+                facecolor="0.6" if cyl else "0.8",
+                edgecolor="0.3",
+                hatch="//" if cyl else None,
+                zorder=1,
+            )
+        )
 
 
 def top_view(traj, scenario, path=None, obstacles=None, title: str | None = None, ax=None):
@@ -70,13 +83,17 @@ def top_view(traj, scenario, path=None, obstacles=None, title: str | None = None
         fig = ax.figure
     _draw_obstacles(ax, obstacles)
     ax.plot(traj.ref_pos[:, 1], traj.ref_pos[:, 0], "k--", lw=1.0, label="leader reference", zorder=2)
-    offsets = np.vstack([np.zeros((1, 3)), np.asarray(scenario.formation.offsets, dtype=float).reshape(-1, 3)])
+    offsets = np.vstack(
+        [np.zeros((1, 3)), np.asarray(scenario.formation.offsets, dtype=float).reshape(-1, 3)]
+    )
     for i in range(traj.eta.shape[1]):
         p = traj.eta[:, i, :3]
         ax.plot(p[:, 1], p[:, 0], color=_colour(i), lw=1.4, label=_agent_label(i), zorder=3)
         ax.plot(p[0, 1], p[0, 0], "o", color=_colour(i), ms=5, zorder=4)
         if i > 0:
-            d = traj.eta[:, 0, :3] + _offset_ned(offsets[i], traj.eta[:, 0, 5], scenario.formation.rotate_with_leader)
+            d = traj.eta[:, 0, :3] + _offset_ned(
+                offsets[i], traj.eta[:, 0, 5], scenario.formation.rotate_with_leader
+            )
             ax.plot(d[:, 1], d[:, 0], ":", color=_colour(i), lw=0.9, zorder=2)
     ax.set_xlabel("east y [m]")
     ax.set_ylabel("north x [m]")
@@ -166,7 +183,9 @@ def fig_triggers(trajs: dict, path=None, title=""):
         for i in range(tr.trig.shape[1]):
             ti = t[tr.trig[:, i]]
             ax.vlines(ti, i + 0.6, i + 1.4, color=_colour(i), lw=0.4)
-        ax.set_yticks(range(1, tr.trig.shape[1] + 1), [f"AUV{i + 1}" for i in range(tr.trig.shape[1])], fontsize=6)
+        ax.set_yticks(
+            range(1, tr.trig.shape[1] + 1), [f"AUV{i + 1}" for i in range(tr.trig.shape[1])], fontsize=6
+        )
         ax.set_ylabel(m, fontsize=7, color=METHOD_COLOURS.get(m, "k"))
         ax.set_ylim(0.4, tr.trig.shape[1] + 0.6)
     axes[-1, 0].set_xlabel("time t [s]")

@@ -52,7 +52,12 @@ def _initial_error_bound(scenario) -> float:
     worst = 0.0
     for e in err:
         for ax in range(3):
-            worst = max(worst, metrics.minimum_time(e[ax], v.tau_max[ax], m[ax], v.linear_damping[ax], v.quadratic_damping[ax]))
+            worst = max(
+                worst,
+                metrics.minimum_time(
+                    e[ax], v.tau_max[ax], m[ax], v.linear_damping[ax], v.quadratic_damping[ax]
+                ),
+            )
     return worst
 
 
@@ -67,61 +72,98 @@ def claims(records, methods) -> list[dict]:
         if vals:
             best = min(vals, key=lambda m: vals[m][0])
             ordered = sorted(vals, key=lambda m: vals[m][0])
-            clear = len(ordered) < 2 or vals[ordered[0]][0] + vals[ordered[0]][1] < vals[ordered[1]][0] - vals[ordered[1]][1]
-            out.append({
-                "claim": f"ETM-MPC has the lowest MSE ({s}; mean over the six Table-2 components of the average-over-AUVs MSE)",
-                "holds": best == "etm_mpc",
-                "detail": ", ".join(f"{m} {v[0]:.4f} ± {v[1]:.4f}" for m, v in sorted(vals.items(), key=lambda kv: kv[1][0]))
-                + ("" if clear else " (the two best overlap within their 95 % CIs)"),
-            })
+            clear = (
+                len(ordered) < 2
+                or vals[ordered[0]][0] + vals[ordered[0]][1] < vals[ordered[1]][0] - vals[ordered[1]][1]
+            )
+            out.append(
+                {
+                    "claim": f"ETM-MPC has the lowest MSE ({s}; mean over the six Table-2 components of the average-over-AUVs MSE)",
+                    "holds": best == "etm_mpc",
+                    "detail": ", ".join(
+                        f"{m} {v[0]:.4f} ± {v[1]:.4f}"
+                        for m, v in sorted(vals.items(), key=lambda kv: kv[1][0])
+                    )
+                    + ("" if clear else " (the two best overlap within their 95 % CIs)"),
+                }
+            )
         trig = {m: tables.mean_ci([float(np.sum(r["metrics"]["triggers"])) for r in by(s, m)]) for m in paper}
         trig = {m: v for m, v in trig.items() if math.isfinite(v[0])}
         if trig:
             best = min(trig, key=lambda m: trig[m][0])
-            out.append({
-                "claim": f"ETM-MPC needs the fewest triggers ({s}; total over the five AUVs)",
-                "holds": best == "etm_mpc",
-                "detail": ", ".join(f"{m} {v[0]:.0f} ± {v[1]:.0f}" for m, v in sorted(trig.items(), key=lambda kv: kv[1][0])),
-            })
+            out.append(
+                {
+                    "claim": f"ETM-MPC needs the fewest triggers ({s}; total over the five AUVs)",
+                    "holds": best == "etm_mpc",
+                    "detail": ", ".join(
+                        f"{m} {v[0]:.0f} ± {v[1]:.0f}"
+                        for m, v in sorted(trig.items(), key=lambda kv: kv[1][0])
+                    ),
+                }
+            )
         em = by(s, "etm_mpc")
         if em:
             per = np.mean([r["metrics"]["triggers"] for r in em], axis=0)
-            out.append({"claim": f"the leader AUV1 triggers least ({s}, ETM-MPC)", "holds": bool(np.argmin(per) == 0),
-                        "detail": "mean triggers per AUV: " + ", ".join(f"AUV{i + 1} {c:.0f}" for i, c in enumerate(per))})
+            out.append(
+                {
+                    "claim": f"the leader AUV1 triggers least ({s}, ETM-MPC)",
+                    "holds": bool(np.argmin(per) == 0),
+                    "detail": "mean triggers per AUV: "
+                    + ", ".join(f"AUV{i + 1} {c:.0f}" for i, c in enumerate(per)),
+                }
+            )
     for s in ("obstacles", "cluttered"):
         rs = by(s, "etm_mpc")
         if rs:
             coll = sum(int(np.sum(r["metrics"]["collision_steps"])) for r in rs)
             clr = min(min(r["metrics"]["min_clearance"]) for r in rs)
-            others = {m: sum(int(np.sum(r["metrics"]["collision_steps"])) for r in by(s, m)) for m in methods if m != "etm_mpc" and by(s, m)}
-            out.append({"claim": f"the formation avoids the obstacles ({s})", "holds": coll == 0,
-                        "detail": f"ETM-MPC: {coll} collision steps over {len(rs)} seeds, least clearance {clr:.2f} m; "
-                        + "others' collision steps: " + ", ".join(f"{m} {c}" for m, c in others.items())})
+            others = {
+                m: sum(int(np.sum(r["metrics"]["collision_steps"])) for r in by(s, m))
+                for m in methods
+                if m != "etm_mpc" and by(s, m)
+            }
+            out.append(
+                {
+                    "claim": f"the formation avoids the obstacles ({s})",
+                    "holds": coll == 0,
+                    "detail": f"ETM-MPC: {coll} collision steps over {len(rs)} seeds, least clearance {clr:.2f} m; "
+                    + "others' collision steps: "
+                    + ", ".join(f"{m} {c}" for m, c in others.items()),
+                }
+            )
     rs = by("paper_wc1", "etm_mpc")
     if rs:
         sc = load_scenario("paper_wc1")
         bound = _initial_error_bound(sc)
-        conv = [max(math.inf if c is None else float(c) for c in r["metrics"]["convergence_time"]) for r in rs]
+        conv = [
+            max(math.inf if c is None else float(c) for c in r["metrics"]["convergence_time"]) for r in rs
+        ]
         never = sum(not math.isfinite(c) for c in conv)
         conv_m = tables.mean_ci(conv)
         tol = rs[0]["metrics"]["convergence_tol"]
-        when = (f"after {conv_m[0]:.1f} ± {conv_m[1]:.1f} s" if math.isfinite(conv_m[0]) else "never")
+        when = f"after {conv_m[0]:.1f} ± {conv_m[1]:.1f} s" if math.isfinite(conv_m[0]) else "never"
         if never:
             when += f" ({never} of {len(conv)} runs never settle below it)"
-        out.append({
-            "claim": "errors converge within about 3 s (paper: position errors only in the first 3 s)",
-            "holds": bool(never == 0 and conv_m[0] <= 3.0),
-            "detail": f"ETM-MPC, paper_wc1: |z1| stays below {tol} m for every AUV {when}; for scale, one vehicle "
-            f"alone needs {bound:.1f} s at full thrust (bang-bang along its worst axis, with drag, rest to rest) to "
-            "remove its whole initial error, which is not a bound on the formation error: a follower's error also "
-            "closes by the leader's motion, and need only fall to the tolerance",
-        })
+        out.append(
+            {
+                "claim": "errors converge within about 3 s (paper: position errors only in the first 3 s)",
+                "holds": bool(never == 0 and conv_m[0] <= 3.0),
+                "detail": f"ETM-MPC, paper_wc1: |z1| stays below {tol} m for every AUV {when}; for scale, one vehicle "
+                f"alone needs {bound:.1f} s at full thrust (bang-bang along its worst axis, with drag, rest to rest) to "
+                "remove its whole initial error, which is not a bound on the formation error: a follower's error also "
+                "closes by the leader's motion, and need only fall to the tolerance",
+            }
+        )
         emax = tables.mean_ci([r["metrics"]["max_position_error"] for r in rs])
         vmax = tables.mean_ci([r["metrics"]["max_velocity_error"] for r in rs])
-        out.append({"claim": "maximum position error 3.8 m and maximum velocity error 3.7 m/s (paper_wc1)",
-                    "holds": None,
-                    "detail": f"measured: {emax[0]:.2f} ± {emax[1]:.2f} m and {vmax[0]:.2f} ± {vmax[1]:.2f} m/s "
-                    "(a 3.7 m/s velocity error is five times the BlueROV2's top speed; the paper's vehicle is not stated)"})
+        out.append(
+            {
+                "claim": "maximum position error 3.8 m and maximum velocity error 3.7 m/s (paper_wc1)",
+                "holds": None,
+                "detail": f"measured: {emax[0]:.2f} ± {emax[1]:.2f} m and {vmax[0]:.2f} ± {vmax[1]:.2f} m/s "
+                "(a 3.7 m/s velocity error is five times the BlueROV2's top speed; the paper's vehicle is not stated)",
+            }
+        )
     return out
 
 
@@ -129,8 +171,15 @@ def _load_traj(run_dir, job):
     return load_run(run_dir, job.stem)[0]
 
 
-def reproduce(out_dir, quick: bool = False, seeds: int | None = None, workers: int = 2, methods=None,
-              progress=None, log=print) -> dict:
+def reproduce(
+    out_dir,
+    quick: bool = False,
+    seeds: int | None = None,
+    workers: int = 2,
+    methods=None,
+    progress=None,
+    log=print,
+) -> dict:
     from auv_marl.policies.registry import METHODS, TUNED_DIR
 
     out = Path(out_dir)
@@ -150,20 +199,42 @@ def reproduce(out_dir, quick: bool = False, seeds: int | None = None, workers: i
     main = "etm_mpc" if "etm_mpc" in methods else methods[0]
     sc1 = load_scenario("paper_wc1")
     tr = _load_traj(run_dir, first["paper_wc1"][main])
-    for name, kind in (("fig6_positions", "position"), ("fig7_position_errors", "position_error"),
-                       ("fig8_velocities", "velocity"), ("fig9_velocity_errors", "velocity_error")):
+    for name, kind in (
+        ("fig6_positions", "position"),
+        ("fig7_position_errors", "position_error"),
+        ("fig8_velocities", "velocity"),
+        ("fig9_velocity_errors", "velocity_error"),
+    ):
         figs[name] = fig_dir / f"{name}.png"
         figures.plt.close(figures.fig_states(tr, kind, figs[name], title=f"paper_wc1, {main}, seed 0"))
     figs["fig10_disturbance"] = fig_dir / "fig10_disturbance.png"
-    figures.plt.close(figures.fig_disturbance(tr, figs["fig10_disturbance"], title=f"paper_wc1, {main}, seed 0: lumped unknown term and RBFNN estimate"))
+    figures.plt.close(
+        figures.fig_disturbance(
+            tr,
+            figs["fig10_disturbance"],
+            title=f"paper_wc1, {main}, seed 0: lumped unknown term and RBFNN estimate",
+        )
+    )
     figs["fig11_triggers"] = fig_dir / "fig11_triggers.png"
-    figures.plt.close(figures.fig_triggers({m: _load_traj(run_dir, j) for m, j in first["paper_wc1"].items()},
-                                           figs["fig11_triggers"], title="paper_wc1, seed 0: trigger instants"))
+    figures.plt.close(
+        figures.fig_triggers(
+            {m: _load_traj(run_dir, j) for m, j in first["paper_wc1"].items()},
+            figs["fig11_triggers"],
+            title="paper_wc1, seed 0: trigger instants",
+        )
+    )
     for s, name in (("obstacles", "fig5_obstacles"), ("cluttered", "fig12_cluttered")):
         sc = load_scenario(s)
         figs[name] = fig_dir / f"{name}.png"
-        figures.plt.close(figures.fig_paths({m: _load_traj(run_dir, j) for m, j in first[s].items()}, sc, sc.obstacle_set(),
-                                            figs[name], title=f"{s}, seed 0"))
+        figures.plt.close(
+            figures.fig_paths(
+                {m: _load_traj(run_dir, j) for m, j in first[s].items()},
+                sc,
+                sc.obstacle_set(),
+                figs[name],
+                title=f"{s}, seed 0",
+            )
+        )
 
     t2 = {s: tables.table2(records, s, methods) for s in ("paper_wc1", "paper_wc2")}
     t3 = {s: tables.table3(records, s, methods) for s in ("paper_wc1", "paper_wc2")}
@@ -175,16 +246,27 @@ def reproduce(out_dir, quick: bool = False, seeds: int | None = None, workers: i
     walls = {}
     for r in records:
         walls.setdefault((r["scenario"], r["method"]), []).append(r["wall_time_s"])
-    summary = {"episodes": len(jobs), "episodes_run_now": ran, "sweep_wall_s": sweep_s, "seeds": seeds,
-               "quick": quick, "duration": duration or sc1.duration,
-               "wall_by_scenario_method": {f"{s}/{m}": float(np.mean(v)) for (s, m), v in walls.items()}}
+    summary = {
+        "episodes": len(jobs),
+        "episodes_run_now": ran,
+        "sweep_wall_s": sweep_s,
+        "seeds": seeds,
+        "quick": quick,
+        "duration": duration or sc1.duration,
+        "wall_by_scenario_method": {f"{s}/{m}": float(np.mean(v)) for (s, m), v in walls.items()},
+    }
     md = _report_md(summary, methods, t2, t3, cl, figs, tuned, out)
     (out / "REPORT.md").write_text(md)
     (out / "report.html").write_text(_html(md, out))
     from .runner import dumps
 
     (out / "summary.json").write_text(dumps({"summary": summary, "claims": cl}, indent=1))
-    return {"summary": summary, "claims": cl, "tables": {"table2": t2, "table3": t3}, "figures": {k: str(v) for k, v in figs.items()}}
+    return {
+        "summary": summary,
+        "claims": cl,
+        "tables": {"table2": t2, "table3": t3},
+        "figures": {k: str(v) for k, v in figs.items()},
+    }
 
 
 def _report_md(summary, methods, t2, t3, cl, figs, tuned, out) -> str:
@@ -192,39 +274,73 @@ def _report_md(summary, methods, t2, t3, cl, figs, tuned, out) -> str:
     from auv_marl.policies.registry import METHODS
 
     L = ["# auv-marl: the paper's evaluation, reproduced", ""]
-    L += [f"{summary['episodes']} episodes ({summary['seeds']} seeds × {len(methods)} methods × {len(EVAL_SCENARIOS)} scenarios, "
-          f"{summary['duration']:g} s each{' — quick run' if summary['quick'] else ''}); "
-          f"{summary['episodes_run_now']} run now in {summary['sweep_wall_s']:.0f} s, the rest reused.", ""]
+    L += [
+        f"{summary['episodes']} episodes ({summary['seeds']} seeds × {len(methods)} methods × {len(EVAL_SCENARIOS)} scenarios, "
+        f"{summary['duration']:g} s each{' — quick run' if summary['quick'] else ''}); "
+        f"{summary['episodes_run_now']} run now in {summary['sweep_wall_s']:.0f} s, the rest reused.",
+        "",
+    ]
     L += ["## Set-up", "", "| scenario | description |", "|---|---|"]
     L += [f"| `{k}` | {v} |" for k, v in list_scenarios().items() if k in EVAL_SCENARIOS]
-    L += ["", "Vehicle: BlueROV2 Heavy (von Benzon et al. 2022, Table A1), Fossen 6-DOF, dt = 0.02 s. Controllers get the "
-          "nominal model; the plant carries the scenario's model mismatch.", "", "| method | what |", "|---|---|"]
+    L += [
+        "",
+        "Vehicle: BlueROV2 Heavy (von Benzon et al. 2022, Table A1), Fossen 6-DOF, dt = 0.02 s. Controllers get the "
+        "nominal model; the plant carries the scenario's model mismatch.",
+        "",
+        "| method | what |",
+        "|---|---|",
+    ]
     L += [f"| `{m}` | {METHODS[m]} |" for m in methods]
-    L += ["", "Tuning: one seeded random search per method, same budget and objective, on the `tuning` scenario only "
-          "(`auv-marl tune`); the stored results:", ""]
+    L += [
+        "",
+        "Tuning: one seeded random search per method, same budget and objective, on the `tuning` scenario only "
+        "(`auv-marl tune`); the stored results:",
+        "",
+    ]
     for m in methods:
         if tuned[m]:
-            meta = [ln for ln in tuned[m].splitlines() if ln.startswith(("best_value", "default_value", "budget", "command"))]
+            meta = [
+                ln
+                for ln in tuned[m].splitlines()
+                if ln.startswith(("best_value", "default_value", "budget", "command"))
+            ]
             L.append(f"- `{m}`: " + "; ".join(meta))
         else:
             L.append(f"- `{m}`: not tuned (defaults)")
-    L += ["", "## The paper's claims, judged on our runs", "", "| claim | holds here? | numbers |", "|---|---|---|"]
+    L += [
+        "",
+        "## The paper's claims, judged on our runs",
+        "",
+        "| claim | holds here? | numbers |",
+        "|---|---|---|",
+    ]
     for c in cl:
         verdict = "n/a" if c["holds"] is None else ("**yes**" if c["holds"] else "**no**")
         L.append(f"| {c['claim']} | {verdict} | {c['detail']} |")
-    L += ["", "## Table 2 analogue (paper_wc1)", "",
-          "The printed values are a reference, not a target: they do not fit a BlueROV2 (a 3.7 m/s velocity error is five "
-          "times its top speed) nor each other in places (the z1z 'MSE' row, 0.5906, is below its 'Average' row, 0.5957, "
-          "though a maximum over AUVs cannot be below their mean).", ""]
+    L += [
+        "",
+        "## Table 2 analogue (paper_wc1)",
+        "",
+        "The printed values are a reference, not a target: they do not fit a BlueROV2 (a 3.7 m/s velocity error is five "
+        "times its top speed) nor each other in places (the z1z 'MSE' row, 0.5906, is below its 'Average' row, 0.5957, "
+        "though a maximum over AUVs cannot be below their mean).",
+        "",
+    ]
     L.append(tables.to_markdown(t2=t2["paper_wc1"], scenario="paper_wc1"))
     L += ["## Table 2 analogue (paper_wc2)", "", tables.to_markdown(t2=t2["paper_wc2"], scenario="paper_wc2")]
-    L += ["## Table 3 analogue", "", tables.to_markdown(t3=t3["paper_wc1"], scenario="paper_wc1"),
-          tables.to_markdown(t3=t3["paper_wc2"], scenario="paper_wc2")]
+    L += [
+        "## Table 3 analogue",
+        "",
+        tables.to_markdown(t3=t3["paper_wc1"], scenario="paper_wc1"),
+        tables.to_markdown(t3=t3["paper_wc2"], scenario="paper_wc2"),
+    ]
     L += ["## Figures", ""]
     captions = {
         "fig5_obstacles": "Fig. 5 analogue: paths among obstacles (`obstacles`), every method",
-        "fig6_positions": "Fig. 6 analogue: positions", "fig7_position_errors": "Fig. 7 analogue: position errors z1",
-        "fig8_velocities": "Fig. 8 analogue: body velocities", "fig9_velocity_errors": "Fig. 9 analogue: velocity errors z2",
+        "fig6_positions": "Fig. 6 analogue: positions",
+        "fig7_position_errors": "Fig. 7 analogue: position errors z1",
+        "fig8_velocities": "Fig. 8 analogue: body velocities",
+        "fig9_velocity_errors": "Fig. 9 analogue: velocity errors z2",
         "fig10_disturbance": "Fig. 10 analogue: composite disturbance and its estimate",
         "fig11_triggers": "Fig. 11 analogue: trigger instants per method",
         "fig12_cluttered": "Fig. 12 analogue: paths in the cluttered scenario",
@@ -247,6 +363,8 @@ def _html(md: str, out: Path) -> str:
         return f"![{alt}](data:image/png;base64,{data})"
 
     body = markdown.markdown(re.sub(r"!\[([^\]]*)\]\(([^)]+\.png)\)", embed, md), extensions=["tables"])
-    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
-             "table{border-collapse:collapse;font-size:12px}td,th{border:1px solid #ccc;padding:3px 6px}img{max-width:100%}")
+    style = (
+        "body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
+        "table{border-collapse:collapse;font-size:12px}td,th{border:1px solid #ccc;padding:3px 6px}img{max-width:100%}"
+    )
     return f"<!doctype html><html><head><meta charset='utf-8'><title>auv-marl report</title><style>{style}</style></head><body>{body}</body></html>"

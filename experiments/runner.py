@@ -62,8 +62,13 @@ class Trajectory:
         return cls(**{k: np.asarray(arrays[k]) for k in names}, extra=extra)
 
 
-def rollout(env: FormationEnv, team, seed: int, max_steps: int | None = None,
-            on_step: Callable[[int], None] | None = None) -> Trajectory:
+def rollout(
+    env: FormationEnv,
+    team,
+    seed: int,
+    max_steps: int | None = None,
+    on_step: Callable[[int], None] | None = None,
+) -> Trajectory:
     """One episode of ``team`` in ``env`` from ``reset(seed=seed)``."""
     obs, infos = env.reset(seed=seed)
     team.reset(seed)
@@ -71,11 +76,20 @@ def rollout(env: FormationEnv, team, seed: int, max_steps: int | None = None,
     steps = env.max_cycles if max_steps is None else min(max_steps, env.max_cycles)
     T1 = steps + 1
     rec = {
-        "t": np.zeros(T1), "eta": np.zeros((T1, n, 6)), "nu": np.zeros((T1, n, 6)),
-        "z1": np.zeros((T1, n, 3)), "z2": np.zeros((T1, n, 3)), "clearance": np.zeros((T1, n)),
-        "collided": np.zeros((T1, n), bool), "tau": np.zeros((steps, n, 6)), "trig": np.zeros((steps, n), bool),
-        "tau_d": np.zeros((steps, n, 6)), "lumped": np.zeros((steps, n, 3)), "reward": np.zeros((steps, n)),
-        "estimate": np.full((steps, n, 3), np.nan), "ref_pos": np.zeros((T1, 3)),
+        "t": np.zeros(T1),
+        "eta": np.zeros((T1, n, 6)),
+        "nu": np.zeros((T1, n, 6)),
+        "z1": np.zeros((T1, n, 3)),
+        "z2": np.zeros((T1, n, 3)),
+        "clearance": np.zeros((T1, n)),
+        "collided": np.zeros((T1, n), bool),
+        "tau": np.zeros((steps, n, 6)),
+        "trig": np.zeros((steps, n), bool),
+        "tau_d": np.zeros((steps, n, 6)),
+        "lumped": np.zeros((steps, n, 3)),
+        "reward": np.zeros((steps, n)),
+        "estimate": np.full((steps, n, 3), np.nan),
+        "ref_pos": np.zeros((T1, 3)),
     }
 
     def record_state(k, infos):
@@ -118,12 +132,27 @@ def rollout(env: FormationEnv, team, seed: int, max_steps: int | None = None,
 
 
 def episode_metrics(traj: Trajectory, scenario: Scenario, tol: float = 0.2) -> dict:
-    return metrics.summary(traj.t, traj.z1, traj.z2, traj.trig, traj.tau, traj.clearance, traj.collided,
-                           scenario.dt, tau_max=scenario.vehicle.tau_max, tol=tol)
+    return metrics.summary(
+        traj.t,
+        traj.z1,
+        traj.z2,
+        traj.trig,
+        traj.tau,
+        traj.clearance,
+        traj.collided,
+        scenario.dt,
+        tau_max=scenario.vehicle.tau_max,
+        tol=tol,
+    )
 
 
-def run_episode(scenario: Scenario | str, method: str, seed: int, team_factory: Callable | None = None,
-                max_steps: int | None = None) -> tuple[Trajectory, dict]:
+def run_episode(
+    scenario: Scenario | str,
+    method: str,
+    seed: int,
+    team_factory: Callable | None = None,
+    max_steps: int | None = None,
+) -> tuple[Trajectory, dict]:
     """Build env and team, roll one episode, return (trajectory, record) -- plain, picklable data."""
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
     env = FormationEnv(sc)
@@ -142,9 +171,14 @@ def run_episode(scenario: Scenario | str, method: str, seed: int, team_factory: 
 def make_record(traj: Trajectory, sc: Scenario, method: str, seed: int, wall: float) -> dict:
     """The JSON side of a stored run: what ran, its metrics, its full config and versions."""
     return {
-        "scenario": sc.name, "method": method, "seed": seed, "wall_time_s": wall,
-        "steps": int(traj.trig.shape[0]), "metrics": episode_metrics(traj, sc),
-        "config": scenario_to_dict(sc), "versions": _versions(),
+        "scenario": sc.name,
+        "method": method,
+        "seed": seed,
+        "wall_time_s": wall,
+        "steps": int(traj.trig.shape[0]),
+        "metrics": episode_metrics(traj, sc),
+        "config": scenario_to_dict(sc),
+        "versions": _versions(),
     }
 
 
@@ -152,8 +186,12 @@ def _versions() -> dict:
     import numpy
     import pettingzoo
 
-    return {"auv_marl": auv_marl.__version__, "numpy": numpy.__version__, "pettingzoo": pettingzoo.__version__,
-            "python": platform.python_version()}
+    return {
+        "auv_marl": auv_marl.__version__,
+        "numpy": numpy.__version__,
+        "pettingzoo": pettingzoo.__version__,
+        "python": platform.python_version(),
+    }
 
 
 def _atomic_write(path: Path, write: Callable) -> None:

@@ -85,8 +85,12 @@ def is_complete(out_dir: str | Path, job: Job) -> bool:
         return False
 
 
-def sweep(jobs: Iterable[Job], out_dir: str | Path, workers: int = 1,
-          progress: Callable[[Job, dict | None], None] | None = None) -> tuple[list[dict], int]:
+def sweep(
+    jobs: Iterable[Job],
+    out_dir: str | Path,
+    workers: int = 1,
+    progress: Callable[[Job, dict | None], None] | None = None,
+) -> tuple[list[dict], int]:
     """Run every job whose result is not complete; returns (records of all jobs, episodes run)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -105,7 +109,10 @@ def sweep(jobs: Iterable[Job], out_dir: str | Path, workers: int = 1,
         nonlocal ran
         ran += 1
         with open(log, "a") as fh:
-            fh.write(json.dumps({"stem": job.stem, "wall_time_s": rec.get("wall_time_s"), "time": time.time()}) + "\n")
+            fh.write(
+                json.dumps({"stem": job.stem, "wall_time_s": rec.get("wall_time_s"), "time": time.time()})
+                + "\n"
+            )
         if progress:
             progress(job, rec)
 

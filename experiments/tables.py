@@ -16,7 +16,12 @@ from scipy import stats
 __all__ = ["PAPER_TABLE2", "PAPER_TABLE3", "PAPER_METHODS", "mean_ci", "table2", "table3", "to_markdown"]
 
 #: Our method -> the paper's column name.
-PAPER_METHODS = {"etm_mpc": "This paper", "rbfnn": "Method 1", "detm": "Method 2", "backstepping": "Backstepping"}
+PAPER_METHODS = {
+    "etm_mpc": "This paper",
+    "rbfnn": "Method 1",
+    "detm": "Method 2",
+    "backstepping": "Backstepping",
+}
 COMPONENTS = ("z1_x", "z1_y", "z1_z", "z2_u", "z2_v", "z2_w")
 _PAPER_ROWS = ("z1i_x", "z1i_y", "z1i_z", "z2i_u", "z2i_v", "z2i_w")
 
@@ -38,12 +43,16 @@ PAPER_TABLE2 = {
 #: Table 3 as printed: triggers per AUV in a 50 s run.
 PAPER_TABLE3 = {
     "paper_wc1": {
-        "This paper": (1002, 1287, 1379, 1314, 1385), "Method 1": (1242, 1595, 1709, 1629, 1717),
-        "Method 2": (1302, 1673, 1792, 1708, 1800), "Backstepping": (1503, 1930, 2068, 1971, 2075),
+        "This paper": (1002, 1287, 1379, 1314, 1385),
+        "Method 1": (1242, 1595, 1709, 1629, 1717),
+        "Method 2": (1302, 1673, 1792, 1708, 1800),
+        "Backstepping": (1503, 1930, 2068, 1971, 2075),
     },
     "paper_wc2": {
-        "This paper": (701, 900, 965, 919, 969), "Method 1": (841, 1070, 1158, 1092, 1163),
-        "Method 2": (833, 1081, 1146, 1103, 1151), "Backstepping": (999, 1297, 1376, 1324, 1382),
+        "This paper": (701, 900, 965, 919, 969),
+        "Method 1": (841, 1070, 1158, 1092, 1163),
+        "Method 2": (833, 1081, 1146, 1103, 1151),
+        "Backstepping": (999, 1297, 1376, 1324, 1382),
     },
 }
 
@@ -114,8 +123,12 @@ def to_markdown(t2: dict | None = None, t3: dict | None = None, scenario: str = 
             hdr = ["component"] + [f"{m} (n={t2['seeds'][m]})" for m in methods]
             printed = [m for m in methods if m in PAPER_METHODS]
             hdr += [f"{PAPER_METHODS[m]} as printed" for m in printed]
-            lines += [f"**{title}, {scenario}** (ours: mean ± 95 % CI over seeds)", "", "| " + " | ".join(hdr) + " |",
-                      "|" + "---|" * len(hdr)]
+            lines += [
+                f"**{title}, {scenario}** (ours: mean ± 95 % CI over seeds)",
+                "",
+                "| " + " | ".join(hdr) + " |",
+                "|" + "---|" * len(hdr),
+            ]
             for c, pr in zip(COMPONENTS, _PAPER_ROWS):
                 row = [c] + [_fmt(t2[kind][m][c]) for m in methods]
                 row += [f"{PAPER_TABLE2[kind][PAPER_METHODS[m]][COMPONENTS.index(c)]:.4f}" for m in printed]
@@ -124,9 +137,17 @@ def to_markdown(t2: dict | None = None, t3: dict | None = None, scenario: str = 
     if t3 is not None:
         methods = list(t3)
         printed = [m for m in methods if m in PAPER_METHODS]
-        hdr = ["AUV"] + [f"{m} (n={t3[m]['seeds']})" for m in methods] + [f"{PAPER_METHODS[m]} as printed" for m in printed]
-        lines += [f"**Triggers per AUV, {scenario}** (count, and share of the episode's steps; mean ± 95 % CI)", "",
-                  "| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
+        hdr = (
+            ["AUV"]
+            + [f"{m} (n={t3[m]['seeds']})" for m in methods]
+            + [f"{PAPER_METHODS[m]} as printed" for m in printed]
+        )
+        lines += [
+            f"**Triggers per AUV, {scenario}** (count, and share of the episode's steps; mean ± 95 % CI)",
+            "",
+            "| " + " | ".join(hdr) + " |",
+            "|" + "---|" * len(hdr),
+        ]
         n = len(next(iter(t3.values()))["count"]) if t3 else 0
         for i in range(n):
             row = [f"AUV{i + 1}"]
@@ -134,7 +155,9 @@ def to_markdown(t2: dict | None = None, t3: dict | None = None, scenario: str = 
                 c, f = t3[m]["count"][i], t3[m]["fraction"][i]
                 row.append(f"{c[0]:.0f} ± {c[1]:.0f} ({100 * f[0]:.1f} %)")
             pt = PAPER_TABLE3.get(scenario, {})
-            row += [str(pt[PAPER_METHODS[m]][i]) if PAPER_METHODS[m] in pt and i < 5 else "–" for m in printed]
+            row += [
+                str(pt[PAPER_METHODS[m]][i]) if PAPER_METHODS[m] in pt and i < 5 else "–" for m in printed
+            ]
             lines.append("| " + " | ".join(row) + " |")
         lines.append("")
     return "\n".join(lines)

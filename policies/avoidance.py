@@ -91,13 +91,14 @@ def safety_filter(mu: np.ndarray, f: Mapping[str, np.ndarray], cfg: APF) -> np.n
     return mu
 
 
-def obstacle_barriers(f: Mapping[str, np.ndarray], radius: float, margin: float,
-                      influence: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
+def obstacle_barriers(
+    f: Mapping[str, np.ndarray], radius: float, margin: float, influence: float = math.inf
+) -> tuple[np.ndarray, np.ndarray]:
     """Outward unit normals (k, 3) and barriers h = surface clearance - radius - margin (k,) of the
     valid obstacles in the observation whose clearance is below ``influence`` (an obstacle whose
     centre coincides with the vehicle's has no normal and is left out)."""
     valid = (f["obs_valid"] > 0.5) & (f["obs_distance"] - radius < influence)
-    rel = np.asarray(f["obs_rel"], float)[valid]           # centre - own (cylinders: horizontal)
+    rel = np.asarray(f["obs_rel"], float)[valid]  # centre - own (cylinders: horizontal)
     dist = np.linalg.norm(rel, axis=-1)
     keep = dist > 1e-9
     n = -rel[keep] / dist[keep, None]

@@ -50,10 +50,18 @@ def fixed_time_bound(alpha1: float, beta1: float, p: float, q: float) -> dict[st
     """Polyakov's settling-time bound for z_dot = -alpha1 sig^p(z) - beta1 sig^q(z) (per
     component, V = z^2/2): returns gamma1, gamma2, alpha, beta and T_max (Eq. 2)."""
     if not (0 < p < 1 < q) or alpha1 <= 0 or beta1 <= 0:
-        raise ValueError(f"fixed_time_bound: need 0 < p < 1 < q and alpha1, beta1 > 0; got p={p}, q={q}, alpha1={alpha1}, beta1={beta1}")
+        raise ValueError(
+            f"fixed_time_bound: need 0 < p < 1 < q and alpha1, beta1 > 0; got p={p}, q={q}, alpha1={alpha1}, beta1={beta1}"
+        )
     a, b = (p + 1) / 2, (q + 1) / 2
     g1, g2 = alpha1 * 2**a, beta1 * 2**b
-    return {"gamma1": g1, "gamma2": g2, "alpha": a, "beta": b, "T_max": 1 / (g1 * (1 - a)) + 1 / (g2 * (b - 1))}
+    return {
+        "gamma1": g1,
+        "gamma2": g2,
+        "alpha": a,
+        "beta": b,
+        "T_max": 1 / (g1 * (1 - a)) + 1 / (g2 * (b - 1)),
+    }
 
 
 @dataclass(frozen=True)
@@ -87,7 +95,9 @@ class BacksteppingGains:
 
     def __post_init__(self):
         if self.filter not in ("second_order", "first_order"):
-            raise ValueError(f"BacksteppingGains.filter: 'second_order' or 'first_order', got {self.filter!r}")
+            raise ValueError(
+                f"BacksteppingGains.filter: 'second_order' or 'first_order', got {self.filter!r}"
+            )
         if min(self.k1, self.k2, self.filter_wn) <= 0:
             raise ValueError("BacksteppingGains: k1, k2 and filter_wn must be > 0")
         if self.alpha1 > 0 and not (0 < self.p < 1 < self.q):
@@ -97,11 +107,18 @@ class BacksteppingGains:
 class BacksteppingController(Controller):
     """Per-agent backstepping on the NED double integrator; see the module docstring."""
 
-    def __init__(self, model: NominalModel, gains: BacksteppingGains = BacksteppingGains(),
-                 estimator: RBFConfig | None = None, avoidance: APF | None = APF()):
+    def __init__(
+        self,
+        model: NominalModel,
+        gains: BacksteppingGains = BacksteppingGains(),
+        estimator: RBFConfig | None = None,
+        avoidance: APF | None = APF(),
+    ):
         self.model, self.g, self.avoidance = model, gains, avoidance
         self.estimator = RBFNNEstimator(estimator) if estimator is not None else None
-        self.filter = CommandFilter(gains.filter_wn, gains.filter_zeta) if gains.filter == "second_order" else None
+        self.filter = (
+            CommandFilter(gains.filter_wn, gains.filter_zeta) if gains.filter == "second_order" else None
+        )
         self.heading = self._own_heading = HeadingLaw(model, gains.heading_wn, 1.0, gains.heading_observer_wn)
 
     def reset(self, rng) -> None:
@@ -184,8 +201,11 @@ class BacksteppingController(Controller):
         n_yaw = self.heading.command(float(f["euler"][2]), float(f["nu"][5]), self._d.psi, self._d.r)
         raw = self.model.command(tau, n_yaw)
         cmd = np.tanh(raw)  # smooth saturation: tau_max tanh(tau / tau_max)
-        return cmd, {"V": 0.5 * float(z1 @ z1 + z2 @ z2), "saturated": bool(np.any(np.abs(raw) > 1)),
-                     "z2_internal": z2}
+        return cmd, {
+            "V": 0.5 * float(z1 @ z1 + z2 @ z2),
+            "saturated": bool(np.any(np.abs(raw) > 1)),
+            "z2_internal": z2,
+        }
 
     def compute(self, f):
         return self.law(f)

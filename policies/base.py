@@ -71,7 +71,9 @@ class EventTriggered:
             cmd, cinfo = self.controller.compute(f)
             cmd = np.asarray(cmd, dtype=float)
             if cmd.shape != (4,) or not np.all(np.isfinite(cmd)):
-                raise ValueError(f"{type(self.controller).__name__}.compute returned {cmd!r}; expected 4 finite numbers")
+                raise ValueError(
+                    f"{type(self.controller).__name__}.compute returned {cmd!r}; expected 4 finite numbers"
+                )
             self._command = np.clip(cmd, -1.0, 1.0)
             info.update(cinfo)
             self.rule.triggered(f, self._command, info)

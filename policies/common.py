@@ -20,8 +20,15 @@ from auv_marl import dynamics
 from auv_marl.vehicles import Vehicle
 
 __all__ = [
-    "NominalModel", "DesiredMotion", "desired_motion", "leader_preview", "extrapolate_packet",
-    "heading_command", "HeadingLaw", "CommandFilter", "sig",
+    "NominalModel",
+    "DesiredMotion",
+    "desired_motion",
+    "leader_preview",
+    "extrapolate_packet",
+    "heading_command",
+    "HeadingLaw",
+    "CommandFilter",
+    "sig",
 ]
 
 
@@ -31,11 +38,13 @@ def rotation(phi: float, theta: float, psi: float) -> np.ndarray:
     cphi, sphi = math.cos(phi), math.sin(phi)
     cth, sth = math.cos(theta), math.sin(theta)
     cpsi, spsi = math.cos(psi), math.sin(psi)
-    return np.array([
-        [cpsi * cth, -spsi * cphi + cpsi * sth * sphi, spsi * sphi + cpsi * cphi * sth],
-        [spsi * cth, cpsi * cphi + sphi * sth * spsi, -cpsi * sphi + sth * spsi * cphi],
-        [-sth, cth * sphi, cth * cphi],
-    ])
+    return np.array(
+        [
+            [cpsi * cth, -spsi * cphi + cpsi * sth * sphi, spsi * sphi + cpsi * cphi * sth],
+            [spsi * cth, cpsi * cphi + sphi * sth * spsi, -cpsi * sphi + sth * spsi * cphi],
+            [-sth, cth * sphi, cth * cphi],
+        ]
+    )
 
 
 def _cross(a, b) -> np.ndarray:
@@ -70,8 +79,10 @@ class NominalModel:
         self.W_minus_B = vehicle.weight - vehicle.buoyancy
         self.jz = float(vehicle.M[5, 5])
         if any(vehicle.r_g) or np.count_nonzero(vehicle.M - np.diag(np.diag(vehicle.M))):
-            raise ValueError("NominalModel.force_map assumes r_g = 0 and a diagonal M (the BlueROV2's); "
-                             f"got r_g={vehicle.r_g}")
+            raise ValueError(
+                "NominalModel.force_map assumes r_g = 0 and a diagonal M (the BlueROV2's); "
+                f"got r_g={vehicle.r_g}"
+            )
 
     @staticmethod
     def state(f: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -121,7 +132,9 @@ class NominalModel:
         """The body command (X, Y, Z, 0, 0, N) the actuator holds for a normalised command (4,);
         K and M come from the vehicle's stabiliser."""
         s = self.cmd_scale
-        return np.array([command[0] * s[0], command[1] * s[1], command[2] * s[2], 0.0, 0.0, command[3] * s[3]])
+        return np.array(
+            [command[0] * s[0], command[1] * s[1], command[2] * s[2], 0.0, 0.0, command[3] * s[3]]
+        )
 
     def track_estimate(self, estimator, f, command, dt) -> None:
         """Propagate an RBFNN identifier over the coming step under the held command."""
@@ -189,10 +202,14 @@ def desired_motion(f: Mapping[str, np.ndarray]) -> DesiredMotion:
 
 def _desired_motion(f) -> DesiredMotion:
     if f["ref_valid"] < 0.5:
-        return DesiredMotion(np.asarray(f["pos"], float), np.zeros(3), np.zeros(3), float(f["euler"][2]), False)
+        return DesiredMotion(
+            np.asarray(f["pos"], float), np.zeros(3), np.zeros(3), float(f["euler"][2]), False
+        )
     if f["role"] > 0.5:
         v, a = np.asarray(f["ref_vel"], float), np.asarray(f["ref_acc"], float)
-        return DesiredMotion(np.asarray(f["ref_pos"], float), v, a, float(f["ref_psi"]), True, _heading_rate(v, a))
+        return DesiredMotion(
+            np.asarray(f["ref_pos"], float), v, a, float(f["ref_psi"]), True, _heading_rate(v, a)
+        )
     p, v, a = extrapolate_packet(f["ref_pos"], f["ref_vel"], f["ref_acc"], float(f["ref_age"]))
     psi, r = _follower_heading(f, v)
     return DesiredMotion(p + f["offset"], v, a, psi, True, r)
@@ -208,7 +225,9 @@ def _follower_heading(f, v) -> tuple[float, float]:
     return float(f["ref_psi"]) + r * float(f["ref_age"]), r
 
 
-def leader_preview(f: Mapping[str, np.ndarray], times: np.ndarray, preview_dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def leader_preview(
+    f: Mapping[str, np.ndarray], times: np.ndarray, preview_dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Desired (p, v, a) at ``times`` seconds ahead (shape (H,)): the leader's reference preview
     (interpolated, acceleration by finite differences; ``preview_dt`` is the scenario's preview
     spacing), or the extrapolated leader packet plus the offset for a follower."""
@@ -233,8 +252,15 @@ def leader_preview(f: Mapping[str, np.ndarray], times: np.ndarray, preview_dt: f
     return p + f["offset"], v, a
 
 
-def heading_command(model: NominalModel, psi: float, r: float, psi_d: float, r_d: float = 0.0,
-                    wn: float = 4.0, zeta: float = 1.0) -> float:
+def heading_command(
+    model: NominalModel,
+    psi: float,
+    r: float,
+    psi_d: float,
+    r_d: float = 0.0,
+    wn: float = 4.0,
+    zeta: float = 1.0,
+) -> float:
     """Yaw moment N of the heading law every method shares: inertia-scaled PD on the wrapped
     heading error and on the yaw-rate error against the path's heading rate r_d, with yaw-damping
     compensation (computed-torque on the nominal yaw axis, closed-loop poles at wn, zeta)."""
@@ -257,7 +283,9 @@ class HeadingLaw:
 
     def __init__(self, model: "NominalModel", wn: float = 4.0, zeta: float = 1.0, observer_wn: float = 3.0):
         if wn <= 0 or zeta <= 0 or observer_wn < 0:
-            raise ValueError(f"HeadingLaw: need wn, zeta > 0 and observer_wn >= 0, got {wn}, {zeta}, {observer_wn}")
+            raise ValueError(
+                f"HeadingLaw: need wn, zeta > 0 and observer_wn >= 0, got {wn}, {zeta}, {observer_wn}"
+            )
         self.model, self.wn, self.zeta, self.L = model, float(wn), float(zeta), float(observer_wn)
         self.reset()
 
@@ -290,7 +318,10 @@ class HeadingLaw:
 
     def command(self, psi: float, r: float, psi_d: float, r_d: float = 0.0) -> float:
         """Yaw moment N for the current estimate."""
-        return heading_command(self.model, psi, r, psi_d, r_d, self.wn, self.zeta) - self.model.jz * self.estimate
+        return (
+            heading_command(self.model, psi, r, psi_d, r_d, self.wn, self.zeta)
+            - self.model.jz * self.estimate
+        )
 
     def commit(self, command) -> None:
         """The normalised command the actuator holds over the coming step."""

@@ -61,8 +61,16 @@ __all__ = ["MPCConfig", "MPCProblem", "MPCController", "terminal_weight"]
 _HARD_PENALTY = 1e6
 
 #: DAQP exit flags (https://darnstrom.github.io/daqp/parameters), in Clarabel's words where they match.
-_DAQP_STATUS = {1: "Solved", 2: "Solved (soft)", -1: "PrimalInfeasible", -2: "Cycling", -3: "DualInfeasible",
-                -4: "MaxIterations", -5: "NonConvex", -6: "OverdeterminedInitialSet"}
+_DAQP_STATUS = {
+    1: "Solved",
+    2: "Solved (soft)",
+    -1: "PrimalInfeasible",
+    -2: "Cycling",
+    -3: "DualInfeasible",
+    -4: "MaxIterations",
+    -5: "NonConvex",
+    -6: "OverdeterminedInitialSet",
+}
 
 
 @dataclass(frozen=True)
@@ -108,7 +116,9 @@ class MPCConfig:
 
     def __post_init__(self):
         if self.horizon < 1 or self.step <= 0:
-            raise ValueError(f"MPCConfig: horizon >= 1 and step > 0 required, got {self.horizon}, {self.step}")
+            raise ValueError(
+                f"MPCConfig: horizon >= 1 and step > 0 required, got {self.horizon}, {self.step}"
+            )
         if min(self.q_pos, self.q_vel, self.r_acc) <= 0:
             raise ValueError("MPCConfig: q_pos, q_vel, r_acc must be > 0")
         if self.qp_solver not in ("daqp", "clarabel"):
@@ -154,7 +164,7 @@ class MPCProblem:
                 P[self.ip(k) + i, self.ip(k) + i] = 2 * cfg.q_pos
                 P[self.iv(k) + i, self.iv(k) + i] = 2 * cfg.q_vel
         for j in range(self.ns if cfg.slack_penalty > 0 else 0):  # hard: s = 0 at the optimum anyway, and
-            P[nu + nx + j, nu + nx + j] = self.rho_q                 # Clarabel is more accurate without it
+            P[nu + nx + j, nu + nx + j] = self.rho_q  # Clarabel is more accurate without it
         for i in range(3):
             a, b = self.ip(N) + i, self.iv(N) + i
             P[a, a] = 2 * self.Pf[0, 0]
@@ -210,7 +220,9 @@ class MPCProblem:
         self.m = r
         A = sp.csc_matrix((vals, (rows, cols)), shape=(self.m, self.nz))
         # map from our (row, col) triplet order to CSC data order, so values can be updated
-        order = sp.csc_matrix((np.arange(1, len(vals) + 1, dtype=float), (rows, cols)), shape=(self.m, self.nz))
+        order = sp.csc_matrix(
+            (np.arange(1, len(vals) + 1, dtype=float), (rows, cols)), shape=(self.m, self.nz)
+        )
         A.sort_indices()
         order.sort_indices()
         assert np.array_equal(A.indices, order.indices) and np.array_equal(A.indptr, order.indptr)
@@ -234,23 +246,26 @@ class MPCProblem:
         Qp[-1], Qv[-1] = 0.0, 0.0
         H = (self.Sp.T * Qp) @ self.Sp + (self.Sv.T * Qv) @ self.Sv + cfg.r_acc * np.eye(N)
         sp_N, sv_N = self.Sp[-1], self.Sv[-1]
-        H += self.Pf[0, 0] * np.outer(sp_N, sp_N) + self.Pf[1, 1] * np.outer(sv_N, sv_N) \
+        H += (
+            self.Pf[0, 0] * np.outer(sp_N, sp_N)
+            + self.Pf[1, 1] * np.outer(sv_N, sv_N)
             + self.Pf[0, 1] * (np.outer(sp_N, sv_N) + np.outer(sv_N, sp_N))
+        )
         self._Qp, self._Qv = Qp, Qv
         self._H_cho = scipy.linalg.cho_factor(H)
         # condensed QP for DAQP, variables w = [s (ns), u_0..u_{N-1} (3N, u_k at ns + 3k)]:
         # 0.5 w' Hc w + fc' w with Hc = 2 H (x) I3 on u and rho_q on s
         Hc = np.zeros((self.ns + nu, self.ns + nu))
-        Hc[self.ns:, self.ns:] = 2 * np.kron(H, np.eye(3))
+        Hc[self.ns :, self.ns :] = 2 * np.kron(H, np.eye(3))
         Hc[: self.ns, : self.ns] = self.rho_q * np.eye(self.ns)
         self._Hc = Hc
         # constraint rows: force (3N: A_f u_k, two-sided), then avoidance (ns N: n_jk' p_k + s_j >= ...)
         self._Ac = np.zeros((nu + self.ns * N, self.ns + nu))
         for j in range(self.ns):
-            self._Ac[nu + j * N: nu + (j + 1) * N, j] = 1.0
+            self._Ac[nu + j * N : nu + (j + 1) * N, j] = 1.0
         self._bu = np.full(self.ns + nu + self.ns * N, 1e30)
         self._bl = np.full(self.ns + nu + self.ns * N, -1e30)
-        self._bl[: self.ns] = 0.0   # simple bounds s >= 0
+        self._bl[: self.ns] = 0.0  # simple bounds s >= 0
         self._daqp = None
         self._kh = h * np.arange(1, N + 1)
         # index arrays for the vectorised q and b
@@ -292,15 +307,17 @@ class MPCProblem:
         q[self._ip[:, None] + np.arange(3)] = -2 * cfg.q_pos * pr[:-1]
         q[self._iv[:, None] + np.arange(3)] = -2 * cfg.q_vel * vr[:-1]
         t = -2 * self.Pf @ np.stack([pr[N - 1], vr[N - 1]])
-        q[self.ip(N): self.ip(N) + 3] = t[0]
-        q[self.iv(N): self.iv(N) + 3] = t[1]
-        q[3 * N + 6 * N:] = self.rho
+        q[self.ip(N) : self.ip(N) + 3] = t[0]
+        q[self.iv(N) : self.iv(N) + 3] = t[1]
+        q[3 * N + 6 * N :] = self.rho
         b = np.zeros(self.m)
         b[0:3] = p0 + h * np.asarray(v0)
         b[3:6] = v0
-        b[self.row_force: self.row_force + 3 * N] = np.tile(tau_hi - b_f, N)
-        b[self.row_force + 3 * N: self.row_avoid] = np.tile(tau_hi + b_f, N)
-        b[self.row_avoid: self.row_avoid + self.ns * N] = (-(dists[:, None] + np.einsum("jki,jki->jk", normals, centres))).reshape(-1)
+        b[self.row_force : self.row_force + 3 * N] = np.tile(tau_hi - b_f, N)
+        b[self.row_force + 3 * N : self.row_avoid] = np.tile(tau_hi + b_f, N)
+        b[self.row_avoid : self.row_avoid + self.ns * N] = (
+            -(dists[:, None] + np.einsum("jki,jki->jk", normals, centres))
+        ).reshape(-1)
         vals = self._triplet_vals.copy()
         vals[self._fpos] = self._fsign * A_f[self._fi, self._fj]
         vals[self._apos] = -normals.reshape(-1)
@@ -310,7 +327,7 @@ class MPCProblem:
         """The minimiser without inequality constraints (3 axes share one Cholesky factor):
         returns u (N,3), p (N,3), v (N,3)."""
         cfg, N = self.cfg, self.N
-        p_free = p0 + np.outer(self._kh, v0)       # positions with u = 0
+        p_free = p0 + np.outer(self._kh, v0)  # positions with u = 0
         v_free = np.broadcast_to(v0, (N, 3))
         g = self._gradient(p_free - pr, v_free - vr, ar)
         u = -scipy.linalg.cho_solve(self._H_cho, g)
@@ -361,16 +378,16 @@ class MPCProblem:
         f[ns:] = 2 * g.reshape(-1)
         A = self._Ac
         for k in range(N):
-            A[3 * k: 3 * k + 3, ns + 3 * k: ns + 3 * k + 3] = A_f
+            A[3 * k : 3 * k + 3, ns + 3 * k : ns + 3 * k + 3] = A_f
         if ns:
             # n_jk' p_k = n_jk' p_free_k + sum_l Sp[k, l] n_jk' u_l
             A[nu:, ns:] = np.einsum("jki,kl->jkli", normals, self.Sp).reshape(ns * N, nu)
             lo = dists[:, None] + np.einsum("jki,jki->jk", normals, centres - p_free)
         bu, bl = self._bu, self._bl
-        bu[ns: ns + nu] = np.tile(tau_hi - b_f, N)
-        bl[ns: ns + nu] = np.tile(-tau_hi - b_f, N)
+        bu[ns : ns + nu] = np.tile(tau_hi - b_f, N)
+        bl[ns : ns + nu] = np.tile(-tau_hi - b_f, N)
         if ns:
-            bl[ns + nu:] = lo.reshape(-1)
+            bl[ns + nu :] = lo.reshape(-1)
         if self._daqp is None:
             self._daqp = daqp.Model()
             flag, _ = self._daqp.setup(self._Hc, f, A, bu, bl)
@@ -407,9 +424,16 @@ class MPCProblem:
 
         cfg, N, h, ns = self.cfg, self.N, self.h, self.ns
         par = {
-            "p0": cp.Parameter(3), "v0": cp.Parameter(3), "pr": cp.Parameter((N, 3)), "vr": cp.Parameter((N, 3)),
-            "ar": cp.Parameter((N, 3)), "A_f": cp.Parameter((3, 3)), "b_f": cp.Parameter(3), "tau_hi": cp.Parameter(3),
-            "normals": [cp.Parameter((N, 3)) for _ in range(ns)], "rhs": [cp.Parameter(N) for _ in range(ns)],
+            "p0": cp.Parameter(3),
+            "v0": cp.Parameter(3),
+            "pr": cp.Parameter((N, 3)),
+            "vr": cp.Parameter((N, 3)),
+            "ar": cp.Parameter((N, 3)),
+            "A_f": cp.Parameter((3, 3)),
+            "b_f": cp.Parameter(3),
+            "tau_hi": cp.Parameter(3),
+            "normals": [cp.Parameter((N, 3)) for _ in range(ns)],
+            "rhs": [cp.Parameter(N) for _ in range(ns)],
         }
         u, p, v = cp.Variable((N, 3)), cp.Variable((N, 3)), cp.Variable((N, 3))
         s = cp.Variable(ns, nonneg=True) if ns else None
@@ -421,13 +445,20 @@ class MPCProblem:
         cons += [force <= hi, force >= -hi]
         for j in range(ns):
             cons += [cp.sum(cp.multiply(par["normals"][j], p), axis=1) + s[j] >= par["rhs"][j]]
-        cost = (cfg.q_pos * cp.sum_squares(p[:-1] - par["pr"][:-1]) + cfg.q_vel * cp.sum_squares(v[:-1] - par["vr"][:-1])
-                + cfg.r_acc * cp.sum_squares(u - par["ar"]))
+        cost = (
+            cfg.q_pos * cp.sum_squares(p[:-1] - par["pr"][:-1])
+            + cfg.q_vel * cp.sum_squares(v[:-1] - par["vr"][:-1])
+            + cfg.r_acc * cp.sum_squares(u - par["ar"])
+        )
         Lf = np.linalg.cholesky(self.Pf)  # P_f = L L^T: x^T P_f x = |L^T x|^2, DPP on cvxpy's QP path too
         for i in range(3):
-            cost += cp.sum_squares(Lf.T @ cp.hstack([p[-1, i] - par["pr"][-1, i], v[-1, i] - par["vr"][-1, i]]))
+            cost += cp.sum_squares(
+                Lf.T @ cp.hstack([p[-1, i] - par["pr"][-1, i], v[-1, i] - par["vr"][-1, i]])
+            )
         if ns:
-            cost += (self.rho if cfg.slack_penalty > 0 else 0.0) * cp.sum(s) + 0.5 * self.rho_q * cp.sum_squares(s)
+            cost += (self.rho if cfg.slack_penalty > 0 else 0.0) * cp.sum(
+                s
+            ) + 0.5 * self.rho_q * cp.sum_squares(s)
             if cfg.slack_penalty <= 0:
                 cons += [s == 0]
         return cp.Problem(cp.Minimize(cost), cons), par, {"u": u, "p": p, "v": v, "s": s}
@@ -439,8 +470,14 @@ class MPCController(Controller):
     fallback's internal filter runs only while it is in use (cold-started at the first failure),
     so the MPC's per-step cost does not carry a second controller."""
 
-    def __init__(self, model: NominalModel, cfg: MPCConfig, scenario, estimator: RBFConfig | None = RBFConfig(),
-                 fallback=None):
+    def __init__(
+        self,
+        model: NominalModel,
+        cfg: MPCConfig,
+        scenario,
+        estimator: RBFConfig | None = RBFConfig(),
+        fallback=None,
+    ):
         self.model, self.cfg = model, cfg
         self.problem = MPCProblem(cfg)
         self.estimator = RBFNNEstimator(estimator) if (estimator is not None and cfg.use_estimator) else None
@@ -477,7 +514,10 @@ class MPCController(Controller):
         wn = self.cfg.filter_wn
         if wn > 0:
             if self._xc is None:
-                self._xc, self._xcd = np.asarray(f["pos"], float).copy(), np.asarray(f["vel_ned"], float).copy()
+                self._xc, self._xcd = (
+                    np.asarray(f["pos"], float).copy(),
+                    np.asarray(f["vel_ned"], float).copy(),
+                )
             else:
                 # critically damped 2nd-order filter x_c of the desired point r, exact over the step
                 # for r moving as the ramp r_prev + v_prev t that the last observation predicted: the
@@ -572,8 +612,16 @@ class MPCController(Controller):
             if prob.feasible(u, p, A_f, b_f, self.tau_hi, normals, centres, dists):
                 secs = time.perf_counter() - t0
                 self.shortcuts += 1
-                return (u, np.vstack([p0, p]), np.vstack([v0, v]), "Solved (unconstrained optimum feasible)", 0, secs,
-                        (A_f, b_f), np.zeros(prob.ns))
+                return (
+                    u,
+                    np.vstack([p0, p]),
+                    np.vstack([v0, v]),
+                    "Solved (unconstrained optimum feasible)",
+                    0,
+                    secs,
+                    (A_f, b_f),
+                    np.zeros(prob.ns),
+                )
         data = (p0, v0, pr, vr, ar, A_f, b_f, self.tau_hi, normals, centres, dists)
         secs = 0.0
         if self.cfg.qp_solver == "daqp":
@@ -584,10 +632,10 @@ class MPCController(Controller):
         q, b, Av = prob.data(*data)
         z, status, iters, secs2 = prob.solve(q, b, Av)
         u = z[: 3 * N].reshape(N, 3)
-        x = z[3 * N: 9 * N].reshape(N, 6)
+        x = z[3 * N : 9 * N].reshape(N, 6)
         pp = np.vstack([p0, x[:, :3]])
         pv = np.vstack([v0, x[:, 3:]])
-        return u, pp, pv, status, iters, secs + secs2, (A_f, b_f), z[9 * N:]
+        return u, pp, pv, status, iters, secs + secs2, (A_f, b_f), z[9 * N :]
 
     def compute(self, f):
         cfg = self.cfg
@@ -600,9 +648,17 @@ class MPCController(Controller):
         except Exception as e:  # a solver crash must not crash the agent
             status, iters, secs, ok = f"error: {type(e).__name__}: {e}", 0, 0.0, False
         d = desired_motion(f)
-        V = 0.5 * float(np.sum((np.asarray(f["pos"], float) - d.p) ** 2) + np.sum((np.asarray(f["vel_ned"], float) - d.v) ** 2))
-        info = {"solver_status": status, "solve_time": secs, "iterations": iters, "V": V,
-                "solver_retries": self.solver_retries}
+        V = 0.5 * float(
+            np.sum((np.asarray(f["pos"], float) - d.p) ** 2)
+            + np.sum((np.asarray(f["vel_ned"], float) - d.v) ** 2)
+        )
+        info = {
+            "solver_status": status,
+            "solve_time": secs,
+            "iterations": iters,
+            "V": V,
+            "solver_retries": self.solver_retries,
+        }
         if not ok:
             self.fallbacks += 1
             if self.fallback is not None:
@@ -621,8 +677,15 @@ class MPCController(Controller):
         n_yaw = self.heading.command(float(f["euler"][2]), float(f["nu"][5]), d.psi, d.r)
         cmd = self.model.command(tau, n_yaw)
         self._plan = (self._t, pp, pv)
-        info.update({"fallback": False, "fallbacks": self.fallbacks, "command_raw": cmd.copy(),
-                     "plan_pos": pp, "u0": u[0].copy()})
+        info.update(
+            {
+                "fallback": False,
+                "fallbacks": self.fallbacks,
+                "command_raw": cmd.copy(),
+                "plan_pos": pp,
+                "u0": u[0].copy(),
+            }
+        )
         return cmd, info
 
     def commit(self, f, command, triggered) -> None:

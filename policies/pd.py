@@ -24,8 +24,14 @@ __all__ = ["PDController", "pd_team"]
 class PDController(Controller):
     """PD on position/velocity with nominal-model feedforward; natural frequency ``wn`` (rad/s)."""
 
-    def __init__(self, model: NominalModel, wn: float = 0.8, zeta: float = 1.0, heading_wn: float = 4.0,
-                 heading_observer_wn: float = 3.0):
+    def __init__(
+        self,
+        model: NominalModel,
+        wn: float = 0.8,
+        zeta: float = 1.0,
+        heading_wn: float = 4.0,
+        heading_observer_wn: float = 3.0,
+    ):
         self.model, self.wn, self.zeta, self.heading_wn = model, wn, zeta, heading_wn
         self.heading = HeadingLaw(model, heading_wn, 1.0, heading_observer_wn)
 

@@ -113,5 +113,7 @@ class RBFNNEstimator:
         self._S = self.net.features(Z)
         self.estimate = self._S @ self.net.W
         v_hat = v if self.v_hat is None else self.v_hat
-        self.v_hat = v_hat + dt * (np.asarray(a_nom, dtype=float) + self.estimate + self.config.observer_gain * (v - v_hat))
+        self.v_hat = v_hat + dt * (
+            np.asarray(a_nom, dtype=float) + self.estimate + self.config.observer_gain * (v - v_hat)
+        )
         return self.estimate

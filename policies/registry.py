@@ -64,17 +64,29 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
 
     P = dict(params or {})
     model = NominalModel(scenario.vehicle)
-    apf = APF(**{"vehicle_radius": scenario.vehicle.radius, **{k[4:]: v for k, v in P.items() if k.startswith("apf.")}})
+    apf = APF(
+        **{
+            "vehicle_radius": scenario.vehicle.radius,
+            **{k[4:]: v for k, v in P.items() if k.startswith("apf.")},
+        }
+    )
 
     def take(prefix, cls, **defaults):
-        keys = {k[len(prefix):]: v for k, v in P.items() if k.startswith(prefix)}
+        keys = {k[len(prefix) :]: v for k, v in P.items() if k.startswith(prefix)}
         return cls(**{**defaults, **keys})
 
     # every event-triggered rule also fires on the obstacle barrier condition (triggers._Timed)
     safety = {"safety_rate": SAFETY_RATE, "radius": scenario.vehicle.radius}
 
     if name == "pd":
-        return _team(scenario, layout, lambda: (PDController(model, **{k[3:]: v for k, v in P.items() if k.startswith("pd.")}), Periodic(1)))
+        return _team(
+            scenario,
+            layout,
+            lambda: (
+                PDController(model, **{k[3:]: v for k, v in P.items() if k.startswith("pd.")}),
+                Periodic(1),
+            ),
+        )
     if name in ("rbfnn", "detm", "backstepping"):
         defaults = {
             "rbfnn": {},
@@ -97,13 +109,23 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
         fb = take("bs.", BacksteppingGains)
 
         def make():
-            ctrl = MPCController(model, cfg, scenario, est, fallback=BacksteppingController(model, fb, None, apf))
+            ctrl = MPCController(
+                model, cfg, scenario, est, fallback=BacksteppingController(model, fb, None, apf)
+            )
             if name == "mpc":
                 return ctrl, Periodic(1)
             if name == "etm_mpc_dynamic":
                 return ctrl, take("etm.", DynamicETM, **safety)
-            return ctrl, PredictionErrorETM(model, **{"horizon": cfg.horizon * cfg.step, "heading_wn": cfg.heading_wn,
-                                                      **safety, **{k[4:]: v for k, v in P.items() if k.startswith("etm.")}})
+            return ctrl, PredictionErrorETM(
+                model,
+                **{
+                    "horizon": cfg.horizon * cfg.step,
+                    "heading_wn": cfg.heading_wn,
+                    **safety,
+                    **{k[4:]: v for k, v in P.items() if k.startswith("etm.")},
+                },
+            )
+
         return _team(scenario, layout, make)
     raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
 

@@ -32,8 +32,13 @@ def error_state(f: Mapping[str, np.ndarray]) -> np.ndarray:
     (m, m/s, rad, rad/s weighted alike)."""
     d = desired_motion(f)
     e_psi = (float(f["euler"][2]) - d.psi + math.pi) % (2 * math.pi) - math.pi
-    return np.concatenate([np.asarray(f["pos"], float) - d.p, np.asarray(f["vel_ned"], float) - d.v,
-                           [e_psi, float(f["nu"][5]) - d.r]])
+    return np.concatenate(
+        [
+            np.asarray(f["pos"], float) - d.p,
+            np.asarray(f["vel_ned"], float) - d.v,
+            [e_psi, float(f["nu"][5]) - d.r],
+        ]
+    )
 
 
 def barrier_violated(f: Mapping[str, np.ndarray], radius: float, rate: float, margin: float) -> bool:
@@ -54,15 +59,27 @@ class _Timed(TriggerRule):
     the vehicle drifts into an obstacle (measured: detm on ``obstacles`` held one for 1.2 s up to the
     collision). Every rule of the registry's methods has it, with the same rate and margin."""
 
-    def __init__(self, min_interval: float = 0.0, max_interval: float = math.inf, safety_rate: float = 0.0,
-                 safety_margin: float = 0.2, radius: float = 0.4):
+    def __init__(
+        self,
+        min_interval: float = 0.0,
+        max_interval: float = math.inf,
+        safety_rate: float = 0.0,
+        safety_margin: float = 0.2,
+        radius: float = 0.4,
+    ):
         if not (min_interval >= 0 and max_interval > 0 and max_interval >= min_interval):
-            raise ValueError(f"{type(self).__name__}: need 0 <= min_interval <= max_interval, "
-                             f"got {min_interval}, {max_interval}")
+            raise ValueError(
+                f"{type(self).__name__}: need 0 <= min_interval <= max_interval, "
+                f"got {min_interval}, {max_interval}"
+            )
         if safety_rate < 0 or safety_margin < 0 or radius < 0:
             raise ValueError(f"{type(self).__name__}: need safety_rate, safety_margin, radius >= 0")
         self.min_interval, self.max_interval = float(min_interval), float(max_interval)
-        self.safety_rate, self.safety_margin, self.radius = float(safety_rate), float(safety_margin), float(radius)
+        self.safety_rate, self.safety_margin, self.radius = (
+            float(safety_rate),
+            float(safety_margin),
+            float(radius),
+        )
 
     def reset(self) -> None:
         self._since = math.inf
@@ -118,8 +135,14 @@ class StaticETM(_Timed):
     """Relative-threshold static rule: trigger when ||e|| >= sigma ||z|| + eps (sigma = 0: a
     fixed-threshold rule). Distributed: each agent decides from its own observation only."""
 
-    def __init__(self, sigma: float = 0.1, eps: float = 0.02, min_interval: float = 0.0, max_interval: float = 1.0,
-                 **safety):
+    def __init__(
+        self,
+        sigma: float = 0.1,
+        eps: float = 0.02,
+        min_interval: float = 0.0,
+        max_interval: float = 1.0,
+        **safety,
+    ):
         super().__init__(min_interval, max_interval, **safety)
         if sigma < 0 or eps < 0 or (sigma == 0 and eps == 0):
             raise ValueError(f"StaticETM: need sigma, eps >= 0, not both 0; got {sigma}, {eps}")
@@ -145,11 +168,22 @@ class DynamicETM(_Timed):
     static rule ||e||^2 >= sigma ||z||^2; eta lets the agent wait longer while it has slack. A small
     absolute floor eps^2 keeps the rule from firing on measurement noise at the origin."""
 
-    def __init__(self, sigma: float = 0.1, lam: float = 1.0, theta: float = 1.0, eta0: float = 0.01,
-                 eps: float = 0.01, min_interval: float = 0.0, max_interval: float = 1.0, **safety):
+    def __init__(
+        self,
+        sigma: float = 0.1,
+        lam: float = 1.0,
+        theta: float = 1.0,
+        eta0: float = 0.01,
+        eps: float = 0.01,
+        min_interval: float = 0.0,
+        max_interval: float = 1.0,
+        **safety,
+    ):
         super().__init__(min_interval, max_interval, **safety)
         if sigma <= 0 or lam <= 0 or theta <= 0 or eta0 < 0 or eps < 0:
-            raise ValueError(f"DynamicETM: need sigma, lam, theta > 0 and eta0, eps >= 0; got {sigma}, {lam}, {theta}, {eta0}, {eps}")
+            raise ValueError(
+                f"DynamicETM: need sigma, lam, theta > 0 and eta0, eps >= 0; got {sigma}, {lam}, {theta}, {eta0}, {eps}"
+            )
         self.sigma, self.lam, self.theta, self.eta0, self.eps = map(float, (sigma, lam, theta, eta0, eps))
 
     def reset(self) -> None:
@@ -189,13 +223,25 @@ class PredictionErrorETM(_Timed):
     taken against the yaw axis alone and holds the 6-DOF coupling this model already has) with the
     same RK4 kernel as the env. Distances: sqrt(|dp|^2 + w_v |dv|^2 + w_psi dpsi^2)."""
 
-    def __init__(self, model: NominalModel, delta: float = 0.05, horizon: float = 4.0,
-                 min_interval: float = 0.0, max_interval: float = math.inf, velocity_weight: float = 0.5,
-                 heading_weight: float = 1.0, heading_wn: float = 4.0, residual_filter: float = 0.1, **safety):
+    def __init__(
+        self,
+        model: NominalModel,
+        delta: float = 0.05,
+        horizon: float = 4.0,
+        min_interval: float = 0.0,
+        max_interval: float = math.inf,
+        velocity_weight: float = 0.5,
+        heading_weight: float = 1.0,
+        heading_wn: float = 4.0,
+        residual_filter: float = 0.1,
+        **safety,
+    ):
         super().__init__(min_interval, min(max_interval, horizon), **safety)
         if delta <= 0 or horizon <= 0 or residual_filter < 0:
-            raise ValueError(f"PredictionErrorETM: need delta > 0, horizon > 0, residual_filter >= 0; "
-                             f"got {delta}, {horizon}, {residual_filter}")
+            raise ValueError(
+                f"PredictionErrorETM: need delta > 0, horizon > 0, residual_filter >= 0; "
+                f"got {delta}, {horizon}, {residual_filter}"
+            )
         self.model, self.delta, self.horizon = model, float(delta), float(horizon)
         self.residual_filter = float(residual_filter)
         self.vw, self.hw, self.heading_wn = float(velocity_weight), float(heading_weight), float(heading_wn)

@@ -99,7 +99,9 @@ def bare_imports(path: Path, name: str | None = None) -> list[str]:
 @pytest.mark.parametrize("folder", ["auv_marl", "policies", "experiments", "tests"])
 def test_no_bare_package_names(folder):
     bad = {str(f.relative_to(ROOT)): bare_imports(f) for f in sources(folder) if bare_imports(f)}
-    assert not bad, f"imports of names the project does not install (use auv_marl.policies / auv_marl.experiments): {bad}"
+    assert not bad, (
+        f"imports of names the project does not install (use auv_marl.policies / auv_marl.experiments): {bad}"
+    )
 
 
 @pytest.mark.parametrize(
@@ -127,6 +129,8 @@ def test_bare_names_are_not_installed(tmp_path):
         "import importlib.util, auv_marl.policies, auv_marl.experiments\n"
         "print(importlib.util.find_spec('policies'), importlib.util.find_spec('experiments'))\n"
     )
-    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["None", "None"]

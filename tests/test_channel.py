@@ -102,8 +102,12 @@ def test_make_packets_layout() -> None:
 @pytest.mark.parametrize("bad", ["pos", "vel", "acc", "psi", "r"])
 def test_make_packets_bad_shape_names_field(bad: str) -> None:
     args = dict(
-        ids=np.arange(2), pos=np.zeros((2, 3)), vel=np.zeros((2, 3)),
-        acc=np.zeros((2, 3)), psi=np.zeros(2), stamp=0.0,
+        ids=np.arange(2),
+        pos=np.zeros((2, 3)),
+        vel=np.zeros((2, 3)),
+        acc=np.zeros((2, 3)),
+        psi=np.zeros(2),
+        stamp=0.0,
     )
     args[bad] = np.zeros(3) if bad in ("psi", "r") else np.zeros((3, 3))
     with pytest.raises(ValueError, match=bad):

@@ -209,7 +209,9 @@ def test_m2c_product_equals_linear_velocity_independent_CRB():
     a = np.asarray(v.added_mass)
     for nu in rng.normal(size=(5, 6)):
         Mv = a * nu
-        expect = np.concatenate([np.cross(nu[3:], Mv[:3]), np.cross(nu[:3], Mv[:3]) + np.cross(nu[3:], Mv[3:])])
+        expect = np.concatenate(
+            [np.cross(nu[3:], Mv[:3]), np.cross(nu[:3], Mv[:3]) + np.cross(nu[3:], Mv[3:])]
+        )
         np.testing.assert_allclose(d.m2c(v.M_A, nu) @ nu, expect, atol=1e-13)
 
 
@@ -321,8 +323,9 @@ def test_kernel_matches_reference(lead, vehicle):
     assert out.shape == tuple(lead) + (12,)
     np.testing.assert_allclose(out, ref, rtol=0, atol=1e-10 * max(1.0, np.abs(ref).max()))
     # without disturbance / current (the None defaults)
-    np.testing.assert_allclose(d.rhs(x, tau, p), d.rhs_reference(x, tau, p), rtol=0,
-                               atol=1e-10 * max(1.0, np.abs(ref).max()))
+    np.testing.assert_allclose(
+        d.rhs(x, tau, p), d.rhs_reference(x, tau, p), rtol=0, atol=1e-10 * max(1.0, np.abs(ref).max())
+    )
 
 
 def test_kernel_reference_clip_is_exercised():
@@ -348,8 +351,9 @@ def test_kernel_heterogeneous_per_agent_params():
     np.testing.assert_allclose(out, ref, rtol=0, atol=1e-10 * np.abs(ref).max())
     # each agent column equals the single-vehicle call with that vehicle's params
     for n, v in enumerate(vehicles):
-        np.testing.assert_allclose(out[:, n], d.rhs(x[:, n], tau[:, n], v.params(), tau_d[:, n], v_c[:, n]),
-                                   rtol=0, atol=0)
+        np.testing.assert_allclose(
+            out[:, n], d.rhs(x[:, n], tau[:, n], v.params(), tau_d[:, n], v_c[:, n]), rtol=0, atol=0
+        )
     # and the vehicles really differ
     assert not np.allclose(out[:, 0], out[:, 1])
     # rk4_step with heterogeneous params equals per-agent steps
@@ -433,7 +437,9 @@ def test_bad_shapes_raise(kwargs, match):
         d.rk4_step(a["x"], a["tau"], a["params"], 0.1, 1, a["tau_d"], a["v_current"])
 
 
-@pytest.mark.parametrize("dt, substeps", [(0.0, 1), (-0.1, 1), (np.nan, 1), (np.inf, 1), (0.1, 0), (0.1, 1.5)])
+@pytest.mark.parametrize(
+    "dt, substeps", [(0.0, 1), (-0.1, 1), (np.nan, 1), (np.inf, 1), (0.1, 0), (0.1, 1.5)]
+)
 def test_rk4_step_bad_dt_substeps(dt, substeps):
     with pytest.raises(ValueError, match="dt" if substeps == 1 else "substeps"):
         d.rk4_step(np.zeros(12), np.zeros(6), Vehicle().params(), dt, substeps)
@@ -475,12 +481,14 @@ def test_actuator_stabiliser_then_clip_then_disturbance():
     )
     np.testing.assert_allclose(
         d.rhs(x, [500.0, 0, 0, 0, 0, 0], p, tau_d=[-100.0, 0, 0, 0, 0, 0])[6],
-        (v.tau_max[0] - 100.0) / M[0, 0], rtol=1e-12,
+        (v.tau_max[0] - 100.0) / M[0, 0],
+        rtol=1e-12,
     )
     # stabiliser off: no moment from attitude
     x[3], x[4] = 0.3, -0.2
-    np.testing.assert_allclose(d.rhs(x, np.zeros(6), _neutral(r_b=(0, 0, 0), stabiliser_wn=0.0).params()), 0.0,
-                               atol=1e-15)
+    np.testing.assert_allclose(
+        d.rhs(x, np.zeros(6), _neutral(r_b=(0, 0, 0), stabiliser_wn=0.0).params()), 0.0, atol=1e-15
+    )
 
 
 def test_heavy_vehicle_sinks_to_terminal_heave_speed():
@@ -514,12 +522,16 @@ def test_neutral_vehicle_at_rest_stays_at_rest(r_b):
     np.testing.assert_allclose(d.rhs(x0, np.zeros(6), v.params()), 0.0, atol=1e-15)
 
 
-@pytest.mark.parametrize("vehicle", [
-    Vehicle(stabiliser_wn=0.0),
-    _neutral(stabiliser_wn=0.0),
-    dataclasses.replace(OFFSET_CG, stabiliser_wn=0.0),
-    dataclasses.replace(OFFSET_CG, stabiliser_wn=0.0, volume=0.0131),
-], ids=["default_heavy", "neutral", "offset_cg", "offset_cg_heavy"])
+@pytest.mark.parametrize(
+    "vehicle",
+    [
+        Vehicle(stabiliser_wn=0.0),
+        _neutral(stabiliser_wn=0.0),
+        dataclasses.replace(OFFSET_CG, stabiliser_wn=0.0),
+        dataclasses.replace(OFFSET_CG, stabiliser_wn=0.0, volume=0.0131),
+    ],
+    ids=["default_heavy", "neutral", "offset_cg", "offset_cg_heavy"],
+)
 def test_energy_never_increases_without_inputs(vehicle):
     """dE/dt = -nu^T D(nu) nu <= 0 for E = T + U when tau = 0, no current, stabiliser off."""
     p = vehicle.params()
@@ -547,8 +559,12 @@ def test_energy_never_increases_without_inputs(vehicle):
 def _smooth_vehicle(wn):
     """Linear damping only (no |nu| kink; the zero sway / roll / yaw coefficients of Table A1 made
     positive so the motion stays bounded) and an off-centre CG: a smooth right-hand side."""
-    return Vehicle(r_g=(0.01, -0.005, 0.02), linear_damping=(13.7, 20.0, 33.0, 1.0, 0.8, 1.0),
-                   quadratic_damping=(0.0,) * 6, stabiliser_wn=wn)
+    return Vehicle(
+        r_g=(0.01, -0.005, 0.02),
+        linear_damping=(13.7, 20.0, 33.0, 1.0, 0.8, 1.0),
+        quadratic_damping=(0.0,) * 6,
+        stabiliser_wn=wn,
+    )
 
 
 @pytest.mark.parametrize("wn", [0.0, 3.0], ids=["stab_off", "stab_on"])
@@ -605,7 +621,9 @@ def test_generic_rk4_order_on_linear_ode():
     np.testing.assert_allclose(d.rk4(f, x0, np.zeros(2), h, (A, Bm)), taylor @ x0, atol=1e-13)
 
 
-@pytest.mark.parametrize("X, X_eff", [(10.0, 10.0), (40.0, 40.0), (85.0, 85.0), (200.0, 85.0), (-30.0, -30.0)])
+@pytest.mark.parametrize(
+    "X, X_eff", [(10.0, 10.0), (40.0, 40.0), (85.0, 85.0), (200.0, 85.0), (-30.0, -30.0)]
+)
 def test_constant_surge_force_reaches_damping_balance(X, X_eff):
     """13.7 u + 141 u|u| = X at steady state (thrust above tau_max is clipped to 85 N)."""
     v = _neutral()
@@ -623,10 +641,14 @@ def test_constant_surge_force_reaches_damping_balance(X, X_eff):
     np.testing.assert_allclose(d.ned_velocity(x), [u_star, 0, 0], atol=1e-8)
 
 
-@pytest.mark.parametrize("stab_wn, r_b, attitude", [
-    (8.0, (0.0, 0.0, -0.01), (0.0, 0.0, 0.9)),        # level, stabiliser on
-    (0.0, (0.0, 0.0, 0.0), (0.25, -0.15, -2.2)),      # tilted, CG = CB, stabiliser off
-], ids=["level", "tilted"])
+@pytest.mark.parametrize(
+    "stab_wn, r_b, attitude",
+    [
+        (8.0, (0.0, 0.0, -0.01), (0.0, 0.0, 0.9)),  # level, stabiliser on
+        (0.0, (0.0, 0.0, 0.0), (0.25, -0.15, -2.2)),  # tilted, CG = CB, stabiliser off
+    ],
+    ids=["level", "tilted"],
+)
 def test_zero_relative_velocity_drifts_with_current(stab_wn, r_b, attitude):
     v = _neutral(r_b=r_b, stabiliser_wn=stab_wn)
     p = v.params()
@@ -712,8 +734,9 @@ def test_galilean_invariance_in_uniform_current():
     np.testing.assert_allclose(moving[..., :3], still[..., :3] + t * v_c, atol=5e-9)
     np.testing.assert_allclose(moving[..., 3:6], still[..., 3:6], atol=5e-9)
     R = d.Rzyx(still[..., 3], still[..., 4], still[..., 5])
-    np.testing.assert_allclose(moving[..., 6:9], still[..., 6:9] + np.einsum("...ji,...j->...i", R, v_c),
-                               atol=5e-9)
+    np.testing.assert_allclose(
+        moving[..., 6:9], still[..., 6:9] + np.einsum("...ji,...j->...i", R, v_c), atol=5e-9
+    )
     np.testing.assert_allclose(moving[..., 9:], still[..., 9:], atol=5e-9)
     assert np.abs(still[-1, :, 9:]).max() > 1e-2  # the motion is genuinely 6-DOF
 
@@ -745,8 +768,9 @@ def test_kinetic_energy_ned_velocity_and_acceleration():
     p = v.params()
     rng = _rng(40)
     x = _random_states(rng, (5,))
-    np.testing.assert_allclose(d.kinetic_energy(x, p), 0.5 * np.einsum("ni,ij,nj->n", x[:, 6:], v.M, x[:, 6:]),
-                               rtol=1e-14)
+    np.testing.assert_allclose(
+        d.kinetic_energy(x, p), 0.5 * np.einsum("ni,ij,nj->n", x[:, 6:], v.M, x[:, 6:]), rtol=1e-14
+    )
     # ned_velocity is the position derivative of the kinematics
     xd = d.rhs(x, np.zeros(6), p)
     np.testing.assert_allclose(d.ned_velocity(x), xd[:, :3], atol=1e-14)

@@ -53,7 +53,9 @@ def random_actions(env, rng) -> dict:
 def info_equal(i1: dict, i2: dict) -> bool:
     if set(i1) != set(i2):
         return False
-    return all(set(i1[a]) == set(i2[a]) and all(np.array_equal(i1[a][k], i2[a][k]) for k in i1[a]) for a in i1)
+    return all(
+        set(i1[a]) == set(i2[a]) and all(np.array_equal(i1[a][k], i2[a][k]) for k in i1[a]) for a in i1
+    )
 
 
 def dict_arrays_equal(d1: dict, d2: dict) -> bool:
@@ -116,7 +118,9 @@ def _check_frame(frame) -> bool:
 
 @pytest.mark.parametrize("name", ["paper_wc1", "cluttered"])
 def test_render(name):
-    render_test(functools.partial(auv_marl.env, name, max_cycles=20), custom_tests={"rgb_array": _check_frame})
+    render_test(
+        functools.partial(auv_marl.env, name, max_cycles=20), custom_tests={"rgb_array": _check_frame}
+    )
 
 
 def test_render_frames_change_and_no_render_mode_returns_none():
@@ -296,8 +300,11 @@ def test_held_tau_is_the_last_triggered_command_clipped_and_held():
     held = np.array([1.0, -1.0, 0.5, 0.25], dtype=np.float32)
     assert np.array_equal(L.unpack(obs["auv_2"])["held_tau"], held)
     tau_max = np.asarray(env.plant.tau_max)
-    np.testing.assert_allclose(infos["auv_2"]["tau"], [tau_max[0], -tau_max[1], 0.5 * tau_max[2], 0, 0, 0.25 * tau_max[5]],
-                               rtol=1e-12)
+    np.testing.assert_allclose(
+        infos["auv_2"]["tau"],
+        [tau_max[0], -tau_max[1], 0.5 * tau_max[2], 0, 0, 0.25 * tau_max[5]],
+        rtol=1e-12,
+    )
     assert L.unpack(obs["auv_2"])["since_trigger"] == pytest.approx(sc.dt, abs=1e-6)
     for k in range(2, 8):
         acts = all_act(env, trig=-1.0, cmd=(-0.9, 0.9, -0.9, 0.9))  # different command, no trigger
@@ -418,8 +425,12 @@ def test_info_keys_and_reward_is_the_sum_of_its_terms(name):
             assert rew[a] == pytest.approx(total, rel=1e-12, abs=1e-12)
             for k in REWARD_TERMS:
                 assert info[k] <= 0.0
-            np.testing.assert_allclose(info["r_z1"], -env.scenario.reward.z1 * np.sum(np.square(info["z1"])), rtol=1e-12)
-            np.testing.assert_allclose(info["r_z2"], -env.scenario.reward.z2 * np.sum(np.square(info["z2"])), rtol=1e-12)
+            np.testing.assert_allclose(
+                info["r_z1"], -env.scenario.reward.z1 * np.sum(np.square(info["z1"])), rtol=1e-12
+            )
+            np.testing.assert_allclose(
+                info["r_z2"], -env.scenario.reward.z2 * np.sum(np.square(info["z2"])), rtol=1e-12
+            )
     assert steps == env.scenario.steps
 
 
@@ -570,7 +581,14 @@ BAD_INPUTS = {
 
 
 def _snapshot(env):
-    return env.state().copy(), env.true_states, env.time, env.trigger_counts, list(env.agents), pickle.dumps(env)
+    return (
+        env.state().copy(),
+        env.true_states,
+        env.time,
+        env.trigger_counts,
+        list(env.agents),
+        pickle.dumps(env),
+    )
 
 
 @pytest.mark.parametrize("case", list(BAD_INPUTS))
@@ -713,7 +731,10 @@ def test_overlapping_vehicles_collide():
         for a in ("auv_2", "auv_3", "auv_4"):
             assert out_infos[a]["collided"] is False and out_infos[a]["r_collision"] == 0.0
             assert out_infos[a]["clearance"] > 0
-    for a, info in step_infos.items():  # the reward still is the sum of its terms, collision and barrier included
+    for (
+        a,
+        info,
+    ) in step_infos.items():  # the reward still is the sum of its terms, collision and barrier included
         assert rewards[a] == pytest.approx(sum(info[k] for k in REWARD_TERMS), rel=1e-12)
     assert rewards["auv_0"] < -sc.reward.collision
     assert not any(term.values()) and len(env.agents) == N_AGENTS  # not terminated by default
@@ -787,7 +808,9 @@ def test_attitude_stays_small_with_random_actions_on_paper_wc2():
 
 
 def test_pd_team_converges_without_disturbances():
-    sc = load_scenario("paper_wc1").replace(force=CompositeForce(), current=OceanCurrent(), mismatch=Mismatch())
+    sc = load_scenario("paper_wc1").replace(
+        force=CompositeForce(), current=OceanCurrent(), mismatch=Mismatch()
+    )
     env = auv_marl.parallel_env(sc)
     infos = None
     for _, infos in run_team(env, seed=0):
@@ -829,9 +852,12 @@ def test_rotating_formation_offsets_and_errors():
     for i in range(1, sc.n_agents):
         psi_pkt = L.unpack(obs[f"auv_{i}"])["ref_psi"]
         assert psi_pkt == pytest.approx(np.pi / 2, abs=1e-6)
-        np.testing.assert_allclose(L.unpack(obs[f"auv_{i}"])["offset"], _rz(psi_pkt, offsets[i - 1]), atol=1e-5)
-        np.testing.assert_allclose(infos[f"auv_{i}"]["z1"], x[i, :3] - x[0, :3] - _rz(x[0, 5], offsets[i - 1]),
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            L.unpack(obs[f"auv_{i}"])["offset"], _rz(psi_pkt, offsets[i - 1]), atol=1e-5
+        )
+        np.testing.assert_allclose(
+            infos[f"auv_{i}"]["z1"], x[i, :3] - x[0, :3] - _rz(x[0, 5], offsets[i - 1]), atol=1e-12
+        )
 
 
 def test_rotating_formation_with_neighbour_slots():

@@ -37,8 +37,13 @@ from auv_marl.experiments.sweep import RUN_LOG, Job, is_complete, sweep  # noqa:
 from auv_marl.policies.registry import METHODS  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-       "PYTHONUNBUFFERED": "1"}
+ENV = {
+    **os.environ,
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "PYTHONUNBUFFERED": "1",
+}
 CHEAP = ("pd", "backstepping")
 SUBCOMMANDS = ("list", "run", "compare", "reproduce", "render", "bench", "tune")
 
@@ -57,7 +62,9 @@ def cli_cmd(*args) -> list[str]:
 
 
 def cli(*args, env=None, timeout=120) -> subprocess.CompletedProcess:
-    return subprocess.run(cli_cmd(*args), cwd=REPO, env=env or ENV, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        cli_cmd(*args), cwd=REPO, env=env or ENV, capture_output=True, text=True, timeout=timeout
+    )
 
 
 def log_stems(run_dir: Path) -> list[str]:
@@ -110,8 +117,13 @@ def test_every_subcommand_has_help(sub):
     r = cli(*([sub] if sub else []), "--help")
     assert r.returncode == 0, r.stderr
     assert "Usage" in r.stdout and "--help" in r.stdout
-    expected = {"": SUBCOMMANDS, "bench": ("--quick", "env", "mpc", "all"), "tune": ("--budget", "--method", "--jobs"),
-                "compare": ("--seeds", "--duration", "--jobs"), "render": ("--every", ".gif")}.get(sub, ())
+    expected = {
+        "": SUBCOMMANDS,
+        "bench": ("--quick", "env", "mpc", "all"),
+        "tune": ("--budget", "--method", "--jobs"),
+        "compare": ("--seeds", "--duration", "--jobs"),
+        "render": ("--every", ".gif"),
+    }.get(sub, ())
     for word in expected:
         assert word in r.stdout
 
@@ -124,7 +136,14 @@ def test_run_writes_files_and_json(tmp_path):
     assert (d["scenario"], d["method"], d["seed"], d["steps"]) == ("paper_wc1", "pd", 0, 50)
     assert "config" not in d
     m = d["metrics"]
-    for key in ("mse_max", "mse_mean", "triggers", "trigger_fraction", "max_position_error", "convergence_time"):
+    for key in (
+        "mse_max",
+        "mse_mean",
+        "triggers",
+        "trigger_fraction",
+        "max_position_error",
+        "convergence_time",
+    ):
         assert key in m
     assert set(m["mse_max"]) == set(tables.COMPONENTS)
     assert m["triggers"] == [50] * 5  # pd triggers every step
@@ -154,8 +173,23 @@ def test_run_text_output():
 
 def test_compare_writes_tables_and_resumes(tmp_path):
     out = tmp_path / "cmp"
-    args = ("compare", "-s", "paper_wc1", "-m", "pd", "-m", "backstepping", "--seeds", 2, "--duration", 2,
-            "-o", out, "--json", "-q")
+    args = (
+        "compare",
+        "-s",
+        "paper_wc1",
+        "-m",
+        "pd",
+        "-m",
+        "backstepping",
+        "--seeds",
+        2,
+        "--duration",
+        2,
+        "-o",
+        out,
+        "--json",
+        "-q",
+    )
     r = cli(*args)
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
@@ -201,8 +235,18 @@ def test_render_rejects_other_extensions(tmp_path):
 def test_render_mp4_without_ffmpeg(tmp_path):
     empty = tmp_path / "bin"
     empty.mkdir()
-    r = cli("render", "-s", "paper_wc1", "-m", "pd", "--steps", 5, "-o", tmp_path / "x.mp4",
-            env={**ENV, "PATH": str(empty)})
+    r = cli(
+        "render",
+        "-s",
+        "paper_wc1",
+        "-m",
+        "pd",
+        "--steps",
+        5,
+        "-o",
+        tmp_path / "x.mp4",
+        env={**ENV, "PATH": str(empty)},
+    )
     assert r.returncode != 0
     assert "ffmpeg" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "x.mp4").exists()
@@ -232,7 +276,12 @@ def test_bad_method_lists_valid_names(sub, tmp_path):
 
 def test_tune_bad_method_is_rejected_before_running():
     r = cli("tune", "-m", "no_such_method", "--budget", 0)
-    assert r.returncode != 0 and "no_such_method" in r.stderr and "pd" in r.stderr and "Traceback" not in r.stderr
+    assert (
+        r.returncode != 0
+        and "no_such_method" in r.stderr
+        and "pd" in r.stderr
+        and "Traceback" not in r.stderr
+    )
 
 
 @pytest.mark.parametrize("sub", ("run", "compare", "render"))
@@ -240,9 +289,11 @@ def test_unwritable_output_directory(sub, tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("not a directory")
     target = blocker / "sub"
-    args = {"run": ("run", "-s", "paper_wc1", "-m", "pd", "--steps", 5, "-o", target),
-            "compare": ("compare", "-s", "paper_wc1", "-m", "pd", "--seeds", 1, "--duration", 1, "-o", target),
-            "render": ("render", "-s", "paper_wc1", "-m", "pd", "--steps", 5, "-o", target / "x.gif")}[sub]
+    args = {
+        "run": ("run", "-s", "paper_wc1", "-m", "pd", "--steps", 5, "-o", target),
+        "compare": ("compare", "-s", "paper_wc1", "-m", "pd", "--seeds", 1, "--duration", 1, "-o", target),
+        "render": ("render", "-s", "paper_wc1", "-m", "pd", "--steps", 5, "-o", target / "x.gif"),
+    }[sub]
     r = cli(*args)
     assert r.returncode != 0
     assert "Traceback" not in r.stderr
@@ -256,7 +307,9 @@ def test_compare_with_scenario_file(tmp_path):
     assert 'name = "paper_wc1"' in text
     f = tmp_path / "mine.toml"
     f.write_text(text.replace('name = "paper_wc1"', 'name = "mine"'))
-    r = cli("compare", "-s", f, "-m", "pd", "--seeds", 1, "--duration", 1, "-o", tmp_path / "o", "-q", "--json")
+    r = cli(
+        "compare", "-s", f, "-m", "pd", "--seeds", 1, "--duration", 1, "-o", tmp_path / "o", "-q", "--json"
+    )
     assert "Traceback" not in r.stderr
     if r.returncode == 0:  # accepted: it must have run the file's scenario
         assert json.loads(r.stdout)["tables"]["mine"]["table2"]["seeds"]["pd"] == 1
@@ -375,11 +428,35 @@ def test_killed_compare_resumes(tmp_path, sig):
     out = tmp_path / "cmp"
     runs = out / "runs"
     seeds, duration = 3, 8  # 6 jobs of 400 steps, -j 1
-    args = ("compare", "-s", "paper_wc1", "-m", "pd", "-m", "backstepping", "--seeds", seeds, "--duration", duration,
-            "-j", 1, "-o", out, "-q", "--json")
+    args = (
+        "compare",
+        "-s",
+        "paper_wc1",
+        "-m",
+        "pd",
+        "-m",
+        "backstepping",
+        "--seeds",
+        seeds,
+        "--duration",
+        duration,
+        "-j",
+        1,
+        "-o",
+        out,
+        "-q",
+        "--json",
+    )
     jobs = [Job("paper_wc1", m, k, float(duration)) for k in range(seeds) for m in CHEAP]
-    p = subprocess.Popen(cli_cmd(*args), cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         preexec_fn=default_signals)
+    p = subprocess.Popen(
+        cli_cmd(*args),
+        cwd=REPO,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=default_signals,
+    )
     try:
         deadline = time.monotonic() + 60
         while not (runs.is_dir() and any(runs.glob("*.json"))):
@@ -485,12 +562,15 @@ def test_fig_paths_one_axes_per_method(trajs, wc1, tmp_path, low_dpi):
     assert len(fig.axes) - len(visible) == 2  # a 2x3 grid with two empty cells switched off
 
 
-@pytest.mark.parametrize("kind,getter,unit", [
-    ("position", lambda tr: tr.eta[:, :, :3], "[m]"),
-    ("position_error", lambda tr: tr.z1, "[m]"),
-    ("velocity", lambda tr: tr.nu[:, :, :3], "[m/s]"),
-    ("velocity_error", lambda tr: tr.z2, "[m/s]"),
-])
+@pytest.mark.parametrize(
+    "kind,getter,unit",
+    [
+        ("position", lambda tr: tr.eta[:, :, :3], "[m]"),
+        ("position_error", lambda tr: tr.z1, "[m]"),
+        ("velocity", lambda tr: tr.nu[:, :, :3], "[m/s]"),
+        ("velocity_error", lambda tr: tr.z2, "[m/s]"),
+    ],
+)
 def test_fig_states_plots_the_recorded_arrays(trajs, kind, getter, unit, tmp_path, low_dpi):
     tr = trajs["backstepping"]
     png = tmp_path / f"{kind}.png"
@@ -667,11 +747,24 @@ def test_to_markdown_shows_printed_values_beside_ours(swept):
 
 
 # =============================================================================== report pieces
-def _rec(scenario, method, mse, triggers=(10, 10, 10, 10, 10), conv=(1.0,) * 5, coll=(0,) * 5, clear=(1.0,) * 5):
-    return {"scenario": scenario, "method": method, "seed": 0,
-            "metrics": {"mse_mean": {c: mse for c in tables.COMPONENTS}, "triggers": list(triggers),
-                        "convergence_time": list(conv), "convergence_tol": 0.2, "max_position_error": 2.0,
-                        "max_velocity_error": 0.5, "collision_steps": list(coll), "min_clearance": list(clear)}}
+def _rec(
+    scenario, method, mse, triggers=(10, 10, 10, 10, 10), conv=(1.0,) * 5, coll=(0,) * 5, clear=(1.0,) * 5
+):
+    return {
+        "scenario": scenario,
+        "method": method,
+        "seed": 0,
+        "metrics": {
+            "mse_mean": {c: mse for c in tables.COMPONENTS},
+            "triggers": list(triggers),
+            "convergence_time": list(conv),
+            "convergence_tol": 0.2,
+            "max_position_error": 2.0,
+            "max_velocity_error": 0.5,
+            "collision_steps": list(coll),
+            "min_clearance": list(clear),
+        },
+    }
 
 
 def _claim(cl, start):
@@ -695,23 +788,35 @@ def test_claims_follow_the_numbers():
     assert _claim(cl, "the leader AUV1 triggers least (paper_wc2")["holds"] is True
     assert not [c for c in cl if "paper_wc1" in c["claim"] or "obstacles" in c["claim"]]
 
-    recs2 = [_rec(s, "etm_mpc", 0.60, triggers=(9, 5, 9, 9, 30)), _rec(s, "etm_mpc", 0.62, triggers=(9, 5, 9, 9, 30))]
+    recs2 = [
+        _rec(s, "etm_mpc", 0.60, triggers=(9, 5, 9, 9, 30)),
+        _rec(s, "etm_mpc", 0.62, triggers=(9, 5, 9, 9, 30)),
+    ]
     recs2 += [r for r in recs if r["method"] != "etm_mpc"]
     cl2 = reproduce.claims(recs2, methods)
     mse2 = _claim(cl2, "ETM-MPC has the lowest MSE (paper_wc2")
     assert mse2["holds"] is False and mse2["detail"].startswith("rbfnn")
-    assert _claim(cl2, "ETM-MPC needs the fewest triggers (paper_wc2")["holds"] is False  # 62 against rbfnn's 45
+    assert (
+        _claim(cl2, "ETM-MPC needs the fewest triggers (paper_wc2")["holds"] is False
+    )  # 62 against rbfnn's 45
     assert _claim(cl2, "the leader AUV1 triggers least (paper_wc2")["holds"] is False
 
     # overlapping CIs are flagged
     recs3 = [_rec(s, "etm_mpc", v) for v in (0.1, 0.9)] + [_rec(s, "rbfnn", v) for v in (0.2, 0.8)]
-    assert "overlap" in _claim(reproduce.claims(recs3, ["etm_mpc", "rbfnn"]), "ETM-MPC has the lowest MSE")["detail"]
+    assert (
+        "overlap"
+        in _claim(reproduce.claims(recs3, ["etm_mpc", "rbfnn"]), "ETM-MPC has the lowest MSE")["detail"]
+    )
 
     # obstacle avoidance: any collision step of ETM-MPC breaks it
     for coll, holds in (((0,) * 5, True), ((0, 0, 3, 0, 0), False)):
-        recs4 = [_rec("obstacles", "etm_mpc", 0.1, coll=coll, clear=(0.4, 0.5, 0.6, 0.7, 0.8)),
-                 _rec("obstacles", "pd", 0.1, coll=(1,) * 5)]
-        c = _claim(reproduce.claims(recs4, ["etm_mpc", "pd"]), "the formation avoids the obstacles (obstacles)")
+        recs4 = [
+            _rec("obstacles", "etm_mpc", 0.1, coll=coll, clear=(0.4, 0.5, 0.6, 0.7, 0.8)),
+            _rec("obstacles", "pd", 0.1, coll=(1,) * 5),
+        ]
+        c = _claim(
+            reproduce.claims(recs4, ["etm_mpc", "pd"]), "the formation avoids the obstacles (obstacles)"
+        )
         assert c["holds"] is holds and "0.40 m" in c["detail"] and "pd 5" in c["detail"]
     assert reproduce.claims([], methods) == []
 

@@ -46,8 +46,15 @@ from .test_policies import (
 
 
 # ============================================================================ 1. HeadingLaw
-def yaw_axis(law: HeadingLaw, delta: float, T: float, dt: float = 0.02, psi0: float = 0.3, psi_d: float = 0.0,
-             duplicate=False):
+def yaw_axis(
+    law: HeadingLaw,
+    delta: float,
+    T: float,
+    dt: float = 0.02,
+    psi0: float = 0.3,
+    psi_d: float = 0.0,
+    duplicate=False,
+):
     """Closed loop of ``law`` on the pure yaw axis J_z r_dot = N - d_l r - d_q |r| r + J_z delta
     (the law's own nominal parameters, delta an unknown constant yaw acceleration), N held over each
     control step (zero-order hold, RK4 with 4 substeps). Called in the order EventTriggered uses:
@@ -107,7 +114,9 @@ def test_heading_observer_estimates_the_yaw_disturbance_and_removes_the_steady_e
     assert abs(est[step_index_t(t, 2.0)] - DELTA) < 0.01 * DELTA
     assert abs(est[-1] - DELTA) < 1e-4
     late = t >= 6.0
-    assert np.abs(psi[late]).max() < 1e-3, f"steady heading error {np.degrees(np.abs(psi[late]).max()):.3f} deg"
+    assert np.abs(psi[late]).max() < 1e-3, (
+        f"steady heading error {np.degrees(np.abs(psi[late]).max()):.3f} deg"
+    )
     assert np.abs(r[late]).max() < 1e-3
 
     t, psi, r, est = yaw_axis(HeadingLaw(model, wn=wn, observer_wn=0.0), DELTA, T=10.0)
@@ -168,7 +177,7 @@ def test_pd_leader_heading_on_paper_wc1_is_held_by_the_observer():
     for label, extra in (("observer", {}), ("none", {"pd.heading_observer_wn": 0.0})):
         env = FormationEnv(sc)
         traj = rollout(env, build("pd", sc, env.layout, {**PD_GAINS, **extra}), SEED)
-        errs[label] = float(heading_error_deg(traj, sc.reference)[step_index(traj, 10.0):, 0].max())
+        errs[label] = float(heading_error_deg(traj, sc.reference)[step_index(traj, 10.0) :, 0].max())
     assert errs["observer"] < 2.5, errs
     assert errs["none"] > 4.0, errs
     assert errs["none"] > 2.5 * errs["observer"], errs
@@ -253,8 +262,9 @@ def test_velocity_filter_stops_at_the_barrier_boundary_along_the_normal(sphere_a
     assert np.all(mu == [2.0, 0.3, -0.1]), "the input is not modified in place"
 
 
-@pytest.mark.parametrize("mu", [[-0.5, 0.2, 0.0], [1.0, -0.4, 0.3], [0.0, 2.0, 0.0]],
-                         ids=["away", "slow_approach", "sideways"])
+@pytest.mark.parametrize(
+    "mu", [[-0.5, 0.2, 0.0], [1.0, -0.4, 0.3], [0.0, 2.0, 0.0]], ids=["away", "slow_approach", "sideways"]
+)
 def test_velocity_filter_leaves_a_safe_velocity_alone(sphere_ahead, mu):
     mu = np.array(mu)
     np.testing.assert_array_equal(safety_filter(mu, sphere_ahead, APF_CFG), mu)
@@ -287,12 +297,12 @@ def test_velocity_filter_counts_the_neighbours_motion(sphere_ahead):
     for key, value in (("nb_pos", nb_pos), ("nb_vel", nb_vel), ("nb_age", age)):
         f[key] = np.zeros_like(f[key])
         f[key][0] = value
-    now = nb_pos + nb_vel * age                                    # (0, 2.2, 5): 2.2 m east
-    n = (f["pos"] - now) / np.linalg.norm(f["pos"] - now)          # (0, -1, 0)
-    h = np.linalg.norm(f["pos"] - now) - 2 * 0.4 - 0.2             # 1.2 m
-    mu = np.array([0.1, 1.5, 0.0])                                 # closing at 1.0 m/s relative: allowed
+    now = nb_pos + nb_vel * age  # (0, 2.2, 5): 2.2 m east
+    n = (f["pos"] - now) / np.linalg.norm(f["pos"] - now)  # (0, -1, 0)
+    h = np.linalg.norm(f["pos"] - now) - 2 * 0.4 - 0.2  # 1.2 m
+    mu = np.array([0.1, 1.5, 0.0])  # closing at 1.0 m/s relative: allowed
     np.testing.assert_array_equal(safety_filter(mu, f, APF_CFG), mu)
-    mu = np.array([0.1, 2.0, 0.0])                                 # closing at 1.5 m/s > alpha h
+    mu = np.array([0.1, 2.0, 0.0])  # closing at 1.5 m/s > alpha h
     out = safety_filter(mu, f, APF_CFG)
     assert n @ (out - nb_vel) == pytest.approx(-APF_CFG.barrier_rate * h, abs=1e-9)
     np.testing.assert_allclose(out, [0.1, 0.5 + h, 0.0], atol=1e-9)
@@ -355,8 +365,12 @@ def layout1():
 def _approach(layout, speed, rel=(2.0, 0.0, 0.0), distance=1.0):
     """Two steps of a leader at the reference (no tracking error to speak of), moving north at
     ``speed`` with an obstacle whose centre is ``rel`` away and surface ``distance`` away."""
-    obs = {"obs_valid": np.eye(4)[0], "obs_rel": np.r_[rel, np.zeros(9)], "obs_distance": np.r_[distance, np.zeros(3)],
-           "obs_radius": np.r_[np.linalg.norm(rel) - distance, np.zeros(3)]}
+    obs = {
+        "obs_valid": np.eye(4)[0],
+        "obs_rel": np.r_[rel, np.zeros(9)],
+        "obs_distance": np.r_[distance, np.zeros(3)],
+        "obs_radius": np.r_[np.linalg.norm(rel) - distance, np.zeros(3)],
+    }
     dt = 0.02
     return [fields(layout, [speed * dt * k, 0, 0, speed, 0, 0], t=k * dt, **obs) for k in range(2)], dt
 
@@ -408,7 +422,9 @@ def test_safety_parameters_must_be_nonnegative():
 
 
 # ============================================================================ 7. residual filter
-NOISE = SensorNoise(position=0.02, attitude=0.002, linear_velocity=0.01, angular_velocity=0.002)  # paper_wc2's
+NOISE = SensorNoise(
+    position=0.02, attitude=0.002, linear_velocity=0.01, angular_velocity=0.002
+)  # paper_wc2's
 
 
 HORIZON = 4.0  # s: the rule's heartbeat

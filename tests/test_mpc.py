@@ -27,10 +27,18 @@ from auv_marl.policies.triggers import Periodic
 
 from .test_policies import SEED, runs, single  # noqa: F401  (runs: the session-wide run cache fixture)
 
+
 # ============================================================================ the QP itself
-@pytest.mark.parametrize("cfg", [
-    MPCConfig(), MPCConfig(slack_penalty=0.0), MPCConfig(n_obstacles=0, n_neighbours=0), MPCConfig(horizon=5, step=0.5),
-], ids=["default", "hard", "no-slots", "short"])
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        MPCConfig(),
+        MPCConfig(slack_penalty=0.0),
+        MPCConfig(n_obstacles=0, n_neighbours=0),
+        MPCConfig(horizon=5, step=0.5),
+    ],
+    ids=["default", "hard", "no-slots", "short"],
+)
 def test_cvxpy_statement_is_dpp(cfg):
     prob, par, var = MPCProblem(cfg).cvxpy_problem()
     assert prob.is_dpp()
@@ -84,15 +92,15 @@ def _case(rng, kind: str, cfg: MPCConfig):
     ar = rng.normal(scale=0.02, size=(N, 3))
     normals, centres, dists = np.zeros((ns, N, 3)), np.zeros((ns, N, 3)), np.full(ns, -1e3)
     if kind in ("obstacle", "random") and ns:
-        lin = p0 + (pr - p0) * np.linspace(0.0, 1.0, N)[:, None]     # a straight-line "previous plan"
+        lin = p0 + (pr - p0) * np.linspace(0.0, 1.0, N)[:, None]  # a straight-line "previous plan"
         mid = p0 + 0.5 * (target - p0)
         side = np.cross(target - p0, rng.normal(size=3))
-        c = mid + 0.1 * side / np.linalg.norm(side)                   # almost on the path
+        c = mid + 0.1 * side / np.linalg.norm(side)  # almost on the path
         n = lin - c
         normals[0] = n / np.linalg.norm(n, axis=1, keepdims=True)
         centres[0] = c
         dists[0] = 1.0
-        if cfg.n_neighbours:                                          # a neighbour moving across
+        if cfg.n_neighbours:  # a neighbour moving across
             j = cfg.n_obstacles
             cj = mid + np.outer(t[:, 0] - t[-1, 0] / 2, np.cross(target - p0, [0, 0, 1.0]) / 10)
             n = lin - cj
@@ -101,7 +109,7 @@ def _case(rng, kind: str, cfg: MPCConfig):
             dists[j] = 0.8
     if kind == "random":
         pr += rng.normal(scale=2.0, size=3)
-        if cfg.n_obstacles > 1:   # an active slot far away (satisfied) next to the binding one
+        if cfg.n_obstacles > 1:  # an active slot far away (satisfied) next to the binding one
             normals[1] = np.broadcast_to([1.0, 0.0, 0.0], (N, 3))
             centres[1] = p0 - [30.0, 0.0, 0.0]
             dists[1] = 1.0
@@ -131,8 +139,8 @@ def _direct_solve(prob: MPCProblem, data):
     z, status, iters, secs = prob.solve(q, b, Av)
     assert status.startswith("Solved"), status
     N = prob.N
-    x = z[3 * N: 9 * N].reshape(N, 6)
-    return z[: 3 * N].reshape(N, 3), x[:, :3], x[:, 3:], z[9 * N:]
+    x = z[3 * N : 9 * N].reshape(N, 6)
+    return z[: 3 * N].reshape(N, 3), x[:, :3], x[:, 3:], z[9 * N :]
 
 
 @pytest.mark.parametrize("cfg", [MPCConfig(), MPCConfig(slack_penalty=0.0)], ids=["soft", "hard"])
@@ -140,7 +148,7 @@ def test_direct_clarabel_path_equals_the_cvxpy_formulation(cfg):
     """Same u and states to ~1e-4 (relative to the values' size, which reach ~6 m/s^2 and ~10 m):
     Clarabel's own tolerance is 1e-8 on a problem whose hard-constraint variant carries a 1e6
     slack penalty, which costs a few digits."""
-    prob = MPCProblem(cfg)   # one instance for every data set: the first solve builds, the rest update
+    prob = MPCProblem(cfg)  # one instance for every data set: the first solve builds, the rest update
     cvx = prob.cvxpy_problem()
     rng = np.random.default_rng(42)
     seen = {"feasible": 0, "binding": 0}
@@ -177,9 +185,16 @@ def _daqp_solve(prob: MPCProblem, data):
     return u, p, v, s
 
 
-@pytest.mark.parametrize("cfg", [
-    MPCConfig(), MPCConfig(slack_penalty=0.0), MPCConfig(n_obstacles=0, n_neighbours=0), MPCConfig(horizon=5, step=0.5),
-], ids=["soft", "hard", "no-slots", "short"])
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        MPCConfig(),
+        MPCConfig(slack_penalty=0.0),
+        MPCConfig(n_obstacles=0, n_neighbours=0),
+        MPCConfig(horizon=5, step=0.5),
+    ],
+    ids=["soft", "hard", "no-slots", "short"],
+)
 def test_condensed_daqp_path_equals_the_cvxpy_formulation(cfg):
     """The condensed QP (states eliminated) solved by DAQP, warm started across the data sets of one
     instance, gives the cvxpy statement's u, p, v, and the slacks (which bind in the obstacle cases
@@ -274,8 +289,11 @@ def _riccati_gains(h, q_pos, q_vel, r, N, Pf):
     return A, B, K
 
 
-@pytest.mark.parametrize("cfg", [MPCConfig(), MPCConfig(horizon=8, step=0.3, q_pos=2.0, q_vel=0.5, r_acc=3.0)],
-                         ids=["default", "other"])
+@pytest.mark.parametrize(
+    "cfg",
+    [MPCConfig(), MPCConfig(horizon=8, step=0.3, q_pos=2.0, q_vel=0.5, r_acc=3.0)],
+    ids=["default", "other"],
+)
 def test_unconstrained_mpc_is_the_finite_horizon_lq_solution(cfg):
     N, h = cfg.horizon, cfg.step
     Pf = terminal_weight(h, cfg.q_pos, cfg.q_vel, cfg.r_acc)
@@ -294,8 +312,19 @@ def test_unconstrained_mpc_is_the_finite_horizon_lq_solution(cfg):
                 u_lq[k, i] = float(-(K[k] @ x)[0])
                 x = A @ x + B[:, 0] * u_lq[k, i]
         u_unc = prob.unconstrained(p0, v0, zero, zero, zero)[0]
-        data = (p0, v0, zero, zero, zero, np.eye(3), np.zeros(3), np.full(3, 1e6),
-                np.zeros((ns, N, 3)), np.zeros((ns, N, 3)), np.full(ns, -1e3))
+        data = (
+            p0,
+            v0,
+            zero,
+            zero,
+            zero,
+            np.eye(3),
+            np.zeros(3),
+            np.full(3, 1e6),
+            np.zeros((ns, N, 3)),
+            np.zeros((ns, N, 3)),
+            np.full(ns, -1e3),
+        )
         u_qp = _direct_solve(prob, data)[0]
         np.testing.assert_allclose(u_unc[0], u_lq[0], rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(u_qp[0], u_lq[0], atol=1e-6)
@@ -333,7 +362,7 @@ def test_mpc_own_command_never_leaves_the_force_limits(runs, scenario_key, metho
     trig = traj.extra["policy_trig"][: traj.trig.shape[0]]
     fb = traj.extra["fallback"][: traj.trig.shape[0]]
     have = np.isfinite(raw).all(-1)
-    np.testing.assert_array_equal(have, trig & ~fb)   # a raw command on every MPC solve
+    np.testing.assert_array_equal(have, trig & ~fb)  # a raw command on every MPC solve
     xyz = np.abs(raw[have][:, :3])
     ff = _force_fraction(method, scenario_key)
     assert xyz.max() <= 1.0 + 1e-6, f"|X, Y, Z| / tau_max up to {xyz.max():.6f}"
@@ -368,8 +397,11 @@ def test_solver_diagnostics_on_trigger_steps(runs, method):
 def _inside_obstacle_scenario():
     """One AUV started 0.2 m from the centre of a 1.5 m sphere (clearance -1.7 m), reference a
     slow line: the hard-constrained QP cannot keep 1.5 + 0.4 + margin from the centre at step 1."""
-    return single(Line(start=(0.0, 0.0, 5.0), velocity=(0.1, 0.0, 0.0)), duration=1.0,
-                  obstacles=(Sphere(center=(0.2, 0.0, 5.0), radius=1.5),))
+    return single(
+        Line(start=(0.0, 0.0, 5.0), velocity=(0.1, 0.0, 0.0)),
+        duration=1.0,
+        obstacles=(Sphere(center=(0.2, 0.0, 5.0), radius=1.5),),
+    )
 
 
 @pytest.mark.parametrize("hard", [True, False], ids=["hard", "soft"])
@@ -427,7 +459,15 @@ def test_solver_failure_falls_back_without_raising(failure, with_fallback):
             raise RuntimeError("solver exploded")
         N = ctrl.problem.N
         u = np.full((N, 3), np.nan if failure == "nan" else 0.0)
-        return u, u, u, np.zeros(ctrl.problem.ns), ("Solved" if failure == "nan" else "MaxIterations"), 100, 0.01
+        return (
+            u,
+            u,
+            u,
+            np.zeros(ctrl.problem.ns),
+            ("Solved" if failure == "nan" else "MaxIterations"),
+            100,
+            0.01,
+        )
 
     ctrl.problem.solve = broken
     ctrl.problem.solve_daqp = broken_daqp
@@ -465,8 +505,19 @@ def test_mpc_commands_nothing_to_an_auv_exactly_on_a_steady_line(filter_wn):
         t = k * sc.dt
         p, v, _ = sc.reference.evaluate(t)
         pp, pv, _ = sc.reference.evaluate(t + o.preview_dt * np.arange(1, o.preview_points + 1))
-        obs = layout.pack(pos=p, vel_ned=v, nu=np.r_[v, 0, 0, 0], role=1.0, ref_valid=1.0, ref_pos=p, ref_vel=v,
-                          ref_psi=0.0, time=t, preview_pos=pp, preview_vel=pv)
+        obs = layout.pack(
+            pos=p,
+            vel_ned=v,
+            nu=np.r_[v, 0, 0, 0],
+            role=1.0,
+            ref_valid=1.0,
+            ref_pos=p,
+            ref_vel=v,
+            ref_psi=0.0,
+            time=t,
+            preview_pos=pp,
+            preview_vel=pv,
+        )
         pol.act(obs)
     u0 = pol.info["u0"]
     assert np.linalg.norm(u0) < 1e-3, f"u0 = {u0} m/s^2 for an AUV exactly on its reference"

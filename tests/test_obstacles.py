@@ -108,7 +108,10 @@ def test_gradient_matches_finite_differences(mixed):
     pts = rng.uniform(-12.0, 22.0, size=(50, 3))
     h = 1e-6
     fd = np.stack(
-        [(signed_distance(pts + h * e, mixed) - signed_distance(pts - h * e, mixed)) / (2 * h) for e in np.eye(3)],
+        [
+            (signed_distance(pts + h * e, mixed) - signed_distance(pts - h * e, mixed)) / (2 * h)
+            for e in np.eye(3)
+        ],
         axis=-1,
     )
     g = gradient(pts, mixed)
@@ -139,7 +142,12 @@ def test_broadcasting_matches_point_loop(mixed):
 def test_inputs_are_not_mutated(mixed):
     pts = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
     before = pts.copy()
-    signed_distance(pts, mixed), gradient(pts, mixed), vehicle_separation(pts, 0.5), nearest(pts, mixed, 2, 50.0)
+    (
+        signed_distance(pts, mixed),
+        gradient(pts, mixed),
+        vehicle_separation(pts, 0.5),
+        nearest(pts, mixed, 2, 50.0),
+    )
     np.testing.assert_array_equal(pts, before)
 
 
@@ -241,7 +249,9 @@ def _overlaps(obs: ObstacleSet) -> bool:
     return False
 
 
-FIELD = dict(count=25, low=(0.0, -40.0, 5.0), high=(120.0, 40.0, 60.0), radius_range=(1.0, 4.0), cylinder_fraction=0.4)
+FIELD = dict(
+    count=25, low=(0.0, -40.0, 5.0), high=(120.0, 40.0, 60.0), radius_range=(1.0, 4.0), cylinder_fraction=0.4
+)
 
 
 def test_random_field_deterministic_per_seed():
@@ -297,8 +307,14 @@ def test_random_field_raises_when_impossible():
     # a keep-clear point in the middle of a small box excludes everything
     with pytest.raises(ValueError, match="could not place"):
         random_field(
-            np.random.default_rng(0), 1, (0, 0, 0), (1, 1, 1), (0.5, 0.5), 0.5,
-            keep_clear=[(np.array([[0.5, 0.5, 0.5]]), 5.0)], max_tries=300,
+            np.random.default_rng(0),
+            1,
+            (0, 0, 0),
+            (1, 1, 1),
+            (0.5, 0.5),
+            0.5,
+            keep_clear=[(np.array([[0.5, 0.5, 0.5]]), 5.0)],
+            max_tries=300,
         )
 
 

@@ -44,7 +44,9 @@ def copy_tree(dst: Path) -> Path:
 
 
 def run(cmd, cwd, timeout=600, env=None) -> subprocess.CompletedProcess:
-    r = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env={**ENV, **(env or {})})
+    r = subprocess.run(
+        cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env={**ENV, **(env or {})}
+    )
     assert r.returncode == 0, f"{cmd}: {r.stdout[-2000:]}\n{r.stderr[-4000:]}"
     return r
 
@@ -53,7 +55,21 @@ def run(cmd, cwd, timeout=600, env=None) -> subprocess.CompletedProcess:
 def wheel(tmp_path_factory) -> Path:
     src = copy_tree(tmp_path_factory.mktemp("src"))
     out = tmp_path_factory.mktemp("dist")
-    run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out), str(src)], src)
+    run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(out),
+            str(src),
+        ],
+        src,
+    )
     (whl,) = out.glob("auv_marl-*.whl")
     return whl
 
@@ -62,7 +78,9 @@ def clean_venv(path: Path) -> Path:
     """A virtual environment whose own site-packages is empty but for a ``.pth`` to our deps."""
     run([sys.executable, "-m", "venv", "--without-pip", str(path)], path.parent)
     py = path / "bin" / "python"
-    site = run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], path).stdout.strip()
+    site = run(
+        [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], path
+    ).stdout.strip()
     Path(site, "_deps_from_test_env.pth").write_text(SITE + "\n")
     return py
 
@@ -91,13 +109,17 @@ def test_wheel_in_user_project_runs_readme(wheel, tmp_path):
     py = clean_venv(tmp_path / "venv")
     run([str(py), "-m", "pip", "install", "--no-deps", "-q", str(wheel)], tmp_path)
     proj = user_project(tmp_path / "proj")
-    where = run([str(py), "-c", "import auv_marl, policies; print(auv_marl.__file__); print(policies.MINE)"], proj)
+    where = run(
+        [str(py), "-c", "import auv_marl, policies; print(auv_marl.__file__); print(policies.MINE)"], proj
+    )
     path, mine = where.stdout.split()
     assert Path(path).is_relative_to(tmp_path / "venv") and mine == "policies"
     blocks = readme_python_blocks()
     assert blocks and any("auv_marl.policies" in b for b in blocks)
     script = proj / "readme_snippets.py"
-    script.write_text("\n\n".join(blocks) + "\nimport policies, experiments\nassert policies.MINE == 'policies'\n")
+    script.write_text(
+        "\n\n".join(blocks) + "\nimport policies, experiments\nassert policies.MINE == 'policies'\n"
+    )
     run([str(py), str(script)], proj)
     r = run([str(tmp_path / "venv" / "bin" / "auv-marl"), "list"], proj)
     assert "paper_wc1" in r.stdout and "etm_mpc" in r.stdout
@@ -107,21 +129,41 @@ def test_install_uninstall_then_editable(wheel, tmp_path):
     """numba's cache must not stay behind in site-packages after ``pip uninstall`` (it made the
     next editable install import ``auv_marl`` as an empty namespace package)."""
     py = clean_venv(tmp_path / "venv")
-    site = Path(run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], tmp_path).stdout.strip())
+    site = Path(
+        run(
+            [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], tmp_path
+        ).stdout.strip()
+    )
     cache = tmp_path / "cache"
     env = {"XDG_CACHE_HOME": str(cache)}
     run([str(py), "-m", "pip", "install", "--no-deps", "-q", str(wheel)], tmp_path)
     # compiles and caches the kernels (one RK4 step)
-    run([str(py), "-c", "import auv_marl; e = auv_marl.parallel_env(); e.reset(seed=0); "
-         "e.step({a: e.action_space(a).sample() for a in e.agents})"], tmp_path, env=env)
+    run(
+        [
+            str(py),
+            "-c",
+            "import auv_marl; e = auv_marl.parallel_env(); e.reset(seed=0); "
+            "e.step({a: e.action_space(a).sample() for a in e.agents})",
+        ],
+        tmp_path,
+        env=env,
+    )
     assert list(cache.rglob("*.nbi")), "the kernels were not cached in the user's cache directory"
     assert not list((site / "auv_marl").rglob("*.nb[ic]")), "numba's cache went into site-packages"
     run([str(py), "-m", "pip", "uninstall", "-y", "-q", "auv-marl"], tmp_path)
     assert not (site / "auv_marl").exists(), f"left behind: {list((site / 'auv_marl').rglob('*'))}"
     src = copy_tree(tmp_path / "src")
-    run([str(py), "-m", "pip", "install", "--no-deps", "--no-build-isolation", "-q", "-e", str(src)], tmp_path)
-    r = run([str(py), "-c", "import auv_marl, auv_marl.policies.registry as r; print(auv_marl.parallel_env, r.__file__)"],
-            tmp_path)
+    run(
+        [str(py), "-m", "pip", "install", "--no-deps", "--no-build-isolation", "-q", "-e", str(src)], tmp_path
+    )
+    r = run(
+        [
+            str(py),
+            "-c",
+            "import auv_marl, auv_marl.policies.registry as r; print(auv_marl.parallel_env, r.__file__)",
+        ],
+        tmp_path,
+    )
     assert "function parallel_env" in r.stdout and str(src) in r.stdout
 
 

@@ -62,8 +62,14 @@ def nominal(sc: Scenario) -> Scenario:
 
 def single(reference, duration=30.0, **kw) -> Scenario:
     """One nominal AUV at (0, 0, 5) heading north; default (ideal) channel, no disturbances."""
-    return Scenario(name="single", initial=Initial(positions=((0.0, 0.0, 5.0),), headings=(0.0,)),
-                    formation=Formation(offsets=()), reference=reference, duration=duration, **kw)
+    return Scenario(
+        name="single",
+        initial=Initial(positions=((0.0, 0.0, 5.0),), headings=(0.0,)),
+        formation=Formation(offsets=()),
+        reference=reference,
+        duration=duration,
+        **kw,
+    )
 
 
 SETPOINT = Line(start=(1.0, -1.0, 5.5), velocity=(0.0, 0.0, 0.0))  # 1.5 m away, stationary
@@ -71,9 +77,9 @@ LINE_PSI = 0.5  # rad: the line is not along the start heading, so the heading l
 LINE = Line(start=(0.0, 1.0, 5.5), velocity=(0.25 * math.cos(LINE_PSI), 0.25 * math.sin(LINE_PSI), 0.0))
 
 SCENARIOS = {
-    "wc1": lambda: load_scenario("paper_wc1"),                                  # the preset, 50 s
+    "wc1": lambda: load_scenario("paper_wc1"),  # the preset, 50 s
     "wc1_nominal": lambda: nominal(load_scenario("paper_wc1")).replace(duration=20.0),
-    "obstacles": lambda: load_scenario("obstacles"),                            # the preset, 50 s
+    "obstacles": lambda: load_scenario("obstacles"),  # the preset, 50 s
     "single_setpoint": lambda: single(SETPOINT),
     "single_line": lambda: single(LINE),
 }
@@ -84,9 +90,12 @@ def recorded_rollout(env, team, seed):
     in ``traj.extra``: the MPC's unclipped command, fallback flags and the solver diagnostics."""
     T, n = env.max_cycles, env.n
     ex = {
-        "command_raw": np.full((T, n, 4), np.nan), "fallback": np.zeros((T, n), bool),
-        "has_diag": np.zeros((T, n), bool), "solve_time": np.full((T, n), np.nan),
-        "iterations": np.full((T, n), -1, np.int64), "status": np.full((T, n), "", dtype="<U64"),
+        "command_raw": np.full((T, n, 4), np.nan),
+        "fallback": np.zeros((T, n), bool),
+        "has_diag": np.zeros((T, n), bool),
+        "solve_time": np.full((T, n), np.nan),
+        "iterations": np.full((T, n), -1, np.int64),
+        "status": np.full((T, n), "", dtype="<U64"),
         "policy_trig": np.zeros((T, n), bool),
     }
 
@@ -183,8 +192,17 @@ def fields(layout, x, t=0.0, **extra):
     """Observation fields of a leader whose error-system state (p - p_d, v - v_d) is x (6,):
     reference at the origin, at rest; packed and unpacked through the layout (float32)."""
     x = np.asarray(x, dtype=float)
-    obs = layout.pack(pos=x[:3], vel_ned=x[3:], nu=np.r_[x[3:], 0, 0, 0], role=1.0, ref_valid=1.0,
-                      ref_pos=np.zeros(3), ref_vel=np.zeros(3), time=t, **extra)
+    obs = layout.pack(
+        pos=x[:3],
+        vel_ned=x[3:],
+        nu=np.r_[x[3:], 0, 0, 0],
+        role=1.0,
+        ref_valid=1.0,
+        ref_pos=np.zeros(3),
+        ref_vel=np.zeros(3),
+        time=t,
+        **extra,
+    )
     return layout.unpack(obs)
 
 
@@ -363,7 +381,13 @@ def _controller(name, sc, model):
     if name == "rbfnn":
         return BacksteppingController(model, BacksteppingGains(), RBFConfig(), apf)
     if name == "mpc":
-        return MPCController(model, MPCConfig(), sc, RBFConfig(), fallback=BacksteppingController(model, BacksteppingGains(), None, apf))
+        return MPCController(
+            model,
+            MPCConfig(),
+            sc,
+            RBFConfig(),
+            fallback=BacksteppingController(model, BacksteppingGains(), None, apf),
+        )
     raise KeyError(name)
 
 
@@ -376,16 +400,28 @@ def _rule(name, model):
     }[name]()
 
 
-@pytest.mark.parametrize("ctrl_name,rule_name", [
-    ("pd", "static"), ("pd", "prediction"), ("backstepping", "dynamic"), ("backstepping", "periodic3"),
-    ("rbfnn", "prediction"), ("mpc", "static"), ("mpc", "dynamic"),
-])
+@pytest.mark.parametrize(
+    "ctrl_name,rule_name",
+    [
+        ("pd", "static"),
+        ("pd", "prediction"),
+        ("backstepping", "dynamic"),
+        ("backstepping", "periodic3"),
+        ("rbfnn", "prediction"),
+        ("mpc", "static"),
+        ("mpc", "dynamic"),
+    ],
+)
 def test_any_controller_works_with_any_rule(ctrl_name, rule_name):
     sc = load_scenario("paper_wc1").replace(duration=1.0)
     env = FormationEnv(sc)
     model = NominalModel(sc.vehicle)
-    pols = {a: EventTriggered(Counting(_controller(ctrl_name, sc, model)), _rule(rule_name, model), env.layout, sc.dt)
-            for a in env.possible_agents}
+    pols = {
+        a: EventTriggered(
+            Counting(_controller(ctrl_name, sc, model)), _rule(rule_name, model), env.layout, sc.dt
+        )
+        for a in env.possible_agents
+    }
     team = Team(pols)
     obs, _ = env.reset(seed=SEED)
     team.reset(SEED)
@@ -422,10 +458,16 @@ def _timed_rules(model, min_interval, max_interval, calm):
     big = 1e3 if calm else None
     return {
         "static": StaticETM(sigma=0.1, eps=big or 1e-3, min_interval=min_interval, max_interval=max_interval),
-        "dynamic": DynamicETM(sigma=0.1, eps=0.0 if not calm else 1e3, eta0=0.0, min_interval=min_interval,
-                              max_interval=max_interval),
-        "prediction": PredictionErrorETM(model, delta=big or 1e-3, horizon=100.0, min_interval=min_interval,
-                                         max_interval=max_interval),
+        "dynamic": DynamicETM(
+            sigma=0.1,
+            eps=0.0 if not calm else 1e3,
+            eta0=0.0,
+            min_interval=min_interval,
+            max_interval=max_interval,
+        ),
+        "prediction": PredictionErrorETM(
+            model, delta=big or 1e-3, horizon=100.0, min_interval=min_interval, max_interval=max_interval
+        ),
     }
 
 
@@ -453,7 +495,9 @@ def test_every_rule_triggers_first_and_respects_min_and_max_interval(env1, rule_
     rules = {
         "static": StaticETM(sigma=0.05, eps=0.01, min_interval=0.06, max_interval=0.4),
         "dynamic": DynamicETM(sigma=0.05, eps=0.01, min_interval=0.06, max_interval=0.4),
-        "prediction": PredictionErrorETM(model, delta=0.02, horizon=100.0, min_interval=0.06, max_interval=0.4),
+        "prediction": PredictionErrorETM(
+            model, delta=0.02, horizon=100.0, min_interval=0.06, max_interval=0.4
+        ),
     }
     mid = np.flatnonzero(drive(rules[rule_name], mid_seq, dt))
     gaps = np.diff(mid)
@@ -485,7 +529,7 @@ def test_static_etm_fires_exactly_when_error_reaches_threshold(env1):
     # the error lives in velocity as much as in position
     assert _static_case(L, z, z + np.array([0, 0, 0, 0, 0, 0.5]), s, eps)
     assert not _static_case(L, z, z + np.array([0, 0, 0, 0, 0.28125, 0.375]), s, eps)  # ||e|| = 0.46875
-    assert _static_case(L, z, z + np.array([0, 0, 0, 0, 0.375, 0.5]), s, eps)          # ||e|| = 0.625
+    assert _static_case(L, z, z + np.array([0, 0, 0, 0, 0.375, 0.5]), s, eps)  # ||e|| = 0.625
     # random cases against the formula, margins well above float32 rounding
     rng = np.random.default_rng(1)
     checked = 0
@@ -508,12 +552,16 @@ def test_static_etm_fires_exactly_when_error_reaches_threshold(env1):
 def test_dynamic_etm_with_large_theta_is_the_static_rule_with_eps2_floor(env1):
     seq = random_walk(env1.layout, 1500, step=0.01, seed=7, rho=0.97)
     sigma, eps = 0.05, 0.02
-    dyn = drive(DynamicETM(sigma=sigma, eps=eps, theta=1e9, lam=1.0, eta0=0.01, max_interval=math.inf), seq, 0.02)
+    dyn = drive(
+        DynamicETM(sigma=sigma, eps=eps, theta=1e9, lam=1.0, eta0=0.01, max_interval=math.inf), seq, 0.02
+    )
     ref = drive(QuadraticStaticETM(sigma, eps), seq, 0.02)
     assert 0.05 < ref.mean() < 0.8, "the sequence exercises both decisions"
     np.testing.assert_array_equal(dyn, ref)
     # with a finite theta the internal variable lets the rule wait longer on the same sequence
-    slack = drive(DynamicETM(sigma=sigma, eps=eps, theta=1.0, lam=1.0, eta0=0.01, max_interval=math.inf), seq, 0.02)
+    slack = drive(
+        DynamicETM(sigma=sigma, eps=eps, theta=1.0, lam=1.0, eta0=0.01, max_interval=math.inf), seq, 0.02
+    )
     assert slack.sum() < ref.sum()
 
 
@@ -530,8 +578,14 @@ def _closed_loop_triggers(sc, make_rule):
     env = FormationEnv(sc)
     model = NominalModel(sc.vehicle)
     apf = APF(vehicle_radius=sc.vehicle.radius)
-    team = Team({a: EventTriggered(BacksteppingController(model, BacksteppingGains(), None, apf), make_rule(),
-                                   env.layout, sc.dt) for a in env.possible_agents})
+    team = Team(
+        {
+            a: EventTriggered(
+                BacksteppingController(model, BacksteppingGains(), None, apf), make_rule(), env.layout, sc.dt
+            )
+            for a in env.possible_agents
+        }
+    )
     traj = rollout(env, team, SEED)
     return int(traj.trig.sum()), float(z1_norm(traj)[-1].max())
 
@@ -540,7 +594,9 @@ def _closed_loop_triggers(sc, make_rule):
 def etm_closed_loop():
     sc = load_scenario("paper_wc1").replace(duration=15.0)
     sigma, eps, lo, hi = 0.05, 0.02, 0.0, 1.0
-    dyn = _closed_loop_triggers(sc, lambda: DynamicETM(sigma=sigma, eps=eps, theta=1.0, min_interval=lo, max_interval=hi))
+    dyn = _closed_loop_triggers(
+        sc, lambda: DynamicETM(sigma=sigma, eps=eps, theta=1.0, min_interval=lo, max_interval=hi)
+    )
     static = _closed_loop_triggers(sc, lambda: QuadraticStaticETM(sigma, eps, lo, hi))
     return dyn, static
 
@@ -595,19 +651,37 @@ def test_prediction_rule_is_silent_on_the_nominal_plant_and_fires_under_disturba
 def test_bad_parameters_raise_valueerror():
     model = NominalModel(Vehicle())
     bad = [
-        lambda: Periodic(0), lambda: Periodic(1.5), lambda: Periodic(-2),
-        lambda: StaticETM(sigma=-0.1), lambda: StaticETM(eps=-1), lambda: StaticETM(sigma=0.0, eps=0.0),
-        lambda: StaticETM(min_interval=-0.1), lambda: StaticETM(min_interval=2.0, max_interval=1.0),
+        lambda: Periodic(0),
+        lambda: Periodic(1.5),
+        lambda: Periodic(-2),
+        lambda: StaticETM(sigma=-0.1),
+        lambda: StaticETM(eps=-1),
+        lambda: StaticETM(sigma=0.0, eps=0.0),
+        lambda: StaticETM(min_interval=-0.1),
+        lambda: StaticETM(min_interval=2.0, max_interval=1.0),
         lambda: StaticETM(max_interval=0.0),
-        lambda: DynamicETM(sigma=0.0), lambda: DynamicETM(lam=0.0), lambda: DynamicETM(theta=0.0),
-        lambda: DynamicETM(eta0=-1.0), lambda: DynamicETM(eps=-0.1), lambda: DynamicETM(min_interval=3.0, max_interval=1.0),
-        lambda: PredictionErrorETM(model, delta=0.0), lambda: PredictionErrorETM(model, horizon=0.0),
+        lambda: DynamicETM(sigma=0.0),
+        lambda: DynamicETM(lam=0.0),
+        lambda: DynamicETM(theta=0.0),
+        lambda: DynamicETM(eta0=-1.0),
+        lambda: DynamicETM(eps=-0.1),
+        lambda: DynamicETM(min_interval=3.0, max_interval=1.0),
+        lambda: PredictionErrorETM(model, delta=0.0),
+        lambda: PredictionErrorETM(model, horizon=0.0),
         lambda: PredictionErrorETM(model, min_interval=5.0, horizon=4.0),
-        lambda: fixed_time_bound(0.1, 0.05, 1.0, 1.5), lambda: fixed_time_bound(0.1, 0.05, 0.5, 1.0),
-        lambda: fixed_time_bound(0.0, 0.05, 0.5, 1.5), lambda: fixed_time_bound(0.1, -1.0, 0.5, 1.5),
-        lambda: BacksteppingGains(k1=0.0), lambda: BacksteppingGains(p=1.2), lambda: BacksteppingGains(filter="x"),
-        lambda: RBFConfig(width=0.0), lambda: RBFConfig(leakage=-1.0), lambda: RBFConfig(centres_per_axis=0),
-        lambda: CommandFilter(0.0), lambda: MPCConfig(horizon=0), lambda: MPCConfig(r_acc=0.0),
+        lambda: fixed_time_bound(0.1, 0.05, 1.0, 1.5),
+        lambda: fixed_time_bound(0.1, 0.05, 0.5, 1.0),
+        lambda: fixed_time_bound(0.0, 0.05, 0.5, 1.5),
+        lambda: fixed_time_bound(0.1, -1.0, 0.5, 1.5),
+        lambda: BacksteppingGains(k1=0.0),
+        lambda: BacksteppingGains(p=1.2),
+        lambda: BacksteppingGains(filter="x"),
+        lambda: RBFConfig(width=0.0),
+        lambda: RBFConfig(leakage=-1.0),
+        lambda: RBFConfig(centres_per_axis=0),
+        lambda: CommandFilter(0.0),
+        lambda: MPCConfig(horizon=0),
+        lambda: MPCConfig(r_acc=0.0),
         lambda: MPCConfig(force_fraction=1.5),
     ]
     for i, make in enumerate(bad):
@@ -633,6 +707,7 @@ def test_fixed_time_bound_matches_the_hand_formula():
 def _settling_times(z0, k1, a1, b1, p, q, dt, t_end, eps):
     """RK4 of z_dot = -k1 z - a1 sig^p(z) - b1 sig^q(z) for a batch of initial vectors (M, 3):
     the first time each ||z|| drops below eps (nan if never before t_end)."""
+
     def f(z):
         return -k1 * z - a1 * sig(z, p) - b1 * sig(z, q)
 
@@ -652,15 +727,22 @@ def _settling_times(z0, k1, a1, b1, p, q, dt, t_end, eps):
 
 
 _IC = [v * s * np.eye(3)[i] for v in (0.01, 0.1, 1.0, 10.0) for s in (1, -1) for i in range(3)] + [
-    np.array([10.0, -0.1, 1.0]), np.array([10.0, 10.0, 10.0]), np.array([-3.0, 0.02, 7.0]),
-    np.array([0.01, -10.0, 0.5])]
+    np.array([10.0, -0.1, 1.0]),
+    np.array([10.0, 10.0, 10.0]),
+    np.array([-3.0, 0.02, 7.0]),
+    np.array([0.01, -10.0, 0.5]),
+]
 
 
-@pytest.mark.parametrize("k1,a1,b1,p,q,dt", [
-    (0.0, 0.1, 0.05, 0.7, 1.5, 1e-3),   # the default gains, fixed-time terms alone
-    (0.8, 0.1, 0.05, 0.7, 1.5, 1e-3),   # the default gains with the linear term
-    (0.0, 2.0, 1.0, 0.5, 2.0, 1e-4),    # a fast law (T_max about 1.9 s)
-], ids=["default-k1=0", "default", "fast"])
+@pytest.mark.parametrize(
+    "k1,a1,b1,p,q,dt",
+    [
+        (0.0, 0.1, 0.05, 0.7, 1.5, 1e-3),  # the default gains, fixed-time terms alone
+        (0.8, 0.1, 0.05, 0.7, 1.5, 1e-3),  # the default gains with the linear term
+        (0.0, 2.0, 1.0, 0.5, 2.0, 1e-4),  # a fast law (T_max about 1.9 s)
+    ],
+    ids=["default-k1=0", "default", "fast"],
+)
 def test_fixed_time_error_system_settles_before_t_max(k1, a1, b1, p, q, dt):
     T = fixed_time_bound(a1, b1, p, q)["T_max"]
     ts = _settling_times(np.array(_IC), k1, a1, b1, p, q, dt, T, eps=1e-3)
@@ -742,7 +824,7 @@ def test_single_auv_reaches_a_set_point(runs, method):
 def test_single_auv_tracks_a_line(runs, method):
     traj = runs.get("single_line", method)
     z = z1_norm(traj)[:, 0]
-    last = z[step_index(traj, traj.t[-1] - 5.0):]
+    last = z[step_index(traj, traj.t[-1] - 5.0) :]
     assert last.max() < 0.1, f"|z1| over the last 5 s up to {last.max():.3f} m"
 
 
@@ -761,21 +843,29 @@ def test_etm_mpc_resolves_before_the_horizon_without_a_heartbeat(ref):
     assert isinstance(rule, PredictionErrorETM) and rule.max_interval == rule.horizon
     traj = rollout(env, team, SEED)
     gaps = np.diff(np.flatnonzero(traj.trig[:, 0])) * sc.dt
-    assert gaps.max() < 0.75 * rule.horizon, f"longest hold {gaps.max():.2f} s of a {rule.horizon:.1f} s horizon"
-    last = z1_norm(traj)[step_index(traj, traj.t[-1] - 5.0):, 0]
-    assert last.max() < 3 * rule.delta, f"|z1| over the last 5 s up to {last.max():.3f} m (delta {rule.delta:.3f} m)"
+    assert gaps.max() < 0.75 * rule.horizon, (
+        f"longest hold {gaps.max():.2f} s of a {rule.horizon:.1f} s horizon"
+    )
+    last = z1_norm(traj)[step_index(traj, traj.t[-1] - 5.0) :, 0]
+    assert last.max() < 3 * rule.delta, (
+        f"|z1| over the last 5 s up to {last.max():.3f} m (delta {rule.delta:.3f} m)"
+    )
 
 
 @pytest.mark.parametrize("case", ["single_setpoint", "single_line"])
-@pytest.mark.parametrize("method", [
-    pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=ETM_YAW_HOLD)) if m == "detm" else m
-    for m in SIX])
+@pytest.mark.parametrize(
+    "method",
+    [
+        pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=ETM_YAW_HOLD)) if m == "detm" else m
+        for m in SIX
+    ],
+)
 def test_single_auv_holds_its_heading(runs, method, case):
     """Nominal plant, constant reference heading (0 at the set-point; 0.5 rad along the line, so the
     vehicle has to turn from its start heading): within 2 deg after 10 s."""
     traj = runs.get(case, method)
     ref = SETPOINT if case == "single_setpoint" else LINE
-    err = heading_error_deg(traj, ref)[step_index(traj, 10.0):, 0]
+    err = heading_error_deg(traj, ref)[step_index(traj, 10.0) :, 0]
     assert err.max() < 2.0, f"heading error after 10 s up to {err.max():.2f} deg"
 
 
@@ -833,24 +923,37 @@ def test_formation_error_under_disturbance_stays_within_the_disturbance_bound(ru
       extrapolation of the leader's packets, the command filters, actuator saturation."""
     sc = load_scenario("paper_wc1")
     traj = runs.get("wc1", method)
-    d_peak = float(np.linalg.norm(traj.lumped[step_index(traj, 10.0):], axis=-1).max())
+    d_peak = float(np.linalg.norm(traj.lumped[step_index(traj, 10.0) :], axis=-1).max())
     # the disturbance is real and sized as the preset says: force alone is amplitude * tau_max / m
     m = np.diag(sc.vehicle.M)[:3]
-    force_acc = float(np.linalg.norm(np.asarray(sc.force.amplitude[:3]) * np.asarray(sc.vehicle.tau_max[:3]) / m))
+    force_acc = float(
+        np.linalg.norm(np.asarray(sc.force.amplitude[:3]) * np.asarray(sc.vehicle.tau_max[:3]) / m)
+    )
     assert d_peak > 0.5 * force_acc
     K = closed_loop_stiffness(method, sc, FormationEnv(sc).layout)
     bound = BOUND_FACTOR * d_peak / K
-    worst = float(z1_norm(traj)[step_index(traj, 20.0):].max())
-    assert worst < bound, f"{method}: max |z1| after 20 s = {worst:.3f} m > bound {bound:.3f} m (d={d_peak:.3f}, K={K:.2f})"
+    worst = float(z1_norm(traj)[step_index(traj, 20.0) :].max())
+    assert worst < bound, (
+        f"{method}: max |z1| after 20 s = {worst:.3f} m > bound {bound:.3f} m (d={d_peak:.3f}, K={K:.2f})"
+    )
 
 
-@pytest.mark.parametrize("method", [
-    pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=HEADING_ETM)) if m not in ("pd", "mpc") else m for m in SIX])
+@pytest.mark.parametrize(
+    "method",
+    [
+        pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=HEADING_ETM))
+        if m not in ("pd", "mpc")
+        else m
+        for m in SIX
+    ],
+)
 def test_heading_holds_the_reference_heading(runs, method):
     sc = load_scenario("paper_wc1")
     traj = runs.get("wc1", method)
-    err = heading_error_deg(traj, sc.reference)[step_index(traj, 10.0):]
-    assert err.max() < 5.0, f"heading error after 10 s up to {err.max():.1f} deg (per agent {err.max(0).round(1)})"
+    err = heading_error_deg(traj, sc.reference)[step_index(traj, 10.0) :]
+    assert err.max() < 5.0, (
+        f"heading error after 10 s up to {err.max():.1f} deg (per agent {err.max(0).round(1)})"
+    )
 
 
 def test_etm_mpc_halves_the_triggers_of_mpc_at_comparable_formation_error(runs):
@@ -858,7 +961,9 @@ def test_etm_mpc_halves_the_triggers_of_mpc_at_comparable_formation_error(runs):
     n_mpc, n_etm = int(mpc.trig.sum()), int(etm.trig.sum())
     mse_mpc, mse_etm = formation_mse(mpc), formation_mse(etm)
     assert n_etm <= 0.5 * n_mpc, f"triggers: etm_mpc {n_etm}, mpc {n_mpc}"
-    assert mse_etm <= 1.5 * mse_mpc, f"formation MSE: etm_mpc {mse_etm:.4f} m^2, mpc {mse_mpc:.4f} m^2 (ratio {mse_etm / mse_mpc:.2f})"
+    assert mse_etm <= 1.5 * mse_mpc, (
+        f"formation MSE: etm_mpc {mse_etm:.4f} m^2, mpc {mse_mpc:.4f} m^2 (ratio {mse_etm / mse_mpc:.2f})"
+    )
 
 
 def test_registry_lists_the_six_methods():
@@ -889,6 +994,8 @@ def test_a_team_pickled_mid_episode_continues_exactly(method):
     while env.agents:
         a1, a2 = team.act(obs), team2.act(obs2)
         for k in a1:
-            np.testing.assert_allclose(a2[k], a1[k], rtol=0, atol=1e-6, err_msg=f"{method} {k} at t={env._t:.2f}")
+            np.testing.assert_allclose(
+                a2[k], a1[k], rtol=0, atol=1e-6, err_msg=f"{method} {k} at t={env._t:.2f}"
+            )
         obs, *_ = env.step(a1)
         obs2, *_ = env2.step(a2)

@@ -78,9 +78,17 @@ def test_formation_errors_batched_leading_axes():
         np.testing.assert_allclose(z1[b], y1, atol=1e-12)
         np.testing.assert_allclose(z2[b], y2, atol=1e-12)
     # two leading axes, offsets shared (broadcast)
-    z1b, _ = formation_errors(pos.reshape(2, 3, N, 3), vel.reshape(2, 3, N, 3), euler.reshape(2, 3, N, 3),
-                              ref_p.reshape(2, 3, 3), ref_v.reshape(2, 3, 3), offsets[0])
-    np.testing.assert_allclose(z1b[1, 2], formation_errors(pos[5], vel[5], euler[5], ref_p[5], ref_v[5], offsets[0])[0])
+    z1b, _ = formation_errors(
+        pos.reshape(2, 3, N, 3),
+        vel.reshape(2, 3, N, 3),
+        euler.reshape(2, 3, N, 3),
+        ref_p.reshape(2, 3, 3),
+        ref_v.reshape(2, 3, 3),
+        offsets[0],
+    )
+    np.testing.assert_allclose(
+        z1b[1, 2], formation_errors(pos[5], vel[5], euler[5], ref_p[5], ref_v[5], offsets[0])[0]
+    )
 
 
 def test_formation_errors_do_not_modify_inputs():
@@ -117,7 +125,9 @@ def test_reward_terms_by_hand():
 def test_barrier_is_zero_beyond_safe_distance_and_grows_inside():
     clear = np.array([np.inf, 100.0, 2.5, 2.0, 1.5, 1.0, 0.5, 0.0, -0.5])
     n = clear.size
-    t = reward_terms(np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 4)), np.zeros(n, bool), np.zeros(n, bool), clear, W)
+    t = reward_terms(
+        np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 4)), np.zeros(n, bool), np.zeros(n, bool), clear, W
+    )
     b = -t["r_barrier"]
     np.testing.assert_array_equal(b[:4], 0.0)  # at and beyond d_safe
     assert np.all(np.diff(b[3:]) > 0)  # strictly growing as the clearance shrinks
@@ -130,7 +140,11 @@ def test_barrier_is_zero_beyond_safe_distance_and_grows_inside():
 def test_reward_terms_batched():
     rng = np.random.default_rng(3)
     shape = (4, 5)
-    z1, z2, tau = rng.normal(size=shape + (3,)), rng.normal(size=shape + (3,)), rng.uniform(-1, 1, shape + (4,))
+    z1, z2, tau = (
+        rng.normal(size=shape + (3,)),
+        rng.normal(size=shape + (3,)),
+        rng.uniform(-1, 1, shape + (4,)),
+    )
     trig, coll, clear = rng.random(shape) < 0.5, rng.random(shape) < 0.2, rng.uniform(-1, 3, shape)
     t = reward_terms(z1, z2, tau, trig, coll, clear, W)
     for b in range(shape[0]):
@@ -171,7 +185,9 @@ def test_table2_row_max_and_mean_over_agents():
 def test_trigger_counts():
     trig = np.array([[1, 0, 0], [1, 1, 0], [0, 1, 0], [1, 0, 0]], dtype=bool)
     np.testing.assert_array_equal(metrics.trigger_counts(trig), [3, 2, 0])
-    np.testing.assert_array_equal(metrics.trigger_counts(trig.astype(int) * 5), [3, 2, 0])  # any non-zero is one
+    np.testing.assert_array_equal(
+        metrics.trigger_counts(trig.astype(int) * 5), [3, 2, 0]
+    )  # any non-zero is one
 
 
 def _z1_from_norms(norms):
@@ -184,14 +200,16 @@ def _z1_from_norms(norms):
 
 def test_convergence_time_hand_sequences():
     t = np.array([1.0, 1.5, 2.0, 2.5, 3.0, 3.5])
-    e = np.array([
-        [0.1, 0.1, 0.1, 0.1, 0.1, 0.1],  # always below -> t[0]
-        [0.5, 0.5, 0.5, 0.5, 0.5, 0.5],  # never -> inf
-        [0.5, 0.1, 0.5, 0.1, 0.1, 0.1],  # dips, rises, then stays below from t = 2.5
-        [0.5, 0.4, 0.1, 0.1, 0.1, 0.3],  # below, then above at the very end -> inf
-        [0.5, 0.2, 0.1, 0.1, 0.1, 0.1],  # exactly tol counts as not converged -> 2.0
-        [0.1, 0.3, 0.1, 0.1, 0.1, 0.1],  # starts below, leaves once -> 2.0
-    ]).T
+    e = np.array(
+        [
+            [0.1, 0.1, 0.1, 0.1, 0.1, 0.1],  # always below -> t[0]
+            [0.5, 0.5, 0.5, 0.5, 0.5, 0.5],  # never -> inf
+            [0.5, 0.1, 0.5, 0.1, 0.1, 0.1],  # dips, rises, then stays below from t = 2.5
+            [0.5, 0.4, 0.1, 0.1, 0.1, 0.3],  # below, then above at the very end -> inf
+            [0.5, 0.2, 0.1, 0.1, 0.1, 0.1],  # exactly tol counts as not converged -> 2.0
+            [0.1, 0.3, 0.1, 0.1, 0.1, 0.1],  # starts below, leaves once -> 2.0
+        ]
+    ).T
     ct = metrics.convergence_time(t, _z1_from_norms(e), tol=0.2)
     assert ct.shape == (6,)
     assert ct[0] == 1.0
@@ -228,7 +246,9 @@ def test_control_energy():
     tau[:, 0, 0] = [1.0, 2.0, 0.0]  # sum sq 5
     tau[:, 1, :] = [[10.0, 0.0], [0.0, 20.0], [0.0, 0.0]]  # sum sq 500
     np.testing.assert_allclose(metrics.control_energy(tau, dt), [0.5, 50.0])
-    np.testing.assert_allclose(metrics.control_energy(tau, dt, tau_max=[2.0, 20.0]), [(0.25 + 1.0) * dt, (25.0 + 1.0) * dt])
+    np.testing.assert_allclose(
+        metrics.control_energy(tau, dt, tau_max=[2.0, 20.0]), [(0.25 + 1.0) * dt, (25.0 + 1.0) * dt]
+    )
 
 
 def test_clearance_stats_and_max_errors():
@@ -245,9 +265,21 @@ def test_clearance_stats_and_max_errors():
 
 
 SUMMARY_KEYS = {
-    "mse_max", "mse_mean", "mse_z1_per_agent", "triggers", "trigger_fraction", "max_position_error",
-    "max_velocity_error", "convergence_time", "convergence_tol", "inter_event_min", "inter_event_mean",
-    "control_energy", "min_clearance", "collision_steps", "final_position_error",
+    "mse_max",
+    "mse_mean",
+    "mse_z1_per_agent",
+    "triggers",
+    "trigger_fraction",
+    "max_position_error",
+    "max_velocity_error",
+    "convergence_time",
+    "convergence_tol",
+    "inter_event_min",
+    "inter_event_mean",
+    "control_energy",
+    "min_clearance",
+    "collision_steps",
+    "final_position_error",
 }
 
 
@@ -272,8 +304,18 @@ def test_summary_keys_values_and_json():
     s = metrics.summary(t, z1, z2, trig, tau, clear, coll, dt, tau_max=np.full(6, 2.0), tol=0.2)
     assert set(s) == SUMMARY_KEYS
     N = z1.shape[1]
-    for k in ("mse_z1_per_agent", "triggers", "trigger_fraction", "convergence_time", "inter_event_min",
-              "inter_event_mean", "control_energy", "min_clearance", "collision_steps", "final_position_error"):
+    for k in (
+        "mse_z1_per_agent",
+        "triggers",
+        "trigger_fraction",
+        "convergence_time",
+        "inter_event_min",
+        "inter_event_mean",
+        "control_energy",
+        "min_clearance",
+        "collision_steps",
+        "final_position_error",
+    ):
         assert isinstance(s[k], list) and len(s[k]) == N, k
     assert s["triggers"] == metrics.trigger_counts(trig).tolist()
     np.testing.assert_allclose(s["trigger_fraction"], trig.mean(axis=0))

@@ -124,8 +124,9 @@ def test_preset_toml_round_trip(name, tmp_path):
 
 REFERENCES = {
     "line": Line(start=(0.0, 0.0, 4.0), velocity=(0.2, -0.1, 0.01)),
-    "sinusoid": Sinusoid(start=(1.0, 2.0, 5.0), velocity=(0.25, 0.0, 0.0), amplitude=(0.0, 1.5, 0.5), period=40.0,
-                         phase=0.3),
+    "sinusoid": Sinusoid(
+        start=(1.0, 2.0, 5.0), velocity=(0.25, 0.0, 0.0), amplitude=(0.0, 1.5, 0.5), period=40.0, phase=0.3
+    ),
     "helix": Helix(center=(0.0, 10.0, 5.0), radius=10.0, period=200.0, climb_rate=-0.01, phase=-math.pi / 2),
     "waypoints": Waypoints(points=((0.0, 0.0, 5.0), (5.0, 3.0, 6.0), (10.0, 0.0, 5.5)), speed=0.3),
 }
@@ -139,18 +140,37 @@ def custom_scenario(reference) -> Scenario:
         duration=20.0,
         substeps=2,
         mismatch=Mismatch(mass=0.2, added_mass=-0.1, damping=0.3),
-        initial=Initial(positions=((0.0, 0.0, 5.0), (-2.0, 2.0, 5.0), (-2.0, -2.0, 5.5)), headings=(0.0, 0.1, -0.1)),
+        initial=Initial(
+            positions=((0.0, 0.0, 5.0), (-2.0, 2.0, 5.0), (-2.0, -2.0, 5.5)), headings=(0.0, 0.1, -0.1)
+        ),
         formation=Formation(offsets=((-2.0, 2.0, 0.0), (-2.0, -2.0, 0.5)), rotate_with_leader=True),
         reference=reference,
         obstacles=(Sphere(center=(20.0, 20.0, 5.0), radius=1.5), Cylinder(center=(-20.0, 15.0), radius=0.7)),
-        obstacle_field=ObstacleField(count=3, seed=4, low=(30.0, 30.0, 2.0), high=(50.0, 50.0, 8.0),
-                                     radius_range=(0.5, 1.0), cylinder_fraction=0.5, path_margin=1.0),
-        current=OceanCurrent(velocity=(0.1, 0.0, 0.01), speed_std=0.02, direction_std=0.1, time_constant=15.0),
-        force=CompositeForce(amplitude=(0.1,) * 6, components=2, frequency_range=(0.05, 0.1), noise=(0.01,) * 6),
+        obstacle_field=ObstacleField(
+            count=3,
+            seed=4,
+            low=(30.0, 30.0, 2.0),
+            high=(50.0, 50.0, 8.0),
+            radius_range=(0.5, 1.0),
+            cylinder_fraction=0.5,
+            path_margin=1.0,
+        ),
+        current=OceanCurrent(
+            velocity=(0.1, 0.0, 0.01), speed_std=0.02, direction_std=0.1, time_constant=15.0
+        ),
+        force=CompositeForce(
+            amplitude=(0.1,) * 6, components=2, frequency_range=(0.05, 0.1), noise=(0.01,) * 6
+        ),
         noise=SensorNoise(position=0.01, attitude=0.001, linear_velocity=0.02, angular_velocity=0.003),
-        channel=ChannelConfig(delay_steps=1, delay_jitter_steps=2, loss_prob=0.2, max_range=40.0, graph="all"),
-        reward=RewardWeights(z1=2.0, z2=0.1, effort=0.0, trigger=0.05, collision=5.0, barrier=0.5, safe_distance=2.0),
-        observation=ObservationConfig(preview_points=5, preview_dt=0.5, neighbours=2, obstacles=3, sensor_range=10.0),
+        channel=ChannelConfig(
+            delay_steps=1, delay_jitter_steps=2, loss_prob=0.2, max_range=40.0, graph="all"
+        ),
+        reward=RewardWeights(
+            z1=2.0, z2=0.1, effort=0.0, trigger=0.05, collision=5.0, barrier=0.5, safe_distance=2.0
+        ),
+        observation=ObservationConfig(
+            preview_points=5, preview_dt=0.5, neighbours=2, obstacles=3, sensor_range=10.0
+        ),
         arena=200.0,
         terminate_on_collision=True,
     )
@@ -207,8 +227,15 @@ def test_unknown_key_in_the_toml_text(tmp_path):
 
 @pytest.mark.parametrize(
     "where, key",
-    [(("reward",), "wieght"), (("channel",), "loss"), (("reference",), "amplitud"), (("observation",), "previews"),
-     (("initial",), "position"), (("force",), "amplitudes"), (("vehicle",), "mas")],
+    [
+        (("reward",), "wieght"),
+        (("channel",), "loss"),
+        (("reference",), "amplitud"),
+        (("observation",), "previews"),
+        (("initial",), "position"),
+        (("force",), "amplitudes"),
+        (("vehicle",), "mas"),
+    ],
 )
 def test_unknown_key_anywhere_is_named(where, key, tmp_path):
     data = preset_dict()
@@ -262,8 +289,14 @@ def test_wrong_types_name_the_key(path, value, fragment, tmp_path):
         (lambda d: d.update(duration=0.0), ("scenario.duration",)),
         (lambda d: d.update(substeps=0), ("scenario.substeps",)),
         (lambda d: d.update(arena=-1.0), ("scenario.arena",)),
-        (lambda d: d["formation"].update(offsets=d["formation"]["offsets"][:3]), ("scenario.formation.offsets", "5", "4")),
-        (lambda d: d["initial"].update(positions=d["initial"]["positions"][:4]), ("scenario.formation.offsets",)),
+        (
+            lambda d: d["formation"].update(offsets=d["formation"]["offsets"][:3]),
+            ("scenario.formation.offsets", "5", "4"),
+        ),
+        (
+            lambda d: d["initial"].update(positions=d["initial"]["positions"][:4]),
+            ("scenario.formation.offsets",),
+        ),
         (lambda d: d["initial"].update(headings=[0.0, 0.0]), ("scenario.initial.headings",)),
         (lambda d: d["initial"].update(positions=[]), ("scenario.initial.positions",)),
         (lambda d: d["channel"].update(loss_prob=1.0), ("scenario.channel", "loss_prob")),
@@ -301,7 +334,9 @@ def test_unknown_obstacle_kind_lists_the_valid_kinds(tmp_path):
 def test_unknown_reference_kind_lists_the_valid_kinds(tmp_path):
     data = preset_dict()
     data["reference"]["kind"] = "spiral"
-    raises_naming(tmp_path, data, "scenario.reference.kind", "spiral", "line", "sinusoid", "helix", "waypoints")
+    raises_naming(
+        tmp_path, data, "scenario.reference.kind", "spiral", "line", "sinusoid", "helix", "waypoints"
+    )
     del data["reference"]["kind"]
     raises_naming(tmp_path, data, "scenario.reference.kind", "line", "sinusoid", "helix", "waypoints")
 
@@ -351,7 +386,9 @@ def test_cluttered_field_is_deterministic_and_keeps_clear():
     assert 0 < (ob.kind == 1).sum() < len(ob)  # both kinds present
     assert np.all(ob.radius >= of.radius_range[0]) and np.all(ob.radius <= of.radius_range[1])
     sph = ob.kind == 0
-    assert np.all(ob.center[:, :2] >= np.asarray(of.low)[:2]) and np.all(ob.center[:, :2] <= np.asarray(of.high)[:2])
+    assert np.all(ob.center[:, :2] >= np.asarray(of.low)[:2]) and np.all(
+        ob.center[:, :2] <= np.asarray(of.high)[:2]
+    )
     assert np.all(ob.center[sph, 2] >= of.low[2]) and np.all(ob.center[sph, 2] <= of.high[2])
     # the leader's reference path, sampled densely, and every start keep the margin
     t = np.linspace(0.0, sc.duration, 10_001)
@@ -367,8 +404,15 @@ def test_cluttered_field_is_deterministic_and_keeps_clear():
 def test_a_crowded_field_still_keeps_the_starts_and_the_path_clear():
     """A field whose box covers the start line: the clearance rule, not luck, keeps the margin."""
     sc = load_scenario("cluttered")
-    of = ObstacleField(count=25, seed=1, low=(-4.0, -1.0, 3.0), high=(4.0, 25.0, 7.0), radius_range=(0.3, 0.8),
-                       cylinder_fraction=0.4, path_margin=1.5)
+    of = ObstacleField(
+        count=25,
+        seed=1,
+        low=(-4.0, -1.0, 3.0),
+        high=(4.0, 25.0, 7.0),
+        radius_range=(0.3, 0.8),
+        cylinder_fraction=0.4,
+        path_margin=1.5,
+    )
     crowded = sc.replace(obstacle_field=of)
     ob = crowded.obstacle_set()
     assert len(ob) == 25 and ob == crowded.obstacle_set()

@@ -51,5 +51,10 @@ def test_golden_trajectory():
     with np.load(GOLDEN) as z:
         golden = z["states"]
     _, xs, _, _, _ = record_pd_episode(steps=STEPS)
-    np.testing.assert_allclose(xs[::EVERY], golden, rtol=0, atol=1e-8,
-                               err_msg="physics drifted from the golden run; if intended, regenerate with python -m tests.golden")
+    np.testing.assert_allclose(
+        xs[::EVERY],
+        golden,
+        rtol=0,
+        atol=1e-8,
+        err_msg="physics drifted from the golden run; if intended, regenerate with python -m tests.golden",
+    )

@@ -82,16 +82,23 @@ def test_stabiliser_gains():
     # closed loop J s^2 + kd s + kp has natural frequency wn and damping zeta
     wn, zeta = v.stabiliser_wn, v.stabiliser_zeta
     assert wn > 0 and 0 < zeta  # on by default (ArduSub Stabilize mode)
-    assert math.sqrt(kp_r / jx) == pytest.approx(wn) and kd_r / (2 * math.sqrt(kp_r * jx)) == pytest.approx(zeta)
-    assert math.sqrt(kp_p / jy) == pytest.approx(wn) and kd_p / (2 * math.sqrt(kp_p * jy)) == pytest.approx(zeta)
+    assert math.sqrt(kp_r / jx) == pytest.approx(wn) and kd_r / (2 * math.sqrt(kp_r * jx)) == pytest.approx(
+        zeta
+    )
+    assert math.sqrt(kp_p / jy) == pytest.approx(wn) and kd_p / (2 * math.sqrt(kp_p * jy)) == pytest.approx(
+        zeta
+    )
     assert Vehicle(stabiliser_wn=0.0).stabiliser_gains == (0.0, 0.0, 0.0, 0.0)
     w = Vehicle(stabiliser_wn=3.0, stabiliser_zeta=0.5)
     assert w.stabiliser_gains == pytest.approx((jx * 9, 2 * 0.5 * 3 * jx, jy * 9, 2 * 0.5 * 3 * jy))
 
 
 # --------------------------------------------------------------------------- params() layout
-@pytest.mark.parametrize("v", [Vehicle(), OFFSET, Vehicle(stabiliser_wn=2.0).with_mismatch(0.1, -0.2, 0.3)],
-                         ids=["default", "offset", "mismatch"])
+@pytest.mark.parametrize(
+    "v",
+    [Vehicle(), OFFSET, Vehicle(stabiliser_wn=2.0).with_mismatch(0.1, -0.2, 0.3)],
+    ids=["default", "offset", "mismatch"],
+)
 def test_params_layout(v):
     p = v.params()
     assert PARAM_SIZE == d._NP == 102
@@ -138,7 +145,17 @@ def test_with_mismatch_scales_and_keeps_trim(dm, da, dd):
     assert (t.weight - t.buoyancy) / t.weight == pytest.approx((v.weight - v.buoyancy) / v.weight, rel=1e-12)
     assert t.weight - t.buoyancy == pytest.approx((v.weight - v.buoyancy) * (1 + dm), rel=1e-12)
     # everything else is the same
-    for f in ("rho", "gravity", "r_g", "r_b", "tau_max", "radius", "stabiliser_wn", "stabiliser_zeta", "name"):
+    for f in (
+        "rho",
+        "gravity",
+        "r_g",
+        "r_b",
+        "tau_max",
+        "radius",
+        "stabiliser_wn",
+        "stabiliser_zeta",
+        "name",
+    ):
         assert getattr(t, f) == getattr(v, f), f
     # the rigid-body inertia (incl. parallel-axis terms) scales with the mass
     np.testing.assert_allclose(t.M_RB, v.M_RB * (1 + dm), rtol=1e-14, atol=1e-16)
@@ -157,16 +174,30 @@ def test_with_mismatch_rejects_bad_errors(field, bad):
 @pytest.mark.parametrize(
     "field, value",
     [
-        ("mass", -1.0), ("mass", 0.0), ("mass", float("nan")), ("mass", float("inf")),
-        ("volume", 0.0), ("rho", -1000.0), ("gravity", 0.0), ("radius", -0.4),
-        ("inertia", (0.26, 0.23)), ("inertia", (0.26, 0.23, 0.37, 0.1)), ("inertia", (0.26, -0.23, 0.37)),
+        ("mass", -1.0),
+        ("mass", 0.0),
+        ("mass", float("nan")),
+        ("mass", float("inf")),
+        ("volume", 0.0),
+        ("rho", -1000.0),
+        ("gravity", 0.0),
+        ("radius", -0.4),
+        ("inertia", (0.26, 0.23)),
+        ("inertia", (0.26, 0.23, 0.37, 0.1)),
+        ("inertia", (0.26, -0.23, 0.37)),
         ("inertia", (0.26, float("nan"), 0.37)),
-        ("r_g", (0.0, 0.0)), ("r_b", (0.0, 0.0, float("inf"))),
-        ("added_mass", (1.0,) * 5), ("added_mass", (1.0, 1.0, 1.0, 1.0, 1.0, -0.1)),
-        ("linear_damping", (1.0,) * 7), ("linear_damping", (-1.0,) + (1.0,) * 5),
+        ("r_g", (0.0, 0.0)),
+        ("r_b", (0.0, 0.0, float("inf"))),
+        ("added_mass", (1.0,) * 5),
+        ("added_mass", (1.0, 1.0, 1.0, 1.0, 1.0, -0.1)),
+        ("linear_damping", (1.0,) * 7),
+        ("linear_damping", (-1.0,) + (1.0,) * 5),
         ("quadratic_damping", (float("nan"),) * 6),
-        ("tau_max", (85.0, 85.0, 120.0, 26.0, 14.0, 0.0)), ("tau_max", (85.0,) * 3),
-        ("stabiliser_wn", -1.0), ("stabiliser_wn", float("nan")), ("stabiliser_zeta", -0.1),
+        ("tau_max", (85.0, 85.0, 120.0, 26.0, 14.0, 0.0)),
+        ("tau_max", (85.0,) * 3),
+        ("stabiliser_wn", -1.0),
+        ("stabiliser_wn", float("nan")),
+        ("stabiliser_zeta", -0.1),
     ],
 )
 def test_bad_values_raise_naming_the_field(field, value):
@@ -175,7 +206,9 @@ def test_bad_values_raise_naming_the_field(field, value):
 
 
 def test_valid_edge_values_accepted_and_coerced():
-    v = Vehicle(inertia=[1, 2, 3], r_g=np.array([0.0, 0.0, 0.01]), linear_damping=np.zeros(6), stabiliser_wn=0)
+    v = Vehicle(
+        inertia=[1, 2, 3], r_g=np.array([0.0, 0.0, 0.01]), linear_damping=np.zeros(6), stabiliser_wn=0
+    )
     assert v.inertia == (1.0, 2.0, 3.0) and all(isinstance(i, float) for i in v.inertia)
     assert v.r_g == (0.0, 0.0, 0.01)
     assert v.linear_damping == (0.0,) * 6
