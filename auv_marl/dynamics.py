@@ -86,7 +86,9 @@ def Smtrx(a):
 
 
 def Hmtrx(r):
-    """System transformation matrix H(r) = [[I, S(r)^T], [0, I]] (Fossen 2021, Eq. 3.29). (...,3) -> (...,6,6)."""
+    """System transformation matrix H(r) = [[I, S(r)^T], [0, I]] (Fossen 2021, Eq. 3.29).
+
+    (..., 3) -> (..., 6, 6)."""
     r = np.asarray(r, dtype=float)
     H = np.zeros(r.shape[:-1] + (6, 6))
     H[..., :3, :3] = np.eye(3)

@@ -34,9 +34,8 @@ channel delivers what arrives at k+1; errors, reward and observations are formed
 
 from __future__ import annotations
 
-from typing import Any
-
 import math
+from typing import Any
 
 import gymnasium
 import numpy as np

@@ -27,7 +27,8 @@ FIELD_DOCS = {
     "ref_vel": "the same for velocity, m/s",
     "ref_acc": "the same for acceleration, m/s^2",
     "ref_psi": "leader: reference heading now; follower: heading in the last leader packet, rad",
-    "ref_r": "leader: heading rate of the reference path now; follower: yaw rate in the last leader packet, rad/s",
+    "ref_r": "leader: heading rate of the reference path now; follower: yaw rate in the last leader "
+    "packet, rad/s",
     "ref_age": "age of that information (leader: 0), s",
     "ref_valid": "1 if there is any (a follower before the leader's first packet: 0)",
     "preview_pos": "leader only: reference positions at t + k * preview_dt, k = 1..P (follower: 0), m",

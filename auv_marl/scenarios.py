@@ -14,14 +14,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+import tomllib
 import types
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import numpy as np
-
-import tomllib
 import tomli_w
 
 from .channel import ChannelConfig
@@ -263,7 +262,8 @@ class Scenario:
             )
         if of.count and np.any(np.asarray(of.low) > np.asarray(of.high)):
             raise ScenarioError(
-                f"scenario.obstacle_field.high: must be >= low componentwise, got low={of.low}, high={of.high}"
+                f"scenario.obstacle_field.high: must be >= low componentwise, got low={of.low}, "
+                f"high={of.high}"
             )
         if not (math.isfinite(of.path_margin) and of.path_margin >= 0):
             raise ScenarioError(f"scenario.obstacle_field.path_margin: must be >= 0, got {of.path_margin!r}")
@@ -308,7 +308,7 @@ class Scenario:
             shapes += list(field_set.shapes())
         return ObstacleSet.from_shapes(shapes)
 
-    def replace(self, **changes) -> "Scenario":
+    def replace(self, **changes) -> Scenario:
         """A copy with some top-level fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
@@ -398,7 +398,7 @@ def scenario_from_dict(data: dict) -> Scenario:
 def _plain(value):
     if dataclasses.is_dataclass(value):
         out = {}
-        for tp, kinds in _KINDS.items():
+        for kinds in _KINDS.values():
             for kind, cls in kinds.items():
                 if type(value) is cls:
                     out["kind"] = kind

@@ -104,7 +104,8 @@ class Vehicle:
                 or (positive and v == 0)
             ):
                 raise ValueError(
-                    f"vehicle.{f}: must be a {'positive' if positive else 'non-negative'} finite number, got {v!r}"
+                    f"vehicle.{f}: must be a {'positive' if positive else 'non-negative'} finite "
+                    f"number, got {v!r}"
                 )
             object.__setattr__(self, f, float(v))
         for f in ("inertia", "tau_max"):
@@ -177,7 +178,7 @@ class Vehicle:
         return p
 
     # --------------------------------------------------------------------- variants
-    def with_mismatch(self, mass: float = 0.0, added_mass: float = 0.0, damping: float = 0.0) -> "Vehicle":
+    def with_mismatch(self, mass: float = 0.0, added_mass: float = 0.0, damping: float = 0.0) -> Vehicle:
         """The true plant for a nominal model: relative errors on mass (and rotational inertia),
         added mass, and linear + quadratic damping. The displaced volume scales with the mass so the
         vehicle keeps its trim (W - B changes in proportion): the mismatch is in the dynamics, not an

@@ -147,8 +147,8 @@ def _solve_times(scenario_name: str, steps: int, shortcut: bool, solver: str = "
     import dataclasses
 
     from auv_marl.formation import FormationEnv
-    from auv_marl.scenarios import load_scenario
     from auv_marl.policies.registry import make_team
+    from auv_marl.scenarios import load_scenario
 
     env = FormationEnv(load_scenario(scenario_name), max_cycles=steps)
     team = make_team("mpc", env.scenario, env.layout)
@@ -185,10 +185,10 @@ def bench_mpc(quick: bool = False) -> dict:
     """MPC solve latency (Clarabel every solve, DAQP every solve, and DAQP with the exact
     unconstrained shortcut, the controller's default), with and without obstacle constraints,
     beside an env step; and a 50 s paper_wc1 episode per method."""
-    from auv_marl.formation import FormationEnv
-    from auv_marl.scenarios import load_scenario
     from auv_marl.experiments.runner import rollout
+    from auv_marl.formation import FormationEnv
     from auv_marl.policies.registry import METHODS, make_team
+    from auv_marl.scenarios import load_scenario
 
     steps = 200 if quick else 500
     out = {"solve": {}}
@@ -212,7 +212,7 @@ def bench_mpc(quick: bool = False) -> dict:
 def _print_mpc(r: dict) -> None:
     print("MPC solve latency in closed loop (5 AUVs, every agent solving every step):")
     print(
-        f"{'case':<52}{'solves':>7}{'median ms':>11}{'p95 ms':>9}{'QP solves':>11}{'median':>8}{'p95':>7}{'env step ms':>13}"
+        f"{'case':<52}{'solves':>7}{'median ms':>11}{'p95 ms':>9}{'QP solves':>11}{'median':>8}{'p95':>7}{'env step ms':>13}"  # noqa: E501
     )
     for k, v in r["solve"].items():
         print(
@@ -226,7 +226,8 @@ def _print_mpc(r: dict) -> None:
 
 def _print_env(r: dict) -> None:
     print(
-        f"paper_wc1 (5 AUVs, RK4 x{r['paper_wc1_substeps']} substep): {r['paper_wc1_steps_per_s']:8.0f} env steps/s"
+        f"paper_wc1 (5 AUVs, RK4 x{r['paper_wc1_substeps']} substep): "
+        f"{r['paper_wc1_steps_per_s']:8.0f} env steps/s"
     )
     if r.get("peer"):
         print(
@@ -236,11 +237,13 @@ def _print_env(r: dict) -> None:
     else:
         print("peer reference skipped (--no-peer)")
     print(
-        "agents | env step [us] | per agent [us] | physics [us] | physics per agent [us]   (leader listening graph)"
+        "agents | env step [us] | per agent [us] | physics [us] | physics per agent [us]   (leader "
+        "listening graph)"
     )
     for n, s in r["scaling_leader_graph"].items():
         print(
-            f"{n:6d} | {s['env_step_us']:13.1f} | {s['env_step_us_per_agent']:14.2f} | {s['physics_us']:12.1f} | {s['physics_us_per_agent']:10.3f}"
+            f"{n:6d} | {s['env_step_us']:13.1f} | {s['env_step_us_per_agent']:14.2f} | "
+            f"{s['physics_us']:12.1f} | {s['physics_us_per_agent']:10.3f}"
         )
 
 

@@ -58,8 +58,8 @@ def main():
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def list_cmd(as_json):
     """List the scenarios and methods, one line each."""
-    from auv_marl.scenarios import list_scenarios
     from auv_marl.policies.registry import list_methods
+    from auv_marl.scenarios import list_scenarios
 
     scen, meth = list_scenarios(), list_methods()
     if as_json:
@@ -94,11 +94,12 @@ def list_cmd(as_json):
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
 def run(scenario, method, seed, out, steps, as_json, quiet):
     """Run one episode and print its summary metrics."""
-    from auv_marl.formation import FormationEnv
+    from rich.progress import Progress
+
     from auv_marl.experiments.figures import top_view
     from auv_marl.experiments.runner import dumps, make_record, rollout, save_run
+    from auv_marl.formation import FormationEnv
     from auv_marl.policies.registry import make_team
-    from rich.progress import Progress
 
     out_dir = _out_dir(out) if out else None
     env = FormationEnv(scenario)
@@ -122,7 +123,7 @@ def run(scenario, method, seed, out, steps, as_json, quiet):
         return
     click.echo(f"{scenario.name} / {method} / seed {seed}: {record['steps']} steps in {wall:.1f} s")
     click.echo(
-        f"{'agent':<8}{'MSE z1 [m^2]':>14}{'final |z1| [m]':>16}{'conv. t [s]':>13}{'triggers':>10}{'min clear [m]':>15}"
+        f"{'agent':<8}{'MSE z1 [m^2]':>14}{'final |z1| [m]':>16}{'conv. t [s]':>13}{'triggers':>10}{'min clear [m]':>15}"  # noqa: E501
     )
     for i in range(len(m["triggers"])):
         click.echo(
@@ -373,10 +374,13 @@ def tune(methods, budget, seed, jobs, quiet):
     for m in methods:
         with Progress(disable=quiet, transient=True) as progress:
             task = progress.add_task(f"tuning {m}", total=budget + 1)
-            res = run_tune(m, budget=budget, seed=seed, jobs=jobs, progress=lambda: progress.advance(task))
+            res = run_tune(
+                m, budget=budget, seed=seed, jobs=jobs, progress=lambda task=task: progress.advance(task)
+            )
         meta = res["meta"]
         click.echo(
-            f"{m:<16} objective {meta['default_value']:.4f} (defaults) -> {meta['best_value']:.4f} (trial {meta['best_trial']})"
+            f"{m:<16} objective {meta['default_value']:.4f} (defaults) -> {meta['best_value']:.4f} "
+            f"(trial {meta['best_trial']})"
         )
 
 

@@ -65,7 +65,10 @@ def claims(records, methods) -> list[dict]:
     """Each of the paper's claims, judged on our runs, with the numbers."""
     out = []
     paper = [m for m in PAPER_ORDER if m in methods]
-    by = lambda s, m: [r for r in records if r["scenario"] == s and r["method"] == m]
+
+    def by(s, m):
+        return [r for r in records if r["scenario"] == s and r["method"] == m]
+
     for s in ("paper_wc1", "paper_wc2"):
         vals = {m: tables.mean_ci([_mean_sum_mse(r) for r in by(s, m)]) for m in paper}
         vals = {m: v for m, v in vals.items() if math.isfinite(v[0])}
@@ -78,7 +81,8 @@ def claims(records, methods) -> list[dict]:
             )
             out.append(
                 {
-                    "claim": f"ETM-MPC has the lowest MSE ({s}; mean over the six Table-2 components of the average-over-AUVs MSE)",
+                    "claim": f"ETM-MPC has the lowest MSE ({s}; mean over the six Table-2 "
+                    "components of the average-over-AUVs MSE)",
                     "holds": best == "etm_mpc",
                     "detail": ", ".join(
                         f"{m} {v[0]:.4f} ± {v[1]:.4f}"
@@ -126,7 +130,8 @@ def claims(records, methods) -> list[dict]:
                 {
                     "claim": f"the formation avoids the obstacles ({s})",
                     "holds": coll == 0,
-                    "detail": f"ETM-MPC: {coll} collision steps over {len(rs)} seeds, least clearance {clr:.2f} m; "
+                    "detail": f"ETM-MPC: {coll} collision steps over {len(rs)} seeds, least "
+                    f"clearance {clr:.2f} m; "
                     + "others' collision steps: "
                     + ", ".join(f"{m} {c}" for m, c in others.items()),
                 }
@@ -148,9 +153,12 @@ def claims(records, methods) -> list[dict]:
             {
                 "claim": "errors converge within about 3 s (paper: position errors only in the first 3 s)",
                 "holds": bool(never == 0 and conv_m[0] <= 3.0),
-                "detail": f"ETM-MPC, paper_wc1: |z1| stays below {tol} m for every AUV {when}; for scale, one vehicle "
-                f"alone needs {bound:.1f} s at full thrust (bang-bang along its worst axis, with drag, rest to rest) to "
-                "remove its whole initial error, which is not a bound on the formation error: a follower's error also "
+                "detail": f"ETM-MPC, paper_wc1: |z1| stays below {tol} m for every AUV {when}; for "
+                "scale, one vehicle "
+                f"alone needs {bound:.1f} s at full thrust (bang-bang along its worst axis, with "
+                "drag, rest to rest) to "
+                "remove its whole initial error, which is not a bound on the formation error: a "
+                "follower's error also "
                 "closes by the leader's motion, and need only fall to the tolerance",
             }
         )
@@ -161,7 +169,8 @@ def claims(records, methods) -> list[dict]:
                 "claim": "maximum position error 3.8 m and maximum velocity error 3.7 m/s (paper_wc1)",
                 "holds": None,
                 "detail": f"measured: {emax[0]:.2f} ± {emax[1]:.2f} m and {vmax[0]:.2f} ± {vmax[1]:.2f} m/s "
-                "(a 3.7 m/s velocity error is five times the BlueROV2's top speed; the paper's vehicle is not stated)",
+                "(a 3.7 m/s velocity error is five times the BlueROV2's top speed; the paper's "
+                "vehicle is not stated)",
             }
         )
     return out
@@ -270,12 +279,13 @@ def reproduce(
 
 
 def _report_md(summary, methods, t2, t3, cl, figs, tuned, out) -> str:
-    from auv_marl.scenarios import list_scenarios
     from auv_marl.policies.registry import METHODS
+    from auv_marl.scenarios import list_scenarios
 
     L = ["# auv-marl: the paper's evaluation, reproduced", ""]
     L += [
-        f"{summary['episodes']} episodes ({summary['seeds']} seeds × {len(methods)} methods × {len(EVAL_SCENARIOS)} scenarios, "
+        f"{summary['episodes']} episodes ({summary['seeds']} seeds × {len(methods)} methods × "
+        f"{len(EVAL_SCENARIOS)} scenarios, "
         f"{summary['duration']:g} s each{' — quick run' if summary['quick'] else ''}); "
         f"{summary['episodes_run_now']} run now in {summary['sweep_wall_s']:.0f} s, the rest reused.",
         "",
@@ -284,7 +294,8 @@ def _report_md(summary, methods, t2, t3, cl, figs, tuned, out) -> str:
     L += [f"| `{k}` | {v} |" for k, v in list_scenarios().items() if k in EVAL_SCENARIOS]
     L += [
         "",
-        "Vehicle: BlueROV2 Heavy (von Benzon et al. 2022, Table A1), Fossen 6-DOF, dt = 0.02 s. Controllers get the "
+        "Vehicle: BlueROV2 Heavy (von Benzon et al. 2022, Table A1), Fossen 6-DOF, dt = 0.02 s. "
+        "Controllers get the "
         "nominal model; the plant carries the scenario's model mismatch.",
         "",
         "| method | what |",
@@ -293,7 +304,8 @@ def _report_md(summary, methods, t2, t3, cl, figs, tuned, out) -> str:
     L += [f"| `{m}` | {METHODS[m]} |" for m in methods]
     L += [
         "",
-        "Tuning: one seeded random search per method, same budget and objective, on the `tuning` scenario only "
+        "Tuning: one seeded random search per method, same budget and objective, on the `tuning` "
+        "scenario only "
         "(`auv-marl tune`); the stored results:",
         "",
     ]
@@ -321,8 +333,10 @@ def _report_md(summary, methods, t2, t3, cl, figs, tuned, out) -> str:
         "",
         "## Table 2 analogue (paper_wc1)",
         "",
-        "The printed values are a reference, not a target: they do not fit a BlueROV2 (a 3.7 m/s velocity error is five "
-        "times its top speed) nor each other in places (the z1z 'MSE' row, 0.5906, is below its 'Average' row, 0.5957, "
+        "The printed values are a reference, not a target: they do not fit a BlueROV2 (a 3.7 m/s "
+        "velocity error is five "
+        "times its top speed) nor each other in places (the z1z 'MSE' row, 0.5906, is below its "
+        "'Average' row, 0.5957, "
         "though a maximum over AUVs cannot be below their mean).",
         "",
     ]
@@ -365,6 +379,9 @@ def _html(md: str, out: Path) -> str:
     body = markdown.markdown(re.sub(r"!\[([^\]]*)\]\(([^)]+\.png)\)", embed, md), extensions=["tables"])
     style = (
         "body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
-        "table{border-collapse:collapse;font-size:12px}td,th{border:1px solid #ccc;padding:3px 6px}img{max-width:100%}"
+        "table{border-collapse:collapse;font-size:12px}td,th{border:1px solid #ccc;padding:3px 6px}img{max-width:100%}"  # noqa: E501
     )
-    return f"<!doctype html><html><head><meta charset='utf-8'><title>auv-marl report</title><style>{style}</style></head><body>{body}</body></html>"
+    return (
+        "<!doctype html><html><head><meta charset='utf-8'><title>auv-marl "
+        f"report</title><style>{style}</style></head><body>{body}</body></html>"
+    )

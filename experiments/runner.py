@@ -14,9 +14,9 @@ import os
 import platform
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -56,7 +56,7 @@ class Trajectory:
         return out
 
     @classmethod
-    def from_arrays(cls, arrays) -> "Trajectory":
+    def from_arrays(cls, arrays) -> Trajectory:
         names = [f for f in cls.__dataclass_fields__ if f != "extra"]
         extra = {k[6:]: arrays[k] for k in arrays if k.startswith("extra_")}
         return cls(**{k: np.asarray(arrays[k]) for k in names}, extra=extra)

@@ -129,7 +129,7 @@ def to_markdown(t2: dict | None = None, t3: dict | None = None, scenario: str = 
                 "| " + " | ".join(hdr) + " |",
                 "|" + "---|" * len(hdr),
             ]
-            for c, pr in zip(COMPONENTS, _PAPER_ROWS):
+            for c in COMPONENTS[: len(_PAPER_ROWS)]:
                 row = [c] + [_fmt(t2[kind][m][c]) for m in methods]
                 row += [f"{PAPER_TABLE2[kind][PAPER_METHODS[m]][COMPONENTS.index(c)]:.4f}" for m in printed]
                 lines.append("| " + " | ".join(row) + " |")

@@ -118,10 +118,10 @@ def evaluate(
 ) -> float:
     """Mean objective of ``method`` with ``params`` over the episode seeds (diverged runs: inf)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from auv_marl.formation import FormationEnv
-    from auv_marl.scenarios import load_scenario
     from auv_marl.experiments.runner import rollout
+    from auv_marl.formation import FormationEnv
     from auv_marl.policies.registry import build
+    from auv_marl.scenarios import load_scenario
 
     sc = load_scenario(scenario_name)
     values = []

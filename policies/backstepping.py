@@ -51,7 +51,8 @@ def fixed_time_bound(alpha1: float, beta1: float, p: float, q: float) -> dict[st
     component, V = z^2/2): returns gamma1, gamma2, alpha, beta and T_max (Eq. 2)."""
     if not (0 < p < 1 < q) or alpha1 <= 0 or beta1 <= 0:
         raise ValueError(
-            f"fixed_time_bound: need 0 < p < 1 < q and alpha1, beta1 > 0; got p={p}, q={q}, alpha1={alpha1}, beta1={beta1}"
+            f"fixed_time_bound: need 0 < p < 1 < q and alpha1, beta1 > 0; got p={p}, q={q}, "
+            f"alpha1={alpha1}, beta1={beta1}"
         )
     a, b = (p + 1) / 2, (q + 1) / 2
     g1, g2 = alpha1 * 2**a, beta1 * 2**b

@@ -9,7 +9,8 @@ cheap internal estimates every step (:meth:`Controller.observe`), e.g. an adapti
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -92,7 +93,7 @@ class Team:
 
     def reset(self, seed: int | None = None) -> None:
         root = np.random.default_rng(seed)
-        for (name, policy), child in zip(self.policies.items(), root.spawn(len(self.policies))):
+        for policy, child in zip(self.policies.values(), root.spawn(len(self.policies))):
             policy.reset(child)
         self.infos = {}
 

@@ -11,8 +11,8 @@ is linear in u.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 
@@ -281,7 +281,7 @@ class HeadingLaw:
     observer (the PD law alone). Updating twice at the same time stamp is a no-op, so a controller
     and its fallback may share one law."""
 
-    def __init__(self, model: "NominalModel", wn: float = 4.0, zeta: float = 1.0, observer_wn: float = 3.0):
+    def __init__(self, model: NominalModel, wn: float = 4.0, zeta: float = 1.0, observer_wn: float = 3.0):
         if wn <= 0 or zeta <= 0 or observer_wn < 0:
             raise ValueError(
                 f"HeadingLaw: need wn, zeta > 0 and observer_wn >= 0, got {wn}, {zeta}, {observer_wn}"

@@ -326,7 +326,7 @@ class MPCProblem:
     def unconstrained(self, p0, v0, pr, vr, ar):
         """The minimiser without inequality constraints (3 axes share one Cholesky factor):
         returns u (N,3), p (N,3), v (N,3)."""
-        cfg, N = self.cfg, self.N
+        N = self.N
         p_free = p0 + np.outer(self._kh, v0)  # positions with u = 0
         v_free = np.broadcast_to(v0, (N, 3))
         g = self._gradient(p_free - pr, v_free - vr, ar)
@@ -638,7 +638,6 @@ class MPCController(Controller):
         return u, pp, pv, status, iters, secs + secs2, (A_f, b_f), z[9 * N :]
 
     def compute(self, f):
-        cfg = self.cfg
         try:
             u, pp, pv, status, iters, secs, (A_f, b_f), slack = self.plan(f)
             ok = status.startswith("Solved") or status == "AlmostSolved"

@@ -64,7 +64,7 @@ class RBFNetwork:
         self.W = np.zeros((self.n_nodes, outputs))
 
     @classmethod
-    def grid(cls, dim: int, per_axis: int, span: float, width: float, outputs: int = 3) -> "RBFNetwork":
+    def grid(cls, dim: int, per_axis: int, span: float, width: float, outputs: int = 3) -> RBFNetwork:
         axis = np.linspace(-span, span, per_axis) if per_axis > 1 else np.zeros(1)
         centres = np.stack(np.meshgrid(*([axis] * dim), indexing="ij"), -1).reshape(-1, dim)
         return cls(centres, width, outputs)

@@ -5,7 +5,7 @@
 | ``etm_mpc`` | This paper | MPC + RBFNN estimate + command filter | prediction-error ETM |
 | ``etm_mpc_dynamic`` | (variant) | the same | dynamic ETM (Girard 2015) |
 | ``rbfnn`` | Method 1 | adaptive RBFNN command-filtered fixed-time backstepping | static ETM |
-| ``detm`` | Method 2 | command-filtered fixed-time backstepping, distributed (neighbour consensus) | static ETM |
+| ``detm`` | Method 2 | command-filtered fixed-time backstepping, distributed (consensus) | static ETM |
 | ``backstepping`` | Backstepping | dynamic-surface backstepping (nominal model) | fixed-threshold ETM |
 | ``mpc`` | (ablation) | the same MPC as etm_mpc | periodic, every step |
 | ``pd`` | (reference) | PD with nominal feedforward | periodic, every step |
@@ -16,16 +16,15 @@ tuning procedure, ``auv-marl tune``); otherwise the defaults of the dataclasses.
 
 from __future__ import annotations
 
-import sys
+import tomllib
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from auv_marl.layout import ObsLayout
 from auv_marl.scenarios import Scenario
 
 from .base import EventTriggered, Team
-
-import tomllib
 
 __all__ = ["make_team", "list_methods", "METHODS", "TUNED_DIR", "load_tuned"]
 
@@ -96,10 +95,11 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
         P = {**defaults, **P}
         gains = take("bs.", BacksteppingGains)
         est = take("nn.", RBFConfig) if name == "rbfnn" else None
-        if name == "backstepping":
-            rule = lambda: take("etm.", StaticETM, sigma=0.0, eps=0.05, **safety)
-        else:
-            rule = lambda: take("etm.", StaticETM, **safety)
+        etm_defaults = {"sigma": 0.0, "eps": 0.05} if name == "backstepping" else {}
+
+        def rule():
+            return take("etm.", StaticETM, **etm_defaults, **safety)
+
         return _team(scenario, layout, lambda: (BacksteppingController(model, gains, est, apf), rule()))
     if name in ("etm_mpc", "etm_mpc_dynamic", "mpc"):
         from .mpc import MPCConfig, MPCController
@@ -132,7 +132,8 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
 
 #: name -> one-line description
 METHODS: dict[str, str] = {
-    "etm_mpc": "This paper: MPC (QP stated in cvxpy, solved by DAQP/Clarabel) + RBFNN estimate + command filter, prediction-error ETM",
+    "etm_mpc": "This paper: MPC (QP stated in cvxpy, solved by DAQP/Clarabel) + RBFNN estimate + "
+    "command filter, prediction-error ETM",
     "etm_mpc_dynamic": "This paper's controller with the dynamic ETM of Girard 2015",
     "rbfnn": "Method 1: adaptive RBFNN command-filtered fixed-time backstepping, static ETM",
     "detm": "Method 2: command-filtered fixed-time backstepping, distributed static ETM",

@@ -16,7 +16,7 @@ rule that watches tracking errors alone cannot see an obstacle coming.
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -182,7 +182,8 @@ class DynamicETM(_Timed):
         super().__init__(min_interval, max_interval, **safety)
         if sigma <= 0 or lam <= 0 or theta <= 0 or eta0 < 0 or eps < 0:
             raise ValueError(
-                f"DynamicETM: need sigma, lam, theta > 0 and eta0, eps >= 0; got {sigma}, {lam}, {theta}, {eta0}, {eps}"
+                f"DynamicETM: need sigma, lam, theta > 0 and eta0, eps >= 0; got {sigma}, {lam}, "
+                f"{theta}, {eta0}, {eps}"
             )
         self.sigma, self.lam, self.theta, self.eta0, self.eps = map(float, (sigma, lam, theta, eta0, eps))
 

@@ -626,7 +626,7 @@ def test_step_before_reset_raises():
 def test_step_after_the_episode_ended_raises_and_reset_recovers():
     env = auv_marl.parallel_env("paper_wc1", max_cycles=3)
     env.reset(seed=0)
-    for k in range(3):
+    for _ in range(3):
         obs, rew, term, trunc, infos = env.step(all_act(env))
     assert env.agents == [] and all(trunc.values()) and not any(term.values())
     before = env.state().copy()
@@ -813,7 +813,7 @@ def test_pd_team_converges_without_disturbances():
     )
     env = auv_marl.parallel_env(sc)
     infos = None
-    for _, infos in run_team(env, seed=0):
+    for _, infos in run_team(env, seed=0):  # noqa: B007  (the last step's infos)
         pass
     assert infos is not None and infos["auv_0"]["t"] == pytest.approx(sc.duration)
     errors = {a: float(np.linalg.norm(i["z1"])) for a, i in infos.items()}

@@ -29,12 +29,16 @@ import pytest  # noqa: E402
 from scipy import optimize, stats  # noqa: E402
 
 from auv_marl import metrics  # noqa: E402
-from auv_marl.scenarios import PRESETS, load_scenario  # noqa: E402
-from auv_marl.experiments import figures, reproduce, tables  # noqa: E402
-from auv_marl.experiments import runner  # noqa: E402
+from auv_marl.experiments import (  # noqa: E402
+    figures,
+    reproduce,
+    runner,  # noqa: E402
+    tables,
+)
 from auv_marl.experiments.runner import load_run, run_episode, save_run  # noqa: E402
 from auv_marl.experiments.sweep import RUN_LOG, Job, is_complete, sweep  # noqa: E402
 from auv_marl.policies.registry import METHODS  # noqa: E402
+from auv_marl.scenarios import PRESETS, load_scenario  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {
@@ -547,7 +551,7 @@ def test_fig_paths_one_axes_per_method(trajs, wc1, tmp_path, low_dpi):
     png = tmp_path / "paths.png"
     fig = figures.fig_paths(trajs, wc1, None, png)
     assert [ax.get_title() for ax in fig.axes] == list(trajs)
-    for ax, (m, tr) in zip(fig.axes, trajs.items()):
+    for ax, tr in zip(fig.axes, trajs.values()):
         lines = _agent_lines(ax)
         assert len(lines) == 5
         for i, ln in enumerate(lines):
@@ -724,7 +728,7 @@ def test_to_markdown_shows_printed_values_beside_ours(swept):
     t3 = tables.table3(relabelled, "paper_wc1")
     md = tables.to_markdown(t2, t3, "paper_wc1")
     mse, avg, trig = _md_tables(md)
-    for tab, kind, ours_first, printed in ((mse, "max", None, "1.8244"), (avg, "mean", None, "1.0486")):
+    for tab, kind, printed in ((mse, "max", "1.8244"), (avg, "mean", "1.0486")):
         hdr = tab[0]
         assert "This paper as printed" in hdr and "Backstepping as printed" in hdr
         row = next(r for r in tab if r[0] == "z1_x")
@@ -855,7 +859,7 @@ def test_minimum_time():
         return V * ts - V * tc * (1 - math.exp(-ts / tc)) + tc * v1 - V * t2, ts + t2
 
     for d in (1.0, 3.0):
-        ts = optimize.brentq(lambda s: rest_to_rest(s)[0] - d, 1e-6, 100.0)
+        ts = optimize.brentq(lambda s, d=d: rest_to_rest(s)[0] - d, 1e-6, 100.0)
         t_lin = metrics.minimum_time(d, F, m, lin, 0.0)
         assert t_lin == pytest.approx(rest_to_rest(ts)[1], rel=0.01)
         assert t_lin > 2 * math.sqrt(d * m / F)

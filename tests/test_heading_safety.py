@@ -16,11 +16,9 @@ import pytest
 
 from auv_marl.channel import ChannelConfig
 from auv_marl.disturbances import OceanCurrent, SensorNoise
+from auv_marl.experiments.runner import rollout
 from auv_marl.formation import FormationEnv
 from auv_marl.obstacles import Sphere
-from auv_marl.scenarios import load_scenario
-from auv_marl.vehicles import Vehicle, bluerov2_heavy
-from auv_marl.experiments.runner import rollout
 from auv_marl.policies.avoidance import APF, safety_filter, safety_filter_acceleration
 from auv_marl.policies.common import HeadingLaw, NominalModel
 from auv_marl.policies.registry import build, load_tuned
@@ -30,6 +28,8 @@ from auv_marl.policies.triggers import (
     StaticETM,
     barrier_violated,
 )
+from auv_marl.scenarios import load_scenario
+from auv_marl.vehicles import Vehicle, bluerov2_heavy
 
 from .test_policies import (
     LINE,

@@ -17,13 +17,13 @@ import pytest
 
 from auv_marl.formation import FormationEnv
 from auv_marl.obstacles import Sphere
-from auv_marl.reference import Line
-from auv_marl.vehicles import Vehicle
 from auv_marl.policies.base import EventTriggered
 from auv_marl.policies.common import NominalModel
 from auv_marl.policies.mpc import MPCConfig, MPCController, MPCProblem, terminal_weight
 from auv_marl.policies.registry import build, load_tuned, make_team
 from auv_marl.policies.triggers import Periodic
+from auv_marl.reference import Line
+from auv_marl.vehicles import Vehicle
 
 from .test_policies import SEED, runs, single  # noqa: F401  (runs: the session-wide run cache fixture)
 
@@ -238,7 +238,7 @@ def test_daqp_failure_is_retried_by_clarabel():
     ctrl.problem.solve_daqp = failing
     obs, _ = env.reset(seed=SEED)
     team.reset(SEED)
-    for k in range(3):
+    for _ in range(3):
         actions = team.act(obs)
         info = team.infos["auv_0"]
         assert info["fallback"] is False and info["solver_status"].startswith("Solved"), info["solver_status"]

@@ -19,11 +19,8 @@ import numpy as np
 import pytest
 
 from auv_marl.disturbances import CompositeForce, OceanCurrent
-from auv_marl.formation import FormationEnv
-from auv_marl.reference import Line
-from auv_marl.scenarios import Formation, Initial, Mismatch, Scenario, load_scenario
-from auv_marl.vehicles import Vehicle
 from auv_marl.experiments.runner import load_run, rollout, save_run
+from auv_marl.formation import FormationEnv
 from auv_marl.policies.avoidance import APF
 from auv_marl.policies.backstepping import BacksteppingController, BacksteppingGains, fixed_time_bound
 from auv_marl.policies.base import Controller, EventTriggered, Team, TriggerRule
@@ -33,6 +30,9 @@ from auv_marl.policies.pd import PDController
 from auv_marl.policies.rbfnn import RBFConfig, RBFNNEstimator
 from auv_marl.policies.registry import METHODS, build, load_tuned, make_team
 from auv_marl.policies.triggers import DynamicETM, Periodic, PredictionErrorETM, StaticETM
+from auv_marl.reference import Line
+from auv_marl.scenarios import Formation, Initial, Mismatch, Scenario, load_scenario
+from auv_marl.vehicles import Vehicle
 
 SEED = 0
 #: the six methods the issue asks about (etm_mpc_dynamic is a variant, not covered here)
@@ -206,8 +206,9 @@ def fields(layout, x, t=0.0, **extra):
     return layout.unpack(obs)
 
 
-def drive(rule, seq, dt, command=np.zeros(4)):
+def drive(rule, seq, dt, command=None):
     """Feed a sequence of fields to a rule as EventTriggered does; the list of decisions."""
+    command = np.zeros(4) if command is None else command
     rule.reset()
     out = []
     for f in seq:
@@ -428,7 +429,7 @@ def test_any_controller_works_with_any_rule(ctrl_name, rule_name):
     env_trig = np.zeros(len(env.possible_agents), int)
     while env.agents:
         actions = team.act(obs)
-        for a, act in actions.items():
+        for act in actions.values():
             assert act.shape == (5,) and act.dtype == np.float32 and np.all(np.abs(act) <= 1)
         obs, _, _, _, infos = env.step(actions)
         for i, a in enumerate(env.possible_agents):
@@ -776,7 +777,7 @@ def _identify(est, T=120.0, dt=0.02):
         H.append(est.predict(v, a_nom, v, dt).copy())
         F.append(_unknown(v))
 
-        def g(x):
+        def g(x, a_nom=a_nom):
             return a_nom + _unknown(x)
 
         k1 = g(v)
@@ -790,7 +791,10 @@ def _identify(est, T=120.0, dt=0.02):
 def test_rbfnn_estimator_learns_a_smooth_unknown_term():
     H, F = _identify(RBFNNEstimator(RBFConfig()))
     k = int(20.0 / 0.02)  # learning period: 20 s
-    rms = lambda a: float(np.sqrt(np.mean(np.sum(a**2, axis=-1))))
+
+    def rms(a):
+        return float(np.sqrt(np.mean(np.sum(a**2, axis=-1))))
+
     ratio = rms(H[k:] - F[k:]) / rms(F[k:])
     assert ratio < 0.3, f"estimation error {ratio:.1%} of the term's RMS after 20 s"
     # per axis too (the quadratic and linear axes are small; 50 % of their own RMS)
