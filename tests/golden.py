@@ -32,11 +32,88 @@ def record_pd_episode(scenario="paper_wc2", seed=SEED, steps=None):
     return env, np.array(xs), np.array(taus), np.array(tds), np.array(vcs)
 
 
+# ----------------------------------------------------------------------------- env goldens
+# Bit-for-bit records of the whole env interface (observations, rewards, terminations,
+# truncations and every info value) on every preset, under random actions and two scripted teams.
+# They pin the env's semantics, random draws included, through refactors: a change that moves any
+# bit shows the first step and the field that moved. Each step is stored as short SHA-256 digests;
+# regenerate only after an intended change (``python -m tests.golden``) and say why in the commit.
+ENV_GOLDEN = Path(__file__).with_name("data") / "golden_env.json"
+ENV_STEPS, ENV_SEED = 150, 7
+ENV_DRIVERS = ("random", "pd", "etm_mpc")
+
+
+def _digest(arrays) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.asarray(a)
+        h.update(str(a.dtype).encode() + str(a.shape).encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
+
+
+def step_fields(obs, rewards, terms, truncs, infos, agents) -> dict:
+    """Everything the env returned at one step, as named lists of arrays (agents in order)."""
+    from auv_marl import INFO_KEYS
+
+    fields = {"agents": [np.array(list(agents))], "obs": [obs[a] for a in agents]}
+    if rewards is not None:
+        fields["reward"] = [np.float64(rewards[a]) for a in agents]
+        fields["done"] = [np.array([terms[a], truncs[a]]) for a in agents]
+    for k in INFO_KEYS:
+        fields[f"info.{k}"] = [np.asarray(infos[a][k]) for a in agents]
+    return fields
+
+
+def record_env_episode(scenario: str, driver: str, seed: int = ENV_SEED, steps: int = ENV_STEPS) -> dict:
+    """``{"steps": [digest of reset, of step 1, ...], "fields": {name: digest over the episode}}``:
+    the first differing step, and which fields differ anywhere in the episode."""
+    import hashlib
+
+    from auv_marl.policies.registry import make_team
+
+    env = auv_marl.parallel_env(scenario, max_cycles=steps)
+    obs, infos = env.reset(seed=seed)
+    records = [step_fields(obs, None, None, None, infos, env.agents)]
+    team = None if driver == "random" else make_team(driver, env.scenario, env.layout)
+    if team is not None:
+        team.reset(seed)
+    act_rng = np.random.default_rng(10_000 + seed)
+    while env.agents:
+        if team is None:
+            actions = {a: act_rng.uniform(-1, 1, 5).astype(np.float32) for a in env.agents}
+        else:
+            actions = {a: v for a, v in team.act(obs).items() if a in env.agents}
+        live = list(env.agents)
+        obs, rew, term, trunc, infos = env.step(actions)
+        records.append(step_fields(obs, rew, term, trunc, infos, live))
+    per_field = {}
+    for rec in records:
+        for name, arrays in rec.items():
+            per_field.setdefault(name, hashlib.sha256()).update(_digest(arrays).encode())
+    return {
+        "steps": [_digest(a for arrays in rec.values() for a in arrays) for rec in records],
+        "fields": {name: h.hexdigest()[:16] for name, h in per_field.items()},
+    }
+
+
+def record_env_goldens() -> dict:
+    from auv_marl.scenarios import PRESETS
+
+    return {f"{s}/{d}": record_env_episode(s, d) for s in PRESETS for d in ENV_DRIVERS}
+
+
 def main():
+    import json
+
     _, xs, _, _, _ = record_pd_episode(steps=STEPS)
     GOLDEN.parent.mkdir(exist_ok=True)
     np.savez_compressed(GOLDEN, states=xs[::EVERY])
     print(f"wrote {GOLDEN} ({xs[::EVERY].shape})")
+    ENV_GOLDEN.write_text(json.dumps(record_env_goldens(), indent=1, sort_keys=True) + "\n")
+    print(f"wrote {ENV_GOLDEN}")
 
 
 if __name__ == "__main__":
