@@ -99,10 +99,31 @@ def record_env_episode(scenario: str, driver: str, seed: int = ENV_SEED, steps: 
     }
 
 
+def cpu_signature() -> str:
+    """What decides the last bits of compiled floating point here: numba compiles for the host
+    CPU, so FMA and vector-width features change rounding. The goldens are valid where this
+    matches the machine that recorded them."""
+    import platform
+
+    import numba
+
+    try:
+        import llvmlite.binding as llvm
+
+        features = llvm.get_host_cpu_features().flatten()
+        name = llvm.get_host_cpu_name()
+    except Exception:  # pragma: no cover
+        features, name = "", platform.processor()
+    wanted = ("fma", "avx2", "avx512f")
+    flags = ",".join(f for f in wanted if f"+{f}" in features.split(","))
+    return f"{platform.machine()} {name} [{flags}] numba {numba.__version__} numpy {np.__version__}"
+
+
 def record_env_goldens() -> dict:
     from auv_marl.scenarios import PRESETS
 
-    return {f"{s}/{d}": record_env_episode(s, d) for s in PRESETS for d in ENV_DRIVERS}
+    runs = {f"{s}/{d}": record_env_episode(s, d) for s in PRESETS for d in ENV_DRIVERS}
+    return {"cpu": cpu_signature(), "runs": runs}
 
 
 def main():

@@ -8,13 +8,20 @@ import json
 
 import pytest
 
-from .golden import ENV_DRIVERS, ENV_GOLDEN, record_env_episode
+from .golden import ENV_DRIVERS, ENV_GOLDEN, cpu_signature, record_env_episode
 
-GOLDENS = json.loads(ENV_GOLDEN.read_text())
+RECORD = json.loads(ENV_GOLDEN.read_text())
+GOLDENS = RECORD["runs"]
 
 
 @pytest.mark.parametrize("key", sorted(GOLDENS))
 def test_env_matches_golden(key):
+    if cpu_signature() != RECORD["cpu"]:
+        pytest.skip(
+            f"goldens recorded on {RECORD['cpu']!r}, this is {cpu_signature()!r}: compiled rounding "
+            "differs in the last bits; regenerate with python -m tests.golden (the 1e-8 physics golden "
+            "in test_substeps still runs)"
+        )
     scenario, driver = key.split("/")
     assert driver in ENV_DRIVERS
     got, want = record_env_episode(scenario, driver), GOLDENS[key]
