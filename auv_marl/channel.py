@@ -47,6 +47,7 @@ __all__ = [
     "make_packets",
     "ChannelConfig",
     "listening_graph",
+    "BatchChannel",
     "AcousticChannel",
 ]
 
@@ -219,29 +220,37 @@ def listening_graph(n_agents: int, graph: str) -> np.ndarray:
 # --------------------------------------------------------------------------
 # Channel
 # --------------------------------------------------------------------------
-class AcousticChannel:
-    """Stateful broadcast channel over the edges of a listening graph.
+class BatchChannel:
+    """Broadcast channels of ``B`` independent episodes over one listening graph, advanced
+    together: every array has the episode as its leading axis.
 
-    Owned and mutated by the env.  Picklable (plain numpy state).  All
-    randomness comes from the ``rng`` passed to :meth:`transmit`.
+    Episodes may differ in delay, jitter, loss and range (one :class:`ChannelConfig` each, all
+    with the same ``graph``). The ring buffer of pending packets is indexed by the *tick* (the
+    caller's global step counter, the same for every episode; an episode's own step count may
+    differ after an auto-reset) modulo ``max(delay_steps + delay_jitter_steps) + 1`` slots.
 
-    State (per edge ``e = (listener, sender)``):
-
-    * ``last[e]`` -- last packet the listener received from the sender;
-    * ``has[e]`` -- whether any packet has been received on that edge;
-    * a ring buffer of ``delay_steps + delay_jitter_steps + 1`` slots of
-      pending packets ``(E, PACKET_SIZE)`` plus a mask, indexed by arrival
-      step modulo the number of slots.
+    State (per episode ``b`` and edge ``e = (listener, sender)``): ``last[b, e]`` the last packet
+    received, ``has[b, e]`` whether any was, and the pending packets ``(slots, B, E,
+    PACKET_SIZE)`` with their mask. Picklable (plain numpy state). All randomness comes from the
+    generators passed to :meth:`transmit`.
     """
 
-    def __init__(self, config: ChannelConfig, n_agents: int) -> None:
-        if not isinstance(config, ChannelConfig):
-            raise ValueError(f"config must be a ChannelConfig, got {type(config).__name__}")
-        self.config = config
-        self._edges = listening_graph(n_agents, config.graph)
+    def __init__(self, configs, n_agents: int) -> None:
+        configs = tuple(configs)
+        if not configs:
+            raise ValueError("configs: need at least one ChannelConfig")
+        for c in configs:
+            if not isinstance(c, ChannelConfig):
+                raise ValueError(f"config must be a ChannelConfig, got {type(c).__name__}")
+        graphs = {c.graph for c in configs}
+        if len(graphs) != 1:
+            raise ValueError(f"configs: one listening graph per batch, got {sorted(graphs)}")
+        self.configs = configs
+        self.batch = len(configs)
+        self._edges = listening_graph(n_agents, configs[0].graph)
         self.n_agents = int(n_agents)
         self.n_edges = int(self._edges.shape[0])
-        self.n_slots = config.delay_steps + config.delay_jitter_steps + 1
+        self.n_slots = max(c.delay_steps + c.delay_jitter_steps for c in configs) + 1
 
         self._lst = np.ascontiguousarray(self._edges[:, 0])
         self._snd = np.ascontiguousarray(self._edges[:, 1])
@@ -249,9 +258,8 @@ class AcousticChannel:
         self._by_sender = np.argsort(self._snd, kind="stable")
         self._sender_ptr = np.zeros(self.n_agents + 1, dtype=np.int64)
         np.cumsum(np.bincount(self._snd, minlength=self.n_agents), out=self._sender_ptr[1:])
-        # Edges whose sender is not the leader, laid out as a padded
-        # (listener, column) table for neighbour_table; columns follow sender
-        # order (edges are sorted by listener, then sender).
+        # Edges whose sender is not the leader, laid out as a padded (listener, column) table for
+        # neighbour_table; columns follow sender order (edges are sorted by listener, then sender).
         nb = np.flatnonzero(self._snd != LEADER)
         nb_lst = self._lst[nb]
         counts = np.bincount(nb_lst, minlength=self.n_agents)
@@ -265,22 +273,21 @@ class AcousticChannel:
         self._nb_table[self._nb_flat] = nb
         self._nb_table = self._nb_table.reshape(self.n_agents, width)
         self._nb_row_offset = np.arange(0, self.n_agents * width, max(width, 1))[:, None]
-        self._all_from_leader = bool(self.n_edges > 0 and not nb.size)
 
-        self._delay = 1 + config.delay_steps
-        self._jitter = config.delay_jitter_steps
-        self._loss = config.loss_prob
-        self._range2 = config.max_range**2 if math.isfinite(config.max_range) else None
-        self._n_draws = int(config.loss_prob > 0.0) + int(config.delay_jitter_steps > 0)
-        self._jitter_offsets = np.arange(config.delay_jitter_steps + 1, dtype=np.int64)
-        self._edge_ids = np.arange(self._edges.shape[0], dtype=np.int64)
+        self._delay = np.array([1 + c.delay_steps for c in configs], dtype=np.int64)
+        self._jitter = np.array([c.delay_jitter_steps for c in configs], dtype=np.int64)
+        self._loss = np.array([c.loss_prob for c in configs])
+        self._range2 = np.array([c.max_range**2 for c in configs])
+        self._ranged = bool(np.isfinite(self._range2).any())
+        self._n_draws = np.array([int(c.loss_prob > 0.0) + int(c.delay_jitter_steps > 0) for c in configs])
+        self._random = bool(self._n_draws.any())
 
-        e = self.n_edges
-        self._last = np.zeros((e, PACKET_SIZE), dtype=np.float64)
-        self._has = np.zeros(e, dtype=bool)
-        self._pend = np.zeros((self.n_slots, e, PACKET_SIZE), dtype=np.float64)
-        self._pmask = np.zeros((self.n_slots, e), dtype=bool)
-        # Arrival step held by each slot, -1 when the slot is empty.
+        b, e = self.batch, self.n_edges
+        self._last = np.zeros((b, e, PACKET_SIZE), dtype=np.float64)
+        self._has = np.zeros((b, e), dtype=bool)
+        self._pend = np.zeros((self.n_slots, b, e, PACKET_SIZE), dtype=np.float64)
+        self._pmask = np.zeros((self.n_slots, b, e), dtype=bool)
+        # Arrival tick held by each slot, -1 when the slot is empty.
         self._slot_step = np.full(self.n_slots, -1, dtype=np.int64)
 
     # ----------------------------------------------------------------- views
@@ -300,169 +307,122 @@ class AcousticChannel:
         return _ro(self._snd)
 
     @property
-    def last(self) -> np.ndarray:
-        """(E, PACKET_SIZE) last packet received on each edge (read-only view;
-        zeros where ``has`` is False)."""
-        return _ro(self._last)
-
-    @property
-    def has(self) -> np.ndarray:
-        """(E,) bool, whether each edge has received any packet (read-only view)."""
-        return _ro(self._has)
-
-    @property
-    def n_pending(self) -> int:
-        """Number of packets in flight."""
-        return int(np.count_nonzero(self._pmask))
+    def buffer_shape(self) -> tuple[int, ...]:
+        """Shape of the pending-packet ring buffer: (slots, B, E, PACKET_SIZE), O(E) per episode."""
+        return self._pend.shape
 
     # ------------------------------------------------------------ lifecycle
-    def reset(self) -> None:
-        """Forget every received and pending packet."""
-        self._last.fill(0.0)
-        self._has.fill(False)
-        self._pend.fill(0.0)
-        self._pmask.fill(False)
-        self._slot_step.fill(-1)
+    def reset(self, episodes=None) -> None:
+        """Forget every received and pending packet of ``episodes`` (a (B,) mask or indices;
+        default: all)."""
+        sel = slice(None) if episodes is None else episodes
+        self._last[sel] = 0.0
+        self._has[sel] = False
+        self._pend[:, sel] = 0.0
+        self._pmask[:, sel] = False
+        if episodes is None:
+            self._slot_step.fill(-1)
 
-    def transmit(
-        self,
-        step: int,
-        sent: np.ndarray,
-        packets: np.ndarray,
-        positions: np.ndarray,
-        rng: np.random.Generator,
-    ) -> int:
-        """Broadcast the packets of the agents with ``sent`` True at ``step``.
+    def transmit(self, tick: int, sent, packets, positions, rngs=None) -> np.ndarray:
+        """Broadcast, in every episode, the packets of the agents with ``sent`` (B, N) True.
 
-        Every edge whose sender sent is scheduled for delivery at
-        ``step + 1 + delay_steps + jitter`` unless it is lost (probability
-        ``loss_prob``) or the listener is farther than ``max_range`` from the
-        sender (measured between ``positions`` at send time).  When loss or
-        jitter is enabled, one ``rng.random`` call draws a uniform per sending
-        edge for each (loss first, then jitter as ``floor(u * (J + 1))``), so
-        the draws do not depend on positions.  If an edge already has a
-        pending packet arriving at the same step, the newer time stamp wins.
+        Every edge whose sender sent is scheduled for delivery at ``tick + 1 + delay_steps +
+        jitter`` unless it is lost (probability ``loss_prob``) or the listener is farther than
+        ``max_range`` from the sender (between ``positions`` (B, N, 3) at send time). In an
+        episode with loss or jitter, one ``rngs[b].random((n_draws, m))`` call draws a uniform
+        per sending edge for each (loss first, then jitter as ``floor(u * (J + 1))``), so the
+        draws do not depend on positions. If an edge already has a pending packet arriving at the
+        same tick, the newer time stamp wins.
 
-        Returns the number of deliveries scheduled.
+        Returns (B,) int: the deliveries scheduled per episode.
         """
-        n = self.n_agents
+        b, n = self.batch, self.n_agents
         sent = np.asarray(sent, dtype=bool)
         packets = np.asarray(packets, dtype=np.float64)
-        if sent.shape != (n,):
-            raise ValueError(f"transmit: sent must have shape ({n},), got {sent.shape}")
-        if packets.shape != (n, PACKET_SIZE):
-            raise ValueError(f"transmit: packets must have shape ({n}, {PACKET_SIZE}), got {packets.shape}")
-        if not self.n_edges:
-            return 0
-        if self._all_from_leader:
-            if not sent[LEADER]:
-                return 0
-            idx = None  # every edge
-            m = self.n_edges
-        else:
-            idx = np.flatnonzero(sent[self._snd])
-            m = idx.size
-            if not m:
-                return 0
-
-        keep = None
-        extra = None
-        if self._n_draws:
-            u = rng.random((self._n_draws, m))
-            if self._loss > 0.0:
-                keep = u[0] >= self._loss
-            if self._jitter:
-                extra = (u[-1] * (self._jitter + 1)).astype(np.int64)
-        if self._range2 is not None:
+        if sent.shape != (b, n):
+            raise ValueError(f"transmit: sent must have shape ({b}, {n}), got {sent.shape}")
+        if packets.shape != (b, n, PACKET_SIZE):
+            raise ValueError(
+                f"transmit: packets must have shape ({b}, {n}, {PACKET_SIZE}), got {packets.shape}"
+            )
+        if self._ranged:
             positions = np.asarray(positions, dtype=np.float64)
-            if positions.shape != (n, 3):
-                raise ValueError(f"transmit: positions must have shape ({n}, 3), got {positions.shape}")
-            lst = self._lst if idx is None else self._lst[idx]
-            snd = self._snd if idx is None else self._snd[idx]
-            inside = _dist2(positions.take(lst, axis=0), positions.take(snd, axis=0)) <= self._range2
-            keep = inside if keep is None else keep & inside
-        if keep is not None:
-            idx = np.flatnonzero(keep) if idx is None else idx[keep]
-            if extra is not None:
-                extra = extra[keep]
-            if not idx.size:
-                return 0
+            if positions.shape != (b, n, 3):
+                raise ValueError(f"transmit: positions must have shape ({b}, {n}, 3), got {positions.shape}")
+        if not self.n_edges:
+            return np.zeros(b, dtype=np.int64)
+        keep = sent[:, self._snd]  # (B, E) edges whose sender sent
+        extra = None
+        if self._random:
+            for i in np.flatnonzero(self._n_draws):
+                idx = np.flatnonzero(keep[i])
+                if not idx.size:
+                    continue
+                u = rngs[i].random((int(self._n_draws[i]), idx.size))
+                if self._loss[i] > 0.0:
+                    keep[i, idx] = u[0] >= self._loss[i]
+                if self._jitter[i]:
+                    if extra is None:
+                        extra = np.zeros((b, self.n_edges), dtype=np.int64)
+                    extra[i, idx] = (u[-1] * (self._jitter[i] + 1)).astype(np.int64)
+        if self._ranged:
+            d2 = _dist2(positions[:, self._lst], positions[:, self._snd])
+            keep &= ~np.isfinite(self._range2)[:, None] | (d2 <= self._range2[:, None])
+        if not keep.any():
+            return np.zeros(b, dtype=np.int64)
 
-        base = step + self._delay
-        if extra is None:
-            # One arrival step, one slot.
-            s = base % self.n_slots
-            held = self._slot_step[s]
-            if held >= 0 and held != base:
-                raise RuntimeError(_stale_msg(int(held), step))
-            self._slot_step[s] = base
-            pend, pmask = self._pend[s], self._pmask[s]
-            if idx is None:  # every edge (leader graph, ideal)
-                new = packets.take(self._snd, axis=0)
-                if held < 0:
-                    pend[:] = new
-                    pmask.fill(True)
-                    return self.n_edges
-                ok = ~pmask | (new[:, PKT_STAMP] > pend[:, PKT_STAMP])
-                np.copyto(pend, new, where=ok[:, None])
-                pmask |= ok
-                return int(np.count_nonzero(ok))
-            new = packets.take(self._snd[idx], axis=0)
-            if held >= 0:
-                ok = ~pmask[idx] | (new[:, PKT_STAMP] > pend[idx, PKT_STAMP])
-                idx, new = idx[ok], new[ok]
-            pend[idx] = new
-            pmask[idx] = True
-            return int(idx.size)
-
-        # Jitter: arrival steps base .. base + J, one slot each.
-        arrivals = base + self._jitter_offsets
-        slots = arrivals % self.n_slots
+        arrival = tick + self._delay[:, None] + (0 if extra is None else extra)  # (B, E) or (B, 1)
+        arrival = np.broadcast_to(arrival, keep.shape)
+        # every slot a sending episode may use is marked with its arrival tick, jitter range
+        # included, so a skipped deliver() is caught whatever the draws were
+        sending = keep.any(axis=1)
+        lo = tick + self._delay[sending]
+        hi = lo + self._jitter[sending]
+        ticks = np.unique(np.concatenate([np.arange(a, z + 1) for a, z in zip(lo.tolist(), hi.tolist())]))
+        slots = ticks % self.n_slots
         held = self._slot_step[slots]
-        stale = (held >= 0) & (held != arrivals)
+        stale = (held >= 0) & (held != ticks)
         if stale.any():
-            raise RuntimeError(_stale_msg(int(held[stale][0]), step))
-        self._slot_step[slots] = arrivals
-        if idx is None:
-            idx = self._edge_ids
-        flat = ((base + extra) % self.n_slots) * self.n_edges + idx
-        pend = self._pend.reshape(-1, PACKET_SIZE)
-        pmask = self._pmask.reshape(-1)
-        new = packets.take(self._snd[idx], axis=0)
-        ok = ~pmask[flat] | (new[:, PKT_STAMP] > pend[flat, PKT_STAMP])
+            raise RuntimeError(_stale_msg(int(held[stale][0]), tick))
+        self._slot_step[slots] = ticks
+
+        bi, ei = np.nonzero(keep)
+        si = arrival[bi, ei] % self.n_slots
+        new = packets[bi, self._snd[ei]]
+        ok = ~self._pmask[si, bi, ei] | (new[:, PKT_STAMP] > self._pend[si, bi, ei, PKT_STAMP])
         if not ok.all():
-            flat, new = flat[ok], new[ok]
-        pend[flat] = new
-        pmask[flat] = True
-        return int(flat.size)
+            si, bi, ei, new = si[ok], bi[ok], ei[ok], new[ok]
+        self._pend[si, bi, ei] = new
+        self._pmask[si, bi, ei] = True
+        return np.bincount(bi, minlength=b)
 
-    def deliver(self, step: int) -> np.ndarray:
-        """Move the packets arriving at ``step`` into the "last received"
-        store, only where the arriving stamp is newer than the stored one
-        (an older packet arriving late never overwrites newer information).
+    def deliver(self, tick: int) -> np.ndarray:
+        """Move the packets arriving at ``tick`` into the "last received" store, only where the
+        arriving stamp is newer than the stored one (an older packet arriving late never
+        overwrites newer information).
 
-        Returns ``(N,)`` int: number of fresh packets each listener got.
+        Returns ``(B, N)`` int: number of fresh packets each listener got.
         """
-        s = step % self.n_slots
-        if self._slot_step[s] != step:
-            return np.zeros(self.n_agents, dtype=np.int64)
+        s = tick % self.n_slots
+        if self._slot_step[s] != tick:
+            return np.zeros((self.batch, self.n_agents), dtype=np.int64)
         self._slot_step[s] = -1
         pmask = self._pmask[s]
         pend = self._pend[s]
-        fresh = pmask & (~self._has | (pend[:, PKT_STAMP] > self._last[:, PKT_STAMP]))
+        fresh = pmask & (~self._has | (pend[..., PKT_STAMP] > self._last[..., PKT_STAMP]))
         pmask.fill(False)
-        np.copyto(self._last, pend, where=fresh[:, None])
+        np.copyto(self._last, pend, where=fresh[..., None])
         self._has |= fresh
-        return np.bincount(self._lst[fresh], minlength=self.n_agents)
+        counts = np.zeros((self.batch, self.n_agents), dtype=np.int64)
+        bi, ei = np.nonzero(fresh)
+        np.add.at(counts, (bi, self._lst[ei]), 1)
+        return counts
 
     # ------------------------------------------------------ observation API
     def latest_from(self, sender: int) -> tuple[np.ndarray, np.ndarray]:
-        """Last packet every listener received from ``sender``.
-
-        Returns ``packets (N, PACKET_SIZE)`` (zeros where none) and
-        ``has (N,)`` bool (False where nothing was received or there is no
-        edge from ``sender`` to that listener).
-        """
+        """Last packet every listener received from ``sender``: ``packets (B, N, PACKET_SIZE)``
+        (zeros where none) and ``has (B, N)`` bool (False where nothing was received or there
+        is no edge from ``sender`` to that listener)."""
         if (
             isinstance(sender, bool)
             or not isinstance(sender, numbers.Integral)
@@ -470,56 +430,136 @@ class AcousticChannel:
         ):
             raise ValueError(f"latest_from: sender must be in [0, {self.n_agents}), got {sender!r}")
         e = self._by_sender[self._sender_ptr[sender] : self._sender_ptr[sender + 1]]
-        out = np.zeros((self.n_agents, PACKET_SIZE), dtype=np.float64)
-        has = np.zeros(self.n_agents, dtype=bool)
+        out = np.zeros((self.batch, self.n_agents, PACKET_SIZE), dtype=np.float64)
+        has = np.zeros((self.batch, self.n_agents), dtype=bool)
         lst = self._lst[e]
-        out[lst] = self._last[e]
-        has[lst] = self._has[e]
+        out[:, lst] = self._last[:, e]
+        has[:, lst] = self._has[:, e]
         return out, has
 
-    def neighbour_table(self, k: int, own_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Up to ``k`` received packets per listener from non-leader senders,
-        nearest first by distance between the packet's position and the
-        listener's ``own_pos`` (ties broken by sender id).
+    def neighbour_table(self, k: int, own_pos) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Up to ``k`` received packets per listener from non-leader senders, nearest first by
+        distance between the packet's position and the listener's ``own_pos`` (B, N, 3) (ties
+        broken by sender id).
 
-        Returns ``senders (N, k)`` int (-1 padding), ``packets (N, k,
-        PACKET_SIZE)`` (zero padding) and ``valid (N, k)`` bool.
+        Returns ``senders (B, N, k)`` int (-1 padding), ``packets (B, N, k, PACKET_SIZE)`` (zero
+        padding) and ``valid (B, N, k)`` bool.
         """
         if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0:
             raise ValueError(f"neighbour_table: k must be a non-negative integer, got {k!r}")
-        n = self.n_agents
+        b, n = self.batch, self.n_agents
         own_pos = np.asarray(own_pos, dtype=np.float64)
-        if own_pos.shape != (n, 3):
-            raise ValueError(f"neighbour_table: own_pos must have shape ({n}, 3), got {own_pos.shape}")
+        if own_pos.shape != (b, n, 3):
+            raise ValueError(f"neighbour_table: own_pos must have shape ({b}, {n}, 3), got {own_pos.shape}")
         g = self._nb_width
         if k == 0 or g == 0:
             return (
-                np.full((n, k), -1, dtype=np.int64),
-                np.zeros((n, k, PACKET_SIZE), dtype=np.float64),
-                np.zeros((n, k), dtype=bool),
+                np.full((b, n, k), -1, dtype=np.int64),
+                np.zeros((b, n, k, PACKET_SIZE), dtype=np.float64),
+                np.zeros((b, n, k), dtype=bool),
             )
         nb = self._nb_edges
-        d2 = _dist2(self._last.take(nb, axis=0)[:, PKT_POS], own_pos.take(self._nb_lst, axis=0))
-        d2[~self._has[nb]] = np.inf  # nothing received yet: never a neighbour
-        dist = np.full(n * g, np.inf)
-        dist[self._nb_flat] = d2
-        dist = dist.reshape(n, g)
+        d2 = _dist2(self._last[:, nb, PKT_POS], own_pos[:, self._nb_lst])
+        d2[~self._has[:, nb]] = np.inf  # nothing received yet: never a neighbour
+        dist = np.full((b, n * g), np.inf)
+        dist[:, self._nb_flat] = d2
+        dist = dist.reshape(b * n, g)
         if k >= g or g <= _FULL_SORT_WIDTH:
             order = np.argsort(dist, axis=1, kind="stable")[:, :k]
         else:
             order = _k_nearest_columns(dist, k)
-        flat = order + self._nb_row_offset
-        valid = dist.ravel()[flat] < np.inf  # False for inf and NaN
+        m = order.shape[1]
+        flat = order.reshape(b, n, m) + self._nb_row_offset
+        valid = (
+            np.take_along_axis(dist.reshape(b, n * g), flat.reshape(b, -1), axis=1).reshape(b, n, m) < np.inf
+        )
         e = self._nb_table.ravel()[flat]
         senders = np.where(valid, self._snd[e], -1)
-        packets = self._last[e]
+        packets = np.take_along_axis(self._last, e.reshape(b, -1)[..., None], axis=1).reshape(
+            b, n, m, PACKET_SIZE
+        )
         packets[~valid] = 0.0
         if k > g:  # fewer candidate senders than k: pad
             pad = k - g
-            senders = np.concatenate([senders, np.full((n, pad), -1, dtype=np.int64)], axis=1)
-            packets = np.concatenate([packets, np.zeros((n, pad, PACKET_SIZE))], axis=1)
-            valid = np.concatenate([valid, np.zeros((n, pad), dtype=bool)], axis=1)
+            senders = np.concatenate([senders, np.full((b, n, pad), -1, dtype=np.int64)], axis=2)
+            packets = np.concatenate([packets, np.zeros((b, n, pad, PACKET_SIZE))], axis=2)
+            valid = np.concatenate([valid, np.zeros((b, n, pad), dtype=bool)], axis=2)
         return senders, packets, valid
+
+    @property
+    def n_pending(self) -> int:
+        """Number of packets in flight (all episodes)."""
+        return int(np.count_nonzero(self._pmask))
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(batch={self.batch}, n_agents={self.n_agents}, n_edges={self.n_edges}, "
+            f"n_slots={self.n_slots})"
+        )
+
+
+class AcousticChannel(BatchChannel):
+    """The channel of one episode: :class:`BatchChannel` with ``B = 1`` and the episode axis
+    dropped from every argument and result.
+
+    Step contract: ``deliver(step)`` must be called for every control step at which packets may
+    arrive, and before ``transmit(step)`` of the same step (see the module docstring).
+    """
+
+    def __init__(self, config: ChannelConfig, n_agents: int) -> None:
+        if not isinstance(config, ChannelConfig):
+            raise ValueError(f"config must be a ChannelConfig, got {type(config).__name__}")
+        super().__init__((config,), n_agents)
+        self.config = config
+
+    @property
+    def last(self) -> np.ndarray:
+        """(E, PACKET_SIZE) last packet received on each edge (read-only view; zeros where
+        ``has`` is False)."""
+        return _ro(self._last[0])
+
+    @property
+    def has(self) -> np.ndarray:
+        """(E,) bool, whether each edge has received any packet (read-only view)."""
+        return _ro(self._has[0])
+
+    def reset(self) -> None:
+        """Forget every received and pending packet."""
+        super().reset()
+
+    def transmit(self, step: int, sent, packets, positions, rng) -> int:
+        """:meth:`BatchChannel.transmit` for one episode: ``sent`` (N,), ``packets`` (N,
+        PACKET_SIZE), ``positions`` (N, 3), one generator; returns the deliveries scheduled."""
+        n = self.n_agents
+        sent, packets = np.asarray(sent, dtype=bool), np.asarray(packets, dtype=np.float64)
+        if sent.shape != (n,):
+            raise ValueError(f"transmit: sent must have shape ({n},), got {sent.shape}")
+        if packets.shape != (n, PACKET_SIZE):
+            raise ValueError(f"transmit: packets must have shape ({n}, {PACKET_SIZE}), got {packets.shape}")
+        if self._ranged:
+            positions = np.asarray(positions, dtype=np.float64)
+            if positions.shape != (n, 3):
+                raise ValueError(f"transmit: positions must have shape ({n}, 3), got {positions.shape}")
+            positions = positions[None]
+        return int(super().transmit(step, sent[None], packets[None], positions, (rng,))[0])
+
+    def deliver(self, step: int) -> np.ndarray:
+        """(N,) int: number of fresh packets each listener got at ``step``."""
+        return super().deliver(step)[0]
+
+    def latest_from(self, sender: int) -> tuple[np.ndarray, np.ndarray]:
+        """``packets (N, PACKET_SIZE)`` and ``has (N,)`` from ``sender``."""
+        out, has = super().latest_from(sender)
+        return out[0], has[0]
+
+    def neighbour_table(self, k: int, own_pos) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``senders (N, k)``, ``packets (N, k, PACKET_SIZE)``, ``valid (N, k)``."""
+        n = self.n_agents
+        own_pos = np.asarray(own_pos, dtype=np.float64)
+        if own_pos.shape != (n, 3):
+            raise ValueError(f"neighbour_table: own_pos must have shape ({n}, 3), got {own_pos.shape}")
+        s, p, v = super().neighbour_table(k, own_pos[None])
+        return s[0], p[0], v[0]
 
     def __repr__(self) -> str:
         return (
@@ -551,10 +591,10 @@ def _k_nearest_columns(dist: np.ndarray, k: int) -> np.ndarray:
 
 
 def _dist2(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Row-wise squared distances between two (M, 3) point arrays."""
+    """Row-wise squared distances between two (..., 3) point arrays."""
     d = p - q
     d *= d
-    return d[:, 0] + d[:, 1] + d[:, 2]
+    return d[..., 0] + d[..., 1] + d[..., 2]
 
 
 def _ro(a: np.ndarray) -> np.ndarray:

@@ -655,7 +655,7 @@ def test_500_agent_leader_channel_is_linear() -> None:
     ch = AcousticChannel(ChannelConfig(delay_steps=1, loss_prob=0.1, max_range=4000.0), n)
     assert ch.n_edges == n - 1
     assert ch.last.shape == (n - 1, PACKET_SIZE) and ch.has.shape == (n - 1,)
-    assert ch._pend.shape == (2, n - 1, PACKET_SIZE)  # noqa: SLF001 - O(N) storage
+    assert ch.buffer_shape == (2, 1, n - 1, PACKET_SIZE)  # O(N) storage
     rng = np.random.default_rng(0)
     pos = line_positions(n)  # 10 m spacing: agents beyond 4000 m are out of range
     total = 0
