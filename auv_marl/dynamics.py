@@ -54,20 +54,41 @@ __all__ = [
     "kinetic_energy",
     "potential_energy",
     "wrap_angle",
+    "rk4_batch",
+    "diagnostics_batch",
+    "rotation_batch",
+    "PARAM_LAYOUT",
+    "N_PARAMS",
 ]
 
 # --------------------------------------------------------------------------- parameter layout
-# Offsets into the flat parameter vector built by ``Vehicle.params()`` (auv_marl.vehicles).
-P_M = slice(0, 36)  # M = M_RB + M_A, row-major 6x6
-P_MINV = slice(36, 72)  # M^-1
-P_DL = slice(72, 78)  # linear damping magnitudes
-P_DQ = slice(78, 84)  # quadratic damping magnitudes
-P_W, P_B = 84, 85  # weight, buoyancy (N)
-P_RG = slice(86, 89)  # r_g (m)
-P_RB = slice(89, 92)  # r_b (m)
-P_STAB = slice(92, 96)  # kp_roll, kd_roll, kp_pitch, kd_pitch
-P_TMAX = slice(96, 102)  # generalised force limits
-_NP = 102
+#: The flat parameter vector built by ``Vehicle.params()`` (auv_marl.vehicles), defined here once:
+#: (name, size) in order. The offsets ``O_*``, the slices ``P_*`` and ``N_PARAMS`` are derived from
+#: it; the compiled kernel reads the offsets (numba freezes module globals at compile time).
+PARAM_LAYOUT = (
+    ("M", 36),  # M = M_RB + M_A, row-major 6x6
+    ("MINV", 36),  # M^-1
+    ("DL", 6),  # linear damping magnitudes
+    ("DQ", 6),  # quadratic damping magnitudes
+    ("W", 1),  # weight (N)
+    ("B", 1),  # buoyancy (N)
+    ("RG", 3),  # r_g (m)
+    ("RB", 3),  # r_b (m)
+    ("STAB", 4),  # kp_roll, kd_roll, kp_pitch, kd_pitch
+    ("TMAX", 6),  # generalised force limits
+)
+_starts = dict(zip([n for n, _ in PARAM_LAYOUT], np.cumsum([0] + [k for _, k in PARAM_LAYOUT[:-1]]).tolist()))
+O_M, O_MINV, O_DL, O_DQ, O_W, O_B, O_RG, O_RB, O_STAB, O_TMAX = (int(_starts[n]) for n, _ in PARAM_LAYOUT)
+N_PARAMS = int(sum(k for _, k in PARAM_LAYOUT))
+P_M = slice(O_M, O_M + 36)
+P_MINV = slice(O_MINV, O_MINV + 36)
+P_DL = slice(O_DL, O_DL + 6)
+P_DQ = slice(O_DQ, O_DQ + 6)
+P_W, P_B = O_W, O_B
+P_RG = slice(O_RG, O_RG + 3)
+P_RB = slice(O_RB, O_RB + 3)
+P_STAB = slice(O_STAB, O_STAB + 4)
+P_TMAX = slice(O_TMAX, O_TMAX + 6)
 
 
 # --------------------------------------------------------------------------- Fossen's gnc, vectorised
@@ -190,8 +211,10 @@ def wrap_angle(a):
 # --------------------------------------------------------------------------- readable reference RHS
 def _as_params(params):
     p = np.asarray(params, dtype=float)
-    if p.shape[-1] != _NP:
-        raise ValueError(f"params: expected a trailing axis of {_NP} (Vehicle.params()), got shape {p.shape}")
+    if p.shape[-1] != N_PARAMS:
+        raise ValueError(
+            f"params: expected a trailing axis of {N_PARAMS} (Vehicle.params()), got shape {p.shape}"
+        )
     return p
 
 
@@ -215,7 +238,7 @@ def rhs_reference(x, tau, params, tau_d=None, v_current=None):
     v_c = np.zeros(3) if v_current is None else np.asarray(v_current, dtype=float)
     lead = np.broadcast_shapes(x.shape[:-1], p.shape[:-1], tau.shape[:-1], tau_d.shape[:-1], v_c.shape[:-1])
     x = np.broadcast_to(x, lead + (12,))
-    p = np.broadcast_to(p, lead + (_NP,))
+    p = np.broadcast_to(p, lead + (N_PARAMS,))
     tau = np.broadcast_to(tau, lead + (6,))
     tau_d = np.broadcast_to(tau_d, lead + (6,))
     v_c = np.broadcast_to(v_c, lead + (3,))
@@ -269,10 +292,10 @@ def _rhs_one(x, tau, taud, vc, p, out):  # pragma: no cover - compiled
     f = np.empty(6)
     for i in range(6):
         f[i] = tau[i]
-    f[3] += -p[92] * phi - p[93] * pp
-    f[4] += -p[94] * theta - p[95] * q
+    f[3] += -p[O_STAB] * phi - p[O_STAB + 1] * pp
+    f[4] += -p[O_STAB + 2] * theta - p[O_STAB + 3] * q
     for i in range(6):
-        tm = p[96 + i]
+        tm = p[O_TMAX + i]
         if f[i] > tm:
             f[i] = tm
         elif f[i] < -tm:
@@ -283,7 +306,7 @@ def _rhs_one(x, tau, taud, vc, p, out):  # pragma: no cover - compiled
     for i in range(6):
         s = 0.0
         for j in range(6):
-            s += p[i * 6 + j] * nr[j]
+            s += p[O_M + i * 6 + j] * nr[j]
         mv[i] = s
     a0, a1, a2, b0, b1, b2 = mv[0], mv[1], mv[2], mv[3], mv[4], mv[5]
     # top: omega x a ; bottom: v x a + omega x b
@@ -295,11 +318,11 @@ def _rhs_one(x, tau, taud, vc, p, out):  # pragma: no cover - compiled
     f[5] -= (nr[0] * a1 - nr[1] * a0) + (pp * b1 - q * b0)
     # damping
     for i in range(6):
-        f[i] -= p[72 + i] * nr[i] + p[78 + i] * abs(nr[i]) * nr[i]
+        f[i] -= p[O_DL + i] * nr[i] + p[O_DQ + i] * abs(nr[i]) * nr[i]
     # restoring forces (gvect)
-    W, B = p[84], p[85]
-    xg, yg, zg = p[86], p[87], p[88]
-    xb, yb, zb = p[89], p[90], p[91]
+    W, B = p[O_W], p[O_B]
+    xg, yg, zg = p[O_RG], p[O_RG + 1], p[O_RG + 2]
+    xb, yb, zb = p[O_RB], p[O_RB + 1], p[O_RB + 2]
     f[0] -= (W - B) * sth
     f[1] -= -(W - B) * cth * sphi
     f[2] -= -(W - B) * cth * cphi
@@ -310,7 +333,7 @@ def _rhs_one(x, tau, taud, vc, p, out):  # pragma: no cover - compiled
     for i in range(6):
         s = 0.0
         for j in range(6):
-            s += p[36 + i * 6 + j] * f[j]
+            s += p[O_MINV + i * 6 + j] * f[j]
         out[6 + i] = s
     out[6] -= q * wc - r * vcb
     out[7] -= r * uc - pp * wc
@@ -331,7 +354,7 @@ def _rhs_batch(x, tau, taud, vc, p, out):  # pragma: no cover - compiled
 
 
 @kernel
-def _rk4_batch(x, tau, taud, vc, p, h, n_sub, out):  # pragma: no cover - compiled
+def rk4_batch(x, tau, taud, vc, p, h, n_sub, out):  # pragma: no cover - compiled
     k1 = np.empty(12)
     k2 = np.empty(12)
     k3 = np.empty(12)
@@ -405,7 +428,7 @@ def rk4_step(x, tau, params, dt, substeps=1, tau_d=None, v_current=None):
         raise ValueError(f"substeps: must be a positive integer, got {substeps!r}")
     lead, (xf, tf, pf, df, cf) = _flat_inputs(x, tau, params, tau_d, v_current)
     out = np.empty_like(xf)
-    _rk4_batch(xf, tf, df, cf, pf, float(dt) / int(substeps), int(substeps), out)
+    rk4_batch(xf, tf, df, cf, pf, float(dt) / int(substeps), int(substeps), out)
     return out.reshape(lead + (12,))
 
 
@@ -458,7 +481,7 @@ def potential_energy(x, params):
 
 # --------------------------------------------------------------------------- env fast paths
 @kernel
-def _rotation_batch(x, R):  # pragma: no cover - compiled
+def rotation_batch(x, R):  # pragma: no cover - compiled
     """R[k] = Rzyx(x[k, 3:6]) for every row (the compiled twin of :func:`Rzyx`)."""
     for k in range(x.shape[0]):
         cphi, sphi = np.cos(x[k, 3]), np.sin(x[k, 3])
@@ -476,7 +499,7 @@ def _rotation_batch(x, R):  # pragma: no cover - compiled
 
 
 @kernel
-def _diagnostics_batch(x, tau, taud, vc, p_true, p_nom, acc_true, lumped):  # pragma: no cover - compiled
+def diagnostics_batch(x, tau, taud, vc, p_true, p_nom, acc_true, lumped):  # pragma: no cover - compiled
     """Per row: the true NED acceleration R(v_dot + omega x v) and the lumped unknown term, the
     true minus the nominal model's NED acceleration (no disturbance, no current) at the same state
     and command."""
@@ -488,7 +511,7 @@ def _diagnostics_batch(x, tau, taud, vc, p_true, p_nom, acc_true, lumped):  # pr
     for k in range(x.shape[0]):
         _rhs_one(x[k], tau[k], taud[k], vc[k], p_true[k], xd_t)
         _rhs_one(x[k], tau[k], zero6, zero3, p_nom[k], xd_n)
-        _rotation_batch(x[k : k + 1], R)
+        rotation_batch(x[k : k + 1], R)
         u, v, w, p, q, r = x[k, 6], x[k, 7], x[k, 8], x[k, 9], x[k, 10], x[k, 11]
         ab0 = xd_t[6] + q * w - r * v
         ab1 = xd_t[7] + r * u - p * w

@@ -8,10 +8,11 @@ obstacle slots), so it is the same for every agent and every episode of a scenar
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["ObsLayout", "FIELD_DOCS"]
+__all__ = ["ObsLayout", "FIELD_DOCS", "ObsInputs", "build_observation"]
 
 #: What each field holds (units); the README's observation table is generated from this.
 FIELD_DOCS = {
@@ -177,3 +178,121 @@ class ObsLayout:
                 raise KeyError(f"unknown observation field {name!r}; fields: {', '.join(self._slices)}")
             out[self.slice(name)] = np.asarray(value, dtype=np.float32).reshape(-1)
         return out
+
+
+class ObsInputs(NamedTuple):
+    """What every agent's observation is made of, each with leading axes (B, N) (episodes,
+    agents) unless noted; the measured quantities are what the agent itself measures."""
+
+    meas: np.ndarray
+    """(B, N, 12) measured (eta, nu)."""
+    vel_ned: np.ndarray
+    """(B, N, 3) measured NED velocity."""
+    t: np.ndarray
+    """(B,) episode time, s."""
+    offset: np.ndarray
+    """(B, N, 3) own formation offset in NED, as the agent knows it."""
+    ref_pos: np.ndarray
+    """(B, 3) the leader's reference now (and ``ref_vel``, ``ref_acc``, (B, 3))."""
+    ref_vel: np.ndarray
+    ref_acc: np.ndarray
+    ref_psi: np.ndarray
+    """(B,) the reference heading now, rad (and ``ref_r``, its rate, rad/s)."""
+    ref_r: np.ndarray
+    preview_pos: np.ndarray
+    """(B, P, 3) the reference at t + k preview_dt, k = 1..P (and ``preview_vel``)."""
+    preview_vel: np.ndarray
+    lead_packet: np.ndarray
+    """(B, N, PACKET_SIZE) the last packet each agent received from the leader (row 0 unused)."""
+    lead_valid: np.ndarray
+    """(B, N) bool: there is one."""
+    nb_id: np.ndarray
+    """(B, N, K) sender of each neighbour slot (0 where empty)."""
+    nb_packet: np.ndarray
+    """(B, N, K, PACKET_SIZE) the packet in each slot."""
+    nb_valid: np.ndarray
+    """(B, N, K) bool."""
+    nb_offset: np.ndarray
+    """(B, N, K, 3) the sender's formation offset in NED."""
+    obs_kind: np.ndarray
+    """(B, N, Ko) obstacle slots: kind, centre minus own position (cylinder: z = 0), radius,
+    whether the slot holds one within range, signed distance."""
+    obs_rel: np.ndarray
+    obs_radius: np.ndarray
+    obs_valid: np.ndarray
+    obs_distance: np.ndarray
+    sensor_range: float
+    """Obstacle sensing range, m: the distance of an empty slot."""
+    held_tau: np.ndarray
+    """(B, N, 4) the command the actuator holds, normalised."""
+    since_trigger: np.ndarray
+    """(B, N) time since own last trigger, s."""
+
+
+def build_observation(layout: ObsLayout, x: ObsInputs, out: np.ndarray | None = None) -> np.ndarray:
+    """Every agent's flat observation, (B, N, layout.size) float32, clipped to the layout's
+    bounds: a pure function of its inputs (``out``, if given, is filled and returned).
+
+    Agent 0 is the leader: its reference fields are the reference now (age 0, valid), its
+    preview the reference ahead; a follower's are the last leader packet it received (age
+    ``t - stamp``, or the layout's horizon and invalid before the first) and its preview is 0.
+    Empty neighbour and obstacle slots are 0, except an empty obstacle slot's distance, the
+    sensor range.
+    """
+    from .channel import PKT_ACC, PKT_POS, PKT_PSI, PKT_R, PKT_STAMP, PKT_VEL
+    from .dynamics import wrap_angle
+
+    B, n = x.meas.shape[:2]
+    if out is None:
+        out = np.zeros((B, n, layout.size), dtype=np.float32)
+    L = {name: layout.slice(name) for name in layout.names}
+    t = np.asarray(x.t, dtype=float)[:, None]  # (B, 1)
+    meas, pkt, has = x.meas, x.lead_packet, x.lead_valid
+    out[..., L["pos"]] = meas[..., :3]
+    out[..., L["euler"]] = wrap_angle(meas[..., 3:6])
+    out[..., L["nu"]] = meas[..., 6:12]
+    out[..., L["vel_ned"]] = x.vel_ned
+    out[..., L["role"]] = 0.0
+    out[:, 0, L["role"]] = 1.0
+    out[..., L["index"]] = (np.arange(n) / max(n - 1, 1))[:, None]
+    out[..., L["time"]] = t[..., None]
+    out[..., L["offset"]] = x.offset
+    out[..., L["ref_pos"]] = pkt[..., PKT_POS]
+    out[..., L["ref_vel"]] = pkt[..., PKT_VEL]
+    out[..., L["ref_acc"]] = pkt[..., PKT_ACC]
+    out[..., L["ref_psi"]] = pkt[..., PKT_PSI, None]
+    out[..., L["ref_r"]] = pkt[..., PKT_R, None]
+    out[..., L["ref_age"]] = np.where(has, t - pkt[..., PKT_STAMP], layout.horizon)[..., None]
+    out[..., L["ref_valid"]] = has[..., None]
+    out[:, 0, L["ref_pos"]] = x.ref_pos
+    out[:, 0, L["ref_vel"]] = x.ref_vel
+    out[:, 0, L["ref_acc"]] = x.ref_acc
+    out[:, 0, L["ref_psi"]] = np.asarray(x.ref_psi)[:, None]
+    out[:, 0, L["ref_r"]] = np.asarray(x.ref_r)[:, None]
+    out[:, 0, L["ref_age"]] = 0.0
+    out[:, 0, L["ref_valid"]] = 1.0
+    out[..., L["preview_pos"]] = 0.0
+    out[..., L["preview_vel"]] = 0.0
+    if layout.preview:
+        out[:, 0, L["preview_pos"]] = x.preview_pos.reshape(B, -1)
+        out[:, 0, L["preview_vel"]] = x.preview_vel.reshape(B, -1)
+    if layout.neighbours:
+        valid, nb = x.nb_valid, x.nb_packet
+        out[..., L["nb_valid"]] = valid
+        out[..., L["nb_id"]] = x.nb_id
+        out[..., L["nb_offset"]] = (x.nb_offset * valid[..., None]).reshape(B, n, -1)
+        v3 = valid[..., None]
+        out[..., L["nb_pos"]] = np.where(v3, nb[..., PKT_POS], 0.0).reshape(B, n, -1)
+        out[..., L["nb_vel"]] = np.where(v3, nb[..., PKT_VEL], 0.0).reshape(B, n, -1)
+        out[..., L["nb_age"]] = np.where(valid, t[..., None] - nb[..., PKT_STAMP], 0.0)
+    if layout.obstacles:
+        valid = x.obs_valid
+        out[..., L["obs_kind"]] = x.obs_kind * valid
+        out[..., L["obs_rel"]] = (x.obs_rel * valid[..., None]).reshape(B, n, -1)
+        out[..., L["obs_radius"]] = x.obs_radius * valid
+        out[..., L["obs_valid"]] = valid
+        out[..., L["obs_distance"]] = np.where(valid, x.obs_distance, x.sensor_range)
+    out[..., L["held_tau"]] = x.held_tau
+    out[..., L["since_trigger"]] = np.asarray(x.since_trigger)[..., None]
+    np.clip(out, layout.low, layout.high, out=out)
+    return out

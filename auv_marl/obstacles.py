@@ -273,7 +273,12 @@ def nearest(points, obstacles: ObstacleSet, k: int, sensor_range: float):
     """
     k = _integer("k", k, 0)
     reach = _number("sensor_range", sensor_range, 0.0)
-    sd = signed_distance(points, obstacles)
+    return nearest_from_distances(signed_distance(points, obstacles), k, reach)
+
+
+def nearest_from_distances(sd: np.ndarray, k: int, reach: float):
+    """:func:`nearest` from signed distances ``sd`` (..., n) already computed (padding entries
+    of a batch are +inf and never valid)."""
     m = min(k, sd.shape[-1])
     idx = np.zeros(sd.shape[:-1] + (k,), dtype=np.intp)
     dist = np.full(sd.shape[:-1] + (k,), reach)
@@ -291,6 +296,51 @@ def nearest(points, obstacles: ObstacleSet, k: int, sensor_range: float):
         idx[..., :m] = np.where(ok, np.take_along_axis(cand, order, axis=-1), 0)
         dist[..., :m] = np.where(ok, near, reach)
     return idx, valid, dist
+
+
+@dataclass(frozen=True)
+class PaddedObstacles:
+    """The obstacle sets of ``B`` episodes padded to the largest count ``size`` with a mask:
+    ``kind`` (B, size) int8, ``center`` (B, size, 3), ``radius`` (B, size), ``mask`` (B, size)."""
+
+    kind: np.ndarray
+    center: np.ndarray
+    radius: np.ndarray
+    mask: np.ndarray
+    center_t: np.ndarray
+    """(B, 1, 3, size) axis-major centres (the distance kernel's layout, as :class:`ObstacleSet`)."""
+    weight_t: np.ndarray
+    """(B, 1, 3, size) 1, or 0 for a cylinder's z."""
+
+    @property
+    def size(self) -> int:
+        return self.kind.shape[1]
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """(B, N, size) distance from each episode's points (B, N, 3) to its obstacle surfaces,
+        negative inside, +inf for padding; the same arithmetic as :func:`signed_distance`."""
+        d = (points[..., :, None] - self.center_t) * self.weight_t
+        d *= d
+        sd = np.sqrt(d[..., 0, :] + d[..., 1, :] + d[..., 2, :]) - self.radius[:, None]
+        if not self.mask.all():
+            sd = np.where(self.mask[:, None], sd, np.inf)
+        return sd
+
+
+def padded_obstacles(sets: Sequence[ObstacleSet]) -> PaddedObstacles:
+    """Stack the obstacle sets of a batch's episodes, padded to the largest with a mask."""
+    B, size = len(sets), max((len(s) for s in sets), default=0)
+    kind = np.zeros((B, size), np.int8)
+    center = np.zeros((B, size, 3))
+    radius = np.ones((B, size))
+    mask = np.zeros((B, size), bool)
+    center_t = np.zeros((B, 1, 3, size))
+    weight_t = np.ones((B, 1, 3, size))
+    for b, s in enumerate(sets):
+        m = len(s)
+        kind[b, :m], center[b, :m], radius[b, :m], mask[b, :m] = s.kind, s.center, s.radius, True
+        center_t[b, 0, :, :m], weight_t[b, 0, :, :m] = s._center_t, s._weight_t
+    return PaddedObstacles(kind, center, radius, mask, center_t, weight_t)
 
 
 def random_field(

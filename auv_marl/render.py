@@ -27,7 +27,7 @@ class TopViewRenderer:
         t = np.linspace(0.0, sc.duration, 400)
         self.ref_path = np.asarray(sc.reference.evaluate(t)[0])
         starts = np.asarray(sc.initial.positions, dtype=float)
-        pts = np.vstack([self.ref_path, starts, self.ref_path[-1] + env._offsets_body])
+        pts = np.vstack([self.ref_path, starts, self.ref_path[-1] + env.formation_offsets(0.0)])
         lo, hi = pts.min(0) - 3.0, pts.max(0) + 3.0
         span = max(hi[0] - lo[0], hi[1] - lo[1])
         mid = 0.5 * (lo + hi)
@@ -75,7 +75,7 @@ class TopViewRenderer:
                 ax.plot(
                     tr[:, i, 1], tr[:, i, 0], color=AGENT_COLOURS[i % len(AGENT_COLOURS)], lw=1.0, zorder=3
                 )
-        slots = x[0, :3] + env._offsets_ned(x[0, 5])
+        slots = x[0, :3] + env.formation_offsets(x[0, 5])
         for i in range(1, x.shape[0]):
             ax.plot([x[0, 1], x[i, 1]], [x[0, 0], x[i, 0]], color="0.6", lw=0.6, zorder=2)
             ax.plot(

@@ -24,6 +24,8 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from .dynamics import N_PARAMS
+
 __all__ = ["Vehicle", "bluerov2_heavy", "PARAM_SIZE", "VEHICLE_PRESETS"]
 
 
@@ -202,7 +204,7 @@ class Vehicle:
 
 
 #: Number of floats in :meth:`Vehicle.params`.
-PARAM_SIZE = 36 + 36 + 6 + 6 + 2 + 3 + 3 + 4 + 6
+PARAM_SIZE = N_PARAMS  # the layout is dynamics.PARAM_LAYOUT
 
 
 def bluerov2_heavy(rho: float = 1000.0, **overrides) -> Vehicle:

@@ -134,3 +134,81 @@ def test_bare_names_are_not_installed(tmp_path):
     )
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["None", "None"]
+
+
+# ------------------------------------------------------------------ private names stay in their module
+def _is_module(dotted: str) -> bool:
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec(dotted) is not None
+    except (ImportError, ValueError, AttributeError):
+        return False
+
+
+def private_uses(path: Path, name: str | None = None) -> list[str]:
+    """Another module's underscore names used by ``path``: ``from m import _x`` and ``m._x``
+    (``m`` a name bound to a module by an import; dunders are not private)."""
+    name = name or module_name(path)
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    tree = ast.parse(path.read_text())
+    modules, hits = {}, []
+
+    def private(attr: str) -> bool:
+        return attr.startswith("_") and not (attr.startswith("__") and attr.endswith("__"))
+
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if a.asname:
+                    modules[a.asname] = a.name
+                else:
+                    root = a.name.split(".")[0]
+                    modules[root] = root
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - (node.level - 1)]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            for a in node.names:
+                if private(a.name):
+                    hits.append(f"from {mod} import {a.name}")
+                elif _is_module(f"{mod}.{a.name}"):
+                    modules[a.asname or a.name] = f"{mod}.{a.name}"
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and private(node.attr):
+            chain, v = [], node.value
+            while isinstance(v, ast.Attribute):
+                chain.append(v.attr)
+                v = v.value
+            if isinstance(v, ast.Name) and v.id in modules:
+                dotted = ".".join([modules[v.id], *reversed(chain)])
+                if not chain or _is_module(dotted):
+                    hits.append(f"{dotted}.{node.attr}")
+    return sorted(set(hits))
+
+
+@pytest.mark.parametrize("folder", ["auv_marl", "policies", "experiments", "tests"])
+def test_no_private_names_across_modules(folder):
+    bad = {str(f.relative_to(ROOT)): private_uses(f) for f in sources(folder) if private_uses(f)}
+    assert not bad, f"another module's private names used (make them public, or keep them inside): {bad}"
+
+
+@pytest.mark.parametrize(
+    "line, caught",
+    [
+        ("from auv_marl.dynamics import _rhs_one", True),
+        ("from auv_marl import dynamics\ndynamics._rhs_one", True),
+        ("import auv_marl.dynamics as d\nd._rhs_one", True),
+        ("import auv_marl\nauv_marl.dynamics._rhs_one", True),
+        ("from auv_marl import dynamics\ndynamics.rk4_batch", False),
+        ("class A:\n    def f(self):\n        return self._x", False),
+        ("from __future__ import annotations", False),
+    ],
+)
+def test_private_checker(tmp_path, line, caught):
+    f = tmp_path / "probe.py"
+    f.write_text(line + "\n")
+    assert bool(private_uses(f, "auv_marl.experiments.probe")) == caught

@@ -300,7 +300,7 @@ def test_wrap_angle_and_rotation_batch():
     # compiled rotation twin
     x = _random_states(_rng(13), (7,), ang=np.pi)
     R = np.empty((7, 3, 3))
-    d._rotation_batch(x, R)
+    d.rotation_batch(x, R)
     np.testing.assert_allclose(R, d.Rzyx(x[:, 3], x[:, 4], x[:, 5]), atol=1e-15)
 
 
@@ -310,7 +310,7 @@ def _random_inputs(rng, lead, p):
     tau = rng.normal(0.0, 60.0, tuple(lead) + (6,))  # large enough that the clip is active sometimes
     tau_d = rng.normal(0.0, 20.0, tuple(lead) + (6,))
     v_c = rng.normal(0.0, 0.7, tuple(lead) + (3,))
-    return x, tau, np.broadcast_to(p, tuple(lead) + (d._NP,)), tau_d, v_c
+    return x, tau, np.broadcast_to(p, tuple(lead) + (d.N_PARAMS,)), tau_d, v_c
 
 
 @pytest.mark.parametrize("lead", [(), (7,), (3, 5)], ids=["single", "agents", "batch_agents"])
@@ -790,10 +790,10 @@ def test_diagnostics_batch_true_acceleration_and_lumped_term():
     rng = _rng(41)
     n = 6
     x, tau, _, tau_d, v_c = _random_inputs(rng, (n,), nom.params())
-    pt = np.ascontiguousarray(np.broadcast_to(true.params(), (n, d._NP)))
-    pn = np.ascontiguousarray(np.broadcast_to(nom.params(), (n, d._NP)))
+    pt = np.ascontiguousarray(np.broadcast_to(true.params(), (n, d.N_PARAMS)))
+    pn = np.ascontiguousarray(np.broadcast_to(nom.params(), (n, d.N_PARAMS)))
     acc, lumped = np.empty((n, 3)), np.empty((n, 3))
-    d._diagnostics_batch(x, tau, tau_d, v_c, pt, pn, acc, lumped)
+    d.diagnostics_batch(x, tau, tau_d, v_c, pt, pn, acc, lumped)
     xd_t = d.rhs(x, tau, pt, tau_d, v_c)
     xd_n = d.rhs(x, tau, pn)
     np.testing.assert_allclose(acc, d.ned_acceleration(x, xd_t), atol=1e-10)

@@ -643,7 +643,7 @@ def test_step_after_the_episode_ended_raises_and_reset_recovers():
 # ---------------------------------------------------------------------------------------- divergence
 def _force(index, value):
     def go(env):
-        env._x[index] = value
+        env.core.x[0][index] = value  # the true state of the one episode
 
     return go
 

@@ -999,7 +999,7 @@ def test_a_team_pickled_mid_episode_continues_exactly(method):
         a1, a2 = team.act(obs), team2.act(obs2)
         for k in a1:
             np.testing.assert_allclose(
-                a2[k], a1[k], rtol=0, atol=1e-6, err_msg=f"{method} {k} at t={env._t:.2f}"
+                a2[k], a1[k], rtol=0, atol=1e-6, err_msg=f"{method} {k} at t={env.time:.2f}"
             )
         obs, *_ = env.step(a1)
         obs2, *_ = env2.step(a2)

@@ -101,7 +101,7 @@ def test_stabiliser_gains():
 )
 def test_params_layout(v):
     p = v.params()
-    assert PARAM_SIZE == d._NP == 102
+    assert PARAM_SIZE == d.N_PARAMS == 102 == sum(k for _, k in d.PARAM_LAYOUT)
     assert p.shape == (102,) and p.dtype == np.float64
     np.testing.assert_array_equal(p[d.P_M].reshape(6, 6), v.M)
     Minv = p[d.P_MINV].reshape(6, 6)

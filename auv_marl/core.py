@@ -1,0 +1,512 @@
+"""The batched simulation core: ``B`` independent episodes of ``N`` AUVs advanced by one call.
+
+Every per-step quantity is an array with leading axes (B, N): vehicle states, held commands,
+disturbance and current states, channel buffers (:class:`~auv_marl.channel.BatchChannel`),
+trigger counts, times. The per-episode *parameters* are arrays too, so a batch can hold
+different draws of a scenario distribution, not only different seeds of one scenario: the
+start layout, the formation offsets (B, N, 3), the true plant and the nominal model (B, N,
+params), obstacles padded to the batch's largest count with a mask, the channel's loss, delay
+and range, the disturbance sizes and the sensor noise. What the episodes of one batch share is
+the structure: agent count, control period and substeps, the leader's reference, the
+observation sizes and bounds, the reward weights, the listening graph.
+
+:class:`~auv_marl.formation.FormationEnv` is the ``B = 1`` face of this core (the PettingZoo
+API, validation, infos, render); the training vector env is its other face. Neither holds a copy
+of the observation, reward, channel or divergence logic: those are here, and the pure functions
+they call are in :mod:`~auv_marl.layout` (:func:`~auv_marl.layout.build_observation`),
+:mod:`~auv_marl.reward`, :mod:`~auv_marl.obstacles` and :mod:`~auv_marl.dynamics`.
+
+Timing within one :meth:`FormationCore.step` (control period dt, time t_k = k dt), per episode:
+the triggered agents' commands are latched; tau_d(t_k) and the current are held over the
+period; the triggered agents' packets (their *measured* state at t_k, stored by the previous
+step) enter the channel; the plant integrates with RK4 substeps; the channel delivers what
+arrives at k+1; errors, reward and observations are formed at t_{k+1}.
+
+Randomness: each episode has its own ``np.random.Generator`` (``reset(seeds=...)``), from which
+its draws come in a fixed order per step (force noise, channel, current, sensor noise), so that
+episode b of a batch is bit for bit the same seed run alone.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from . import dynamics
+from .channel import PKT_PSI, BatchChannel, make_packets
+from .layout import ObsInputs, ObsLayout, build_observation
+from .obstacles import nearest_from_distances, padded_obstacles, vehicle_separation
+from .reward import formation_errors, reward_terms
+from .scenarios import Scenario, ScenarioError, load_scenario
+
+__all__ = ["FormationCore", "StepResult", "V_BOUND"]
+
+V_BOUND = 50.0
+"""m/s or rad/s beyond which a state is not sane (the episode is truncated as diverged)."""
+
+#: fields of a scenario that every episode of a batch must share (the structure)
+_SHARED = ("dt", "substeps", "reference", "observation", "reward", "arena", "terminate_on_collision")
+
+
+class StepResult(NamedTuple):
+    """What one :meth:`FormationCore.step` (or :meth:`~FormationCore.reset`) produced, every
+    array with leading axes (B, N) unless noted; the faces build their returns from it."""
+
+    obs: np.ndarray
+    """(B, N, D) float32 observations (the core's own buffer: copy what you keep)."""
+    reward: np.ndarray
+    """(B, N) the sum of the reward terms."""
+    terms: dict
+    """Each reward term (:data:`~auv_marl.reward.REWARD_TERMS`), (B, N)."""
+    z1: np.ndarray
+    z2: np.ndarray
+    clearance: np.ndarray
+    collided: np.ndarray
+    triggered: np.ndarray
+    tau_d: np.ndarray
+    lumped: np.ndarray
+    sent: np.ndarray
+    received: np.ndarray
+    tau: np.ndarray
+    """(B, N, 6) the held generalised command over the step just taken (before an ending agent's
+    actuator is zeroed)."""
+    terminated: np.ndarray
+    """(B, N) agents that terminated at this step (collision, where the scenario ends on it)."""
+    truncated: np.ndarray
+    """(B,) episodes truncated at this step (time limit or divergence), every live agent with them."""
+
+
+class FormationCore:
+    """``B`` episodes of a scenario family, stepped together. See the module docstring."""
+
+    def __init__(self, scenarios: Scenario | str | Sequence[Scenario | str], max_cycles: int | None = None):
+        if isinstance(scenarios, (Scenario, str)):
+            scenarios = [scenarios]
+        scenarios = [load_scenario(s) if isinstance(s, str) else s for s in scenarios]
+        if not scenarios:
+            raise ValueError("scenarios: need at least one episode")
+        for i, s in enumerate(scenarios):
+            if not isinstance(s, Scenario):
+                raise TypeError(
+                    f"scenarios[{i}]: expected a Scenario or a preset name, got {type(s).__name__}"
+                )
+        first = scenarios[0]
+        for i, s in enumerate(scenarios[1:], 1):
+            for name in _SHARED:
+                if getattr(s, name) != getattr(first, name):
+                    raise ScenarioError(f"scenarios[{i}].{name}: every episode of a batch shares it")
+            if s.n_agents != first.n_agents:
+                raise ScenarioError(f"scenarios[{i}]: {s.n_agents} agents, the batch has {first.n_agents}")
+            if s.formation.rotate_with_leader != first.formation.rotate_with_leader:
+                raise ScenarioError(f"scenarios[{i}].formation.rotate_with_leader: shared by the batch")
+            if s.force.components != first.force.components:
+                raise ScenarioError(f"scenarios[{i}].force.components: shared by the batch")
+        self.scenarios = tuple(scenarios)
+        self.scenario = first
+        B, n = len(scenarios), first.n_agents
+        self.batch, self.n = B, n
+        self.max_cycles = np.array(
+            [int(max_cycles) if max_cycles is not None else s.steps for s in scenarios]
+        )
+
+        stack = np.ascontiguousarray
+        self.p_true = stack(
+            np.stack([np.broadcast_to(s.plant.params(), (n, dynamics.N_PARAMS)) for s in scenarios])
+        )
+        self.p_nom = stack(
+            np.stack([np.broadcast_to(s.vehicle.params(), (n, dynamics.N_PARAMS)) for s in scenarios])
+        )
+        self.tau_max = np.stack(
+            [np.broadcast_to(np.asarray(s.plant.tau_max), (n, 6)) for s in scenarios]
+        ).copy()
+        self.cmd_scale = self.tau_max[..., [0, 1, 2, 5]]
+        self.radius = np.array([s.plant.radius for s in scenarios])
+        self.obstacle_sets = tuple(s.obstacle_set() for s in scenarios)
+        self.obstacles = padded_obstacles(self.obstacle_sets)
+        self.offsets_body = np.stack(
+            [
+                np.vstack([np.zeros((1, 3)), np.asarray(s.formation.offsets, float).reshape(-1, 3)])
+                for s in scenarios
+            ]
+        )
+        self.x0 = np.zeros((B, n, 12))
+        for b, s in enumerate(scenarios):
+            self.x0[b, :, :3] = np.asarray(s.initial.positions, dtype=float)
+            if s.initial.headings:
+                self.x0[b, :, 5] = s.initial.headings
+        self.noise_std = np.stack([s.noise.std for s in scenarios])
+        self._noisy = [s.noise.active for s in scenarios]
+        self.channel = BatchChannel([s.channel for s in scenarios], n)
+
+        o = first.observation
+        horizon = max(max(s.duration for s in scenarios), float(self.max_cycles.max()) * first.dt) + 1.0
+        self.layout = ObsLayout(o.preview_points, o.neighbours, o.obstacles, first.arena, horizon, n)
+        self.ref_times = o.preview_dt * np.arange(0, o.preview_points + 1)  # now + the preview
+        self.rngs = [np.random.default_rng() for _ in range(B)]
+        self.tick = 0  # global step counter (the channel's clock)
+        self.obs = np.zeros((B, n, self.layout.size), dtype=np.float32)
+        self._allocate()
+
+    def _allocate(self) -> None:
+        B, n, K = self.batch, self.n, self.scenario.force.components
+        self.x = self.x0.copy()
+        self.meas = self.x0.copy()
+        self.meas_vel_ned = np.zeros((B, n, 3))
+        self.held = np.zeros((B, n, 6))
+        self.held_norm = np.zeros((B, n, 4))
+        self.last_trigger_t = np.zeros((B, n))
+        self.triggers = np.zeros((B, n), dtype=np.int64)
+        self.alive = np.zeros((B, n), dtype=bool)
+        self.k = np.zeros(B, dtype=np.int64)
+        self.t = np.zeros(B)
+        self.diverged = np.zeros(B, dtype=bool)
+        self.current_state = np.zeros((B, 2))
+        self.v_current = np.zeros((B, 3))
+        self.force_amp = np.zeros((B, n, 6, K))
+        self.force_omega = np.zeros((B, n, 6, K))
+        self.force_phase = np.zeros((B, n, 6, K))
+        self.force_noise = np.zeros((B, n, 6))
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, seeds=None, episodes=None) -> StepResult:
+        """Start ``episodes`` (indices; default: all) anew. ``seeds`` (one per reset episode, or
+        one for a single episode) re-seeds their generators; ``None`` keeps each generator's
+        stream going, as a PettingZoo ``reset(seed=None)`` does. Returns the observations and
+        diagnostics of every episode (the others unchanged since their last step)."""
+        idx = (
+            np.arange(self.batch) if episodes is None else np.atleast_1d(np.asarray(episodes, dtype=np.int64))
+        )
+        if seeds is not None:
+            seeds = [seeds] if np.ndim(seeds) == 0 else list(seeds)
+            if len(seeds) != idx.size:
+                raise ValueError(f"seeds: {len(seeds)} given for {idx.size} episode(s)")
+            for b, s in zip(idx.tolist(), seeds):
+                if s is not None:
+                    self.rngs[b] = np.random.default_rng(s)
+        for b in idx.tolist():
+            sc, rng = self.scenarios[b], self.rngs[b]
+            self.current_state[b] = sc.current.reset(rng)
+            self.v_current[b] = sc.current.velocity_of(self.current_state[b])
+            amp, omega, phase, noise = sc.force.reset(rng, self.tau_max[b])
+            self.force_amp[b], self.force_omega[b], self.force_phase[b], self.force_noise[b] = (
+                amp,
+                omega,
+                phase,
+                noise,
+            )
+        self.x[idx] = self.x0[idx]
+        self.held[idx] = 0.0
+        self.held_norm[idx] = 0.0
+        self.last_trigger_t[idx] = 0.0
+        self.triggers[idx] = 0
+        self.alive[idx] = True
+        self.k[idx] = 0
+        self.t[idx] = 0.0
+        self.diverged[idx] = False
+        if idx.size == self.batch:
+            self.channel.reset()
+        else:
+            self.channel.reset(idx)
+        B, n = self.batch, self.n
+        partial = idx.size < B
+        if partial:  # the other episodes keep what their last step measured and observed
+            keep = np.setdiff1d(np.arange(B), idx)
+            saved = self.meas[keep].copy(), self.meas_vel_ned[keep].copy(), self.obs[keep].copy()
+        zeros = np.zeros((B, n), np.int64)
+        out = self._observe(
+            triggered=np.zeros((B, n), bool),
+            tau_d=np.zeros((B, n, 6)),
+            lumped=np.zeros((B, n, 3)),
+            sent=zeros,
+            received=zeros,
+            episodes=set(idx.tolist()),
+        )
+        if partial:
+            self.meas = self.meas.copy()
+            self.meas[keep], self.meas_vel_ned[keep], self.obs[keep] = saved
+        return out
+
+    # ------------------------------------------------------------------ step
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Advance every episode by one control period. ``actions`` (B, N, 5): [X, Y, Z, N
+        normalised, trigger]; rows of agents no longer live are ignored. The caller validates
+        (the faces do: finite values, shapes) and resets finished episodes before stepping them
+        again (stepping an episode with no live agent is an error)."""
+        A = np.asarray(actions, dtype=float)
+        B, n, sc = self.batch, self.n, self.scenario
+        if A.shape != (B, n, 5):
+            raise ValueError(f"actions: expected shape ({B}, {n}, 5), got {A.shape}")
+        if not self.alive.any(axis=1).all():
+            raise RuntimeError("step(): an episode without live agents must be reset first")
+        trig = (A[..., 4] > 0.0) & self.alive
+        if trig.any():
+            cmd = np.clip(A[..., :4][trig], -1.0, 1.0)
+            self.held_norm[trig] = cmd
+            held = self.held[trig]
+            held[:] = 0.0
+            held[:, [0, 1, 2, 5]] = cmd * self.cmd_scale[trig]
+            self.held[trig] = held
+            self.last_trigger_t[trig] = np.broadcast_to(self.t[:, None], (B, n))[trig]
+            self.triggers[trig] += 1
+
+        tau_d = np.einsum(
+            "...k,...k->...",
+            self.force_amp,
+            np.sin(self.force_omega * self.t[:, None, None, None] + self.force_phase),
+        )
+        for b in range(B):
+            if self.force_noise[b].any():
+                tau_d[b] = tau_d[b] + self.rngs[b].normal(size=(n, 6)) * self.force_noise[b]
+        v_c = np.repeat(self.v_current[:, None], n, axis=1)
+        acc_ned, lumped = np.empty((B, n, 3)), np.empty((B, n, 3))
+
+        def flat(a):
+            return a.reshape(B * n, *a.shape[2:])
+
+        dynamics.diagnostics_batch(
+            flat(self.x),
+            flat(self.held),
+            flat(tau_d),
+            flat(v_c),
+            flat(self.p_true),
+            flat(self.p_nom),
+            flat(acc_ned),
+            flat(lumped),
+        )
+
+        sent = np.zeros((B, n), np.int64)
+        if trig.any():
+            m = self.meas
+            packets = np.stack(
+                [
+                    make_packets(
+                        np.arange(n),
+                        m[b, :, :3],
+                        self.meas_vel_ned[b],
+                        acc_ned[b],
+                        m[b, :, 5],
+                        self.t[b],
+                        r=m[b, :, 11],
+                    )
+                    for b in range(B)
+                ]
+            )
+            self.channel.transmit(self.tick, trig, packets, self.x[..., :3], self.rngs)
+            sent[trig] = 1
+
+        x_new = np.empty_like(self.x)
+        dynamics.rk4_batch(
+            flat(self.x),
+            flat(self.held),
+            flat(tau_d),
+            flat(v_c),
+            flat(self.p_true),
+            sc.dt / sc.substeps,
+            sc.substeps,
+            flat(x_new),
+        )
+        self.x = x_new
+        self.k += 1
+        self.t = self.k * sc.dt
+        self.tick += 1
+        for b, s in enumerate(self.scenarios):
+            self.current_state[b], self.v_current[b] = s.current.sample(
+                self.current_state[b], sc.dt, self.rngs[b]
+            )
+        received = self.channel.deliver(self.tick)
+        out = self._observe(triggered=trig, tau_d=tau_d, lumped=lumped, sent=sent, received=received)
+        if sc.terminate_on_collision:
+            terminated = out.collided & self.alive
+        else:
+            terminated = np.zeros((B, n), bool)
+        truncated = (self.k >= self.max_cycles) | self.diverged
+        done = (terminated | truncated[:, None]) & self.alive
+        self.alive &= ~done
+        self.held[done] = 0.0
+        return out._replace(terminated=terminated, truncated=truncated)
+
+    # ------------------------------------------------------------------ observation
+    def _observe(self, triggered, tau_d, lumped, sent, received, episodes=None) -> StepResult:
+        """Divergence, measurement, errors, clearance, reward and observations at the episodes'
+        current time; stores the measured state the next step's packets carry."""
+        sc, B, n = self.scenario, self.batch, self.n
+        t = self.t
+        x = self.x
+        insane = ~np.isfinite(x).all(axis=(1, 2)) | (np.abs(x[..., :3]) > sc.arena).any(axis=(1, 2))
+        insane |= (np.abs(x[..., 6:]) > V_BOUND).any(axis=(1, 2))
+        for b in np.flatnonzero(insane).tolist():
+            self.diverged[b] = True
+            xb = np.clip(np.nan_to_num(x[b], nan=0.0, posinf=sc.arena, neginf=-sc.arena), -sc.arena, sc.arena)
+            xb[:, 6:] = np.clip(xb[:, 6:], -V_BOUND, V_BOUND)
+            x[b] = xb
+        meas = x.copy() if any(self._noisy) else x
+        for b in range(B):
+            if self._noisy[b] and (episodes is None or b in episodes):
+                meas[b] = x[b] + self.scenarios[b].noise.sample(self.rngs[b], n)
+        # (episodes not in `episodes` are restored by reset(): their measurement is not redrawn)
+        self.meas = meas
+        R_meas = np.empty((B, n, 3, 3))
+        dynamics.rotation_batch(meas.reshape(B * n, 12), R_meas.reshape(B * n, 3, 3))
+        self.meas_vel_ned = np.einsum("...ij,...j->...i", R_meas, meas[..., 6:9])
+
+        # true errors, clearance, reward
+        if any(self._noisy):
+            R = np.empty((B, n, 3, 3))
+            dynamics.rotation_batch(x.reshape(B * n, 12), R.reshape(B * n, 3, 3))
+            vel_ned = np.einsum("...ij,...j->...i", R, x[..., 6:9])
+        else:
+            R, vel_ned = R_meas, self.meas_vel_ned
+        P1 = self.ref_times.size
+        ref_pv = sc.reference.evaluate((t[:, None] + self.ref_times).reshape(-1))
+        ref_pos, ref_vel, ref_acc = (np.asarray(a).reshape(B, P1, 3) for a in ref_pv)
+        ref_p, ref_v, ref_a = ref_pos[:, 0], ref_vel[:, 0], ref_acc[:, 0]
+        offsets = self.offsets_ned(x[:, 0, 5])
+        z1, z2 = formation_errors(x[..., :3], vel_ned, x[..., 3:6], ref_p, ref_v, offsets, R=R)
+        sd_true = self.obstacles.signed_distance(x[..., :3])
+        clear = sd_true.min(axis=-1, initial=np.inf) - self.radius[:, None]
+        if n > 1:
+            clear = np.minimum(clear, self._min_separation(x[..., :3]))
+        collided = clear < 0.0
+        terms = reward_terms(z1, z2, self.held_norm, triggered, collided, clear, sc.reward)
+        total = terms["r_z1"] + terms["r_z2"] + terms["r_effort"]
+        total = total + terms["r_trigger"] + terms["r_collision"] + terms["r_barrier"]
+
+        # what each agent knows
+        lead_pkt, has_lead = self.channel.latest_from(0)
+        psi_known = np.where(has_lead, lead_pkt[..., PKT_PSI], 0.0)
+        psi_known[:, 0] = meas[:, 0, 5]
+        rotate = sc.formation.rotate_with_leader
+        own_offsets = self.offsets_ned(psi_known) if rotate else offsets
+        ref_psi, ref_r = np.empty(B), np.empty(B)
+        for b in range(B):
+            v, a = ref_v[b], ref_a[b]
+            ref_psi[b] = (
+                math.atan2(v[1], v[0]) if math.hypot(v[0], v[1]) > 1e-6 else sc.reference.heading(t[b])
+            )
+            vh2 = v[0] * v[0] + v[1] * v[1]
+            ref_r[b] = (v[0] * a[1] - v[1] * a[0]) / vh2 if vh2 > 1e-12 else 0.0
+        K = self.layout.neighbours
+        if K:
+            senders, nb_pkt, nb_valid = self.channel.neighbour_table(K, meas[..., :3])
+            s = np.where(nb_valid, senders, 0)
+            if rotate:  # each listener rotates the offsets by the heading it knows
+                table = self.offsets_ned(psi_known[..., None])  # (B, N listener, N agent, 3)
+                nb_off = np.take_along_axis(table, s[..., None], axis=2)
+            else:
+                nb_off = np.take_along_axis(offsets[:, None], s[..., None], axis=2)
+        else:
+            s = np.zeros((B, n, 0), np.int64)
+            nb_pkt, nb_valid, nb_off = (
+                np.zeros((B, n, 0, 13)),
+                np.zeros((B, n, 0), bool),
+                np.zeros((B, n, 0, 3)),
+            )
+        Ko = self.layout.obstacles
+        sd_meas = self.obstacles.signed_distance(meas[..., :3])
+        ob_idx, ob_valid, ob_dist = nearest_from_distances(sd_meas, Ko, sc.observation.sensor_range)
+        ob = self.obstacles
+        if ob.size:
+
+            def gather(a):  # (B, size) -> the slots' values (B, N, Ko)
+                return np.take_along_axis(a[:, None], ob_idx.reshape(B, 1, -1), axis=2).reshape(ob_idx.shape)
+
+            kind = gather(ob.kind)
+            center = np.stack([gather(ob.center[..., i]) for i in range(3)], axis=-1)
+            rel = center - meas[..., None, :3]
+            rel[..., 2] = np.where(kind == 1, 0.0, rel[..., 2])
+            radius = gather(ob.radius)
+        else:
+            kind = np.zeros((B, n, Ko))
+            rel = np.zeros((B, n, Ko, 3))
+            radius = np.zeros((B, n, Ko))
+        inputs = ObsInputs(
+            meas=meas,
+            vel_ned=self.meas_vel_ned,
+            t=t,
+            offset=own_offsets,
+            ref_pos=ref_p,
+            ref_vel=ref_v,
+            ref_acc=ref_a,
+            ref_psi=ref_psi,
+            ref_r=ref_r,
+            preview_pos=ref_pos[:, 1:],
+            preview_vel=ref_vel[:, 1:],
+            lead_packet=lead_pkt,
+            lead_valid=has_lead,
+            nb_id=s,
+            nb_packet=nb_pkt,
+            nb_valid=nb_valid,
+            nb_offset=nb_off,
+            obs_kind=kind,
+            obs_rel=rel,
+            obs_radius=radius,
+            obs_valid=ob_valid,
+            obs_distance=ob_dist,
+            sensor_range=sc.observation.sensor_range,
+            held_tau=self.held_norm,
+            since_trigger=t[:, None] - self.last_trigger_t,
+        )
+        build_observation(self.layout, inputs, out=self.obs)
+        zero = np.zeros((B, n), bool)
+        return StepResult(
+            obs=self.obs,
+            reward=total,
+            terms=terms,
+            z1=z1,
+            z2=z2,
+            clearance=clear,
+            collided=collided,
+            triggered=triggered,
+            tau_d=tau_d,
+            lumped=lumped,
+            sent=sent,
+            received=received,
+            tau=self.held.copy(),
+            terminated=zero,
+            truncated=np.zeros(B, bool),
+        )
+
+    def _min_separation(self, pos: np.ndarray) -> np.ndarray:
+        """(B, N) gap from each vehicle to its nearest neighbour (the dense matrix per batch;
+        a k-d tree per episode for large teams, as :func:`~auv_marl.obstacles.min_separation`)."""
+        from .obstacles import min_separation
+
+        if self.n >= 64:
+            return np.stack([min_separation(pos[b], self.radius[b]) for b in range(self.batch)])
+        gap = vehicle_separation(pos, 0.0) - 2.0 * self.radius[:, None, None]
+        return gap.min(axis=-1, initial=np.inf)
+
+    def offsets_ned(self, psi) -> np.ndarray:
+        """Formation offsets in NED, row 0 (the leader) 0, for leader headings ``psi``:
+
+        - (B,): the episode's leader heading, every agent's offset -> (B, N, 3);
+        - (B, N): agent i's own offset rotated by the heading agent i knows -> (B, N, 3);
+        - (B, L, 1): listener l rotates every agent's offset by the heading it knows -> (B, L, N, 3).
+
+        Without ``rotate_with_leader`` the offsets are fixed in NED: the body offsets, (B, N, 3)."""
+        o = self.offsets_body
+        if not self.scenario.formation.rotate_with_leader:
+            return o
+        psi = np.asarray(psi, dtype=float)
+        c, s = np.cos(psi), np.sin(psi)
+        if psi.ndim == 1:
+            c, s = c[:, None], s[:, None]
+        elif psi.ndim == 3:
+            o = o[:, None]  # (B, 1, N, 3) against (B, L, 1)
+        z = np.broadcast_to(o[..., 2], np.broadcast_shapes(c.shape, o.shape[:-1]))
+        return np.stack([c * o[..., 0] - s * o[..., 1], s * o[..., 0] + c * o[..., 1], z], -1)
+
+    # ------------------------------------------------------------------ state
+    def state(self) -> np.ndarray:
+        """(B, S) float64 global state for centralised critics: every agent's true (eta, nu),
+        wrapped, and held normalised command, the time, and the leader's reference position and
+        velocity."""
+        ref_p, ref_v, _ = self.scenario.reference.evaluate(self.t)
+        x = self.x.copy()
+        x[..., 3:6] = dynamics.wrap_angle(x[..., 3:6])
+        per_agent = np.concatenate([x, self.held_norm], axis=-1).reshape(self.batch, -1)
+        ref = [np.asarray(r).reshape(self.batch, 3) for r in (ref_p, ref_v)]
+        return np.concatenate([per_agent, self.t[:, None], *ref], axis=1)
