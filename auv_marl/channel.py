@@ -84,41 +84,47 @@ def make_packets(
     vel: np.ndarray,
     acc: np.ndarray,
     psi: np.ndarray,
-    stamp: float,
+    stamp,
     r: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Assemble ``(N, PACKET_SIZE)`` packets from per-agent state.
+    """Assemble ``(..., N, PACKET_SIZE)`` packets from per-agent state (leading axes, e.g. the
+    episodes of a batch, broadcast).
 
     Parameters
     ----------
     ids : (N,) agent ids.
-    pos, vel, acc : (N, 3) NED position (m), velocity (m/s), acceleration (m/s^2).
-    psi : (N,) heading (rad).
-    stamp : send time (s), the same for every packet.
-    r : (N,) yaw rate (rad/s); zeros when omitted.
+    pos, vel, acc : (..., N, 3) NED position (m), velocity (m/s), acceleration (m/s^2).
+    psi : (..., N) heading (rad).
+    stamp : send time (s): a scalar, or one per leading index (...,).
+    r : (..., N) yaw rate (rad/s); zeros when omitted.
     """
     ids = np.asarray(ids, dtype=np.float64)
     if ids.ndim != 1:
         raise ValueError(f"make_packets: ids must have shape (N,), got {ids.shape}")
     n = ids.shape[0]
-    out = np.empty((n, PACKET_SIZE), dtype=np.float64)
+    pos = np.asarray(pos, dtype=np.float64)
+    lead = pos.shape[:-2]
+    out = np.empty(lead + (n, PACKET_SIZE), dtype=np.float64)
     for name, arr, sl in (("pos", pos, PKT_POS), ("vel", vel, PKT_VEL), ("acc", acc, PKT_ACC)):
         arr = np.asarray(arr, dtype=np.float64)
-        if arr.shape != (n, 3):
-            raise ValueError(f"make_packets: {name} must have shape ({n}, 3), got {arr.shape}")
-        out[:, sl] = arr
+        if arr.shape != lead + (n, 3):
+            raise ValueError(f"make_packets: {name} must have shape {lead + (n, 3)}, got {arr.shape}")
+        out[..., sl] = arr
     psi = np.asarray(psi, dtype=np.float64)
-    if psi.shape != (n,):
-        raise ValueError(f"make_packets: psi must have shape ({n},), got {psi.shape}")
-    if np.ndim(stamp) != 0:
-        raise ValueError(f"make_packets: stamp must be a scalar (s), got shape {np.shape(stamp)}")
-    r = np.zeros(n) if r is None else np.asarray(r, dtype=np.float64)
-    if r.shape != (n,):
-        raise ValueError(f"make_packets: r must have shape ({n},), got {r.shape}")
-    out[:, PKT_SENDER] = ids
-    out[:, PKT_PSI] = psi
-    out[:, PKT_R] = r
-    out[:, PKT_STAMP] = float(stamp)
+    if psi.shape != lead + (n,):
+        raise ValueError(f"make_packets: psi must have shape {lead + (n,)}, got {psi.shape}")
+    stamp = np.asarray(stamp, dtype=np.float64)
+    if stamp.shape not in ((), lead):
+        raise ValueError(
+            f"make_packets: stamp must be a scalar (s) or of shape {lead}, got shape {stamp.shape}"
+        )
+    r = np.zeros(lead + (n,)) if r is None else np.asarray(r, dtype=np.float64)
+    if r.shape != lead + (n,):
+        raise ValueError(f"make_packets: r must have shape {lead + (n,)}, got {r.shape}")
+    out[..., PKT_SENDER] = ids
+    out[..., PKT_PSI] = psi
+    out[..., PKT_R] = r
+    out[..., PKT_STAMP] = stamp[..., None]
     return out
 
 
@@ -307,6 +313,12 @@ class BatchChannel:
         return _ro(self._snd)
 
     @property
+    def draws(self) -> bool:
+        """Whether some episode's channel is random (loss or jitter): then :meth:`transmit` draws
+        a block every call and must be called every step, sending or not."""
+        return self._random
+
+    @property
     def buffer_shape(self) -> tuple[int, ...]:
         """Shape of the pending-packet ring buffer: (slots, B, E, PACKET_SIZE), O(E) per episode."""
         return self._pend.shape
@@ -329,10 +341,11 @@ class BatchChannel:
         Every edge whose sender sent is scheduled for delivery at ``tick + 1 + delay_steps +
         jitter`` unless it is lost (probability ``loss_prob``) or the listener is farther than
         ``max_range`` from the sender (between ``positions`` (B, N, 3) at send time). In an
-        episode with loss or jitter, one ``rngs[b].random((n_draws, m))`` call draws a uniform
-        per sending edge for each (loss first, then jitter as ``floor(u * (J + 1))``), so the
-        draws do not depend on positions. If an edge already has a pending packet arriving at the
-        same tick, the newer time stamp wins.
+        episode with loss or jitter, one ``rngs[b].random((n_draws, E))`` call draws a uniform
+        per edge for each (loss first, then jitter as ``floor(u * (J + 1))``), *whatever was
+        sent*: the draws are a fixed-shape block per call, so two runs that trigger differently
+        see the same channel (call it every step, as the core does). If an edge already has a
+        pending packet arriving at the same tick, the newer time stamp wins.
 
         Returns (B,) int: the deliveries scheduled per episode.
         """
@@ -355,16 +368,13 @@ class BatchChannel:
         extra = None
         if self._random:
             for i in np.flatnonzero(self._n_draws):
-                idx = np.flatnonzero(keep[i])
-                if not idx.size:
-                    continue
-                u = rngs[i].random((int(self._n_draws[i]), idx.size))
+                u = rngs[i].random((int(self._n_draws[i]), self.n_edges))
                 if self._loss[i] > 0.0:
-                    keep[i, idx] = u[0] >= self._loss[i]
+                    keep[i] &= u[0] >= self._loss[i]
                 if self._jitter[i]:
                     if extra is None:
                         extra = np.zeros((b, self.n_edges), dtype=np.int64)
-                    extra[i, idx] = (u[-1] * (self._jitter[i] + 1)).astype(np.int64)
+                    extra[i] = (u[-1] * (self._jitter[i] + 1)).astype(np.int64)
         if self._ranged:
             d2 = _dist2(positions[:, self._lst], positions[:, self._snd])
             keep &= ~np.isfinite(self._range2)[:, None] | (d2 <= self._range2[:, None])

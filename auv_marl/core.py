@@ -22,9 +22,10 @@ period; the triggered agents' packets (their *measured* state at t_k, stored by 
 step) enter the channel; the plant integrates with RK4 substeps; the channel delivers what
 arrives at k+1; errors, reward and observations are formed at t_{k+1}.
 
-Randomness: each episode has its own ``np.random.Generator`` (``reset(seeds=...)``), from which
-its draws come in a fixed order per step (force noise, channel, current, sensor noise), so that
-episode b of a batch is bit for bit the same seed run alone.
+Randomness: each episode has its own streams, one per purpose (:class:`EpisodeStreams`, spawned
+from the seed given to ``reset(seeds=...)``), each drawing a fixed-shape block per step whatever
+the agents did, so that methods on the same seed see the same disturbance, noise and channel,
+and episode b of a batch is bit for bit the same seed run alone.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ from .obstacles import nearest_from_distances, padded_obstacles, vehicle_separat
 from .reward import formation_errors, reward_terms
 from .scenarios import Scenario, ScenarioError, load_scenario
 
-__all__ = ["FormationCore", "StepResult", "V_BOUND"]
+__all__ = ["FormationCore", "StepResult", "EpisodeStreams", "V_BOUND"]
 
 V_BOUND = 50.0
 """m/s or rad/s beyond which a state is not sane (the episode is truncated as diverged)."""
@@ -77,6 +78,28 @@ class StepResult(NamedTuple):
     """(B, N) agents that terminated at this step (collision, where the scenario ends on it)."""
     truncated: np.ndarray
     """(B,) episodes truncated at this step (time limit or divergence), every live agent with them."""
+
+
+class EpisodeStreams(NamedTuple):
+    """An episode's random streams, one per purpose, spawned from its seed
+    (``np.random.SeedSequence(seed).spawn``), so that what one purpose draws never shifts
+    another's draws: two methods on the same seed see the same disturbance, sensor noise and
+    channel, however differently they trigger (each stream draws a fixed-shape block per step)."""
+
+    disturbance: np.random.Generator
+    """The external force (its sinusoids at reset, its noise every step) and the current."""
+    noise: np.random.Generator
+    """Sensor noise."""
+    channel: np.random.Generator
+    """Packet loss and delay jitter."""
+    scenario: np.random.Generator
+    """Scenario randomisation (a scenario distribution's draw for this episode)."""
+    np_random: np.random.Generator
+    """Left to wrappers and users (``env.np_random``); the simulation never draws from it."""
+
+    @classmethod
+    def spawn(cls, seed) -> EpisodeStreams:
+        return cls(*(np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(cls._fields))))
 
 
 class FormationCore:
@@ -145,7 +168,8 @@ class FormationCore:
         horizon = max(max(s.duration for s in scenarios), float(self.max_cycles.max()) * first.dt) + 1.0
         self.layout = ObsLayout(o.preview_points, o.neighbours, o.obstacles, first.arena, horizon, n)
         self.ref_times = o.preview_dt * np.arange(0, o.preview_points + 1)  # now + the preview
-        self.rngs = [np.random.default_rng() for _ in range(B)]
+        self.agent_ids = np.arange(n)
+        self.streams = [EpisodeStreams.spawn(None) for _ in range(B)]
         self.tick = 0  # global step counter (the channel's clock)
         self.obs = np.zeros((B, n, self.layout.size), dtype=np.float32)
         self._allocate()
@@ -185,9 +209,9 @@ class FormationCore:
                 raise ValueError(f"seeds: {len(seeds)} given for {idx.size} episode(s)")
             for b, s in zip(idx.tolist(), seeds):
                 if s is not None:
-                    self.rngs[b] = np.random.default_rng(s)
+                    self.streams[b] = EpisodeStreams.spawn(s)
         for b in idx.tolist():
-            sc, rng = self.scenarios[b], self.rngs[b]
+            sc, rng = self.scenarios[b], self.streams[b].disturbance
             self.current_state[b] = sc.current.reset(rng)
             self.v_current[b] = sc.current.velocity_of(self.current_state[b])
             amp, omega, phase, noise = sc.force.reset(rng, self.tau_max[b])
@@ -259,7 +283,7 @@ class FormationCore:
         )
         for b in range(B):
             if self.force_noise[b].any():
-                tau_d[b] = tau_d[b] + self.rngs[b].normal(size=(n, 6)) * self.force_noise[b]
+                tau_d[b] = tau_d[b] + self.streams[b].disturbance.normal(size=(n, 6)) * self.force_noise[b]
         v_c = np.repeat(self.v_current[:, None], n, axis=1)
         acc_ned, lumped = np.empty((B, n, 3)), np.empty((B, n, 3))
 
@@ -278,23 +302,14 @@ class FormationCore:
         )
 
         sent = np.zeros((B, n), np.int64)
-        if trig.any():
+        if trig.any() or self.channel.draws:
             m = self.meas
-            packets = np.stack(
-                [
-                    make_packets(
-                        np.arange(n),
-                        m[b, :, :3],
-                        self.meas_vel_ned[b],
-                        acc_ned[b],
-                        m[b, :, 5],
-                        self.t[b],
-                        r=m[b, :, 11],
-                    )
-                    for b in range(B)
-                ]
+            packets = make_packets(
+                self.agent_ids, m[..., :3], self.meas_vel_ned, acc_ned, m[..., 5], self.t, r=m[..., 11]
             )
-            self.channel.transmit(self.tick, trig, packets, self.x[..., :3], self.rngs)
+            self.channel.transmit(
+                self.tick, trig, packets, self.x[..., :3], [s.channel for s in self.streams]
+            )
             sent[trig] = 1
 
         x_new = np.empty_like(self.x)
@@ -314,7 +329,7 @@ class FormationCore:
         self.tick += 1
         for b, s in enumerate(self.scenarios):
             self.current_state[b], self.v_current[b] = s.current.sample(
-                self.current_state[b], sc.dt, self.rngs[b]
+                self.current_state[b], sc.dt, self.streams[b].disturbance
             )
         received = self.channel.deliver(self.tick)
         out = self._observe(triggered=trig, tau_d=tau_d, lumped=lumped, sent=sent, received=received)
@@ -345,7 +360,7 @@ class FormationCore:
         meas = x.copy() if any(self._noisy) else x
         for b in range(B):
             if self._noisy[b] and (episodes is None or b in episodes):
-                meas[b] = x[b] + self.scenarios[b].noise.sample(self.rngs[b], n)
+                meas[b] = x[b] + self.scenarios[b].noise.sample(self.streams[b].noise, n)
         # (episodes not in `episodes` are restored by reset(): their measurement is not redrawn)
         self.meas = meas
         R_meas = np.empty((B, n, 3, 3))

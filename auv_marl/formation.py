@@ -252,6 +252,13 @@ class FormationEnv(ParallelEnv):
         """NED ocean current that will act over the next step, (3,) -- for recording, not for policies."""
         return np.array(self.core.v_current[0], dtype=float)
 
+    @property
+    def np_random(self) -> np.random.Generator:
+        """The episode's own generator for wrappers and users (SuperSuit's and PettingZoo's
+        frame-skip wrappers read it); the simulation never draws from it, so using it changes no
+        disturbance, noise or channel draw. Re-seeded by ``reset(seed=...)``."""
+        return self.core.streams[0].np_random
+
     def formation_offsets(self, leader_heading: float) -> np.ndarray:
         """(N, 3) the formation offsets in NED for a leader heading (row 0, the leader, is 0)."""
         return self.core.offsets_ned(np.array([float(leader_heading)]))[0].copy()

@@ -56,8 +56,9 @@ def only(n: int, *who: int) -> np.ndarray:
 class ScriptedRng:
     """Stand-in for np.random.Generator returning scripted uniforms.
 
-    The channel draws ``rng.random((n_draws, m))`` (loss row first, then the
-    jitter row); ``rows`` gives each call's result."""
+    The channel draws ``rng.random((n_draws, E))`` per transmit, whatever was
+    sent (loss row first, then the jitter row); ``rows`` gives each call's
+    result."""
 
     def __init__(self, *rows: np.ndarray) -> None:
         self._rows = list(rows)
@@ -669,3 +670,19 @@ def test_500_agent_leader_channel_is_linear() -> None:
     assert not ch.has[in_range:].any() and ch.has[:in_range].all()
     snd, _, valid = ch.neighbour_table(3, pos)
     assert not valid.any()  # only the leader is heard in this graph
+
+
+def test_draws_do_not_depend_on_what_was_sent() -> None:
+    """A fixed-shape block per transmit: two runs that send differently consume the same
+    uniforms, so every later draw (and every other stream of the env) stays aligned."""
+    n = 5
+    cfg = ChannelConfig(graph="all", delay_jitter_steps=2, loss_prob=0.2)
+    a, b = AcousticChannel(cfg, n), AcousticChannel(cfg, n)
+    ra, rb = np.random.default_rng(3), np.random.default_rng(3)
+    pos = line_positions(n)
+    for s in range(12):
+        a.deliver(s)
+        b.deliver(s)
+        a.transmit(s, all_sent(n), packets_at(s, pos), pos, ra)
+        b.transmit(s, only(n, s % n) if s % 3 else np.zeros(n, bool), packets_at(s, pos), pos, rb)
+        assert ra.bit_generator.state == rb.bit_generator.state

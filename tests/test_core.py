@@ -269,3 +269,48 @@ def test_observation_is_clipped_and_batched():
     assert f["euler"][0, 2, 2] == pytest.approx(7.0 - 2 * np.pi, abs=1e-6)
     np.testing.assert_array_equal(f["time"], [[1, 1, 1], [2, 2, 2]])
     assert (out >= LAYOUT.low).all() and (out <= LAYOUT.high).all()
+
+
+def test_random_streams_do_not_depend_on_the_trigger_pattern():
+    """Per-stream randomness on `cluttered` (varying current, force noise, sensor noise, a lossy
+    jittery channel): two runs on the same seed that trigger differently see the same external
+    force, current, sensor noise and channel draws, step by step, and every stream has drawn
+    exactly as much at the end."""
+    sc = load_scenario("cluttered")
+    n, T = sc.n_agents, 80
+    rng = np.random.default_rng(2)
+    cmd = rng.uniform(-0.3, 0.3, (T, n, 4))
+    always = np.concatenate([cmd, np.ones((T, n, 1))], axis=-1)
+    sparse = np.concatenate([cmd, np.where(rng.random((T, n, 1)) < 0.1, 1.0, -1.0)], axis=-1)
+    runs = []
+    for acts in (always, sparse):
+        core = FormationCore(sc)
+        core.reset(seeds=[42])
+        rec = []
+        for k in range(T):
+            out = core.step(acts[k][None])
+            rec.append((out.tau_d.copy(), core.v_current.copy(), core.meas - core.x))
+        runs.append((core, rec))
+    (ca, ra), (cb, rb) = runs
+    assert ca.triggers.sum() > 3 * cb.triggers.sum()  # the patterns differ
+    for k, (a, b) in enumerate(zip(ra, rb)):
+        np.testing.assert_array_equal(a[0], b[0], err_msg=f"tau_d at step {k}")
+        np.testing.assert_array_equal(a[1], b[1], err_msg=f"current at step {k}")
+        np.testing.assert_allclose(a[2], b[2], rtol=0, atol=1e-9, err_msg=f"sensor noise at step {k}")
+    for name in ("disturbance", "noise", "channel", "np_random"):
+        sa, sb = getattr(ca.streams[0], name), getattr(cb.streams[0], name)
+        assert sa.bit_generator.state == sb.bit_generator.state, name
+
+
+def test_streams_are_spawned_from_the_seed():
+    """Each purpose has its own generator, spawned from the episode seed: same seed, same
+    streams; the streams differ from one another."""
+    from auv_marl.core import EpisodeStreams
+
+    a, b = EpisodeStreams.spawn(7), EpisodeStreams.spawn(7)
+    draws = [g.random(4) for g in a]
+    np.testing.assert_array_equal(draws, [g.random(4) for g in b])
+    assert len({d.tobytes() for d in draws}) == len(EpisodeStreams._fields)
+    env = auv_marl.parallel_env("paper_wc1")
+    env.reset(seed=7)
+    np.testing.assert_array_equal(env.np_random.random(4), EpisodeStreams.spawn(7).np_random.random(4))

@@ -169,18 +169,22 @@ PD_GAINS = {"pd.wn": 0.8, "pd.heading_wn": 4.0}  # the defaults, fixed here: ret
 
 def test_pd_leader_heading_on_paper_wc1_is_held_by_the_observer():
     """paper_wc1 (composite force with a yaw moment, 10 % mismatch), pd: the leader's heading error
-    after 10 s stays well below what the PD heading law alone leaves (measured on 20 s: 1.4 deg with
-    the observer vs 5.6 deg without). Gains fixed (the tuned heading_wn shrinks both errors as
-    1 / wn^2: 0.7 vs 2.7 deg with the tuned 5.9 rad/s)."""
+    after 10 s stays well below what the PD heading law alone leaves, on every one of four
+    disturbance draws (measured on 20 s, seeds 0-3: 0.8-1.7 deg with the observer vs 2.7-5.6 deg
+    without). Gains fixed (the tuned heading_wn shrinks both errors as 1 / wn^2)."""
     sc = load_scenario("paper_wc1").replace(duration=20.0)
-    errs = {}
-    for label, extra in (("observer", {}), ("none", {"pd.heading_observer_wn": 0.0})):
-        env = FormationEnv(sc)
-        traj = rollout(env, build("pd", sc, env.layout, {**PD_GAINS, **extra}), SEED)
-        errs[label] = float(heading_error_deg(traj, sc.reference)[step_index(traj, 10.0) :, 0].max())
-    assert errs["observer"] < 2.5, errs
-    assert errs["none"] > 4.0, errs
-    assert errs["none"] > 2.5 * errs["observer"], errs
+    errs = {"observer": [], "none": []}
+    for seed in range(4):
+        for label, extra in (("observer", {}), ("none", {"pd.heading_observer_wn": 0.0})):
+            env = FormationEnv(sc)
+            traj = rollout(env, build("pd", sc, env.layout, {**PD_GAINS, **extra}), seed)
+            errs[label].append(
+                float(heading_error_deg(traj, sc.reference)[step_index(traj, 10.0) :, 0].max())
+            )
+    obs_, none = np.array(errs["observer"]), np.array(errs["none"])
+    assert (obs_ < 2.5).all(), errs
+    assert (none > 2.5 * obs_).all(), errs
+    assert none.mean() > 4.0, errs
 
 
 # ============================================================================ 3. ref_r

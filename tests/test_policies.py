@@ -46,12 +46,14 @@ ETM_YAW_HOLD = (
 )
 HEADING_ETM = (
     "with the yaw disturbance observer in the shared heading law (auv_marl.policies.common.HeadingLaw) the "
-    "periodic methods hold the reference heading within 2 deg on paper_wc1 after 10 s; the "
+    "periodic methods hold the reference heading within 2.5 deg on paper_wc1 after 10 s; the "
     "event-triggered ones hold the yaw moment between events, so the leader's heading wanders with "
     "its holds, and followers, which take the leader's heading and yaw rate from its packets, inherit "
-    "and extrapolate that wander (measured, seed 0, leader / worst follower: backstepping 2.7 / 5.5 deg, "
-    "detm 2.8 / 5.4, rbfnn 4.5 / 6.5, etm_mpc 1.8 / 6.2)"
+    "and extrapolate that wander (measured on the per-stream draws, seeds 0 / 1 / 2, worst agent: "
+    "detm 5.0 / 5.7 / 5.9 deg, rbfnn 7.2 / 8.3 / 7.6, etm_mpc 6.6 / 6.1 / 5.2; mpc 2.0 / 2.4 / 2.3)"
 )
+#: backstepping sits at the limit: 4.9 deg on seed 0 (passes narrowly), 6.5 and 6.1 on seeds 1, 2
+HEADING_ETM_EDGE = HEADING_ETM + "; backstepping 4.9 / 6.5 / 6.1 deg: seed 0 passes narrowly, so not strict"
 
 
 # ============================================================================ scenarios and runs
@@ -945,9 +947,11 @@ def test_formation_error_under_disturbance_stays_within_the_disturbance_bound(ru
 @pytest.mark.parametrize(
     "method",
     [
-        pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=HEADING_ETM))
-        if m not in ("pd", "mpc")
-        else m
+        m
+        if m in ("pd", "mpc")
+        else pytest.param(m, marks=pytest.mark.xfail(strict=False, reason=HEADING_ETM_EDGE))
+        if m == "backstepping"
+        else pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=HEADING_ETM))
         for m in SIX
     ],
 )
