@@ -38,7 +38,7 @@ import numpy as np
 
 from . import dynamics
 from .channel import PKT_PSI, BatchChannel, make_packets
-from .layout import ObsInputs, ObsLayout, build_observation
+from .layout import TIME_BOUND, ObsInputs, ObsLayout, build_observation
 from .obstacles import nearest_from_distances, padded_obstacles, vehicle_separation
 from .reward import formation_errors, reward_terms
 from .scenarios import Scenario, ScenarioError, load_scenario
@@ -165,8 +165,12 @@ class FormationCore:
         self.channel = BatchChannel([s.channel for s in scenarios], n)
 
         o = first.observation
-        horizon = max(max(s.duration for s in scenarios), float(self.max_cycles.max()) * first.dt) + 1.0
-        self.layout = ObsLayout(o.preview_points, o.neighbours, o.obstacles, first.arena, horizon, n)
+        longest = float(self.max_cycles.max()) * first.dt
+        if longest > TIME_BOUND:
+            raise ScenarioError(
+                f"max_cycles: {longest:g} s of episode exceed the observation's time bound {TIME_BOUND:g} s"
+            )
+        self.layout = ObsLayout(o.preview_points, o.neighbours, o.obstacles, n)
         self.ref_times = o.preview_dt * np.arange(0, o.preview_points + 1)  # now + the preview
         self.agent_ids = np.arange(n)
         self.streams = [EpisodeStreams.spawn(None) for _ in range(B)]

@@ -41,6 +41,7 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from .core import FormationCore, StepResult
+from .layout import POSITION_BOUND, TIME_BOUND
 from .reward import REWARD_TERMS
 from .scenarios import Scenario, load_scenario
 
@@ -107,10 +108,9 @@ class FormationEnv(ParallelEnv):
         self.obstacles = self.core.obstacle_sets[0]
         self.channel = self.core.channel
         self.layout = self.core.layout
-        horizon = self.layout.horizon
         self._obs_space = gymnasium.spaces.Box(self.layout.low, self.layout.high, dtype=np.float32)
         self._act_space = gymnasium.spaces.Box(-1.0, 1.0, (5,), dtype=np.float32)
-        a, V = scenario.arena, 10.0
+        a, V = POSITION_BOUND, 10.0
         s_lo = np.concatenate(
             [np.tile(np.r_[[-a] * 3, [-np.pi] * 3, [-V] * 6, [-1] * 4], n), [0.0], [-a] * 3, [-V] * 3]
         )
@@ -118,7 +118,7 @@ class FormationEnv(ParallelEnv):
             s_lo.astype(np.float32), -s_lo.astype(np.float32), dtype=np.float32
         )
         self._state_space.low[12 * n + 4 * n] = 0.0
-        self._state_space.high[12 * n + 4 * n] = horizon
+        self._state_space.high[12 * n + 4 * n] = TIME_BOUND
         self._renderer = None
         self._episode_over = True
         self._started = False

@@ -1,8 +1,14 @@
 """Named layout of the flat observation vector, so that scripted policies never index by magic
 numbers: ``layout.unpack(obs)["ref_pos"]``.
 
-The layout depends only on the observation sizes of a scenario (preview points, neighbour and
-obstacle slots), so it is the same for every agent and every episode of a scenario.
+The layout depends only on the observation sizes (preview points, neighbour and obstacle slots),
+the agent count and the action mode: its bounds are fixed (:data:`POSITION_BOUND`,
+:data:`TIME_BOUND`, ...), not taken from a scenario, so a policy trained on one scenario is
+accepted on another with the same signature (:attr:`ObsLayout.signature`). The version
+(:data:`OBS_VERSION`) changes whenever a field's meaning, order or bound does.
+
+Version history: 1 -- fixed bounds (before it the time bounds were the scenario's duration + 1 s
+and the position bounds its arena); the action mode in the signature.
 """
 
 from __future__ import annotations
@@ -12,7 +18,27 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["ObsLayout", "FIELD_DOCS", "ObsInputs", "build_observation"]
+__all__ = [
+    "ObsLayout",
+    "FIELD_DOCS",
+    "ObsInputs",
+    "build_observation",
+    "OBS_VERSION",
+    "ACTION_MODES",
+    "POSITION_BOUND",
+    "TIME_BOUND",
+]
+
+OBS_VERSION = 1
+"""Version of the observation layout (see the module docstring's history)."""
+ACTION_MODES = ("moment", "heading")
+"""What the action's fourth component commands: the yaw moment N, or a heading set-point held by
+the vehicle's autopilot."""
+POSITION_BOUND = 1000.0
+"""m: bound of every position-like field (a scenario's arena may not exceed it)."""
+TIME_BOUND = 3600.0
+"""s: bound of every time-like field (time, ages, time since trigger); the age of a packet never
+received. A scenario's episode may not be longer."""
 
 #: What each field holds (units); the README's observation table is generated from this.
 FIELD_DOCS = {
@@ -57,9 +83,11 @@ class ObsLayout:
     preview: int
     neighbours: int
     obstacles: int
-    arena: float
-    horizon: float
     n_agents: int
+    action_mode: str = "moment"
+
+    #: the value of an absent time (the age of a packet never received), s
+    horizon = TIME_BOUND
 
     def __post_init__(self):
         P, K, O = self.preview, self.neighbours, self.obstacles
@@ -95,7 +123,9 @@ class ObsLayout:
             "held_tau": (4,),
             "since_trigger": (1,),
         }
-        a, T, V, ANG, ACC = self.arena, self.horizon, 10.0, np.pi, 50.0
+        if self.action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode: {self.action_mode!r} is not one of {ACTION_MODES}")
+        a, T, V, ANG, ACC = POSITION_BOUND, TIME_BOUND, 10.0, np.pi, 50.0
         bounds = {
             "pos": a,
             "euler": ANG,
@@ -141,6 +171,25 @@ class ObsLayout:
         object.__setattr__(self, "size", start)
         object.__setattr__(self, "low", np.concatenate(lo))
         object.__setattr__(self, "high", np.concatenate(hi))
+
+    @property
+    def version(self) -> str:
+        """``"obs-v<OBS_VERSION>/<action_mode>"``: what a checkpoint records and is matched on."""
+        return f"obs-v{OBS_VERSION}/{self.action_mode}"
+
+    @property
+    def signature(self) -> dict:
+        """Everything a trained policy depends on: version and action mode, agent count, slot
+        sizes, the observation size and the action shape."""
+        return {
+            "version": self.version,
+            "n_agents": self.n_agents,
+            "preview": self.preview,
+            "neighbours": self.neighbours,
+            "obstacles": self.obstacles,
+            "size": self.size,
+            "action_shape": (5,),
+        }
 
     @property
     def names(self) -> tuple[str, ...]:

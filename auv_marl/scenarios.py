@@ -25,6 +25,7 @@ import tomli_w
 
 from .channel import ChannelConfig
 from .disturbances import CompositeForce, OceanCurrent, SensorNoise
+from .layout import POSITION_BOUND, TIME_BOUND
 from .obstacles import Cylinder, ObstacleSet, Sphere, random_field
 from .reference import Helix, Line, Sinusoid, Waypoints
 from .vehicles import Vehicle
@@ -213,6 +214,16 @@ class Scenario:
         _finite_positive("dt", self.dt)
         _finite_positive("duration", self.duration)
         _finite_positive("arena", self.arena)
+        if self.arena > POSITION_BOUND:
+            raise ScenarioError(
+                f"scenario.arena: at most {POSITION_BOUND:g} m (the observation's position bound), "
+                f"got {self.arena!r}"
+            )
+        if self.duration > TIME_BOUND:
+            raise ScenarioError(
+                f"scenario.duration: at most {TIME_BOUND:g} s (the observation's time bound), "
+                f"got {self.duration!r}"
+            )
         if not (isinstance(self.substeps, int) and self.substeps >= 1):
             raise ScenarioError(f"scenario.substeps: must be a positive integer, got {self.substeps!r}")
         steps = self.duration / self.dt

@@ -198,7 +198,7 @@ def _inputs(B=1, n=3, K=2, Ko=2, P=2, **over):
     return ObsInputs(**base)
 
 
-LAYOUT = ObsLayout(preview=2, neighbours=2, obstacles=2, arena=100.0, horizon=60.0, n_agents=3)
+LAYOUT = ObsLayout(preview=2, neighbours=2, obstacles=2, n_agents=3)
 
 
 def test_observation_leader_gets_the_reference_and_preview():
@@ -259,13 +259,13 @@ def test_observation_masks_empty_neighbour_and_obstacle_slots():
 
 def test_observation_is_clipped_and_batched():
     meas = np.zeros((2, 3, 12))
-    meas[1, 0, :3] = [1e4, -1e4, 5.0]  # beyond the arena
+    meas[1, 0, :3] = [1e4, -1e4, 5.0]  # beyond the position bound
     meas[0, 2, 5] = 7.0  # heading beyond pi is wrapped
     x = _inputs(B=2, meas=meas, t=np.array([1.0, 2.0]))
     out = build_observation(LAYOUT, x)
     assert out.shape == (2, 3, LAYOUT.size) and out.dtype == np.float32
     f = LAYOUT.unpack(out)
-    np.testing.assert_array_equal(f["pos"][1, 0], [100, -100, 5])
+    np.testing.assert_array_equal(f["pos"][1, 0], [1000, -1000, 5])
     assert f["euler"][0, 2, 2] == pytest.approx(7.0 - 2 * np.pi, abs=1e-6)
     np.testing.assert_array_equal(f["time"], [[1, 1, 1], [2, 2, 2]])
     assert (out >= LAYOUT.low).all() and (out <= LAYOUT.high).all()
@@ -314,3 +314,25 @@ def test_streams_are_spawned_from_the_seed():
     env = auv_marl.parallel_env("paper_wc1")
     env.reset(seed=7)
     np.testing.assert_array_equal(env.np_random.random(4), EpisodeStreams.spawn(7).np_random.random(4))
+
+
+def test_observation_bounds_do_not_depend_on_the_scenario():
+    """A policy trained on one scenario is accepted on another: same signature, same spaces,
+    whatever the duration (the `--quick` 40 s runs included) or arena."""
+    from auv_marl.scenarios import PRESETS
+
+    envs = [auv_marl.parallel_env(p) for p in PRESETS]
+    envs.append(auv_marl.parallel_env(load_scenario("paper_wc1").replace(duration=40.0)))
+    envs.append(auv_marl.parallel_env(load_scenario("paper_wc1").replace(arena=200.0), max_cycles=7))
+    ref = envs[0]
+    for env in envs[1:]:
+        if env.layout.signature["n_agents"] != ref.layout.signature["n_agents"]:
+            continue
+        assert env.layout.signature == ref.layout.signature, env.scenario.name
+        assert env.observation_space("auv_0") == ref.observation_space("auv_0"), env.scenario.name
+        assert env.state_space == ref.state_space
+    assert ref.layout.version == "obs-v1/moment"
+    with pytest.raises(ValueError, match="action_mode"):
+        ObsLayout(1, 1, 1, 3, action_mode="thrust")
+    with pytest.raises(auv_marl.ScenarioError, match="arena"):
+        load_scenario("paper_wc1").replace(arena=5000.0)
