@@ -44,6 +44,7 @@ __all__ = [
     "PKT_R",
     "PKT_STAMP",
     "GRAPHS",
+    "PACKET_ACCELERATIONS",
     "make_packets",
     "ChannelConfig",
     "listening_graph",
@@ -73,6 +74,9 @@ PKT_STAMP: int = 12
 
 GRAPHS: tuple[str, ...] = ("leader", "leader+neighbours", "all")
 """Accepted values of :attr:`ChannelConfig.graph`."""
+
+PACKET_ACCELERATIONS: tuple[str, ...] = ("true", "nominal")
+"""Accepted values of :attr:`ChannelConfig.packet_acceleration`."""
 
 LEADER: int = 0
 """Index of the leader agent."""
@@ -173,6 +177,12 @@ class ChannelConfig:
     the leader), "leader+neighbours" (followers listen to the leader and every
     other follower), "all" (everyone listens to everyone else)."""
 
+    packet_acceleration: str = "true"
+    """What a packet's acceleration is, one of :data:`PACKET_ACCELERATIONS`: "true" -- the
+    sender's true plant acceleration over the step (privileged: no vehicle measures it);
+    "nominal" -- what the sender can know, its nominal model's acceleration under the command it
+    holds at its measured state (no disturbance, no current)."""
+
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         set_(self, "delay_steps", _as_count("delay_steps", self.delay_steps))
@@ -187,6 +197,11 @@ class ChannelConfig:
         set_(self, "max_range", r)
         if self.graph not in GRAPHS:
             raise ValueError(f"ChannelConfig.graph must be one of {GRAPHS}, got {self.graph!r}")
+        if self.packet_acceleration not in PACKET_ACCELERATIONS:
+            raise ValueError(
+                f"ChannelConfig.packet_acceleration must be one of {PACKET_ACCELERATIONS}, "
+                f"got {self.packet_acceleration!r}"
+            )
 
     @property
     def ideal(self) -> bool:
@@ -248,9 +263,10 @@ class BatchChannel:
         for c in configs:
             if not isinstance(c, ChannelConfig):
                 raise ValueError(f"config must be a ChannelConfig, got {type(c).__name__}")
-        graphs = {c.graph for c in configs}
-        if len(graphs) != 1:
-            raise ValueError(f"configs: one listening graph per batch, got {sorted(graphs)}")
+        for key in ("graph", "packet_acceleration"):
+            values = {getattr(c, key) for c in configs}
+            if len(values) != 1:
+                raise ValueError(f"configs: one {key} per batch, got {sorted(values)}")
         self.configs = configs
         self.batch = len(configs)
         self._edges = listening_graph(n_agents, configs[0].graph)

@@ -308,6 +308,8 @@ class FormationCore:
         sent = np.zeros((B, n), np.int64)
         if trig.any() or self.channel.draws:
             m = self.meas
+            if self.scenario.channel.packet_acceleration == "nominal":
+                acc_ned = self._nominal_acceleration(m)
             packets = make_packets(
                 self.agent_ids, m[..., :3], self.meas_vel_ned, acc_ned, m[..., 5], self.t, r=m[..., 11]
             )
@@ -487,6 +489,25 @@ class FormationCore:
             terminated=zero,
             truncated=np.zeros(B, bool),
         )
+
+    def _nominal_acceleration(self, meas: np.ndarray) -> np.ndarray:
+        """(B, N, 3) NED acceleration of each vehicle's nominal model under the command it holds
+        at its measured state, without disturbance or current: what a sender can know."""
+        B, n = self.batch, self.n
+        acc, unused = np.empty((B, n, 3)), np.empty((B * n, 3))
+        zero6, zero3 = np.zeros((B * n, 6)), np.zeros((B * n, 3))
+        p = self.p_nom.reshape(B * n, -1)
+        dynamics.diagnostics_batch(
+            np.ascontiguousarray(meas.reshape(B * n, 12)),
+            self.held.reshape(B * n, 6),
+            zero6,
+            zero3,
+            p,
+            p,
+            acc.reshape(B * n, 3),
+            unused,
+        )
+        return acc
 
     def _min_separation(self, pos: np.ndarray) -> np.ndarray:
         """(B, N) gap from each vehicle to its nearest neighbour (the dense matrix per batch;
