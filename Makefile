@@ -15,7 +15,10 @@ export NUMBA_NUM_THREADS ?= 1
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test,bench]'
+	# torch first, pinned: 2.13.0 is the CPU build this machine has on disk (an unpinned torch,
+	# pulled in by stable-baselines3, would be a multi-GB CUDA build)
+	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e '.[test,bench,sb3]'
 	touch $@
 
 run: $(BIN)/.installed
