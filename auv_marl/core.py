@@ -37,7 +37,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import dynamics
-from .channel import PKT_PSI, BatchChannel, make_packets
+from .channel import PKT_PSI, PKT_R, BatchChannel, make_packets
 from .layout import TIME_BOUND, ObsInputs, ObsLayout, build_observation
 from .obstacles import nearest_from_distances, padded_obstacles, vehicle_separation
 from .reward import formation_errors, reward_terms
@@ -49,7 +49,16 @@ V_BOUND = 50.0
 """m/s or rad/s beyond which a state is not sane (the episode is truncated as diverged)."""
 
 #: fields of a scenario that every episode of a batch must share (the structure)
-_SHARED = ("dt", "substeps", "reference", "observation", "reward", "arena", "terminate_on_collision")
+_SHARED = (
+    "dt",
+    "substeps",
+    "reference",
+    "observation",
+    "reward",
+    "arena",
+    "terminate_on_collision",
+    "action_mode",
+)
 
 
 class StepResult(NamedTuple):
@@ -142,6 +151,10 @@ class FormationCore:
         self.p_nom = stack(
             np.stack([np.broadcast_to(s.vehicle.params(), (n, dynamics.N_PARAMS)) for s in scenarios])
         )
+        self.heading_mode = first.action_mode == "heading"
+        if self.heading_mode:  # the autopilot is part of the vehicle: the plant's and the model's
+            for p in (self.p_true, self.p_nom):
+                p[..., dynamics.O_HEAD + 2] = 1.0
         self.tau_max = np.stack(
             [np.broadcast_to(np.asarray(s.plant.tau_max), (n, 6)) for s in scenarios]
         ).copy()
@@ -170,7 +183,7 @@ class FormationCore:
             raise ScenarioError(
                 f"max_cycles: {longest:g} s of episode exceed the observation's time bound {TIME_BOUND:g} s"
             )
-        self.layout = ObsLayout(o.preview_points, o.neighbours, o.obstacles, n)
+        self.layout = ObsLayout(o.preview_points, o.neighbours, o.obstacles, n, action_mode=first.action_mode)
         self.ref_times = o.preview_dt * np.arange(0, o.preview_points + 1)  # now + the preview
         self.agent_ids = np.arange(n)
         self.streams = [EpisodeStreams.spawn(None) for _ in range(B)]
@@ -197,6 +210,11 @@ class FormationCore:
         self.force_omega = np.zeros((B, n, 6, K))
         self.force_phase = np.zeros((B, n, 6, K))
         self.force_noise = np.zeros((B, n, 6))
+        self.heading_sp = np.zeros((B, n))
+        self.heading_rff = np.zeros((B, n))
+        self.heading_t = np.zeros((B, n))
+        self.known_r = np.zeros((B, n))
+        self._no_heading = np.zeros((B, n, 2))
 
     # ------------------------------------------------------------------ reset
     def reset(self, seeds=None, episodes=None) -> StepResult:
@@ -228,6 +246,11 @@ class FormationCore:
         self.x[idx] = self.x0[idx]
         self.held[idx] = 0.0
         self.held_norm[idx] = 0.0
+        if self.heading_mode:  # until its first trigger, each vehicle holds its start heading
+            self.heading_sp[idx] = dynamics.wrap_angle(self.x0[idx, :, 5])
+            self.heading_rff[idx] = 0.0
+            self.heading_t[idx] = 0.0
+            self.held_norm[idx, :, 3] = self.heading_sp[idx] / np.pi
         self.last_trigger_t[idx] = 0.0
         self.triggers[idx] = 0
         self.alive[idx] = True
@@ -276,9 +299,16 @@ class FormationCore:
             held = self.held[trig]
             held[:] = 0.0
             held[:, [0, 1, 2, 5]] = cmd * self.cmd_scale[trig]
+            t_now = np.broadcast_to(self.t[:, None], (B, n))[trig]
+            if self.heading_mode:  # N is a heading set-point for the autopilot, not a moment
+                held[:, 5] = 0.0
+                self.heading_sp[trig] = np.pi * cmd[:, 3]
+                self.heading_rff[trig] = self.known_r[trig]
+                self.heading_t[trig] = t_now
             self.held[trig] = held
-            self.last_trigger_t[trig] = np.broadcast_to(self.t[:, None], (B, n))[trig]
+            self.last_trigger_t[trig] = t_now
             self.triggers[trig] += 1
+        hs = self._heading_input()
 
         tau_d = np.einsum(
             "...k,...k->...",
@@ -297,6 +327,7 @@ class FormationCore:
         dynamics.diagnostics_batch(
             flat(self.x),
             flat(self.held),
+            flat(hs),
             flat(tau_d),
             flat(v_c),
             flat(self.p_true),
@@ -309,7 +340,7 @@ class FormationCore:
         if trig.any() or self.channel.draws:
             m = self.meas
             if self.scenario.channel.packet_acceleration == "nominal":
-                acc_ned = self._nominal_acceleration(m)
+                acc_ned = self._nominal_acceleration(m, hs)
             packets = make_packets(
                 self.agent_ids, m[..., :3], self.meas_vel_ned, acc_ned, m[..., 5], self.t, r=m[..., 11]
             )
@@ -322,6 +353,7 @@ class FormationCore:
         dynamics.rk4_batch(
             flat(self.x),
             flat(self.held),
+            flat(hs),
             flat(tau_d),
             flat(v_c),
             flat(self.p_true),
@@ -391,7 +423,10 @@ class FormationCore:
         if n > 1:
             clear = np.minimum(clear, self._min_separation(x[..., :3]))
         collided = clear < 0.0
-        terms = reward_terms(z1, z2, self.held_norm, triggered, collided, clear, sc.reward)
+        effort = (
+            self.held_norm[..., :3] if self.heading_mode else self.held_norm
+        )  # a set-point costs no effort
+        terms = reward_terms(z1, z2, effort, triggered, collided, clear, sc.reward)
         total = terms["r_z1"] + terms["r_z2"] + terms["r_effort"]
         total = total + terms["r_trigger"] + terms["r_collision"] + terms["r_barrier"]
 
@@ -409,6 +444,8 @@ class FormationCore:
             )
             vh2 = v[0] * v[0] + v[1] * v[1]
             ref_r[b] = (v[0] * a[1] - v[1] * a[0]) / vh2 if vh2 > 1e-12 else 0.0
+        self.known_r = np.where(has_lead, lead_pkt[..., PKT_R], 0.0)
+        self.known_r[:, 0] = ref_r
         K = self.layout.neighbours
         if K:
             senders, nb_pkt, nb_valid = self.channel.neighbour_table(K, meas[..., :3])
@@ -490,7 +527,16 @@ class FormationCore:
             truncated=np.zeros(B, bool),
         )
 
-    def _nominal_acceleration(self, meas: np.ndarray) -> np.ndarray:
+    def _heading_input(self) -> np.ndarray:
+        """(B, N, 2) the heading autopilot's input over the coming step: the latched set-point
+        advanced by its rate feed-forward since the latch, wrapped, and that rate (zeros, and
+        unread by the kernel, in moment mode)."""
+        if not self.heading_mode:
+            return self._no_heading
+        sp = self.heading_sp + self.heading_rff * (self.t[:, None] - self.heading_t)
+        return np.stack([dynamics.wrap_angle(sp), self.heading_rff], axis=-1)
+
+    def _nominal_acceleration(self, meas: np.ndarray, hs: np.ndarray) -> np.ndarray:
         """(B, N, 3) NED acceleration of each vehicle's nominal model under the command it holds
         at its measured state, without disturbance or current: what a sender can know."""
         B, n = self.batch, self.n
@@ -500,6 +546,7 @@ class FormationCore:
         dynamics.diagnostics_batch(
             np.ascontiguousarray(meas.reshape(B * n, 12)),
             self.held.reshape(B * n, 6),
+            hs.reshape(B * n, 2),
             zero6,
             zero3,
             p,

@@ -76,9 +76,12 @@ PARAM_LAYOUT = (
     ("RB", 3),  # r_b (m)
     ("STAB", 4),  # kp_roll, kd_roll, kp_pitch, kd_pitch
     ("TMAX", 6),  # generalised force limits
+    ("HEAD", 3),  # heading autopilot: kp_psi, kd_psi, enabled (1.0) or not (0.0)
 )
 _starts = dict(zip([n for n, _ in PARAM_LAYOUT], np.cumsum([0] + [k for _, k in PARAM_LAYOUT[:-1]]).tolist()))
-O_M, O_MINV, O_DL, O_DQ, O_W, O_B, O_RG, O_RB, O_STAB, O_TMAX = (int(_starts[n]) for n, _ in PARAM_LAYOUT)
+O_M, O_MINV, O_DL, O_DQ, O_W, O_B, O_RG, O_RB, O_STAB, O_TMAX, O_HEAD = (
+    int(_starts[n]) for n, _ in PARAM_LAYOUT
+)
 N_PARAMS = int(sum(k for _, k in PARAM_LAYOUT))
 P_M = slice(O_M, O_M + 36)
 P_MINV = slice(O_MINV, O_MINV + 36)
@@ -89,6 +92,7 @@ P_RG = slice(O_RG, O_RG + 3)
 P_RB = slice(O_RB, O_RB + 3)
 P_STAB = slice(O_STAB, O_STAB + 4)
 P_TMAX = slice(O_TMAX, O_TMAX + 6)
+P_HEAD = slice(O_HEAD, O_HEAD + 3)
 
 
 # --------------------------------------------------------------------------- Fossen's gnc, vectorised
@@ -218,17 +222,23 @@ def _as_params(params):
     return p
 
 
-def _actuator(x, tau, p):
-    """Commanded tau (...,6) + stabiliser on K, M, clipped to the force limits."""
+def _actuator(x, tau, p, heading=None):
+    """Commanded tau (...,6) + stabiliser on K, M (+ the heading autopilot's N where enabled),
+    clipped to the force limits."""
     tau = np.array(np.broadcast_to(tau, x.shape[:-1] + (6,)), dtype=float)
     kp_r, kd_r, kp_p, kd_p = (p[..., P_STAB][..., i] for i in range(4))
     tau[..., 3] += -kp_r * x[..., 3] - kd_r * x[..., 9]
     tau[..., 4] += -kp_p * x[..., 4] - kd_p * x[..., 10]
+    if heading is not None:
+        kp_h, kd_h, on = (p[..., P_HEAD][..., i] for i in range(3))
+        hs = np.broadcast_to(heading, x.shape[:-1] + (2,))
+        err = (hs[..., 0] - x[..., 5] + np.pi) % (2 * np.pi) - np.pi
+        tau[..., 5] = np.where(on > 0.5, kp_h * err + kd_h * (hs[..., 1] - x[..., 11]), tau[..., 5])
     tmax = p[..., P_TMAX]
     return np.clip(tau, -tmax, tmax)
 
 
-def rhs_reference(x, tau, params, tau_d=None, v_current=None):
+def rhs_reference(x, tau, params, tau_d=None, v_current=None, heading=None):
     """The model written with Fossen's functions (slow, for reading and for cross-checking the
     kernel). Arguments as :func:`rhs`."""
     x = np.asarray(x, dtype=float)
@@ -252,7 +262,7 @@ def rhs_reference(x, tau, params, tau_d=None, v_current=None):
     Dnu = p[..., P_DL] * nu_r + p[..., P_DQ] * np.abs(nu_r) * nu_r
     g = gvect(p[..., P_W], p[..., P_B], theta, phi, p[..., P_RG], p[..., P_RB])
     Cnu = np.einsum("...ij,...j->...i", m2c(M, nu_r), nu_r)
-    force = _actuator(x, tau, p) + tau_d - Cnu - Dnu - g
+    force = _actuator(x, tau, p, heading) + tau_d - Cnu - Dnu - g
     nu_r_dot = np.linalg.solve(M, force[..., None])[..., 0]
     omega = nu[..., 3:]
     nu_c_dot = np.concatenate([-np.cross(omega, nu_c[..., :3]), np.zeros(lead + (3,))], -1)
@@ -262,7 +272,7 @@ def rhs_reference(x, tau, params, tau_d=None, v_current=None):
 
 # --------------------------------------------------------------------------- compiled kernel
 @kernel
-def _rhs_one(x, tau, taud, vc, p, out):  # pragma: no cover - compiled
+def _rhs_one(x, tau, hs, taud, vc, p, out):  # pragma: no cover - compiled
     phi, theta, psi = x[3], x[4], x[5]
     u, v, w, pp, q, r = x[6], x[7], x[8], x[9], x[10], x[11]
     cphi, sphi = np.cos(phi), np.sin(phi)
@@ -294,6 +304,9 @@ def _rhs_one(x, tau, taud, vc, p, out):  # pragma: no cover - compiled
         f[i] = tau[i]
     f[3] += -p[O_STAB] * phi - p[O_STAB + 1] * pp
     f[4] += -p[O_STAB + 2] * theta - p[O_STAB + 3] * q
+    if p[O_HEAD + 2] > 0.5:  # heading autopilot: PD on the wrapped error, rate feed-forward
+        err = (hs[0] - psi + np.pi) % (2.0 * np.pi) - np.pi
+        f[5] = p[O_HEAD] * err + p[O_HEAD + 1] * (hs[1] - r)
     for i in range(6):
         tm = p[O_TMAX + i]
         if f[i] > tm:
@@ -348,13 +361,17 @@ def _rhs_one(x, tau, taud, vc, p, out):  # pragma: no cover - compiled
 
 
 @kernel
-def _rhs_batch(x, tau, taud, vc, p, out):  # pragma: no cover - compiled
+def _rhs_batch(x, tau, hs, taud, vc, p, out):  # pragma: no cover - compiled
     for k in range(x.shape[0]):
-        _rhs_one(x[k], tau[k], taud[k], vc[k], p[k], out[k])
+        _rhs_one(x[k], tau[k], hs[k], taud[k], vc[k], p[k], out[k])
 
 
 @kernel
-def rk4_batch(x, tau, taud, vc, p, h, n_sub, out):  # pragma: no cover - compiled
+def rk4_batch(x, tau, hs, taud, vc, p, h, n_sub, out):  # pragma: no cover - compiled
+    """RK4 over every row: x (M, 12), the held command tau (M, 6), the heading set-point and rate
+    feed-forward hs (M, 2) (read only where the params enable the heading autopilot), the
+    disturbance taud (M, 6) and current vc (M, 3) held over the step; ``n_sub`` substeps of
+    ``h``; result in out (M, 12)."""
     k1 = np.empty(12)
     k2 = np.empty(12)
     k3 = np.empty(12)
@@ -365,23 +382,23 @@ def rk4_batch(x, tau, taud, vc, p, h, n_sub, out):  # pragma: no cover - compile
         for i in range(12):
             xs[i] = x[k, i]
         for _ in range(n_sub):
-            _rhs_one(xs, tau[k], taud[k], vc[k], p[k], k1)
+            _rhs_one(xs, tau[k], hs[k], taud[k], vc[k], p[k], k1)
             for i in range(12):
                 y[i] = xs[i] + 0.5 * h * k1[i]
-            _rhs_one(y, tau[k], taud[k], vc[k], p[k], k2)
+            _rhs_one(y, tau[k], hs[k], taud[k], vc[k], p[k], k2)
             for i in range(12):
                 y[i] = xs[i] + 0.5 * h * k2[i]
-            _rhs_one(y, tau[k], taud[k], vc[k], p[k], k3)
+            _rhs_one(y, tau[k], hs[k], taud[k], vc[k], p[k], k3)
             for i in range(12):
                 y[i] = xs[i] + h * k3[i]
-            _rhs_one(y, tau[k], taud[k], vc[k], p[k], k4)
+            _rhs_one(y, tau[k], hs[k], taud[k], vc[k], p[k], k4)
             for i in range(12):
                 xs[i] = xs[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
         for i in range(12):
             out[k, i] = xs[i]
 
 
-def _flat_inputs(x, tau, params, tau_d, v_current):
+def _flat_inputs(x, tau, params, tau_d, v_current, heading=None):
     x = np.asarray(x, dtype=float)
     if x.shape[-1:] != (12,):
         raise ValueError(f"x: expected a trailing axis of 12 (eta, nu), got shape {x.shape}")
@@ -393,9 +410,10 @@ def _flat_inputs(x, tau, params, tau_d, v_current):
     parts = [x, tau, p]
     parts.append(np.zeros(6) if tau_d is None else np.asarray(tau_d, dtype=float))
     parts.append(np.zeros(3) if v_current is None else np.asarray(v_current, dtype=float))
-    if parts[3].shape[-1:] != (6,) or parts[4].shape[-1:] != (3,):
-        raise ValueError("tau_d must end in 6 and v_current in 3")
-    lead = np.broadcast_shapes(lead, parts[3].shape[:-1], parts[4].shape[:-1])
+    parts.append(np.zeros(2) if heading is None else np.asarray(heading, dtype=float))
+    if parts[3].shape[-1:] != (6,) or parts[4].shape[-1:] != (3,) or parts[5].shape[-1:] != (2,):
+        raise ValueError("tau_d must end in 6, v_current in 3 and heading in 2 (set-point, rate)")
+    lead = np.broadcast_shapes(lead, parts[3].shape[:-1], parts[4].shape[:-1], parts[5].shape[:-1])
     # always fresh, writable, C-contiguous float64 copies: one compiled signature for numba
     flat = [
         np.array(
@@ -406,29 +424,31 @@ def _flat_inputs(x, tau, params, tau_d, v_current):
     return lead, flat
 
 
-def rhs(x, tau, params, tau_d=None, v_current=None):
+def rhs(x, tau, params, tau_d=None, v_current=None, heading=None):
     """x_dot = f(x, tau) of the model above, for all vehicles in one compiled call.
 
     x (...,12); tau (...,6) commanded generalised force (X, Y, Z, K, M, N) before the stabiliser and
-    the clip; params (...,102) from ``Vehicle.params()``; tau_d (...,6) external body-frame force;
-    v_current (...,3) ocean current velocity in NED. Leading axes broadcast.
+    the clip; params (...,N_PARAMS) from ``Vehicle.params()``; tau_d (...,6) external body-frame
+    force; v_current (...,3) ocean current velocity in NED; heading (...,2) the heading autopilot's
+    set-point (rad) and rate feed-forward (rad/s), used only where the params enable the autopilot
+    (it then replaces tau's N). Leading axes broadcast.
     """
-    lead, (xf, tf, pf, df, cf) = _flat_inputs(x, tau, params, tau_d, v_current)
+    lead, (xf, tf, pf, df, cf, hf) = _flat_inputs(x, tau, params, tau_d, v_current, heading)
     out = np.empty_like(xf)
-    _rhs_batch(xf, tf, df, cf, pf, out)
+    _rhs_batch(xf, tf, hf, df, cf, pf, out)
     return out.reshape(lead + (12,))
 
 
-def rk4_step(x, tau, params, dt, substeps=1, tau_d=None, v_current=None):
+def rk4_step(x, tau, params, dt, substeps=1, tau_d=None, v_current=None, heading=None):
     """Advance the state by ``dt`` with ``substeps`` classical RK4 steps, the inputs (command,
     disturbance, current) held constant over ``dt``. Arguments as :func:`rhs`."""
     if not (dt > 0 and np.isfinite(dt)):
         raise ValueError(f"dt: must be a positive finite number, got {dt!r}")
     if int(substeps) != substeps or substeps < 1:
         raise ValueError(f"substeps: must be a positive integer, got {substeps!r}")
-    lead, (xf, tf, pf, df, cf) = _flat_inputs(x, tau, params, tau_d, v_current)
+    lead, (xf, tf, pf, df, cf, hf) = _flat_inputs(x, tau, params, tau_d, v_current, heading)
     out = np.empty_like(xf)
-    rk4_batch(xf, tf, df, cf, pf, float(dt) / int(substeps), int(substeps), out)
+    rk4_batch(xf, tf, hf, df, cf, pf, float(dt) / int(substeps), int(substeps), out)
     return out.reshape(lead + (12,))
 
 
@@ -499,7 +519,7 @@ def rotation_batch(x, R):  # pragma: no cover - compiled
 
 
 @kernel
-def diagnostics_batch(x, tau, taud, vc, p_true, p_nom, acc_true, lumped):  # pragma: no cover - compiled
+def diagnostics_batch(x, tau, hs, taud, vc, p_true, p_nom, acc_true, lumped):  # pragma: no cover - compiled
     """Per row: the true NED acceleration R(v_dot + omega x v) and the lumped unknown term, the
     true minus the nominal model's NED acceleration (no disturbance, no current) at the same state
     and command."""
@@ -509,8 +529,8 @@ def diagnostics_batch(x, tau, taud, vc, p_true, p_nom, acc_true, lumped):  # pra
     zero3 = np.zeros(3)
     R = np.empty((1, 3, 3))
     for k in range(x.shape[0]):
-        _rhs_one(x[k], tau[k], taud[k], vc[k], p_true[k], xd_t)
-        _rhs_one(x[k], tau[k], zero6, zero3, p_nom[k], xd_n)
+        _rhs_one(x[k], tau[k], hs[k], taud[k], vc[k], p_true[k], xd_t)
+        _rhs_one(x[k], tau[k], hs[k], zero6, zero3, p_nom[k], xd_n)
         rotation_batch(x[k : k + 1], R)
         u, v, w, p, q, r = x[k, 6], x[k, 7], x[k, 8], x[k, 9], x[k, 10], x[k, 11]
         ab0 = xd_t[6] + q * w - r * v

@@ -25,7 +25,7 @@ import tomli_w
 
 from .channel import ChannelConfig
 from .disturbances import CompositeForce, OceanCurrent, SensorNoise
-from .layout import POSITION_BOUND, TIME_BOUND
+from .layout import ACTION_MODES, POSITION_BOUND, TIME_BOUND
 from .obstacles import Cylinder, ObstacleSet, Sphere, random_field
 from .reference import Helix, Line, Sinusoid, Waypoints
 from .vehicles import Vehicle
@@ -209,11 +209,24 @@ class Scenario:
     truncates the episode with ``info['diverged']``."""
     terminate_on_collision: bool = False
     """End an agent's episode when it collides (otherwise collisions are counted and penalised)."""
+    action_mode: str = "moment"
+    """What the action's fourth component commands (:data:`~auv_marl.layout.ACTION_MODES`):
+    "moment" -- the yaw moment N, normalised by its limit; "heading" -- a heading set-point,
+    [-1, 1] <-> [-pi, pi), that the vehicle's autopilot holds at the physics rate (as its
+    stabiliser holds roll and pitch; gains ``Vehicle.heading_wn``, ``heading_zeta``), latched on a
+    trigger with a heading-rate feed-forward from what the agent knows then: its observation's
+    ``ref_r`` (the leader: the path's heading rate; a follower: the yaw rate in the leader's last
+    packet). The set-point advances by that rate until the next trigger. The effort term then
+    counts X, Y, Z only."""
 
     def __post_init__(self):
         _finite_positive("dt", self.dt)
         _finite_positive("duration", self.duration)
         _finite_positive("arena", self.arena)
+        if self.action_mode not in ACTION_MODES:
+            raise ScenarioError(
+                f"scenario.action_mode: must be one of {ACTION_MODES}, got {self.action_mode!r}"
+            )
         if self.arena > POSITION_BOUND:
             raise ScenarioError(
                 f"scenario.arena: at most {POSITION_BOUND:g} m (the observation's position bound), "

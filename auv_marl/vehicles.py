@@ -89,15 +89,26 @@ class Vehicle:
     turns the stabiliser off."""
     stabiliser_zeta: float = 0.9
     """Damping ratio of the stabiliser."""
+    heading_wn: float = 10.0
+    """Natural frequency of the onboard heading autopilot, rad/s, used where a scenario's
+    ``action_mode = "heading"`` makes the action's N component a heading set-point. Our choice, the
+    same design as the roll/pitch stabiliser: a PD on the wrapped heading error with the rate
+    feed-forward, N = I_z (wn^2 (psi_sp - psi) + 2 zeta wn (r_ff - r)) on the rigid-body + added
+    yaw inertia I_z, within the N limit (Fossen 2021, Sec. 15.3, PID pole placement, without the
+    integral, so the autopilot keeps no state: a yaw moment d leaves an offset d / (I_z wn^2),
+    0.03 rad for paper_wc1's largest)."""
+    heading_zeta: float = 0.9
+    """Damping ratio of the heading autopilot."""
 
     def __post_init__(self) -> None:
         for f in ("inertia", "r_g", "r_b"):
             object.__setattr__(self, f, _tuple(getattr(self, f), 3, f))
         for f in ("added_mass", "linear_damping", "quadratic_damping", "tau_max"):
             object.__setattr__(self, f, _tuple(getattr(self, f), 6, f))
-        for f in ("mass", "volume", "rho", "gravity", "radius", "stabiliser_wn", "stabiliser_zeta"):
+        gains = ("stabiliser_wn", "stabiliser_zeta", "heading_wn", "heading_zeta")
+        for f in ("mass", "volume", "rho", "gravity", "radius", *gains):
             v = getattr(self, f)
-            positive = not f.startswith("stabiliser")
+            positive = not f.startswith(("stabiliser", "heading"))
             if (
                 isinstance(v, bool)
                 or not isinstance(v, numbers.Real)
@@ -161,6 +172,12 @@ class Vehicle:
         jx, jy = M[3, 3], M[4, 4]
         return (jx * wn**2, 2 * zeta * wn * jx, jy * wn**2, 2 * zeta * wn * jy)
 
+    @property
+    def heading_gains(self) -> tuple[float, float]:
+        """(kp_psi, kd_psi) of the heading autopilot, from ``heading_wn`` and ``heading_zeta``."""
+        jz, wn, zeta = self.M[5, 5], self.heading_wn, self.heading_zeta
+        return (jz * wn**2, 2 * zeta * wn * jz)
+
     def params(self) -> np.ndarray:
         """The flat parameter vector read by the compiled kernel (layout in ``dynamics.P_*``)."""
         from . import dynamics as d  # local import: dynamics owns the layout
@@ -177,6 +194,7 @@ class Vehicle:
         p[d.P_RB] = self.r_b
         p[d.P_STAB] = self.stabiliser_gains
         p[d.P_TMAX] = self.tau_max
+        p[d.P_HEAD] = (*self.heading_gains, 0.0)  # enabled by the scenario's action mode
         return p
 
     # --------------------------------------------------------------------- variants

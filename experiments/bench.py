@@ -97,15 +97,16 @@ def _physics_cost_us(n_agents: int, repeats: int = 200) -> float:
     from auv_marl import dynamics
     from auv_marl.vehicles import bluerov2_heavy
 
-    p = np.ascontiguousarray(np.broadcast_to(bluerov2_heavy().params(), (n_agents, 102)))
+    p = np.ascontiguousarray(np.broadcast_to(bluerov2_heavy().params(), (n_agents, dynamics.N_PARAMS)))
     rng = np.random.default_rng(0)
     x = rng.normal(size=(n_agents, 12)) * 0.1
     tau = rng.normal(size=(n_agents, 6)) * 10
     zero6, zero3, out = np.zeros((n_agents, 6)), np.zeros((n_agents, 3)), np.empty((n_agents, 12))
-    dynamics.rk4_batch(x, tau, zero6, zero3, p, 0.02, 1, out)
+    zero2 = np.zeros((n_agents, 2))
+    dynamics.rk4_batch(x, tau, zero2, zero6, zero3, p, 0.02, 1, out)
     t0 = time.perf_counter()
     for _ in range(repeats):
-        dynamics.rk4_batch(x, tau, zero6, zero3, p, 0.02, 1, out)
+        dynamics.rk4_batch(x, tau, zero2, zero6, zero3, p, 0.02, 1, out)
     return (time.perf_counter() - t0) / repeats * 1e6
 
 

@@ -73,7 +73,7 @@ class NominalModel:
         self.dq = np.asarray(vehicle.quadratic_damping, dtype=float)
         self._x = np.zeros((1, 12))
         self._tau = np.zeros((1, 6))
-        self._z6, self._z3 = np.zeros((1, 6)), np.zeros((1, 3))
+        self._z6, self._z3, self._z2 = np.zeros((1, 6)), np.zeros((1, 3)), np.zeros((1, 2))
         self._out = np.zeros((1, 12))
         self._p = self.params[None, :].copy()
         self.W_minus_B = vehicle.weight - vehicle.buoyancy
@@ -116,7 +116,9 @@ class NominalModel:
         self._x[0] = x12
         self._tau[0] = tau6
         acc, lumped = np.empty((1, 3)), np.empty((1, 3))
-        dynamics.diagnostics_batch(self._x, self._tau, self._z6, self._z3, self._p, self._p, acc, lumped)
+        dynamics.diagnostics_batch(
+            self._x, self._tau, self._z2, self._z6, self._z3, self._p, self._p, acc, lumped
+        )
         return acc[0]
 
     def propagate(self, x12: np.ndarray, tau6: np.ndarray, dt: float, tau_d6=None) -> np.ndarray:
@@ -125,7 +127,7 @@ class NominalModel:
         self._x[0] = x12
         self._tau[0] = tau6
         td = self._z6 if tau_d6 is None else np.asarray(tau_d6, dtype=float)[None, :]
-        dynamics.rk4_batch(self._x, self._tau, td, self._z3, self._p, float(dt), 1, self._out)
+        dynamics.rk4_batch(self._x, self._tau, self._z2, td, self._z3, self._p, float(dt), 1, self._out)
         return self._out[0].copy()
 
     def tau6(self, command) -> np.ndarray:

@@ -61,6 +61,11 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
     from .rbfnn import RBFConfig
     from .triggers import DynamicETM, Periodic, PredictionErrorETM, StaticETM
 
+    if scenario.action_mode != "moment":
+        raise ValueError(
+            f"scenario.action_mode = {scenario.action_mode!r}: the scripted methods command the yaw moment "
+            "(action_mode = 'moment'); they do not yet send heading set-points"
+        )
     P = dict(params or {})
     model = NominalModel(scenario.vehicle)
     apf = APF(

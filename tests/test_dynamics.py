@@ -793,7 +793,7 @@ def test_diagnostics_batch_true_acceleration_and_lumped_term():
     pt = np.ascontiguousarray(np.broadcast_to(true.params(), (n, d.N_PARAMS)))
     pn = np.ascontiguousarray(np.broadcast_to(nom.params(), (n, d.N_PARAMS)))
     acc, lumped = np.empty((n, 3)), np.empty((n, 3))
-    d.diagnostics_batch(x, tau, tau_d, v_c, pt, pn, acc, lumped)
+    d.diagnostics_batch(x, tau, np.zeros((x.shape[0], 2)), tau_d, v_c, pt, pn, acc, lumped)
     xd_t = d.rhs(x, tau, pt, tau_d, v_c)
     xd_n = d.rhs(x, tau, pn)
     np.testing.assert_allclose(acc, d.ned_acceleration(x, xd_t), atol=1e-10)

@@ -101,8 +101,8 @@ def test_stabiliser_gains():
 )
 def test_params_layout(v):
     p = v.params()
-    assert PARAM_SIZE == d.N_PARAMS == 102 == sum(k for _, k in d.PARAM_LAYOUT)
-    assert p.shape == (102,) and p.dtype == np.float64
+    assert PARAM_SIZE == d.N_PARAMS == 105 == sum(k for _, k in d.PARAM_LAYOUT)
+    assert p.shape == (105,) and p.dtype == np.float64
     np.testing.assert_array_equal(p[d.P_M].reshape(6, 6), v.M)
     Minv = p[d.P_MINV].reshape(6, 6)
     np.testing.assert_allclose(Minv @ v.M, np.eye(6), atol=1e-12)
@@ -114,9 +114,10 @@ def test_params_layout(v):
     np.testing.assert_array_equal(p[d.P_RB], v.r_b)
     np.testing.assert_array_equal(p[d.P_STAB], v.stabiliser_gains)
     np.testing.assert_array_equal(p[d.P_TMAX], v.tau_max)
-    # the slices tile 0..102 exactly once
-    covered = np.zeros(102, int)
-    for s in (d.P_M, d.P_MINV, d.P_DL, d.P_DQ, d.P_RG, d.P_RB, d.P_STAB, d.P_TMAX):
+    np.testing.assert_array_equal(p[d.P_HEAD], (*v.heading_gains, 0.0))  # off unless a scenario asks
+    # the slices tile 0..N_PARAMS exactly once
+    covered = np.zeros(d.N_PARAMS, int)
+    for s in (d.P_M, d.P_MINV, d.P_DL, d.P_DQ, d.P_RG, d.P_RB, d.P_STAB, d.P_TMAX, d.P_HEAD):
         covered[s] += 1
     covered[d.P_W] += 1
     covered[d.P_B] += 1
