@@ -256,7 +256,7 @@ class BatchChannel:
     generators passed to :meth:`transmit`.
     """
 
-    def __init__(self, configs, n_agents: int) -> None:
+    def __init__(self, configs, n_agents: int, n_slots: int | None = None) -> None:
         configs = tuple(configs)
         if not configs:
             raise ValueError("configs: need at least one ChannelConfig")
@@ -267,12 +267,15 @@ class BatchChannel:
             values = {getattr(c, key) for c in configs}
             if len(values) != 1:
                 raise ValueError(f"configs: one {key} per batch, got {sorted(values)}")
-        self.configs = configs
+        self.configs = list(configs)
         self.batch = len(configs)
         self._edges = listening_graph(n_agents, configs[0].graph)
         self.n_agents = int(n_agents)
         self.n_edges = int(self._edges.shape[0])
-        self.n_slots = max(c.delay_steps + c.delay_jitter_steps for c in configs) + 1
+        need = max(c.delay_steps + c.delay_jitter_steps for c in configs) + 1
+        self.n_slots = need if n_slots is None else int(n_slots)
+        if self.n_slots < need:
+            raise ValueError(f"n_slots: {self.n_slots} cannot hold a delay of {need - 1} steps")
 
         self._lst = np.ascontiguousarray(self._edges[:, 0])
         self._snd = np.ascontiguousarray(self._edges[:, 1])
@@ -296,13 +299,15 @@ class BatchChannel:
         self._nb_table = self._nb_table.reshape(self.n_agents, width)
         self._nb_row_offset = np.arange(0, self.n_agents * width, max(width, 1))[:, None]
 
-        self._delay = np.array([1 + c.delay_steps for c in configs], dtype=np.int64)
-        self._jitter = np.array([c.delay_jitter_steps for c in configs], dtype=np.int64)
-        self._loss = np.array([c.loss_prob for c in configs])
-        self._range2 = np.array([c.max_range**2 for c in configs])
-        self._ranged = bool(np.isfinite(self._range2).any())
-        self._n_draws = np.array([int(c.loss_prob > 0.0) + int(c.delay_jitter_steps > 0) for c in configs])
-        self._random = bool(self._n_draws.any())
+        b = self.batch
+        self._delay = np.zeros(b, dtype=np.int64)
+        self._jitter = np.zeros(b, dtype=np.int64)
+        self._loss = np.zeros(b)
+        self._range2 = np.zeros(b)
+        self._n_draws = np.zeros(b, dtype=np.int64)
+        self.configs = list(configs)
+        for i, c in enumerate(configs):
+            self.configure(i, c)
 
         b, e = self.batch, self.n_edges
         self._last = np.zeros((b, e, PACKET_SIZE), dtype=np.float64)
@@ -311,6 +316,30 @@ class BatchChannel:
         self._pmask = np.zeros((self.n_slots, b, e), dtype=bool)
         # Arrival tick held by each slot, -1 when the slot is empty.
         self._slot_step = np.full(self.n_slots, -1, dtype=np.int64)
+
+    def configure(self, b: int, config: ChannelConfig) -> None:
+        """Make ``config`` episode b's channel (same graph and packet content as the batch; its
+        delay must fit the ring buffer). Takes effect for the packets sent from now on."""
+        if (
+            config.graph != self.configs[0].graph
+            or config.packet_acceleration != self.configs[0].packet_acceleration
+        ):
+            raise ValueError(
+                f"episode {b}: the channel's graph and packet_acceleration are shared by the batch"
+            )
+        if config.delay_steps + config.delay_jitter_steps >= self.n_slots:
+            raise ValueError(
+                f"episode {b}: a delay of {config.delay_steps + config.delay_jitter_steps} steps does not "
+                f"fit the batch's {self.n_slots} slots"
+            )
+        self.configs[b] = config
+        self._delay[b] = 1 + config.delay_steps
+        self._jitter[b] = config.delay_jitter_steps
+        self._loss[b] = config.loss_prob
+        self._range2[b] = config.max_range**2
+        self._n_draws[b] = int(config.loss_prob > 0.0) + int(config.delay_jitter_steps > 0)
+        self._ranged = bool(np.isfinite(self._range2).any())
+        self._random = bool(self._n_draws.any())
 
     # ----------------------------------------------------------------- views
     @property

@@ -114,7 +114,12 @@ class EpisodeStreams(NamedTuple):
 class FormationCore:
     """``B`` episodes of a scenario family, stepped together. See the module docstring."""
 
-    def __init__(self, scenarios: Scenario | str | Sequence[Scenario | str], max_cycles: int | None = None):
+    def __init__(
+        self,
+        scenarios: Scenario | str | Sequence[Scenario | str],
+        max_cycles: int | None = None,
+        distribution=None,
+    ):
         if isinstance(scenarios, (Scenario, str)):
             scenarios = [scenarios]
         scenarios = [load_scenario(s) if isinstance(s, str) else s for s in scenarios]
@@ -126,56 +131,34 @@ class FormationCore:
                     f"scenarios[{i}]: expected a Scenario or a preset name, got {type(s).__name__}"
                 )
         first = scenarios[0]
-        for i, s in enumerate(scenarios[1:], 1):
-            for name in _SHARED:
-                if getattr(s, name) != getattr(first, name):
-                    raise ScenarioError(f"scenarios[{i}].{name}: every episode of a batch shares it")
-            if s.n_agents != first.n_agents:
-                raise ScenarioError(f"scenarios[{i}]: {s.n_agents} agents, the batch has {first.n_agents}")
-            if s.formation.rotate_with_leader != first.formation.rotate_with_leader:
-                raise ScenarioError(f"scenarios[{i}].formation.rotate_with_leader: shared by the batch")
-            if s.force.components != first.force.components:
-                raise ScenarioError(f"scenarios[{i}].force.components: shared by the batch")
-        self.scenarios = tuple(scenarios)
         self.scenario = first
+        for i, s in enumerate(scenarios[1:], 1):
+            self._check_structure(s, f"scenarios[{i}]")
         B, n = len(scenarios), first.n_agents
         self.batch, self.n = B, n
-        self.max_cycles = np.array(
-            [int(max_cycles) if max_cycles is not None else s.steps for s in scenarios]
-        )
-
-        stack = np.ascontiguousarray
-        self.p_true = stack(
-            np.stack([np.broadcast_to(s.plant.params(), (n, dynamics.N_PARAMS)) for s in scenarios])
-        )
-        self.p_nom = stack(
-            np.stack([np.broadcast_to(s.vehicle.params(), (n, dynamics.N_PARAMS)) for s in scenarios])
-        )
+        self._fixed_cycles = None if max_cycles is None else int(max_cycles)
+        self.distribution = distribution
         self.heading_mode = first.action_mode == "heading"
-        if self.heading_mode:  # the autopilot is part of the vehicle: the plant's and the model's
-            for p in (self.p_true, self.p_nom):
-                p[..., dynamics.O_HEAD + 2] = 1.0
-        self.tau_max = np.stack(
-            [np.broadcast_to(np.asarray(s.plant.tau_max), (n, 6)) for s in scenarios]
-        ).copy()
-        self.cmd_scale = self.tau_max[..., [0, 1, 2, 5]]
-        self.radius = np.array([s.plant.radius for s in scenarios])
-        self.obstacle_sets = tuple(s.obstacle_set() for s in scenarios)
-        self.obstacles = padded_obstacles(self.obstacle_sets)
-        self.offsets_body = np.stack(
-            [
-                np.vstack([np.zeros((1, 3)), np.asarray(s.formation.offsets, float).reshape(-1, 3)])
-                for s in scenarios
-            ]
-        )
+        # per-episode parameters, written by set_episode
+        self.scenarios = list(scenarios)
+        self.max_cycles = np.zeros(B, dtype=np.int64)
+        self.p_true = np.zeros((B, n, dynamics.N_PARAMS))
+        self.p_nom = np.zeros((B, n, dynamics.N_PARAMS))
+        self.tau_max = np.zeros((B, n, 6))
+        self.cmd_scale = np.zeros((B, n, 4))
+        self.radius = np.zeros(B)
+        self.offsets_body = np.zeros((B, n, 3))
         self.x0 = np.zeros((B, n, 12))
+        self.noise_std = np.zeros((B, 12))
+        self._noisy = [False] * B
+        sets = [s.obstacle_set() for s in scenarios]
+        capacity = max([len(o) for o in sets] + [0 if distribution is None else distribution.max_obstacles])
+        self.obstacle_sets = list(sets)
+        self.obstacles = padded_obstacles(sets, size=capacity)
+        slots = None if distribution is None else distribution.delay_steps[1] + 1
+        self.channel = BatchChannel([s.channel for s in scenarios], n, n_slots=slots)
         for b, s in enumerate(scenarios):
-            self.x0[b, :, :3] = np.asarray(s.initial.positions, dtype=float)
-            if s.initial.headings:
-                self.x0[b, :, 5] = s.initial.headings
-        self.noise_std = np.stack([s.noise.std for s in scenarios])
-        self._noisy = [s.noise.active for s in scenarios]
-        self.channel = BatchChannel([s.channel for s in scenarios], n)
+            self.set_episode(b, s, _obstacles=sets[b])
 
         o = first.observation
         longest = float(self.max_cycles.max()) * first.dt
@@ -190,6 +173,47 @@ class FormationCore:
         self.tick = 0  # global step counter (the channel's clock)
         self.obs = np.zeros((B, n, self.layout.size), dtype=np.float32)
         self._allocate()
+
+    def _check_structure(self, s: Scenario, where: str) -> None:
+        first = self.scenario
+        for name in _SHARED:
+            if getattr(s, name) != getattr(first, name):
+                raise ScenarioError(f"{where}.{name}: every episode of a batch shares it")
+        if s.n_agents != first.n_agents:
+            raise ScenarioError(f"{where}: {s.n_agents} agents, the batch has {first.n_agents}")
+        if s.formation.rotate_with_leader != first.formation.rotate_with_leader:
+            raise ScenarioError(f"{where}.formation.rotate_with_leader: shared by the batch")
+        if s.force.components != first.force.components:
+            raise ScenarioError(f"{where}.force.components: shared by the batch")
+
+    def set_episode(self, b: int, scenario: Scenario, _obstacles=None) -> None:
+        """Make ``scenario`` episode b's from its next reset on: its plant and nominal model,
+        start layout, formation, obstacles, channel, disturbances and noise (the structure the
+        batch shares must match; obstacles must fit the batch's capacity, delays its channel's
+        slots). The scenario distribution's draws come in through here."""
+        self._check_structure(scenario, f"episode {b}")
+        s = scenario
+        self.scenarios[b] = s
+        self.max_cycles[b] = self._fixed_cycles if self._fixed_cycles is not None else s.steps
+        self.p_true[b] = s.plant.params()
+        self.p_nom[b] = s.vehicle.params()
+        if self.heading_mode:  # the autopilot is part of the vehicle: the plant's and the model's
+            self.p_true[b, :, dynamics.O_HEAD + 2] = 1.0
+            self.p_nom[b, :, dynamics.O_HEAD + 2] = 1.0
+        self.tau_max[b] = np.asarray(s.plant.tau_max)
+        self.cmd_scale[b] = self.tau_max[b][:, [0, 1, 2, 5]]
+        self.radius[b] = s.plant.radius
+        self.offsets_body[b, 1:] = np.asarray(s.formation.offsets, float).reshape(-1, 3)
+        self.x0[b] = 0.0
+        self.x0[b, :, :3] = np.asarray(s.initial.positions, dtype=float)
+        if s.initial.headings:
+            self.x0[b, :, 5] = s.initial.headings
+        self.noise_std[b] = s.noise.std
+        self._noisy[b] = s.noise.active
+        obstacles = s.obstacle_set() if _obstacles is None else _obstacles
+        self.obstacle_sets[b] = obstacles
+        self.obstacles.write(b, obstacles)
+        self.channel.configure(b, s.channel)
 
     def _allocate(self) -> None:
         B, n, K = self.batch, self.n, self.scenario.force.components
@@ -216,6 +240,16 @@ class FormationCore:
         self.known_r = np.zeros((B, n))
         self._no_heading = np.zeros((B, n, 2))
 
+    @classmethod
+    def from_distribution(cls, distribution, batch: int, max_cycles: int | None = None) -> FormationCore:
+        """``batch`` episodes of a :class:`~auv_marl.distributions.ScenarioDistribution` (or its
+        registered name): every reset draws the episode's scenario anew from its ``scenario``
+        stream, so the seed of a reset fixes its draw."""
+        from .distributions import load_distribution
+
+        dist = load_distribution(distribution) if isinstance(distribution, str) else distribution
+        return cls([dist.template()] * int(batch), max_cycles=max_cycles, distribution=dist)
+
     # ------------------------------------------------------------------ reset
     def reset(self, seeds=None, episodes=None) -> StepResult:
         """Start ``episodes`` (indices; default: all) anew. ``seeds`` (one per reset episode, or
@@ -233,6 +267,8 @@ class FormationCore:
                 if s is not None:
                     self.streams[b] = EpisodeStreams.spawn(s)
         for b in idx.tolist():
+            if self.distribution is not None:
+                self.set_episode(b, self.distribution.sample(self.streams[b].scenario))
             sc, rng = self.scenarios[b], self.streams[b].disturbance
             self.current_state[b] = sc.current.reset(rng)
             self.v_current[b] = sc.current.velocity_of(self.current_state[b])

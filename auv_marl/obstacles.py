@@ -316,6 +316,21 @@ class PaddedObstacles:
     def size(self) -> int:
         return self.kind.shape[1]
 
+    def write(self, b: int, obstacles: ObstacleSet) -> None:
+        """Make ``obstacles`` episode b's (at most :attr:`size` of them; the rest is padding)."""
+        m = len(obstacles)
+        if m > self.size:
+            raise ValueError(f"episode {b}: {m} obstacles, the batch holds at most {self.size}")
+        self.kind[b], self.center[b], self.radius[b], self.mask[b] = 0, 0.0, 1.0, False
+        self.center_t[b], self.weight_t[b] = 0.0, 1.0
+        self.kind[b, :m], self.center[b, :m], self.radius[b, :m], self.mask[b, :m] = (
+            obstacles.kind,
+            obstacles.center,
+            obstacles.radius,
+            True,
+        )
+        self.center_t[b, 0, :, :m], self.weight_t[b, 0, :, :m] = obstacles._center_t, obstacles._weight_t
+
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """(B, N, size) distance from each episode's points (B, N, 3) to its obstacle surfaces,
         negative inside, +inf for padding; the same arithmetic as :func:`signed_distance`."""
@@ -327,20 +342,21 @@ class PaddedObstacles:
         return sd
 
 
-def padded_obstacles(sets: Sequence[ObstacleSet]) -> PaddedObstacles:
-    """Stack the obstacle sets of a batch's episodes, padded to the largest with a mask."""
-    B, size = len(sets), max((len(s) for s in sets), default=0)
+def padded_obstacles(sets: Sequence[ObstacleSet], size: int | None = None) -> PaddedObstacles:
+    """Stack the obstacle sets of a batch's episodes, padded with a mask to ``size`` (default: the
+    largest set)."""
+    B = len(sets)
+    size = max((len(s) for s in sets), default=0) if size is None else int(size)
     kind = np.zeros((B, size), np.int8)
     center = np.zeros((B, size, 3))
     radius = np.ones((B, size))
     mask = np.zeros((B, size), bool)
     center_t = np.zeros((B, 1, 3, size))
     weight_t = np.ones((B, 1, 3, size))
+    out = PaddedObstacles(kind, center, radius, mask, center_t, weight_t)
     for b, s in enumerate(sets):
-        m = len(s)
-        kind[b, :m], center[b, :m], radius[b, :m], mask[b, :m] = s.kind, s.center, s.radius, True
-        center_t[b, 0, :, :m], weight_t[b, 0, :, :m] = s._center_t, s._weight_t
-    return PaddedObstacles(kind, center, radius, mask, center_t, weight_t)
+        out.write(b, s)
+    return out
 
 
 def random_field(

@@ -46,9 +46,11 @@ __all__ = ["FormationVecEnv"]
 
 
 class FormationVecEnv(VecEnv):
-    """SB3 ``VecEnv`` over ``n_episodes`` episodes of ``scenario`` (or over the given list of
-    ``scenarios``, one per episode, e.g. draws of a scenario distribution). See the module
-    docstring for the conventions."""
+    """SB3 ``VecEnv`` over ``n_episodes`` episodes of ``scenario``, or over the given list of
+    ``scenarios`` (one per episode), or over ``n_episodes`` episodes of a scenario
+    ``distribution`` (a :class:`~auv_marl.distributions.ScenarioDistribution` or a registered name
+    such as ``"train"``: every episode, auto-resets included, draws its scenario anew). See the
+    module docstring for the conventions."""
 
     def __init__(
         self,
@@ -57,13 +59,19 @@ class FormationVecEnv(VecEnv):
         max_cycles: int | None = None,
         seed: int | None = None,
         scenarios: Sequence[Scenario | str] | None = None,
+        distribution=None,
     ):
-        if scenarios is None:
+        if distribution is not None:
+            if isinstance(n_episodes, bool) or int(n_episodes) != n_episodes or n_episodes < 1:
+                raise ValueError(f"n_episodes: must be a positive integer, got {n_episodes!r}")
+            self.core = FormationCore.from_distribution(distribution, int(n_episodes), max_cycles=max_cycles)
+        elif scenarios is None:
             if isinstance(n_episodes, bool) or int(n_episodes) != n_episodes or n_episodes < 1:
                 raise ValueError(f"n_episodes: must be a positive integer, got {n_episodes!r}")
             sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-            scenarios = [sc] * int(n_episodes)
-        self.core = FormationCore(scenarios, max_cycles=max_cycles)
+            self.core = FormationCore([sc] * int(n_episodes), max_cycles=max_cycles)
+        else:
+            self.core = FormationCore(scenarios, max_cycles=max_cycles)
         self.n_episodes, self.n_agents = self.core.batch, self.core.n
         layout = self.core.layout
         self.layout = layout

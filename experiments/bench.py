@@ -1,4 +1,4 @@
-"""Benchmarks (``python -m auv_marl.experiments.bench {env,mpc,all}``; later ``auv-marl bench``).
+"""Benchmarks (``auv-marl bench {env,mpc,vec,all}``).
 
 ``env``: env steps/s of ``paper_wc1`` with random actions (sampled before the timed loop), the
 per-step cost for 5, 50 and 500 agents (whole env step and the physics call alone), and, on the
@@ -22,7 +22,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
-__all__ = ["bench_env", "scaled_scenario", "load_peer", "PeerMissing", "PEER_MODULES", "main"]
+__all__ = ["bench_env", "bench_vec", "scaled_scenario", "load_peer", "PeerMissing", "PEER_MODULES", "main"]
 
 #: The peer env's module, newest name first (mpe2 1.2 renamed ``simple_spread_v3`` to ``_v4``).
 PEER_MODULES = ("mpe2.simple_spread_v4", "mpe2.simple_spread_v3")
@@ -248,11 +248,122 @@ def _print_env(r: dict) -> None:
         )
 
 
+def _vec_rate(scenario: str, batch: int, seconds: float) -> float:
+    """Agent-steps/s of FormationVecEnv with ``batch`` episodes (random actions drawn up front)."""
+    from auv_marl.vector import FormationVecEnv
+
+    venv = FormationVecEnv(scenario, n_episodes=batch, seed=0)
+    venv.reset()
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (8, venv.num_envs, 5)).astype(np.float32)
+    venv.step(acts[0])
+    steps, t0 = 0, time.perf_counter()
+    while True:
+        venv.step(acts[steps % 8])
+        steps += 1
+        elapsed = time.perf_counter() - t0
+        if elapsed > seconds and steps >= 3:
+            return steps * venv.num_envs / elapsed
+
+
+def _loop_rate(scenario: str, batch: int, seconds: float) -> float:
+    """Agent-steps/s of ``batch`` FormationEnvs stepped one after the other (the peer in the run)."""
+    from auv_marl import parallel_env
+
+    envs = [parallel_env(scenario) for _ in range(batch)]
+    for b, e in enumerate(envs):
+        e.reset(seed=b)
+    n = envs[0].n
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (8, n, 5)).astype(np.float32)
+    names = envs[0].possible_agents
+    steps, t0 = 0, time.perf_counter()
+    while True:
+        a = {name: acts[steps % 8, i] for i, name in enumerate(names)}
+        for e in envs:
+            if not e.agents:
+                e.reset()
+            e.step(a)
+        steps += 1
+        elapsed = time.perf_counter() - t0
+        if elapsed > seconds and steps >= 2:
+            return steps * batch * n / elapsed
+
+
+def _ppo_env_share(batch: int, timesteps: int) -> dict:
+    """A short SB3 PPO run over the vector env: wall time, and the share of it spent in the env's
+    ``step_wait`` (timed by a wrapper in the same run)."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    from auv_marl.vector import FormationVecEnv
+
+    torch.set_num_threads(1)
+
+    class Timed(VecEnvWrapper):
+        seconds = 0.0
+
+        def reset(self):
+            return self.venv.reset()
+
+        def step_wait(self):
+            t0 = time.perf_counter()
+            out = self.venv.step_wait()
+            Timed.seconds += time.perf_counter() - t0
+            return out
+
+    venv = Timed(FormationVecEnv("paper_wc1", n_episodes=batch, seed=0))
+    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=1024, n_epochs=2, seed=0, device="cpu", verbose=0)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=timesteps)
+    wall = time.perf_counter() - t0
+    return {
+        "batch": batch,
+        "timesteps": int(model.num_timesteps),
+        "wall_s": wall,
+        "env_s": Timed.seconds,
+        "env_share": Timed.seconds / wall,
+        "agent_steps_per_s": model.num_timesteps / wall,
+    }
+
+
+def bench_vec(quick: bool = False) -> dict:
+    """Agent-steps/s of the vector env at B = 1, 16, 256, 1024 on paper_wc1 and cluttered beside
+    the same number of FormationEnvs stepped in a loop (same run), and a short PPO run's env share."""
+    seconds = 0.5 if quick else 2.0
+    out: dict = {"agent_steps_per_s": {}}
+    for scenario in ("paper_wc1", "cluttered"):
+        rows = {}
+        for batch in (1, 16, 256, 1024):
+            vec = _vec_rate(scenario, batch, seconds)
+            loop = _loop_rate(scenario, batch, seconds)
+            rows[batch] = {"vec": vec, "loop": loop, "ratio": vec / loop, "us_per_agent_step": 1e6 / vec}
+        out["agent_steps_per_s"][scenario] = rows
+    out["ppo"] = _ppo_env_share(64, 64 * 5 * 64 * (1 if quick else 3))
+    return out
+
+
+def _print_vec(r: dict) -> None:
+    print("vector env (SB3 FormationVecEnv) vs the same number of FormationEnvs in a loop, agent-steps/s:")
+    print(f"{'scenario':<11}{'B':>6}{'vec':>12}{'loop':>12}{'vec/loop':>10}{'us/agent-step':>15}")
+    for scenario, rows in r["agent_steps_per_s"].items():
+        for b, v in rows.items():
+            print(
+                f"{scenario:<11}{b:>6}{v['vec']:>12.0f}{v['loop']:>12.0f}{v['ratio']:>10.1f}{v['us_per_agent_step']:>15.2f}"
+            )
+    p = r["ppo"]
+    print(
+        f"PPO (B = {p['batch']}, {p['timesteps']} agent-steps): {p['agent_steps_per_s']:.0f} agent-steps/s, "
+        f"env share of wall time {p['env_share']:.0%}"
+    )
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m auv_marl.experiments.bench", description=__doc__.splitlines()[0]
     )
-    ap.add_argument("which", choices=["env", "mpc", "all"], help="which benchmark")
+    ap.add_argument("which", choices=["env", "mpc", "vec", "all"], help="which benchmark")
     ap.add_argument("--quick", action="store_true", help="fewer steps")
     ap.add_argument("--json", action="store_true", help="print JSON")
     ap.add_argument("--no-peer", action="store_true", help="run the env benchmark without its mpe2 peer")
@@ -266,6 +377,8 @@ def main(argv=None) -> int:
             return 2
     if args.which in ("mpc", "all"):
         results["mpc"] = bench_mpc(args.quick)
+    if args.which in ("vec", "all"):
+        results["vec"] = bench_vec(args.quick)
     if args.json:
         print(json.dumps(results, indent=1))
         return 0
@@ -273,6 +386,8 @@ def main(argv=None) -> int:
         _print_env(results["env"])
     if "mpc" in results:
         _print_mpc(results["mpc"])
+    if "vec" in results:
+        _print_vec(results["vec"])
     return 0
 
 

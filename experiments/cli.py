@@ -57,16 +57,20 @@ def main():
 @main.command("list")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def list_cmd(as_json):
-    """List the scenarios and methods, one line each."""
+    """List the scenarios, scenario distributions and methods, one line each."""
+    from auv_marl.distributions import list_distributions
     from auv_marl.policies.registry import list_methods
     from auv_marl.scenarios import list_scenarios
 
-    scen, meth = list_scenarios(), list_methods()
+    scen, dist, meth = list_scenarios(), list_distributions(), list_methods()
     if as_json:
-        click.echo(json.dumps({"scenarios": scen, "methods": meth}, indent=1))
+        click.echo(json.dumps({"scenarios": scen, "distributions": dist, "methods": meth}, indent=1))
         return
     click.echo("scenarios:")
     for k, v in scen.items():
+        click.echo(f"  {k:<12} {v}")
+    click.echo("scenario distributions (training and tuning draws):")
+    for k, v in dist.items():
         click.echo(f"  {k:<12} {v}")
     click.echo("methods:")
     for k, v in meth.items():
@@ -320,7 +324,7 @@ def render(scenario, method, seed, out, every, steps):
 
 
 @main.command()
-@click.argument("which", type=click.Choice(["env", "mpc", "all"]))
+@click.argument("which", type=click.Choice(["env", "mpc", "vec", "all"]))
 @click.option("--quick", is_flag=True, help="Fewer steps.")
 @click.option("--json", "as_json", is_flag=True)
 @click.option(

@@ -111,7 +111,7 @@ def test_list_text_and_json():
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert {"paper_wc1", "paper_wc2", "obstacles", "cluttered", "tuning"} <= set(d["scenarios"])
-    assert set(d["methods"]) == set(METHODS)
+    assert set(d["methods"]) == set(METHODS) and set(d["distributions"]) == {"train"}
     assert {"etm_mpc", "rbfnn", "detm", "backstepping", "mpc", "pd"} <= set(d["methods"])
     assert all(isinstance(v, str) and v for v in [*d["scenarios"].values(), *d["methods"].values()])
 
@@ -123,7 +123,7 @@ def test_every_subcommand_has_help(sub):
     assert "Usage" in r.stdout and "--help" in r.stdout
     expected = {
         "": SUBCOMMANDS,
-        "bench": ("--quick", "env", "mpc", "all"),
+        "bench": ("--quick", "env", "mpc", "vec", "all"),
         "tune": ("--budget", "--method", "--jobs"),
         "compare": ("--seeds", "--duration", "--jobs"),
         "render": ("--every", ".gif"),
