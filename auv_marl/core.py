@@ -357,19 +357,10 @@ class FormationCore:
         v_c = np.repeat(self.v_current[:, None], n, axis=1)
         acc_ned, lumped = np.empty((B, n, 3)), np.empty((B, n, 3))
 
-        def flat(a):
-            return a.reshape(B * n, *a.shape[2:])
-
+        # the kernels run over the B * N vehicles as rows: the inputs held over the step, as views
+        inputs = [a.reshape(B * n, -1) for a in (self.x, self.held, hs, tau_d, v_c, self.p_true)]
         dynamics.diagnostics_batch(
-            flat(self.x),
-            flat(self.held),
-            flat(hs),
-            flat(tau_d),
-            flat(v_c),
-            flat(self.p_true),
-            flat(self.p_nom),
-            flat(acc_ned),
-            flat(lumped),
+            *inputs, self.p_nom.reshape(B * n, -1), acc_ned.reshape(B * n, 3), lumped.reshape(B * n, 3)
         )
 
         sent = np.zeros((B, n), np.int64)
@@ -386,17 +377,7 @@ class FormationCore:
             sent[trig] = 1
 
         x_new = np.empty_like(self.x)
-        dynamics.rk4_batch(
-            flat(self.x),
-            flat(self.held),
-            flat(hs),
-            flat(tau_d),
-            flat(v_c),
-            flat(self.p_true),
-            sc.dt / sc.substeps,
-            sc.substeps,
-            flat(x_new),
-        )
+        dynamics.rk4_batch(*inputs, sc.dt / sc.substeps, sc.substeps, x_new.reshape(B * n, 12))
         self.x = x_new
         self.k += 1
         self.t = self.k * sc.dt

@@ -35,6 +35,15 @@ def module_name(path: Path) -> str:
     return ".".join(parts)
 
 
+def from_module(node: ast.ImportFrom, package: str) -> str:
+    """The full dotted module of ``from ... import``, relative levels resolved against ``package``."""
+    if not node.level:
+        return node.module or ""
+    base = package.split(".")
+    base = base[: len(base) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
 def imported_modules(path: Path, name: str | None = None) -> set[str]:
     """Every module ``path`` (whose dotted name is ``name``, by default :func:`module_name`)
     imports, relative imports resolved to full dotted names (``from m import x`` yields ``m`` and
@@ -47,12 +56,7 @@ def imported_modules(path: Path, name: str | None = None) -> set[str]:
         if isinstance(node, ast.Import):
             names |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom):
-            if node.level:
-                base = package.split(".")
-                base = base[: len(base) - (node.level - 1)]
-                mod = ".".join(base + ([node.module] if node.module else []))
-            else:
-                mod = node.module or ""
+            mod = from_module(node, package)
             names.add(mod)
             names |= {f"{mod}.{a.name}" for a in node.names}
     return names
@@ -166,12 +170,7 @@ def private_uses(path: Path, name: str | None = None) -> list[str]:
                     root = a.name.split(".")[0]
                     modules[root] = root
         elif isinstance(node, ast.ImportFrom):
-            if node.level:
-                base = package.split(".")
-                base = base[: len(base) - (node.level - 1)]
-                mod = ".".join(base + ([node.module] if node.module else []))
-            else:
-                mod = node.module or ""
+            mod = from_module(node, package)
             for a in node.names:
                 if private(a.name):
                     hits.append(f"from {mod} import {a.name}")
