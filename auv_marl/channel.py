@@ -525,14 +525,11 @@ class BatchChannel:
             order = _k_nearest_columns(dist, k)
         m = order.shape[1]
         flat = order.reshape(b, n, m) + self._nb_row_offset
-        valid = (
-            np.take_along_axis(dist.reshape(b, n * g), flat.reshape(b, -1), axis=1).reshape(b, n, m) < np.inf
-        )
+        bi = np.arange(b)[:, None, None]
+        valid = dist.reshape(b, n * g)[bi, flat] < np.inf  # False for inf and NaN
         e = self._nb_table.ravel()[flat]
         senders = np.where(valid, self._snd[e], -1)
-        packets = np.take_along_axis(self._last, e.reshape(b, -1)[..., None], axis=1).reshape(
-            b, n, m, PACKET_SIZE
-        )
+        packets = self._last[bi, e]
         packets[~valid] = 0.0
         if k > g:  # fewer candidate senders than k: pad
             pad = k - g

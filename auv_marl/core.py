@@ -169,6 +169,7 @@ class FormationCore:
         self.layout = ObsLayout(o.preview_points, o.neighbours, o.obstacles, n, action_mode=first.action_mode)
         self.ref_times = o.preview_dt * np.arange(0, o.preview_points + 1)  # now + the preview
         self.agent_ids = np.arange(n)
+        self._episode_index, self._agent_index = np.arange(B), np.arange(n)
         self.streams = [EpisodeStreams.spawn(None) for _ in range(B)]
         self.tick = 0  # global step counter (the channel's clock)
         self.obs = np.zeros((B, n, self.layout.size), dtype=np.float32)
@@ -467,11 +468,12 @@ class FormationCore:
         if K:
             senders, nb_pkt, nb_valid = self.channel.neighbour_table(K, meas[..., :3])
             s = np.where(nb_valid, senders, 0)
+            bi = self._episode_index[:, None, None]
             if rotate:  # each listener rotates the offsets by the heading it knows
                 table = self.offsets_ned(psi_known[..., None])  # (B, N listener, N agent, 3)
-                nb_off = np.take_along_axis(table, s[..., None], axis=2)
+                nb_off = table[bi, self._agent_index[None, :, None], s]
             else:
-                nb_off = np.take_along_axis(offsets[:, None], s[..., None], axis=2)
+                nb_off = offsets[bi, s]
         else:
             s = np.zeros((B, n, 0), np.int64)
             nb_pkt, nb_valid, nb_off = (
@@ -484,15 +486,12 @@ class FormationCore:
         ob_idx, ob_valid, ob_dist = nearest_from_distances(sd_meas, Ko, sc.observation.sensor_range)
         ob = self.obstacles
         if ob.size:
-
-            def gather(a):  # (B, size) -> the slots' values (B, N, Ko)
-                return np.take_along_axis(a[:, None], ob_idx.reshape(B, 1, -1), axis=2).reshape(ob_idx.shape)
-
-            kind = gather(ob.kind)
-            center = np.stack([gather(ob.center[..., i]) for i in range(3)], axis=-1)
+            bi = self._episode_index[:, None, None]
+            kind = ob.kind[bi, ob_idx]  # the slots' values (B, N, Ko)
+            center = ob.center[bi, ob_idx]
             rel = center - meas[..., None, :3]
             rel[..., 2] = np.where(kind == 1, 0.0, rel[..., 2])
-            radius = gather(ob.radius)
+            radius = ob.radius[bi, ob_idx]
         else:
             kind = np.zeros((B, n, Ko))
             rel = np.zeros((B, n, Ko, 3))
