@@ -429,11 +429,11 @@ class BatchChannel:
         arrival = tick + self._delay[:, None] + (0 if extra is None else extra)  # (B, E) or (B, 1)
         arrival = np.broadcast_to(arrival, keep.shape)
         # every slot a sending episode may use is marked with its arrival tick, jitter range
-        # included, so a skipped deliver() is caught whatever the draws were
+        # included, so a skipped deliver() is caught whatever the draws were (the whole window the
+        # sending episodes may use: its ticks map to distinct slots)
         sending = keep.any(axis=1)
         lo = tick + self._delay[sending]
-        hi = lo + self._jitter[sending]
-        ticks = np.unique(np.concatenate([np.arange(a, z + 1) for a, z in zip(lo.tolist(), hi.tolist())]))
+        ticks = np.arange(lo.min(), (lo + self._jitter[sending]).max() + 1)
         slots = ticks % self.n_slots
         held = self._slot_step[slots]
         stale = (held >= 0) & (held != ticks)

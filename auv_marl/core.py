@@ -39,7 +39,7 @@ import numpy as np
 from . import dynamics
 from .channel import PKT_PSI, PKT_R, BatchChannel, make_packets
 from .layout import TIME_BOUND, ObsInputs, ObsLayout, build_observation
-from .obstacles import nearest_from_distances, padded_obstacles, vehicle_separation
+from .obstacles import nearest_from_distances, padded_obstacles
 from .reward import formation_errors, reward_terms
 from .scenarios import Scenario, ScenarioError, load_scenario
 
@@ -579,7 +579,9 @@ class FormationCore:
 
         if self.n >= 64:
             return np.stack([min_separation(pos[b], self.radius[b]) for b in range(self.batch)])
-        gap = vehicle_separation(pos, 0.0) - 2.0 * self.radius[:, None, None]
+        d = pos[..., :, None, :] - pos[..., None, :, :]  # vehicle_separation's arithmetic, inline
+        gap = np.sqrt(np.add.reduce(d * d, axis=-1)) - 2.0 * self.radius[:, None, None]
+        gap[:, self._agent_index, self._agent_index] = np.inf
         return gap.min(axis=-1, initial=np.inf)
 
     def offsets_ned(self, psi) -> np.ndarray:

@@ -168,6 +168,7 @@ class ObsLayout:
             hi.append(np.full(size, h, dtype=np.float32))
             start += size
         object.__setattr__(self, "_slices", slices)
+        object.__setattr__(self, "slices", {name: sl for name, (sl, _) in slices.items()})
         object.__setattr__(self, "size", start)
         object.__setattr__(self, "low", np.concatenate(lo))
         object.__setattr__(self, "high", np.concatenate(hi))
@@ -294,7 +295,7 @@ def build_observation(layout: ObsLayout, x: ObsInputs, out: np.ndarray | None = 
     B, n = x.meas.shape[:2]
     if out is None:
         out = np.zeros((B, n, layout.size), dtype=np.float32)
-    L = {name: layout.slice(name) for name in layout.names}
+    L = layout.slices
     t = np.asarray(x.t, dtype=float)[:, None]  # (B, 1)
     meas, pkt, has = x.meas, x.lead_packet, x.lead_valid
     out[..., L["pos"]] = meas[..., :3]
