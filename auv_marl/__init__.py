@@ -32,9 +32,12 @@ __all__ = [
 ]
 
 
-def parallel_env(scenario="paper_wc1", render_mode=None, max_cycles=None) -> FormationEnv:
-    """The PettingZoo parallel environment (the native form)."""
-    return FormationEnv(scenario, render_mode=render_mode, max_cycles=max_cycles)
+def parallel_env(
+    scenario="paper_wc1", render_mode=None, max_cycles=None, dead_actions="raise"
+) -> FormationEnv:
+    """The PettingZoo parallel environment (the native form). ``dead_actions``: what an action for
+    an agent no longer live gets, "raise" (default) or "ignore"."""
+    return FormationEnv(scenario, render_mode=render_mode, max_cycles=max_cycles, dead_actions=dead_actions)
 
 
 def raw_env(scenario="paper_wc1", render_mode=None, max_cycles=None):

@@ -45,7 +45,12 @@ from .layout import POSITION_BOUND, TIME_BOUND
 from .reward import REWARD_TERMS
 from .scenarios import Scenario, load_scenario
 
-__all__ = ["FormationEnv", "INFO_KEYS"]
+__all__ = ["FormationEnv", "INFO_KEYS", "DEAD_ACTIONS"]
+
+#: What ``step`` does with an action for an agent that is no longer live: "raise" (the default, a
+#: clear error) or "ignore" (drop it: TorchRL's PettingZoo wrapper sends an action for every agent
+#: of a group, PettingZoo's converters drop them). Documented in the README.
+DEAD_ACTIONS = ("raise", "ignore")
 
 #: The keys of every agent's info dict, at reset and at every step.
 INFO_KEYS = (
@@ -84,7 +89,11 @@ class FormationEnv(ParallelEnv):
         scenario: Scenario | str = "paper_wc1",
         render_mode: str | None = None,
         max_cycles: int | None = None,
+        dead_actions: str = "raise",
     ):
+        if dead_actions not in DEAD_ACTIONS:
+            raise ValueError(f"dead_actions: {dead_actions!r} is not one of {DEAD_ACTIONS}")
+        self.dead_actions = dead_actions
         if isinstance(scenario, str):
             scenario = load_scenario(scenario)
         if not isinstance(scenario, Scenario):
@@ -168,7 +177,12 @@ class FormationEnv(ParallelEnv):
                     f"actions: unknown agent {agent!r}; agents: {', '.join(self.possible_agents)}"
                 )
             if not alive[i]:
-                raise ValueError(f"actions: agent {agent!r} is no longer live (terminated or truncated)")
+                if self.dead_actions == "ignore":
+                    continue
+                raise ValueError(
+                    f"actions: agent {agent!r} is no longer live (terminated or truncated); act only for "
+                    "env.agents, or make the env with dead_actions='ignore'"
+                )
             try:
                 arr = np.asarray(act, dtype=float)
             except (TypeError, ValueError) as e:

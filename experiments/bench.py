@@ -160,7 +160,7 @@ def _solve_times(scenario_name: str, steps: int, shortcut: bool, solver: str = "
     team.reset(0)
     times, clarabel, env_time = [], [], 0.0
     while env.agents:
-        actions = team.act(obs)
+        actions = team.act(obs, env.agents)
         for info in team.infos.values():
             if "solve_time" in info:
                 times.append(info["solve_time"])

@@ -300,7 +300,7 @@ def render(scenario, method, seed, out, every, steps):
     frames = [env.render()]
     k = 0
     while env.agents:
-        obs, *_ = env.step(team.act(obs))
+        obs, *_ = env.step(team.act(obs, env.agents))
         k += 1
         if k % every == 0 or not env.agents:
             frames.append(env.render())

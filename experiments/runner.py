@@ -107,7 +107,7 @@ def rollout(
     record_state(0, infos)
     k = 0
     while env.agents and k < steps:
-        actions = team.act(obs)
+        actions = team.act(obs, env.agents)
         for i, a in enumerate(names):
             est = team.infos.get(a, {}).get("estimate")
             if est is not None:

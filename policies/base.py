@@ -97,10 +97,16 @@ class Team:
             policy.reset(child)
         self.infos = {}
 
-    def act(self, observations: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def act(self, observations: Mapping[str, np.ndarray], agents=None) -> dict[str, np.ndarray]:
+        """Actions for the observed agents, or only for ``agents`` among them (pass the env's
+        ``agents``, the live ones: PettingZoo's ``step`` returns a last observation for agents that
+        just ended, and an action for them is an error at the next step)."""
         unknown = set(observations) - set(self.policies)
         if unknown:
             raise KeyError(f"no policy for agent(s) {sorted(unknown)}; team has {sorted(self.policies)}")
+        if agents is not None:
+            live = set(agents)
+            observations = {a: o for a, o in observations.items() if a in live}
         actions = {a: self.policies[a].act(o) for a, o in observations.items()}
         self.infos = {a: self.policies[a].info for a in observations}
         return actions
