@@ -41,14 +41,16 @@ def parallel_env(
 
 
 def raw_env(scenario="paper_wc1", render_mode=None, max_cycles=None):
-    """The AEC form without the order-enforcing wrapper."""
+    """The AEC form without the order-enforcing wrapper; each action is validated when given."""
     from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
-    return parallel_to_aec_wrapper(parallel_env(scenario, render_mode, max_cycles))
+    from .formation import ValidatedAEC
+
+    return ValidatedAEC(parallel_to_aec_wrapper(parallel_env(scenario, render_mode, max_cycles)))
 
 
 def env(scenario="paper_wc1", render_mode=None, max_cycles=None):
-    """The AEC form (``parallel_to_aec``, which adds PettingZoo's order-enforcing wrapper)."""
-    from pettingzoo.utils.conversions import parallel_to_aec
+    """The AEC form: :func:`raw_env` inside PettingZoo's order-enforcing wrapper."""
+    from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
-    return parallel_to_aec(parallel_env(scenario, render_mode, max_cycles))
+    return OrderEnforcingWrapper(raw_env(scenario, render_mode, max_cycles))

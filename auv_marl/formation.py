@@ -39,13 +39,14 @@ from typing import Any
 import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
+from pettingzoo.utils.wrappers import BaseWrapper
 
 from .core import FormationCore, StepResult
 from .layout import POSITION_BOUND, TIME_BOUND
 from .reward import REWARD_TERMS
 from .scenarios import Scenario, load_scenario
 
-__all__ = ["FormationEnv", "INFO_KEYS", "DEAD_ACTIONS"]
+__all__ = ["FormationEnv", "INFO_KEYS", "DEAD_ACTIONS", "ValidatedAEC"]
 
 #: What ``step`` does with an action for an agent that is no longer live: "raise" (the default, a
 #: clear error) or "ignore" (drop it: TorchRL's PettingZoo wrapper sends an action for every agent
@@ -168,38 +169,41 @@ class FormationEnv(ParallelEnv):
             )
         if not isinstance(actions, dict):
             raise TypeError(f"actions: expected a dict agent -> action, got {type(actions).__name__}")
-        alive = self.core.alive[0]
         A = np.zeros((self.n, 5))
         for agent, act in actions.items():
-            i = self._index.get(agent)
-            if i is None:
-                raise ValueError(
-                    f"actions: unknown agent {agent!r}; agents: {', '.join(self.possible_agents)}"
-                )
-            if not alive[i]:
-                if self.dead_actions == "ignore":
-                    continue
-                raise ValueError(
-                    f"actions: agent {agent!r} is no longer live (terminated or truncated); act only for "
-                    "env.agents, or make the env with dead_actions='ignore'"
-                )
-            try:
-                arr = np.asarray(act, dtype=float)
-            except (TypeError, ValueError) as e:
-                raise ValueError(f"actions[{agent!r}]: not a numeric array: {act!r}") from e
-            if arr.shape != (5,):
-                raise ValueError(
-                    f"actions[{agent!r}]: expected shape (5,) [X, Y, Z, N, trigger], got {arr.shape}"
-                )
-            A[i] = arr
-        bad = ~np.isfinite(A).all(axis=1)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"actions[{self.possible_agents[i]!r}]: non-finite values {A[i].tolist()}")
+            arr = self.check_action(agent, act)
+            if arr is not None:
+                A[self._index[agent]] = arr
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"actions: missing live agent(s) {', '.join(missing)}")
         return A
+
+    def check_action(self, agent, action) -> np.ndarray | None:
+        """One agent's action, validated: the agent exists and is live, the action is 5 finite
+        numbers. Returns it as a float array, or None for an agent no longer live when the env
+        was made with ``dead_actions="ignore"``; raises ``ValueError`` naming the agent otherwise."""
+        i = self._index.get(agent)
+        if i is None:
+            raise ValueError(f"actions: unknown agent {agent!r}; agents: {', '.join(self.possible_agents)}")
+        if not self.core.alive[0, i]:
+            if self.dead_actions == "ignore":
+                return None
+            raise ValueError(
+                f"actions: agent {agent!r} is no longer live (terminated or truncated); act only for "
+                "env.agents, or make the env with dead_actions='ignore'"
+            )
+        try:
+            arr = np.asarray(action, dtype=float)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"actions[{agent!r}]: not a numeric array: {action!r}") from e
+        if arr.shape != (5,):
+            raise ValueError(
+                f"actions[{agent!r}]: expected shape (5,) [X, Y, Z, N, trigger], got {arr.shape}"
+            )
+        if not np.isfinite(arr).all():
+            raise ValueError(f"actions[{agent!r}]: non-finite values {arr.tolist()}")
+        return arr
 
     def step(self, actions: dict[str, Any]):
         A = self._parse_actions(actions)  # validates everything before any state changes
@@ -312,3 +316,17 @@ class FormationEnv(ParallelEnv):
         state = self.__dict__.copy()
         state["_renderer"] = None
         return state
+
+
+class ValidatedAEC(BaseWrapper):
+    """The AEC form's action check: each action is validated when it is given
+    (:meth:`FormationEnv.check_action`), so a bad one is refused at its own ``step`` with the
+    agent's name and leaves nothing behind (PettingZoo's ``parallel_to_aec`` collects the actions
+    of a cycle and only the parallel step at its end would see them: the error would name the
+    wrong moment and every later step would fail until ``reset``)."""
+
+    def step(self, action):
+        agent = self.agent_selection
+        if not (self.terminations[agent] or self.truncations[agent]):
+            self.unwrapped.check_action(agent, action)
+        super().step(action)

@@ -67,3 +67,21 @@ def test_an_action_for_an_ended_agent_is_refused_or_ignored():
     assert lenient.trigger_counts.tolist() == twin.trigger_counts.tolist()
     with pytest.raises(ValueError, match="dead_actions"):
         auv_marl.parallel_env("paper_wc1", dead_actions="drop")
+
+
+def test_the_aec_form_validates_each_action_and_never_wedges():
+    """Reliability issue, item 7: a NaN action for auv_0 is refused at auv_0's own step, naming it;
+    the next valid actions play exactly as in a twin that never saw the bad one."""
+    bad, twin = auv_marl.env("paper_wc1", max_cycles=5), auv_marl.env("paper_wc1", max_cycles=5)
+    bad.reset(seed=3)
+    twin.reset(seed=3)
+    good = np.r_[0.1, 0.0, 0.0, 0.0, 1.0].astype(np.float32)
+    with pytest.raises(ValueError, match=r"auv_0.*non-finite"):
+        bad.step(np.r_[np.nan, 0, 0, 0, 1.0])
+    with pytest.raises(ValueError, match=r"auv_0.*shape"):
+        bad.step(np.zeros(3))
+    for _ in range(10):
+        for e in (bad, twin):
+            e.step(good)
+    np.testing.assert_array_equal(bad.unwrapped.true_states, twin.unwrapped.true_states)
+    assert bad.agent_selection == twin.agent_selection
