@@ -207,17 +207,34 @@ def _atomic_write(path: Path, write: Callable) -> None:
         raise
 
 
+def file_digest(path: str | Path) -> str:
+    """SHA-256 of a file's bytes, hex."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def save_run(directory: str | Path, stem: str, traj: Trajectory, record: dict) -> tuple[Path, Path]:
-    """Write ``stem.npz`` then ``stem.json`` atomically; the JSON (written last) marks completion."""
+    """Write ``stem.npz`` then ``stem.json`` atomically; the JSON (written last) marks completion
+    and proves the npz whole: it records the npz's SHA-256 and every array's shape (``"npz"``)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     npz, js = directory / f"{stem}.npz", directory / f"{stem}.json"
+    arrays = traj.arrays()
 
     def write_npz(tmp):
         with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **traj.arrays())
+            np.savez_compressed(fh, **arrays)
 
     _atomic_write(npz, write_npz)
+    record = {
+        **record,
+        "npz": {"sha256": file_digest(npz), "shapes": {k: list(np.shape(v)) for k, v in arrays.items()}},
+    }
     _atomic_write(js, lambda tmp: Path(tmp).write_text(dumps(record, indent=1)))
     return npz, js
 

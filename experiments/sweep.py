@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import time
-import zipfile
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
@@ -64,8 +63,17 @@ def run_job(job: Job, out_dir: str) -> dict:
     return {k: v for k, v in record.items() if k != "config"}
 
 
+NEEDED = frozenset({"t", "eta", "nu", "z1", "z2", "trig", "tau", "tau_d", "lumped"})
+"""Arrays every stored run has."""
+
+
 def is_complete(out_dir: str | Path, job: Job) -> bool:
-    """The job's JSON parses and names it, and its npz opens with the expected arrays."""
+    """The job's JSON parses and names it, and proves its npz whole: the npz's SHA-256 is the one
+    the JSON recorded (a file copied from another job, cut short or with a flipped byte is not),
+    and every member decompresses to the recorded shape. Anything else -- a missing file, an old
+    record without the digest, any decoding error -- means "not complete, recompute"."""
+    from .runner import file_digest
+
     d = Path(out_dir)
     js, npz = d / f"{job.stem}.json", d / f"{job.stem}.npz"
     if not (js.is_file() and npz.is_file()):
@@ -74,14 +82,15 @@ def is_complete(out_dir: str | Path, job: Job) -> bool:
         rec = json.loads(js.read_text())
         if not isinstance(rec, dict) or rec.get("job") != asdict(job) or "metrics" not in rec:
             return False
+        meta = rec.get("npz")
+        if not isinstance(meta, dict) or meta.get("sha256") != file_digest(npz):
+            return False
+        shapes = meta.get("shapes")
         with np.load(npz) as z:
-            needed = {"t", "eta", "nu", "z1", "z2", "trig", "tau", "tau_d", "lumped"}
-            if not needed <= set(z.files):
+            if not NEEDED <= set(z.files) or set(z.files) != set(shapes):
                 return False
-            for k in needed:
-                z[k]  # reads and checks the compressed member's CRC
-        return True
-    except (OSError, ValueError, KeyError, json.JSONDecodeError, zipfile.BadZipFile, EOFError):
+            return all(list(z[k].shape) == shapes[k] for k in z.files)  # decompresses every member
+    except Exception:  # any decoding or reading error: recompute (zlib.error, BadZipFile, ...)
         return False
 
 

@@ -890,3 +890,31 @@ def test_bench_without_peer_fails_loudly(monkeypatch, capsys):
     assert bench.main(["env", "--quick"]) == 2
     err = capsys.readouterr().err
     assert "mpe2.no_such_env_v9" in err and "--no-peer" in err
+
+
+def test_damaged_or_mismatched_results_are_recomputed(tmp_path):
+    """Reliability issue, items 3 and 4: a flipped byte inside a compressed member (a zlib error
+    on reading), an npz copied from another job, and an npz whose arrays were cut to half the
+    episode all count as not complete; a rerun recomputes exactly those."""
+    import zipfile
+
+    out = tmp_path / "runs"
+    jobs = [Job("paper_wc1", "pd", k, 1.0) for k in range(4)]
+    sweep(jobs, out)
+    assert all(is_complete(out, j) for j in jobs)
+    a, b, c, ok = jobs
+    npz = out / f"{a.stem}.npz"
+    with zipfile.ZipFile(npz) as zf:  # the data offset of the first member, past its local header
+        info = zf.infolist()[0]
+    data = bytearray(npz.read_bytes())
+    start = info.header_offset + 30 + len(info.filename) + len(info.extra)
+    data[start + info.compress_size // 2] ^= 0xFF
+    npz.write_bytes(bytes(data))
+    (out / f"{b.stem}.npz").write_bytes((out / f"{ok.stem}.npz").read_bytes())  # another job's
+    traj, _ = load_run(out, c.stem)
+    half = {k: v[: max(1, len(v) // 2)] if np.ndim(v) else v for k, v in traj.arrays().items()}
+    with open(out / f"{c.stem}.npz", "wb") as fh:
+        np.savez_compressed(fh, **half)
+    assert [is_complete(out, j) for j in jobs] == [False, False, False, True]
+    _, ran = sweep(jobs, out)
+    assert ran == 3 and all(is_complete(out, j) for j in jobs)
