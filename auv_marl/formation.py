@@ -101,7 +101,13 @@ class FormationEnv(ParallelEnv):
             raise TypeError(f"scenario: expected a Scenario or a preset name, got {type(scenario).__name__}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: {render_mode!r} is not one of {self.metadata['render_modes']}")
-        if max_cycles is not None and (int(max_cycles) != max_cycles or max_cycles < 1):
+        if max_cycles is not None and (
+            isinstance(max_cycles, bool)
+            or not isinstance(max_cycles, (int, np.integer, float))
+            or not np.isfinite(max_cycles)
+            or int(max_cycles) != max_cycles
+            or max_cycles < 1
+        ):
             raise ValueError(f"max_cycles: must be a positive integer, got {max_cycles!r}")
         self.scenario = scenario
         self.render_mode = render_mode
@@ -152,7 +158,15 @@ class FormationEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ reset
     def reset(self, seed: int | None = None, options: dict | None = None):
-        out = self.core.reset(seeds=None if seed is None else [seed])
+        if seed is not None and (
+            isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0
+        ):
+            raise ValueError(f"seed: must be None or a non-negative integer, got {seed!r}")
+        if options is not None and not isinstance(
+            options, dict
+        ):  # its keys are unused (PettingZoo's tests pass some)
+            raise TypeError(f"options: must be None or a dict, got {type(options).__name__}")
+        out = self.core.reset(seeds=None if seed is None else [int(seed)])
         self.agents = list(self.possible_agents)
         self._episode_over = False
         self._started = True

@@ -240,9 +240,10 @@ class Scenario:
         if not (isinstance(self.substeps, int) and self.substeps >= 1):
             raise ScenarioError(f"scenario.substeps: must be a positive integer, got {self.substeps!r}")
         steps = self.duration / self.dt
-        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps) or round(steps) < 1:
             raise ScenarioError(
-                f"scenario.duration: must be a whole number of dt ({self.dt}), got {self.duration}"
+                f"scenario.duration: must be a whole number (at least 1) of dt ({self.dt}), "
+                f"got {self.duration}"
             )
         n = len(self.initial.positions)
         if n < 1:
@@ -251,6 +252,10 @@ class Scenario:
             raise ScenarioError(
                 f"scenario.formation.offsets: {n} agents in initial.positions need {n - 1} follower offsets, "
                 f"got {len(self.formation.offsets)}"
+            )
+        if self.initial.headings and not np.all(np.isfinite(np.asarray(self.initial.headings, dtype=float))):
+            raise ScenarioError(
+                f"scenario.initial.headings: values must be finite, got {self.initial.headings}"
             )
         if self.initial.headings and len(self.initial.headings) != n:
             raise ScenarioError(

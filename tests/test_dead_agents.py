@@ -85,3 +85,33 @@ def test_the_aec_form_validates_each_action_and_never_wedges():
             e.step(good)
     np.testing.assert_array_equal(bad.unwrapped.true_states, twin.unwrapped.true_states)
     assert bad.agent_selection == twin.agent_selection
+
+
+@pytest.mark.parametrize("seed", [-1, 1.5, "abc", True, np.float64(2.0)])
+def test_bad_seeds_are_refused_naming_seed(seed):
+    env = auv_marl.parallel_env("paper_wc1")
+    with pytest.raises(ValueError, match="seed"):
+        env.reset(seed=seed)
+    env.reset(seed=np.int64(3))  # numpy integers are integers
+
+
+@pytest.mark.parametrize("options", ["fast", [1], 3])
+def test_bad_reset_options_are_refused(options):
+    with pytest.raises(TypeError, match="options"):
+        auv_marl.parallel_env("paper_wc1").reset(seed=0, options=options)
+
+
+@pytest.mark.parametrize("max_cycles", [float("nan"), float("inf"), True, 0, 2.5, "10"])
+def test_bad_max_cycles_are_refused(max_cycles):
+    with pytest.raises(ValueError, match="max_cycles"):
+        auv_marl.parallel_env("paper_wc1", max_cycles=max_cycles)
+
+
+def test_scenario_gaps_are_closed():
+    """Reliability issue, item 8 (part): non-finite start headings and a duration shorter than one
+    step are refused naming the key."""
+    wc1 = load_scenario("paper_wc1")
+    with pytest.raises(auv_marl.ScenarioError, match="initial.headings"):
+        wc1.replace(initial=type(wc1.initial)(positions=wc1.initial.positions, headings=(float("nan"),) * 5))
+    with pytest.raises(auv_marl.ScenarioError, match="duration"):
+        wc1.replace(duration=1e-9)
