@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -89,7 +90,7 @@ def list_cmd(as_json):
 @click.option(
     "-m", "--method", required=True, callback=_check_method, help="Method name (see `auv-marl list`)."
 )
-@click.option("--seed", default=0, show_default=True, type=int, help="Episode seed.")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0), help="Episode seed.")
 @click.option(
     "-o", "--out", "out", default=None, help="Output directory for the run files and the top-view PNG."
 )
@@ -197,6 +198,18 @@ def compare(scenarios, methods, seeds, jobs, out, duration, as_json, quiet):
     from auv_marl.experiments import tables
     from auv_marl.experiments.sweep import Job, sweep
 
+    if duration is not None:  # checked here, a usage error, not from inside the sweep
+        from auv_marl.scenarios import ScenarioError, load_scenario
+
+        if not math.isfinite(duration):
+            raise click.BadParameter(
+                f"{duration!r}: must be a finite number of seconds", param_hint="--duration"
+            )
+        for spec, name in scenarios:
+            try:
+                load_scenario(spec).replace(duration=duration)
+            except ScenarioError as e:
+                raise click.BadParameter(f"{name}: {e}", param_hint="--duration") from e
     out_dir = _out_dir(out)
     todo = [Job(spec, m, k, duration) for spec, _ in scenarios for k in range(seeds) for m in methods]
     with Progress(disable=quiet or as_json, transient=True) as progress:
@@ -270,7 +283,7 @@ def reproduce(out, quick, seeds, jobs, as_json, quiet):
     help="Scenario preset or .toml path.",
 )
 @click.option("-m", "--method", required=True, callback=_check_method, help="Method name.")
-@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0))
 @click.option(
     "-o", "--out", "out", required=True, help="Output file, .gif (or .mp4 when ffmpeg is installed)."
 )
@@ -290,6 +303,8 @@ def render(scenario, method, seed, out, every, steps):
     path = Path(out)
     if path.suffix not in (".gif", ".mp4"):
         raise click.BadParameter(f"{out!r}: the output must end in .gif or .mp4", param_hint="--out")
+    if path.is_dir():
+        raise click.BadParameter(f"{out!r} is a directory", param_hint="--out")
     if path.suffix == ".mp4" and shutil.which("ffmpeg") is None:
         raise click.UsageError("writing .mp4 needs ffmpeg on PATH (apt-get install ffmpeg); use .gif instead")
     _out_dir(str(path.parent) if str(path.parent) else ".")
@@ -356,7 +371,7 @@ def bench(which, quick, as_json, no_peer):
     type=click.IntRange(min=0),
     help="Random candidates besides the defaults.",
 )
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the search.")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0), help="Seed of the search.")
 @click.option(
     "-j", "--jobs", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel episodes."
 )

@@ -918,3 +918,28 @@ def test_damaged_or_mismatched_results_are_recomputed(tmp_path):
     assert [is_complete(out, j) for j in jobs] == [False, False, False, True]
     _, ran = sweep(jobs, out)
     assert ran == 3 and all(is_complete(out, j) for j in jobs)
+
+
+@pytest.mark.parametrize(
+    "args, hint",
+    [
+        (("run", "-s", "paper_wc1", "-m", "pd", "--seed", "-1"), "--seed"),
+        (("compare", "-s", "paper_wc1", "-m", "pd", "--duration", "nan"), "--duration"),
+        (("compare", "-s", "paper_wc1", "-m", "pd", "--duration", "inf"), "--duration"),
+        (("compare", "-s", "paper_wc1", "-m", "pd", "--duration", "0.013"), "--duration"),
+    ],
+)
+def test_cli_edges_are_usage_errors(tmp_path, args, hint):
+    """Reliability issue, item 9 (part): bad flags are usage errors (exit 2) naming the flag,
+    before any episode runs."""
+    r = cli(*args, "-o", tmp_path / "o")
+    assert r.returncode == 2, (r.returncode, r.stderr[-500:])
+    assert hint in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "o" / "runs").exists()
+
+
+def test_render_into_a_directory_fails_before_running(tmp_path):
+    d = tmp_path / "movie.gif"
+    d.mkdir()
+    r = cli("render", "-s", "paper_wc1", "-m", "pd", "-o", d, "--steps", 5000)
+    assert r.returncode == 2 and "directory" in r.stderr
