@@ -60,7 +60,22 @@ def run_job(job: Job, out_dir: str) -> dict:
     traj, record = run_episode(_scenario(job), job.method, job.seed)
     record["job"] = asdict(job)
     save_run(out_dir, job.stem, traj, record)
+    log_finished(out_dir, job, record)
     return {k: v for k, v in record.items() if k != "config"}
+
+
+def log_finished(out_dir: str | Path, job: Job, record: dict) -> None:
+    """Append the episode to ``RUN_LOG`` from the process that finished it, right after its JSON
+    landed: one short line in one O_APPEND write (atomic between processes), so the log is an
+    exact record of the episodes that finished even when the sweep's parent dies first."""
+    line = json.dumps(
+        {"stem": job.stem, "wall_time_s": record.get("wall_time_s"), "time": time.time(), "pid": os.getpid()}
+    )
+    fd = os.open(Path(out_dir) / RUN_LOG, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, (line + "\n").encode())
+    finally:
+        os.close(fd)
 
 
 NEEDED = frozenset({"t", "eta", "nu", "z1", "z2", "trig", "tau", "tau_d", "lumped"})
@@ -111,17 +126,11 @@ def sweep(
     for j in done_before:
         if progress:
             progress(j, None)
-    log = out / RUN_LOG
     ran = 0
 
-    def finished(job, rec):
+    def finished(job, rec):  # the worker has logged it already
         nonlocal ran
         ran += 1
-        with open(log, "a") as fh:
-            fh.write(
-                json.dumps({"stem": job.stem, "wall_time_s": rec.get("wall_time_s"), "time": time.time()})
-                + "\n"
-            )
         if progress:
             progress(job, rec)
 
