@@ -2,9 +2,20 @@
 
 Each job is a plain function call that returns plain data (:func:`run_job`), so the same jobs run
 unchanged as Ray tasks when one machine is not enough. A job's result is complete when its JSON
-(written last, atomically) parses and its ``.npz`` loads with every array; rerunning a sweep skips
+(written last, atomically) proves its ``.npz`` whole (:func:`is_complete`); rerunning a sweep skips
 complete jobs and recomputes missing, truncated or corrupt ones. An interrupted sweep loses at most
 the jobs in flight.
+
+Stopping and overlapping: with ``workers > 1`` the jobs run in a ``multiprocessing`` pool of
+``fork``-ed workers (the start method pinned: Python 3.14 changes the default). Ctrl-C or SIGTERM
+stops the sweep at once: no pending job starts, the jobs in flight are ended (their half-written
+temporary files are removed by the next sweep), no process is left behind, and the exception goes
+on to the caller. Workers ignore SIGINT (the parent decides) and die with their parent
+(``PR_SET_PDEATHSIG``, checked against ``getppid`` after it is set, since the signal is tied to
+the thread that forked them). A sweep holds an ``flock`` on ``.sweep.lock`` in its directory, which
+its workers inherit and the kernel releases only when every holder has exited: a second sweep on the
+same directory is refused (:class:`SweepLocked`, naming the pid), even while orphans of a killed
+sweep still run, so nothing runs twice.
 """
 
 from __future__ import annotations
@@ -13,16 +24,21 @@ import json
 import os
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Job", "run_job", "is_complete", "sweep", "load_records", "RUN_LOG"]
+__all__ = ["Job", "run_job", "is_complete", "sweep", "load_records", "RUN_LOG", "LOCK_FILE", "SweepLocked"]
 
-#: One line per episode actually run (appended by the parent process), for auditing resumption.
+#: One line per episode actually run (appended by the worker that ran it), for auditing resumption.
 RUN_LOG = "runs.log.jsonl"
+#: The lock a running sweep holds on its directory.
+LOCK_FILE = ".sweep.lock"
+
+
+class SweepLocked(RuntimeError):
+    """Another sweep (or the workers of a killed one) still runs on the directory."""
 
 
 @dataclass(frozen=True)
@@ -134,23 +150,70 @@ def sweep(
         if progress:
             progress(job, rec)
 
-    if workers <= 1:
-        for j in todo:
-            finished(j, run_job(j, str(out)))
-    else:
-        pool = ProcessPoolExecutor(max_workers=workers)
-        try:
-            pending = {pool.submit(run_job, j, str(out)): j for j in todo}
-            while pending:
-                done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    job = pending.pop(fut)
-                    finished(job, fut.result())
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
-        pool.shutdown()
+    lock = _lock(out)
+    try:
+        if workers <= 1 or len(todo) <= 1:
+            for j in todo:
+                finished(j, run_job(j, str(out)))
+        else:
+            import multiprocessing
+
+            ctx = multiprocessing.get_context("fork")
+            pool = ctx.Pool(min(workers, len(todo)), initializer=_worker_init, initargs=(os.getpid(),))
+            try:
+                for job, rec in pool.imap_unordered(_run_job_pair, [(j, str(out)) for j in todo]):
+                    finished(job, rec)
+                pool.close()
+            except BaseException:
+                pool.terminate()  # pending jobs never start, the ones in flight are ended
+                raise
+            finally:
+                pool.join()
+    finally:
+        os.close(lock)
     return load_records(out, jobs), ran
+
+
+def _lock(out: Path) -> int:
+    """Take the directory's sweep lock (an fd, inherited by forked workers) or raise SweepLocked."""
+    import fcntl
+
+    path = out / LOCK_FILE
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = path.read_text().strip() or "?"
+        os.close(fd)
+        raise SweepLocked(
+            f"{out}: another sweep (pid {holder}) or its workers still run on this directory; "
+            "wait for them to end (or end them) and run again"
+        ) from None
+    os.ftruncate(fd, 0)
+    os.write(fd, str(os.getpid()).encode())
+    return fd
+
+
+def _worker_init(parent: int) -> None:
+    """In each forked worker: leave SIGINT to the parent, and die with it."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1 (Linux)
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        pass
+    if os.getppid() != parent:  # the parent died before the signal was armed
+        os._exit(1)
+
+
+def _run_job_pair(args):
+    job, out = args
+    return job, run_job(job, out)
 
 
 def load_records(out_dir: str | Path, jobs: Iterable[Job]) -> list[dict]:

@@ -943,3 +943,51 @@ def test_render_into_a_directory_fails_before_running(tmp_path):
     d.mkdir()
     r = cli("render", "-s", "paper_wc1", "-m", "pd", "-o", d, "--steps", 5000)
     assert r.returncode == 2 and "directory" in r.stderr
+
+
+def test_a_second_sweep_on_a_locked_directory_is_refused(tmp_path):
+    """The lock a running sweep (and every worker it forked) holds: another sweep on the same
+    directory is refused naming the holder, and runs once the lock is free."""
+    import fcntl
+
+    from auv_marl.experiments.sweep import LOCK_FILE, SweepLocked
+
+    out = tmp_path / "runs"
+    out.mkdir()
+    fd = os.open(out / LOCK_FILE, os.O_RDWR | os.O_CREAT)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    os.write(fd, b"4242")
+    job = Job("paper_wc1", "pd", 0, 0.2)
+    try:
+        with pytest.raises(SweepLocked, match="pid 4242"):
+            sweep([job], out)
+        assert not is_complete(out, job)
+    finally:
+        os.close(fd)
+    _, ran = sweep([job], out)
+    assert ran == 1
+
+
+def test_an_interrupted_parallel_sweep_stops_at_once_and_leaves_nothing(tmp_path):
+    """Ctrl-C in a -j 2 sweep (raised here, deterministically, when the first result arrives): no
+    pending job starts, the jobs in flight are ended, no worker process is left, the lock is free;
+    the rerun completes the rest, and each episode is logged once (one in flight at the interrupt
+    may have finished unlogged)."""
+    import multiprocessing
+
+    out = tmp_path / "runs"
+    jobs = [Job("paper_wc1", "pd", k, 1.0) for k in range(8)]
+
+    def interrupt(job, rec):
+        if rec is not None:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        sweep(jobs, out, workers=2, progress=interrupt)
+    assert multiprocessing.active_children() == []
+    done = [j for j in jobs if is_complete(out, j)]
+    assert 1 <= len(done) <= 3  # the first result, and at most the two in flight
+    _, ran = sweep(jobs, out, workers=2)
+    assert ran == len(jobs) - len(done) and all(is_complete(out, j) for j in jobs)
+    counts = collections.Counter(log_stems(out))
+    assert sum(counts[j.stem] != 1 for j in jobs) <= 2, counts
