@@ -426,8 +426,6 @@ class BatchChannel:
         if not keep.any():
             return np.zeros(b, dtype=np.int64)
 
-        arrival = tick + self._delay[:, None] + (0 if extra is None else extra)  # (B, E) or (B, 1)
-        arrival = np.broadcast_to(arrival, keep.shape)
         # every slot a sending episode may use is marked with its arrival tick, jitter range
         # included, so a skipped deliver() is caught whatever the draws were (the whole window the
         # sending episodes may use: its ticks map to distinct slots)
@@ -442,7 +440,10 @@ class BatchChannel:
         self._slot_step[slots] = ticks
 
         bi, ei = np.nonzero(keep)
-        si = arrival[bi, ei] % self.n_slots
+        si = tick + self._delay[bi]  # the arrival tick of each delivery, then its slot
+        if extra is not None:
+            si += extra[bi, ei]
+        si %= self.n_slots
         new = packets[bi, self._snd[ei]]
         ok = ~self._pmask[si, bi, ei] | (new[:, PKT_STAMP] > self._pend[si, bi, ei, PKT_STAMP])
         if not ok.all():

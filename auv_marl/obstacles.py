@@ -334,6 +334,8 @@ class PaddedObstacles:
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """(B, N, size) distance from each episode's points (B, N, 3) to its obstacle surfaces,
         negative inside, +inf for padding; the same arithmetic as :func:`signed_distance`."""
+        if not self.size:  # nothing to measure (and nothing to pay for)
+            return np.empty(points.shape[:-1] + (0,))
         d = (points[..., :, None] - self.center_t) * self.weight_t
         d *= d
         sd = np.sqrt(d[..., 0, :] + d[..., 1, :] + d[..., 2, :]) - self.radius[:, None]
