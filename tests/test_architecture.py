@@ -152,11 +152,15 @@ def _is_module(dotted: str) -> bool:
 
 def private_uses(path: Path, name: str | None = None) -> list[str]:
     """Another module's underscore names used by ``path``: ``from m import _x`` and ``m._x``
-    (``m`` a name bound to a module by an import; dunders are not private)."""
+    (``m`` a name bound to one of our modules by an import; dunders are not private, and the
+    standard library's documented underscore API, such as ``os._exit``, is not ours to judge)."""
     name = name or module_name(path)
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     tree = ast.parse(path.read_text())
     modules, hits = {}, []
+
+    def ours(mod: str) -> bool:
+        return mod == "auv_marl" or mod.startswith("auv_marl.")
 
     def private(attr: str) -> bool:
         return attr.startswith("_") and not (attr.startswith("__") and attr.endswith("__"))
@@ -172,7 +176,7 @@ def private_uses(path: Path, name: str | None = None) -> list[str]:
         elif isinstance(node, ast.ImportFrom):
             mod = from_module(node, package)
             for a in node.names:
-                if private(a.name):
+                if private(a.name) and ours(mod):
                     hits.append(f"from {mod} import {a.name}")
                 elif _is_module(f"{mod}.{a.name}"):
                     modules[a.asname or a.name] = f"{mod}.{a.name}"
@@ -184,7 +188,7 @@ def private_uses(path: Path, name: str | None = None) -> list[str]:
                 v = v.value
             if isinstance(v, ast.Name) and v.id in modules:
                 dotted = ".".join([modules[v.id], *reversed(chain)])
-                if not chain or _is_module(dotted):
+                if ours(dotted) and (not chain or _is_module(dotted)):
                     hits.append(f"{dotted}.{node.attr}")
     return sorted(set(hits))
 
@@ -205,6 +209,8 @@ def test_no_private_names_across_modules(folder):
         ("from auv_marl import dynamics\ndynamics.rk4_batch", False),
         ("class A:\n    def f(self):\n        return self._x", False),
         ("from __future__ import annotations", False),
+        ("import os\nos._exit", False),  # the standard library's documented API
+        ("from .. import dynamics\ndynamics._rhs_one", True),  # a relative import of ours
     ],
 )
 def test_private_checker(tmp_path, line, caught):
