@@ -8,13 +8,13 @@ of ``points`` (shape ``(..., 3)``), with one trailing entry per obstacle.
 
 from __future__ import annotations
 
-import math
-import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Union
 
 import numpy as np
+
+from .validation import integer, number, vector
 
 SPHERE = 0
 """`ObstacleSet.kind` code of a sphere."""
@@ -23,46 +23,6 @@ CYLINDER = 1
 
 _HORIZONTAL = np.array([1.0, 1.0, 0.0])
 _BATCH = 128  # candidates drawn per round by `random_field`
-
-
-def _vector(name: str, value, size: int) -> tuple[float, ...]:
-    """`value` as a tuple of `size` finite floats, else ValueError naming `name`."""
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be {size} numbers, got {value!r}") from None
-    if arr.shape != (size,):
-        raise ValueError(f"{name} must have length {size}, got {value!r}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return tuple(float(x) for x in arr)
-
-
-def _number(name: str, value, low: float | None = None, *, strict: bool = True) -> float:
-    """`value` as a finite float, > `low` (or >= if not `strict`), else ValueError."""
-    try:
-        if isinstance(value, (str, bytes, bool)):
-            raise TypeError
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(x) or (low is not None and (x <= low if strict else x < low)):
-        bound = "" if low is None else f" {'>' if strict else '>='} {low:g}"
-        raise ValueError(f"{name} must be a finite number{bound}, got {value!r}")
-    return x
-
-
-def _integer(name: str, value, low: int) -> int:
-    """`value` as an int >= `low`, else ValueError naming `name`."""
-    try:
-        if isinstance(value, bool):
-            raise TypeError
-        n = operator.index(value)
-    except TypeError:
-        raise ValueError(f"{name} must be an integer, got {value!r}") from None
-    if n < low:
-        raise ValueError(f"{name} must be >= {low}, got {value!r}")
-    return n
 
 
 def _points(points, name: str = "points") -> np.ndarray:
@@ -91,8 +51,8 @@ class Sphere:
     """Radius in m, > 0."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "center", _vector("Sphere.center", self.center, 3))
-        object.__setattr__(self, "radius", _number("Sphere.radius", self.radius, 0.0))
+        object.__setattr__(self, "center", vector("Sphere.center", self.center, 3))
+        object.__setattr__(self, "radius", number("Sphere.radius", self.radius, 0.0))
 
 
 @dataclass(frozen=True)
@@ -105,8 +65,8 @@ class Cylinder:
     """Radius in m, > 0."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "center", _vector("Cylinder.center", self.center, 2))
-        object.__setattr__(self, "radius", _number("Cylinder.radius", self.radius, 0.0))
+        object.__setattr__(self, "center", vector("Cylinder.center", self.center, 2))
+        object.__setattr__(self, "radius", number("Cylinder.radius", self.radius, 0.0))
 
 
 Shape = Union[Sphere, Cylinder]
@@ -226,7 +186,7 @@ def clearance(points, radius: float, obstacles: ObstacleSet) -> np.ndarray:
 
     Negative when the vehicle intersects an obstacle; +inf when there are no obstacles.
     """
-    r = _number("radius", radius, 0.0, strict=False)
+    r = number("radius", radius, 0.0, strict=False)
     return signed_distance(points, obstacles).min(axis=-1, initial=np.inf) - r
 
 
@@ -235,7 +195,7 @@ def vehicle_separation(points, radius: float) -> np.ndarray:
 
     `points` has shape (..., N, 3); the diagonal is +inf.
     """
-    r = _number("radius", radius, 0.0, strict=False)
+    r = number("radius", radius, 0.0, strict=False)
     p = _points(points)
     if p.ndim < 2:
         raise ValueError(f"points must have shape (..., N, 3), got shape {p.shape}")
@@ -257,7 +217,7 @@ def min_separation(points, radius: float) -> np.ndarray:
     if p.ndim == 2 and p.shape[0] >= _KDTREE_MIN_N:
         from scipy.spatial import cKDTree
 
-        r = _number("radius", radius, 0.0, strict=False)
+        r = number("radius", radius, 0.0, strict=False)
         d, _ = cKDTree(p).query(p, k=2)
         return d[:, 1] - 2.0 * r
     return vehicle_separation(p, radius).min(axis=-1, initial=np.inf)
@@ -271,8 +231,8 @@ def nearest(points, obstacles: ObstacleSet, k: int, sensor_range: float):
     `sensor_range`, and that distance in m, sorted ascending. Empty slots (fewer than `k`
     obstacles in range, including n < k and n == 0) hold idx 0, False, `sensor_range`.
     """
-    k = _integer("k", k, 0)
-    reach = _number("sensor_range", sensor_range, 0.0)
+    k = integer("k", k, 0)
+    reach = number("sensor_range", sensor_range, 0.0)
     return nearest_from_distances(signed_distance(points, obstacles), k, reach)
 
 
@@ -382,14 +342,14 @@ def random_field(
     """
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-    count = _integer("count", count, 0)
-    lo, hi = np.array(_vector("low", low, 3)), np.array(_vector("high", high, 3))
+    count = integer("count", count, 0)
+    lo, hi = np.array(vector("low", low, 3)), np.array(vector("high", high, 3))
     if (hi < lo).any():
         raise ValueError(f"high must be >= low componentwise, got low={low!r}, high={high!r}")
-    r_lo, r_hi = _vector("radius_range", radius_range, 2)
+    r_lo, r_hi = vector("radius_range", radius_range, 2)
     if not 0.0 < r_lo <= r_hi:
         raise ValueError(f"radius_range must satisfy 0 < min <= max, got {radius_range!r}")
-    frac = _number("cylinder_fraction", cylinder_fraction)
+    frac = number("cylinder_fraction", cylinder_fraction)
     if not 0.0 <= frac <= 1.0:
         raise ValueError(f"cylinder_fraction must be in [0, 1], got {cylinder_fraction!r}")
     clear = []
@@ -399,8 +359,8 @@ def random_field(
         except (TypeError, ValueError):
             raise ValueError(f"keep_clear[{i}] must be a (points, margin) pair") from None
         pts = _points(pts, f"keep_clear[{i}] points").reshape(-1, 3)
-        clear.append((pts, _number(f"keep_clear[{i}] margin", margin, 0.0, strict=False)))
-    max_tries = _integer("max_tries", max_tries, 1)
+        clear.append((pts, number(f"keep_clear[{i}] margin", margin, 0.0, strict=False)))
+    max_tries = integer("max_tries", max_tries, 1)
 
     kind, center, radius = np.zeros(count, np.int8), np.zeros((count, 3)), np.zeros(count)
     placed = tried = 0

@@ -17,34 +17,9 @@ from typing import Union
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from .validation import number, vector
+
 _STILL = 1e-6  # horizontal speed (m/s) / acceleration (m/s^2) treated as zero by `heading`
-
-
-def _vector(name: str, value, size: int) -> tuple[float, ...]:
-    """`value` as a tuple of `size` finite floats, else ValueError naming `name`."""
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be {size} numbers, got {value!r}") from None
-    if arr.shape != (size,):
-        raise ValueError(f"{name} must have length {size}, got {value!r}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return tuple(float(x) for x in arr)
-
-
-def _number(name: str, value, low: float | None = None, *, strict: bool = True) -> float:
-    """`value` as a finite float, > `low` (or >= if not `strict`), else ValueError."""
-    try:
-        if isinstance(value, (str, bytes, bool)):
-            raise TypeError
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(x) or (low is not None and (x <= low if strict else x < low)):
-        bound = "" if low is None else f" {'>' if strict else '>='} {low:g}"
-        raise ValueError(f"{name} must be a finite number{bound}, got {value!r}")
-    return x
 
 
 def _times(t) -> np.ndarray:
@@ -96,8 +71,8 @@ class Line(_Trajectory):
     def __post_init__(self) -> None:
         _set(
             self,
-            start=_vector("Line.start", self.start, 3),
-            velocity=_vector("Line.velocity", self.velocity, 3),
+            start=vector("Line.start", self.start, 3),
+            velocity=vector("Line.velocity", self.velocity, 3),
         )
 
     def evaluate(self, t):
@@ -125,11 +100,11 @@ class Sinusoid(_Trajectory):
     def __post_init__(self) -> None:
         _set(
             self,
-            start=_vector("Sinusoid.start", self.start, 3),
-            velocity=_vector("Sinusoid.velocity", self.velocity, 3),
-            amplitude=_vector("Sinusoid.amplitude", self.amplitude, 3),
-            period=_number("Sinusoid.period", self.period, 0.0),
-            phase=_number("Sinusoid.phase", self.phase),
+            start=vector("Sinusoid.start", self.start, 3),
+            velocity=vector("Sinusoid.velocity", self.velocity, 3),
+            amplitude=vector("Sinusoid.amplitude", self.amplitude, 3),
+            period=number("Sinusoid.period", self.period, 0.0),
+            phase=number("Sinusoid.phase", self.phase),
         )
 
     def evaluate(self, t):
@@ -161,11 +136,11 @@ class Helix(_Trajectory):
     def __post_init__(self) -> None:
         _set(
             self,
-            center=_vector("Helix.center", self.center, 3),
-            radius=_number("Helix.radius", self.radius, 0.0, strict=False),
-            period=_number("Helix.period", self.period, 0.0),
-            climb_rate=_number("Helix.climb_rate", self.climb_rate),
-            phase=_number("Helix.phase", self.phase),
+            center=vector("Helix.center", self.center, 3),
+            radius=number("Helix.radius", self.radius, 0.0, strict=False),
+            period=number("Helix.period", self.period, 0.0),
+            climb_rate=number("Helix.climb_rate", self.climb_rate),
+            phase=number("Helix.phase", self.phase),
         )
 
     def evaluate(self, t):
@@ -210,7 +185,7 @@ class Waypoints(_Trajectory):
         _set(
             self,
             points=tuple(tuple(float(x) for x in row) for row in pts),
-            speed=_number("Waypoints.speed", self.speed, 0.0),
+            speed=number("Waypoints.speed", self.speed, 0.0),
         )
 
     @cached_property
@@ -255,7 +230,7 @@ REFERENCE_KINDS: dict[str, type] = {
 
 def max_speed(ref: Reference, duration: float, samples: int = 2001) -> float:
     """Largest |v| in m/s of `ref` over `samples` evenly spaced times on [0, `duration`] s."""
-    duration = _number("duration", duration, 0.0, strict=False)
+    duration = number("duration", duration, 0.0, strict=False)
     try:
         if isinstance(samples, bool):
             raise TypeError
