@@ -37,7 +37,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import dynamics
-from .channel import PKT_PSI, PKT_R, BatchChannel, make_packets
+from .channel import PACKET_SIZE, PKT_PSI, PKT_R, BatchChannel, make_packets
 from .layout import TIME_BOUND, ObsInputs, ObsLayout, build_observation
 from .obstacles import nearest_from_distances, padded_obstacles
 from .reward import formation_errors, reward_terms
@@ -240,6 +240,7 @@ class FormationCore:
         self.heading_t = np.zeros((B, n))
         self.known_r = np.zeros((B, n))
         self._no_heading = np.zeros((B, n, 2))
+        self._no_packets = np.zeros((B, n, PACKET_SIZE))
 
     @classmethod
     def from_distribution(cls, distribution, batch: int, max_cycles: int | None = None) -> FormationCore:
@@ -365,13 +366,16 @@ class FormationCore:
         )
 
         sent = np.zeros((B, n), np.int64)
-        if trig.any() or self.channel.draws:
-            m = self.meas
-            if self.scenario.channel.packet_acceleration == "nominal":
-                acc_ned = self._nominal_acceleration(m, hs)
-            packets = make_packets(
-                self.agent_ids, m[..., :3], self.meas_vel_ned, acc_ned, m[..., 5], self.t, r=m[..., 11]
-            )
+        if trig.any() or self.channel.draws:  # a random channel draws its block every step
+            if trig.any():
+                m = self.meas
+                if self.scenario.channel.packet_acceleration == "nominal":
+                    acc_ned = self._nominal_acceleration(m, hs)
+                packets = make_packets(
+                    self.agent_ids, m[..., :3], self.meas_vel_ned, acc_ned, m[..., 5], self.t, r=m[..., 11]
+                )
+            else:  # nobody sends: the packets are never read
+                packets = self._no_packets
             self.channel.transmit(
                 self.tick, trig, packets, self.x[..., :3], [s.channel for s in self.streams]
             )
