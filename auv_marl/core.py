@@ -30,7 +30,6 @@ and episode b of a batch is bit for bit the same seed run alone.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -151,6 +150,8 @@ class FormationCore:
         self.x0 = np.zeros((B, n, 12))
         self.noise_std = np.zeros((B, 12))
         self._noisy = [False] * B
+        self._current_varies = np.zeros(B, dtype=bool)
+        self._force_noisy = np.zeros(B, dtype=bool)
         sets = [s.obstacle_set() for s in scenarios]
         capacity = max([len(o) for o in sets] + [0 if distribution is None else distribution.max_obstacles])
         self.obstacle_sets = list(sets)
@@ -211,6 +212,7 @@ class FormationCore:
             self.x0[b, :, 5] = s.initial.headings
         self.noise_std[b] = s.noise.std
         self._noisy[b] = s.noise.active
+        self._current_varies[b] = s.current.varying
         obstacles = s.obstacle_set() if _obstacles is None else _obstacles
         self.obstacle_sets[b] = obstacles
         self.obstacles.write(b, obstacles)
@@ -281,6 +283,7 @@ class FormationCore:
                 phase,
                 noise,
             )
+            self._force_noisy[b] = bool(noise.any())
         self.x[idx] = self.x0[idx]
         self.held[idx] = 0.0
         self.held_norm[idx] = 0.0
@@ -353,9 +356,8 @@ class FormationCore:
             self.force_amp,
             np.sin(self.force_omega * self.t[:, None, None, None] + self.force_phase),
         )
-        for b in range(B):
-            if self.force_noise[b].any():
-                tau_d[b] = tau_d[b] + self.streams[b].disturbance.normal(size=(n, 6)) * self.force_noise[b]
+        for b in np.flatnonzero(self._force_noisy).tolist():
+            tau_d[b] = tau_d[b] + self.streams[b].disturbance.normal(size=(n, 6)) * self.force_noise[b]
         v_c = np.repeat(self.v_current[:, None], n, axis=1)
         acc_ned, lumped = np.empty((B, n, 3)), np.empty((B, n, 3))
 
@@ -387,8 +389,8 @@ class FormationCore:
         self.k += 1
         self.t = self.k * sc.dt
         self.tick += 1
-        for b, s in enumerate(self.scenarios):
-            self.current_state[b], self.v_current[b] = s.current.sample(
+        for b in np.flatnonzero(self._current_varies).tolist():  # a constant current stays as it was
+            self.current_state[b], self.v_current[b] = self.scenarios[b].current.sample(
                 self.current_state[b], sc.dt, self.streams[b].disturbance
             )
         received = self.channel.deliver(self.tick)
@@ -435,8 +437,13 @@ class FormationCore:
         else:
             R, vel_ned = R_meas, self.meas_vel_ned
         P1 = self.ref_times.size
-        ref_pv = sc.reference.evaluate((t[:, None] + self.ref_times).reshape(-1))
-        ref_pos, ref_vel, ref_acc = (np.asarray(a).reshape(B, P1, 3) for a in ref_pv)
+        # the episodes share the reference: evaluate it once per distinct time (episodes in lockstep)
+        if (t == t[0]).all():
+            tu, at = t[:1], self._episode_index * 0
+        else:
+            tu, at = np.unique(t, return_inverse=True)
+        ref_pv = sc.reference.evaluate((tu[:, None] + self.ref_times).reshape(-1))
+        ref_pos, ref_vel, ref_acc = (np.asarray(a).reshape(tu.size, P1, 3)[at.reshape(-1)] for a in ref_pv)
         ref_p, ref_v, ref_a = ref_pos[:, 0], ref_vel[:, 0], ref_acc[:, 0]
         offsets = self.offsets_ned(x[:, 0, 5])
         z1, z2 = formation_errors(x[..., :3], vel_ned, x[..., 3:6], ref_p, ref_v, offsets, R=R)
@@ -458,14 +465,14 @@ class FormationCore:
         psi_known[:, 0] = meas[:, 0, 5]
         rotate = sc.formation.rotate_with_leader
         own_offsets = self.offsets_ned(psi_known) if rotate else offsets
-        ref_psi, ref_r = np.empty(B), np.empty(B)
-        for b in range(B):
-            v, a = ref_v[b], ref_a[b]
-            ref_psi[b] = (
-                math.atan2(v[1], v[0]) if math.hypot(v[0], v[1]) > 1e-6 else sc.reference.heading(t[b])
-            )
-            vh2 = v[0] * v[0] + v[1] * v[1]
-            ref_r[b] = (v[0] * a[1] - v[1] * a[0]) / vh2 if vh2 > 1e-12 else 0.0
+        # the reference's course and turn rate (its heading where it stands still)
+        vn, ve = ref_v[:, 0], ref_v[:, 1]
+        ref_psi = np.arctan2(ve, vn)
+        for b in np.flatnonzero(np.hypot(vn, ve) <= 1e-6).tolist():
+            ref_psi[b] = sc.reference.heading(t[b])
+        vh2 = vn * vn + ve * ve
+        moving = vh2 > 1e-12
+        ref_r = np.where(moving, (vn * ref_a[:, 1] - ve * ref_a[:, 0]) / np.where(moving, vh2, 1.0), 0.0)
         self.known_r = np.where(has_lead, lead_pkt[..., PKT_R], 0.0)
         self.known_r[:, 0] = ref_r
         K = self.layout.neighbours
