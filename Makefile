@@ -10,7 +10,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 export NUMBA_NUM_THREADS ?= 1
 
-.PHONY: run reproduce test lint format bench tune clean
+.PHONY: run reproduce test lint format bench tune stress clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,10 @@ test: $(BIN)/.installed
 format: $(BIN)/.installed
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
+
+# randomised kill-and-rerun trials of a sweep (not in the suite): TRIALS=40 SEED=0
+stress: $(BIN)/.installed
+	$(BIN)/python -m tests.stress_sweep --trials $(or $(TRIALS),40) --seed $(or $(SEED),0)
 
 bench: $(BIN)/.installed
 	$(BIN)/auv-marl bench all

@@ -8,6 +8,7 @@ costs something.
 
 from __future__ import annotations
 
+from .core import ENV_SEMANTICS
 from .formation import INFO_KEYS, FormationEnv
 from .layout import ObsLayout
 from .scenarios import Scenario, ScenarioError, list_scenarios, load_scenario
@@ -26,6 +27,7 @@ __all__ = [
     "list_scenarios",
     "ObsLayout",
     "INFO_KEYS",
+    "ENV_SEMANTICS",
     "Vehicle",
     "bluerov2_heavy",
     "__version__",

@@ -37,12 +37,20 @@ import numpy as np
 
 from . import dynamics
 from .channel import PACKET_SIZE, PKT_PSI, PKT_R, BatchChannel, make_packets
-from .layout import TIME_BOUND, ObsInputs, ObsLayout, build_observation
+from .layout import OBS_VERSION, TIME_BOUND, ObsInputs, ObsLayout, build_observation
 from .obstacles import nearest_from_distances, padded_obstacles
 from .reward import formation_errors, reward_terms
 from .scenarios import Scenario, ScenarioError, load_scenario
 
-__all__ = ["FormationCore", "StepResult", "EpisodeStreams", "V_BOUND"]
+__all__ = ["FormationCore", "StepResult", "EpisodeStreams", "V_BOUND", "SEMANTICS_VERSION", "ENV_SEMANTICS"]
+
+SEMANTICS_VERSION = 1
+"""Version of what the core computes: bumped by every change that alters a trajectory, a reward or
+an observation for the same scenario and seed (the change that regenerates the goldens on purpose)."""
+
+ENV_SEMANTICS = f"core-v{SEMANTICS_VERSION}/obs-v{OBS_VERSION}"
+"""The env semantics a stored result was produced under (the core's and the observation layout's
+versions): a result recorded under another is not current."""
 
 V_BOUND = 50.0
 """m/s or rad/s beyond which a state is not sane (the episode is truncated as diverged)."""

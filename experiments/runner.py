@@ -8,6 +8,7 @@ dict), which is what a process pool or a Ray task can ship back.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -24,6 +25,8 @@ import auv_marl
 from auv_marl import metrics
 from auv_marl.formation import FormationEnv
 from auv_marl.scenarios import Scenario, load_scenario, scenario_to_dict
+
+from .faults import fault_point
 
 __all__ = ["Trajectory", "rollout", "run_episode", "save_run", "load_run"]
 
@@ -152,14 +155,16 @@ def run_episode(
     seed: int,
     team_factory: Callable | None = None,
     max_steps: int | None = None,
+    params: dict | None = None,
 ) -> tuple[Trajectory, dict]:
-    """Build env and team, roll one episode, return (trajectory, record) -- plain, picklable data."""
+    """Build env and team, roll one episode, return (trajectory, record) -- plain, picklable data.
+    ``params`` override the method's tuned parameters (registry methods only)."""
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
     env = FormationEnv(sc)
     if team_factory is None:
         from auv_marl.policies.registry import make_team
 
-        team = make_team(method, sc, env.layout)
+        team = make_team(method, sc, env.layout, params)
     else:
         team = team_factory(sc, env.layout)
     t0 = time.perf_counter()
@@ -227,10 +232,17 @@ def save_run(directory: str | Path, stem: str, traj: Trajectory, record: dict) -
     arrays = traj.arrays()
 
     def write_npz(tmp):
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        data = buf.getbuffer()
         with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
+            fh.write(data[: len(data) // 2])
+            fh.flush()
+            fault_point("mid_npz")
+            fh.write(data[len(data) // 2 :])
 
     _atomic_write(npz, write_npz)
+    fault_point("npz_json")
     record = {
         **record,
         "npz": {"sha256": file_digest(npz), "shapes": {k: list(np.shape(v)) for k, v in arrays.items()}},

@@ -6,21 +6,34 @@ unchanged as Ray tasks when one machine is not enough. A job's result is complet
 complete jobs and recomputes missing, truncated or corrupt ones. An interrupted sweep loses at most
 the jobs in flight.
 
-Stopping and overlapping: with ``workers > 1`` the jobs run in a ``multiprocessing`` pool of
-``fork``-ed workers (the start method pinned: Python 3.14 changes the default). Ctrl-C or SIGTERM
-stops the sweep at once: no pending job starts, the jobs in flight are ended (their half-written
-temporary files are removed by the next sweep), no process is left behind, and the exception goes
-on to the caller. Workers ignore SIGINT (the parent decides) and die with their parent
-(``PR_SET_PDEATHSIG``, checked against ``getppid`` after it is set, since the signal is tied to
-the thread that forked them). A sweep holds an ``flock`` on ``.sweep.lock`` in its directory, which
-its workers inherit and the kernel releases only when every holder has exited: a second sweep on the
-same directory is refused (:class:`SweepLocked`, naming the pid), even while orphans of a killed
-sweep still run, so nothing runs twice.
+Current, not only whole: a job's record carries digests of what produced it (:func:`provenance`:
+the scenario's full config, the method's parameters, the env semantics version), and a result
+produced under other ones is not complete. A job's stem names its parameter overrides
+(``Job.params``, by digest), so threshold variants and retuned methods never share a file.
+
+The run log (:data:`RUN_LOG`) is exact: one line per episode whose result landed, written by the
+process that ran it; a sweep first adds the lines a killed process could not write
+(``"recovered": true``), so every complete result has exactly one line.
+
+Stopping and overlapping: with ``workers > 1`` the jobs run on a pool of ``fork``-ed worker
+processes (the start method pinned: Python 3.14 changes the default), each handed one job at a
+time over its own pipe. Ctrl-C or SIGTERM stops the sweep at once: no pending job starts, the jobs
+in flight are ended (their half-written temporary files are removed by the next sweep), no process
+is left behind, and the exception goes on to the caller (SIGTERM as ``SystemExit(143)``). Workers
+ignore SIGINT (the parent decides) and die with their parent (``PR_SET_PDEATHSIG``, checked
+against ``getppid`` after it is set, since the signal is tied to the thread that forked them). A
+sweep holds an ``flock`` on ``.sweep.lock`` in its directory, which its workers inherit and the
+kernel releases only when every holder has exited: a second sweep on the same directory is
+refused (:class:`SweepLocked`, naming the pid), even while orphans of a killed sweep still run, so
+nothing runs twice. Faults can be injected at named points of all this
+(:mod:`~auv_marl.experiments.faults`) to test it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import os
 import time
 from collections.abc import Callable, Iterable
@@ -29,7 +42,19 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Job", "run_job", "is_complete", "sweep", "load_records", "RUN_LOG", "LOCK_FILE", "SweepLocked"]
+from .faults import fault_point, set_sweep_parent
+
+__all__ = [
+    "Job",
+    "run_job",
+    "provenance",
+    "is_complete",
+    "sweep",
+    "load_records",
+    "RUN_LOG",
+    "LOCK_FILE",
+    "SweepLocked",
+]
 
 #: One line per episode actually run (appended by the worker that ran it), for auditing resumption.
 RUN_LOG = "runs.log.jsonl"
@@ -41,6 +66,17 @@ class SweepLocked(RuntimeError):
     """Another sweep (or the workers of a killed one) still runs on the directory."""
 
 
+def _digest(obj) -> str:
+    """SHA-256 of an object's canonical JSON (sorted keys, strict floats)."""
+    from .runner import strict
+
+    text = json.dumps(strict(obj), sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+_PARAM_TYPES = (bool, int, float, str)
+
+
 @dataclass(frozen=True)
 class Job:
     scenario: str
@@ -48,16 +84,35 @@ class Job:
     seed: int
     duration: float | None = None
     """Override of the scenario's duration, s (``--quick``)."""
+    params: tuple[tuple[str, bool | int | float | str], ...] = ()
+    """Overrides of the method's tuned parameters, as sorted ``(key, value)`` pairs (a dict is
+    accepted and sorted), e.g. ``{"etm.delta": 0.02}`` for one point of a threshold sweep."""
+
+    def __post_init__(self):
+        items = self.params.items() if isinstance(self.params, dict) else self.params
+        try:
+            pairs = tuple(sorted((str(k), v) for k, v in items))
+        except (TypeError, ValueError) as e:
+            raise TypeError(f"Job.params: expected a dict or (key, value) pairs, got {self.params!r}") from e
+        for k, v in pairs:
+            if not isinstance(v, _PARAM_TYPES) or (isinstance(v, float) and not math.isfinite(v)):
+                raise TypeError(f"Job.params[{k!r}]: expected a finite number, bool or str, got {v!r}")
+        if len({k for k, _ in pairs}) != len(pairs):
+            raise ValueError(f"Job.params: a key given twice in {pairs!r}")
+        object.__setattr__(self, "params", pairs)
 
     @property
     def stem(self) -> str:
         d = "" if self.duration is None else f"__{self.duration:g}s"
         s = self.scenario
         if s.endswith(".toml"):  # a scenario file: its stem plus a digest of its path
-            import hashlib
-
             s = f"{Path(s).stem}-{hashlib.sha1(str(Path(s).resolve()).encode()).hexdigest()[:8]}"
-        return f"{s}__{self.method}__seed{self.seed}{d}"
+        p = f"__p{_digest(dict(self.params))[:10]}" if self.params else ""
+        return f"{s}__{self.method}{p}__seed{self.seed}{d}"
+
+    def to_dict(self) -> dict:
+        """The job as its JSON record holds it."""
+        return {**asdict(self), "params": dict(self.params)}
 
 
 def _scenario(job: Job):
@@ -67,26 +122,50 @@ def _scenario(job: Job):
     return sc if job.duration is None else sc.replace(duration=job.duration)
 
 
+def provenance(job: Job) -> dict:
+    """Digests of what produces the job's result: the scenario's full config (after the duration
+    override), the method's parameters (tuned, then the job's overrides), and the env semantics
+    version (:data:`auv_marl.ENV_SEMANTICS`). A stored result with other ones is not current."""
+    from auv_marl import ENV_SEMANTICS
+    from auv_marl.policies.registry import method_params
+    from auv_marl.scenarios import scenario_to_dict
+
+    return {
+        "scenario_sha256": _digest(scenario_to_dict(_scenario(job))),
+        "method_params_sha256": _digest(method_params(job.method, dict(job.params))),
+        "env_semantics": ENV_SEMANTICS,
+    }
+
+
 def run_job(job: Job, out_dir: str) -> dict:
     """Run one episode, store it, return its record without the config (picklable, small)."""
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     from auv_marl.experiments.runner import run_episode, save_run
 
-    traj, record = run_episode(_scenario(job), job.method, job.seed)
-    record["job"] = asdict(job)
+    traj, record = run_episode(_scenario(job), job.method, job.seed, params=dict(job.params))
+    record["job"] = job.to_dict()
+    record["provenance"] = provenance(job)
     save_run(out_dir, job.stem, traj, record)
+    fault_point("done_unlogged")
     log_finished(out_dir, job, record)
     return {k: v for k, v in record.items() if k != "config"}
 
 
-def log_finished(out_dir: str | Path, job: Job, record: dict) -> None:
+def log_finished(out_dir: str | Path, job: Job, record: dict, recovered: bool = False) -> None:
     """Append the episode to ``RUN_LOG`` from the process that finished it, right after its JSON
     landed: one short line in one O_APPEND write (atomic between processes), so the log is an
-    exact record of the episodes that finished even when the sweep's parent dies first."""
-    line = json.dumps(
-        {"stem": job.stem, "wall_time_s": record.get("wall_time_s"), "time": time.time(), "pid": os.getpid()}
-    )
+    exact record of the episodes that finished even when the sweep's parent dies first
+    (``recovered``: added by a later sweep for a process killed before it wrote its line)."""
+    entry = {
+        "stem": job.stem,
+        "wall_time_s": record.get("wall_time_s"),
+        "time": time.time(),
+        "pid": os.getpid(),
+    }
+    if recovered:
+        entry["recovered"] = True
+    line = json.dumps(entry)
     fd = os.open(Path(out_dir) / RUN_LOG, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
         os.write(fd, (line + "\n").encode())
@@ -98,11 +177,12 @@ NEEDED = frozenset({"t", "eta", "nu", "z1", "z2", "trig", "tau", "tau_d", "lumpe
 """Arrays every stored run has."""
 
 
-def is_complete(out_dir: str | Path, job: Job) -> bool:
-    """The job's JSON parses and names it, and proves its npz whole: the npz's SHA-256 is the one
+def is_complete(out_dir: str | Path, job: Job, current: dict | None = None) -> bool:
+    """The job's JSON parses and names it, was produced under the current :func:`provenance`
+    (``current``, computed when not given), and proves its npz whole: the npz's SHA-256 is the one
     the JSON recorded (a file copied from another job, cut short or with a flipped byte is not),
     and every member decompresses to the recorded shape. Anything else -- a missing file, an old
-    record without the digest, any decoding error -- means "not complete, recompute"."""
+    record without the digests, any decoding error -- means "not complete, recompute"."""
     from .runner import file_digest
 
     d = Path(out_dir)
@@ -111,7 +191,9 @@ def is_complete(out_dir: str | Path, job: Job) -> bool:
         return False
     try:
         rec = json.loads(js.read_text())
-        if not isinstance(rec, dict) or rec.get("job") != asdict(job) or "metrics" not in rec:
+        if not isinstance(rec, dict) or rec.get("job") != job.to_dict() or "metrics" not in rec:
+            return False
+        if rec.get("provenance") != (provenance(job) if current is None else current):
             return False
         meta = rec.get("npz")
         if not isinstance(meta, dict) or meta.get("sha256") != file_digest(npz):
@@ -134,44 +216,191 @@ def sweep(
     """Run every job whose result is not complete; returns (records of all jobs, episodes run)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    for stale in out.glob(".*.tmp"):  # left by a process killed mid-write
-        stale.unlink(missing_ok=True)
     jobs = list(dict.fromkeys(jobs))
-    todo = [j for j in jobs if not is_complete(out, j)]
-    done_before = [j for j in jobs if j not in set(todo)]
-    for j in done_before:
-        if progress:
-            progress(j, None)
-    ran = 0
-
-    def finished(job, rec):  # the worker has logged it already
-        nonlocal ran
-        ran += 1
-        if progress:
-            progress(job, rec)
-
     lock = _lock(out)
     try:
-        if workers <= 1 or len(todo) <= 1:
-            for j in todo:
-                finished(j, run_job(j, str(out)))
-        else:
-            import multiprocessing
+        with _sigterm_raises():
+            set_sweep_parent(os.getpid())
+            for stale in out.glob(".*.tmp"):  # left by a process killed mid-write
+                stale.unlink(missing_ok=True)
+            current: dict = {}
+            for j in jobs:  # one provenance per (scenario, duration, method, params)
+                key = (j.scenario, j.duration, j.method, j.params)
+                if key not in current:
+                    current[key] = provenance(j)
+            complete = {
+                j for j in jobs if is_complete(out, j, current[(j.scenario, j.duration, j.method, j.params)])
+            }
+            _recover_log(out, [j for j in jobs if j in complete])
+            todo = [j for j in jobs if j not in complete]
+            for j in jobs:
+                if j in complete and progress:
+                    progress(j, None)
+            ran = 0
 
-            ctx = multiprocessing.get_context("fork")
-            pool = ctx.Pool(min(workers, len(todo)), initializer=_worker_init, initargs=(os.getpid(),))
-            try:
-                for job, rec in pool.imap_unordered(_run_job_pair, [(j, str(out)) for j in todo]):
-                    finished(job, rec)
-                pool.close()
-            except BaseException:
-                pool.terminate()  # pending jobs never start, the ones in flight are ended
-                raise
-            finally:
-                pool.join()
+            def finished(job, rec):  # the worker has logged it already
+                nonlocal ran
+                ran += 1
+                if progress:
+                    progress(job, rec)
+
+            if workers <= 1 or len(todo) <= 1:
+                for j in todo:
+                    fault_point("submitted")
+                    finished(j, run_job(j, str(out)))
+            else:
+                _pool_run(todo, out, min(workers, len(todo)), finished)
     finally:
         os.close(lock)
     return load_records(out, jobs), ran
+
+
+def _pool_run(todo: list[Job], out: Path, workers: int, finished) -> None:
+    """Run ``todo`` on ``workers`` forked worker processes, one job handed to an idle worker at a
+    time over its own pipe (so an interrupted sweep has nothing queued to cancel, and no lock is
+    shared that a killed worker could leave held: ``multiprocessing.Pool.terminate`` deadlocks on
+    the task queue's lock when a worker died holding it, as a SIGTERM to the process group does).
+    Any exception (Ctrl-C, SIGTERM, a job's error, a worker that died) kills every worker at once."""
+    import multiprocessing
+    from multiprocessing.connection import wait
+
+    ctx = multiprocessing.get_context("fork")
+    pool: list[_Worker] = []
+    try:
+        for _ in range(workers):
+            pool.append(_Worker(ctx, str(out)))
+        pending, idle, busy = list(reversed(todo)), list(pool), {}
+        while pending or busy:
+            while pending and idle:
+                w = idle.pop()
+                w.give(pending.pop())
+                busy[w.conn] = w
+                fault_point("submitted")
+            for conn in wait(list(busy)):
+                w = busy.pop(conn)
+                finished(w.job, w.result())
+                idle.append(w)
+        for w in pool:
+            w.stop()
+    except BaseException:
+        for w in pool:
+            w.kill()
+        raise
+    finally:
+        for w in pool:
+            w.join()
+
+
+class _Worker:
+    """A forked worker running jobs it is sent over its pipe (see :func:`_pool_run`)."""
+
+    def __init__(self, ctx, out: str):
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_loop, args=(child, out, os.getpid()), daemon=True)
+        self.proc.start()
+        child.close()  # the worker's death then reads as EOF here
+        self.job: Job | None = None
+
+    def give(self, job: Job) -> None:
+        self.job = job
+        self.conn.send(job)
+
+    def result(self) -> dict:
+        try:
+            kind, value = self.conn.recv()
+        except EOFError:
+            self.proc.join(5)
+            raise RuntimeError(
+                f"the worker running {self.job.stem} (pid {self.proc.pid}) died "
+                f"(exit code {self.proc.exitcode}) before reporting"
+            ) from None
+        if kind == "error":
+            raise value
+        return value
+
+    def stop(self) -> None:
+        self.conn.send(None)
+
+    def kill(self) -> None:
+        if self.proc.is_alive():
+            self.proc.kill()
+
+    def join(self) -> None:
+        self.proc.join(10)
+        if self.proc.is_alive():  # pragma: no cover - a worker that ignores its stop
+            self.proc.kill()
+            self.proc.join()
+        self.conn.close()
+
+
+def _worker_loop(conn, out: str, parent: int) -> None:
+    _worker_init(parent)
+    while True:
+        try:
+            job = conn.recv()
+        except EOFError:  # the parent is gone
+            return
+        if job is None:
+            return
+        try:
+            reply = ("ok", run_job(job, out))
+        except BaseException as e:
+            import traceback
+
+            reply = ("error", e)
+            try:
+                import pickle
+
+                pickle.dumps(e)
+            except Exception:
+                reply = ("error", RuntimeError(f"{job.stem}: {traceback.format_exc()}"))
+        conn.send(reply)
+
+
+class _sigterm_raises:
+    """Within the block (main thread only), SIGTERM raises ``SystemExit(143)`` so that the sweep
+    stops as on Ctrl-C: the pool ended, the lock released; the previous handler is restored."""
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        self._old = None
+        if threading.current_thread() is threading.main_thread():
+
+            def handler(signum, frame):
+                raise SystemExit(128 + signum)
+
+            self._old = signal.signal(signal.SIGTERM, handler)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self._old is not None:
+            signal.signal(signal.SIGTERM, self._old)
+        return False
+
+
+def _recover_log(out: Path, complete: list[Job]) -> None:
+    """Add a line to the run log for every complete result it lacks (its process was killed
+    between the JSON and the log line), so that the log holds each complete result once."""
+    logged = set()
+    path = out / RUN_LOG
+    if path.is_file():
+        text = path.read_text(errors="replace")
+        if text and not text.endswith("\n"):  # a line cut by a kill: end it, so the next stands alone
+            with open(path, "a") as fh:
+                fh.write("\n")
+        for line in text.splitlines():
+            try:
+                logged.add(json.loads(line)["stem"])
+            except (ValueError, KeyError, TypeError):  # a line cut by a kill mid-write: not a record
+                continue
+    for j in complete:
+        if j.stem not in logged:
+            rec = json.loads((out / f"{j.stem}.json").read_text())
+            log_finished(out, j, rec, recovered=True)
 
 
 def _lock(out: Path) -> int:
@@ -209,11 +438,6 @@ def _worker_init(parent: int) -> None:
         pass
     if os.getppid() != parent:  # the parent died before the signal was armed
         os._exit(1)
-
-
-def _run_job_pair(args):
-    job, out = args
-    return job, run_job(job, out)
 
 
 def load_records(out_dir: str | Path, jobs: Iterable[Job]) -> list[dict]:

@@ -26,7 +26,7 @@ from auv_marl.scenarios import Scenario
 
 from .base import EventTriggered, Team
 
-__all__ = ["make_team", "list_methods", "METHODS", "TUNED_DIR", "load_tuned"]
+__all__ = ["make_team", "method_params", "list_methods", "METHODS", "TUNED_DIR", "load_tuned"]
 
 TUNED_DIR = Path(__file__).with_name("tuned")
 
@@ -152,8 +152,14 @@ def list_methods() -> dict[str, str]:
     return dict(METHODS)
 
 
-def make_team(name: str, scenario: Scenario, layout: ObsLayout) -> Team:
-    """The named method with its stored tuned parameters."""
+def method_params(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The parameters method ``name`` runs with: its stored tuned ones, then ``overrides`` (flat
+    keys as in the tuned files, e.g. ``{"etm.delta": 0.02}``). What a stored result records."""
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
-    return build(name, scenario, layout, load_tuned(name))
+    return {**load_tuned(name), **dict(overrides or {})}
+
+
+def make_team(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, Any] | None = None) -> Team:
+    """The named method with its stored tuned parameters, overridden by ``params``."""
+    return build(name, scenario, layout, method_params(name, params))

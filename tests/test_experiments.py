@@ -15,7 +15,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import matplotlib
@@ -359,7 +358,7 @@ def test_sweep_in_process_resume_and_corruption(tmp_path):
     counts = collections.Counter(log_stems(out))
     assert counts == {a.stem: 2, b.stem: 2, c.stem: 2, ok.stem: 1}
     traj, rec = load_run(out, a.stem)
-    assert traj.trig.shape == (50, 5) and rec["job"] == dataclasses.asdict(a)
+    assert traj.trig.shape == (50, 5) and rec["job"] == a.to_dict()
     assert not tmp_files(out)
 
 
@@ -427,80 +426,7 @@ def test_save_run_is_atomic(tmp_path, monkeypatch):
     assert r2["seed"] == 0
 
 
-@pytest.mark.parametrize("sig", (signal.SIGINT, signal.SIGKILL), ids=("SIGINT", "SIGKILL"))
-def test_killed_compare_resumes(tmp_path, sig):
-    out = tmp_path / "cmp"
-    runs = out / "runs"
-    seeds, duration = 3, 8  # 6 jobs of 400 steps, -j 1
-    args = (
-        "compare",
-        "-s",
-        "paper_wc1",
-        "-m",
-        "pd",
-        "-m",
-        "backstepping",
-        "--seeds",
-        seeds,
-        "--duration",
-        duration,
-        "-j",
-        1,
-        "-o",
-        out,
-        "-q",
-        "--json",
-    )
-    jobs = [Job("paper_wc1", m, k, float(duration)) for k in range(seeds) for m in CHEAP]
-    p = subprocess.Popen(
-        cli_cmd(*args),
-        cwd=REPO,
-        env=ENV,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        preexec_fn=default_signals,
-    )
-    try:
-        deadline = time.monotonic() + 60
-        while not (runs.is_dir() and any(runs.glob("*.json"))):
-            assert p.poll() is None, f"compare ended before any result: {p.communicate()}"
-            assert time.monotonic() < deadline, "no result within 60 s"
-            time.sleep(0.01)
-        p.send_signal(sig)
-        _, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    assert p.returncode != 0, "compare finished before the signal: the test did not interrupt anything"
-    done_first = [j for j in jobs if is_complete(runs, j)]
-    assert 1 <= len(done_first) < len(jobs)
-    first_log = log_stems(runs)
-    assert set(first_log) <= {j.stem for j in done_first}
-    if sig == signal.SIGINT:
-        assert "Traceback" not in err and "Aborted" in err
-        assert not tmp_files(out), "an interrupted write left its temporary file"
-    # every file under a final name is either complete or absent
-    for f in runs.glob("*.json"):
-        assert is_complete(runs, next(j for j in jobs if j.stem == f.stem))
-
-    r = cli(*args)
-    assert r.returncode == 0, r.stderr
-    d = json.loads(r.stdout)
-    assert d["episodes"] == len(jobs)
-    assert d["run_now"] == len(jobs) - len(done_first)
-    assert all(is_complete(runs, j) for j in jobs)
-    assert d["tables"]["paper_wc1"]["table2"]["seeds"] == {"pd": seeds, "backstepping": seeds}
-    counts = collections.Counter(log_stems(runs))
-    assert set(counts) <= {j.stem for j in jobs}
-    assert len(log_stems(runs)) - len(first_log) == d["run_now"]
-    workers = 1
-    odd = [j.stem for j in jobs if counts[j.stem] != 1]
-    assert len(odd) <= workers, counts  # only a job in flight at the kill may be off
-    assert len(jobs) - workers <= sum(counts.values()) <= len(jobs) + workers
-    if sig == signal.SIGINT:
-        assert not tmp_files(out)
+# a killed sweep and its rerun: tests/test_sweep_faults.py (deterministic fault injection)
 
 
 # =============================================================================== figures
@@ -991,3 +917,84 @@ def test_an_interrupted_parallel_sweep_stops_at_once_and_leaves_nothing(tmp_path
     assert ran == len(jobs) - len(done) and all(is_complete(out, j) for j in jobs)
     counts = collections.Counter(log_stems(out))
     assert sum(counts[j.stem] != 1 for j in jobs) <= 2, counts
+
+
+# =============================================================================== results that are current
+def test_job_params_name_their_own_results(tmp_path):
+    base = Job("paper_wc1", "pd", 0, 0.5)
+    variant = Job("paper_wc1", "pd", 0, 0.5, params={"pd.wn": 1.2})
+    assert variant == Job("paper_wc1", "pd", 0, 0.5, params=(("pd.wn", 1.2),))  # dict or pairs, sorted
+    assert variant.stem != base.stem and "__p" in variant.stem
+    assert Job("paper_wc1", "pd", 0, 0.5, params={"pd.wn": 1.3}).stem != variant.stem
+    records, ran = sweep([base, variant], tmp_path)
+    assert ran == 2 and is_complete(tmp_path, base) and is_complete(tmp_path, variant)
+    by_stem = {Job(**r["job"]).stem: r for r in records}
+    assert by_stem[variant.stem]["job"]["params"] == {"pd.wn": 1.2}
+    assert by_stem[variant.stem]["metrics"] != by_stem[base.stem]["metrics"]  # the override ran
+    for bad, word in [
+        ({"pd.wn": [1]}, "finite number"),
+        ({"pd.wn": float("nan")}, "finite number"),
+        (3, "dict"),
+    ]:
+        with pytest.raises(TypeError, match=word):
+            Job("paper_wc1", "pd", 0, params=bad)
+
+
+def test_results_of_another_config_method_or_env_semantics_are_recomputed(tmp_path, monkeypatch):
+    import auv_marl
+    from auv_marl.policies import registry
+
+    text = (REPO / "auv_marl" / "scenario_files" / "paper_wc1.toml").read_text()
+    f = tmp_path / "mine.toml"
+    f.write_text(text)
+    job = Job(str(f), "pd", 0, 0.5)
+    out = tmp_path / "runs"
+    sweep([job], out)
+    assert is_complete(out, job)
+    # the scenario file edited: its result is not current
+    f.write_text(text.replace("[noise]", "[noise]\n# edited", 1).replace("dt = 0.02", "dt = 0.025"))
+    assert "dt = 0.025" in f.read_text()
+    assert not is_complete(out, job)
+    f.write_text(text)
+    assert is_complete(out, job)
+    # the method's tuned parameters changed
+    tuned = tmp_path / "tuned"
+    tuned.mkdir()
+    (tuned / "pd.toml").write_text("[params]\n'pd.wn' = 0.5\n")
+    monkeypatch.setattr(registry, "TUNED_DIR", tuned)
+    assert not is_complete(out, job)
+    monkeypatch.undo()
+    assert is_complete(out, job)
+    # the env semantics moved on
+    monkeypatch.setattr(auv_marl, "ENV_SEMANTICS", "core-v999/obs-v1")
+    assert not is_complete(out, job)
+    _, ran = sweep([job], out)
+    assert ran == 1 and is_complete(out, job)
+
+
+def test_run_log_recovers_a_result_whose_line_was_never_written(tmp_path):
+    jobs = _jobs4(0.5)[:2]
+    sweep(jobs, tmp_path)
+    log = tmp_path / RUN_LOG
+    lines = log.read_text().splitlines()
+    log.write_text(lines[0] + "\n" + '{"stem": "cut sh')  # the second line lost, a third cut mid-write
+    _, ran = sweep(jobs, tmp_path)
+    assert ran == 0
+    entries = []
+    for line in log.read_text().splitlines():
+        try:
+            entries.append(json.loads(line))
+        except ValueError:
+            assert line == '{"stem": "cut sh'  # the cut line stays on its own line, unread
+    assert collections.Counter(e["stem"] for e in entries) == {j.stem: 1 for j in jobs}
+    assert [e.get("recovered", False) for e in entries] == [False, True]
+
+
+def test_a_failing_job_stops_a_parallel_sweep_with_its_error(tmp_path):
+    jobs = [Job("paper_wc1", "pd", k, 0.5, params={"pd.no_such_gain": 1.0}) for k in range(3)]
+    with pytest.raises(TypeError, match="no_such_gain"):
+        sweep(jobs, tmp_path, workers=2)
+    import multiprocessing
+
+    assert multiprocessing.active_children() == []  # every worker ended and reaped
+    assert not any(tmp_path.glob(".*.tmp"))

@@ -1,0 +1,65 @@
+"""Deterministic fault injection into a real ``auv-marl compare`` sweep: at every named point
+(after a submit; a worker done but not yet logged; mid-npz; between npz and JSON), each of
+SIGINT, SIGTERM and SIGKILL, sent to the sweep's parent alone or to its whole process group,
+with ``-j 1`` and ``-j 2``; then a rerun. After each: 0 results lost, 0 episodes run twice, 0
+processes left behind, every damaged file recomputed (:mod:`tests.sweep_trials`). No timing
+decides anything: the fault fires at a point of the code, not at a moment."""
+
+from __future__ import annotations
+
+import itertools
+import signal
+
+import pytest
+
+from auv_marl.experiments import faults
+
+from .sweep_trials import reference_metrics, trial
+
+# the occurrence at which each point fires: after some work is done where the point allows it
+OCCURRENCE = {"submitted": 2, "done_unlogged": 1, "mid_npz": 2, "npz_json": 1}
+MATRIX = list(itertools.product(faults.POINTS, faults.SIGNALS, faults.TARGETS, (1, 2)))
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    return reference_metrics(tmp_path_factory.mktemp("clean"))
+
+
+@pytest.mark.parametrize(("point", "sig", "target", "workers"), MATRIX, ids=lambda v: str(v))
+def test_fault_then_rerun(tmp_path, reference, point, sig, target, workers):
+    spec = f"{point}:{sig}:{target}@{OCCURRENCE[point]}"
+    o = trial(tmp_path, workers, reference, fault=spec)
+    assert not o.no_effect, o.first_stderr
+    assert o.first_rc != 0, f"the sweep finished despite the fault: {o.first_stderr}"
+    if sig != "SIGKILL":  # a stop that the sweep handles: a clean message, not a traceback
+        assert "Traceback" not in o.first_stderr, o.first_stderr
+        expected = 1 if sig == "SIGINT" else 143  # click's "Aborted!"; SystemExit(128 + SIGTERM)
+        assert o.first_rc == expected, (o.first_rc, o.first_stderr)
+    assert o.left_behind == [], f"processes left behind: {o.left_behind}"
+    assert o.rerun_rc == 0, o.rerun_stderr
+    assert o.lost == 0, "results lost"
+    assert o.twice == 0, "episodes run twice (or logged twice)"
+    assert o.recomputed_complete == 0, "a result complete before the rerun was recomputed"
+    assert o.tmp_left == 0, "a half-written temporary file was left"
+
+
+def test_fault_spec_errors_name_the_part():
+    for spec, word in [
+        ("nowhere:SIGINT:parent", "point"),
+        ("mid_npz:SIGHUP:parent", "signal"),
+        ("mid_npz:SIGINT:everyone", "target"),
+        ("mid_npz:SIGINT", "expected"),
+        ("mid_npz:SIGINT:parent@0", "occurrence"),
+    ]:
+        with pytest.raises(ValueError, match=word):
+            faults.parse(spec)
+    assert faults.parse("mid_npz:SIGKILL:group@3") == ("mid_npz", signal.SIGKILL, "group", 3)
+
+
+def test_no_fault_configured_is_a_no_op(monkeypatch):
+    monkeypatch.delenv(faults.ENV_VAR, raising=False)
+    for point in faults.POINTS:
+        faults.fault_point(point)  # returns at once
+    monkeypatch.setenv(faults.ENV_VAR, "mid_npz:SIGKILL:group")
+    faults.fault_point("npz_json")  # another point: nothing happens
