@@ -34,6 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .validation import choice, integer, number
+
 __all__ = [
     "PACKET_SIZE",
     "PKT_SENDER",
@@ -135,24 +137,6 @@ def make_packets(
 # --------------------------------------------------------------------------
 # Configuration
 # --------------------------------------------------------------------------
-def _as_count(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise ValueError(f"ChannelConfig.{name} must be an integer, got {value!r}")
-    value = int(value)
-    if value < 0:
-        raise ValueError(f"ChannelConfig.{name} must be >= 0, got {value}")
-    return value
-
-
-def _as_real(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ValueError(f"ChannelConfig.{name} must be a real number, got {value!r}")
-    value = float(value)
-    if math.isnan(value):
-        raise ValueError(f"ChannelConfig.{name} must not be NaN")
-    return value
-
-
 @dataclass(frozen=True)
 class ChannelConfig:
     """Parameters of the acoustic channel.  The default is an ideal channel."""
@@ -185,23 +169,20 @@ class ChannelConfig:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        set_(self, "delay_steps", _as_count("delay_steps", self.delay_steps))
-        set_(self, "delay_jitter_steps", _as_count("delay_jitter_steps", self.delay_jitter_steps))
-        p = _as_real("loss_prob", self.loss_prob)
-        if not 0.0 <= p < 1.0:
-            raise ValueError(f"ChannelConfig.loss_prob must be in [0, 1), got {p}")
-        set_(self, "loss_prob", p)
-        r = _as_real("max_range", self.max_range)
-        if not r > 0.0:
-            raise ValueError(f"ChannelConfig.max_range must be > 0 (m), got {r}")
-        set_(self, "max_range", r)
-        if self.graph not in GRAPHS:
-            raise ValueError(f"ChannelConfig.graph must be one of {GRAPHS}, got {self.graph!r}")
-        if self.packet_acceleration not in PACKET_ACCELERATIONS:
-            raise ValueError(
-                f"ChannelConfig.packet_acceleration must be one of {PACKET_ACCELERATIONS}, "
-                f"got {self.packet_acceleration!r}"
-            )
+        set_(self, "delay_steps", integer("ChannelConfig.delay_steps", self.delay_steps, 0))
+        set_(
+            self,
+            "delay_jitter_steps",
+            integer("ChannelConfig.delay_jitter_steps", self.delay_jitter_steps, 0),
+        )
+        set_(
+            self,
+            "loss_prob",
+            number("ChannelConfig.loss_prob", self.loss_prob, 0.0, strict=False, high=1.0, high_strict=True),
+        )
+        set_(self, "max_range", number("ChannelConfig.max_range", self.max_range, 0.0, finite=False))
+        choice("ChannelConfig.graph", self.graph, GRAPHS)
+        choice("ChannelConfig.packet_acceleration", self.packet_acceleration, PACKET_ACCELERATIONS)
 
     @property
     def ideal(self) -> bool:

@@ -12,19 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .validation import integer, number, vector
+
 __all__ = ["OceanCurrent", "CompositeForce", "SensorNoise"]
-
-
-def _vec(value, n, name):
-    arr = np.asarray(value, dtype=float).reshape(-1)
-    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}: expected {n} finite numbers, got {value!r}")
-    return tuple(float(a) for a in arr)
-
-
-def _nonneg(value, name):
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-        raise ValueError(f"{name}: must be a non-negative finite number, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -45,11 +35,11 @@ class OceanCurrent:
     """Correlation time 1/mu of both processes, s."""
 
     def __post_init__(self):
-        object.__setattr__(self, "velocity", _vec(self.velocity, 3, "current.velocity"))
-        _nonneg(self.speed_std, "current.speed_std")
-        _nonneg(self.direction_std, "current.direction_std")
-        if not (math.isfinite(self.time_constant) and self.time_constant > 0):
-            raise ValueError(f"current.time_constant: must be > 0, got {self.time_constant!r}")
+        set_ = object.__setattr__
+        set_(self, "velocity", vector("current.velocity", self.velocity, 3))
+        set_(self, "speed_std", number("current.speed_std", self.speed_std, 0.0, strict=False))
+        set_(self, "direction_std", number("current.direction_std", self.direction_std, 0.0, strict=False))
+        set_(self, "time_constant", number("current.time_constant", self.time_constant, 0.0))
 
     @property
     def varying(self) -> bool:
@@ -97,16 +87,18 @@ class CompositeForce:
     """Standard deviation of white noise per DOF (new draw every control step), fraction of tau_max."""
 
     def __post_init__(self):
-        object.__setattr__(self, "amplitude", _vec(self.amplitude, 6, "force.amplitude"))
-        object.__setattr__(self, "noise", _vec(self.noise, 6, "force.noise"))
-        object.__setattr__(self, "frequency_range", _vec(self.frequency_range, 2, "force.frequency_range"))
-        if min(self.amplitude) < 0 or min(self.noise) < 0:
-            raise ValueError("force.amplitude / force.noise: fractions must be >= 0")
+        set_ = object.__setattr__
+        set_(self, "amplitude", vector("force.amplitude", self.amplitude, 6, 0.0))
+        set_(self, "noise", vector("force.noise", self.noise, 6, 0.0))
+        set_(
+            self,
+            "frequency_range",
+            vector("force.frequency_range", self.frequency_range, 2, 0.0, strict=True),
+        )
         lo, hi = self.frequency_range
-        if not (0 < lo <= hi):
-            raise ValueError(f"force.frequency_range: need 0 < low <= high, got {self.frequency_range}")
-        if not (isinstance(self.components, int) and self.components >= 1):
-            raise ValueError(f"force.components: must be a positive integer, got {self.components!r}")
+        if not lo <= hi:
+            raise ValueError(f"force.frequency_range: need low <= high, got {self.frequency_range}")
+        set_(self, "components", integer("force.components", self.components, 1, 64))
 
     def reset(self, rng: np.random.Generator, tau_max: np.ndarray) -> tuple[np.ndarray, ...]:
         """Draw per-agent sinusoids. tau_max (N, 6). Returns (amp (N,6,K), omega (N,6,K),
@@ -145,7 +137,7 @@ class SensorNoise:
 
     def __post_init__(self):
         for f in ("position", "attitude", "linear_velocity", "angular_velocity"):
-            _nonneg(getattr(self, f), f"noise.{f}")
+            object.__setattr__(self, f, number(f"noise.{f}", getattr(self, f), 0.0, strict=False))
 
     @property
     def std(self) -> np.ndarray:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import sys
 import tomllib
 import types
@@ -28,6 +29,7 @@ from .disturbances import CompositeForce, OceanCurrent, SensorNoise
 from .layout import ACTION_MODES, POSITION_BOUND, TIME_BOUND
 from .obstacles import Cylinder, ObstacleSet, Sphere, random_field
 from .reference import Helix, Line, Sinusoid, Waypoints
+from .validation import check_allocation, integer, number, vector
 from .vehicles import Vehicle
 
 __all__ = [
@@ -220,6 +222,7 @@ class Scenario:
     counts X, Y, Z only."""
 
     def __post_init__(self):
+        _check_fields(self, "scenario")
         _finite_positive("dt", self.dt)
         _finite_positive("duration", self.duration)
         _finite_positive("arena", self.arena)
@@ -283,6 +286,13 @@ class Scenario:
             if not (math.isfinite(v) and v > -1):
                 raise ScenarioError(f"scenario.mismatch.{f.name}: relative error must be > -1, got {v!r}")
         of = self.obstacle_field
+        try:
+            integer("scenario.obstacle_field.seed", of.seed, 0)
+            for key in ("low", "high", "radius_range"):
+                vector(f"scenario.obstacle_field.{key}", getattr(of, key), 2 if key == "radius_range" else 3)
+            number("scenario.obstacle_field.cylinder_fraction", of.cylinder_fraction, 0.0, strict=False)
+        except ValueError as e:
+            raise ScenarioError(str(e)) from None
         if of.count < 0:
             raise ScenarioError(f"scenario.obstacle_field.count: must be >= 0, got {of.count}")
         if of.count and not (0 < of.radius_range[0] <= of.radius_range[1]):
@@ -300,6 +310,37 @@ class Scenario:
             raise ScenarioError(
                 f"scenario.obstacle_field.cylinder_fraction: must be in [0, 1], got {of.cylinder_fraction}"
             )
+
+        starts = np.asarray(self.initial.positions, dtype=float).reshape(-1, 3)
+        outside = np.flatnonzero(np.abs(starts).max(axis=1) >= self.arena)
+        if outside.size:
+            i = int(outside[0])
+            raise ScenarioError(
+                f"scenario.initial.positions[{i}]: {starts[i].tolist()} lies outside the arena "
+                f"(|x|, |y|, |z| < arena = {self.arena:g} m)"
+            )
+        try:
+            check_allocation(self.allocation_estimate())
+        except ValueError as e:
+            raise ScenarioError(f"scenario.{e}") from None
+
+    def allocation_estimate(self) -> dict[str, float]:
+        """Bytes one episode of this scenario allocates beyond a fixed overhead, by the key that
+        drives each part (checked against :data:`~auv_marl.validation.MAX_ALLOCATION`): the
+        channel's delivery buffer (slots x listening pairs x packet), the obstacle arrays and their
+        per-step distance table, the random field's clearance test against the path, and the
+        episode's stored trajectory."""
+        n = len(self.initial.positions)
+        slots = self.channel.delay_steps + self.channel.delay_jitter_steps + 2
+        shapes = len(self.obstacles) + max(self.obstacle_field.count, 0)
+        path_points = max(200, int(self.duration * 4))
+        steps = self.duration / self.dt
+        return {
+            "channel.delay_steps": 8.0 * slots * n * n * 16,
+            "obstacle_field.count": 8.0 * shapes * (16 + 4 * n)
+            + 8.0 * max(self.obstacle_field.count, 0) * (path_points + n) * 2,
+            "duration": 8.0 * steps * n * 64,
+        }
 
     # ------------------------------------------------------------------ derived
     @property
@@ -338,7 +379,12 @@ class Scenario:
         return ObstacleSet.from_shapes(shapes)
 
     def replace(self, **changes) -> Scenario:
-        """A copy with some top-level fields changed (validated again)."""
+        """A copy with some top-level fields changed (validated again, with the TOML path's type
+        rules: a wrong type or an unknown key is a :class:`ScenarioError` naming it)."""
+        known = {f.name for f in fields(self) if f.init}
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise ScenarioError(f"scenario.{unknown[0]}: unknown key; valid keys: {', '.join(sorted(known))}")
         return dataclasses.replace(self, **changes)
 
 
@@ -404,8 +450,80 @@ def _convert(value, tp, path: str):
     raise ScenarioError(f"{path}: unsupported type {_type_name(tp)}")  # pragma: no cover
 
 
+def _hints(cls) -> dict:
+    return get_type_hints(cls, globalns=vars(sys.modules[cls.__module__]) | globals())
+
+
+def _check(value, tp, path: str) -> None:
+    """The TOML path's type rules applied to an already built value (the Python API: a
+    ``Scenario(...)``, ``replace`` or override), so that every entry point gets the same checks:
+    a string is not a bool, a bool not an integer, a nested config the right class."""
+    origin = get_origin(tp)
+    if tp is Any:
+        return
+    if tp in _KINDS:
+        classes = tuple(_KINDS[tp].values())
+        if not isinstance(value, classes):
+            names = ", ".join(c.__name__ for c in classes)
+            raise ScenarioError(f"{path}: expected one of {names}, got {type(value).__name__} {value!r}")
+        return _check_fields(value, path)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, tp):
+            raise ScenarioError(f"{path}: expected a {tp.__name__}, got {type(value).__name__} {value!r}")
+        return _check_fields(value, path)
+    if origin in (Union, types.UnionType):
+        errors = []
+        for arg in get_args(tp):
+            try:
+                return _check(value, arg, path)
+            except ScenarioError as e:
+                errors.append(str(e))
+        raise ScenarioError(errors[0] if errors else f"{path}: no matching type")
+    if origin is Literal:
+        if value not in get_args(tp):
+            raise ScenarioError(f"{path}: must be one of {list(get_args(tp))}, got {value!r}")
+        return
+    if origin is tuple:
+        args = get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ScenarioError(f"{path}: expected an array, got {type(value).__name__} {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            for i, v in enumerate(value):
+                _check(v, args[0], f"{path}[{i}]")
+            return
+        if len(value) != len(args):
+            raise ScenarioError(f"{path}: expected {len(args)} values, got {len(value)}: {list(value)!r}")
+        for i, (v, a) in enumerate(zip(value, args)):
+            _check(v, a, f"{path}[{i}]")
+        return
+    if tp is float:
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+            raise ScenarioError(f"{path}: expected a number, got {type(value).__name__} {value!r}")
+        return
+    if tp is int:
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+            raise ScenarioError(f"{path}: expected an integer, got {type(value).__name__} {value!r}")
+        return
+    if tp is bool:
+        if not isinstance(value, (bool, np.bool_)):
+            raise ScenarioError(f"{path}: expected true or false, got {type(value).__name__} {value!r}")
+        return
+    if tp is str:
+        if not isinstance(value, str):
+            raise ScenarioError(f"{path}: expected a string, got {type(value).__name__} {value!r}")
+        return
+    raise ScenarioError(f"{path}: unsupported type {_type_name(tp)}")  # pragma: no cover
+
+
+def _check_fields(obj, path: str) -> None:
+    hints = _hints(type(obj))
+    for f in fields(obj):
+        if f.init:
+            _check(getattr(obj, f.name), hints[f.name], f"{path}.{f.name}")
+
+
 def _build(cls, data: dict, path: str):
-    hints = get_type_hints(cls, globalns=vars(sys.modules[cls.__module__]) | globals())
+    hints = _hints(cls)
     known = {f.name for f in fields(cls) if f.init}
     unknown = sorted(set(data) - known)
     if unknown:
@@ -474,7 +592,12 @@ def load_scenario(name_or_path: str | Path, **overrides) -> Scenario:
             f"unknown scenario {s!r}; valid scenarios: {', '.join(PRESETS)} (or a path to a .toml file)"
         )
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise ScenarioError(
+            f"{path}: not UTF-8 text (TOML files are UTF-8): "
+            f"byte {e.start} is {e.object[e.start : e.start + 1]!r}"
+        ) from None
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{path}: not valid TOML: {e}") from e
     scenario = scenario_from_dict(data)

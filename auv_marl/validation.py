@@ -12,12 +12,22 @@ import operator
 
 import numpy as np
 
-__all__ = ["vector", "number", "integer"]
+__all__ = ["vector", "number", "integer", "boolean", "choice", "MAX_ALLOCATION", "check_allocation"]
+
+MAX_ALLOCATION = 1 << 30
+"""Bytes a configuration may make the env allocate (1 GiB): a scenario whose estimated footprint
+is larger (long channel delays x listening pairs, huge obstacle counts) is refused before any
+allocation, naming the key that makes it so."""
 
 
-def vector(name: str, value, size: int) -> tuple[float, ...]:
-    """``value`` as a tuple of ``size`` finite floats, else ValueError naming ``name``."""
+def vector(
+    name: str, value, size: int, low: float | None = None, *, strict: bool = False
+) -> tuple[float, ...]:
+    """``value`` as a tuple of ``size`` finite floats (each >= ``low``, or > if ``strict``), else
+    ValueError naming ``name``. Strings and booleans are not numbers here."""
     try:
+        if isinstance(value, (str, bytes)) or any(isinstance(v, (bool, np.bool_, str, bytes)) for v in value):
+            raise TypeError
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be {size} numbers, got {value!r}") from None
@@ -25,31 +35,77 @@ def vector(name: str, value, size: int) -> tuple[float, ...]:
         raise ValueError(f"{name} must have length {size}, got {value!r}")
     if not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite, got {value!r}")
+    if low is not None and ((arr <= low).any() if strict else (arr < low).any()):
+        raise ValueError(f"{name} must be {'>' if strict else '>='} {low:g} in every entry, got {value!r}")
     return tuple(float(x) for x in arr)
 
 
-def number(name: str, value, low: float | None = None, *, strict: bool = True) -> float:
-    """``value`` as a finite float, > ``low`` (or >= if not ``strict``), else ValueError."""
+def number(
+    name: str,
+    value,
+    low: float | None = None,
+    *,
+    strict: bool = True,
+    high: float | None = None,
+    high_strict: bool = False,
+    finite: bool = True,
+) -> float:
+    """``value`` as a float, > ``low`` (or >= if not ``strict``), <= ``high`` (or < if
+    ``high_strict``), finite unless ``finite=False`` (never NaN), else ValueError naming ``name``."""
     try:
-        if isinstance(value, (str, bytes, bool)):
+        if isinstance(value, (str, bytes, bool, np.bool_)):
             raise TypeError
         x = float(value)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(x) or (low is not None and (x <= low if strict else x < low)):
-        bound = "" if low is None else f" {'>' if strict else '>='} {low:g}"
-        raise ValueError(f"{name} must be a finite number{bound}, got {value!r}")
+    bad = math.isnan(x) or (finite and not math.isfinite(x))
+    bad |= low is not None and (x <= low if strict else x < low)
+    bad |= high is not None and (x >= high if high_strict else x > high)
+    if bad:
+        parts = [] if low is None else [f"{'>' if strict else '>='} {low:g}"]
+        parts += [] if high is None else [f"{'<' if high_strict else '<='} {high:g}"]
+        kind = "a finite number" if finite else "a number"
+        raise ValueError(f"{name} must be {kind}{' ' + ' and '.join(parts) if parts else ''}, got {value!r}")
     return x
 
 
-def integer(name: str, value, low: int) -> int:
-    """``value`` as an int >= ``low`` (booleans are not integers here), else ValueError."""
+def integer(name: str, value, low: int, high: int | None = None) -> int:
+    """``value`` as an int in [``low``, ``high``] (booleans are not integers here), else ValueError."""
     try:
-        if isinstance(value, bool):
+        if isinstance(value, (bool, np.bool_)):
             raise TypeError
         n = operator.index(value)
     except TypeError:
         raise ValueError(f"{name} must be an integer, got {value!r}") from None
-    if n < low:
-        raise ValueError(f"{name} must be >= {low}, got {value!r}")
-    return n
+    if n < low or (high is not None and n > high):
+        rng = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ValueError(f"{name} must be {rng}, got {value!r}")
+    return int(n)
+
+
+def boolean(name: str, value) -> bool:
+    """``value`` if it is a bool (a string such as "no" is not), else ValueError naming ``name``."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be true or false, got {type(value).__name__} {value!r}")
+    return bool(value)
+
+
+def choice(name: str, value, options) -> str:
+    """``value`` if it is one of ``options``, else ValueError naming ``name`` and the options."""
+    if not isinstance(value, str) or value not in options:
+        raise ValueError(f"{name} must be one of {tuple(options)}, got {value!r}")
+    return value
+
+
+def check_allocation(estimates: dict[str, float], limit: float | None = None) -> None:
+    """Refuse a configuration whose estimated allocation (bytes per key that drives it) exceeds
+    ``limit`` (default :data:`MAX_ALLOCATION`), naming the largest contributor."""
+    limit = MAX_ALLOCATION if limit is None else limit
+    total = sum(estimates.values())
+    if total > limit:
+        key = max(estimates, key=estimates.get)
+        raise ValueError(
+            f"{key}: the configuration would allocate about {total / 2**30:.3g} GiB, more than the "
+            f"{limit / 2**30:g} GiB limit (auv_marl.validation.MAX_ALLOCATION); {key} accounts for "
+            f"{estimates[key] / 2**30:.3g} GiB"
+        )

@@ -19,23 +19,14 @@ plant that differs from the controllers' nominal model) are just different rows.
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
 from .dynamics import N_PARAMS
+from .validation import number, vector
 
 __all__ = ["Vehicle", "bluerov2_heavy", "PARAM_SIZE", "VEHICLE_PRESETS"]
-
-
-def _tuple(value, n: int, name: str) -> tuple[float, ...]:
-    arr = np.asarray(value, dtype=float).reshape(-1)
-    if arr.shape != (n,):
-        raise ValueError(f"vehicle.{name}: expected {n} numbers, got {list(np.atleast_1d(value))}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"vehicle.{name}: values must be finite, got {arr.tolist()}")
-    return tuple(float(a) for a in arr)
 
 
 @dataclass(frozen=True)
@@ -101,32 +92,21 @@ class Vehicle:
     """Damping ratio of the heading autopilot."""
 
     def __post_init__(self) -> None:
-        for f in ("inertia", "r_g", "r_b"):
-            object.__setattr__(self, f, _tuple(getattr(self, f), 3, f))
-        for f in ("added_mass", "linear_damping", "quadratic_damping", "tau_max"):
-            object.__setattr__(self, f, _tuple(getattr(self, f), 6, f))
-        gains = ("stabiliser_wn", "stabiliser_zeta", "heading_wn", "heading_zeta")
-        for f in ("mass", "volume", "rho", "gravity", "radius", *gains):
-            v = getattr(self, f)
-            positive = not f.startswith(("stabiliser", "heading"))
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, numbers.Real)
-                or not math.isfinite(v)
-                or v < 0
-                or (positive and v == 0)
-            ):
-                raise ValueError(
-                    f"vehicle.{f}: must be a {'positive' if positive else 'non-negative'} finite "
-                    f"number, got {v!r}"
-                )
-            object.__setattr__(self, f, float(v))
+        set_ = object.__setattr__
         for f in ("inertia", "tau_max"):
-            if min(getattr(self, f)) <= 0:
-                raise ValueError(f"vehicle.{f}: all entries must be positive, got {getattr(self, f)}")
-        for f in ("added_mass", "linear_damping", "quadratic_damping"):
-            if min(getattr(self, f)) < 0:
-                raise ValueError(f"vehicle.{f}: magnitudes must be >= 0, got {getattr(self, f)}")
+            set_(
+                self,
+                f,
+                vector(f"vehicle.{f}", getattr(self, f), 3 if f == "inertia" else 6, 0.0, strict=True),
+            )
+        for f in ("r_g", "r_b"):
+            set_(self, f, vector(f"vehicle.{f}", getattr(self, f), 3))
+        for f in ("added_mass", "linear_damping", "quadratic_damping"):  # magnitudes
+            set_(self, f, vector(f"vehicle.{f}", getattr(self, f), 6, 0.0))
+        for f in ("mass", "volume", "rho", "gravity", "radius"):
+            set_(self, f, number(f"vehicle.{f}", getattr(self, f), 0.0))
+        for f in ("stabiliser_wn", "stabiliser_zeta", "heading_wn", "heading_zeta"):
+            set_(self, f, number(f"vehicle.{f}", getattr(self, f), 0.0, strict=False))
 
     # ----------------------------------------------------------------- derived quantities
     @property

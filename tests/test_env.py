@@ -27,7 +27,7 @@ from auv_marl import INFO_KEYS  # noqa: E402
 from auv_marl.disturbances import CompositeForce, OceanCurrent  # noqa: E402
 from auv_marl.obstacles import Cylinder, Sphere  # noqa: E402
 from auv_marl.reward import REWARD_TERMS  # noqa: E402
-from auv_marl.scenarios import PRESETS, Initial, Mismatch, load_scenario  # noqa: E402
+from auv_marl.scenarios import PRESETS, Initial, Mismatch, ScenarioError, load_scenario  # noqa: E402
 
 N_AGENTS = 5
 
@@ -698,13 +698,10 @@ def test_leaving_a_tiny_arena_truncates_with_diverged():
     _check_diverged_step(env, history[-1])
 
 
-def test_starting_outside_the_arena_truncates_at_the_first_step():
-    env = auv_marl.parallel_env(load_scenario("paper_wc1").replace(arena=5.0))
-    obs, infos = env.reset(seed=0)
-    space = env.observation_space("auv_0")
-    assert all(i["diverged"] for i in infos.values())
-    assert all(space.contains(o) for o in obs.values())
-    _check_diverged_step(env, env.step(all_act(env)))
+def test_starting_outside_the_arena_is_refused_naming_the_start():
+    # (it used to load and diverge at the first step: the reliability review's finding)
+    with pytest.raises(ScenarioError, match=r"initial\.positions\[0\].*outside the arena"):
+        load_scenario("paper_wc1").replace(arena=5.0)
 
 
 # ---------------------------------------------------------------------------------------- collisions
