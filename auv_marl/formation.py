@@ -208,9 +208,12 @@ class FormationEnv(ParallelEnv):
                 "env.agents, or make the env with dead_actions='ignore'"
             )
         try:
-            arr = np.asarray(action, dtype=float)
+            raw = np.asarray(action)
         except (TypeError, ValueError) as e:
             raise ValueError(f"actions[{agent!r}]: not a numeric array: {action!r}") from e
+        if raw.dtype.kind not in "fiu":  # no strings, booleans, complex numbers or objects
+            raise ValueError(f"actions[{agent!r}]: expected real numbers, got {raw.dtype} values {action!r}")
+        arr = raw.astype(float)
         if arr.shape != (5,):
             raise ValueError(
                 f"actions[{agent!r}]: expected shape (5,) [X, Y, Z, N, trigger], got {arr.shape}"

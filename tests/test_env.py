@@ -565,7 +565,27 @@ def _bad_array(acts):
     return np.stack(list(acts.values()))
 
 
+def _bad_numeric_strings(acts):
+    return {**acts, "auv_1": np.array(["1", "0", "0", "0", "1"])}
+
+
+def _bad_complex(acts):
+    return {**acts, "auv_2": np.array([1j, 0, 0, 0, 1])}
+
+
+def _bad_bool(acts):
+    return {**acts, "auv_0": np.array([True, False, False, False, True])}
+
+
+def _bad_mixed(acts):
+    return {**acts, "auv_3": [1.0, 0.0, 0.0, 0.0, "1"]}
+
+
 BAD_INPUTS = {
+    "numeric-strings": (_bad_numeric_strings, ValueError, r"auv_1.*real numbers"),
+    "complex": (_bad_complex, ValueError, r"auv_2.*real numbers"),
+    "bool": (_bad_bool, ValueError, r"auv_0.*real numbers"),
+    "mixed": (_bad_mixed, ValueError, r"auv_3.*real numbers"),
     "nan": (_bad_nan, ValueError, r"auv_4.*non-finite"),
     "inf": (_bad_inf, ValueError, r"auv_2.*non-finite"),
     "inf-trigger": (_bad_inf_trigger, ValueError, r"auv_1.*non-finite"),
