@@ -71,11 +71,10 @@ Vec3 = tuple[float, float, float]
 
 
 def _finite_positive(name: str, value: float, allow_zero: bool = False) -> None:
-    ok = math.isfinite(value) and (value >= 0 if allow_zero else value > 0)
-    if not ok:
-        raise ScenarioError(
-            f"scenario.{name}: must be {'>= 0' if allow_zero else '> 0'} and finite, got {value!r}"
-        )
+    try:
+        number(f"scenario.{name}", value, 0.0, strict=not allow_zero)
+    except ValueError as e:
+        raise ScenarioError(str(e)) from None
 
 
 @dataclass(frozen=True)
