@@ -290,9 +290,10 @@ def _loop_rate(scenario: str, batch: int, seconds: float) -> float:
             return steps * batch * n / elapsed
 
 
-def _ppo_env_share(batch: int, timesteps: int) -> dict:
+def _ppo_env_share(batch: int, timesteps: int, n_epochs: int = 2, batch_size: int = 1024) -> dict:
     """A short SB3 PPO run over the vector env: wall time, and the share of it spent in the env's
-    ``step_wait`` (timed by a wrapper in the same run)."""
+    ``step_wait`` (timed by a wrapper in the same run). The share depends on how much learning a
+    rollout buys: ``n_epochs`` passes of ``batch_size`` minibatches (SB3's default is 10 epochs)."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecEnvWrapper
@@ -314,18 +315,53 @@ def _ppo_env_share(batch: int, timesteps: int) -> dict:
             return out
 
     venv = Timed(FormationVecEnv("paper_wc1", n_episodes=batch, seed=0))
-    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=1024, n_epochs=2, seed=0, device="cpu", verbose=0)
+    model = PPO(
+        "MlpPolicy",
+        venv,
+        n_steps=64,
+        batch_size=batch_size,
+        n_epochs=n_epochs,
+        seed=0,
+        device="cpu",
+        verbose=0,
+    )
     t0 = time.perf_counter()
     model.learn(total_timesteps=timesteps)
     wall = time.perf_counter() - t0
     return {
         "batch": batch,
+        "n_epochs": n_epochs,
+        "batch_size": batch_size,
         "timesteps": int(model.num_timesteps),
         "wall_s": wall,
         "env_s": Timed.seconds,
         "env_share": Timed.seconds / wall,
         "agent_steps_per_s": model.num_timesteps / wall,
     }
+
+
+def _physics_per_vehicle_step_us(scenario: str, batch: int, repeats: int = 20) -> float:
+    """Microseconds per vehicle-step of the physics alone as the core calls it (RK4 with the
+    scenario's substeps, then the diagnostics kernel) on a core of ``batch`` episodes: the floor
+    the whole step is measured against, in the same run (the machine's speed varies by 2x)."""
+    from auv_marl import dynamics
+    from auv_marl.core import FormationCore
+
+    core = FormationCore([scenario] * batch)
+    core.reset(seeds=list(range(batch)))
+    sc, M = core.scenario, batch * core.n
+    x = core.x.reshape(M, 12)
+    tau = np.random.default_rng(0).uniform(-1, 1, (M, 6)) * core.tau_max.reshape(M, 6) * 0.3
+    hs, taud, vc = np.zeros((M, 2)), np.zeros((M, 6)), np.zeros((M, 3))
+    p, pn = core.p_true.reshape(M, -1), core.p_nom.reshape(M, -1)
+    out, acc, lumped = np.empty((M, 12)), np.empty((M, 3)), np.empty((M, 3))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        dynamics.diagnostics_batch(x, tau, hs, taud, vc, p, pn, acc, lumped)
+        dynamics.rk4_batch(x, tau, hs, taud, vc, p, sc.dt / sc.substeps, sc.substeps, out)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) / M * 1e6
 
 
 def bench_vec(quick: bool = False) -> dict:
@@ -338,25 +374,42 @@ def bench_vec(quick: bool = False) -> dict:
         for batch in (1, 16, 256, 1024):
             vec = _vec_rate(scenario, batch, seconds)
             loop = _loop_rate(scenario, batch, seconds)
-            rows[batch] = {"vec": vec, "loop": loop, "ratio": vec / loop, "us_per_agent_step": 1e6 / vec}
+            physics = _physics_per_vehicle_step_us(scenario, batch)
+            rows[batch] = {
+                "vec": vec,
+                "loop": loop,
+                "ratio": vec / loop,
+                "us_per_agent_step": 1e6 / vec,
+                "physics_us_per_vehicle_step": physics,
+                "step_over_physics": 1e6 / vec / physics,
+            }
         out["agent_steps_per_s"][scenario] = rows
-    out["ppo"] = _ppo_env_share(64, 64 * 5 * 64 * (1 if quick else 3))
+    steps = 64 * 5 * 64 * (1 if quick else 3)
+    out["ppo"] = _ppo_env_share(64, steps)  # a lean update: the env's share at its largest
+    out["ppo_sb3_epochs"] = _ppo_env_share(64, steps, n_epochs=10, batch_size=2048)
     return out
 
 
 def _print_vec(r: dict) -> None:
     print("vector env (SB3 FormationVecEnv) vs the same number of FormationEnvs in a loop, agent-steps/s:")
-    print(f"{'scenario':<11}{'B':>6}{'vec':>12}{'loop':>12}{'vec/loop':>10}{'us/agent-step':>15}")
+    print(
+        f"{'scenario':<11}{'B':>6}{'vec':>12}{'loop':>12}{'vec/loop':>10}{'us/agent-step':>15}"
+        f"{'physics us':>12}{'step/physics':>14}"
+    )
     for scenario, rows in r["agent_steps_per_s"].items():
         for b, v in rows.items():
             print(
-                f"{scenario:<11}{b:>6}{v['vec']:>12.0f}{v['loop']:>12.0f}{v['ratio']:>10.1f}{v['us_per_agent_step']:>15.2f}"
+                f"{scenario:<11}{b:>6}{v['vec']:>12.0f}{v['loop']:>12.0f}{v['ratio']:>10.1f}"
+                f"{v['us_per_agent_step']:>15.2f}{v['physics_us_per_vehicle_step']:>12.2f}"
+                f"{v['step_over_physics']:>14.2f}"
             )
-    p = r["ppo"]
-    print(
-        f"PPO (B = {p['batch']}, {p['timesteps']} agent-steps): {p['agent_steps_per_s']:.0f} agent-steps/s, "
-        f"env share of wall time {p['env_share']:.0%}"
-    )
+    for key in ("ppo", "ppo_sb3_epochs"):
+        p = r[key]
+        print(
+            f"PPO (B = {p['batch']}, {p['timesteps']} agent-steps, {p['n_epochs']} epochs of "
+            f"{p['batch_size']}-sample minibatches): {p['agent_steps_per_s']:.0f} agent-steps/s, "
+            f"env share of wall time {p['env_share']:.0%}"
+        )
 
 
 def main(argv=None) -> int:
