@@ -17,8 +17,18 @@ __all__ = [
     "inter_event_times",
     "control_energy",
     "clearance_stats",
+    "transient_ise",
+    "steady_rms",
+    "wrap",
+    "one_sample_share",
     "summary",
+    "TRANSIENT_END",
 ]
+
+TRANSIENT_END = 10.0
+"""s: the start-up transient is t < TRANSIENT_END, the steady state t >= TRANSIENT_END. The paper's
+MSE over the whole run is dominated by the start-up (> 99.9 % of etm_mpc's wc1 z1_x MSE comes from
+the first 10 s), so the two are measured apart, each in its own units."""
 
 Z1_NAMES = ("z1_x", "z1_y", "z1_z")
 Z2_NAMES = ("z2_u", "z2_v", "z2_w")
@@ -82,6 +92,42 @@ def inter_event_times(t, trig) -> dict[str, np.ndarray]:
     return {"min": mins, "mean": means}
 
 
+def wrap(a) -> np.ndarray:
+    """Angles wrapped to [-pi, pi)."""
+    return (np.asarray(a, dtype=float) + np.pi) % (2 * np.pi) - np.pi
+
+
+def transient_ise(t, z, dt: float, end: float = TRANSIENT_END) -> np.ndarray:
+    """Per agent and component, the integral of the squared error over t < ``end`` (left Riemann
+    sum on the samples): z (T, N, C) -> (N, C), in the error's unit squared times s."""
+    t = np.asarray(t, dtype=float)
+    z = np.asarray(z, dtype=float)
+    return np.sum(np.square(z[t < end - 1e-9]), axis=0) * dt
+
+
+def steady_rms(t, z, start: float = TRANSIENT_END) -> np.ndarray:
+    """Per agent and component, the RMS of the error over t >= ``start`` (nan if the episode ended
+    before): z (T, N, ...) -> (N, ...), in the error's unit."""
+    t = np.asarray(t, dtype=float)
+    z = np.asarray(z, dtype=float)
+    tail = z[t >= start - 1e-9]
+    if tail.shape[0] == 0:
+        return np.full(z.shape[1:], np.nan)
+    return np.sqrt(np.mean(np.square(tail), axis=0))
+
+
+def one_sample_share(trig) -> np.ndarray:
+    """Per agent, the share of inter-event intervals that are one sample long (a rule chattering
+    at the sampling rate; nan with fewer than 2 triggers). trig (T, N) bool."""
+    trig = np.asarray(trig, dtype=bool)
+    out = np.full(trig.shape[1], np.nan)
+    for i in range(trig.shape[1]):
+        k = np.flatnonzero(trig[:, i])
+        if k.size >= 2:
+            out[i] = float(np.mean(np.diff(k) == 1))
+    return out
+
+
 def control_energy(tau, dt: float, tau_max=None) -> np.ndarray:
     """Per agent, integral of |tau|^2 dt (normalised by tau_max per DOF when given). tau (T, N, m)."""
     tau = np.asarray(tau, dtype=float)
@@ -98,8 +144,12 @@ def clearance_stats(clearance, collided) -> dict[str, np.ndarray]:
     }
 
 
-def summary(t, z1, z2, trig, tau, clearance, collided, dt, tau_max=None, tol: float = 0.2) -> dict:
-    """Every scalar measure of one episode in a JSON-friendly dict."""
+def summary(
+    t, z1, z2, trig, tau, clearance, collided, dt, tau_max=None, tol: float = 0.2, heading_error=None
+) -> dict:
+    """Every scalar measure of one episode in a JSON-friendly dict. ``heading_error`` (T, N), rad,
+    wrapped: the agents' heading against the reference's (a quantity every rule is judged on, so
+    that none wins by ignoring heading); without it the heading measures are nan."""
     t2 = table2_row(z1, z2)
     emax, vmax = max_errors(z1, z2)
     conv = convergence_time(t, z1, tol)
@@ -122,6 +172,22 @@ def summary(t, z1, z2, trig, tau, clearance, collided, dt, tau_max=None, tol: fl
         "min_clearance": cs["min_clearance"].tolist(),
         "collision_steps": cs["collision_steps"].tolist(),
         "final_position_error": np.linalg.norm(np.asarray(z1)[-1], axis=-1).tolist(),
+        "transient_end": TRANSIENT_END,
+        "transient_ise_z1": transient_ise(t, z1, dt).tolist(),
+        "transient_ise_z2": transient_ise(t, z2, dt).tolist(),
+        "steady_rms_z1": steady_rms(t, z1).tolist(),
+        "steady_rms_z2": steady_rms(t, z2).tolist(),
+        "steady_rms_z1_norm": steady_rms(t, np.linalg.norm(z1, axis=-1)).tolist(),
+        "steady_rms_z2_norm": steady_rms(t, np.linalg.norm(z2, axis=-1)).tolist(),
+        "steady_rms_heading": (
+            steady_rms(t, wrap(heading_error)) if heading_error is not None else np.full(len(counts), np.nan)
+        ).tolist(),
+        "transient_ise_heading": (
+            transient_ise(t, wrap(heading_error)[..., None], dt)[:, 0]
+            if heading_error is not None
+            else np.full(len(counts), np.nan)
+        ).tolist(),
+        "inter_event_one_sample_share": one_sample_share(trig).tolist(),
     }
 
 

@@ -219,10 +219,14 @@ def compare(scenarios, methods, seeds, jobs, out, duration, as_json, quiet):
         s: {
             "table2": tables.table2(records, s, list(methods)),
             "table3": tables.table3(records, s, list(methods)),
+            "measures": tables.measures(records, s, list(methods)),
         }
         for _, s in scenarios
     }
-    md = "\n".join(tables.to_markdown(r["table2"], r["table3"], s) for s, r in result.items())
+    md = "\n".join(
+        tables.measures_markdown(r["measures"], s) + "\n" + tables.to_markdown(r["table2"], r["table3"], s)
+        for s, r in result.items()
+    )
     (out_dir / "tables.md").write_text(md)
     from auv_marl.experiments.runner import dumps
 

@@ -264,7 +264,7 @@ def reproduce(
         "duration": duration or sc1.duration,
         "wall_by_scenario_method": {f"{s}/{m}": float(np.mean(v)) for (s, m), v in walls.items()},
     }
-    md = _report_md(summary, methods, t2, t3, cl, figs, tuned, out)
+    md = _report_md(summary, methods, t2, t3, cl, figs, tuned, out, records)
     (out / "REPORT.md").write_text(md)
     (out / "report.html").write_text(_html(md, out))
     from .runner import dumps
@@ -278,7 +278,7 @@ def reproduce(
     }
 
 
-def _report_md(summary, methods, t2, t3, cl, figs, tuned, out) -> str:
+def _report_md(summary, methods, t2, t3, cl, figs, tuned, out, records=()) -> str:
     from auv_marl.policies.registry import METHODS
     from auv_marl.scenarios import list_scenarios
 
@@ -329,6 +329,17 @@ def _report_md(summary, methods, t2, t3, cl, figs, tuned, out) -> str:
     for c in cl:
         verdict = "n/a" if c["holds"] is None else ("**yes**" if c["holds"] else "**no**")
         L.append(f"| {c['claim']} | {verdict} | {c['detail']} |")
+    L += ["", "## Errors, transient and steady state apart", ""]
+    L += [
+        "The paper's MSE over the whole run measures the start-up transient (the first 10 s hold "
+        "nearly all of it), and it averages m² with (m/s)². Here the steady state (t ≥ 10 s, RMS, "
+        "heading included so that no rule wins by ignoring it) and the transient (integral of "
+        "squared error, t < 10 s) are measured apart, each in its own unit; a diverged episode is "
+        "counted as failed, never as an error value.",
+        "",
+    ]
+    for s in EVAL_SCENARIOS:
+        L.append(tables.measures_markdown(tables.measures(records, s, methods), s))
     L += [
         "",
         "## Table 2 analogue (paper_wc1)",

@@ -131,10 +131,14 @@ def rollout(
     if k < steps:  # ended early (divergence or every agent terminated): trim
         for key in rec:
             rec[key] = rec[key][: k + 1] if rec[key].shape[0] == T1 else rec[key][:k]
-    return Trajectory(**rec)
+    diverged = any(bool(inf.get("diverged", False)) for inf in infos.values())
+    return Trajectory(**rec, extra={"diverged": np.array(diverged)})
 
 
 def episode_metrics(traj: Trajectory, scenario: Scenario, tol: float = 0.2) -> dict:
+    """The episode's measures (:func:`auv_marl.metrics.summary`); the heading error is each agent's
+    heading against the reference path's (the formation keeps the leader's course)."""
+    heading_error = metrics.wrap(traj.eta[..., 5] - np.asarray(scenario.reference.heading(traj.t))[:, None])
     return metrics.summary(
         traj.t,
         traj.z1,
@@ -146,6 +150,7 @@ def episode_metrics(traj: Trajectory, scenario: Scenario, tol: float = 0.2) -> d
         scenario.dt,
         tau_max=scenario.vehicle.tau_max,
         tol=tol,
+        heading_error=heading_error,
     )
 
 
@@ -181,6 +186,7 @@ def make_record(traj: Trajectory, sc: Scenario, method: str, seed: int, wall: fl
         "seed": seed,
         "wall_time_s": wall,
         "steps": int(traj.trig.shape[0]),
+        "failed": bool(traj.extra.get("diverged", False)),
         "metrics": episode_metrics(traj, sc),
         "config": scenario_to_dict(sc),
         "versions": _versions(),

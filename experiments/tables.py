@@ -13,7 +13,17 @@ from collections import defaultdict
 import numpy as np
 from scipy import stats
 
-__all__ = ["PAPER_TABLE2", "PAPER_TABLE3", "PAPER_METHODS", "mean_ci", "table2", "table3", "to_markdown"]
+__all__ = [
+    "PAPER_TABLE2",
+    "PAPER_TABLE3",
+    "PAPER_METHODS",
+    "mean_ci",
+    "table2",
+    "table3",
+    "measures",
+    "measures_markdown",
+    "to_markdown",
+]
 
 #: Our method -> the paper's column name.
 PAPER_METHODS = {
@@ -105,6 +115,69 @@ def table3(records, scenario: str, methods=None) -> dict:
             "seeds": len(rs),
         }
     return out
+
+
+#: (key, label, unit, scale, per-agent reduction) of the measures table: each in its own unit
+MEASURES = (
+    ("steady_rms_z1_norm", "steady ‖z1‖ RMS", "cm", 100.0),
+    ("steady_rms_z2_norm", "steady ‖z2‖ RMS", "cm/s", 100.0),
+    ("steady_rms_heading", "steady heading RMS", "deg", 180.0 / math.pi),
+    ("transient_ise_z1", "transient ISE z1 (t < 10 s)", "m² s", 1.0),
+    ("trigger_fraction", "trigger rate", "% of steps", 100.0),
+)
+
+
+def _agent_mean(metrics: dict, key: str) -> float:
+    v = np.asarray(metrics.get(key, []), dtype=float)
+    if v.ndim == 2:  # per agent and component: the sum over components (|z|^2 integrates so)
+        v = v.sum(axis=1)
+    return float(np.mean(v)) if v.size else math.nan
+
+
+def measures(records, scenario: str, methods=None) -> dict:
+    """{method: {"seeds", "failed", "collided", key: (mean, ci)}}: the steady state (t >= 10 s) and
+    the transient (t < 10 s) apart, each in its own unit, averaged over agents, then mean and 95 %
+    CI over the seeds that did not fail. A failed (diverged) episode is counted in ``failed`` and
+    never enters an error mean; ``collided`` counts episodes with any collision."""
+    g = _group(records, scenario)
+    methods = methods or list(g)
+    out = {}
+    for m in methods:
+        rs = g.get(m, [])
+        ok = [r for r in rs if not r.get("failed", False)]
+        row = {
+            "seeds": len(rs),
+            "failed": len(rs) - len(ok),
+            "collided": sum(1 for r in rs if sum(r["metrics"].get("collision_steps", [])) > 0),
+        }
+        for key, _, _, scale in MEASURES:
+            row[key] = mean_ci([scale * _agent_mean(r["metrics"], key) for r in ok])
+        out[m] = row
+    return out
+
+
+def measures_markdown(t: dict, scenario: str) -> str:
+    """The measures table; with one seed a CI is "n/a (1 seed)", never "± 0"."""
+    hdr = ["method", "seeds", "failed", "collided"] + [f"{label} [{unit}]" for _, label, unit, _ in MEASURES]
+    lines = [
+        f"**Steady state and transient apart, {scenario}** (mean over AUVs; mean ± 95 % CI over seeds)",
+        "",
+        "| " + " | ".join(hdr) + " |",
+        "|" + "---|" * len(hdr),
+    ]
+    for m, row in t.items():
+        cells = [m, str(row["seeds"]), str(row["failed"]), str(row["collided"])]
+        for key, *_ in MEASURES:
+            mean, ci = row[key]
+            if not math.isfinite(mean):
+                cells.append("–")
+            elif row["seeds"] - row["failed"] == 1:
+                cells.append(f"{mean:.3g} (n/a, 1 seed)")
+            else:
+                cells.append(f"{mean:.3g} ± {ci:.2g}")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    return "\n".join(lines)
 
 
 def _fmt(mc, digits=4) -> str:

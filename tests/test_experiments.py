@@ -998,3 +998,38 @@ def test_a_failing_job_stops_a_parallel_sweep_with_its_error(tmp_path):
 
     assert multiprocessing.active_children() == []  # every worker ended and reaped
     assert not any(tmp_path.glob(".*.tmp"))
+
+
+def test_measures_table_counts_failed_episodes_apart_and_shows_no_ci_for_one_seed():
+    def rec(method, seed, rms, failed=False, collided=0):
+        return {
+            "scenario": "s",
+            "method": method,
+            "seed": seed,
+            "failed": failed,
+            "metrics": {
+                "steady_rms_z1_norm": [rms, rms],
+                "steady_rms_z2_norm": [0.01, 0.01],
+                "steady_rms_heading": [0.01, 0.03],
+                "transient_ise_z1": [[1.0, 2.0, 0.0], [1.0, 2.0, 0.0]],
+                "trigger_fraction": [0.1, 0.3],
+                "collision_steps": [collided, 0],
+            },
+        }
+
+    records = [
+        rec("a", 0, 0.02),
+        rec("a", 1, 0.04),
+        rec("a", 2, 1e-9, failed=True),
+        rec("b", 0, 0.05, collided=3),
+    ]
+    t = tables.measures(records, "s", ["a", "b"])
+    assert t["a"]["seeds"] == 3 and t["a"]["failed"] == 1 and t["a"]["collided"] == 0
+    assert t["a"]["steady_rms_z1_norm"][0] == pytest.approx(3.0)  # cm, the failed seed left out
+    assert t["a"]["transient_ise_z1"][0] == pytest.approx(3.0)  # summed over components
+    assert t["a"]["trigger_fraction"][0] == pytest.approx(20.0)
+    assert t["a"]["steady_rms_heading"][0] == pytest.approx(math.degrees(0.02))
+    assert t["b"]["collided"] == 1
+    md = tables.measures_markdown(t, "s")
+    row_b = next(line for line in md.splitlines() if line.startswith("| b |"))
+    assert "n/a, 1 seed" in row_b and "±" not in row_b

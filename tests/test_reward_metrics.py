@@ -280,6 +280,16 @@ SUMMARY_KEYS = {
     "min_clearance",
     "collision_steps",
     "final_position_error",
+    "transient_end",
+    "transient_ise_z1",
+    "transient_ise_z2",
+    "steady_rms_z1",
+    "steady_rms_z2",
+    "steady_rms_z1_norm",
+    "steady_rms_z2_norm",
+    "steady_rms_heading",
+    "transient_ise_heading",
+    "inter_event_one_sample_share",
 }
 
 
@@ -300,8 +310,11 @@ def _episode(T=50, N=3, seed=0, finite=True):
 
 
 def test_summary_keys_values_and_json():
-    t, z1, z2, trig, tau, clear, coll, dt = _episode()
-    s = metrics.summary(t, z1, z2, trig, tau, clear, coll, dt, tau_max=np.full(6, 2.0), tol=0.2)
+    t, z1, z2, trig, tau, clear, coll, dt = _episode(T=150)  # 15 s: a steady state after 10 s
+    he = np.zeros(trig.shape)
+    s = metrics.summary(
+        t, z1, z2, trig, tau, clear, coll, dt, tau_max=np.full(6, 2.0), tol=0.2, heading_error=he
+    )
     assert set(s) == SUMMARY_KEYS
     N = z1.shape[1]
     for k in (
@@ -339,3 +352,44 @@ def test_summary_with_nan_and_inf_still_serialises():
     back = json.loads(json.dumps(s))  # Python's JSON (NaN / Infinity), as the runner writes it
     assert set(back) == SUMMARY_KEYS
     assert math.isinf(back["convergence_time"][1]) and math.isnan(back["inter_event_mean"][0])
+
+
+# ------------------------------------------------------------------ transient and steady state apart
+def test_transient_ise_and_steady_rms_on_hand_built_errors():
+    dt = 0.1
+    t = np.arange(0, 201) * dt  # 0 .. 20 s
+    z = np.zeros((t.size, 2, 3))
+    z[t < 10 - 1e-9, 0, 0] = 2.0  # agent 0: 2 m of x error during the transient only
+    z[t >= 10 - 1e-9, 1, 1] = 0.5  # agent 1: 0.5 m of y error in the steady state only
+    ise = metrics.transient_ise(t, z, dt)
+    np.testing.assert_allclose(ise[0], [4.0 * 10.0, 0, 0])  # 2^2 m^2 x 10 s
+    np.testing.assert_allclose(ise[1], 0.0)
+    rms = metrics.steady_rms(t, z)
+    np.testing.assert_allclose(rms[0], 0.0)
+    np.testing.assert_allclose(rms[1], [0, 0.5, 0])
+    # a sinusoid's RMS is its amplitude / sqrt(2)
+    s = 0.3 * np.sin(2 * np.pi * 0.5 * t)[:, None]
+    assert metrics.steady_rms(t, s)[0] == pytest.approx(0.3 / np.sqrt(2), rel=1e-2)
+    # an episode that ended before the steady state has none
+    assert np.isnan(metrics.steady_rms(t[:50], z[:50])).all()
+
+
+def test_one_sample_share_and_wrap():
+    trig = np.zeros((10, 3), bool)
+    trig[[0, 1, 2, 6], 0] = True  # intervals 1, 1, 4: two of three one-sample
+    trig[[0, 5], 1] = True
+    assert metrics.one_sample_share(trig)[0] == pytest.approx(2 / 3)
+    assert metrics.one_sample_share(trig)[1] == 0.0
+    assert np.isnan(metrics.one_sample_share(trig)[2])
+    np.testing.assert_allclose(
+        metrics.wrap([np.pi + 0.1, -np.pi - 0.1, 0.2]), [-np.pi + 0.1, np.pi - 0.1, 0.2]
+    )
+
+
+def test_summary_heading_measures():
+    t, z1, z2, trig, tau, clear, coll, dt = _episode(T=300)
+    he = np.full((t.size, z1.shape[1]), 0.1)
+    he[:, 1] = 2 * np.pi + 0.05  # wrapped before it is measured
+    s = metrics.summary(t, z1, z2, trig, tau, clear, coll, dt, heading_error=he)
+    np.testing.assert_allclose(s["steady_rms_heading"], [0.1, 0.05, 0.1], atol=1e-12)
+    assert np.isnan(metrics.summary(t, z1, z2, trig, tau, clear, coll, dt)["steady_rms_heading"]).all()
