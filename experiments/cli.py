@@ -224,7 +224,10 @@ def compare(scenarios, methods, seeds, jobs, out, duration, as_json, quiet):
         for _, s in scenarios
     }
     md = "\n".join(
-        tables.measures_markdown(r["measures"], s) + "\n" + tables.to_markdown(r["table2"], r["table3"], s)
+        tables.measures_markdown(r["measures"], s)
+        + "\n"
+        + tables.to_markdown(r["table2"], r["table3"], s)
+        + tables.causes_markdown(r["table3"], s)
         for s, r in result.items()
     )
     (out_dir / "tables.md").write_text(md)

@@ -358,6 +358,8 @@ def _report_md(summary, methods, t2, t3, cl, figs, tuned, out, records=()) -> st
         "",
         tables.to_markdown(t3=t3["paper_wc1"], scenario="paper_wc1"),
         tables.to_markdown(t3=t3["paper_wc2"], scenario="paper_wc2"),
+        tables.causes_markdown(t3["paper_wc1"], "paper_wc1"),
+        tables.causes_markdown(t3["paper_wc2"], "paper_wc2"),
     ]
     L += ["## Figures", ""]
     captions = {

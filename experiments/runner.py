@@ -107,14 +107,22 @@ def rollout(
                 rec["clearance"][k, i] = infos[a]["clearance"]
                 rec["collided"][k, i] = infos[a]["collided"]
 
+    from auv_marl.policies.triggers import CAUSES
+
+    cause_code = {c: i for i, c in enumerate(CAUSES)}
+    causes = np.full((steps, n), -1, np.int8)  # -1: no trigger
     record_state(0, infos)
     k = 0
     while env.agents and k < steps:
         actions = team.act(obs, env.agents)
         for i, a in enumerate(names):
-            est = team.infos.get(a, {}).get("estimate")
+            ainfo = team.infos.get(a, {})
+            est = ainfo.get("estimate")
             if est is not None:
                 rec["estimate"][k, i] = est
+            c = ainfo.get("cause")
+            if c is not None:
+                causes[k, i] = cause_code.get(c, cause_code["unspecified"])
         obs, rewards, _, _, infos = env.step(actions)
         for i, a in enumerate(names):
             if a in infos:
@@ -132,14 +140,23 @@ def rollout(
         for key in rec:
             rec[key] = rec[key][: k + 1] if rec[key].shape[0] == T1 else rec[key][:k]
     diverged = any(bool(inf.get("diverged", False)) for inf in infos.values())
-    return Trajectory(**rec, extra={"diverged": np.array(diverged)})
+    policies = getattr(team, "policies", {})
+    qp = [getattr(getattr(policies.get(a), "controller", None), "qp_solves", 0) for a in names]
+    return Trajectory(
+        **rec,
+        extra={
+            "diverged": np.array(diverged),
+            "cause": causes[: rec["trig"].shape[0]],
+            "qp_solves": np.array(qp),
+        },
+    )
 
 
 def episode_metrics(traj: Trajectory, scenario: Scenario, tol: float = 0.2) -> dict:
     """The episode's measures (:func:`auv_marl.metrics.summary`); the heading error is each agent's
     heading against the reference path's (the formation keeps the leader's course)."""
     heading_error = metrics.wrap(traj.eta[..., 5] - np.asarray(scenario.reference.heading(traj.t))[:, None])
-    return metrics.summary(
+    out = metrics.summary(
         traj.t,
         traj.z1,
         traj.z2,
@@ -152,6 +169,18 @@ def episode_metrics(traj: Trajectory, scenario: Scenario, tol: float = 0.2) -> d
         tol=tol,
         heading_error=heading_error,
     )
+    # Table 3's columns: one trigger = one broadcast + one actuator update (the env's rule); the
+    # controller computes once per trigger; QP solves are the MPC's real ones (the exact
+    # unconstrained shortcut solves none)
+    from auv_marl.policies.triggers import CAUSES
+
+    codes = np.asarray(traj.extra.get("cause", np.full(traj.trig.shape, -1)))
+    out["trigger_causes"] = {c: int(np.sum(codes == i)) for i, c in enumerate(CAUSES) if np.any(codes == i)}
+    out["computations"] = out["triggers"]
+    out["qp_solves"] = (
+        np.asarray(traj.extra.get("qp_solves", np.zeros(traj.trig.shape[1]))).astype(int).tolist()
+    )
+    return out
 
 
 def run_episode(

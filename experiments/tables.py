@@ -22,6 +22,7 @@ __all__ = [
     "table3",
     "measures",
     "measures_markdown",
+    "causes_markdown",
     "to_markdown",
 ]
 
@@ -109,12 +110,46 @@ def table3(records, scenario: str, methods=None) -> dict:
         if not rs:
             continue
         n = len(rs[0]["metrics"]["triggers"])
+        causes: dict[str, list[float]] = defaultdict(list)
+        for r in rs:
+            counts = r["metrics"].get("trigger_causes", {})
+            total = max(sum(counts.values()), 1)
+            for c in set(counts) | set(causes):
+                causes[c].append(counts.get(c, 0) / total)
         out[m] = {
             "count": [mean_ci([r["metrics"]["triggers"][i] for r in rs]) for i in range(n)],
             "fraction": [mean_ci([r["metrics"]["trigger_fraction"][i] for r in rs]) for i in range(n)],
             "seeds": len(rs),
+            # one trigger = one broadcast + one actuator update; the controller computes on each
+            "triggers_total": mean_ci([sum(r["metrics"]["triggers"]) for r in rs]),
+            "computations_total": mean_ci([sum(r["metrics"].get("computations", [])) for r in rs]),
+            "qp_solves_total": mean_ci([sum(r["metrics"].get("qp_solves", [])) for r in rs]),
+            "cause_share": {
+                c: float(np.mean(v + [0.0] * (len(rs) - len(v)))) for c, v in sorted(causes.items())
+            },
         }
     return out
+
+
+def causes_markdown(t3: dict, scenario: str) -> str:
+    """Triggers, controller computations and QP solves per episode (all AUVs), and what caused the
+    triggers (share of all triggers, mean over seeds)."""
+    names = sorted({c for row in t3.values() for c in row.get("cause_share", {})})
+    hdr = ["method", "triggers", "computations", "QP solves"] + names
+    lines = [
+        f"**Triggers, computations, QP solves and trigger causes, {scenario}** (per episode, all AUVs)",
+        "",
+        "| " + " | ".join(hdr) + " |",
+        "|" + "---|" * len(hdr),
+    ]
+    for m, row in t3.items():
+        cells = [m] + [
+            f"{row[k][0]:.0f}" for k in ("triggers_total", "computations_total", "qp_solves_total")
+        ]
+        cells += [f"{100 * row['cause_share'].get(c, 0.0):.1f} %" for c in names]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    return "\n".join(lines)
 
 
 #: (key, label, unit, scale, per-agent reduction) of the measures table: each in its own unit

@@ -39,7 +39,13 @@ class Controller:
 
 
 class TriggerRule:
-    """Decides whether an agent triggers (recomputes, updates the actuator, broadcasts) now."""
+    """Decides whether an agent triggers (recomputes, updates the actuator, broadcasts) now.
+
+    A rule names why it fired in ``cause`` (one of :data:`auv_marl.policies.triggers.CAUSES`, or
+    any short string of a user's rule), set by ``should_trigger`` whenever it returns True; a rule
+    that does not say is logged as "unspecified"."""
+
+    cause: str | None = None
 
     def reset(self) -> None:
         """Start of an episode."""
@@ -80,6 +86,7 @@ class EventTriggered:
             self.rule.triggered(f, self._command, info)
         self.controller.commit(f, self._command, trig)
         info["triggered"] = trig
+        info["cause"] = (getattr(self.rule, "cause", None) or "unspecified") if trig else None
         self.info = info
         return np.concatenate([self._command, [1.0 if trig else -1.0]]).astype(np.float32)
 

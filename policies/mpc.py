@@ -505,6 +505,7 @@ class MPCController(Controller):
         self.fallbacks = 0
         self.shortcuts = 0
         self.solver_retries = 0
+        self.qp_solves = 0
         self._fallback_active = False
 
     def observe(self, f, dt):
@@ -623,6 +624,7 @@ class MPCController(Controller):
                     np.zeros(prob.ns),
                 )
         data = (p0, v0, pr, vr, ar, A_f, b_f, self.tau_hi, normals, centres, dists)
+        self.qp_solves = getattr(self, "qp_solves", 0) + 1  # a real QP (the shortcut solves none)
         secs = 0.0
         if self.cfg.qp_solver == "daqp":
             u, p, v, s, status, iters, secs = prob.solve_daqp(*data)

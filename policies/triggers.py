@@ -24,7 +24,29 @@ from .avoidance import obstacle_barriers
 from .base import TriggerRule
 from .common import NominalModel, desired_motion, rotation
 
-__all__ = ["Periodic", "StaticETM", "DynamicETM", "PredictionErrorETM", "error_state", "barrier_violated"]
+__all__ = [
+    "Periodic",
+    "StaticETM",
+    "DynamicETM",
+    "PredictionErrorETM",
+    "error_state",
+    "barrier_violated",
+    "CAUSES",
+]
+
+CAUSES = (
+    "first",  # the first step of an episode
+    "heartbeat",  # max_interval passed (or the prediction's horizon used up)
+    "safety",  # the barrier condition on an obstacle
+    "periodic",  # a time-triggered rule's schedule
+    "prediction_error",  # measured state left the held-command prediction
+    "plan_position",  # the prediction left the plan, by its position part
+    "plan_heading",  # ... by its heading part
+    "error_translation",  # an error-state event, the change in (p, v) the larger part of ||e||^2
+    "error_heading",  # ... the change in (psi, r) the larger part
+    "unspecified",  # a rule that does not say
+)
+"""Why a rule fired (``TriggerRule.cause``), as the runner records it per trigger."""
 
 
 def error_state(f: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -39,6 +61,11 @@ def error_state(f: Mapping[str, np.ndarray]) -> np.ndarray:
             [e_psi, float(f["nu"][5]) - d.r],
         ]
     )
+
+
+def _error_cause(e: np.ndarray) -> str:
+    """An error-state event's cause: which part of ||e||^2 is the larger, (p, v) or (psi, r)."""
+    return "error_heading" if float(e[6:] @ e[6:]) > float(e[:6] @ e[:6]) else "error_translation"
 
 
 def barrier_violated(f: Mapping[str, np.ndarray], radius: float, rate: float, margin: float) -> bool:
@@ -87,16 +114,20 @@ class _Timed(TriggerRule):
     def should_trigger(self, f, dt, info) -> bool:
         first = math.isinf(self._since)
         self._since = 0.0 if first else self._since + dt
+        self.cause = None
         if first:
+            self.cause = "first"
             return True
         if self._since + 1e-9 < self.min_interval:
             self._tick(f, dt, info)
             return False
         if self._since + 1e-9 >= self.max_interval:
             self._tick(f, dt, info)  # the prediction (and eta) must reach this step before a restart
+            self.cause = "heartbeat"
             return True
         if self.safety_rate > 0 and barrier_violated(f, self.radius, self.safety_rate, self.safety_margin):
             self._tick(f, dt, info)
+            self.cause = "safety"
             return True
         return self._event(f, dt, info)
 
@@ -127,6 +158,7 @@ class Periodic(TriggerRule):
 
     def should_trigger(self, f, dt, info) -> bool:
         trig = self._k % self.every == 0
+        self.cause = ("first" if self._k == 0 else "periodic") if trig else None
         self._k += 1
         return trig
 
@@ -155,7 +187,10 @@ class StaticETM(_Timed):
     def _event(self, f, dt, info) -> bool:
         x = error_state(f)
         e = self._x_k - x
-        return bool(math.sqrt(float(e @ e)) >= self.sigma * math.sqrt(float(x @ x)) + self.eps)
+        fire = bool(math.sqrt(float(e @ e)) >= self.sigma * math.sqrt(float(x @ x)) + self.eps)
+        if fire:
+            self.cause = _error_cause(e)
+        return fire
 
     def _on_trigger(self, f, command, info) -> None:
         self._x_k = error_state(f)
@@ -206,6 +241,8 @@ class DynamicETM(_Timed):
         fire = self.eta + self.theta * m <= 0.0
         if not fire:
             self.eta = max(self.eta + dt * (-self.lam * self.eta + m), 0.0)
+        else:
+            self.cause = _error_cause(self._x_k - error_state(f))
         return bool(fire)
 
     def _on_trigger(self, f, command, info) -> None:
@@ -297,25 +334,37 @@ class PredictionErrorETM(_Timed):
         """Held-command prediction against the plan: the MPC's planned positions (when it made
         one) and the heading the heading law plans, psi_d(t_k) + r_d (t - t_k) plus the heading
         error decaying as the law's critically damped response at ``heading_wn``."""
+        d2_heading, d2_position = self._plan_parts()
+        return math.sqrt(d2_heading + d2_position)
+
+    def _plan_parts(self) -> tuple[float, float]:
+        """(weighted squared heading part, squared position part) of the plan deviation."""
         if self._x_pred is None:
-            return 0.0
+            return 0.0, 0.0
         tau = self._since
         e0, ed0, wn = self._e_psi0, self._ed_psi0, self.heading_wn
         e_plan = (e0 + (ed0 + wn * e0) * tau) * math.exp(-wn * tau)  # the heading law's own response
         psi_plan = self._psi_plan + self._r_plan * tau + e_plan
         dpsi = (self._x_pred[5] - psi_plan + math.pi) % (2 * math.pi) - math.pi
-        d2 = self.hw * dpsi * dpsi
+        d2_heading, d2_position = self.hw * dpsi * dpsi, 0.0
         if self._plan is not None:
             times, pos = self._plan
             p = np.array([np.interp(self._since, times, pos[:, i]) for i in range(3)])
             d = self._x_pred[:3] - p
-            d2 += float(d @ d)
-        return math.sqrt(d2)
+            d2_position = float(d @ d)
+        return d2_heading, d2_position
 
     def _event(self, f, dt, info) -> bool:
         self._advance(dt)
         self._filter(f, dt)
-        return self.prediction_error() > self.delta or self.plan_deviation() > self.delta
+        if self.prediction_error() > self.delta:
+            self.cause = "prediction_error"
+            return True
+        d2_heading, d2_position = self._plan_parts()
+        if math.sqrt(d2_heading + d2_position) > self.delta:
+            self.cause = "plan_heading" if d2_heading > d2_position else "plan_position"
+            return True
+        return False
 
     def _on_trigger(self, f, command, info) -> None:
         x = NominalModel.state(f)

@@ -1033,3 +1033,25 @@ def test_measures_table_counts_failed_episodes_apart_and_shows_no_ci_for_one_see
     md = tables.measures_markdown(t, "s")
     row_b = next(line for line in md.splitlines() if line.startswith("| b |"))
     assert "n/a, 1 seed" in row_b and "±" not in row_b
+
+
+@pytest.mark.parametrize("method", ["pd", "detm", "etm_mpc", "backstepping"])
+def test_every_trigger_has_a_cause_and_table3_counts_computations_and_qp_solves(method):
+    from auv_marl.policies.triggers import CAUSES
+
+    traj, rec = run_episode(load_scenario("paper_wc1"), method, 0, max_steps=150)
+    m = rec["metrics"]
+    codes = traj.extra["cause"]
+    assert codes.shape == traj.trig.shape
+    np.testing.assert_array_equal(codes >= 0, traj.trig)  # a cause exactly where a trigger is
+    assert sum(m["trigger_causes"].values()) == sum(m["triggers"])
+    assert set(m["trigger_causes"]) <= set(CAUSES) - {"unspecified"}
+    assert m["trigger_causes"]["first"] == 5  # every agent's first step
+    assert m["computations"] == m["triggers"]
+    assert all(0 <= q <= k for q, k in zip(m["qp_solves"], m["triggers"]))
+    if method == "pd":
+        assert set(m["trigger_causes"]) == {"first", "periodic"}
+    if method == "etm_mpc":
+        assert sum(m["qp_solves"]) > 0
+    else:
+        assert sum(m["qp_solves"]) == 0
