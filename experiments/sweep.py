@@ -124,16 +124,19 @@ def _scenario(job: Job):
 
 def provenance(job: Job) -> dict:
     """Digests of what produces the job's result: the scenario's full config (after the duration
-    override), the method's parameters (tuned, then the job's overrides), and the env semantics
-    version (:data:`auv_marl.ENV_SEMANTICS`). A stored result with other ones is not current."""
+    override), the method's parameters (tuned, then the job's overrides), the env semantics version
+    (:data:`auv_marl.ENV_SEMANTICS`) and the scripted methods' version
+    (:data:`~auv_marl.policies.registry.POLICIES_VERSION`). A stored result with other ones is not
+    current."""
     from auv_marl import ENV_SEMANTICS
-    from auv_marl.policies.registry import method_params
+    from auv_marl.policies.registry import POLICIES_VERSION, method_params
     from auv_marl.scenarios import scenario_to_dict
 
     return {
         "scenario_sha256": _digest(scenario_to_dict(_scenario(job))),
         "method_params_sha256": _digest(method_params(job.method, dict(job.params))),
         "env_semantics": ENV_SEMANTICS,
+        "policies_version": POLICIES_VERSION,
     }
 
 

@@ -26,9 +26,37 @@ from auv_marl.scenarios import Scenario
 
 from .base import EventTriggered, Team
 
-__all__ = ["make_team", "method_params", "list_methods", "METHODS", "TUNED_DIR", "load_tuned"]
+__all__ = [
+    "make_team",
+    "method_params",
+    "list_methods",
+    "METHODS",
+    "TUNED_DIR",
+    "load_tuned",
+    "NOMINAL_SENSOR",
+    "POLICIES_VERSION",
+]
 
 TUNED_DIR = Path(__file__).with_name("tuned")
+
+POLICIES_VERSION = 2
+"""Version of what the scripted methods compute: bumped by every change to a controller or rule
+that alters an episode for the same scenario, seed and parameters (their defaults included), so
+that stored results of the old behaviour are recomputed. 2: noise-aware rules (the nominal sensor
+specification below), the plan anchored at the rule's prediction, trigger causes."""
+
+NOMINAL_SENSOR = {
+    "noise_position": 0.025,
+    "noise_attitude": 0.003,
+    "noise_velocity": 0.01,
+    "noise_rate": 0.003,
+}
+"""The nominal sensor specification every event-triggered rule is given (standard deviations: m,
+rad, m/s, rad/s), as the controllers are given the nominal vehicle model: a USBL/DVL/AHRS-class
+set for a BlueROV2-size vehicle, chosen by us and never read from a scenario. The rules count an
+event only when what they watch is inconsistent with this noise (a chi-square test,
+:class:`~auv_marl.policies.triggers.PredictionErrorETM`); the scenarios' true noise differs
+(``paper_wc2``: 0.02 m, 0.002 rad, 0.01 m/s, 0.002 rad/s; ``paper_wc1``: none)."""
 
 SAFETY_RATE = 1.0
 """Barrier rate (1/s) of the safety event every event-triggered rule carries, and of the
@@ -80,7 +108,7 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
         return cls(**{**defaults, **keys})
 
     # every event-triggered rule also fires on the obstacle barrier condition (triggers._Timed)
-    safety = {"safety_rate": SAFETY_RATE, "radius": scenario.vehicle.radius}
+    safety = {"safety_rate": SAFETY_RATE, "radius": scenario.vehicle.radius, **NOMINAL_SENSOR}
 
     if name == "pd":
         return _team(
@@ -126,6 +154,7 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
                 **{
                     "horizon": cfg.horizon * cfg.step,
                     "heading_wn": cfg.heading_wn,
+                    "dt": scenario.dt,
                     **safety,
                     **{k[4:]: v for k, v in P.items() if k.startswith("etm.")},
                 },

@@ -63,6 +63,36 @@ def error_state(f: Mapping[str, np.ndarray]) -> np.ndarray:
     )
 
 
+class _NoiseGate:
+    """The noise-aware part of a rule: given the *nominal* sensor specification the controller is
+    given (standard deviations of position, attitude, linear and angular velocity: like its nominal
+    vehicle model, never the scenario's true noise, which a vehicle does not know), an event only
+    counts when the watched vector is statistically inconsistent with that noise: r^T S^-1 r above
+    the chi-square quantile at ``false_alarm`` (Gertler 1998, ch. 2: residual evaluation by a chi^2
+    test). With a zero specification the gate is open and the rule's own threshold is the floor."""
+
+    def __init__(self, sigmas: np.ndarray, false_alarm: float):
+        from scipy.stats import chi2
+
+        if not 0 < false_alarm < 1:
+            raise ValueError(f"false_alarm: must be in (0, 1), got {false_alarm!r}")
+        if np.any(np.asarray(sigmas) < 0):
+            raise ValueError(f"nominal sensor standard deviations must be >= 0, got {sigmas}")
+        sig = np.asarray(sigmas, float)
+        self.active = bool(np.all(sig > 0))
+        self.inv_var = 1.0 / np.where(sig > 0, sig, 1.0) ** 2
+        self.quantile = float(chi2.ppf(1.0 - false_alarm, sig.size))
+
+    def inconsistent(self, r: np.ndarray) -> bool:
+        return (not self.active) or float(r * r @ self.inv_var) > self.quantile
+
+
+def _error_gate(position, attitude, velocity, rate, false_alarm) -> _NoiseGate:
+    """The gate of an error-state rule: e = x~(t_k) - x~(t) holds two measurements' noise."""
+    sig = np.array([position] * 3 + [velocity] * 3 + [attitude, rate], float) * math.sqrt(2.0)
+    return _NoiseGate(sig, false_alarm)
+
+
 def _error_cause(e: np.ndarray) -> str:
     """An error-state event's cause: which part of ||e||^2 is the larger, (p, v) or (psi, r)."""
     return "error_heading" if float(e[6:] @ e[6:]) > float(e[:6] @ e[:6]) else "error_translation"
@@ -173,12 +203,18 @@ class StaticETM(_Timed):
         eps: float = 0.02,
         min_interval: float = 0.0,
         max_interval: float = 1.0,
+        noise_position: float = 0.0,
+        noise_attitude: float = 0.0,
+        noise_velocity: float = 0.0,
+        noise_rate: float = 0.0,
+        false_alarm: float = 1e-3,
         **safety,
     ):
         super().__init__(min_interval, max_interval, **safety)
         if sigma < 0 or eps < 0 or (sigma == 0 and eps == 0):
             raise ValueError(f"StaticETM: need sigma, eps >= 0, not both 0; got {sigma}, {eps}")
         self.sigma, self.eps = float(sigma), float(eps)
+        self.gate = _error_gate(noise_position, noise_attitude, noise_velocity, noise_rate, false_alarm)
 
     def reset(self) -> None:
         super().reset()
@@ -188,6 +224,7 @@ class StaticETM(_Timed):
         x = error_state(f)
         e = self._x_k - x
         fire = bool(math.sqrt(float(e @ e)) >= self.sigma * math.sqrt(float(x @ x)) + self.eps)
+        fire = fire and self.gate.inconsistent(e)
         if fire:
             self.cause = _error_cause(e)
         return fire
@@ -212,9 +249,15 @@ class DynamicETM(_Timed):
         eps: float = 0.01,
         min_interval: float = 0.0,
         max_interval: float = 1.0,
+        noise_position: float = 0.0,
+        noise_attitude: float = 0.0,
+        noise_velocity: float = 0.0,
+        noise_rate: float = 0.0,
+        false_alarm: float = 1e-3,
         **safety,
     ):
         super().__init__(min_interval, max_interval, **safety)
+        self.gate = _error_gate(noise_position, noise_attitude, noise_velocity, noise_rate, false_alarm)
         if sigma <= 0 or lam <= 0 or theta <= 0 or eta0 < 0 or eps < 0:
             raise ValueError(
                 f"DynamicETM: need sigma, lam, theta > 0 and eta0, eps >= 0; got {sigma}, {lam}, "
@@ -238,7 +281,7 @@ class DynamicETM(_Timed):
 
     def _event(self, f, dt, info) -> bool:
         m = self._margin(f)
-        fire = self.eta + self.theta * m <= 0.0
+        fire = self.eta + self.theta * m <= 0.0 and self.gate.inconsistent(self._x_k - error_state(f))
         if not fire:
             self.eta = max(self.eta + dt * (-self.lam * self.eta + m), 0.0)
         else:
@@ -272,9 +315,22 @@ class PredictionErrorETM(_Timed):
         heading_weight: float = 1.0,
         heading_wn: float = 4.0,
         residual_filter: float = 0.1,
+        noise_position: float = 0.0,
+        noise_attitude: float = 0.0,
+        noise_velocity: float = 0.0,
+        noise_rate: float = 0.0,
+        false_alarm: float = 1e-3,
+        dt: float = 0.02,
         **safety,
     ):
         super().__init__(min_interval, min(max_interval, horizon), **safety)
+        # the filtered residual's noise: an EWMA with weight a = dt / tau passes a / (2 - a) of a
+        # white noise's variance; (dp, dv, dpsi) against (position, velocity, attitude) noise
+        a = 1.0 if residual_filter <= 0 else min(1.0, dt / residual_filter)
+        shrink = math.sqrt(a / (2.0 - a))
+        sig = np.array([noise_position] * 3 + [noise_velocity] * 3 + [noise_attitude], float) * shrink
+        self.gate = _NoiseGate(sig, false_alarm)
+        del noise_rate  # the residual holds no rate component
         if delta <= 0 or horizon <= 0 or residual_filter < 0:
             raise ValueError(
                 f"PredictionErrorETM: need delta > 0, horizon > 0, residual_filter >= 0; "
@@ -357,7 +413,7 @@ class PredictionErrorETM(_Timed):
     def _event(self, f, dt, info) -> bool:
         self._advance(dt)
         self._filter(f, dt)
-        if self.prediction_error() > self.delta:
+        if self.prediction_error() > self.delta and self.gate.inconsistent(self._res):
             self.cause = "prediction_error"
             return True
         d2_heading, d2_position = self._plan_parts()
@@ -390,7 +446,14 @@ class PredictionErrorETM(_Timed):
         self._ed_psi0 = float(f["nu"][5]) - d.r
         plan = info.get("plan_pos")
         if plan is not None:
-            plan = np.asarray(plan, float)
-            self._plan = (np.linspace(0.0, self.horizon, plan.shape[0]), plan)
+            times = np.linspace(0.0, self.horizon, np.shape(plan)[0])
+            # The MPC planned from the raw measurement; the prediction restarts from the filtered
+            # anchor x. Compared as they are, the two differ by the sensor noise from the first
+            # step on and the rule re-fires at once (94.9 % one-sample intervals on paper_wc2).
+            # Moved to the anchor: under the MPC's own model (a double integrator per axis under
+            # the same inputs) a start offset (dp, dv) shifts the plan by exactly dp + dv t.
+            dp = x[:3] - np.asarray(f["pos"], float)
+            dv = rotation(x[3], x[4], x[5]) @ x[6:9] - np.asarray(f["vel_ned"], float)
+            self._plan = (times, np.asarray(plan, float) + dp + times[:, None] * dv)
         else:
             self._plan = None

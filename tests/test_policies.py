@@ -1007,3 +1007,49 @@ def test_a_team_pickled_mid_episode_continues_exactly(method):
             )
         obs, *_ = env.step(a1)
         obs2, *_ = env2.step(a2)
+
+
+# ------------------------------------------------------------------ noise-aware rules, the plan anchor
+def test_noise_gate_keeps_an_error_state_rule_from_firing_on_nominal_noise(env1):
+    from auv_marl.policies.registry import NOMINAL_SENSOR
+
+    layout = env1.layout
+    rng = np.random.default_rng(0)
+    sp, sv = NOMINAL_SENSOR["noise_position"], NOMINAL_SENSOR["noise_velocity"]
+    seq = [
+        fields(layout, np.r_[rng.normal(scale=sp, size=3), rng.normal(scale=sv, size=3)], t=k * 0.02)
+        for k in range(2000)
+    ]  # at rest at the reference: only measurement noise moves the error state
+    blind = drive(StaticETM(sigma=0.0, eps=0.01, max_interval=1e9), seq, 0.02)
+    gated = drive(StaticETM(sigma=0.0, eps=0.01, max_interval=1e9, **NOMINAL_SENSOR), seq, 0.02)
+    assert blind[1:].mean() > 0.5  # a threshold below the noise floor chatters
+    assert gated[1:].mean() < 0.01  # consistent with the nominal noise: no event
+    # a real change still fires at once through the gate
+    jump = seq[:100] + [fields(layout, np.r_[0.5, 0, 0, 0, 0, 0], t=2.0 + 0.02 * k) for k in range(5)]
+    assert drive(StaticETM(sigma=0.0, eps=0.01, max_interval=1e9, **NOMINAL_SENSOR), jump, 0.02)[100]
+
+
+def _wc2_etm_mpc(params, steps=300):
+    from auv_marl.experiments.runner import run_episode
+
+    _, rec = run_episode(load_scenario("paper_wc2"), "etm_mpc", 0, max_steps=steps, params=params)
+    return rec["metrics"]
+
+
+def test_plan_anchor_regression_the_rule_does_not_refire_on_the_noise_the_plan_started_from():
+    # the noise gate off, so that only the anchor decides (min_interval 0: nothing hides chattering):
+    # before the fix the MPC's plan started at the raw measurement and the rule's prediction at
+    # the filtered anchor, and the rule fired on 93 % of paper_wc2's steps, 95 % of its intervals
+    # one sample long; anchored at the same state it fires on 57 %
+    off = {
+        k: 0.0 for k in ("etm.noise_position", "etm.noise_attitude", "etm.noise_velocity", "etm.noise_rate")
+    }
+    m = _wc2_etm_mpc({**off, "etm.min_interval": 0.0})
+    assert np.mean(m["trigger_fraction"]) < 0.75
+    assert m["trigger_causes"].get("plan_position", 0) < 0.05 * sum(m["triggers"])
+
+
+def test_noise_aware_prediction_rule_on_paper_wc2_has_almost_no_one_sample_intervals():
+    m = _wc2_etm_mpc({"etm.min_interval": 0.0})
+    assert np.nanmean(m["inter_event_one_sample_share"]) < 0.05
+    assert np.mean(m["trigger_fraction"]) < 0.4
