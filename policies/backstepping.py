@@ -201,7 +201,7 @@ class BacksteppingController(Controller):
         tau = self.model.body_force(f, u, f_hat)
         n_yaw = self.heading.command(float(f["euler"][2]), float(f["nu"][5]), self._d.psi, self._d.r)
         raw = self.model.command(tau, n_yaw)
-        cmd = np.tanh(raw)  # smooth saturation: tau_max tanh(tau / tau_max)
+        cmd = self.model.saturate(raw)  # smooth saturation: tau_max tanh(tau / tau_max)
         return cmd, {
             "V": 0.5 * float(z1 @ z1 + z2 @ z2),
             "saturated": bool(np.any(np.abs(raw) > 1)),

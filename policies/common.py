@@ -63,9 +63,15 @@ def sig(z, p):
 class NominalModel:
     """The scenario's nominal vehicle as a controller sees it (never the true plant)."""
 
-    def __init__(self, vehicle: Vehicle):
+    def __init__(self, vehicle: Vehicle, heading_setpoint: bool = False):
         self.vehicle = vehicle
+        self.heading_setpoint = bool(heading_setpoint)
+        """The scenario's heading set-point mode (``action_mode = "heading"``): the vehicle's own
+        autopilot holds the commanded heading, so the N channel of a command is the set-point
+        psi / pi, not a moment, and the model's predictions run that autopilot."""
         self.params = vehicle.params()
+        if self.heading_setpoint:  # the autopilot is part of the vehicle (as the core sets it)
+            self.params[dynamics.O_HEAD + 2] = 1.0
         self.m = np.diag(vehicle.M)[:3].copy()
         self.tau_max = np.asarray(vehicle.tau_max, dtype=float)
         self.cmd_scale = self.tau_max[[0, 1, 2, 5]]
@@ -111,41 +117,67 @@ class NominalModel:
         A, b = self.force_map(f, f_hat)
         return A @ np.asarray(u, dtype=float) + b
 
-    def ned_acceleration(self, x12: np.ndarray, tau6: np.ndarray) -> np.ndarray:
-        """Nominal NED acceleration at state x12 under the body command tau6 (no disturbance)."""
+    def _hs(self, hs) -> np.ndarray:
+        return self._z2 if hs is None else np.asarray(hs, dtype=float).reshape(1, 2)
+
+    def ned_acceleration(self, x12: np.ndarray, tau6: np.ndarray, hs=None) -> np.ndarray:
+        """Nominal NED acceleration at state x12 under the body command tau6 (no disturbance);
+        ``hs`` (set-point, rate) for the heading autopilot in set-point mode."""
         self._x[0] = x12
         self._tau[0] = tau6
         acc, lumped = np.empty((1, 3)), np.empty((1, 3))
         dynamics.diagnostics_batch(
-            self._x, self._tau, self._z2, self._z6, self._z3, self._p, self._p, acc, lumped
+            self._x, self._tau, self._hs(hs), self._z6, self._z3, self._p, self._p, acc, lumped
         )
         return acc[0]
 
-    def propagate(self, x12: np.ndarray, tau6: np.ndarray, dt: float, tau_d6=None) -> np.ndarray:
+    def propagate(self, x12: np.ndarray, tau6: np.ndarray, dt: float, tau_d6=None, hs=None) -> np.ndarray:
         """One nominal RK4 step of the 12-state under a held body command (and a body-frame force
-        tau_d6 standing for an estimated disturbance)."""
+        tau_d6 standing for an estimated disturbance; ``hs`` (set-point, rate) for the heading
+        autopilot in set-point mode)."""
         self._x[0] = x12
         self._tau[0] = tau6
         td = self._z6 if tau_d6 is None else np.asarray(tau_d6, dtype=float)[None, :]
-        dynamics.rk4_batch(self._x, self._tau, self._z2, td, self._z3, self._p, float(dt), 1, self._out)
+        dynamics.rk4_batch(self._x, self._tau, self._hs(hs), td, self._z3, self._p, float(dt), 1, self._out)
         return self._out[0].copy()
 
     def tau6(self, command) -> np.ndarray:
         """The body command (X, Y, Z, 0, 0, N) the actuator holds for a normalised command (4,);
-        K and M come from the vehicle's stabiliser."""
+        K and M come from the vehicle's stabiliser (and N from its autopilot in set-point mode)."""
         s = self.cmd_scale
-        return np.array(
-            [command[0] * s[0], command[1] * s[1], command[2] * s[2], 0.0, 0.0, command[3] * s[3]]
-        )
+        n = 0.0 if self.heading_setpoint else command[3] * s[3]
+        return np.array([command[0] * s[0], command[1] * s[1], command[2] * s[2], 0.0, 0.0, n])
+
+    def saturate(self, raw) -> np.ndarray:
+        """Smooth saturation tanh of a raw normalised command (tau_max tanh(tau / tau_max)); a
+        heading set-point is an angle, not a force, and passes as it is."""
+        out = np.tanh(np.asarray(raw, dtype=float))
+        if self.heading_setpoint:
+            out[3] = raw[3]
+        return out
+
+    def setpoint_input(self, command, f, since: float = 0.0):
+        """The autopilot's input (set-point, rate) for a held command latched ``since`` s ago with
+        the rate feed-forward the env takes from the agent's observed ``ref_r`` (None in moment
+        mode)."""
+        if not self.heading_setpoint:
+            return None
+        r_ff = float(f["ref_r"][0]) if np.ndim(f["ref_r"]) else float(f["ref_r"])
+        sp = math.pi * float(command[3]) + r_ff * since
+        return ((sp + math.pi) % (2 * math.pi) - math.pi, r_ff)
 
     def track_estimate(self, estimator, f, command, dt) -> None:
         """Propagate an RBFNN identifier over the coming step under the held command."""
-        a_nom = self.ned_acceleration(self.state(f), self.tau6(command))
+        a_nom = self.ned_acceleration(self.state(f), self.tau6(command), self.setpoint_input(command, f))
         estimator.predict(f["vel_ned"], a_nom, f["vel_ned"], dt)
 
     def command(self, tau_xyz, n_yaw) -> np.ndarray:
-        """Normalised (X, Y, Z, N) command, not yet clipped."""
-        return np.array([tau_xyz[0], tau_xyz[1], tau_xyz[2], n_yaw]) / self.cmd_scale
+        """Normalised (X, Y, Z, N) command, not yet clipped; in set-point mode ``n_yaw`` is already
+        the normalised set-point (:meth:`HeadingLaw.command`)."""
+        out = np.array([tau_xyz[0], tau_xyz[1], tau_xyz[2], n_yaw]) / self.cmd_scale
+        if self.heading_setpoint:
+            out[3] = n_yaw
+        return out
 
 
 @dataclass
@@ -303,7 +335,10 @@ class HeadingLaw:
         return (n - m.dq[5] * abs(r) * r - m.dl[5] * r) / m.jz
 
     def observe(self, f: Mapping[str, np.ndarray], dt: float) -> float:
-        """Update the estimate with the measured yaw rate now (the moment of the last step acted)."""
+        """Update the estimate with the measured yaw rate now (the moment of the last step acted).
+        In set-point mode the vehicle's autopilot holds the heading and nothing is estimated."""
+        if self.model.heading_setpoint:
+            return 0.0
         t = float(f["time"])
         if self._t is not None and t == self._t:
             return self.estimate
@@ -319,7 +354,11 @@ class HeadingLaw:
         return self.estimate
 
     def command(self, psi: float, r: float, psi_d: float, r_d: float = 0.0) -> float:
-        """Yaw moment N for the current estimate."""
+        """Yaw moment N for the current estimate; in set-point mode the normalised heading
+        set-point psi_d / pi (wrapped) that the vehicle's autopilot is to hold (the env latches
+        the rate feed-forward from the agent's observed ref_r)."""
+        if self.model.heading_setpoint:
+            return ((float(psi_d) + math.pi) % (2 * math.pi) - math.pi) / math.pi
         return (
             heading_command(self.model, psi, r, psi_d, r_d, self.wn, self.zeta)
             - self.model.jz * self.estimate
@@ -327,6 +366,8 @@ class HeadingLaw:
 
     def commit(self, command) -> None:
         """The normalised command the actuator holds over the coming step."""
+        if self.model.heading_setpoint:
+            return
         self._n = max(-1.0, min(1.0, float(command[3]))) * float(self.model.cmd_scale[3])
 
 

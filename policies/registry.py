@@ -43,7 +43,8 @@ POLICIES_VERSION = 2
 """Version of what the scripted methods compute: bumped by every change to a controller or rule
 that alters an episode for the same scenario, seed and parameters (their defaults included), so
 that stored results of the old behaviour are recomputed. 2: noise-aware rules (the nominal sensor
-specification below), the plan anchored at the rule's prediction, trigger causes."""
+specification below), the plan anchored at the rule's prediction, trigger causes, heading set-point
+mode (moment mode is bit for bit version 2's without it)."""
 
 NOMINAL_SENSOR = {
     "noise_position": 0.025,
@@ -89,13 +90,12 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
     from .rbfnn import RBFConfig
     from .triggers import DynamicETM, Periodic, PredictionErrorETM, StaticETM
 
-    if scenario.action_mode != "moment":
-        raise ValueError(
-            f"scenario.action_mode = {scenario.action_mode!r}: the scripted methods command the yaw moment "
-            "(action_mode = 'moment'); they do not yet send heading set-points"
-        )
     P = dict(params or {})
-    model = NominalModel(scenario.vehicle)
+    setpoint = scenario.action_mode == "heading"
+    # heading set-point mode: the vehicle's autopilot holds the commanded heading at the physics
+    # rate, the controllers send the desired heading, and the rules watch translation only (the
+    # heading stays a measured quantity of the evaluation)
+    model = NominalModel(scenario.vehicle, heading_setpoint=setpoint)
     apf = APF(
         **{
             "vehicle_radius": scenario.vehicle.radius,
@@ -109,6 +109,8 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
 
     # every event-triggered rule also fires on the obstacle barrier condition (triggers._Timed)
     safety = {"safety_rate": SAFETY_RATE, "radius": scenario.vehicle.radius, **NOMINAL_SENSOR}
+    if setpoint:
+        safety["heading_weight"] = 0.0
 
     if name == "pd":
         return _team(

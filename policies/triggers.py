@@ -87,6 +87,14 @@ class _NoiseGate:
         return (not self.active) or float(r * r @ self.inv_var) > self.quantile
 
 
+def _weights(heading_weight: float) -> np.ndarray:
+    """Weights of the error state's components: (p, v) 1, (psi, r) ``heading_weight`` (0 in heading
+    set-point mode, where the vehicle's autopilot holds the heading onboard)."""
+    if not (math.isfinite(heading_weight) and heading_weight >= 0):
+        raise ValueError(f"heading_weight: must be a finite number >= 0, got {heading_weight!r}")
+    return np.r_[np.ones(6), heading_weight, heading_weight]
+
+
 def _error_gate(position, attitude, velocity, rate, false_alarm) -> _NoiseGate:
     """The gate of an error-state rule: e = x~(t_k) - x~(t) holds two measurements' noise."""
     sig = np.array([position] * 3 + [velocity] * 3 + [attitude, rate], float) * math.sqrt(2.0)
@@ -208,9 +216,11 @@ class StaticETM(_Timed):
         noise_velocity: float = 0.0,
         noise_rate: float = 0.0,
         false_alarm: float = 1e-3,
+        heading_weight: float = 1.0,
         **safety,
     ):
         super().__init__(min_interval, max_interval, **safety)
+        self._w = _weights(heading_weight)
         if sigma < 0 or eps < 0 or (sigma == 0 and eps == 0):
             raise ValueError(f"StaticETM: need sigma, eps >= 0, not both 0; got {sigma}, {eps}")
         self.sigma, self.eps = float(sigma), float(eps)
@@ -221,7 +231,7 @@ class StaticETM(_Timed):
         self._x_k = None
 
     def _event(self, f, dt, info) -> bool:
-        x = error_state(f)
+        x = error_state(f) * self._w
         e = self._x_k - x
         fire = bool(math.sqrt(float(e @ e)) >= self.sigma * math.sqrt(float(x @ x)) + self.eps)
         fire = fire and self.gate.inconsistent(e)
@@ -230,7 +240,7 @@ class StaticETM(_Timed):
         return fire
 
     def _on_trigger(self, f, command, info) -> None:
-        self._x_k = error_state(f)
+        self._x_k = error_state(f) * self._w
 
 
 class DynamicETM(_Timed):
@@ -254,10 +264,12 @@ class DynamicETM(_Timed):
         noise_velocity: float = 0.0,
         noise_rate: float = 0.0,
         false_alarm: float = 1e-3,
+        heading_weight: float = 1.0,
         **safety,
     ):
         super().__init__(min_interval, max_interval, **safety)
         self.gate = _error_gate(noise_position, noise_attitude, noise_velocity, noise_rate, false_alarm)
+        self._w = _weights(heading_weight)
         if sigma <= 0 or lam <= 0 or theta <= 0 or eta0 < 0 or eps < 0:
             raise ValueError(
                 f"DynamicETM: need sigma, lam, theta > 0 and eta0, eps >= 0; got {sigma}, {lam}, "
@@ -271,7 +283,7 @@ class DynamicETM(_Timed):
         self.eta = self.eta0
 
     def _margin(self, f) -> float:
-        x = error_state(f)
+        x = error_state(f) * self._w
         e = self._x_k - x
         return self.sigma * float(x @ x) + self.eps**2 - float(e @ e)
 
@@ -281,15 +293,16 @@ class DynamicETM(_Timed):
 
     def _event(self, f, dt, info) -> bool:
         m = self._margin(f)
-        fire = self.eta + self.theta * m <= 0.0 and self.gate.inconsistent(self._x_k - error_state(f))
+        e = self._x_k - error_state(f) * self._w
+        fire = self.eta + self.theta * m <= 0.0 and self.gate.inconsistent(e)
         if not fire:
             self.eta = max(self.eta + dt * (-self.lam * self.eta + m), 0.0)
         else:
-            self.cause = _error_cause(self._x_k - error_state(f))
+            self.cause = _error_cause(e)
         return bool(fire)
 
     def _on_trigger(self, f, command, info) -> None:
-        self._x_k = error_state(f)
+        self._x_k = error_state(f) * self._w
 
 
 class PredictionErrorETM(_Timed):
@@ -347,10 +360,16 @@ class PredictionErrorETM(_Timed):
         self._tau = np.zeros(6)
         self._td = np.zeros(6)
         self._plan = None
+        self._hs0 = None
 
     def _advance(self, dt) -> None:
         if self._x_pred is not None:
-            self._x_pred = self.model.propagate(self._x_pred, self._tau, dt, self._td)
+            hs = None
+            if self._hs0 is not None:  # set-point mode: the autopilot's set-point advances at its rate
+                sp0, r_ff = self._hs0
+                sp = sp0 + r_ff * max(self._since - dt, 0.0)
+                hs = ((sp + math.pi) % (2 * math.pi) - math.pi, r_ff)
+            self._x_pred = self.model.propagate(self._x_pred, self._tau, dt, self._td, hs)
 
     def _tick(self, f, dt, info) -> None:
         self._advance(dt)
@@ -435,6 +454,7 @@ class PredictionErrorETM(_Timed):
         self._x_pred = x
         self._res = np.zeros(7)
         self._tau = self.model.tau6(command)
+        self._hs0 = self.model.setpoint_input(command, f)
         est = info.get("estimate")
         self._td = np.zeros(6)
         if est is not None:

@@ -102,11 +102,49 @@ def test_moment_mode_is_the_default_and_unchanged():
         load_scenario("paper_wc1").replace(action_mode="rudder")
 
 
-def test_scripted_methods_refuse_heading_mode():
-    """The scripted controllers send yaw moments: on a heading-mode scenario they would be read as
-    set-points, so building one is refused with the reason."""
+EVENT_METHODS = ("etm_mpc", "etm_mpc_dynamic", "rbfnn", "detm", "backstepping")
+
+
+@pytest.fixture(scope="module")
+def both_modes():
+    """Every event-triggered method on paper_wc1, 15 s, in each mode (seed 0)."""
+    from auv_marl.experiments.runner import run_episode
+
+    out = {}
+    for m in EVENT_METHODS:
+        for mode in ("moment", "heading"):
+            sc = load_scenario("paper_wc1").replace(action_mode=mode)
+            out[m, mode] = run_episode(sc, m, 0, max_steps=750)[1]
+    return out
+
+
+@pytest.mark.parametrize("method", EVENT_METHODS)
+def test_scripted_methods_send_setpoints_and_their_rules_watch_translation_only(both_modes, method):
+    """In heading set-point mode the controllers send the desired heading, the vehicle's autopilot
+    holds it, and the rules stop firing on heading: yaw-driven events < 10 % of the triggers (they
+    are 43-88 % of them in moment mode), with the heading RMS after 10 s no worse."""
+    moment, heading = both_modes[method, "moment"]["metrics"], both_modes[method, "heading"]["metrics"]
+    assert not both_modes[method, "heading"]["failed"]
+    yaw = heading["trigger_causes"].get("plan_heading", 0) + heading["trigger_causes"].get("error_heading", 0)
+    assert yaw < 0.10 * sum(heading["triggers"])
+    yaw_m = moment["trigger_causes"].get("plan_heading", 0) + moment["trigger_causes"].get("error_heading", 0)
+    assert yaw_m > 0.3 * sum(moment["triggers"])  # (what the mode removes)
+    assert np.nanmean(heading["steady_rms_heading"]) <= np.nanmean(moment["steady_rms_heading"])
+    assert np.nanmax(heading["steady_rms_heading"]) < np.radians(2.0)
+
+
+def test_pd_in_heading_mode_commands_the_desired_heading():
     from auv_marl.policies.registry import make_team
 
     sc = heading_scenario()
-    with pytest.raises(ValueError, match="action_mode"):
-        make_team("pd", sc, auv_marl.parallel_env(sc).layout)
+    env = auv_marl.parallel_env(sc)
+    team = make_team("pd", sc, env.layout)
+    obs, _ = env.reset(seed=0)
+    team.reset(0)
+    for _ in range(100):
+        actions = team.act(obs, env.agents)
+        obs, *_ = env.step(actions)
+    f = env.layout.unpack(obs["auv_0"])
+    psi_d = float(np.ravel(f["ref_psi"])[0])
+    assert actions["auv_0"][3] == pytest.approx(psi_d / np.pi, abs=0.02)  # the set-point, normalised
+    assert abs(float(f["euler"][2]) - psi_d) < np.radians(3.0)  # and the autopilot holds it
