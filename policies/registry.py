@@ -82,7 +82,8 @@ def _team(scenario: Scenario, layout: ObsLayout, make: Callable[[], tuple]) -> T
 
 
 def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, Any] | None = None) -> Team:
-    """A team of method ``name`` with parameters ``params`` (a flat dict; see each factory)."""
+    """A team of method ``name`` with parameters ``params`` (a flat dict; see each factory).
+    ``"trig.every": P`` replaces any method's rule by periodic sampling every P control steps."""
     from .avoidance import APF
     from .backstepping import BacksteppingController, BacksteppingGains
     from .common import NominalModel
@@ -91,6 +92,11 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
     from .triggers import DynamicETM, Periodic, PredictionErrorETM, StaticETM
 
     P = dict(params or {})
+    every = P.pop("trig.every", None)
+    if every is not None and (isinstance(every, bool) or int(every) != every or every < 1):
+        raise ValueError(f"trig.every: a sampling period in control steps, >= 1; got {every!r}")
+    # "trig.every": P samples the method periodically every P control steps instead of its own rule
+    # (the periodic baselines at matched rates); the MPC then blocks its first move over the hold
     setpoint = scenario.action_mode == "heading"
     # heading set-point mode: the vehicle's autopilot holds the commanded heading at the physics
     # rate, the controllers send the desired heading, and the rules watch translation only (the
@@ -118,7 +124,7 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
             layout,
             lambda: (
                 PDController(model, **{k[3:]: v for k, v in P.items() if k.startswith("pd.")}),
-                Periodic(1),
+                Periodic(1 if every is None else int(every)),
             ),
         )
     if name in ("rbfnn", "detm", "backstepping"):
@@ -133,6 +139,8 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
         etm_defaults = {"sigma": 0.0, "eps": 0.05} if name == "backstepping" else {}
 
         def rule():
+            if every is not None:
+                return Periodic(int(every))
             return take("etm.", StaticETM, **etm_defaults, **safety)
 
         return _team(scenario, layout, lambda: (BacksteppingController(model, gains, est, apf), rule()))
@@ -140,6 +148,12 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
         from .mpc import MPCConfig, MPCController
 
         cfg = take("mpc.", MPCConfig)
+        hold = (1 if every is None else int(every)) * scenario.dt
+        if hold > cfg.step + 1e-12:  # the first move is held as long as the command is: block it so
+            import dataclasses
+
+            span = cfg.horizon * cfg.step  # the same prediction span, in steps of the hold
+            cfg = dataclasses.replace(cfg, step=hold, horizon=max(2, round(span / hold)))
         est = take("nn.", RBFConfig)
         fb = take("bs.", BacksteppingGains)
 
@@ -147,8 +161,8 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
             ctrl = MPCController(
                 model, cfg, scenario, est, fallback=BacksteppingController(model, fb, None, apf)
             )
-            if name == "mpc":
-                return ctrl, Periodic(1)
+            if name == "mpc" or every is not None:
+                return ctrl, Periodic(1 if every is None else int(every))
             if name == "etm_mpc_dynamic":
                 return ctrl, take("etm.", DynamicETM, **safety)
             return ctrl, PredictionErrorETM(

@@ -1053,3 +1053,20 @@ def test_noise_aware_prediction_rule_on_paper_wc2_has_almost_no_one_sample_inter
     m = _wc2_etm_mpc({"etm.min_interval": 0.0})
     assert np.nanmean(m["inter_event_one_sample_share"]) < 0.05
     assert np.mean(m["trigger_fraction"]) < 0.4
+
+
+def test_any_method_sampled_periodically_and_the_mpc_blocks_its_first_move_over_the_hold():
+    sc = load_scenario("paper_wc1")
+    layout = FormationEnv(sc).layout
+    for method in ("mpc", "backstepping", "etm_mpc", "rbfnn"):
+        team = build(method, sc, layout, {"trig.every": 16})
+        rules = [p.rule for p in team.policies.values()]
+        assert all(isinstance(r, Periodic) and r.every == 16 for r in rules), method
+    mpc = build("mpc", sc, layout, {"trig.every": 16}).policies["auv_1"].controller
+    assert mpc.cfg.step == pytest.approx(16 * sc.dt)  # the first move lasts the hold (0.32 s)
+    assert mpc.cfg.horizon * mpc.cfg.step == pytest.approx(4.0, abs=0.2)  # the same 4 s span
+    short = build("mpc", sc, layout, {"trig.every": 4}).policies["auv_1"].controller
+    assert short.cfg.step == pytest.approx(0.2)  # a hold within one planning step needs no blocking
+    for bad in (0, 1.5, True, -3):
+        with pytest.raises(ValueError, match="trig.every"):
+            build("mpc", sc, layout, {"trig.every": bad})
