@@ -373,22 +373,35 @@ def bench(which, quick, as_json, no_peer):
 )
 @click.option(
     "--budget",
-    default=20,
-    show_default=True,
-    type=click.IntRange(min=0),
-    help="Random candidates besides the defaults.",
+    default=None,
+    type=click.IntRange(min=1),
+    help="Trials per method (default: 8 per search-space dimension).",
 )
-@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0), help="Seed of the search.")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0), help="Seed of the study.")
 @click.option(
-    "-j", "--jobs", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel episodes."
+    "--mode",
+    default="moment",
+    show_default=True,
+    type=click.Choice(["moment", "heading"]),
+    help="Action mode the gains are for (heading: the set-point mode).",
+)
+@click.option(
+    "-j", "--jobs", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel trials."
+)
+@click.option(
+    "--study-dir",
+    default="results/tuning",
+    show_default=True,
+    help="Where the studies' SQLite files live (a rerun resumes them).",
 )
 @click.option("-q", "--quiet", is_flag=True)
-def tune(methods, budget, seed, jobs, quiet):
-    """Tune gains and thresholds on the `tuning` scenario (same budget and objective for every
-    method) and store them in policies/tuned/METHOD.toml."""
+def tune(methods, budget, seed, mode, jobs, study_dir, quiet):
+    """Tune gains and thresholds with a seeded multi-objective Optuna study (NSGA-II) on draws of
+    the `train` distribution (same objectives, budget rule and choice rule for every method); the
+    front and the chosen point go to policies/tuned/METHOD[.heading].toml. Resumable."""
     from rich.progress import Progress
 
-    from auv_marl.experiments.tune import SPACES
+    from auv_marl.experiments.tune import SPACES, TRIALS_PER_DIMENSION
     from auv_marl.experiments.tune import tune as run_tune
 
     methods = methods or tuple(SPACES)
@@ -397,16 +410,25 @@ def tune(methods, budget, seed, jobs, quiet):
             raise click.BadParameter(
                 f"unknown method {m!r}; tunable methods: {', '.join(SPACES)}", param_hint="--method"
             )
+    _out_dir(study_dir)
     for m in methods:
+        total = budget or TRIALS_PER_DIMENSION * len(SPACES[m])
         with Progress(disable=quiet, transient=True) as progress:
-            task = progress.add_task(f"tuning {m}", total=budget + 1)
+            task = progress.add_task(f"tuning {m} ({mode})", total=total)
             res = run_tune(
-                m, budget=budget, seed=seed, jobs=jobs, progress=lambda task=task: progress.advance(task)
+                m,
+                budget=budget,
+                seed=seed,
+                jobs=jobs,
+                mode=mode,
+                study_dir=study_dir,
+                progress=lambda task=task: progress.advance(task),
             )
-        meta = res["meta"]
+        v, h = res["values"], res["heldout"]
+        held = "failed" if h["failed"] else f"{100 * h['steady_rms_z1']:.2f} cm at {h['trigger_rate']:.1%}"
         click.echo(
-            f"{m:<16} objective {meta['default_value']:.4f} (defaults) -> {meta['best_value']:.4f} "
-            f"(trial {meta['best_trial']})"
+            f"{m:<16} front of {len(res['front'])}; chosen trial {res['meta']['chosen_trial']}: steady |z1| "
+            f"{100 * v['steady_rms_z1']:.2f} cm at {v['trigger_rate']:.1%} of steps (held-out draws: {held})"
         )
 
 

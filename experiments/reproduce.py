@@ -304,9 +304,9 @@ def _report_md(summary, methods, t2, t3, cl, figs, tuned, out, records=()) -> st
     L += [f"| `{m}` | {METHODS[m]} |" for m in methods]
     L += [
         "",
-        "Tuning: one seeded random search per method, same budget and objective, on the `tuning` "
-        "scenario only "
-        "(`auv-marl tune`); the stored results:",
+        "Tuning: `auv-marl tune` (a seeded multi-objective Optuna study per method on draws of "
+        "the `train` distribution, or, for results older than it, one seeded random search on "
+        "the `tuning` scenario); the stored results:",
         "",
     ]
     for m in methods:
@@ -314,7 +314,9 @@ def _report_md(summary, methods, t2, t3, cl, figs, tuned, out, records=()) -> st
             meta = [
                 ln
                 for ln in tuned[m].splitlines()
-                if ln.startswith(("best_value", "default_value", "budget", "command"))
+                if ln.startswith(
+                    ("best_value", "default_value", "budget", "command", "optimiser", "chosen_trial")
+                )
             ]
             L.append(f"- `{m}`: " + "; ".join(meta))
         else:

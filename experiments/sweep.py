@@ -132,9 +132,10 @@ def provenance(job: Job) -> dict:
     from auv_marl.policies.registry import POLICIES_VERSION, method_params
     from auv_marl.scenarios import scenario_to_dict
 
+    sc = _scenario(job)
     return {
-        "scenario_sha256": _digest(scenario_to_dict(_scenario(job))),
-        "method_params_sha256": _digest(method_params(job.method, dict(job.params))),
+        "scenario_sha256": _digest(scenario_to_dict(sc)),
+        "method_params_sha256": _digest(method_params(job.method, dict(job.params), sc.action_mode)),
         "env_semantics": ENV_SEMANTICS,
         "policies_version": POLICIES_VERSION,
     }

@@ -33,6 +33,7 @@ __all__ = [
     "METHODS",
     "TUNED_DIR",
     "load_tuned",
+    "tuned_file",
     "NOMINAL_SENSOR",
     "POLICIES_VERSION",
 ]
@@ -64,9 +65,15 @@ SAFETY_RATE = 1.0
 backstepping laws' safety filter (``apf.barrier_rate`` defaults to the same)."""
 
 
-def load_tuned(name: str) -> dict[str, Any]:
-    """The tuned parameters of a method (empty when none are stored)."""
-    path = TUNED_DIR / f"{name}.toml"
+def tuned_file(name: str, mode: str = "moment") -> Path:
+    """Where a method's tuned parameters for an action mode live (``<name>.toml`` for the moment
+    mode, ``<name>.heading.toml`` for the heading set-point mode)."""
+    return TUNED_DIR / (f"{name}.toml" if mode == "moment" else f"{name}.{mode}.toml")
+
+
+def load_tuned(name: str, mode: str = "moment") -> dict[str, Any]:
+    """The tuned parameters of a method in an action mode (empty when none are stored)."""
+    path = tuned_file(name, mode)
     if not path.exists():
         return {}
     return tomllib.loads(path.read_text()).get("params", {})
@@ -197,14 +204,16 @@ def list_methods() -> dict[str, str]:
     return dict(METHODS)
 
 
-def method_params(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The parameters method ``name`` runs with: its stored tuned ones, then ``overrides`` (flat
-    keys as in the tuned files, e.g. ``{"etm.delta": 0.02}``). What a stored result records."""
+def method_params(name: str, overrides: dict[str, Any] | None = None, mode: str = "moment") -> dict[str, Any]:
+    """The parameters method ``name`` runs with in action ``mode``: its stored tuned ones, then
+    ``overrides`` (flat keys as in the tuned files, e.g. ``{"etm.delta": 0.02}``). What a stored
+    result records."""
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
-    return {**load_tuned(name), **dict(overrides or {})}
+    return {**load_tuned(name, mode), **dict(overrides or {})}
 
 
 def make_team(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, Any] | None = None) -> Team:
-    """The named method with its stored tuned parameters, overridden by ``params``."""
-    return build(name, scenario, layout, method_params(name, params))
+    """The named method with its stored tuned parameters for the scenario's action mode,
+    overridden by ``params``."""
+    return build(name, scenario, layout, method_params(name, params, scenario.action_mode))

@@ -278,7 +278,7 @@ def test_bad_method_lists_valid_names(sub, tmp_path):
 
 
 def test_tune_bad_method_is_rejected_before_running():
-    r = cli("tune", "-m", "no_such_method", "--budget", 0)
+    r = cli("tune", "-m", "no_such_method", "--budget", 1)
     assert (
         r.returncode != 0
         and "no_such_method" in r.stderr
@@ -1055,3 +1055,54 @@ def test_every_trigger_has_a_cause_and_table3_counts_computations_and_qp_solves(
         assert sum(m["qp_solves"]) > 0
     else:
         assert sum(m["qp_solves"]) == 0
+
+
+# =============================================================================== tuning (Optuna)
+def _tune_small(tmp_path, budget, name="a", jobs=1):
+    from auv_marl.experiments import tune as tuning
+
+    return tuning.tune(
+        "pd",
+        budget=budget,
+        seed=3,
+        jobs=jobs,
+        study_dir=tmp_path / name / "studies",
+        out_dir=tmp_path / name / "tuned",
+        seeds=(1000,),
+        heldout=(2000,),
+        duration=10.4,
+    )
+
+
+def test_tuning_study_is_seeded_resumable_and_stores_its_front(tmp_path):
+    import tomllib
+
+    from auv_marl.experiments import tune as tuning
+
+    first = _tune_small(tmp_path, 2)
+    resumed = _tune_small(tmp_path, 4)  # the same study, continued to 4 trials
+    fresh = _tune_small(tmp_path, 4, name="b")  # uninterrupted
+    again = _tune_small(tmp_path, 4, name="c", jobs=2)  # in parallel batches of 2
+    assert resumed["meta"]["trials"] == 4 and first["meta"]["trials"] == 2
+    params = lambda r: sorted((p["trial"], tuple(sorted(p["params"].items()))) for p in r["front"])  # noqa: E731
+    assert params(resumed) == params(fresh), "a resumed study continues as the uninterrupted one"
+    assert params(again) == params(fresh), "each trial's sampler is seeded by (seed, trial number)"
+    assert resumed["front"] == fresh["front"]
+    stored = tomllib.loads((tmp_path / "a" / "tuned" / "pd.toml").read_text())
+    assert stored["meta"]["optimiser"].startswith("optuna") and stored["meta"]["rule"] == tuning.CHOICE_RULE
+    assert stored["params"] == resumed["params"] and set(stored["values"]) == set(tuning.OBJECTIVES)
+    assert stored["front"] and all(set(p["values"]) == set(tuning.OBJECTIVES) for p in stored["front"])
+    assert "heldout" in stored and not stored["heldout"]["failed"]
+    assert all(d.action_mode == "heading" for d in tuning.tuning_scenarios((1000,), "heading", 10.4))
+
+
+def test_choice_rule_takes_the_most_accurate_point_under_the_trigger_cap():
+    from auv_marl.experiments.tune import TRIGGER_CAP, choose
+
+    def point(rms, rate):
+        return {"values": {"steady_rms_z1": rms, "trigger_rate": rate}}
+
+    front = [point(0.01, 0.5), point(0.02, TRIGGER_CAP), point(0.03, 0.02)]
+    assert choose(front, every_step=False) is front[1]
+    assert choose(front, every_step=True) is front[0]
+    assert choose([point(0.01, 0.5), point(0.02, 0.3)], every_step=False)["values"]["trigger_rate"] == 0.3
