@@ -161,11 +161,12 @@ class ChannelConfig:
     the leader), "leader+neighbours" (followers listen to the leader and every
     other follower), "all" (everyone listens to everyone else)."""
 
-    packet_acceleration: str = "true"
-    """What a packet's acceleration is, one of :data:`PACKET_ACCELERATIONS`: "true" -- the
-    sender's true plant acceleration over the step (privileged: no vehicle measures it);
-    "nominal" -- what the sender can know, its nominal model's acceleration under the command it
-    holds at its measured state (no disturbance, no current)."""
+    packet_acceleration: str = "nominal"
+    """What a packet's acceleration is, one of :data:`PACKET_ACCELERATIONS`: "nominal" (the
+    default) -- what the sender can know, its nominal model's acceleration under the command it
+    holds at its measured state (no disturbance, no current); "true" -- the sender's true plant
+    acceleration over the step (privileged: no vehicle measures it; the default before the
+    evaluation issue, kept for comparison)."""
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__

@@ -365,3 +365,10 @@ def test_packets_carry_the_chosen_acceleration(mode):
         assert np.abs(got - other).max() > 1e-6
     with pytest.raises(ValueError, match="packet_acceleration"):
         ChannelConfig(packet_acceleration="guess")
+
+
+def test_packets_carry_what_a_vehicle_can_know_by_default():
+    """The evaluation issue's switch: the default packet acceleration is the nominal model's."""
+    assert ChannelConfig().packet_acceleration == "nominal"
+    for name in ("paper_wc1", "paper_wc2", "obstacles", "cluttered", "tuning"):
+        assert load_scenario(name).channel.packet_acceleration == "nominal", name
