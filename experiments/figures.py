@@ -16,20 +16,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
+from auv_marl.policies.registry import SPECS  # noqa: E402
 from auv_marl.render import AGENT_COLOURS  # noqa: E402
 
 __all__ = ["top_view", "fig_paths", "fig_states", "fig_disturbance", "fig_triggers", "METHOD_COLOURS", "DPI"]
 
 DPI = 200
-METHOD_COLOURS = {
-    "etm_mpc": "#d62728",
-    "etm_mpc_dynamic": "#ff9896",
-    "rbfnn": "#1f77b4",
-    "detm": "#2ca02c",
-    "backstepping": "#9467bd",
-    "mpc": "#ff7f0e",
-    "pd": "#7f7f7f",
-}
+METHOD_COLOURS = {name: spec.colour for name, spec in SPECS.items()}
 
 
 def _agent_label(i: int) -> str:

@@ -24,7 +24,7 @@ from .sweep import Job, sweep
 __all__ = ["EVAL_SCENARIOS", "plan_jobs", "reproduce", "claims"]
 
 EVAL_SCENARIOS = ("paper_wc1", "paper_wc2", "obstacles", "cluttered")
-PAPER_ORDER = ("etm_mpc", "rbfnn", "detm", "backstepping")
+PAPER_ORDER = tuple(tables.PAPER_METHODS)  # the paper's methods, in the registry's order
 #: ``--quick``: one seed of 40 s episodes (long enough for the formation to reach the obstacles).
 QUICK_DURATION = 40.0
 

@@ -13,6 +13,8 @@ from collections import defaultdict
 import numpy as np
 from scipy import stats
 
+from auv_marl.policies.registry import SPECS
+
 __all__ = [
     "PAPER_TABLE2",
     "PAPER_TABLE3",
@@ -27,12 +29,7 @@ __all__ = [
 ]
 
 #: Our method -> the paper's column name.
-PAPER_METHODS = {
-    "etm_mpc": "This paper",
-    "rbfnn": "Method 1",
-    "detm": "Method 2",
-    "backstepping": "Backstepping",
-}
+PAPER_METHODS = {name: spec.label for name, spec in SPECS.items() if spec.paper}
 COMPONENTS = ("z1_x", "z1_y", "z1_z", "z2_u", "z2_v", "z2_w")
 _PAPER_ROWS = ("z1i_x", "z1i_y", "z1i_z", "z2i_u", "z2i_v", "z2i_w")
 

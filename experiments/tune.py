@@ -45,61 +45,15 @@ __all__ = [
     "tune",
 ]
 
-#: name -> parameter -> (scale, low, high); "log" draws log-uniformly, "lin" uniformly.
-_BS = {
-    "bs.k1": ("log", 0.2, 2.0),
-    "bs.k2": ("log", 0.5, 5.0),
-    "bs.filter_wn": ("log", 2.0, 20.0),
-    "apf.gain": ("log", 0.1, 3.0),
-    "apf.influence": ("lin", 1.0, 4.0),
-    "apf.v_max": ("lin", 0.3, 1.0),
-}
-_FT = {"bs.alpha1": ("log", 0.02, 0.5), "bs.beta1": ("log", 0.01, 0.3)}
-_NN = {"nn.gain": ("log", 5.0, 100.0), "nn.observer_gain": ("log", 2.0, 30.0)}
-_MPC = {"mpc.q_pos": ("log", 0.5, 20.0), "mpc.q_vel": ("log", 0.2, 5.0), "mpc.filter_wn": ("log", 0.5, 5.0)}
-_HEADING = (
-    "log",
-    2.0,
-    6.0,
-)  # the shared heading law's natural frequency, rad/s, tuned per method like the rest
-SPACES: dict[str, dict[str, tuple[str, float, float]]] = {
-    "pd": {"pd.wn": ("log", 0.3, 4.0), "pd.heading_wn": _HEADING},
-    "backstepping": {**_BS, "bs.heading_wn": _HEADING, "etm.eps": ("log", 0.01, 0.3)},
-    "detm": {
-        **_BS,
-        **_FT,
-        "bs.heading_wn": _HEADING,
-        "bs.consensus": ("lin", 0.0, 0.6),
-        "etm.sigma": ("log", 0.01, 0.5),
-        "etm.eps": ("log", 0.005, 0.2),
-    },
-    "rbfnn": {
-        **_BS,
-        **_FT,
-        **_NN,
-        "bs.heading_wn": _HEADING,
-        "etm.sigma": ("log", 0.01, 0.5),
-        "etm.eps": ("log", 0.005, 0.2),
-    },
-    "mpc": {**_MPC, **_NN, "mpc.heading_wn": _HEADING},
-    "etm_mpc": {
-        **_MPC,
-        **_NN,
-        "mpc.heading_wn": _HEADING,
-        "etm.delta": ("log", 0.01, 0.2),
-        "etm.max_interval": ("log", 0.5, 4.0),
-        "etm.residual_filter": ("log", 0.02, 0.3),
-    },
-    "etm_mpc_dynamic": {
-        **_MPC,
-        **_NN,
-        "mpc.heading_wn": _HEADING,
-        "etm.sigma": ("log", 0.01, 0.5),
-        "etm.lam": ("log", 0.1, 10.0),
-        "etm.theta": ("log", 0.1, 10.0),
-        "etm.eps": ("log", 0.005, 0.2),
-    },
-}
+
+def _spaces() -> dict[str, dict[str, tuple[str, float, float]]]:
+    from auv_marl.policies.registry import SPECS
+
+    return {name: dict(spec.space) for name, spec in SPECS.items() if spec.space}
+
+
+#: name -> parameter -> (scale, low, high), read from the method registry (one place)
+SPACES = _spaces()
 
 
 #: draws of the ``train`` distribution every trial runs (episode seeds), and the held-out ones
@@ -273,8 +227,9 @@ def tune(
         {"trial": t.number, "params": dict(t.params), "values": dict(zip(OBJECTIVES, t.values))}
         for t in sorted(study.best_trials, key=lambda t: t.values[3])
     ]
-    every_step = method in ("pd", "mpc")
-    chosen = choose(front, every_step)
+    from auv_marl.policies.registry import SPECS
+
+    chosen = choose(front, SPECS[method].every_step)
     check = evaluate(method, chosen["params"], tuple(heldout), mode, duration)
     result = {
         "meta": {

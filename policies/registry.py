@@ -10,14 +10,21 @@
 | ``mpc`` | (ablation) | the same MPC as etm_mpc | periodic, every step |
 | ``pd`` | (reference) | PD with nominal feedforward | periodic, every step |
 
-Gains and thresholds come from ``policies/tuned/<name>.toml`` when present (written by the
-tuning procedure, ``auv-marl tune``); otherwise the defaults of the dataclasses.
+Every method is declared once, as a :class:`MethodSpec` in :data:`SPECS` (description, the
+paper's label, colour, controller family, rule, tuning search space, defaults); the method list,
+the tuning's spaces, the figures' colours and the tables' paper names are read from there.
+
+Gains and thresholds come from ``policies/tuned/<name>[.heading].toml`` when present (written by
+the tuning procedure, ``auv-marl tune``, per action mode); otherwise the spec's defaults over the
+dataclasses'.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +38,9 @@ __all__ = [
     "method_params",
     "list_methods",
     "METHODS",
+    "SPECS",
+    "MethodSpec",
+    "build",
     "TUNED_DIR",
     "load_tuned",
     "tuned_file",
@@ -88,9 +98,167 @@ def _team(scenario: Scenario, layout: ObsLayout, make: Callable[[], tuple]) -> T
     return Team(policies)
 
 
+# ---------------------------------------------------------------------- the search spaces
+#: parameter -> (scale, low, high); "log" draws log-uniformly, "lin" uniformly.
+_BS = {
+    "bs.k1": ("log", 0.2, 2.0),
+    "bs.k2": ("log", 0.5, 5.0),
+    "bs.filter_wn": ("log", 2.0, 20.0),
+    "apf.gain": ("log", 0.1, 3.0),
+    "apf.influence": ("lin", 1.0, 4.0),
+    "apf.v_max": ("lin", 0.3, 1.0),
+}
+_FT = {"bs.alpha1": ("log", 0.02, 0.5), "bs.beta1": ("log", 0.01, 0.3)}
+_NN = {"nn.gain": ("log", 5.0, 100.0), "nn.observer_gain": ("log", 2.0, 30.0)}
+_MPC = {"mpc.q_pos": ("log", 0.5, 20.0), "mpc.q_vel": ("log", 0.2, 5.0), "mpc.filter_wn": ("log", 0.5, 5.0)}
+_HEADING = ("log", 2.0, 6.0)  # the shared heading law's natural frequency, rad/s, tuned per method
+_STATIC = {"etm.sigma": ("log", 0.01, 0.5), "etm.eps": ("log", 0.005, 0.2)}
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One method, declared once: what :func:`build`, the tuning, the tables and the figures need."""
+
+    name: str
+    description: str
+    """One line for ``auv-marl list`` and the report."""
+    label: str
+    """The paper's name for it ("This paper", "Method 1", ...), or "(variant)", "(ablation)"."""
+    colour: str
+    """Its colour in every figure."""
+    family: str
+    """The controller: "pd", "backstepping" (also rbfnn / detm) or "mpc"."""
+    rule: str
+    """Its trigger rule: "periodic", "static", "dynamic" or "prediction"."""
+    space: dict = field(default_factory=dict)
+    """Its tuning search space (``auv-marl tune``)."""
+    defaults: dict = field(default_factory=dict)
+    """Parameters it differs in from the shared dataclass defaults (below the tuned ones)."""
+    estimator: bool = False
+    """A backstepping family member with the RBFNN estimator."""
+
+    @property
+    def every_step(self) -> bool:
+        """Time-triggered at every step (the tuning's choice rule takes every front point)."""
+        return self.rule == "periodic"
+
+    @property
+    def paper(self) -> bool:
+        """One of the paper's compared methods (Tables 2 and 3)."""
+        return not self.label.startswith("(")
+
+
+SPECS: dict[str, MethodSpec] = {
+    s.name: s
+    for s in (
+        MethodSpec(
+            "etm_mpc",
+            "This paper: MPC (QP stated in cvxpy, solved by DAQP/Clarabel) + RBFNN estimate + command "
+            "filter, prediction-error ETM",
+            "This paper",
+            "#d62728",
+            "mpc",
+            "prediction",
+            {
+                **_MPC,
+                **_NN,
+                "mpc.heading_wn": _HEADING,
+                "etm.delta": ("log", 0.01, 0.2),
+                "etm.max_interval": ("log", 0.5, 4.0),
+                "etm.residual_filter": ("log", 0.02, 0.3),
+            },
+        ),
+        MethodSpec(
+            "etm_mpc_dynamic",
+            "This paper's controller with the dynamic ETM of Girard 2015",
+            "(variant)",
+            "#ff9896",
+            "mpc",
+            "dynamic",
+            {
+                **_MPC,
+                **_NN,
+                "mpc.heading_wn": _HEADING,
+                "etm.sigma": ("log", 0.01, 0.5),
+                "etm.lam": ("log", 0.1, 10.0),
+                "etm.theta": ("log", 0.1, 10.0),
+                "etm.eps": ("log", 0.005, 0.2),
+            },
+        ),
+        MethodSpec(
+            "rbfnn",
+            "Method 1: adaptive RBFNN command-filtered fixed-time backstepping, static ETM",
+            "Method 1",
+            "#1f77b4",
+            "backstepping",
+            "static",
+            {**_BS, **_FT, **_NN, "bs.heading_wn": _HEADING, **_STATIC},
+            estimator=True,
+        ),
+        MethodSpec(
+            "detm",
+            "Method 2: command-filtered fixed-time backstepping, distributed static ETM",
+            "Method 2",
+            "#2ca02c",
+            "backstepping",
+            "static",
+            {
+                **_BS,
+                **_FT,
+                "bs.heading_wn": _HEADING,
+                "bs.consensus": ("lin", 0.0, 0.6),
+                "etm.sigma": ("log", 0.01, 0.5),
+                "etm.eps": ("log", 0.005, 0.2),
+            },
+            {"bs.consensus": 0.3},
+        ),
+        MethodSpec(
+            "backstepping",
+            "Backstepping: dynamic-surface backstepping on the nominal model, fixed-threshold ETM",
+            "Backstepping",
+            "#9467bd",
+            "backstepping",
+            "static",
+            {**_BS, "bs.heading_wn": _HEADING, "etm.eps": ("log", 0.01, 0.3)},
+            {
+                "bs.filter": "first_order",
+                "bs.filter_wn": 10.0,
+                "bs.alpha1": 0.0,
+                "etm.sigma": 0.0,
+                "etm.eps": 0.05,
+            },
+        ),
+        MethodSpec(
+            "mpc",
+            "(ablation) the same MPC, triggered every step",
+            "(ablation)",
+            "#ff7f0e",
+            "mpc",
+            "periodic",
+            {**_MPC, **_NN, "mpc.heading_wn": _HEADING},
+        ),
+        MethodSpec(
+            "pd",
+            "(reference) PD with nominal-model feedforward, triggered every step",
+            "(reference)",
+            "#7f7f7f",
+            "pd",
+            "periodic",
+            {"pd.wn": ("log", 0.3, 4.0), "pd.heading_wn": _HEADING},
+        ),
+    )
+}
+"""Every method, registered once; :data:`METHODS`, the tuning's spaces, the figures' colours and
+the tables' paper names are read from here."""
+
+#: name -> one-line description
+METHODS: dict[str, str] = {name: spec.description for name, spec in SPECS.items()}
+
+
 def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, Any] | None = None) -> Team:
-    """A team of method ``name`` with parameters ``params`` (a flat dict; see each factory).
-    ``"trig.every": P`` replaces any method's rule by periodic sampling every P control steps."""
+    """A team of method ``name`` (:data:`SPECS`) with parameters ``params`` (a flat dict, over the
+    spec's defaults). ``"trig.every": P`` replaces any method's rule by periodic sampling every P
+    control steps (the MPC then blocks its first move over the hold)."""
     from .avoidance import APF
     from .backstepping import BacksteppingController, BacksteppingGains
     from .common import NominalModel
@@ -98,106 +266,68 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
     from .rbfnn import RBFConfig
     from .triggers import DynamicETM, Periodic, PredictionErrorETM, StaticETM
 
-    P = dict(params or {})
+    spec = SPECS.get(name)
+    if spec is None:
+        raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
+    P = {**spec.defaults, **dict(params or {})}
     every = P.pop("trig.every", None)
     if every is not None and (isinstance(every, bool) or int(every) != every or every < 1):
         raise ValueError(f"trig.every: a sampling period in control steps, >= 1; got {every!r}")
-    # "trig.every": P samples the method periodically every P control steps instead of its own rule
-    # (the periodic baselines at matched rates); the MPC then blocks its first move over the hold
+    if every is None and spec.rule == "periodic":
+        every = 1
     setpoint = scenario.action_mode == "heading"
     # heading set-point mode: the vehicle's autopilot holds the commanded heading at the physics
     # rate, the controllers send the desired heading, and the rules watch translation only (the
     # heading stays a measured quantity of the evaluation)
     model = NominalModel(scenario.vehicle, heading_setpoint=setpoint)
-    apf = APF(
-        **{
-            "vehicle_radius": scenario.vehicle.radius,
-            **{k[4:]: v for k, v in P.items() if k.startswith("apf.")},
-        }
-    )
+    apf = APF(**{"vehicle_radius": scenario.vehicle.radius, **_prefixed(P, "apf.")})
 
     def take(prefix, cls, **defaults):
-        keys = {k[len(prefix) :]: v for k, v in P.items() if k.startswith(prefix)}
-        return cls(**{**defaults, **keys})
+        return cls(**{**defaults, **_prefixed(P, prefix)})
 
     # every event-triggered rule also fires on the obstacle barrier condition (triggers._Timed)
     safety = {"safety_rate": SAFETY_RATE, "radius": scenario.vehicle.radius, **NOMINAL_SENSOR}
     if setpoint:
         safety["heading_weight"] = 0.0
 
-    if name == "pd":
-        return _team(
-            scenario,
-            layout,
-            lambda: (
-                PDController(model, **{k[3:]: v for k, v in P.items() if k.startswith("pd.")}),
-                Periodic(1 if every is None else int(every)),
-            ),
-        )
-    if name in ("rbfnn", "detm", "backstepping"):
-        defaults = {
-            "rbfnn": {},
-            "detm": {"bs.consensus": 0.3},
-            "backstepping": {"bs.filter": "first_order", "bs.filter_wn": 10.0, "bs.alpha1": 0.0},
-        }[name]
-        P = {**defaults, **P}
-        gains = take("bs.", BacksteppingGains)
-        est = take("nn.", RBFConfig) if name == "rbfnn" else None
-        etm_defaults = {"sigma": 0.0, "eps": 0.05} if name == "backstepping" else {}
-
-        def rule():
-            if every is not None:
-                return Periodic(int(every))
-            return take("etm.", StaticETM, **etm_defaults, **safety)
-
-        return _team(scenario, layout, lambda: (BacksteppingController(model, gains, est, apf), rule()))
-    if name in ("etm_mpc", "etm_mpc_dynamic", "mpc"):
+    cfg = None
+    if spec.family == "mpc":
         from .mpc import MPCConfig, MPCController
 
         cfg = take("mpc.", MPCConfig)
         hold = (1 if every is None else int(every)) * scenario.dt
         if hold > cfg.step + 1e-12:  # the first move is held as long as the command is: block it so
-            import dataclasses
-
             span = cfg.horizon * cfg.step  # the same prediction span, in steps of the hold
             cfg = dataclasses.replace(cfg, step=hold, horizon=max(2, round(span / hold)))
-        est = take("nn.", RBFConfig)
-        fb = take("bs.", BacksteppingGains)
 
-        def make():
-            ctrl = MPCController(
-                model, cfg, scenario, est, fallback=BacksteppingController(model, fb, None, apf)
-            )
-            if name == "mpc" or every is not None:
-                return ctrl, Periodic(1 if every is None else int(every))
-            if name == "etm_mpc_dynamic":
-                return ctrl, take("etm.", DynamicETM, **safety)
-            return ctrl, PredictionErrorETM(
-                model,
-                **{
-                    "horizon": cfg.horizon * cfg.step,
-                    "heading_wn": cfg.heading_wn,
-                    "dt": scenario.dt,
-                    **safety,
-                    **{k[4:]: v for k, v in P.items() if k.startswith("etm.")},
-                },
-            )
+    def rule():
+        if every is not None:
+            return Periodic(int(every))
+        if spec.rule == "static":
+            return take("etm.", StaticETM, **safety)
+        if spec.rule == "dynamic":
+            return take("etm.", DynamicETM, **safety)
+        horizon = cfg.horizon * cfg.step
+        extra = {"horizon": horizon, "heading_wn": cfg.heading_wn, "dt": scenario.dt, **safety}
+        return PredictionErrorETM(model, **{**extra, **_prefixed(P, "etm.")})
 
-        return _team(scenario, layout, make)
-    raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
+    if spec.family == "pd":
+        return _team(scenario, layout, lambda: (take("pd.", PDController, model=model), rule()))
+    if spec.family == "backstepping":
+        gains = take("bs.", BacksteppingGains)
+        est = take("nn.", RBFConfig) if spec.estimator else None
+        return _team(scenario, layout, lambda: (BacksteppingController(model, gains, est, apf), rule()))
+    est, fb = take("nn.", RBFConfig), take("bs.", BacksteppingGains)
+
+    def make():
+        fallback = BacksteppingController(model, fb, None, apf)
+        return MPCController(model, cfg, scenario, est, fallback=fallback), rule()
+
+    return _team(scenario, layout, make)
 
 
-#: name -> one-line description
-METHODS: dict[str, str] = {
-    "etm_mpc": "This paper: MPC (QP stated in cvxpy, solved by DAQP/Clarabel) + RBFNN estimate + "
-    "command filter, prediction-error ETM",
-    "etm_mpc_dynamic": "This paper's controller with the dynamic ETM of Girard 2015",
-    "rbfnn": "Method 1: adaptive RBFNN command-filtered fixed-time backstepping, static ETM",
-    "detm": "Method 2: command-filtered fixed-time backstepping, distributed static ETM",
-    "backstepping": "Backstepping: dynamic-surface backstepping on the nominal model, fixed-threshold ETM",
-    "mpc": "(ablation) the same MPC, triggered every step",
-    "pd": "(reference) PD with nominal-model feedforward, triggered every step",
-}
+def _prefixed(P: dict, prefix: str) -> dict:
+    return {k[len(prefix) :]: v for k, v in P.items() if k.startswith(prefix)}
 
 
 def list_methods() -> dict[str, str]:

@@ -1070,3 +1070,17 @@ def test_any_method_sampled_periodically_and_the_mpc_blocks_its_first_move_over_
     for bad in (0, 1.5, True, -3):
         with pytest.raises(ValueError, match="trig.every"):
             build("mpc", sc, layout, {"trig.every": bad})
+
+
+def test_every_method_is_declared_once_and_everything_reads_the_registry():
+    from auv_marl.experiments import figures, tables, tune
+    from auv_marl.policies.registry import SPECS
+
+    assert list(METHODS) == list(SPECS)
+    assert tune.SPACES == {n: s.space for n, s in SPECS.items() if s.space}
+    assert figures.METHOD_COLOURS == {n: s.colour for n, s in SPECS.items()}
+    assert tables.PAPER_METHODS == {n: s.label for n, s in SPECS.items() if s.paper}
+    assert {n for n, s in SPECS.items() if s.every_step} == {"mpc", "pd"}
+    for name, spec in SPECS.items():  # every search dimension names a parameter the builder takes
+        prefixes = {k.split(".")[0] for k in spec.space}
+        assert prefixes <= {"bs", "nn", "mpc", "etm", "apf", "pd"}, name
