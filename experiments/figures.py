@@ -19,7 +19,16 @@ from matplotlib.patches import Circle  # noqa: E402
 from auv_marl.policies.registry import SPECS  # noqa: E402
 from auv_marl.render import AGENT_COLOURS  # noqa: E402
 
-__all__ = ["top_view", "fig_paths", "fig_states", "fig_disturbance", "fig_triggers", "METHOD_COLOURS", "DPI"]
+__all__ = [
+    "top_view",
+    "fig_paths",
+    "fig_states",
+    "fig_disturbance",
+    "fig_triggers",
+    "fig_inter_event",
+    "METHOD_COLOURS",
+    "DPI",
+]
 
 DPI = 200
 METHOD_COLOURS = {name: spec.colour for name, spec in SPECS.items()}
@@ -183,5 +192,27 @@ def fig_triggers(trajs: dict, path=None, title=""):
         ax.set_ylim(0.4, tr.trig.shape[1] + 0.6)
     axes[-1, 0].set_xlabel("time t [s]")
     fig.suptitle(title or "event-trigger instants", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def fig_inter_event(trajs: dict, dt: float, path=None, title=""):
+    """Inter-event times per method (every AUV's intervals pooled), on a log axis in control
+    steps, with the minimum and the share of one-sample intervals (a rule chattering at the
+    sampling rate) in each label. Periodic methods show as one bar."""
+    fig, ax = plt.subplots(figsize=(7.0, 3.6))
+    edges = np.unique(np.round(np.logspace(0, 3.5, 36)).astype(int))
+    for m, tr in trajs.items():
+        gaps = np.concatenate([np.diff(np.flatnonzero(tr.trig[:, i])) for i in range(tr.trig.shape[1])])
+        if gaps.size == 0:
+            continue
+        one = float(np.mean(gaps == 1))
+        label = f"{m}: min {gaps.min() * dt:.2f} s, one-sample {one:.0%}"
+        ax.hist(gaps, bins=edges, histtype="step", lw=1.3, color=METHOD_COLOURS.get(m, "k"), label=label)
+    ax.set_xscale("log")
+    ax.set_xlabel(f"inter-event time [control steps of {dt:g} s]")
+    ax.set_ylabel("intervals")
+    ax.legend(fontsize=6, loc="upper right")
+    ax.set_title(title or "inter-event times", fontsize=10)
     fig.tight_layout()
     return _save(fig, path)

@@ -232,6 +232,17 @@ def reproduce(
             title="paper_wc1, seed 0: trigger instants",
         )
     )
+    for s in ("paper_wc1", "paper_wc2"):  # inter-event times: the chattering a minimum interval would hide
+        name = f"inter_event_{s}"
+        figs[name] = fig_dir / f"{name}.png"
+        figures.plt.close(
+            figures.fig_inter_event(
+                {m: _load_traj(run_dir, j) for m, j in first[s].items()},
+                load_scenario(s).dt,
+                figs[name],
+                title=f"{s}, seed 0: inter-event times",
+            )
+        )
     for s, name in (("obstacles", "fig5_obstacles"), ("cluttered", "fig12_cluttered")):
         sc = load_scenario(s)
         figs[name] = fig_dir / f"{name}.png"
@@ -372,6 +383,8 @@ def _report_md(summary, methods, t2, t3, cl, figs, tuned, out, records=()) -> st
         "fig9_velocity_errors": "Fig. 9 analogue: velocity errors z2",
         "fig10_disturbance": "Fig. 10 analogue: composite disturbance and its estimate",
         "fig11_triggers": "Fig. 11 analogue: trigger instants per method",
+        "inter_event_paper_wc1": "Inter-event times per method, paper_wc1 (minimum, one-sample share)",
+        "inter_event_paper_wc2": "Inter-event times per method, paper_wc2 (with sensor noise)",
         "fig12_cluttered": "Fig. 12 analogue: paths in the cluttered scenario",
     }
     for k in sorted(figs, key=lambda s: int(s.split("_")[0][3:])):

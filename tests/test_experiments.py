@@ -574,6 +574,26 @@ def test_fig_triggers_one_panel_per_method(trajs, tmp_path, low_dpi):
     assert_png(png)
 
 
+def test_fig_inter_event_histograms_count_every_interval(trajs, tmp_path, low_dpi):
+    png = tmp_path / "iet.png"
+    fig = figures.fig_inter_event(trajs, 0.02, png)
+    ax = fig.axes[0]
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels[0].startswith("pd: min 0.02 s, one-sample 100%")  # every step: one-sample intervals
+    for patch, (m, tr) in zip(ax.patches, trajs.items()):
+        gaps = sum(max(int(tr.trig[:, i].sum()) - 1, 0) for i in range(tr.trig.shape[1]))
+        heights = patch.get_path().vertices[:, 1]
+        assert heights.max() <= gaps, m  # no bar holds more intervals than there are
+    one = float(
+        np.mean(
+            np.concatenate([np.diff(np.flatnonzero(trajs["backstepping"].trig[:, i])) for i in range(5)]) == 1
+        )
+    )
+    assert f"one-sample {one:.0%}" in labels[1]
+    assert ax.get_xscale() == "log"
+    assert_png(png)
+
+
 # =============================================================================== tables
 @pytest.fixture(scope="module")
 def swept(tmp_path_factory):
