@@ -85,8 +85,7 @@ def claims(records, methods) -> list[dict]:
                     "components of the average-over-AUVs MSE)",
                     "holds": best == "etm_mpc",
                     "detail": ", ".join(
-                        f"{m} {v[0]:.4f} ± {v[1]:.4f}"
-                        for m, v in sorted(vals.items(), key=lambda kv: kv[1][0])
+                        f"{m} {tables.pm(v, 4)}" for m, v in sorted(vals.items(), key=lambda kv: kv[1][0])
                     )
                     + ("" if clear else " (the two best overlap within their 95 % CIs)"),
                 }
@@ -100,8 +99,7 @@ def claims(records, methods) -> list[dict]:
                     "claim": f"ETM-MPC needs the fewest triggers ({s}; total over the five AUVs)",
                     "holds": best == "etm_mpc",
                     "detail": ", ".join(
-                        f"{m} {v[0]:.0f} ± {v[1]:.0f}"
-                        for m, v in sorted(trig.items(), key=lambda kv: kv[1][0])
+                        f"{m} {tables.pm(v, 0)}" for m, v in sorted(trig.items(), key=lambda kv: kv[1][0])
                     ),
                 }
             )
@@ -146,7 +144,7 @@ def claims(records, methods) -> list[dict]:
         never = sum(not math.isfinite(c) for c in conv)
         conv_m = tables.mean_ci(conv)
         tol = rs[0]["metrics"]["convergence_tol"]
-        when = f"after {conv_m[0]:.1f} ± {conv_m[1]:.1f} s" if math.isfinite(conv_m[0]) else "never"
+        when = f"after {tables.pm(conv_m, 1)} s" if math.isfinite(conv_m[0]) else "never"
         if never:
             when += f" ({never} of {len(conv)} runs never settle below it)"
         out.append(
@@ -168,7 +166,7 @@ def claims(records, methods) -> list[dict]:
             {
                 "claim": "maximum position error 3.8 m and maximum velocity error 3.7 m/s (paper_wc1)",
                 "holds": None,
-                "detail": f"measured: {emax[0]:.2f} ± {emax[1]:.2f} m and {vmax[0]:.2f} ± {vmax[1]:.2f} m/s "
+                "detail": f"measured: {tables.pm(emax, 2)} m and {tables.pm(vmax, 2)} m/s "
                 "(a 3.7 m/s velocity error is five times the BlueROV2's top speed; the paper's "
                 "vehicle is not stated)",
             }
@@ -387,7 +385,12 @@ def _report_md(summary, methods, t2, t3, cl, figs, tuned, out, records=()) -> st
         "inter_event_paper_wc2": "Inter-event times per method, paper_wc2 (with sensor noise)",
         "fig12_cluttered": "Fig. 12 analogue: paths in the cluttered scenario",
     }
-    for k in sorted(figs, key=lambda s: int(s.split("_")[0][3:])):
+
+    def order(name: str) -> tuple[int, str]:  # the paper's figures by number, the others after fig 11
+        head = name.split("_")[0]
+        return (int(head[3:]), name) if head.startswith("fig") and head[3:].isdigit() else (11, name)
+
+    for k in sorted(figs, key=order):
         L += [f"### {captions[k]}", "", f"![{k}]({Path(figs[k]).relative_to(out)})", ""]
     L += ["## Cost", "", "Mean wall time per episode (s):", "", "| scenario/method | s |", "|---|---|"]
     L += [f"| {k} | {v:.1f} |" for k, v in sorted(summary["wall_by_scenario_method"].items())]

@@ -20,6 +20,7 @@ __all__ = [
     "PAPER_TABLE3",
     "PAPER_METHODS",
     "mean_ci",
+    "pm",
     "table2",
     "table3",
     "measures",
@@ -66,12 +67,13 @@ PAPER_TABLE3 = {
 
 
 def mean_ci(values) -> tuple[float, float]:
-    """Mean and half-width of the 95 % Student-t confidence interval (0 for a single value)."""
+    """Mean and half-width of the 95 % Student-t confidence interval (nan for a single value: one
+    seed has no interval, and :func:`pm` says so)."""
     v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
     if v.size == 0:
         return math.nan, math.nan
     if v.size == 1:
-        return float(v[0]), 0.0
+        return float(v[0]), math.nan
     return float(v.mean()), float(stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
 
 
@@ -212,11 +214,17 @@ def measures_markdown(t: dict, scenario: str) -> str:
     return "\n".join(lines)
 
 
-def _fmt(mc, digits=4) -> str:
+def pm(mc, digits=4) -> str:
+    """ "mean ± ci"; "mean (n/a, 1 seed)" without an interval, never "± 0"; "–" without a mean."""
     m, c = mc
     if not math.isfinite(m):
         return "–"
+    if not math.isfinite(c):
+        return f"{m:.{digits}f} (n/a, 1 seed)"
     return f"{m:.{digits}f} ± {c:.{digits}f}"
+
+
+_fmt = pm
 
 
 def to_markdown(t2: dict | None = None, t3: dict | None = None, scenario: str = "") -> str:
@@ -258,7 +266,7 @@ def to_markdown(t2: dict | None = None, t3: dict | None = None, scenario: str = 
             row = [f"AUV{i + 1}"]
             for m in methods:
                 c, f = t3[m]["count"][i], t3[m]["fraction"][i]
-                row.append(f"{c[0]:.0f} ± {c[1]:.0f} ({100 * f[0]:.1f} %)")
+                row.append(f"{pm(c, 0)} ({100 * f[0]:.1f} %)")
             pt = PAPER_TABLE3.get(scenario, {})
             row += [
                 str(pt[PAPER_METHODS[m]][i]) if PAPER_METHODS[m] in pt and i < 5 else "–" for m in printed

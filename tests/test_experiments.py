@@ -648,7 +648,8 @@ def test_tables_edge_cases(swept):
     md = tables.to_markdown(t2=t2, scenario="paper_wc1")
     assert "etm_mpc (n=0)" in md and "–" in md
     # one seed: CI 0; non-finite values are dropped
-    assert tables.mean_ci([2.5]) == (2.5, 0.0)
+    assert tables.mean_ci([2.5])[0] == 2.5 and math.isnan(tables.mean_ci([2.5])[1])
+    assert tables.pm((2.5, math.nan), 1) == "2.5 (n/a, 1 seed)" and tables.pm((2.5, 0.0), 1) == "2.5 ± 0.0"
     assert tables.mean_ci([1.0, 3.0, math.inf, None]) == pytest.approx(_mean_ci([1.0, 3.0]))
     assert all(math.isnan(x) for x in tables.mean_ci([]))
 
