@@ -37,6 +37,31 @@ def _check_method(ctx, param, value):
     return value
 
 
+def _parse_params(values) -> dict:
+    """``KEY=VALUE`` strings to a dict: integers, then floats, then true/false; a usage error
+    naming the bad one otherwise."""
+    out = {}
+    for item in values:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip() or "." not in key:
+            raise click.BadParameter(f"{item!r}: expected KEY=VALUE with a dotted key, e.g. etm.delta=0.02")
+        raw = raw.strip()
+        if raw.lower() in ("true", "false"):
+            value: object = raw.lower() == "true"
+        else:
+            try:
+                value = int(raw)
+            except ValueError:
+                try:
+                    value = float(raw)
+                except ValueError:
+                    raise click.BadParameter(f"{item!r}: the value must be a number or true/false") from None
+            if isinstance(value, float) and not math.isfinite(value):
+                raise click.BadParameter(f"{item!r}: the value must be finite")
+        out[key.strip()] = value
+    return out
+
+
 def _out_dir(path: str) -> Path:
     p = Path(path)
     try:
@@ -189,9 +214,18 @@ def _progress_cb(progress, task):
     type=click.FloatRange(min=0, min_open=True),
     help="Override the episode length, s.",
 )
+@click.option(
+    "-p",
+    "--param",
+    "params",
+    multiple=True,
+    callback=lambda c, p, v: _parse_params(v),
+    help="Override a parameter of every method, KEY=VALUE (repeatable), e.g. etm.delta=0.02 or "
+    "trig.every=8; the results are stored apart from the tuned ones.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the tables as JSON.")
 @click.option("-q", "--quiet", is_flag=True)
-def compare(scenarios, methods, seeds, jobs, out, duration, as_json, quiet):
+def compare(scenarios, methods, seeds, jobs, out, duration, params, as_json, quiet):
     """Run every (scenario, method, seed) and write the Table 2/3 analogues."""
     from rich.progress import Progress
 
@@ -211,7 +245,12 @@ def compare(scenarios, methods, seeds, jobs, out, duration, as_json, quiet):
             except ScenarioError as e:
                 raise click.BadParameter(f"{name}: {e}", param_hint="--duration") from e
     out_dir = _out_dir(out)
-    todo = [Job(spec, m, k, duration) for spec, _ in scenarios for k in range(seeds) for m in methods]
+    todo = [
+        Job(spec, m, k, duration, params=params)
+        for spec, _ in scenarios
+        for k in range(seeds)
+        for m in methods
+    ]
     with Progress(disable=quiet or as_json, transient=True) as progress:
         task = progress.add_task("episodes", total=len(todo))
         records, ran = sweep(todo, out_dir / "runs", jobs, _progress_cb(progress, task))

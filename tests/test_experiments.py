@@ -1127,3 +1127,33 @@ def test_choice_rule_takes_the_most_accurate_point_under_the_trigger_cap():
     assert choose(front, every_step=False) is front[1]
     assert choose(front, every_step=True) is front[0]
     assert choose([point(0.01, 0.5), point(0.02, 0.3)], every_step=False)["values"]["trigger_rate"] == 0.3
+
+
+def test_compare_param_overrides_run_apart_from_the_tuned_results(tmp_path):
+    out = tmp_path / "cmp"
+    base = (
+        "compare",
+        "-s",
+        "paper_wc1",
+        "-m",
+        "backstepping",
+        "--seeds",
+        1,
+        "--duration",
+        1,
+        "-o",
+        out,
+        "-q",
+        "--json",
+    )
+    r1 = cli(*base)
+    r2 = cli(*base, "-p", "trig.every=5")
+    assert r1.returncode == 0 and r2.returncode == 0, r2.stderr
+    t1 = json.loads(r1.stdout)["tables"]["paper_wc1"]["table3"]["backstepping"]
+    t2 = json.loads(r2.stdout)["tables"]["paper_wc1"]["table3"]["backstepping"]
+    assert t2["count"][0][0] == 10  # every 5th of 50 steps
+    assert t1["count"][0][0] != 10
+    assert len(list((out / "runs").glob("*.json"))) == 2  # stored apart
+    for bad in ("etm.delta", "delta=1", "etm.delta=abc", "etm.delta=nan"):
+        r = cli(*base, "-p", bad)
+        assert r.returncode == 2 and "Traceback" not in r.stderr and bad.split("=")[0] in r.stderr
