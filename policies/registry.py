@@ -2,8 +2,8 @@
 
 | name | the paper's name | controller | trigger |
 |---|---|---|---|
-| ``etm_mpc`` | This paper | MPC + RBFNN estimate + command filter | prediction-error ETM |
-| ``etm_mpc_dynamic`` | (variant) | the same | dynamic ETM (Girard 2015) |
+| ``etm_mpc`` | This paper | MPC + RBFNN estimate + command filter | distributed error-state dynamic ETM |
+| ``etm_mpc_prediction`` | (variant) | the same | prediction-error ETM |
 | ``rbfnn`` | Method 1 | adaptive RBFNN command-filtered fixed-time backstepping | static ETM |
 | ``detm`` | Method 2 | command-filtered fixed-time backstepping, distributed (consensus) | static ETM |
 | ``backstepping`` | Backstepping | dynamic-surface backstepping (nominal model) | fixed-threshold ETM |
@@ -50,12 +50,13 @@ __all__ = [
 
 TUNED_DIR = Path(__file__).with_name("tuned")
 
-POLICIES_VERSION = 2
+POLICIES_VERSION = 3
 """Version of what the scripted methods compute: bumped by every change to a controller or rule
 that alters an episode for the same scenario, seed and parameters (their defaults included), so
 that stored results of the old behaviour are recomputed. 2: noise-aware rules (the nominal sensor
 specification below), the plan anchored at the rule's prediction, trigger causes, heading set-point
-mode (moment mode is bit for bit version 2's without it)."""
+mode (moment mode is bit for bit version 2's without it). 3: the paper's label on its own rule
+(etm_mpc is MPC + the dynamic error-state ETM; the prediction-error rule is etm_mpc_prediction)."""
 
 NOMINAL_SENSOR = {
     "noise_position": 0.025,
@@ -154,25 +155,10 @@ SPECS: dict[str, MethodSpec] = {
         MethodSpec(
             "etm_mpc",
             "This paper: MPC (QP stated in cvxpy, solved by DAQP/Clarabel) + RBFNN estimate + command "
-            "filter, prediction-error ETM",
+            "filter, distributed error-state ETM with a dynamic variable (the paper's 'dynamic variables'; "
+            "Girard 2015's rule)",
             "This paper",
             "#d62728",
-            "mpc",
-            "prediction",
-            {
-                **_MPC,
-                **_NN,
-                "mpc.heading_wn": _HEADING,
-                "etm.delta": ("log", 0.01, 0.2),
-                "etm.max_interval": ("log", 0.5, 4.0),
-                "etm.residual_filter": ("log", 0.02, 0.3),
-            },
-        ),
-        MethodSpec(
-            "etm_mpc_dynamic",
-            "This paper's controller with the dynamic ETM of Girard 2015",
-            "(variant)",
-            "#ff9896",
             "mpc",
             "dynamic",
             {
@@ -183,6 +169,23 @@ SPECS: dict[str, MethodSpec] = {
                 "etm.lam": ("log", 0.1, 10.0),
                 "etm.theta": ("log", 0.1, 10.0),
                 "etm.eps": ("log", 0.005, 0.2),
+            },
+        ),
+        MethodSpec(
+            "etm_mpc_prediction",
+            "(variant) the same controller with the prediction-error ETM of the event-triggered MPC "
+            "literature (held-command prediction against the measurement and the plan)",
+            "(variant)",
+            "#ff9896",
+            "mpc",
+            "prediction",
+            {
+                **_MPC,
+                **_NN,
+                "mpc.heading_wn": _HEADING,
+                "etm.delta": ("log", 0.01, 0.2),
+                "etm.max_interval": ("log", 0.5, 4.0),
+                "etm.residual_filter": ("log", 0.02, 0.3),
             },
         ),
         MethodSpec(

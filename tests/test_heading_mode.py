@@ -102,7 +102,7 @@ def test_moment_mode_is_the_default_and_unchanged():
         load_scenario("paper_wc1").replace(action_mode="rudder")
 
 
-EVENT_METHODS = ("etm_mpc", "etm_mpc_dynamic", "rbfnn", "detm", "backstepping")
+EVENT_METHODS = ("etm_mpc", "etm_mpc_prediction", "rbfnn", "detm", "backstepping")
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +128,11 @@ HEADING_NOT_YET_BETTER = pytest.mark.xfail(
 
 
 @pytest.mark.parametrize(
-    "method", [pytest.param(m, marks=HEADING_NOT_YET_BETTER) if m == "etm_mpc" else m for m in EVENT_METHODS]
+    "method",
+    [
+        pytest.param(m, marks=HEADING_NOT_YET_BETTER) if m == "etm_mpc_prediction" else m
+        for m in EVENT_METHODS
+    ],
 )
 def test_scripted_methods_send_setpoints_and_their_rules_watch_translation_only(both_modes, method):
     """In heading set-point mode the controllers send the desired heading, the vehicle's autopilot

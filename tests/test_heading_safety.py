@@ -414,7 +414,7 @@ def test_etm_safety_event_fires_when_closing_on_an_obstacle_too_fast(layout1, ru
 def test_registry_rules_carry_the_safety_event():
     sc = load_scenario("obstacles")
     layout = FormationEnv(sc).layout
-    for m in ("backstepping", "detm", "rbfnn", "etm_mpc", "etm_mpc_dynamic"):
+    for m in ("backstepping", "detm", "rbfnn", "etm_mpc", "etm_mpc_prediction"):
         rule = build(m, sc, layout, load_tuned(m)).policies["auv_1"].rule
         assert rule.safety_rate > 0 and rule.radius == sc.vehicle.radius, m
 

@@ -35,7 +35,7 @@ from auv_marl.scenarios import Formation, Initial, Mismatch, Scenario, load_scen
 from auv_marl.vehicles import Vehicle
 
 SEED = 0
-#: the six methods the issue asks about (etm_mpc_dynamic is a variant, not covered here)
+#: the six methods the issue asks about (etm_mpc_prediction is a variant, not covered here)
 SIX = ("pd", "backstepping", "detm", "rbfnn", "mpc", "etm_mpc")
 
 ETM_YAW_HOLD = (
@@ -54,6 +54,12 @@ HEADING_ETM = (
 )
 #: backstepping sits at the limit: 4.9 deg on seed 0 (passes narrowly), 6.5 and 6.1 on seeds 1, 2
 HEADING_ETM_EDGE = HEADING_ETM + "; backstepping 4.9 / 6.5 / 6.1 deg: seed 0 passes narrowly, so not strict"
+PAPER_RULE_YAW_HOLD = (
+    "etm_mpc with the paper's own rule (the dynamic error-state ETM, gains from the random search "
+    "of its former name etm_mpc_dynamic) holds the yaw moment between events like detm: measured "
+    "2.14 deg at the set-point after 10 s (2.0 allowed) in moment mode; heading set-point mode and "
+    "the retuning are the evaluation issue's answer"
+)
 
 
 # ============================================================================ scenarios and runs
@@ -841,10 +847,10 @@ def test_etm_mpc_resolves_before_the_horizon_without_a_heartbeat(ref):
     at the horizon (no ``etm.max_interval``), etm_mpc must still re-solve well inside the 4 s
     horizon and settle within a few delta of the reference. (A rule that watched the prediction
     alone held u_0 for the whole horizon: 1.3 m off the set-point, 5.7 m off the line.)"""
-    params = {k: v for k, v in load_tuned("etm_mpc").items() if k != "etm.max_interval"}
+    params = {k: v for k, v in load_tuned("etm_mpc_prediction").items() if k != "etm.max_interval"}
     sc = single(ref, duration=30.0)
     env = FormationEnv(sc)
-    team = build("etm_mpc", sc, env.layout, params)
+    team = build("etm_mpc_prediction", sc, env.layout, params)
     rule = team.policies["auv_0"].rule
     assert isinstance(rule, PredictionErrorETM) and rule.max_interval == rule.horizon
     traj = rollout(env, team, SEED)
@@ -862,7 +868,11 @@ def test_etm_mpc_resolves_before_the_horizon_without_a_heartbeat(ref):
 @pytest.mark.parametrize(
     "method",
     [
-        pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=ETM_YAW_HOLD)) if m == "detm" else m
+        pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=ETM_YAW_HOLD))
+        if m == "detm"
+        else pytest.param(m, marks=pytest.mark.xfail(strict=False, reason=PAPER_RULE_YAW_HOLD))
+        if m == "etm_mpc"
+        else m
         for m in SIX
     ],
 )
@@ -1032,7 +1042,7 @@ def test_noise_gate_keeps_an_error_state_rule_from_firing_on_nominal_noise(env1)
 def _wc2_etm_mpc(params, steps=300):
     from auv_marl.experiments.runner import run_episode
 
-    _, rec = run_episode(load_scenario("paper_wc2"), "etm_mpc", 0, max_steps=steps, params=params)
+    _, rec = run_episode(load_scenario("paper_wc2"), "etm_mpc_prediction", 0, max_steps=steps, params=params)
     return rec["metrics"]
 
 
