@@ -201,16 +201,14 @@ class Periodic(TriggerRule):
         return trig
 
 
-class StaticETM(_Timed):
-    """Relative-threshold static rule: trigger when ||e|| >= sigma ||z|| + eps (sigma = 0: a
-    fixed-threshold rule). Distributed: each agent decides from its own observation only."""
+class _ErrorStateRule(_Timed):
+    """What the error-state rules share: the weighted error state x~ (:func:`_weights`), its value
+    at the last trigger, and the noise gate on e = x~(t_k) - x~(t) (:func:`_error_gate`)."""
 
     def __init__(
         self,
-        sigma: float = 0.1,
-        eps: float = 0.02,
-        min_interval: float = 0.0,
-        max_interval: float = 1.0,
+        min_interval: float,
+        max_interval: float,
         noise_position: float = 0.0,
         noise_attitude: float = 0.0,
         noise_velocity: float = 0.0,
@@ -220,35 +218,56 @@ class StaticETM(_Timed):
         **safety,
     ):
         super().__init__(min_interval, max_interval, **safety)
-        self._w = _weights(heading_weight)
-        if sigma < 0 or eps < 0 or (sigma == 0 and eps == 0):
-            raise ValueError(f"StaticETM: need sigma, eps >= 0, not both 0; got {sigma}, {eps}")
-        self.sigma, self.eps = float(sigma), float(eps)
         self.gate = _error_gate(noise_position, noise_attitude, noise_velocity, noise_rate, false_alarm)
+        self._w = _weights(heading_weight)
 
     def reset(self) -> None:
         super().reset()
         self._x_k = None
 
-    def _event(self, f, dt, info) -> bool:
+    def _state(self, f) -> tuple[np.ndarray, np.ndarray]:
+        """(x~(t), e = x~(t_k) - x~(t)), weighted."""
         x = error_state(f) * self._w
-        e = self._x_k - x
+        return x, self._x_k - x
+
+    def _on_trigger(self, f, command, info) -> None:
+        self._x_k = error_state(f) * self._w
+
+
+class StaticETM(_ErrorStateRule):
+    """Relative-threshold static rule: trigger when ||e|| >= sigma ||z|| + eps (sigma = 0: a
+    fixed-threshold rule). Distributed: each agent decides from its own observation only. The
+    noise and heading keywords: :class:`_ErrorStateRule`."""
+
+    def __init__(
+        self,
+        sigma: float = 0.1,
+        eps: float = 0.02,
+        min_interval: float = 0.0,
+        max_interval: float = 1.0,
+        **kw,
+    ):
+        super().__init__(min_interval, max_interval, **kw)
+        if sigma < 0 or eps < 0 or (sigma == 0 and eps == 0):
+            raise ValueError(f"StaticETM: need sigma, eps >= 0, not both 0; got {sigma}, {eps}")
+        self.sigma, self.eps = float(sigma), float(eps)
+
+    def _event(self, f, dt, info) -> bool:
+        x, e = self._state(f)
         fire = bool(math.sqrt(float(e @ e)) >= self.sigma * math.sqrt(float(x @ x)) + self.eps)
         fire = fire and self.gate.inconsistent(e)
         if fire:
             self.cause = _error_cause(e)
         return fire
 
-    def _on_trigger(self, f, command, info) -> None:
-        self._x_k = error_state(f) * self._w
 
-
-class DynamicETM(_Timed):
+class DynamicETM(_ErrorStateRule):
     """Girard (2015), "Dynamic triggering mechanisms for event-triggered control", IEEE TAC 60(7):
     an internal variable eta_dot = -lam eta + sigma ||z||^2 - ||e||^2 (integrated with the control
     period), trigger when eta + theta (sigma ||z||^2 - ||e||^2) <= 0. theta -> inf recovers the
     static rule ||e||^2 >= sigma ||z||^2; eta lets the agent wait longer while it has slack. A small
-    absolute floor eps^2 keeps the rule from firing on measurement noise at the origin."""
+    absolute floor eps^2 keeps the rule from firing on measurement noise at the origin. The noise and
+    heading keywords: :class:`_ErrorStateRule`."""
 
     def __init__(
         self,
@@ -259,17 +278,9 @@ class DynamicETM(_Timed):
         eps: float = 0.01,
         min_interval: float = 0.0,
         max_interval: float = 1.0,
-        noise_position: float = 0.0,
-        noise_attitude: float = 0.0,
-        noise_velocity: float = 0.0,
-        noise_rate: float = 0.0,
-        false_alarm: float = 1e-3,
-        heading_weight: float = 1.0,
-        **safety,
+        **kw,
     ):
-        super().__init__(min_interval, max_interval, **safety)
-        self.gate = _error_gate(noise_position, noise_attitude, noise_velocity, noise_rate, false_alarm)
-        self._w = _weights(heading_weight)
+        super().__init__(min_interval, max_interval, **kw)
         if sigma <= 0 or lam <= 0 or theta <= 0 or eta0 < 0 or eps < 0:
             raise ValueError(
                 f"DynamicETM: need sigma, lam, theta > 0 and eta0, eps >= 0; got {sigma}, {lam}, "
@@ -279,30 +290,24 @@ class DynamicETM(_Timed):
 
     def reset(self) -> None:
         super().reset()
-        self._x_k = None
         self.eta = self.eta0
 
-    def _margin(self, f) -> float:
-        x = error_state(f) * self._w
-        e = self._x_k - x
+    def _margin(self, x, e) -> float:
         return self.sigma * float(x @ x) + self.eps**2 - float(e @ e)
 
     def _tick(self, f, dt, info) -> None:
         if self._x_k is not None:
-            self.eta = max(self.eta + dt * (-self.lam * self.eta + self._margin(f)), 0.0)
+            self.eta = max(self.eta + dt * (-self.lam * self.eta + self._margin(*self._state(f))), 0.0)
 
     def _event(self, f, dt, info) -> bool:
-        m = self._margin(f)
-        e = self._x_k - error_state(f) * self._w
+        x, e = self._state(f)  # once per step
+        m = self._margin(x, e)
         fire = self.eta + self.theta * m <= 0.0 and self.gate.inconsistent(e)
         if not fire:
             self.eta = max(self.eta + dt * (-self.lam * self.eta + m), 0.0)
         else:
             self.cause = _error_cause(e)
         return bool(fire)
-
-    def _on_trigger(self, f, command, info) -> None:
-        self._x_k = error_state(f) * self._w
 
 
 class PredictionErrorETM(_Timed):
