@@ -42,6 +42,7 @@ __all__ = [
     "episode_values",
     "tuning_scenarios",
     "choose",
+    "per_period",
     "tune",
 ]
 
@@ -132,10 +133,27 @@ def _eval_star(args):
 def distributions(space) -> dict:
     import optuna
 
-    return {
-        name: optuna.distributions.FloatDistribution(lo, hi, log=(scale == "log"))
-        for name, (scale, lo, hi) in space.items()
-    }
+    out = {}
+    for name, (scale, lo, hi) in space.items():
+        if scale == "pow2":  # a sampling period: one of the powers of two from lo to hi
+            out[name] = optuna.distributions.CategoricalDistribution(
+                [2**k for k in range(int(math.log2(lo)), int(math.log2(hi)) + 1)]
+            )
+        else:
+            out[name] = optuna.distributions.FloatDistribution(lo, hi, log=(scale == "log"))
+    return out
+
+
+def per_period(trials: list[dict]) -> dict[str, dict]:
+    """A periodic baseline's gains for each sampling period: among the complete trials at that
+    period (``trig.every``), the one with the lowest steady-state RMS (the period's own front
+    point under :data:`CHOICE_RULE`'s criterion)."""
+    best: dict[int, dict] = {}
+    for t in trials:
+        P = int(t["params"]["trig.every"])
+        if P not in best or t["values"]["steady_rms_z1"] < best[P]["values"]["steady_rms_z1"]:
+            best[P] = t
+    return {str(P): best[P] for P in sorted(best)}
 
 
 def choose(front: list[dict], every_step: bool) -> dict:
@@ -223,10 +241,11 @@ def tune(
     complete = [t for t in study.trials if t.state == TrialState.COMPLETE]
     if not complete:
         raise RuntimeError(f"{method}: every trial failed (diverged or collided); widen the search space")
-    front = [
-        {"trial": t.number, "params": dict(t.params), "values": dict(zip(OBJECTIVES, t.values))}
-        for t in sorted(study.best_trials, key=lambda t: t.values[3])
-    ]
+
+    def point(t):
+        return {"trial": t.number, "params": dict(t.params), "values": dict(zip(OBJECTIVES, t.values))}
+
+    front = [point(t) for t in sorted(study.best_trials, key=lambda t: t.values[3])]
     from auv_marl.policies.registry import SPECS
 
     chosen = choose(front, SPECS[method].every_step)
@@ -257,6 +276,8 @@ def tune(
         "heldout": {"failed": check is None, **({} if check is None else dict(zip(OBJECTIVES, check)))},
         "front": front,
     }
+    if SPECS[method].periodic:  # every period's own gains, for the fronts at periods 1, 2, ..., 64
+        result["periods"] = per_period([point(t) for t in complete])
     out = Path(out_dir) if out_dir else TUNED_DIR
     out.mkdir(parents=True, exist_ok=True)
     path = out / tuned_file(method, mode).name

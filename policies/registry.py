@@ -7,7 +7,8 @@
 | ``rbfnn`` | Method 1 | adaptive RBFNN command-filtered fixed-time backstepping | static ETM |
 | ``detm`` | Method 2 | command-filtered fixed-time backstepping, distributed (consensus) | static ETM |
 | ``backstepping`` | Backstepping | dynamic-surface backstepping (nominal model) | fixed-threshold ETM |
-| ``mpc`` | (ablation) | the same MPC as etm_mpc | periodic, every step |
+| ``backstepping_periodic`` | (periodic) | the same dynamic-surface backstepping | periodic, period tuned |
+| ``mpc`` | (periodic) | the same MPC as etm_mpc | periodic, period tuned |
 | ``pd`` | (reference) | PD with nominal feedforward | periodic, every step |
 
 Every method is declared once, as a :class:`MethodSpec` in :data:`SPECS` (description, the
@@ -15,8 +16,8 @@ paper's label, colour, controller family, rule, tuning search space, defaults); 
 the tuning's spaces, the figures' colours and the tables' paper names are read from there.
 
 Gains and thresholds come from ``policies/tuned/<name>[.heading].toml`` when present (written by
-the tuning procedure, ``auv-marl tune``, per action mode); otherwise the spec's defaults over the
-dataclasses'.
+the tuning procedure, ``auv-marl tune``, per action mode; a mode without its own file runs the
+heading-mode tuning, :data:`TUNED_MODE`); otherwise the spec's defaults over the dataclasses'.
 """
 
 from __future__ import annotations
@@ -44,8 +45,12 @@ __all__ = [
     "TUNED_DIR",
     "load_tuned",
     "tuned_file",
+    "tuned_source",
+    "TUNED_MODE",
     "NOMINAL_SENSOR",
     "POLICIES_VERSION",
+    "rule_defaults",
+    "period_params",
 ]
 
 TUNED_DIR = Path(__file__).with_name("tuned")
@@ -82,12 +87,30 @@ def tuned_file(name: str, mode: str = "moment") -> Path:
     return TUNED_DIR / (f"{name}.toml" if mode == "moment" else f"{name}.{mode}.toml")
 
 
+TUNED_MODE = "heading"
+"""The action mode the stored tuning is done in: the heading set-point mode, the paper scenarios'
+mode (their states are translational). A mode without a tuning of its own runs this one's
+parameters, so that the two modes compare the same gains and thresholds."""
+
+
+def tuned_source(name: str, mode: str = "moment") -> Path | None:
+    """The file a method's parameters in ``mode`` are read from: the mode's own tuning when stored,
+    else the :data:`TUNED_MODE` tuning, else None (the spec's defaults)."""
+    for path in (tuned_file(name, mode), tuned_file(name, TUNED_MODE)):
+        if path.exists():
+            return path
+    return None
+
+
+def _tuned_doc(name: str, mode: str) -> dict[str, Any]:
+    path = tuned_source(name, mode)
+    return tomllib.loads(path.read_text()) if path is not None else {}
+
+
 def load_tuned(name: str, mode: str = "moment") -> dict[str, Any]:
-    """The tuned parameters of a method in an action mode (empty when none are stored)."""
-    path = tuned_file(name, mode)
-    if not path.exists():
-        return {}
-    return tomllib.loads(path.read_text()).get("params", {})
+    """The tuned parameters of a method in an action mode (:func:`tuned_source`; empty when none
+    are stored)."""
+    return dict(_tuned_doc(name, mode).get("params", {}))
 
 
 def _team(scenario: Scenario, layout: ObsLayout, make: Callable[[], tuple]) -> Team:
@@ -100,7 +123,8 @@ def _team(scenario: Scenario, layout: ObsLayout, make: Callable[[], tuple]) -> T
 
 
 # ---------------------------------------------------------------------- the search spaces
-#: parameter -> (scale, low, high); "log" draws log-uniformly, "lin" uniformly.
+#: parameter -> (scale, low, high); "log" draws log-uniformly, "lin" uniformly, "pow2" one of the
+#: powers of two from low to high (a categorical dimension).
 _BS = {
     "bs.k1": ("log", 0.2, 2.0),
     "bs.k2": ("log", 0.5, 5.0),
@@ -114,6 +138,8 @@ _NN = {"nn.gain": ("log", 5.0, 100.0), "nn.observer_gain": ("log", 2.0, 30.0)}
 _MPC = {"mpc.q_pos": ("log", 0.5, 20.0), "mpc.q_vel": ("log", 0.2, 5.0), "mpc.filter_wn": ("log", 0.5, 5.0)}
 _HEADING = ("log", 2.0, 6.0)  # the shared heading law's natural frequency, rad/s, tuned per method
 _STATIC = {"etm.sigma": ("log", 0.01, 0.5), "etm.eps": ("log", 0.005, 0.2)}
+#: the sampling period of a periodic baseline, in control steps: one of 1, 2, 4, ..., 64 ("pow2")
+_PERIOD = ("pow2", 1, 64)
 
 
 @dataclass(frozen=True)
@@ -137,11 +163,19 @@ class MethodSpec:
     """Parameters it differs in from the shared dataclass defaults (below the tuned ones)."""
     estimator: bool = False
     """A backstepping family member with the RBFNN estimator."""
+    thresholds: tuple[str, ...] = ()
+    """The rule's threshold parameters, scaled together by one factor in a threshold sweep (the
+    report's fronts); empty for a periodic method, whose front is its period."""
+
+    @property
+    def periodic(self) -> bool:
+        """Time-triggered with the sampling period a tuning dimension (``trig.every``)."""
+        return self.rule == "periodic" and "trig.every" in self.space
 
     @property
     def every_step(self) -> bool:
         """Time-triggered at every step (the tuning's choice rule takes every front point)."""
-        return self.rule == "periodic"
+        return self.rule == "periodic" and not self.periodic
 
     @property
     def paper(self) -> bool:
@@ -170,6 +204,7 @@ SPECS: dict[str, MethodSpec] = {
                 "etm.theta": ("log", 0.1, 10.0),
                 "etm.eps": ("log", 0.005, 0.2),
             },
+            thresholds=("etm.sigma", "etm.eps"),
         ),
         MethodSpec(
             "etm_mpc_prediction",
@@ -187,6 +222,7 @@ SPECS: dict[str, MethodSpec] = {
                 "etm.max_interval": ("log", 0.5, 4.0),
                 "etm.residual_filter": ("log", 0.02, 0.3),
             },
+            thresholds=("etm.delta",),
         ),
         MethodSpec(
             "rbfnn",
@@ -197,6 +233,7 @@ SPECS: dict[str, MethodSpec] = {
             "static",
             {**_BS, **_FT, **_NN, "bs.heading_wn": _HEADING, **_STATIC},
             estimator=True,
+            thresholds=("etm.sigma", "etm.eps"),
         ),
         MethodSpec(
             "detm",
@@ -214,6 +251,7 @@ SPECS: dict[str, MethodSpec] = {
                 "etm.eps": ("log", 0.005, 0.2),
             },
             {"bs.consensus": 0.3},
+            thresholds=("etm.sigma", "etm.eps"),
         ),
         MethodSpec(
             "backstepping",
@@ -230,15 +268,28 @@ SPECS: dict[str, MethodSpec] = {
                 "etm.sigma": 0.0,
                 "etm.eps": 0.05,
             },
+            thresholds=("etm.eps",),
+        ),
+        MethodSpec(
+            "backstepping_periodic",
+            "(periodic baseline) the same dynamic-surface backstepping, sampled periodically; the period "
+            "(1-64 steps) a tuning dimension, each period with its own gains",
+            "(periodic)",
+            "#8c564b",
+            "backstepping",
+            "periodic",
+            {**_BS, "bs.heading_wn": _HEADING, "trig.every": _PERIOD},
+            {"bs.filter": "first_order", "bs.filter_wn": 10.0, "bs.alpha1": 0.0},
         ),
         MethodSpec(
             "mpc",
-            "(ablation) the same MPC, triggered every step",
-            "(ablation)",
+            "(periodic baseline) the same MPC as etm_mpc, sampled periodically and knowing its command is "
+            "held; the period (1-64 steps) a tuning dimension, each period with its own gains",
+            "(periodic)",
             "#ff7f0e",
             "mpc",
             "periodic",
-            {**_MPC, **_NN, "mpc.heading_wn": _HEADING},
+            {**_MPC, **_NN, "mpc.heading_wn": _HEADING, "trig.every": _PERIOD},
         ),
         MethodSpec(
             "pd",
@@ -331,6 +382,33 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
 
 def _prefixed(P: dict, prefix: str) -> dict:
     return {k[len(prefix) :]: v for k, v in P.items() if k.startswith(prefix)}
+
+
+def rule_defaults(name: str) -> dict[str, Any]:
+    """The default parameters of method ``name``'s trigger rule, as ``etm.`` keys (the rule
+    class's own keyword defaults; a periodic method has none)."""
+    import inspect
+
+    from .triggers import DynamicETM, PredictionErrorETM, StaticETM
+
+    cls = {"static": StaticETM, "dynamic": DynamicETM, "prediction": PredictionErrorETM}.get(SPECS[name].rule)
+    if cls is None:
+        return {}
+    return {
+        f"etm.{k}": p.default
+        for k, p in inspect.signature(cls.__init__).parameters.items()
+        if p.default is not inspect.Parameter.empty
+    }
+
+
+def period_params(name: str, period: int, mode: str = "moment") -> dict[str, Any]:
+    """A periodic baseline's parameters at sampling ``period``: that period's own tuned gains (the
+    tuned file's ``periods`` table), or, for a period the tuning never tried, the registry point's
+    gains at that period."""
+    own = _tuned_doc(name, mode).get("periods", {}).get(str(int(period)))
+    if own is not None:
+        return dict(own["params"])
+    return {**load_tuned(name, mode), "trig.every": int(period)}
 
 
 def list_methods() -> dict[str, str]:
