@@ -18,7 +18,10 @@ STEPS, EVERY, SEED = 300, 10, 3
 def record_pd_episode(scenario="paper_wc2", seed=SEED, steps=None):
     """Closed-loop PD episode: returns x0, held commands (T,N,6), tau_d (T,N,6), currents (T,3),
     and the true states (T+1,N,12)."""
-    env = auv_marl.parallel_env(scenario, max_cycles=steps)
+    # moment mode: the recorded commands are the whole actuation (an open-loop replay of them is
+    # the physics check; the heading autopilot has its own kernel test)
+    sc = auv_marl.load_scenario(scenario).replace(action_mode="moment")
+    env = auv_marl.parallel_env(sc, max_cycles=steps)
     team = pd_team(env.scenario, env.layout)
     obs, _ = env.reset(seed=seed)
     team.reset(seed)

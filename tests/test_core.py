@@ -331,7 +331,7 @@ def test_observation_bounds_do_not_depend_on_the_scenario():
         assert env.layout.signature == ref.layout.signature, env.scenario.name
         assert env.observation_space("auv_0") == ref.observation_space("auv_0"), env.scenario.name
         assert env.state_space == ref.state_space
-    assert ref.layout.version == "obs-v1/moment"
+    assert ref.layout.version == "obs-v1/heading"  # every preset's mode
     with pytest.raises(ValueError, match="action_mode"):
         ObsLayout(1, 1, 1, 3, action_mode="thrust")
     with pytest.raises(auv_marl.ScenarioError, match="arena"):

@@ -33,9 +33,10 @@ N_AGENTS = 5
 
 
 # ---------------------------------------------------------------------------------------- helpers
-def short(name: str, duration: float = 2.0):
-    """A preset cut to a short episode."""
-    return load_scenario(name).replace(duration=duration)
+def short(name: str, duration: float = 2.0, action_mode: str = "moment"):
+    """A preset cut to a short episode, in the moment mode whose action contract these tests pin
+    (the presets run in the heading set-point mode: tests/test_heading_mode.py)."""
+    return load_scenario(name).replace(duration=duration, action_mode=action_mode)
 
 
 def act(x=0.0, y=0.0, z=0.0, n=0.0, trig=-1.0) -> np.ndarray:

@@ -95,9 +95,15 @@ def test_the_rate_feed_forward_carries_a_turn_between_triggers():
     assert abs(f["ref_r"]) * 15.0 > np.radians(15)  # an 18 deg turn, followed within 3 deg
 
 
-def test_moment_mode_is_the_default_and_unchanged():
-    env = auv_marl.parallel_env("paper_wc1")
-    assert env.scenario.action_mode == "moment" and env.layout.version == "obs-v1/moment"
+def test_presets_run_in_heading_mode_and_moment_mode_stays_the_dataclass_default():
+    from auv_marl.scenarios import PRESETS, Scenario
+
+    for name in PRESETS:  # the paper's states are translational: every preset holds heading onboard
+        env = auv_marl.parallel_env(name)
+        assert env.scenario.action_mode == "heading" and env.layout.version == "obs-v1/heading", name
+    assert Scenario.__dataclass_fields__["action_mode"].default == "moment"
+    env = auv_marl.parallel_env(load_scenario("paper_wc1").replace(action_mode="moment"))
+    assert env.layout.version == "obs-v1/moment"
     with pytest.raises(auv_marl.ScenarioError, match="action_mode"):
         load_scenario("paper_wc1").replace(action_mode="rudder")
 
@@ -118,22 +124,7 @@ def both_modes():
     return out
 
 
-HEADING_NOT_YET_BETTER = pytest.mark.xfail(
-    strict=False,
-    reason="with nominal-model packets (the evaluation issue's default) and the gains tuned in moment "
-    "mode, etm_mpc's heading RMS after 10 s on paper_wc1 (seed 0, 15 s) is 1.30 deg in heading mode "
-    "against 1.03 deg in moment mode; the heading-mode tuning (auv-marl tune --mode heading) is what "
-    "should close it",
-)
-
-
-@pytest.mark.parametrize(
-    "method",
-    [
-        pytest.param(m, marks=HEADING_NOT_YET_BETTER) if m == "etm_mpc_prediction" else m
-        for m in EVENT_METHODS
-    ],
-)
+@pytest.mark.parametrize("method", EVENT_METHODS)
 def test_scripted_methods_send_setpoints_and_their_rules_watch_translation_only(both_modes, method):
     """In heading set-point mode the controllers send the desired heading, the vehicle's autopilot
     holds it, and the rules stop firing on heading: yaw-driven events < 10 % of the triggers (they

@@ -171,8 +171,9 @@ def test_pd_leader_heading_on_paper_wc1_is_held_by_the_observer():
     """paper_wc1 (composite force with a yaw moment, 10 % mismatch), pd: the leader's heading error
     after 10 s stays well below what the PD heading law alone leaves, on every one of four
     disturbance draws (measured on 20 s, seeds 0-3: 0.8-1.7 deg with the observer vs 2.7-5.6 deg
-    without). Gains fixed (the tuned heading_wn shrinks both errors as 1 / wn^2)."""
-    sc = load_scenario("paper_wc1").replace(duration=20.0)
+    without). Gains fixed (the tuned heading_wn shrinks both errors as 1 / wn^2). Moment mode: the
+    heading law commands the yaw moment (in the presets' heading mode the autopilot holds it)."""
+    sc = load_scenario("paper_wc1").replace(duration=20.0, action_mode="moment")
     errs = {"observer": [], "none": []}
     for seed in range(4):
         for label, extra in (("observer", {}), ("none", {"pd.heading_observer_wn": 0.0})):
@@ -446,7 +447,7 @@ def test_residual_filter_keeps_the_prediction_rule_quiet_on_sensor_noise():
     4 s horizon heartbeats (restarting from the raw, noisy measurement doubles them). With a
     current the model does not know, the filtered rule still fires."""
     duration = 20.0
-    sc = nominal(single(SETPOINT, duration=duration)).replace(noise=NOISE)
+    sc = nominal(single(SETPOINT, duration=duration, action_mode="moment")).replace(noise=NOISE)
     assert sc.noise.active and sc.plant == sc.vehicle
     filtered, raw = _prediction_triggers(sc, 0.1), _prediction_triggers(sc, 0.0)
     assert raw > 200, raw
@@ -464,7 +465,7 @@ def test_residual_filter_must_be_nonnegative():
 def test_prediction_stays_exact_across_the_heartbeat_on_the_nominal_plant():
     """Nominal plant, no noise, a moving reference: the held-command prediction is the plant, so
     the (filtered) residual stays ~0 between triggers, also after the horizon heartbeats."""
-    trig, err = held_pd_episode(nominal(single(LINE, duration=8.2)), horizon=HORIZON)
+    trig, err = held_pd_episode(nominal(single(LINE, duration=8.2, action_mode="moment")), horizon=HORIZON)
     assert list(np.flatnonzero(trig)) == [0, 200, 400]  # the first step and the 4 s heartbeats only
     assert err[1:200].max() < 1e-5, "before the first heartbeat the prediction is exact"
     assert err[201:].max() < 1e-5, f"after a heartbeat the residual reaches {err[201:].max():.3f}"

@@ -20,12 +20,15 @@ from auv_marl.obstacles import Sphere
 from auv_marl.policies.base import EventTriggered
 from auv_marl.policies.common import NominalModel
 from auv_marl.policies.mpc import MPCConfig, MPCController, MPCProblem, terminal_weight
-from auv_marl.policies.registry import build, load_tuned, make_team
+from auv_marl.policies.registry import build, make_team, period_params
 from auv_marl.policies.triggers import Periodic
 from auv_marl.reference import Line
 from auv_marl.vehicles import Vehicle
 
 from .test_policies import SEED, runs, single  # noqa: F401  (runs: the session-wide run cache fixture)
+
+#: the MPC sampled every step, with the gains tuned for period 1
+MPC_EVERY_STEP = period_params("mpc", 1, "heading")
 
 
 # ============================================================================ the QP itself
@@ -225,7 +228,7 @@ def test_daqp_failure_is_retried_by_clarabel():
     command (counted in solver_retries)."""
     sc = _inside_obstacle_scenario()
     env = FormationEnv(sc)
-    team = build("mpc", sc, env.layout, load_tuned("mpc"))
+    team = build("mpc", sc, env.layout, MPC_EVERY_STEP)
     ctrl = team.policies["auv_0"].controller
     ctrl.shortcut = False
     assert ctrl.cfg.qp_solver == "daqp"
@@ -408,7 +411,7 @@ def _inside_obstacle_scenario():
 def test_infeasible_start_falls_back_without_raising(hard):
     sc = _inside_obstacle_scenario()
     env = FormationEnv(sc)
-    params = dict(load_tuned("mpc"))
+    params = dict(MPC_EVERY_STEP)
     if hard:
         params["mpc.slack_penalty"] = 0.0
     team = build("mpc", sc, env.layout, params)
@@ -442,7 +445,7 @@ def test_infeasible_start_falls_back_without_raising(hard):
 def test_solver_failure_falls_back_without_raising(failure, with_fallback):
     sc = _inside_obstacle_scenario()
     env = FormationEnv(sc)
-    team = build("mpc", sc, env.layout, load_tuned("mpc"))
+    team = build("mpc", sc, env.layout, MPC_EVERY_STEP)
     ctrl = team.policies["auv_0"].controller
     if not with_fallback:
         ctrl.fallback = None
