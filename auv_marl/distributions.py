@@ -10,6 +10,10 @@ current (speed, direction, variation), the model mismatch, the sensor noise, obs
 near the followers' lanes, and the channel's loss and delay. Draws come from the episode's own
 ``scenario`` stream (:class:`~auv_marl.core.EpisodeStreams`), so an episode seed fixes its draw.
 
+:func:`randomised_layout` is the evaluation's lighter counterpart: a fixed scenario with only its
+start layout and its reference's phase drawn per seed (the evaluation's second set of results, so
+that confidence intervals describe a method rather than one configuration).
+
 Registered distributions (:data:`DISTRIBUTIONS`): ``train`` -- around ``paper_wc1``, spanning and
 exceeding the paper scenarios' conditions (the evaluation scenarios lie inside its support, not on
 a draw of it).
@@ -27,7 +31,14 @@ from .disturbances import OceanCurrent, SensorNoise
 from .obstacles import Cylinder, Sphere
 from .scenarios import Formation, Initial, Mismatch, Scenario, ScenarioError, load_scenario
 
-__all__ = ["ScenarioDistribution", "DISTRIBUTIONS", "load_distribution", "list_distributions"]
+__all__ = [
+    "ScenarioDistribution",
+    "DISTRIBUTIONS",
+    "load_distribution",
+    "list_distributions",
+    "randomised_layout",
+    "LAYOUT_JITTER",
+]
 
 
 def _range(name: str, value) -> tuple[float, float]:
@@ -193,3 +204,36 @@ def load_distribution(name: str) -> ScenarioDistribution:
 
 def list_distributions() -> dict[str, str]:
     return {name: d.description for name, d in DISTRIBUTIONS.items()}
+
+
+LAYOUT_JITTER = {"position": 1.5, "heading": 0.5}
+"""Limits of :func:`randomised_layout`: start positions move by up to 1.5 m per horizontal axis,
+start headings by up to 0.5 rad (the ``train`` distribution's own layout jitter)."""
+
+
+def randomised_layout(scenario: Scenario, seed: int) -> Scenario:
+    """``scenario`` with its start layout and its reference's phase drawn for episode ``seed``:
+    every start position moved uniformly within +-:data:`LAYOUT_JITTER` ``["position"]`` per
+    horizontal axis, every start heading within +-``["heading"]``, and the phase of a sinusoid or
+    helix reference uniform in [0, 2 pi) (the reference still starts where it did: its start point
+    is the path's value at t = 0). Formation, disturbance, noise, channel and obstacles stay; the
+    draw comes from the episode's ``scenario`` stream, which a fixed scenario never draws from."""
+    from .core import EpisodeStreams
+
+    rng = EpisodeStreams.spawn(seed).scenario
+    n = scenario.n_agents
+    starts = np.asarray(scenario.initial.positions, float)
+    starts[:, :2] += rng.uniform(-LAYOUT_JITTER["position"], LAYOUT_JITTER["position"], (n, 2))
+    heads = np.asarray(scenario.initial.headings or (0.0,) * n, float) + rng.uniform(
+        -LAYOUT_JITTER["heading"], LAYOUT_JITTER["heading"], n
+    )
+    phase = float(rng.uniform(0.0, 2.0 * math.pi))
+    ref = scenario.reference
+    if any(f.name == "phase" for f in dataclasses.fields(ref)):
+        ref = dataclasses.replace(ref, phase=phase)
+    return scenario.replace(
+        initial=Initial(
+            positions=tuple(tuple(float(x) for x in p) for p in starts), headings=tuple(map(float, heads))
+        ),
+        reference=ref,
+    )

@@ -284,7 +284,9 @@ def compare(scenarios, methods, seeds, jobs, out, duration, params, as_json, qui
 @click.option(
     "-o", "--out", "out", default="results/reproduce", show_default=True, help="Output directory (resumable)."
 )
-@click.option("--quick", is_flag=True, help="1 seed, 40 s episodes: a first look in a few minutes.")
+@click.option(
+    "--quick", is_flag=True, help="The same plan, small: 1 seed, 20 s fronts of 3 points: a first look."
+)
 @click.option(
     "--seeds", default=None, type=click.IntRange(min=1), help="Seeds per pair (default 10, quick 1)."
 )
@@ -295,14 +297,21 @@ def compare(scenarios, methods, seeds, jobs, out, duration, params, as_json, qui
 @click.option("-q", "--quiet", is_flag=True)
 def reproduce(out, quick, seeds, jobs, as_json, quiet):
     """The paper's whole evaluation: every method on the four scenarios, figures, tables, report."""
+    import dataclasses
+
     from rich.progress import Progress
 
-    from auv_marl.experiments.reproduce import EVAL_SCENARIOS
+    from auv_marl.experiments.reproduce import FULL, QUICK, all_jobs, plan
     from auv_marl.experiments.reproduce import reproduce as run_reproduce
     from auv_marl.policies.registry import METHODS
 
     out_dir = _out_dir(out)
-    n = (seeds or (1 if quick else 10)) * len(METHODS) * len(EVAL_SCENARIOS)
+    p = QUICK if quick else FULL
+    if seeds is not None:
+        p = dataclasses.replace(
+            p, seeds=seeds, moment_seeds=seeds, robustness_seeds=min(seeds, p.robustness_seeds)
+        )
+    n = len(all_jobs(plan(list(METHODS), p)))
     with Progress(disable=quiet or as_json, transient=False) as progress:
         task = progress.add_task("episodes", total=n)
         res = run_reproduce(

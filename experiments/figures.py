@@ -7,6 +7,7 @@ given. Colours: one per AUV (:data:`auv_marl.render.AGENT_COLOURS`), one per met
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import matplotlib
@@ -214,5 +215,79 @@ def fig_inter_event(trajs: dict, dt: float, path=None, title=""):
     ax.set_ylabel("intervals")
     ax.legend(fontsize=6, loc="upper right")
     ax.set_title(title or "inter-event times", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def fig_front(fronts: dict, dt: float, path=None, title=""):
+    """Error against trigger rate: triggers per AUV per second (log) against the steady-state
+    ‖z1‖ RMS (left) and the transient ISE of z1 (right), one curve per method through its front's
+    points in order, each point the mean over seeds with 95 % CIs on both axes. ``fronts``:
+    {method: [per-seed value dicts of each front point]}
+    (:func:`~auv_marl.experiments.fronts.point_values`)."""
+    from . import tables
+
+    fig, axes = plt.subplots(1, 2, figsize=(11.0, 4.2))
+    for m, pts in fronts.items():
+        xs, ys = [], []
+        for seeds in pts:
+            x = tables.mean_ci([v["per_s"] for v in seeds])
+            y0 = tables.mean_ci([100.0 * v["steady"] for v in seeds if math.isfinite(v["steady"])])
+            y1 = tables.mean_ci([v["transient"] for v in seeds if math.isfinite(v["transient"])])
+            xs.append(x)
+            ys.append((y0, y1))
+        order = np.argsort([x[0] for x in xs])
+        colour = METHOD_COLOURS.get(m, "k")
+        for k, ax in enumerate(axes):
+            xm = np.array([xs[i][0] for i in order])
+            xc = np.nan_to_num(np.array([xs[i][1] for i in order]))
+            ym = np.array([ys[i][k][0] for i in order])
+            yc = np.nan_to_num(np.array([ys[i][k][1] for i in order]))
+            ax.errorbar(
+                xm, ym, xerr=xc, yerr=yc, color=colour, marker="o", ms=3.5, lw=1.2, capsize=2, label=m
+            )
+    for ax, lab in zip(
+        axes, ("steady-state ‖z1‖ RMS, t ≥ 10 s [cm]", "transient ISE of z1, t < 10 s [m² s]")
+    ):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(f"triggers per AUV per second (1/s; every step = {1 / dt:g})")
+        ax.set_ylabel(lab)
+        ax.grid(True, which="both", lw=0.3, alpha=0.5)
+    axes[0].legend(fontsize=6, loc="best")
+    fig.suptitle(title or "error against trigger rate", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def fig_robustness(grid: dict, conditions: list[str], path=None, title=""):
+    """Steady-state ‖z1‖ RMS (left) and trigger rate (right) per channel condition, one line per
+    method, mean ± 95 % CI over seeds. ``grid``: {method: [per-seed value dicts per condition]}."""
+    from . import tables
+
+    fig, axes = plt.subplots(1, 2, figsize=(11.0, 4.0))
+    x = np.arange(len(conditions))
+    for m, per in grid.items():
+        colour = METHOD_COLOURS.get(m, "k")
+        for ax, key, scale in ((axes[0], "steady", 100.0), (axes[1], "rate", 100.0)):
+            mc = [tables.mean_ci([scale * v[key] for v in seeds if math.isfinite(v[key])]) for seeds in per]
+            ax.errorbar(
+                x,
+                [c[0] for c in mc],
+                yerr=np.nan_to_num([c[1] for c in mc]),
+                color=colour,
+                marker="o",
+                ms=3,
+                lw=1.0,
+                capsize=2,
+                label=m,
+            )
+    for ax, lab in zip(axes, ("steady-state ‖z1‖ RMS [cm]", "trigger rate [% of steps]")):
+        ax.set_xticks(x, conditions, rotation=30, fontsize=7, ha="right")
+        ax.set_yscale("log")
+        ax.set_ylabel(lab)
+        ax.grid(True, which="both", lw=0.3, alpha=0.5)
+    axes[0].legend(fontsize=6, loc="best")
+    fig.suptitle(title or "robustness to the channel", fontsize=10)
     fig.tight_layout()
     return _save(fig, path)

@@ -1,8 +1,21 @@
 """The paper's whole evaluation from our own runs: sweep, figures, tables, claims, report.
 
-``auv-marl reproduce [-o DIR] [--quick]`` runs every method of :mod:`auv_marl.policies.registry` on the four
-evaluation scenarios with several seeds (resumable), then writes ``DIR/REPORT.md`` and a
-self-contained ``DIR/report.html``.
+``auv-marl reproduce [-o DIR] [--quick]`` runs one resumable sweep (:func:`plan`) and writes
+``DIR/REPORT.md`` and a self-contained ``DIR/report.html``:
+
+- **fronts**: every method's front (:mod:`~auv_marl.experiments.fronts`: threshold sweeps, period
+  sweeps) on ``paper_wc1`` and ``paper_wc2`` with paired seeds, in both action modes (the heading
+  set-point mode, the paper scenarios' own, and the moment mode with the same gains), read at
+  matched trigger rates, and the paper's trigger claim judged on them with paired tests;
+- **the tables** at each method's tuned point (the front's point at factor 1 / its chosen period):
+  steady state and transient apart, Table 2 and 3 analogues, trigger causes, inter-event times;
+- **the paths** among obstacles (``obstacles``, ``cluttered``: Figs 5 and 12);
+- **robustness**: packet loss x delay on ``paper_wc1`` (:data:`ROBUSTNESS`);
+- **a randomised layout**: the tuned points again with the start layout and the reference's phase
+  drawn per seed, so that the CIs describe the method and not one configuration;
+- **the noise check**: the tuned points on ``paper_wc2`` without sensor noise.
+
+``--quick`` runs a small version of the same plan (:data:`QUICK`).
 """
 
 from __future__ import annotations
@@ -10,6 +23,7 @@ from __future__ import annotations
 import base64
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -17,24 +31,117 @@ import numpy as np
 from auv_marl import metrics
 from auv_marl.scenarios import load_scenario
 
-from . import figures, tables
+from . import figures, fronts, stats, tables
 from .runner import load_run
 from .sweep import Job, sweep
 
-__all__ = ["EVAL_SCENARIOS", "plan_jobs", "reproduce", "claims"]
+__all__ = ["EVAL_SCENARIOS", "Plan", "FULL", "QUICK", "plan", "all_jobs", "plan_jobs", "reproduce", "claims"]
 
 EVAL_SCENARIOS = ("paper_wc1", "paper_wc2", "obstacles", "cluttered")
 PAPER_ORDER = tuple(tables.PAPER_METHODS)  # the paper's methods, in the registry's order
-#: ``--quick``: one seed of 40 s episodes (long enough for the formation to reach the obstacles).
-QUICK_DURATION = 40.0
+FRONT_SCENARIOS = ("paper_wc1", "paper_wc2")
+PATH_SCENARIOS = ("obstacles", "cluttered")
+MODES = ("heading", "moment")
+"""Action modes: the heading set-point mode (the presets', and the tuning's) first."""
+#: (packet loss, delay in s) of the robustness grid on paper_wc1
+ROBUSTNESS = tuple((loss, delay) for loss in (0.0, 0.1, 0.3) for delay in (0.0, 0.1, 0.5))
 
 
-def plan_jobs(methods, scenarios=EVAL_SCENARIOS, seeds=10, duration=None) -> list[Job]:
-    return [Job(s, m, seed, duration) for s in scenarios for seed in range(seeds) for m in methods]
+@dataclass(frozen=True)
+class Plan:
+    """What a reproduce run covers (seeds, durations, front points)."""
+
+    seeds: int = 10
+    """Paired seeds of the fronts and tables (both scenarios, the primary mode)."""
+    moment_seeds: int = 10
+    """Seeds of the moment-mode fronts."""
+    moment_scenarios: tuple[str, ...] = FRONT_SCENARIOS
+    robustness_seeds: int = 5
+    duration: float | None = None
+    """Episode length of the fronts, s (None: the scenario's 50 s)."""
+    path_duration: float | None = None
+    factors: tuple[float, ...] = fronts.FACTORS
+    periods: tuple[int, ...] = fronts.PERIODS
+    robustness: tuple[tuple[float, float], ...] = ROBUSTNESS
+    randomised: bool = True
 
 
-def _mean_sum_mse(rec):
-    return float(np.mean([rec["metrics"]["mse_mean"][c] for c in tables.COMPONENTS]))
+FULL = Plan(moment_seeds=5)  # the moment panel at 5 seeds: the 2-hour budget (see the README)
+QUICK = Plan(
+    seeds=1,
+    moment_seeds=1,
+    moment_scenarios=("paper_wc1",),
+    robustness_seeds=1,
+    duration=20.0,
+    path_duration=40.0,  # long enough for the formation to reach the obstacles
+    factors=(0.5, 1.0, 2.0),
+    periods=(1, 8, 64),
+    robustness=((0.0, 0.0), (0.3, 0.5)),
+    randomised=False,
+)
+#: ``--quick``'s obstacle episodes, s
+QUICK_DURATION = QUICK.path_duration
+
+
+def plan_jobs(methods, scenarios=EVAL_SCENARIOS, seeds=10, duration=None, env=None) -> list[Job]:
+    """Every method's tuned point on ``scenarios``, ``seeds`` paired seeds each."""
+    return [
+        Job(s, m, seed, duration, env=env or {}) for s in scenarios for seed in range(seeds) for m in methods
+    ]
+
+
+def _mode_env(mode: str) -> dict:
+    from auv_marl.scenarios import load_scenario as _load
+
+    return {} if _load("paper_wc1").action_mode == mode else {"action_mode": mode}
+
+
+def _channel_env(loss: float, delay: float) -> dict:
+    return {k: v for k, v in (("loss", loss), ("delay", delay)) if v}
+
+
+def plan(methods, p: Plan = FULL) -> dict[str, list]:
+    """The jobs of every part, by part (a job may be in several parts: it runs once).
+
+    ``fronts``: [(scenario, mode, method, label, [jobs over seeds])]; ``paths``, ``robustness``
+    ([(condition, method, jobs)]), ``randomised``, ``noise_free``: job lists."""
+    out: dict[str, list] = {"fronts": [], "paths": [], "robustness": [], "randomised": [], "noise_free": []}
+    for mode in MODES:
+        env = _mode_env(mode)
+        scen = FRONT_SCENARIOS if mode == MODES[0] else p.moment_scenarios
+        n = p.seeds if mode == MODES[0] else p.moment_seeds
+        for s in scen:
+            for m in methods:
+                for label, over in fronts.front_points(m, mode, p.factors, p.periods):
+                    jobs = [Job(s, m, k, p.duration, params=over, env=env) for k in range(n)]
+                    out["fronts"].append((s, mode, m, label, jobs))
+    out["paths"] = plan_jobs(methods, PATH_SCENARIOS, p.seeds, p.path_duration)
+    for loss, delay in p.robustness:
+        for m in methods:
+            jobs = [
+                Job("paper_wc1", m, k, p.duration, env=_channel_env(loss, delay))
+                for k in range(p.robustness_seeds)
+            ]
+            out["robustness"].append(((loss, delay), m, jobs))
+    if p.randomised:
+        out["randomised"] = plan_jobs(methods, FRONT_SCENARIOS, p.seeds, p.duration, {"randomise": True})
+    out["noise_free"] = plan_jobs(methods, ("paper_wc2",), p.seeds, p.duration, {"noise_free": True})
+    return out
+
+
+def all_jobs(parts: dict) -> list[Job]:
+    jobs: list[Job] = []
+    for *_, js in parts["fronts"]:
+        jobs += js
+    jobs += parts["paths"]
+    for *_, js in parts["robustness"]:
+        jobs += js
+    jobs += parts["randomised"] + parts["noise_free"]
+    return list(dict.fromkeys(jobs))
+
+
+def _values(rec) -> dict:
+    return fronts.point_values(rec, rec["config"]["dt"] if "config" in rec else 0.02)
 
 
 def _initial_error_bound(scenario) -> float:
@@ -70,36 +177,37 @@ def claims(records, methods) -> list[dict]:
         return [r for r in records if r["scenario"] == s and r["method"] == m]
 
     for s in ("paper_wc1", "paper_wc2"):
-        vals = {m: tables.mean_ci([_mean_sum_mse(r) for r in by(s, m)]) for m in paper}
-        vals = {m: v for m, v in vals.items() if math.isfinite(v[0])}
-        if vals:
-            best = min(vals, key=lambda m: vals[m][0])
-            ordered = sorted(vals, key=lambda m: vals[m][0])
-            clear = (
-                len(ordered) < 2
-                or vals[ordered[0]][0] + vals[ordered[0]][1] < vals[ordered[1]][0] - vals[ordered[1]][1]
-            )
+        # at the tuned points, paired by seed: the paper's method against each compared method
+        # (one family of at most three tests per claim, Holm-corrected within it)
+        for key, what, unit, scale in (
+            ("steady", "the lowest steady-state ‖z1‖ RMS", "cm", 100.0),
+            ("rate", "the fewest triggers", "% of steps", 100.0),
+        ):
+            mine = {v["seed"]: v for v in (_values(r) for r in by(s, "etm_mpc"))}
+            if not mine:
+                continue
+            rows, ps = [], []
+            for m in paper:
+                if m == "etm_mpc" or not by(s, m):
+                    continue
+                other = {v["seed"]: v for v in (_values(r) for r in by(s, m))}
+                seeds = sorted(set(mine) & set(other))
+                t = stats.paired_test([mine[k][key] for k in seeds], [other[k][key] for k in seeds])
+                rows.append((m, t, tables.mean_ci([scale * other[k][key] for k in seeds])))
+                ps.append(t["p"])
+            adj = stats.holm(ps)
+            wins = [r[1]["median_difference"] < 0 and q < fronts.ALPHA for r, q in zip(rows, adj)]
+            own = tables.mean_ci([scale * v[key] for v in mine.values()])
             out.append(
                 {
-                    "claim": f"ETM-MPC has the lowest MSE ({s}; mean over the six Table-2 "
-                    "components of the average-over-AUVs MSE)",
-                    "holds": best == "etm_mpc",
-                    "detail": ", ".join(
-                        f"{m} {tables.pm(v, 4)}" for m, v in sorted(vals.items(), key=lambda kv: kv[1][0])
-                    )
-                    + ("" if clear else " (the two best overlap within their 95 % CIs)"),
-                }
-            )
-        trig = {m: tables.mean_ci([float(np.sum(r["metrics"]["triggers"])) for r in by(s, m)]) for m in paper}
-        trig = {m: v for m, v in trig.items() if math.isfinite(v[0])}
-        if trig:
-            best = min(trig, key=lambda m: trig[m][0])
-            out.append(
-                {
-                    "claim": f"ETM-MPC needs the fewest triggers ({s}; total over the five AUVs)",
-                    "holds": best == "etm_mpc",
-                    "detail": ", ".join(
-                        f"{m} {tables.pm(v, 0)}" for m, v in sorted(trig.items(), key=lambda kv: kv[1][0])
+                    "claim": f"ETM-MPC has {what} at the tuned points ({s}; paired by seed, Wilcoxon, "
+                    "Holm within the claim)",
+                    "holds": bool(rows) and all(wins),
+                    "detail": f"etm_mpc {tables.pm(own, 2)} {unit}; "
+                    + "; ".join(
+                        f"{m} {tables.pm(mc, 2)} (median diff {scale * t['median_difference']:+.2f}, "
+                        f"r = {t['rank_biserial']:+.2f}, p_Holm = {q:.3g})"
+                        for (m, t, mc), q in zip(rows, adj)
                     ),
                 }
             )
@@ -178,6 +286,17 @@ def _load_traj(run_dir, job):
     return load_run(run_dir, job.stem)[0]
 
 
+def _records(run_dir: Path, jobs) -> dict:
+    import json
+
+    out = {}
+    for j in jobs:
+        p = run_dir / f"{j.stem}.json"
+        if p.is_file():
+            out[j] = json.loads(p.read_text())
+    return out
+
+
 def reproduce(
     out_dir,
     quick: bool = False,
@@ -186,25 +305,83 @@ def reproduce(
     methods=None,
     progress=None,
     log=print,
+    plan_: Plan | None = None,
 ) -> dict:
-    from auv_marl.policies.registry import METHODS, TUNED_DIR
+    """Run (or resume) the plan's sweep and write the report; returns its summary and claims."""
+    import dataclasses
+
+    from auv_marl.policies.registry import METHODS
 
     out = Path(out_dir)
     run_dir = out / "runs"
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     methods = list(methods or METHODS)
-    seeds = seeds if seeds is not None else (1 if quick else 10)
-    duration = QUICK_DURATION if quick else None
-    jobs = plan_jobs(methods, EVAL_SCENARIOS, seeds, duration)
+    p = plan_ or (QUICK if quick else FULL)
+    if seeds is not None:
+        p = dataclasses.replace(
+            p, seeds=seeds, moment_seeds=seeds, robustness_seeds=min(seeds, p.robustness_seeds)
+        )
+    parts = plan(methods, p)
+    jobs = all_jobs(parts)
     t0 = time.perf_counter()
-    records, ran = sweep(jobs, run_dir, workers, progress)
+    _, ran = sweep(jobs, run_dir, workers, progress)
     sweep_s = time.perf_counter() - t0
+    R = _records(run_dir, jobs)
+    primary = MODES[0]
 
-    figs = {}
-    first = {s: {m: Job(s, m, 0, duration) for m in methods} for s in EVAL_SCENARIOS}
+    def vals(js):
+        return [_values(R[j]) for j in js if j in R]
+
+    # ------------------------------------------------------------------ fronts, per scenario and mode
+    front_vals: dict = {}  # (scenario, mode) -> method -> [per-seed values of each point]
+    tuned_jobs: dict = {}  # (scenario, mode) -> method -> jobs of its tuned point
+    for s, mode, m, _label, js in parts["fronts"]:
+        front_vals.setdefault((s, mode), {}).setdefault(m, []).append(vals(js))
+        if js[0].params:  # the tuned point is the front's point without overrides
+            continue
+        tuned_jobs.setdefault((s, mode), {})[m] = js
+    figs: dict = {}
+    matched_md, front_claims, front_ranges = [], [], {}
+    baselines = [m for m in PAPER_ORDER if m != "etm_mpc" and m in methods]
+    for (s, mode), fv in front_vals.items():
+        dt = load_scenario(s).dt
+        name = f"front_{s}_{mode}"
+        figs[name] = fig_dir / f"{name}.png"
+        figures.plt.close(
+            figures.fig_front(
+                fv,
+                dt,
+                figs[name],
+                title=f"{s}, {mode} mode: error against trigger rate "
+                f"({p.seeds if mode == primary else p.moment_seeds} seeds)",
+            )
+        )
+        cv = fronts.curves(fv)
+        front_ranges[(s, mode)] = {
+            m: (
+                min(float(np.mean([v["rate"] for v in seeds])) for seeds in pts if seeds),
+                max(float(np.mean([v["rate"] for v in seeds])) for seeds in pts if seeds),
+            )
+            for m, pts in fv.items()
+            if any(pts)
+        }
+        matched_md.append(fronts.matched_markdown(fronts.matched(cv), s, mode, dt))
+        tv = {m: vals(js) for m, js in tuned_jobs.get((s, mode), {}).items()}
+        for c in fronts.trigger_claims(cv, tv, "etm_mpc", baselines, "mpc" if "mpc" in methods else None):
+            front_claims.append({**c, "scenario": s, "mode": mode})
+
+    # ------------------------------------------------------------------ the tuned points' tables
+    def tuned_records(mode, scen=FRONT_SCENARIOS):
+        return [R[j] for s in scen for js in tuned_jobs.get((s, mode), {}).values() for j in js if j in R]
+
+    prim = tuned_records(primary)
+    path_recs = [R[j] for j in parts["paths"] if j in R]
+    records = prim + path_recs
+    first = {s: {m: js[0] for m, js in tuned_jobs.get((s, primary), {}).items()} for s in FRONT_SCENARIOS}
+    for s in PATH_SCENARIOS:
+        first[s] = {j.method: j for j in parts["paths"] if j.scenario == s and j.seed == 0}
     main = "etm_mpc" if "etm_mpc" in methods else methods[0]
-    sc1 = load_scenario("paper_wc1")
     tr = _load_traj(run_dir, first["paper_wc1"][main])
     for name, kind in (
         ("fig6_positions", "position"),
@@ -230,7 +407,7 @@ def reproduce(
             title="paper_wc1, seed 0: trigger instants",
         )
     )
-    for s in ("paper_wc1", "paper_wc2"):  # inter-event times: the chattering a minimum interval would hide
+    for s in FRONT_SCENARIOS:  # inter-event times: the chattering a minimum interval would hide
         name = f"inter_event_{s}"
         figs[name] = fig_dir / f"{name}.png"
         figures.plt.close(
@@ -254,26 +431,49 @@ def reproduce(
             )
         )
 
-    t2 = {s: tables.table2(records, s, methods) for s in ("paper_wc1", "paper_wc2")}
-    t3 = {s: tables.table3(records, s, methods) for s in ("paper_wc1", "paper_wc2")}
-    cl = claims(records, methods)
-    tuned = {}
-    for m in methods:
-        p = TUNED_DIR / f"{m}.toml"
-        tuned[m] = p.read_text() if p.exists() else None
-    walls = {}
-    for r in records:
+    # ------------------------------------------------------------------ robustness
+    conds = list(dict.fromkeys(c for c, _, _ in parts["robustness"]))
+    grid = {m: [vals(js) for c, mm, js in parts["robustness"] if mm == m] for m in methods}
+    labels = [f"loss {loss:g}, delay {delay:g} s" for loss, delay in conds]
+    figs["robustness"] = fig_dir / "robustness.png"
+    figures.plt.close(
+        figures.fig_robustness(
+            grid,
+            labels,
+            figs["robustness"],
+            title=f"paper_wc1, {p.robustness_seeds} seeds: packet loss × delay",
+        )
+    )
+
+    t2 = {s: tables.table2(prim, s, methods) for s in FRONT_SCENARIOS}
+    t3 = {s: tables.table3(prim, s, methods) for s in FRONT_SCENARIOS}
+    cl = _front_claim_rows(front_claims) + claims(records, methods)
+    walls: dict = {}
+    for r in R.values():
         walls.setdefault((r["scenario"], r["method"]), []).append(r["wall_time_s"])
     summary = {
         "episodes": len(jobs),
         "episodes_run_now": ran,
         "sweep_wall_s": sweep_s,
-        "seeds": seeds,
+        "seeds": p.seeds,
+        "moment_seeds": p.moment_seeds,
+        "robustness_seeds": p.robustness_seeds,
         "quick": quick,
-        "duration": duration or sc1.duration,
+        "plan": dataclasses.asdict(p),
+        "duration": p.duration or load_scenario("paper_wc1").duration,
         "wall_by_scenario_method": {f"{s}/{m}": float(np.mean(v)) for (s, m), v in walls.items()},
     }
-    md = _report_md(summary, methods, t2, t3, cl, figs, tuned, out, records)
+    extra = {
+        "matched": matched_md,
+        "front_claims": front_claims,
+        "ranges": front_ranges,
+        "moment": tuned_records("moment", p.moment_scenarios),
+        "randomised": [R[j] for j in parts["randomised"] if j in R],
+        "noise_free": [R[j] for j in parts["noise_free"] if j in R],
+        "grid": grid,
+        "conditions": labels,
+    }
+    md = _report_md(summary, methods, t2, t3, cl, figs, out, records, extra)
     (out / "REPORT.md").write_text(md)
     (out / "report.html").write_text(_html(md, out))
     from .runner import dumps
@@ -287,52 +487,197 @@ def reproduce(
     }
 
 
-def _report_md(summary, methods, t2, t3, cl, figs, tuned, out, records=()) -> str:
-    from auv_marl.policies.registry import METHODS
-    from auv_marl.scenarios import list_scenarios
+def _front_claim_rows(front_claims) -> list[dict]:
+    """The front-based trigger claims as report rows (the paper's claim needs both, per scenario)."""
+    out = []
+    for c in front_claims:
+        if c["claim"].startswith("fewer"):
+            detail = "; ".join(
+                f"vs {r['baseline']}: median rate "
+                + (
+                    "never reached"
+                    if not math.isfinite(r["paper_rate_median"])
+                    else f"{100 * r['paper_rate_median']:.2f} %"
+                )
+                + f" against {100 * r['baseline_rate_median']:.2f} % of steps"
+                + (f", never reached on {r['never_reached']} of {r['n']} seeds" if r["never_reached"] else "")
+                + f" (r = {r['rank_biserial']:+.2f}, p_Holm = {r['p_holm']:.3g})"
+                for r in c["rows"]
+            )
+        else:
+            detail = "; ".join(
+                f"at {r['rate']:.0%}: "
+                + (
+                    "n/a (outside a measured range)"
+                    if r["n"] < 2
+                    else f"median diff {100 * r['median_difference']:+.2f} cm over {r['n']} seeds "
+                    f"(r = {r['rank_biserial']:+.2f}, p_Holm = {r['p_holm']:.3g})"
+                )
+                for r in c["rows"]
+            )
+        out.append(
+            {
+                "claim": f"ETM-MPC: {c['claim']} ({c['scenario']}, {c['mode']} mode; fronts, "
+                "paired Wilcoxon, "
+                "Holm within the claim)",
+                "holds": c["holds"],
+                "detail": detail or "no comparison possible",
+            }
+        )
+    return out
 
-    L = ["# auv-marl: the paper's evaluation, reproduced", ""]
-    L += [
-        f"{summary['episodes']} episodes ({summary['seeds']} seeds × {len(methods)} methods × "
-        f"{len(EVAL_SCENARIOS)} scenarios, "
-        f"{summary['duration']:g} s each{' — quick run' if summary['quick'] else ''}); "
-        f"{summary['episodes_run_now']} run now in {summary['sweep_wall_s']:.0f} s, the rest reused.",
-        "",
-    ]
-    L += ["## Set-up", "", "| scenario | description |", "|---|---|"]
-    L += [f"| `{k}` | {v} |" for k, v in list_scenarios().items() if k in EVAL_SCENARIOS]
-    L += [
-        "",
-        "Vehicle: BlueROV2 Heavy (von Benzon et al. 2022, Table A1), Fossen 6-DOF, dt = 0.02 s. "
-        "Controllers get the "
-        "nominal model; the plant carries the scenario's model mismatch.",
-        "",
-        "| method | what |",
-        "|---|---|",
-    ]
-    L += [f"| `{m}` | {METHODS[m]} |" for m in methods]
-    L += [
-        "",
-        "Tuning: `auv-marl tune` (a seeded multi-objective Optuna study per method on draws of "
-        "the `train` distribution, or, for results older than it, one seeded random search on "
-        "the `tuning` scenario); the stored results:",
-        "",
+
+def _share(rec, causes) -> float:
+    c = rec["metrics"].get("trigger_causes", {})
+    total = sum(c.values())
+    return sum(c.get(k, 0) for k in causes) / total if total else 0.0
+
+
+def _rate_without_heartbeats(rec) -> float:
+    m = rec["metrics"]
+    n = len(m["triggers"]) * rec["steps"]
+    return (sum(m["triggers"]) - m.get("trigger_causes", {}).get("heartbeat", 0)) / n if n else math.nan
+
+
+def _acceptance(prim, moment, noise_free, methods) -> list[str]:
+    """The evaluation issue's acceptance measures, per method, from the tuned points."""
+    from auv_marl.policies.registry import SPECS
+
+    def by(recs, s, m):
+        return [r for r in recs if r["scenario"] == s and r["method"] == m]
+
+    L = [
+        "| method | one-sample intervals, wc2 | least interval, wc2 [s] | rate wc2 / noise-free wc2 "
+        "(no heartbeats) | yaw-driven share, heading mode (wc1, wc2) | "
+        "heading RMS heading / moment mode, wc1 [deg] |",
+        "|---|---|---|---|---|---|",
     ]
     for m in methods:
-        if tuned[m]:
-            meta = [
-                ln
-                for ln in tuned[m].splitlines()
-                if ln.startswith(
-                    ("best_value", "default_value", "budget", "command", "optimiser", "chosen_trial")
-                )
+        w2 = by(prim, "paper_wc2", m)
+        if not w2:
+            continue
+        one = tables.mean_ci([float(np.mean(r["metrics"]["inter_event_one_sample_share"])) for r in w2])
+        least = min(min(r["metrics"]["inter_event_min"]) for r in w2)
+        noisy = np.mean([_rate_without_heartbeats(r) for r in w2])
+        quiet = [_rate_without_heartbeats(r) for r in by(noise_free, "paper_wc2", m)]
+        ratio = noisy / np.mean(quiet) if quiet and np.mean(quiet) > 0 else math.nan
+        yaw = np.mean([_share(r, ("plan_heading", "error_heading")) for r in by(prim, "paper_wc1", m) + w2])
+        hh = tables.mean_ci(
+            [
+                180 / math.pi * tables.agent_mean(r["metrics"], "steady_rms_heading")
+                for r in by(prim, "paper_wc1", m)
             ]
-            L.append(f"- `{m}`: " + "; ".join(meta))
-        else:
-            L.append(f"- `{m}`: not tuned (defaults)")
+        )
+        hm = tables.mean_ci(
+            [
+                180 / math.pi * tables.agent_mean(r["metrics"], "steady_rms_heading")
+                for r in by(moment, "paper_wc1", m)
+            ]
+        )
+        name = f"{m} (time-triggered)" if SPECS[m].rule == "periodic" else m
+        L.append(
+            f"| {name} | {100 * one[0]:.1f} % | {least:.2f} | {ratio:.2f} | {100 * yaw:.1f} % | "
+            f"{tables.pm(hh, 2)} / {tables.pm(hm, 2)} |"
+        )
+    return L + [""]
+
+
+def _tuning_lines(methods) -> list[str]:
+    import tomllib
+
+    from auv_marl.policies.registry import tuned_file, tuned_source
+
+    L = [
+        "| method | mode | trials (failed) | front | chosen: steady ‖z1‖ RMS [cm], rate (train draws) | "
+        "held-out: steady, rate | command |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for m, mode in ((m, mode) for m in methods for mode in MODES):
+        path = tuned_source(m, mode)
+        if path is None:
+            L.append(f"| {m} | not tuned (defaults) | | | | | |")
+            continue
+        if tuned_file(m, mode) != path:
+            L.append(f"| {m} | {mode} mode: runs {path.name} | | | | | |")
+            continue
+        doc = tomllib.loads(path.read_text())
+        meta, v, h = doc.get("meta", {}), doc.get("values", {}), doc.get("heldout", {})
+        if "front" not in doc:
+            L.append(f"| {m} | {path.name} (older procedure) | | | | | |")
+            continue
+        held = (
+            "failed"
+            if h.get("failed")
+            else f"{100 * h.get('steady_rms_z1', math.nan):.1f} cm, "
+            f"{100 * h.get('trigger_rate', math.nan):.1f} %"
+        )
+        L.append(
+            f"| {m} | {meta.get('mode')} | {meta.get('trials')} ({meta.get('failed_trials')}) | "
+            f"{len(doc['front'])} points | {100 * v['steady_rms_z1']:.1f} cm, "
+            f"{100 * v['trigger_rate']:.1f} % | "
+            f"{held} | `{meta.get('command')}` |"
+        )
+    return L + [""]
+
+
+def _robustness_md(grid, conditions) -> list[str]:
+    L = ["| method | " + " | ".join(conditions) + " |", "|---|" + "---|" * len(conditions)]
+    for m, per in grid.items():
+        cells = []
+        for seeds in per:
+            e = tables.mean_ci([100 * v["steady"] for v in seeds if math.isfinite(v["steady"])])
+            r = tables.mean_ci([100 * v["rate"] for v in seeds])
+            fail = sum(v["failed"] for v in seeds)
+            cells.append(f"{tables.pm(e, 1)} cm, {r[0]:.1f} %" + (f", {fail} failed" if fail else ""))
+        L.append(f"| {m} | " + " | ".join(cells) + " |")
+    return L + [""]
+
+
+def _report_md(summary, methods, t2, t3, cl, figs, out, records, extra) -> str:
+    from auv_marl.policies.registry import METHODS, SPECS
+    from auv_marl.scenarios import list_scenarios
+
+    from .tune import CHOICE_RULE
+
+    prim, mom = MODES
+    L = ["# auv-marl: the paper's evaluation, reproduced", ""]
+    L += [
+        f"{summary['episodes']} episodes{' (quick run)' if summary['quick'] else ''}; "
+        f"{summary['episodes_run_now']} run now in {summary['sweep_wall_s']:.0f} s, the rest reused. "
+        f"Fronts and tuned-point tables: {summary['seeds']} paired seeds ({prim} mode), "
+        f"{summary['moment_seeds']} ({mom} mode); robustness: {summary['robustness_seeds']} seeds; "
+        f"{summary['duration']:g} s episodes.",
+        "",
+        f"**Modes.** The paper scenarios run in the *{prim} set-point mode* (their states are "
+        "translational: Table 2's z1 = x, y, z and z2 = u, v, w), in which each vehicle's autopilot "
+        "holds the commanded heading and the rules watch translation only; heading error stays a "
+        "measured quantity (steady-state RMS). The *moment mode* (the controllers command the yaw "
+        "moment and the rules watch heading too) runs its own tuning where one is stored (`auv-marl "
+        "tune --mode moment`), else the heading mode's gains and thresholds (the tuning table says "
+        "which).",
+        "",
+        "**Tuning.** `auv-marl tune --mode MODE`: a seeded NSGA-II study per method on draws of "
+        "the `train` distribution (never an evaluation scenario), objectives steady RMS, transient "
+        "ISE, heading RMS and trigger rate apart; the registry's point: "
+        f"{CHOICE_RULE}. Periodic baselines tune the period (1-64 steps) as a dimension, and "
+        "their fronts use each period's own gains.",
+        "",
+    ]
+    L += _tuning_lines(methods)
+    L += ["## Set-up", "", "| scenario | description |", "|---|---|"]
+    L += [f"| `{k}` | {v} |" for k, v in list_scenarios().items() if k in EVAL_SCENARIOS]
+    L += ["", "| method | label | what |", "|---|---|---|"]
+    L += [f"| `{m}` | {SPECS[m].label} | {METHODS[m]} |" for m in methods]
     L += [
         "",
         "## The paper's claims, judged on our runs",
+        "",
+        "The trigger claim is decided on the fronts: it holds for a scenario only if ETM-MPC needs "
+        "clearly fewer triggers than each compared method at that method's accuracy **and** has the "
+        "lower steady-state error against periodic MPC at most matched rates. Every comparison is a "
+        f"paired Wilcoxon signed-rank test over seeds (effect size: rank-biserial r), Holm-corrected "
+        f"within its claim; with {summary['seeds']} seeds the smallest exact p is "
+        f"{stats.min_exact_p(summary['seeds']):.3g}.",
         "",
         "| claim | holds here? | numbers |",
         "|---|---|---|",
@@ -340,26 +685,73 @@ def _report_md(summary, methods, t2, t3, cl, figs, tuned, out, records=()) -> st
     for c in cl:
         verdict = "n/a" if c["holds"] is None else ("**yes**" if c["holds"] else "**no**")
         L.append(f"| {c['claim']} | {verdict} | {c['detail']} |")
-    L += ["", "## Errors, transient and steady state apart", ""]
+    L += ["", "## Error against trigger rate", ""]
     L += [
-        "The paper's MSE over the whole run measures the start-up transient (the first 10 s hold "
-        "nearly all of it), and it averages m² with (m/s)². Here the steady state (t ≥ 10 s, RMS, "
-        "heading included so that no rule wins by ignoring it) and the transient (integral of "
-        "squared error, t < 10 s) are measured apart, each in its own unit; a diverged episode is "
-        "counted as failed, never as an error value.",
+        "Each event-triggered method's front is a threshold sweep around its tuned point (its rule's "
+        f"thresholds × {', '.join(f'{k:g}' for k in summary['plan']['factors'])}; gains and heartbeat "
+        "kept); each periodic baseline's is its period sweep "
+        f"({', '.join(str(k) for k in summary['plan']['periods'])} steps) with every period's own "
+        "gains. Points: mean over seeds with 95 % CIs on both axes.",
         "",
     ]
-    for s in EVAL_SCENARIOS:
+    for (s, mode), ranges in extra["ranges"].items():
+        L += [
+            f"### {s}, {mode} mode",
+            "",
+            f"![front_{s}_{mode}]({Path(figs[f'front_{s}_{mode}']).relative_to(out)})",
+            "",
+        ]
+        L.append(
+            "Measured rate range per method (mean over seeds, % of steps): "
+            + ", ".join(f"{m} {100 * lo:.1f}–{100 * hi:.1f}" for m, (lo, hi) in ranges.items())
+        )
+        L.append("")
+    L += extra["matched"]
+    L += ["## Errors at the tuned points, transient and steady state apart", ""]
+    L += [
+        "The paper's MSE over the whole run measures the start-up transient, and it averages m² with "
+        "(m/s)². Here the steady state (t ≥ 10 s, RMS, heading included so that no rule wins by "
+        "ignoring it) and the transient (integral of squared error, t < 10 s) are measured apart, each "
+        "in its own unit; a diverged episode is counted as failed, never as an error value.",
+        "",
+    ]
+    for s in FRONT_SCENARIOS:
+        L.append(tables.measures_markdown(tables.measures(records, s, methods), f"{s}, {prim} mode"))
+    for s in sorted({r["scenario"] for r in extra["moment"]}):
+        L.append(tables.measures_markdown(tables.measures(extra["moment"], s, methods), f"{s}, {mom} mode"))
+    if extra["randomised"]:
+        L += [
+            "With the start layout and the reference's phase drawn per seed "
+            "(`auv_marl.distributions.randomised_layout`), so that the CIs describe the method and not "
+            "one configuration:",
+            "",
+        ]
+        for s in FRONT_SCENARIOS:
+            L.append(
+                tables.measures_markdown(
+                    tables.measures(extra["randomised"], s, methods), f"{s}, randomised layout"
+                )
+            )
+    for s in PATH_SCENARIOS:
         L.append(tables.measures_markdown(tables.measures(records, s, methods), s))
     L += [
+        "## Chattering, noise and heading: the acceptance measures",
         "",
+        "At the tuned points (every rule's minimum inter-event time at dt or below): the share of "
+        "one-sample inter-event intervals on `paper_wc2` and the least interval; each rule's trigger "
+        "rate on `paper_wc2` against the same scenario without sensor noise (heartbeats excluded); "
+        "the share of triggers caused by heading in the heading set-point mode; and the heading RMS "
+        "in both modes.",
+        "",
+    ]
+    L += _acceptance(records, extra["moment"], extra["noise_free"], methods)
+    L += [
         "## Table 2 analogue (paper_wc1)",
         "",
         "The printed values are a reference, not a target: they do not fit a BlueROV2 (a 3.7 m/s "
-        "velocity error is five "
-        "times its top speed) nor each other in places (the z1z 'MSE' row, 0.5906, is below its "
-        "'Average' row, 0.5957, "
-        "though a maximum over AUVs cannot be below their mean).",
+        "velocity error is five times its top speed) nor each other in places (the z1z 'MSE' row, "
+        "0.5906, is below its 'Average' row, 0.5957, though a maximum over AUVs cannot be below "
+        "their mean).",
         "",
     ]
     L.append(tables.to_markdown(t2=t2["paper_wc1"], scenario="paper_wc1"))
@@ -372,6 +764,14 @@ def _report_md(summary, methods, t2, t3, cl, figs, tuned, out, records=()) -> st
         tables.causes_markdown(t3["paper_wc1"], "paper_wc1"),
         tables.causes_markdown(t3["paper_wc2"], "paper_wc2"),
     ]
+    L += [
+        "## Robustness to the channel (paper_wc1)",
+        "",
+        "Steady-state ‖z1‖ RMS and trigger rate per packet-loss probability and delivery delay:",
+        "",
+    ]
+    L += _robustness_md(extra["grid"], extra["conditions"])
+    L += [f"![robustness]({Path(figs['robustness']).relative_to(out)})", ""]
     L += ["## Figures", ""]
     captions = {
         "fig5_obstacles": "Fig. 5 analogue: paths among obstacles (`obstacles`), every method",
@@ -390,7 +790,7 @@ def _report_md(summary, methods, t2, t3, cl, figs, tuned, out, records=()) -> st
         head = name.split("_")[0]
         return (int(head[3:]), name) if head.startswith("fig") and head[3:].isdigit() else (11, name)
 
-    for k in sorted(figs, key=order):
+    for k in sorted((k for k in figs if k in captions), key=order):
         L += [f"### {captions[k]}", "", f"![{k}]({Path(figs[k]).relative_to(out)})", ""]
     L += ["## Cost", "", "Mean wall time per episode (s):", "", "| scenario/method | s |", "|---|---|"]
     L += [f"| {k} | {v:.1f} |" for k, v in sorted(summary["wall_by_scenario_method"].items())]

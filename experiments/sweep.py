@@ -53,6 +53,8 @@ __all__ = [
     "load_records",
     "RUN_LOG",
     "LOCK_FILE",
+    "ENV_OVERRIDES",
+    "job_scenario",
     "SweepLocked",
 ]
 
@@ -87,19 +89,18 @@ class Job:
     params: tuple[tuple[str, bool | int | float | str], ...] = ()
     """Overrides of the method's tuned parameters, as sorted ``(key, value)`` pairs (a dict is
     accepted and sorted), e.g. ``{"etm.delta": 0.02}`` for one point of a threshold sweep."""
+    env: tuple[tuple[str, bool | int | float | str], ...] = ()
+    """Changes to the scenario (:data:`ENV_OVERRIDES`), as sorted pairs (a dict is accepted), e.g.
+    ``{"action_mode": "moment", "loss": 0.1, "delay": 0.5}``."""
 
     def __post_init__(self):
-        items = self.params.items() if isinstance(self.params, dict) else self.params
-        try:
-            pairs = tuple(sorted((str(k), v) for k, v in items))
-        except (TypeError, ValueError) as e:
-            raise TypeError(f"Job.params: expected a dict or (key, value) pairs, got {self.params!r}") from e
-        for k, v in pairs:
-            if not isinstance(v, _PARAM_TYPES) or (isinstance(v, float) and not math.isfinite(v)):
-                raise TypeError(f"Job.params[{k!r}]: expected a finite number, bool or str, got {v!r}")
-        if len({k for k, _ in pairs}) != len(pairs):
-            raise ValueError(f"Job.params: a key given twice in {pairs!r}")
-        object.__setattr__(self, "params", pairs)
+        object.__setattr__(self, "params", _pairs("params", self.params))
+        env = _pairs("env", self.env)
+        for k, v in env:
+            if k not in ENV_OVERRIDES:
+                raise ValueError(f"Job.env[{k!r}]: unknown key; valid keys: {', '.join(ENV_OVERRIDES)}")
+            _check_env(k, v)
+        object.__setattr__(self, "env", env)
 
     @property
     def stem(self) -> str:
@@ -108,18 +109,79 @@ class Job:
         if s.endswith(".toml"):  # a scenario file: its stem plus a digest of its path
             s = f"{Path(s).stem}-{hashlib.sha1(str(Path(s).resolve()).encode()).hexdigest()[:8]}"
         p = f"__p{_digest(dict(self.params))[:10]}" if self.params else ""
-        return f"{s}__{self.method}{p}__seed{self.seed}{d}"
+        e = f"__e{_digest(dict(self.env))[:10]}" if self.env else ""
+        return f"{s}{e}__{self.method}{p}__seed{self.seed}{d}"
 
     def to_dict(self) -> dict:
         """The job as its JSON record holds it."""
-        return {**asdict(self), "params": dict(self.params)}
+        return {**asdict(self), "params": dict(self.params), "env": dict(self.env)}
 
 
-def _scenario(job: Job):
+ENV_OVERRIDES = {
+    "action_mode": "the action mode, 'moment' or 'heading' (the heading set-point mode)",
+    "loss": "the channel's packet-loss probability, in [0, 1]",
+    "delay": "the channel's delivery delay, s (rounded to whole control steps)",
+    "randomise": "true: the start layout and the reference's phase drawn per seed "
+    "(auv_marl.distributions.randomised_layout)",
+    "noise_free": "true: no sensor noise (the rules' noise-sensitivity check)",
+}
+"""The scenario changes a job may carry (:attr:`Job.env`), with what each means."""
+
+
+def _pairs(name: str, value) -> tuple:
+    items = value.items() if isinstance(value, dict) else value
+    try:
+        pairs = tuple(sorted((str(k), v) for k, v in items))
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"Job.{name}: expected a dict or (key, value) pairs, got {value!r}") from e
+    for k, v in pairs:
+        if not isinstance(v, _PARAM_TYPES) or (isinstance(v, float) and not math.isfinite(v)):
+            raise TypeError(f"Job.{name}[{k!r}]: expected a finite number, bool or str, got {v!r}")
+    if len({k for k, _ in pairs}) != len(pairs):
+        raise ValueError(f"Job.{name}: a key given twice in {pairs!r}")
+    return pairs
+
+
+def _check_env(key: str, v) -> None:
+    if key == "action_mode":
+        from auv_marl.layout import ACTION_MODES
+
+        ok = v in ACTION_MODES
+    elif key in ("randomise", "noise_free"):
+        ok = isinstance(v, bool)
+    else:
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 and (key != "loss" or v <= 1)
+    if not ok:
+        raise ValueError(f"Job.env[{key!r}]: expected {ENV_OVERRIDES[key]}; got {v!r}")
+
+
+def job_scenario(job: Job):
+    """The scenario a job runs: its preset or file, with the duration and :attr:`Job.env` changes."""
+    import dataclasses as dc
+
+    from auv_marl.distributions import randomised_layout
     from auv_marl.scenarios import load_scenario
 
     sc = load_scenario(job.scenario)
-    return sc if job.duration is None else sc.replace(duration=job.duration)
+    if job.duration is not None:
+        sc = sc.replace(duration=job.duration)
+    env = dict(job.env)
+    if "action_mode" in env:
+        sc = sc.replace(action_mode=env["action_mode"])
+    if "loss" in env or "delay" in env:
+        ch = sc.channel
+        if "loss" in env:
+            ch = dc.replace(ch, loss_prob=float(env["loss"]))
+        if "delay" in env:
+            ch = dc.replace(ch, delay_steps=round(float(env["delay"]) / sc.dt))
+        sc = sc.replace(channel=ch)
+    if env.get("noise_free"):
+        from auv_marl.disturbances import SensorNoise
+
+        sc = sc.replace(noise=SensorNoise())
+    if env.get("randomise"):
+        sc = randomised_layout(sc, job.seed)
+    return sc
 
 
 def provenance(job: Job) -> dict:
@@ -132,7 +194,7 @@ def provenance(job: Job) -> dict:
     from auv_marl.policies.registry import POLICIES_VERSION, method_params
     from auv_marl.scenarios import scenario_to_dict
 
-    sc = _scenario(job)
+    sc = job_scenario(job)
     return {
         "scenario_sha256": _digest(scenario_to_dict(sc)),
         "method_params_sha256": _digest(method_params(job.method, dict(job.params), sc.action_mode)),
@@ -147,7 +209,7 @@ def run_job(job: Job, out_dir: str) -> dict:
         os.environ.setdefault(var, "1")
     from auv_marl.experiments.runner import run_episode, save_run
 
-    traj, record = run_episode(_scenario(job), job.method, job.seed, params=dict(job.params))
+    traj, record = run_episode(job_scenario(job), job.method, job.seed, params=dict(job.params))
     record["job"] = job.to_dict()
     record["provenance"] = provenance(job)
     save_run(out_dir, job.stem, traj, record)
@@ -228,13 +290,14 @@ def sweep(
             for stale in out.glob(".*.tmp"):  # left by a process killed mid-write
                 stale.unlink(missing_ok=True)
             current: dict = {}
-            for j in jobs:  # one provenance per (scenario, duration, method, params)
-                key = (j.scenario, j.duration, j.method, j.params)
-                if key not in current:
-                    current[key] = provenance(j)
-            complete = {
-                j for j in jobs if is_complete(out, j, current[(j.scenario, j.duration, j.method, j.params)])
-            }
+
+            def key(j):  # one provenance per (scenario, changes, duration, method, params)
+                return (j.scenario, j.env, j.duration, j.method, j.params, j.seed if j.env else None)
+
+            for j in jobs:
+                if key(j) not in current:
+                    current[key(j)] = provenance(j)
+            complete = {j for j in jobs if is_complete(out, j, current[key(j)])}
             _recover_log(out, [j for j in jobs if j in complete])
             todo = [j for j in jobs if j not in complete]
             for j in jobs:

@@ -25,6 +25,7 @@ __all__ = [
     "table3",
     "measures",
     "measures_markdown",
+    "agent_mean",
     "causes_markdown",
     "to_markdown",
 ]
@@ -161,7 +162,7 @@ MEASURES = (
 )
 
 
-def _agent_mean(metrics: dict, key: str) -> float:
+def agent_mean(metrics: dict, key: str) -> float:
     v = np.asarray(metrics.get(key, []), dtype=float)
     if v.ndim == 2:  # per agent and component: the sum over components (|z|^2 integrates so)
         v = v.sum(axis=1)
@@ -185,7 +186,7 @@ def measures(records, scenario: str, methods=None) -> dict:
             "collided": sum(1 for r in rs if sum(r["metrics"].get("collision_steps", [])) > 0),
         }
         for key, _, _, scale in MEASURES:
-            row[key] = mean_ci([scale * _agent_mean(r["metrics"], key) for r in ok])
+            row[key] = mean_ci([scale * agent_mean(r["metrics"], key) for r in ok])
         out[m] = row
     return out
 

@@ -699,14 +699,27 @@ def test_to_markdown_shows_printed_values_beside_ours(swept):
 
 # =============================================================================== report pieces
 def _rec(
-    scenario, method, mse, triggers=(10, 10, 10, 10, 10), conv=(1.0,) * 5, coll=(0,) * 5, clear=(1.0,) * 5
+    scenario,
+    method,
+    steady,
+    triggers=(10, 10, 10, 10, 10),
+    conv=(1.0,) * 5,
+    coll=(0,) * 5,
+    clear=(1.0,) * 5,
+    seed=0,
+    rate=0.05,
 ):
     return {
         "scenario": scenario,
         "method": method,
-        "seed": 0,
+        "seed": seed,
+        "config": {"dt": 0.02},
         "metrics": {
-            "mse_mean": {c: mse for c in tables.COMPONENTS},
+            "mse_mean": {c: steady for c in tables.COMPONENTS},
+            "steady_rms_z1_norm": [steady] * 5,
+            "transient_ise_z1": [[steady] * 3] * 5,
+            "steady_rms_heading": [0.01] * 5,
+            "trigger_fraction": [rate] * 5,
             "triggers": list(triggers),
             "convergence_time": list(conv),
             "convergence_tol": 0.2,
@@ -725,39 +738,36 @@ def _claim(cl, start):
 
 
 def test_claims_follow_the_numbers():
+    """At the tuned points the claims are paired tests over seeds, Holm-corrected within each
+    claim: 8 seeds in which etm_mpc is better in every pair hold (exact p 2/256, times 2 by Holm);
+    the same numbers with 2 seeds cannot (p 0.5); a reversal fails."""
     methods = ["etm_mpc", "rbfnn", "backstepping", "pd"]
     s = "paper_wc2"
-    recs = [_rec(s, "etm_mpc", 0.10 + 0.01 * k, triggers=(5, 8, 8, 8, 8)) for k in range(2)]
-    recs += [_rec(s, "rbfnn", 0.50 + 0.01 * k, triggers=(9, 9, 9, 9, 9)) for k in range(2)]
-    recs += [_rec(s, "backstepping", 0.90, triggers=(20,) * 5) for _ in range(2)]
-    recs += [_rec(s, "pd", 0.0, triggers=(1,) * 5) for _ in range(2)]  # not one of the paper's methods
-    cl = reproduce.claims(recs, methods)
-    mse = _claim(cl, "ETM-MPC has the lowest MSE (paper_wc2")
-    assert mse["holds"] is True and mse["detail"].startswith("etm_mpc 0.1050") and "pd" not in mse["detail"]
-    assert "overlap" not in mse["detail"]
-    assert _claim(cl, "ETM-MPC needs the fewest triggers (paper_wc2")["holds"] is True
+
+    def team(etm_steady, etm_rate, n=8):
+        recs = [
+            _rec(s, "etm_mpc", etm_steady + 0.001 * k, (5, 8, 8, 8, 8), seed=k, rate=etm_rate)
+            for k in range(n)
+        ]
+        recs += [_rec(s, "rbfnn", 0.20 + 0.002 * k, (9,) * 5, seed=k, rate=0.10) for k in range(n)]
+        recs += [_rec(s, "backstepping", 0.30 + 0.003 * k, (20,) * 5, seed=k, rate=0.20) for k in range(n)]
+        recs += [_rec(s, "pd", 0.0, (1,) * 5, seed=k, rate=1.0) for k in range(n)]  # not a paper method
+        return recs
+
+    cl = reproduce.claims(team(0.05, 0.04), methods)
+    best = _claim(cl, "ETM-MPC has the lowest steady-state ‖z1‖ RMS at the tuned points (paper_wc2")
+    assert best["holds"] is True and best["detail"].startswith("etm_mpc 5.35") and "pd" not in best["detail"]
+    assert "p_Holm = 0.0156" in best["detail"]  # 2 / 2^8, times 2 hypotheses
+    assert _claim(cl, "ETM-MPC has the fewest triggers at the tuned points (paper_wc2")["holds"] is True
     assert _claim(cl, "the leader AUV1 triggers least (paper_wc2")["holds"] is True
     assert not [c for c in cl if "paper_wc1" in c["claim"] or "obstacles" in c["claim"]]
 
-    recs2 = [
-        _rec(s, "etm_mpc", 0.60, triggers=(9, 5, 9, 9, 30)),
-        _rec(s, "etm_mpc", 0.62, triggers=(9, 5, 9, 9, 30)),
-    ]
-    recs2 += [r for r in recs if r["method"] != "etm_mpc"]
-    cl2 = reproduce.claims(recs2, methods)
-    mse2 = _claim(cl2, "ETM-MPC has the lowest MSE (paper_wc2")
-    assert mse2["holds"] is False and mse2["detail"].startswith("rbfnn")
-    assert (
-        _claim(cl2, "ETM-MPC needs the fewest triggers (paper_wc2")["holds"] is False
-    )  # 62 against rbfnn's 45
-    assert _claim(cl2, "the leader AUV1 triggers least (paper_wc2")["holds"] is False
+    few = reproduce.claims([r for r in team(0.05, 0.04) if r["seed"] < 2], methods)
+    assert _claim(few, "ETM-MPC has the lowest steady-state")["holds"] is False  # p = 0.5 with 2 pairs
 
-    # overlapping CIs are flagged
-    recs3 = [_rec(s, "etm_mpc", v) for v in (0.1, 0.9)] + [_rec(s, "rbfnn", v) for v in (0.2, 0.8)]
-    assert (
-        "overlap"
-        in _claim(reproduce.claims(recs3, ["etm_mpc", "rbfnn"]), "ETM-MPC has the lowest MSE")["detail"]
-    )
+    cl2 = reproduce.claims(team(0.25, 0.15), methods)  # worse than rbfnn on both: no claim holds
+    assert _claim(cl2, "ETM-MPC has the lowest steady-state")["holds"] is False
+    assert _claim(cl2, "ETM-MPC has the fewest triggers")["holds"] is False
 
     # obstacle avoidance: any collision step of ETM-MPC breaks it
     for coll, holds in (((0,) * 5, True), ((0, 0, 3, 0, 0), False)):
