@@ -508,7 +508,7 @@ def _front_claim_rows(front_claims) -> list[dict]:
             detail = "; ".join(
                 f"at {r['rate']:.0%}: "
                 + (
-                    "n/a (outside a measured range)"
+                    f"n/a ({r['n']} seed(s) with both curves at this rate)"
                     if r["n"] < 2
                     else f"median diff {100 * r['median_difference']:+.2f} cm over {r['n']} seeds "
                     f"(r = {r['rank_biserial']:+.2f}, p_Holm = {r['p_holm']:.3g})"
