@@ -1,4 +1,4 @@
-"""Tests of the MPC (policies/mpc.py): the cvxpy statement is DPP, the direct Clarabel path solves
+"""Tests of the MPC (policies/mpc/): the cvxpy statement is DPP, the direct Clarabel path solves
 the same QP, the unconstrained problem is the finite-horizon LQ of a Riccati recursion, the command
 stays within the force limits, infeasibility and solver failures fall back without raising, no
 collision among the obstacles, solver diagnostics on trigger steps.
@@ -19,7 +19,7 @@ from auv_marl.formation import FormationEnv
 from auv_marl.obstacles import Sphere
 from auv_marl.policies.base import EventTriggered
 from auv_marl.policies.common import NominalModel
-from auv_marl.policies.mpc import MPCConfig, MPCController, MPCProblem, terminal_weight
+from auv_marl.policies.mpc import MPCConfig, MPCController, MPCProblem, QPData, terminal_weight
 from auv_marl.policies.registry import build, make_team, period_params
 from auv_marl.policies.triggers import Periodic
 from auv_marl.reference import Line
@@ -116,7 +116,7 @@ def _case(rng, kind: str, cfg: MPCConfig):
             normals[1] = np.broadcast_to([1.0, 0.0, 0.0], (N, 3))
             centres[1] = p0 - [30.0, 0.0, 0.0]
             dists[1] = 1.0
-    return p0, v0, pr, vr, ar, A_f, b_f, tau_hi, normals, centres, dists
+    return QPData(p0, v0, pr, vr, ar, A_f, b_f, tau_hi, normals, centres, dists)
 
 
 def _set_parameters(par, data):
@@ -138,7 +138,7 @@ def _cvxpy_solve(cvx, data, cfg):
 
 
 def _direct_solve(prob: MPCProblem, data):
-    q, b, Av = prob.data(*data)
+    q, b, Av = prob.data(data)
     z, status, iters, secs = prob.solve(q, b, Av)
     assert status.startswith("Solved"), status
     N = prob.N
@@ -166,7 +166,7 @@ def test_direct_clarabel_path_equals_the_cvxpy_formulation(cfg):
             assert np.all(s1 < 1e-6)
         p0, v0, pr, vr, ar, A_f, b_f, tau_hi, normals, centres, dists = data
         uu, pu, vu = prob.unconstrained(p0, v0, pr, vr, ar)
-        if prob.feasible(uu, pu, A_f, b_f, tau_hi, normals, centres, dists):
+        if prob.feasible(uu, pu, data):
             seen["feasible"] += 1
             np.testing.assert_allclose(uu, u1, atol=1e-5)
             np.testing.assert_allclose(uu, u2, rtol=1e-4, atol=1e-4)
@@ -183,7 +183,7 @@ def test_direct_clarabel_path_equals_the_cvxpy_formulation(cfg):
 
 
 def _daqp_solve(prob: MPCProblem, data):
-    u, p, v, s, status, iters, secs = prob.solve_daqp(*data)
+    u, p, v, s, status, iters, secs = prob.solve_daqp(data)
     assert status.startswith("Solved"), status
     return u, p, v, s
 
@@ -219,7 +219,7 @@ def test_condensed_daqp_path_equals_the_cvxpy_formulation(cfg):
         lhs = np.einsum("jki,ki->jk", normals, p1) - np.einsum("jki,jki->jk", normals, centres)
         assert np.all(lhs + s1[:, None] >= dists[:, None] - 1e-6)
         uu, pu, _ = prob.unconstrained(p0, v0, pr, vr, ar)
-        binding += not prob.feasible(uu, pu, A_f, b_f, tau_hi, normals, centres, dists)
+        binding += not prob.feasible(uu, pu, data)
     assert binding >= 4
 
 
@@ -315,7 +315,7 @@ def test_unconstrained_mpc_is_the_finite_horizon_lq_solution(cfg):
                 u_lq[k, i] = float(-(K[k] @ x)[0])
                 x = A @ x + B[:, 0] * u_lq[k, i]
         u_unc = prob.unconstrained(p0, v0, zero, zero, zero)[0]
-        data = (
+        data = QPData(
             p0,
             v0,
             zero,

@@ -1,0 +1,133 @@
+"""The condensed QP in (s, u), solved by DAQP's dual active-set method.
+
+The states are eliminated (p = p_free + S_p u, v = v_free + S_v u per axis), so the variables are
+the slacks and the inputs alone and the Hessian never changes; DAQP (Arnstrom, Bemporad & Axehill
+2022, "A dual active-set solver for embedded quadratic programming using recursive LDL'
+updates", IEEE TAC 67(8)) is warm started from the previous solve's working set. The same
+condensed matrices give the exact unconstrained minimiser (one Cholesky factor for the three
+axes), which is the QP's optimum whenever it satisfies every inequality."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.linalg
+
+from .config import DAQP_STATUS, MPCConfig
+from .index import QPData, Solution, VariableIndex
+
+__all__ = ["CondensedQP"]
+
+
+class CondensedQP:
+    """0.5 w' Hc w + fc' w over w = [s (ns), u (3N)], with Hc = 2 H (x) I3 on u and rho_q on s;
+    rows: force limits (3N, two-sided), avoidance (ns N: n_jk' p_k + s_j >= d_j + n_jk' c_jk)."""
+
+    def __init__(self, cfg: MPCConfig, index: VariableIndex, Pf: np.ndarray, rho: float, rho_q: float):
+        self.cfg, self.ix = cfg, index
+        self.Pf, self.rho = Pf, rho
+        N, h, ns, nu = index.N, cfg.step, index.ns, index.nu
+        k = np.arange(1, N + 1)[:, None]
+        j = np.arange(N)[None, :]
+        self.Sp = np.where(j < k, h * h * (k - j - 0.5), 0.0)
+        self.Sv = np.where(j < k, h, 0.0)
+        Qp = np.full(N, cfg.q_pos)
+        Qv = np.full(N, cfg.q_vel)
+        Qp[-1], Qv[-1] = 0.0, 0.0
+        H = (self.Sp.T * Qp) @ self.Sp + (self.Sv.T * Qv) @ self.Sv + cfg.r_acc * np.eye(N)
+        sp_N, sv_N = self.Sp[-1], self.Sv[-1]
+        H += (
+            Pf[0, 0] * np.outer(sp_N, sp_N)
+            + Pf[1, 1] * np.outer(sv_N, sv_N)
+            + Pf[0, 1] * (np.outer(sp_N, sv_N) + np.outer(sv_N, sp_N))
+        )
+        self._Qp, self._Qv = Qp, Qv
+        self._H_cho = scipy.linalg.cho_factor(H)
+        Hc = np.zeros((ns + nu, ns + nu))
+        Hc[ns:, ns:] = 2 * np.kron(H, np.eye(3))
+        Hc[:ns, :ns] = rho_q * np.eye(ns)
+        self._Hc = Hc
+        self._Ac = np.zeros((nu + ns * N, ns + nu))
+        for j in range(ns):
+            self._Ac[nu + j * N : nu + (j + 1) * N, index.cs(j)] = 1.0
+        self._bu = np.full(ns + nu + ns * N, 1e30)
+        self._bl = np.full(ns + nu + ns * N, -1e30)
+        self._bl[:ns] = 0.0  # simple bounds s >= 0
+        self._daqp = None
+        self._kh = h * np.arange(1, N + 1)
+
+    def free(self, p0, v0):
+        """Positions and velocities with u = 0 (N, 3)."""
+        return p0 + np.outer(self._kh, v0), np.broadcast_to(v0, (self.ix.N, 3))
+
+    def gradient(self, ep, ev, ar):
+        """g (N, 3) of the condensed cost u' H u + 2 g' u (per axis), from the errors with u = 0."""
+        g = self.Sp.T @ (self._Qp[:, None] * ep) + self.Sv.T @ (self._Qv[:, None] * ev) - self.cfg.r_acc * ar
+        tN = self.Pf @ np.stack([ep[-1], ev[-1]])  # (2, 3): terminal weight times the terminal error
+        g += np.outer(self.Sp[-1], tN[0]) + np.outer(self.Sv[-1], tN[1])
+        return g
+
+    def unconstrained(self, p0, v0, pr, vr, ar):
+        """The minimiser without inequality constraints: u (N,3), p (N,3), v (N,3)."""
+        p_free, v_free = self.free(p0, v0)
+        g = self.gradient(p_free - pr, v_free - vr, ar)
+        u = -scipy.linalg.cho_solve(self._H_cho, g)
+        return u, p_free + self.Sp @ u, v_free + self.Sv @ u
+
+    @staticmethod
+    def feasible(u, p, qp: QPData, tol=1e-9) -> bool:
+        """Whether (u, p, s = 0) satisfies every inequality."""
+        force = u @ qp.A_f.T + qp.b_f
+        if np.any(np.abs(force) > qp.tau_hi + tol):
+            return False
+        lhs = np.einsum("jki,ki->jk", qp.normals, p) - np.einsum("jki,jki->jk", qp.normals, qp.centres)
+        return bool(np.all(lhs >= qp.dists[:, None] - tol))
+
+    def solve(self, qp: QPData) -> Solution:
+        """The condensed QP by DAQP (warm started from the last working set); the time covers
+        building the condensed data and the solve."""
+        import daqp
+
+        t0 = time.perf_counter()
+        N, ns, nu = self.ix.N, self.ix.ns, self.ix.nu
+        p0, v0 = np.asarray(qp.p0, float), np.asarray(qp.v0, float)
+        p_free, v_free = self.free(p0, v0)
+        g = self.gradient(p_free - qp.pr, v_free - qp.vr, qp.ar)
+        f = np.empty(ns + nu)
+        f[:ns] = self.rho
+        f[ns:] = 2 * g.reshape(-1)
+        A = self._Ac
+        for k in range(N):
+            A[3 * k : 3 * k + 3, ns + 3 * k : ns + 3 * k + 3] = qp.A_f
+        if ns:
+            # n_jk' p_k = n_jk' p_free_k + sum_l Sp[k, l] n_jk' u_l
+            A[nu:, ns:] = np.einsum("jki,kl->jkli", qp.normals, self.Sp).reshape(ns * N, nu)
+            lo = qp.dists[:, None] + np.einsum("jki,jki->jk", qp.normals, qp.centres - p_free)
+        bu, bl = self._bu, self._bl
+        bu[ns : ns + nu] = np.tile(qp.tau_hi - qp.b_f, N)
+        bl[ns : ns + nu] = np.tile(-qp.tau_hi - qp.b_f, N)
+        if ns:
+            bl[ns + nu :] = lo.reshape(-1)
+        if self._daqp is None:
+            self._daqp = daqp.Model()
+            flag, _ = self._daqp.setup(self._Hc, f, A, bu, bl)
+            if flag < 0:
+                raise RuntimeError(f"DAQP setup failed (exit flag {flag})")
+        else:
+            self._daqp.update(f=f, A=A, bupper=bu, blower=bl)
+        x, _, flag, info = self._daqp.solve()
+        secs = time.perf_counter() - t0
+        x = np.asarray(x)
+        u = x[ns:].reshape(N, 3)
+        status = DAQP_STATUS.get(int(flag), f"DAQP exit flag {int(flag)}")
+        if flag < 1:
+            self._daqp = None  # start the next solve from an empty working set
+        return Solution(
+            u, p_free + self.Sp @ u, v_free + self.Sv @ u, x[:ns], status, int(info["iterations"]), secs
+        )
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_daqp"] = None  # the solver's workspace is rebuilt on the next solve
+        return state
