@@ -309,7 +309,11 @@ def reproduce(out, quick, seeds, jobs, as_json, quiet):
     p = QUICK if quick else FULL
     if seeds is not None:
         p = dataclasses.replace(
-            p, seeds=seeds, moment_seeds=seeds, robustness_seeds=min(seeds, p.robustness_seeds)
+            p,
+            seeds=seeds,
+            moment_seeds=min(seeds, p.moment_seeds),
+            robustness_seeds=min(seeds, p.robustness_seeds),
+            randomised_seeds=min(seeds, p.randomised_seeds),
         )
     n = len(all_jobs(plan(list(METHODS), p)))
     with Progress(disable=quiet or as_json, transient=False) as progress:

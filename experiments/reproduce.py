@@ -64,9 +64,11 @@ class Plan:
     periods: tuple[int, ...] = fronts.PERIODS
     robustness: tuple[tuple[float, float], ...] = ROBUSTNESS
     randomised: bool = True
+    randomised_seeds: int = 10
 
 
-FULL = Plan(moment_seeds=5)  # the moment panel at 5 seeds: the 2-hour budget (see the README)
+#: the moment-mode panel at 3 seeds and the randomised layout at 5: the 2-hour budget on 2 cores
+FULL = Plan(moment_seeds=3, randomised_seeds=5)
 QUICK = Plan(
     seeds=1,
     moment_seeds=1,
@@ -124,7 +126,9 @@ def plan(methods, p: Plan = FULL) -> dict[str, list]:
             ]
             out["robustness"].append(((loss, delay), m, jobs))
     if p.randomised:
-        out["randomised"] = plan_jobs(methods, FRONT_SCENARIOS, p.seeds, p.duration, {"randomise": True})
+        out["randomised"] = plan_jobs(
+            methods, FRONT_SCENARIOS, p.randomised_seeds, p.duration, {"randomise": True}
+        )
     out["noise_free"] = plan_jobs(methods, ("paper_wc2",), p.seeds, p.duration, {"noise_free": True})
     return out
 
@@ -133,10 +137,10 @@ def all_jobs(parts: dict) -> list[Job]:
     jobs: list[Job] = []
     for *_, js in parts["fronts"]:
         jobs += js
-    jobs += parts["paths"]
+    jobs += parts["paths"] + parts["noise_free"]
     for *_, js in parts["robustness"]:
         jobs += js
-    jobs += parts["randomised"] + parts["noise_free"]
+    jobs += parts["randomised"]
     return list(dict.fromkeys(jobs))
 
 
@@ -320,7 +324,11 @@ def reproduce(
     p = plan_ or (QUICK if quick else FULL)
     if seeds is not None:
         p = dataclasses.replace(
-            p, seeds=seeds, moment_seeds=seeds, robustness_seeds=min(seeds, p.robustness_seeds)
+            p,
+            seeds=seeds,
+            moment_seeds=min(seeds, p.moment_seeds),
+            robustness_seeds=min(seeds, p.robustness_seeds),
+            randomised_seeds=min(seeds, p.randomised_seeds),
         )
     parts = plan(methods, p)
     jobs = all_jobs(parts)
@@ -646,6 +654,7 @@ def _report_md(summary, methods, t2, t3, cl, figs, out, records, extra) -> str:
         f"{summary['episodes_run_now']} run now in {summary['sweep_wall_s']:.0f} s, the rest reused. "
         f"Fronts and tuned-point tables: {summary['seeds']} paired seeds ({prim} mode), "
         f"{summary['moment_seeds']} ({mom} mode); robustness: {summary['robustness_seeds']} seeds; "
+        f"randomised layout: {summary['plan']['randomised_seeds']} seeds; "
         f"{summary['duration']:g} s episodes.",
         "",
         f"**Modes.** The paper scenarios run in the *{prim} set-point mode* (their states are "

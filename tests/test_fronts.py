@@ -161,6 +161,7 @@ def test_reproduce_plan_runs_resumes_and_reports(tmp_path):
         periods=(1, 8),
         robustness=((0.0, 0.0), (0.3, 0.1)),
         randomised=True,
+        randomised_seeds=2,
     )
     methods = ["etm_mpc", "detm"]
     parts = reproduce.plan(methods, p)
