@@ -223,9 +223,22 @@ def _progress_cb(progress, task):
     help="Override a parameter of every method, KEY=VALUE (repeatable), e.g. etm.delta=0.02 or "
     "trig.every=8; the results are stored apart from the tuned ones.",
 )
+@click.option(
+    "--randomise-layout",
+    "randomise",
+    is_flag=True,
+    help="Draw the start layout and the reference's phase per seed (within limits: "
+    "auv_marl.distributions.randomised_layout), so that the CIs describe the method, not one layout.",
+)
+@click.option(
+    "--mode",
+    type=click.Choice(["heading", "moment"]),
+    default=None,
+    help="Action mode (default: the scenario's; the presets run in the heading set-point mode).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the tables as JSON.")
 @click.option("-q", "--quiet", is_flag=True)
-def compare(scenarios, methods, seeds, jobs, out, duration, params, as_json, quiet):
+def compare(scenarios, methods, seeds, jobs, out, duration, params, randomise, mode, as_json, quiet):
     """Run every (scenario, method, seed) and write the Table 2/3 analogues."""
     from rich.progress import Progress
 
@@ -245,8 +258,9 @@ def compare(scenarios, methods, seeds, jobs, out, duration, params, as_json, qui
             except ScenarioError as e:
                 raise click.BadParameter(f"{name}: {e}", param_hint="--duration") from e
     out_dir = _out_dir(out)
+    env = {**({"randomise": True} if randomise else {}), **({"action_mode": mode} if mode else {})}
     todo = [
-        Job(spec, m, k, duration, params=params)
+        Job(spec, m, k, duration, params=params, env=env)
         for spec, _ in scenarios
         for k in range(seeds)
         for m in methods

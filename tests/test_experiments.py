@@ -1167,3 +1167,31 @@ def test_compare_param_overrides_run_apart_from_the_tuned_results(tmp_path):
     for bad in ("etm.delta", "delta=1", "etm.delta=abc", "etm.delta=nan"):
         r = cli(*base, "-p", bad)
         assert r.returncode == 2 and "Traceback" not in r.stderr and bad.split("=")[0] in r.stderr
+
+
+def test_compare_randomised_layout_and_mode_run_apart_and_change_the_episode(tmp_path):
+    out = tmp_path / "cmp"
+    base = (
+        "compare",
+        "-s",
+        "paper_wc1",
+        "-m",
+        "pd",
+        "--seeds",
+        2,
+        "--duration",
+        1,
+        "-o",
+        out,
+        "-q",
+        "--json",
+    )
+    runs = [cli(*base, *extra) for extra in ((), ("--randomise-layout",), ("--mode", "moment"))]
+    assert all(r.returncode == 0 for r in runs), [r.stderr for r in runs]
+    assert len(list((out / "runs").glob("*.json"))) == 6  # three variants x two seeds, stored apart
+    recs = [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*.json"))]
+    starts = {json.dumps(r["config"]["initial"]) for r in recs}
+    assert len(starts) == 3  # the fixed layout (both fixed variants) and one draw per seed
+    assert {r["config"]["action_mode"] for r in recs} == {"heading", "moment"}
+    r = cli(*base, "--mode", "rudder")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
