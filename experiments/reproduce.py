@@ -463,6 +463,7 @@ def reproduce(
         "episodes": len(jobs),
         "episodes_run_now": ran,
         "sweep_wall_s": sweep_s,
+        **_log_span(run_dir, jobs),
         "seeds": p.seeds,
         "moment_seeds": p.moment_seeds,
         "robustness_seeds": p.robustness_seeds,
@@ -532,7 +533,47 @@ def _front_claim_rows(front_claims) -> list[dict]:
                 "detail": detail or "no comparison possible",
             }
         )
+    pairs: dict = {}
+    for c in front_claims:
+        pairs.setdefault((c["scenario"], c["mode"]), []).append(c["holds"])
+    for (s, mode), holds in pairs.items():
+        out.append(
+            {
+                "claim": f"the paper's trigger claim: comparable accuracy with fewer triggers ({s}, {mode} "
+                "mode; both of the two claims above must hold)",
+                "holds": len(holds) == 2 and all(holds),
+                "detail": "fewer triggers at each baseline's accuracy: "
+                + ("yes" if holds[0] else "no")
+                + (
+                    f"; better than periodic MPC at most matched rates: {'yes' if holds[1] else 'no'}"
+                    if len(holds) > 1
+                    else ""
+                ),
+            }
+        )
     return out
+
+
+def _log_span(run_dir: Path, jobs) -> dict:
+    """What the run log says about the plan's episodes: the seconds from the first to the last
+    landing and the sum of the episodes' own wall times (over every session of a resumed run)."""
+    import json
+
+    from .sweep import RUN_LOG
+
+    stems = {j.stem for j in jobs}
+    times, walls = [], 0.0
+    path = run_dir / RUN_LOG
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                e = json.loads(line)
+            except ValueError:
+                continue
+            if e.get("stem") in stems:
+                times.append(float(e["time"]))
+                walls += float(e.get("wall_time_s") or 0.0)
+    return {"log_span_s": (max(times) - min(times)) if times else 0.0, "episode_seconds": walls}
 
 
 def _share(rec, causes) -> float:
@@ -651,7 +692,9 @@ def _report_md(summary, methods, t2, t3, cl, figs, out, records, extra) -> str:
     L = ["# auv-marl: the paper's evaluation, reproduced", ""]
     L += [
         f"{summary['episodes']} episodes{' (quick run)' if summary['quick'] else ''}; "
-        f"{summary['episodes_run_now']} run now in {summary['sweep_wall_s']:.0f} s, the rest reused. "
+        f"{summary['episodes_run_now']} run now in {summary['sweep_wall_s']:.0f} s, the rest reused "
+        f"(over every session: {summary['episode_seconds'] / 3600:.2f} h of episode time, "
+        f"{summary['log_span_s'] / 3600:.2f} h from the first episode's landing to the last). "
         f"Fronts and tuned-point tables: {summary['seeds']} paired seeds ({prim} mode), "
         f"{summary['moment_seeds']} ({mom} mode); robustness: {summary['robustness_seeds']} seeds; "
         f"randomised layout: {summary['plan']['randomised_seeds']} seeds; "

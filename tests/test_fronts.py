@@ -181,8 +181,10 @@ def test_reproduce_plan_runs_resumes_and_reports(tmp_path):
         "## Chattering, noise and heading",
         "## Robustness to the channel",
         "fewer triggers at each baseline's accuracy",
+        "the paper's trigger claim: comparable accuracy with fewer triggers (paper_wc1, heading mode",
     ):
         assert part in md, part
+    assert res["summary"]["episode_seconds"] > 0 and res["summary"]["log_span_s"] > 0
     again = reproduce.reproduce(tmp_path, methods=methods, plan_=p, workers=1, log=lambda *a: None)
     assert again["summary"]["episodes_run_now"] == 0
     assert again["claims"] == res["claims"]
