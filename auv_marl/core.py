@@ -44,9 +44,10 @@ from .scenarios import Scenario, ScenarioError, load_scenario
 
 __all__ = ["FormationCore", "StepResult", "EpisodeStreams", "V_BOUND", "SEMANTICS_VERSION", "ENV_SEMANTICS"]
 
-SEMANTICS_VERSION = 1
+SEMANTICS_VERSION = 2
 """Version of what the core computes: bumped by every change that alters a trajectory, a reward or
-an observation for the same scenario and seed (the change that regenerates the goldens on purpose)."""
+an observation for the same scenario and seed (the change that regenerates the goldens on purpose).
+2: the reward prices the heading error (``r_heading``), which the evaluation scores."""
 
 ENV_SEMANTICS = f"core-v{SEMANTICS_VERSION}/obs-v{OBS_VERSION}"
 """The env semantics a stored result was produced under (the core's and the observation layout's
@@ -463,8 +464,14 @@ class FormationCore:
         effort = (
             self.held_norm[..., :3] if self.heading_mode else self.held_norm
         )  # a set-point costs no effort
-        terms = reward_terms(z1, z2, effort, triggered, collided, clear, sc.reward)
-        total = terms["r_z1"] + terms["r_z2"] + terms["r_effort"]
+        # the reference's course and turn rate (its heading where it stands still)
+        vn, ve = ref_v[:, 0], ref_v[:, 1]
+        ref_psi = np.arctan2(ve, vn)
+        for b in np.flatnonzero(np.hypot(vn, ve) <= 1e-6).tolist():
+            ref_psi[b] = sc.reference.heading(t[b])
+        heading_error = dynamics.wrap_angle(x[..., 5] - ref_psi[:, None])  # true, as the evaluation
+        terms = reward_terms(z1, z2, effort, triggered, collided, clear, sc.reward, heading_error)
+        total = terms["r_z1"] + terms["r_z2"] + terms["r_heading"] + terms["r_effort"]
         total = total + terms["r_trigger"] + terms["r_collision"] + terms["r_barrier"]
 
         # what each agent knows
@@ -473,11 +480,6 @@ class FormationCore:
         psi_known[:, 0] = meas[:, 0, 5]
         rotate = sc.formation.rotate_with_leader
         own_offsets = self.offsets_ned(psi_known) if rotate else offsets
-        # the reference's course and turn rate (its heading where it stands still)
-        vn, ve = ref_v[:, 0], ref_v[:, 1]
-        ref_psi = np.arctan2(ve, vn)
-        for b in np.flatnonzero(np.hypot(vn, ve) <= 1e-6).tolist():
-            ref_psi[b] = sc.reference.heading(t[b])
         vh2 = vn * vn + ve * ve
         moving = vh2 > 1e-12
         ref_r = np.where(moving, (vn * ref_a[:, 1] - ve * ref_a[:, 0]) / np.where(moving, vh2, 1.0), 0.0)

@@ -15,7 +15,7 @@ from .dynamics import Rzyx
 
 __all__ = ["formation_errors", "reward_terms", "REWARD_TERMS"]
 
-REWARD_TERMS = ("r_z1", "r_z2", "r_effort", "r_trigger", "r_collision", "r_barrier")
+REWARD_TERMS = ("r_z1", "r_z2", "r_heading", "r_effort", "r_trigger", "r_collision", "r_barrier")
 
 
 def formation_errors(pos, vel_ned, euler, ref_pos, ref_vel, offsets, R=None):
@@ -40,20 +40,25 @@ def formation_errors(pos, vel_ned, euler, ref_pos, ref_vel, offsets, R=None):
     return z1, z2
 
 
-def reward_terms(z1, z2, tau_norm, triggered, collided, clearance, weights) -> dict[str, np.ndarray]:
+def reward_terms(
+    z1, z2, tau_norm, triggered, collided, clearance, weights, heading_error=None
+) -> dict[str, np.ndarray]:
     """Each signed reward term per agent (their sum is the reward).
 
     tau_norm (...,4) the held command normalised by the force limits; triggered, collided (...,)
     bool; clearance (...,) the smallest distance to an obstacle or another vehicle minus radii, m;
+    heading_error (...,) each agent's heading minus the reference path's, wrapped, rad (None: 0);
     weights a :class:`auv_marl.scenarios.RewardWeights`.
     """
     w = weights
     barrier = (
         np.clip((w.safe_distance - np.asarray(clearance, dtype=float)) / w.safe_distance, 0.0, None) ** 2
     )
+    he = np.zeros(np.shape(triggered)) if heading_error is None else np.asarray(heading_error, dtype=float)
     return {
         "r_z1": -w.z1 * np.sum(np.square(z1), axis=-1),
         "r_z2": -w.z2 * np.sum(np.square(z2), axis=-1),
+        "r_heading": -w.heading * np.square(he),
         "r_effort": -w.effort * np.mean(np.square(tau_norm), axis=-1),
         "r_trigger": -w.trigger * np.asarray(triggered, dtype=float),
         "r_collision": -w.collision * np.asarray(collided, dtype=float),

@@ -112,13 +112,17 @@ class Mismatch:
 
 @dataclass(frozen=True)
 class RewardWeights:
-    """Weights of the per-agent reward r = -(w_z1 |z1|^2 + w_z2 |z2|^2 + w_effort |tau/tau_max|^2 / 4
-    + w_trigger [triggered] + w_collision [collided] + w_barrier b(clearance))."""
+    """Weights of the per-agent reward r = -(w_z1 |z1|^2 + w_z2 |z2|^2 + w_heading e_psi^2
+    + w_effort |tau/tau_max|^2 / 4 + w_trigger [triggered] + w_collision [collided]
+    + w_barrier b(clearance)): every quantity the evaluation scores is priced."""
 
     z1: float = 1.0
     """Per m^2 of squared position (formation) error."""
     z2: float = 0.5
     """Per (m/s)^2 of squared body-axis velocity error."""
+    heading: float = 1.0
+    """Per rad^2 of squared heading error against the reference path's heading (the evaluation's
+    heading measure; 5 deg of error costs as much as 8.7 cm of formation error)."""
     effort: float = 0.01
     """Per unit mean squared normalised command (X, Y, Z, N)."""
     trigger: float = 0.01

@@ -177,6 +177,7 @@ def episode_metrics(traj: Trajectory, scenario: Scenario, tol: float = 0.2) -> d
     codes = np.asarray(traj.extra.get("cause", np.full(traj.trig.shape, -1)))
     out["trigger_causes"] = {c: int(np.sum(codes == i)) for i, c in enumerate(CAUSES) if np.any(codes == i)}
     out["computations"] = out["triggers"]
+    out["return"] = np.asarray(traj.reward).sum(axis=0).tolist()  # each agent's env return
     out["qp_solves"] = (
         np.asarray(traj.extra.get("qp_solves", np.zeros(traj.trig.shape[1]))).astype(int).tolist()
     )

@@ -159,6 +159,7 @@ MEASURES = (
     ("steady_rms_heading", "steady heading RMS", "deg", 180.0 / math.pi),
     ("transient_ise_z1", "transient ISE z1 (t < 10 s)", "m² s", 1.0),
     ("trigger_fraction", "trigger rate", "% of steps", 100.0),
+    ("return", "env return (per AUV)", "reward", 1.0),
 )
 
 

@@ -110,8 +110,10 @@ def test_reward_terms_by_hand():
     trig = np.array([True, False])
     coll = np.array([False, True])
     clear = np.array([1.0, -0.5])  # inside d_safe = 2: ((2-1)/2)^2 = 0.25; ((2+0.5)/2)^2 = 1.5625
-    t = reward_terms(z1, z2, tau, trig, coll, clear, W)
+    t = reward_terms(z1, z2, tau, trig, coll, clear, W, heading_error=np.array([0.1, -0.2]))
     assert tuple(t) == REWARD_TERMS
+    np.testing.assert_allclose(t["r_heading"], [-W.heading * 0.01, -W.heading * 0.04])
+    np.testing.assert_allclose(reward_terms(z1, z2, tau, trig, coll, clear, W)["r_heading"], 0.0)
     np.testing.assert_allclose(t["r_z1"], [-18.0, 0.0])
     np.testing.assert_allclose(t["r_z2"], [-0.125, -0.5])
     np.testing.assert_allclose(t["r_effort"], [-0.05, -0.025])
@@ -133,7 +135,7 @@ def test_barrier_is_zero_beyond_safe_distance_and_grows_inside():
     assert np.all(np.diff(b[3:]) > 0)  # strictly growing as the clearance shrinks
     assert b[7] == pytest.approx(W.barrier)  # touching: b = 1
     np.testing.assert_allclose(b[4:], W.barrier * ((W.safe_distance - clear[4:]) / W.safe_distance) ** 2)
-    for k in ("r_z1", "r_z2", "r_effort", "r_trigger", "r_collision"):
+    for k in ("r_z1", "r_z2", "r_heading", "r_effort", "r_trigger", "r_collision"):
         np.testing.assert_array_equal(t[k], 0.0)
 
 
