@@ -498,5 +498,61 @@ def tune(methods, budget, seed, mode, jobs, study_dir, quiet):
         )
 
 
+@main.command()
+@click.option(
+    "-m",
+    "--method",
+    "method",
+    required=True,
+    type=click.Choice(["rl_ppo", "rl_trigger"]),
+    help="Learned method.",
+)
+@click.option(
+    "--timesteps", required=True, type=click.IntRange(min=1), help="Agent-steps to train for, in all."
+)
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0))
+@click.option("-o", "--out", "out", required=True, help="Output directory (model, normaliser, logs).")
+@click.option("--resume", is_flag=True, help="Continue from the directory's last checkpoint.")
+@click.option(
+    "--checkpoint-every",
+    default=180.0,
+    show_default=True,
+    type=click.FloatRange(min=0),
+    help="Seconds between checkpoints (taken at rollout boundaries).",
+)
+@click.option("-q", "--quiet", is_flag=True)
+def train(method, timesteps, seed, out, resume, checkpoint_every, quiet):
+    """Train a learned method with PPO on the `train` distribution (the env's reward, trigger cost
+    included); checkpoints, CSV logs and a final evaluation with the scripted methods' metrics."""
+    from rich.progress import Progress
+
+    out_dir = _out_dir(out)
+    try:
+        from auv_marl.experiments.train import train as run_train
+    except ImportError as e:  # stable-baselines3 missing
+        raise click.ClickException(f"{e}; install the training extra: pip install 'auv-marl[sb3]'") from e
+    with Progress(disable=quiet, transient=False) as progress:
+        task = progress.add_task(method, total=timesteps)
+        try:
+            res = run_train(
+                method,
+                timesteps,
+                seed,
+                out_dir,
+                resume=resume,
+                checkpoint_s=checkpoint_every,
+                progress=lambda n: progress.update(task, completed=n),
+            )
+        except ValueError as e:
+            raise click.UsageError(str(e)) from e
+    ev = res["evaluation"]
+    click.echo(
+        f"{method}: {res['done']} agent-steps in {res['wall_s']:.0f} s ({res['agent_steps_per_s']:.0f}/s); "
+        f"{ev['scenario']} seed {ev['seed']}, {ev['duration']:g} s: steady |z1| RMS "
+        f"{100 * ev['steady_rms_z1_norm']:.1f} cm, {100 * ev['trigger_fraction']:.1f} % of steps triggered, "
+        f"{ev['collision_steps']} collision steps; wrote {out_dir}"
+    )
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

@@ -45,6 +45,7 @@ CAUSES = (
     "error_translation",  # an error-state event, the change in (p, v) the larger part of ||e||^2
     "error_heading",  # ... the change in (psi, r) the larger part
     "unspecified",  # a rule that does not say
+    "learned",  # a learned trigger policy's decision (auv_marl.policies.rl)
 )
 """Why a rule fired (``TriggerRule.cause``), as the runner records it per trigger."""
 

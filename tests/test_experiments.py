@@ -48,7 +48,7 @@ ENV = {
     "PYTHONUNBUFFERED": "1",
 }
 CHEAP = ("pd", "backstepping")
-SUBCOMMANDS = ("list", "run", "compare", "reproduce", "render", "bench", "tune")
+SUBCOMMANDS = ("list", "run", "compare", "reproduce", "render", "bench", "tune", "train")
 
 
 def default_signals() -> None:

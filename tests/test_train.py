@@ -1,0 +1,104 @@
+"""Training the learned methods: a short PPO run through the vector env is seeded, checkpoints
+at rollout boundaries and resumes bit for bit; bad arguments fail before any training."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from auv_marl.experiments import train as tr  # noqa: E402
+
+#: a tiny PPO: 2 episodes x 5 agents, 16-step rollouts (160 agent-steps), one epoch
+TINY = {"n_episodes": 2, "n_steps": 16, "batch_size": 80, "n_epochs": 1, "net_arch": [16]}
+
+
+def _weights(path):
+    from stable_baselines3 import PPO
+
+    model = PPO.load(path / "model.zip", device="cpu")
+    return {k: v.detach().numpy().copy() for k, v in model.policy.state_dict().items()}
+
+
+class _Kill(Exception):
+    pass
+
+
+@pytest.mark.parametrize("kind", ["rl_ppo", "rl_trigger"])
+def test_resume_after_an_interruption_gives_the_uninterrupted_weights(tmp_path, kind):
+    total = 3 * 160
+    a = tr.train(kind, total, seed=3, out_dir=tmp_path / "a", checkpoint_s=0.0, hyper=TINY)
+    assert a["done"] == total
+
+    def kill_mid_second_rollout(n):
+        if n >= 160 + 50:
+            raise _Kill
+
+    with pytest.raises(_Kill):
+        tr.train(
+            kind,
+            total,
+            seed=3,
+            out_dir=tmp_path / "b",
+            checkpoint_s=0.0,
+            hyper=TINY,
+            progress=kill_mid_second_rollout,
+        )
+    b = tr.train(kind, total, seed=3, out_dir=tmp_path / "b", resume=True, checkpoint_s=0.0, hyper=TINY)
+    assert b["done"] == total
+    wa, wb = _weights(tmp_path / "a"), _weights(tmp_path / "b")
+    assert wa.keys() == wb.keys()
+    for k in wa:
+        np.testing.assert_array_equal(wa[k], wb[k], err_msg=k)
+    c = tr.train(kind, total, seed=4, out_dir=tmp_path / "c", checkpoint_s=1e9, hyper=TINY)
+    assert c["done"] == total
+    assert any(not np.array_equal(wa[k], v) for k, v in _weights(tmp_path / "c").items())  # the seed matters
+
+
+def test_bad_arguments_fail_before_training(tmp_path):
+    with pytest.raises(ValueError, match="unknown learned method"):
+        tr.train("rl_magic", 100, 0, tmp_path / "x")
+    for bad in (0, -5, 1.5, True):
+        with pytest.raises(ValueError, match="timesteps"):
+            tr.train("rl_ppo", bad, 0, tmp_path / "x")
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    with pytest.raises(ValueError, match="cannot write"):
+        tr.train("rl_ppo", 100, 0, blocker / "sub")
+
+
+def test_a_trained_policy_acts_deterministically_and_refuses_a_mismatched_env(tmp_path):
+    from auv_marl.experiments.runner import rollout
+    from auv_marl.formation import FormationEnv
+    from auv_marl.policies.rl import load_team
+    from auv_marl.scenarios import load_scenario
+
+    run = tr.train("rl_trigger", 160, seed=1, out_dir=tmp_path, hyper=TINY)
+    ev = run["evaluation"]
+    assert ev["scenario"] == "paper_wc1" and 0 < ev["trigger_fraction"] <= 1
+    assert tr.evaluate(tmp_path) == ev  # the recorded evaluation reproduces
+    sc = load_scenario("paper_wc1").replace(duration=1.0)
+    env = FormationEnv(sc)
+    t1 = rollout(env, load_team(tmp_path, sc, env.layout), 0)
+    t2 = rollout(env, load_team(tmp_path, sc, env.layout), 0)
+    np.testing.assert_array_equal(t1.eta, t2.eta)
+    np.testing.assert_array_equal(t1.trig, t2.trig)
+    moment = sc.replace(action_mode="moment")
+    with pytest.raises(ValueError, match="action_mode|version"):
+        load_team(tmp_path, moment, FormationEnv(moment).layout)
+
+
+def test_train_command_rejects_bad_arguments_before_training(tmp_path):
+    from .test_experiments import cli
+
+    blocker = tmp_path / "f"
+    blocker.write_text("")
+    for args, needle in (
+        (("-m", "rl_magic", "--timesteps", 10, "-o", tmp_path / "a"), "rl_magic"),
+        (("-m", "rl_ppo", "--timesteps", 0, "-o", tmp_path / "a"), "timesteps"),
+        (("-m", "rl_ppo", "--timesteps", 10, "-o", blocker / "x"), "cannot write"),
+    ):
+        r = cli("train", *args)
+        assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert not (tmp_path / "a" / "checkpoint.pkl").exists()
