@@ -56,3 +56,15 @@ def env(scenario="paper_wc1", render_mode=None, max_cycles=None):
     from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
     return OrderEnforcingWrapper(raw_env(scenario, render_mode, max_cycles))
+
+
+def _register() -> None:
+    import gymnasium
+
+    from .central import ENV_ID
+
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(id=ENV_ID, entry_point="auv_marl.central:CentralFormationEnv")
+
+
+_register()

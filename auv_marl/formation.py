@@ -34,6 +34,7 @@ channel delivers what arrives at k+1; errors, reward and observations are formed
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import gymnasium
@@ -135,18 +136,22 @@ class FormationEnv(ParallelEnv):
         )
         self._state_space.low[12 * n + 4 * n] = 0.0
         self._state_space.high[12 * n + 4 * n] = TIME_BOUND
+        self._obs_spaces = {a: copy.deepcopy(self._obs_space) for a in self.possible_agents}
+        self._act_spaces = {a: copy.deepcopy(self._act_space) for a in self.possible_agents}
         self._renderer = None
         self._episode_over = True
         self._started = False
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent):
+        """The agent's own space object (equal for every agent; seeding one seeds only it)."""
         self._check_agent_name(agent)
-        return self._obs_space
+        return self._obs_spaces[agent]
 
     def action_space(self, agent):
+        """The agent's own space object (equal for every agent; seeding one seeds only it)."""
         self._check_agent_name(agent)
-        return self._act_space
+        return self._act_spaces[agent]
 
     @property
     def state_space(self):
@@ -306,7 +311,14 @@ class FormationEnv(ParallelEnv):
     def trigger_counts(self) -> np.ndarray:
         return self.core.triggers[0].copy()
 
-    def render(self):
+    def render(self, mode: str | None = None):
+        """A frame in the env's ``render_mode``. ``mode``, when given, must be that mode (RLlib's
+        ``ParallelPettingZooEnv.render`` passes the env's own mode); another is an error."""
+        if mode is not None and mode != self.render_mode:
+            raise ValueError(
+                f"render({mode!r}): this env renders in its render_mode {self.render_mode!r}; "
+                f"make it with render_mode={mode!r}"
+            )
         if self.render_mode is None:
             gymnasium.logger.warn(
                 "render() called without a render_mode; pass render_mode='rgb_array' or 'human'"

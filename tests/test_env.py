@@ -155,14 +155,15 @@ def test_bad_max_cycles_and_render_mode_are_rejected(bad):
 
 # ---------------------------------------------------------------------------------------- spaces
 @pytest.mark.parametrize("name", PRESETS)
-def test_spaces_identical_cached_and_bounded(name):
+def test_spaces_equal_per_agent_cached_and_bounded(name):
     env = auv_marl.parallel_env(name)
     agents = env.possible_agents
     assert agents == [f"auv_{i}" for i in range(env.scenario.n_agents)]
     first_obs, first_act = env.observation_space(agents[0]), env.action_space(agents[0])
-    for a in agents:
-        assert env.observation_space(a) is first_obs and env.observation_space(a) is env.observation_space(a)
-        assert env.action_space(a) is first_act and env.action_space(a) is env.action_space(a)
+    for a in agents:  # equal for every agent, each agent's own object, cached
+        assert env.observation_space(a) == first_obs and env.observation_space(a) is env.observation_space(a)
+        assert env.action_space(a) == first_act and env.action_space(a) is env.action_space(a)
+        assert a == agents[0] or env.action_space(a) is not first_act
     assert first_act == gymnasium.spaces.Box(-1.0, 1.0, (5,), dtype=np.float32)
     assert first_act.dtype == np.float32 and first_act.shape == (5,)
     assert isinstance(first_obs, gymnasium.spaces.Box) and first_obs.dtype == np.float32
