@@ -58,6 +58,8 @@ def front_points(method: str, mode: str, factors=FACTORS, periods=PERIODS) -> li
     from auv_marl.policies.registry import SPECS, method_params, period_params, rule_defaults
 
     spec = SPECS[method]
+    if spec.learned:
+        return [("trained", {})]
     base = method_params(method, mode=mode)
     if spec.periodic:
         out = []

@@ -191,7 +191,7 @@ def provenance(job: Job) -> dict:
     (:data:`~auv_marl.policies.registry.POLICIES_VERSION`). A stored result with other ones is not
     current."""
     from auv_marl import ENV_SEMANTICS
-    from auv_marl.policies.registry import POLICIES_VERSION, method_params
+    from auv_marl.policies.registry import POLICIES_VERSION, method_params, trained_digest
     from auv_marl.scenarios import scenario_to_dict
 
     sc = job_scenario(job)
@@ -200,6 +200,7 @@ def provenance(job: Job) -> dict:
         "method_params_sha256": _digest(method_params(job.method, dict(job.params), sc.action_mode)),
         "env_semantics": ENV_SEMANTICS,
         "policies_version": POLICIES_VERSION,
+        **({"trained_sha256": d} if (d := trained_digest(job.method)) else {}),
     }
 
 

@@ -51,6 +51,10 @@ __all__ = [
     "POLICIES_VERSION",
     "rule_defaults",
     "period_params",
+    "TRAINED_DIR",
+    "trained_dir",
+    "trained_digest",
+    "is_available",
 ]
 
 TUNED_DIR = Path(__file__).with_name("tuned")
@@ -166,6 +170,9 @@ class MethodSpec:
     thresholds: tuple[str, ...] = ()
     """The rule's threshold parameters, scaled together by one factor in a threshold sweep (the
     report's fronts); empty for a periodic method, whose front is its period."""
+    learned: bool = False
+    """A learned method: its policy is the checkpoint in ``policies/trained/<name>/`` (written by
+    ``auv-marl train``), not parameters."""
 
     @property
     def periodic(self) -> bool:
@@ -292,6 +299,26 @@ SPECS: dict[str, MethodSpec] = {
             {**_MPC, **_NN, "mpc.heading_wn": _HEADING, "trig.every": _PERIOD},
         ),
         MethodSpec(
+            "rl_ppo",
+            "(learned) end-to-end PPO choosing the normalised command and the trigger, one policy "
+            "shared by every agent, trained on the env's reward (auv-marl train)",
+            "(learned)",
+            "#17becf",
+            "learned",
+            "learned",
+            learned=True,
+        ),
+        MethodSpec(
+            "rl_trigger",
+            "(learned) learned event triggering (Baumann et al. 2018): PPO decides when the "
+            "backstepping base controller's command is sent, trained on the env's reward",
+            "(learned)",
+            "#bcbd22",
+            "learned",
+            "learned",
+            learned=True,
+        ),
+        MethodSpec(
             "pd",
             "(reference) PD with nominal-model feedforward, triggered every step",
             "(reference)",
@@ -305,8 +332,36 @@ SPECS: dict[str, MethodSpec] = {
 """Every method, registered once; :data:`METHODS`, the tuning's spaces, the figures' colours and
 the tables' paper names are read from here."""
 
-#: name -> one-line description
-METHODS: dict[str, str] = {name: spec.description for name, spec in SPECS.items()}
+TRAINED_DIR = Path(__file__).with_name("trained")
+"""Where the shipped learned policies live, one folder per method (``auv-marl train``'s output)."""
+
+
+def trained_dir(name: str) -> Path:
+    return TRAINED_DIR / name
+
+
+def is_available(name: str) -> bool:
+    """A scripted method always; a learned one when its checkpoint is there."""
+    spec = SPECS[name]
+    return not spec.learned or (trained_dir(name) / "model.zip").is_file()
+
+
+def trained_digest(name: str) -> str | None:
+    """SHA-256 of a learned method's checkpoint (model and normaliser): part of a stored result's
+    provenance, so that a retrained policy's results are recomputed."""
+    import hashlib
+
+    if not SPECS[name].learned:
+        return None
+    h = hashlib.sha256()
+    for f in ("model.zip", "normaliser.pkl"):
+        p = trained_dir(name) / f
+        h.update(p.read_bytes() if p.is_file() else b"missing")
+    return h.hexdigest()
+
+
+#: name -> one-line description, of the methods available here (learned ones with a checkpoint)
+METHODS: dict[str, str] = {name: spec.description for name, spec in SPECS.items() if is_available(name)}
 
 
 def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, Any] | None = None) -> Team:
@@ -323,6 +378,13 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
     spec = SPECS.get(name)
     if spec is None:
         raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
+    if spec.learned:
+        if params:
+            raise ValueError(f"{name}: a learned method takes no parameters, got {sorted(params)}")
+        _check_available(name)
+        from .rl import load_team
+
+        return load_team(trained_dir(name), scenario, layout)
     P = {**spec.defaults, **dict(params or {})}
     every = P.pop("trig.every", None)
     if every is not None and (isinstance(every, bool) or int(every) != every or every < 1):
@@ -419,9 +481,20 @@ def method_params(name: str, overrides: dict[str, Any] | None = None, mode: str 
     """The parameters method ``name`` runs with in action ``mode``: its stored tuned ones, then
     ``overrides`` (flat keys as in the tuned files, e.g. ``{"etm.delta": 0.02}``). What a stored
     result records."""
-    if name not in METHODS:
+    if name not in SPECS:
         raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
+    if SPECS[name].learned:
+        _check_available(name)
+        return dict(overrides or {})
     return {**load_tuned(name, mode), **dict(overrides or {})}
+
+
+def _check_available(name: str) -> None:
+    if not is_available(name):
+        raise ValueError(
+            f"{name}: no trained policy in {trained_dir(name)}; train one with "
+            f"`auv-marl train -m {name} --timesteps N -o {trained_dir(name)}`"
+        )
 
 
 def make_team(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, Any] | None = None) -> Team:

@@ -1120,9 +1120,10 @@ def test_any_method_sampled_periodically_and_the_mpc_blocks_its_first_move_over_
 
 def test_every_method_is_declared_once_and_everything_reads_the_registry():
     from auv_marl.experiments import figures, tables, tune
+    from auv_marl.policies import registry
     from auv_marl.policies.registry import SPECS
 
-    assert list(METHODS) == list(SPECS)
+    assert list(METHODS) == [n for n, s in SPECS.items() if registry.is_available(n)]  # learned: when trained
     assert tune.SPACES == {n: s.space for n, s in SPECS.items() if s.space}
     assert figures.METHOD_COLOURS == {n: s.colour for n, s in SPECS.items()}
     assert tables.PAPER_METHODS == {n: s.label for n, s in SPECS.items() if s.paper}

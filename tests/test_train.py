@@ -102,3 +102,26 @@ def test_train_command_rejects_bad_arguments_before_training(tmp_path):
         r = cli("train", *args)
         assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert not (tmp_path / "a" / "checkpoint.pkl").exists()
+
+
+def test_a_learned_method_runs_from_the_registry_once_trained(tmp_path, monkeypatch):
+    from auv_marl.experiments.runner import run_episode
+    from auv_marl.experiments.sweep import Job, provenance
+    from auv_marl.policies import registry
+    from auv_marl.scenarios import load_scenario
+
+    monkeypatch.setattr(registry, "TRAINED_DIR", tmp_path)
+    sc = load_scenario("paper_wc1").replace(duration=0.5)
+    with pytest.raises(ValueError, match="no trained policy.*auv-marl train -m rl_trigger"):
+        run_episode(sc, "rl_trigger", 0)
+    tr.train("rl_trigger", 160, seed=2, out_dir=tmp_path / "rl_trigger", hyper=TINY)
+    assert registry.is_available("rl_trigger") and not registry.is_available("rl_ppo")
+    traj, rec = run_episode(sc, "rl_trigger", 0)
+    assert rec["steps"] == 25 and traj.trig[0].all()  # the first step triggers, as every rule's
+    causes = rec["metrics"]["trigger_causes"]
+    assert set(causes) <= {"learned"} and sum(causes.values()) == int(traj.trig.sum())
+    with pytest.raises(ValueError, match="takes no parameters"):
+        run_episode(sc, "rl_trigger", 0, params={"etm.eps": 0.1})
+    p1 = provenance(Job("paper_wc1", "rl_trigger", 0))
+    tr.train("rl_trigger", 160, seed=3, out_dir=tmp_path / "rl_trigger", hyper=TINY)  # retrained
+    assert provenance(Job("paper_wc1", "rl_trigger", 0))["trained_sha256"] != p1["trained_sha256"]
