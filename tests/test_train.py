@@ -125,3 +125,11 @@ def test_a_learned_method_runs_from_the_registry_once_trained(tmp_path, monkeypa
     p1 = provenance(Job("paper_wc1", "rl_trigger", 0))
     tr.train("rl_trigger", 160, seed=3, out_dir=tmp_path / "rl_trigger", hyper=TINY)  # retrained
     assert provenance(Job("paper_wc1", "rl_trigger", 0))["trained_sha256"] != p1["trained_sha256"]
+
+
+def test_training_writes_csv_and_tensorboard_logs(tmp_path):
+    tr.train("rl_ppo", 160, seed=0, out_dir=tmp_path, hyper=TINY)
+    logs = tmp_path / "logs"
+    assert (logs / "progress.csv").is_file() and (logs / "progress.csv").read_text().strip()
+    pytest.importorskip("tensorboard")
+    assert list(logs.glob("events.out.tfevents.*"))
