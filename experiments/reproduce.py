@@ -576,6 +576,12 @@ def _log_span(run_dir: Path, jobs) -> dict:
     return {"log_span_s": (max(times) - min(times)) if times else 0.0, "episode_seconds": walls}
 
 
+def _finite_mean(values) -> float:
+    """Mean over the agents that have a value (a stored nan is null: an agent without intervals)."""
+    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    return float(np.mean(v)) if v else math.nan
+
+
 def _share(rec, causes) -> float:
     c = rec["metrics"].get("trigger_causes", {})
     total = sum(c.values())
@@ -605,8 +611,10 @@ def _acceptance(prim, moment, noise_free, methods) -> list[str]:
         w2 = by(prim, "paper_wc2", m)
         if not w2:
             continue
-        one = tables.mean_ci([float(np.mean(r["metrics"]["inter_event_one_sample_share"])) for r in w2])
-        least = min(min(r["metrics"]["inter_event_min"]) for r in w2)
+        one = tables.mean_ci([_finite_mean(r["metrics"]["inter_event_one_sample_share"]) for r in w2])
+        least = min(
+            (x for r in w2 for x in r["metrics"]["inter_event_min"] if x is not None), default=math.nan
+        )
         noisy = np.mean([_rate_without_heartbeats(r) for r in w2])
         quiet = [_rate_without_heartbeats(r) for r in by(noise_free, "paper_wc2", m)]
         ratio = noisy / np.mean(quiet) if quiet and np.mean(quiet) > 0 else math.nan
