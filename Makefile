@@ -10,7 +10,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 export NUMBA_NUM_THREADS ?= 1
 
-.PHONY: run reproduce test lint format bench tune stress clean
+.PHONY: run reproduce test lint format bench tune train stress clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -48,3 +48,11 @@ bench: $(BIN)/.installed
 
 clean:
 	rm -rf $(VENV) $(OUT)
+
+# the learned methods: two resumable jobs in parallel (rerun to continue after an interruption),
+# each shipped to policies/trained/ when done; fails if either fails
+RL_STEPS ?= 3000000
+train: $(BIN)/.installed
+	$(BIN)/auv-marl train -m rl_ppo --timesteps $(RL_STEPS) --seed 0 -o $(OUT)/train/rl_ppo --resume --ship -q & p1=$$!; \
+	$(BIN)/auv-marl train -m rl_trigger --timesteps $(RL_STEPS) --seed 0 -o $(OUT)/train/rl_trigger --resume --ship -q & p2=$$!; \
+	wait $$p1 && wait $$p2

@@ -520,8 +520,11 @@ def tune(methods, budget, seed, mode, jobs, study_dir, quiet):
     type=click.FloatRange(min=0),
     help="Seconds between checkpoints (taken at rollout boundaries).",
 )
+@click.option(
+    "--ship", is_flag=True, help="At the end, copy the policy to policies/trained/METHOD/ (the registry's)."
+)
 @click.option("-q", "--quiet", is_flag=True)
-def train(method, timesteps, seed, out, resume, checkpoint_every, quiet):
+def train(method, timesteps, seed, out, resume, checkpoint_every, ship, quiet):
     """Train a learned method with PPO on the `train` distribution (the env's reward, trigger cost
     included); checkpoints, CSV logs and a final evaluation with the scripted methods' metrics."""
     from rich.progress import Progress
@@ -546,6 +549,10 @@ def train(method, timesteps, seed, out, resume, checkpoint_every, quiet):
         except ValueError as e:
             raise click.UsageError(str(e)) from e
     ev = res["evaluation"]
+    if ship:
+        from auv_marl.experiments.train import ship as ship_run
+
+        click.echo(f"shipped to {ship_run(out_dir)}")
     click.echo(
         f"{method}: {res['done']} agent-steps in {res['wall_s']:.0f} s ({res['agent_steps_per_s']:.0f}/s); "
         f"{ev['scenario']} seed {ev['seed']}, {ev['duration']:g} s: steady |z1| RMS "

@@ -32,6 +32,8 @@ __all__ = [
     "make_model",
     "train",
     "evaluate",
+    "ship",
+    "SHIPPED",
     "save_checkpoint",
     "load_checkpoint",
     "HYPER",
@@ -301,6 +303,31 @@ def train(
     summary["evaluation"] = evaluate(out)
     (out / "run.json").write_text(json.dumps(summary, indent=1, default=str))
     return summary
+
+
+SHIPPED = ("model.zip", "normaliser.pkl", "run.json", "logs/progress.csv")
+"""What a shipped policy consists of (a few hundred kB; the checkpoint with the whole env stays in
+the training directory)."""
+
+
+def ship(out_dir) -> Path:
+    """Copy a finished training run's policy into ``policies/trained/<method>/``, where the
+    registry finds it; returns that folder."""
+    import shutil
+
+    from auv_marl.policies.registry import trained_dir
+
+    src = Path(out_dir)
+    run = json.loads((src / "run.json").read_text())
+    if int(run.get("done", 0)) < int(run["timesteps"]) or "evaluation" not in run:
+        raise ValueError(
+            f"{src}: the run is not finished ({run.get('done')} of {run['timesteps']} agent-steps)"
+        )
+    dst = trained_dir(run["kind"])
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in SHIPPED:
+        shutil.copyfile(src / name, dst / Path(name).name)
+    return dst
 
 
 EVALUATION = {"scenario": "paper_wc1", "seed": 0, "duration": 20.0}

@@ -133,3 +133,22 @@ def test_training_writes_csv_and_tensorboard_logs(tmp_path):
     assert (logs / "progress.csv").is_file() and (logs / "progress.csv").read_text().strip()
     pytest.importorskip("tensorboard")
     assert list(logs.glob("events.out.tfevents.*"))
+
+
+def test_ship_copies_a_finished_run_where_the_registry_finds_it(tmp_path, monkeypatch):
+    from auv_marl.policies import registry
+
+    monkeypatch.setattr(registry, "TRAINED_DIR", tmp_path / "trained")
+    run = tmp_path / "run"
+    tr.train("rl_ppo", 160, seed=0, out_dir=run, hyper=TINY)
+    assert not registry.is_available("rl_ppo")
+    dst = tr.ship(run)
+    assert dst == tmp_path / "trained" / "rl_ppo" and registry.is_available("rl_ppo")
+    assert sorted(p.name for p in dst.iterdir()) == sorted(p.split("/")[-1] for p in tr.SHIPPED)
+    assert sum(p.stat().st_size for p in dst.iterdir()) < 5e6  # a few MB at most
+    assert tr.evaluate(dst) == tr.evaluate(run)
+    unfinished = tmp_path / "half"
+    unfinished.mkdir()
+    (unfinished / "run.json").write_text('{"kind": "rl_ppo", "timesteps": 1000, "done": 160}')
+    with pytest.raises(ValueError, match="not finished"):
+        tr.ship(unfinished)
