@@ -311,8 +311,6 @@ def compare(scenarios, methods, seeds, jobs, out, duration, params, randomise, m
 @click.option("-q", "--quiet", is_flag=True)
 def reproduce(out, quick, seeds, jobs, as_json, quiet):
     """The paper's whole evaluation: every method on the four scenarios, figures, tables, report."""
-    import dataclasses
-
     from rich.progress import Progress
 
     from auv_marl.experiments.reproduce import FULL, QUICK, all_jobs, plan
@@ -320,15 +318,7 @@ def reproduce(out, quick, seeds, jobs, as_json, quiet):
     from auv_marl.policies.registry import METHODS
 
     out_dir = _out_dir(out)
-    p = QUICK if quick else FULL
-    if seeds is not None:
-        p = dataclasses.replace(
-            p,
-            seeds=seeds,
-            moment_seeds=min(seeds, p.moment_seeds),
-            robustness_seeds=min(seeds, p.robustness_seeds),
-            randomised_seeds=min(seeds, p.randomised_seeds),
-        )
+    p = (QUICK if quick else FULL).with_seeds(seeds)
     n = len(all_jobs(plan(list(METHODS), p)))
     with Progress(disable=quiet or as_json, transient=False) as progress:
         task = progress.add_task("episodes", total=n)

@@ -21,6 +21,7 @@
 from __future__ import annotations
 
 import base64
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -65,6 +66,18 @@ class Plan:
     robustness: tuple[tuple[float, float], ...] = ROBUSTNESS
     randomised: bool = True
     randomised_seeds: int = 10
+
+    def with_seeds(self, seeds: int | None) -> Plan:
+        """The plan with ``seeds`` paired seeds (``--seeds``); the smaller parts never get more."""
+        if seeds is None:
+            return self
+        return dataclasses.replace(
+            self,
+            seeds=seeds,
+            moment_seeds=min(seeds, self.moment_seeds),
+            robustness_seeds=min(seeds, self.robustness_seeds),
+            randomised_seeds=min(seeds, self.randomised_seeds),
+        )
 
 
 #: the moment-mode panel at 3 seeds and the randomised layout at 5: the 2-hour budget on 2 cores
@@ -312,8 +325,6 @@ def reproduce(
     plan_: Plan | None = None,
 ) -> dict:
     """Run (or resume) the plan's sweep and write the report; returns its summary and claims."""
-    import dataclasses
-
     from auv_marl.policies.registry import METHODS
 
     out = Path(out_dir)
@@ -321,15 +332,7 @@ def reproduce(
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     methods = list(methods or METHODS)
-    p = plan_ or (QUICK if quick else FULL)
-    if seeds is not None:
-        p = dataclasses.replace(
-            p,
-            seeds=seeds,
-            moment_seeds=min(seeds, p.moment_seeds),
-            robustness_seeds=min(seeds, p.robustness_seeds),
-            randomised_seeds=min(seeds, p.randomised_seeds),
-        )
+    p = (plan_ or (QUICK if quick else FULL)).with_seeds(seeds)
     parts = plan(methods, p)
     jobs = all_jobs(parts)
     t0 = time.perf_counter()
