@@ -84,6 +84,9 @@ class ScenarioDistribution:
     """Packet loss probability."""
     delay_steps: tuple[int, int] = (0, 10)
     """Extra delivery delay, control steps (uniform integer, inclusive)."""
+    trigger_price: float | None = None
+    """The reward's price per trigger in every draw (None: the base preset's ``reward.trigger``);
+    what a learned trigger rule trained at another price changes."""
 
     def __post_init__(self):
         for f in ("force_scale", "current_speed", "current_std", "mismatch", "noise_scale", "loss_prob"):
@@ -96,15 +99,27 @@ class ScenarioDistribution:
                 raise ScenarioError(
                     f"distribution.{f}: need integers 0 <= low <= high, got {getattr(self, f)!r}"
                 )
+        if self.trigger_price is not None and not (
+            math.isfinite(self.trigger_price) and self.trigger_price >= 0
+        ):
+            raise ScenarioError(
+                f"distribution.trigger_price: must be a finite number >= 0, got {self.trigger_price!r}"
+            )
         for f in ("position_jitter", "offset_jitter", "heading_range"):
             v = getattr(self, f)
             if not (math.isfinite(v) and v >= 0):
                 raise ScenarioError(f"distribution.{f}: must be a finite number >= 0, got {v!r}")
 
     # ------------------------------------------------------------------ structure
+    def _base(self) -> Scenario:
+        base = load_scenario(self.base)
+        if self.trigger_price is None:
+            return base
+        return base.replace(reward=dataclasses.replace(base.reward, trigger=float(self.trigger_price)))
+
     def template(self) -> Scenario:
         """The base scenario with the channel at its largest delay: what a batch is built for."""
-        base = load_scenario(self.base)
+        base = self._base()
         return base.replace(
             name=self.name,
             description=self.description,
@@ -118,7 +133,7 @@ class ScenarioDistribution:
     # ------------------------------------------------------------------ draws
     def sample(self, rng: np.random.Generator) -> Scenario:
         """One scenario drawn with ``rng`` (deterministic for a generator state)."""
-        base = load_scenario(self.base)
+        base = self._base()
         u = rng.uniform
         n = base.n_agents
         starts = np.asarray(base.initial.positions, float)

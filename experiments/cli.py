@@ -513,8 +513,15 @@ def tune(methods, budget, seed, mode, jobs, study_dir, quiet):
 @click.option(
     "--ship", is_flag=True, help="At the end, copy the policy to policies/trained/METHOD/ (the registry's)."
 )
+@click.option(
+    "--trigger-price",
+    type=click.FloatRange(min=0),
+    default=None,
+    help="Train at this reward price per trigger instead of the scenario's (a point of the learned "
+    "rule's own front; shipped to policies/trained/METHOD@triggerP/).",
+)
 @click.option("-q", "--quiet", is_flag=True)
-def train(method, timesteps, seed, out, resume, checkpoint_every, ship, quiet):
+def train(method, timesteps, seed, out, resume, checkpoint_every, ship, trigger_price, quiet):
     """Train a learned method with PPO on the `train` distribution (the env's reward, trigger cost
     included); checkpoints, CSV logs and a final evaluation with the scripted methods' metrics."""
     from rich.progress import Progress
@@ -535,6 +542,7 @@ def train(method, timesteps, seed, out, resume, checkpoint_every, ship, quiet):
                 resume=resume,
                 checkpoint_s=checkpoint_every,
                 progress=lambda n: progress.update(task, completed=n),
+                trigger_price=trigger_price,
             )
         except ValueError as e:
             raise click.UsageError(str(e)) from e

@@ -55,11 +55,18 @@ ALPHA = 0.05
 def front_points(method: str, mode: str, factors=FACTORS, periods=PERIODS) -> list[tuple[str, dict]]:
     """``(label, parameter overrides)`` for each point of the method's front in action ``mode``;
     the tuned point's overrides are empty (so it is the same job as the tables')."""
-    from auv_marl.policies.registry import SPECS, method_params, period_params, rule_defaults
+    from auv_marl.policies.registry import (
+        PRICE_KEY,
+        SPECS,
+        method_params,
+        period_params,
+        rule_defaults,
+        trained_prices,
+    )
 
     spec = SPECS[method]
-    if spec.learned:
-        return [("trained", {})]
+    if spec.learned:  # the headline policy, and one point per other trigger price it was trained at
+        return [("trained", {})] + [(f"price {p:g}", {PRICE_KEY: p}) for p in trained_prices(method)]
     base = method_params(method, mode=mode)
     if spec.periodic:
         out = []

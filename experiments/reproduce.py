@@ -32,7 +32,7 @@ import numpy as np
 from auv_marl import metrics
 from auv_marl.scenarios import load_scenario
 
-from . import figures, fronts, stats, tables
+from . import figures, fronts, learned, stats, tables
 from .runner import load_run
 from .sweep import Job, sweep
 
@@ -155,6 +155,10 @@ def all_jobs(parts: dict) -> list[Job]:
         jobs += js
     jobs += parts["randomised"]
     return list(dict.fromkeys(jobs))
+
+
+def _strip_rows(t: dict | None) -> dict | None:
+    return None if t is None else {k: v for k, v in t.items() if k != "rows"}
 
 
 def _values(rec) -> dict:
@@ -353,7 +357,7 @@ def reproduce(
             continue
         tuned_jobs.setdefault((s, mode), {})[m] = js
     figs: dict = {}
-    matched_md, front_claims, front_ranges = [], [], {}
+    matched_md, front_claims, front_ranges, front_cv = [], [], {}, {}
     baselines = [m for m in PAPER_ORDER if m != "etm_mpc" and m in methods]
     for (s, mode), fv in front_vals.items():
         dt = load_scenario(s).dt
@@ -369,6 +373,7 @@ def reproduce(
             )
         )
         cv = fronts.curves(fv)
+        front_cv[(s, mode)] = cv
         front_ranges[(s, mode)] = {
             m: (
                 min(float(np.mean([v["rate"] for v in seeds])) for seeds in pts if seeds),
@@ -456,6 +461,22 @@ def reproduce(
         )
     )
 
+    # ------------------------------------------------------------------ the learned methods
+    from auv_marl.policies.registry import SPECS
+
+    learned_names = [m for m in methods if SPECS[m].learned]
+    trained = learned.training_records(learned_names)
+    if trained:
+        figs["learning_curves"] = fig_dir / "learning_curves.png"
+        figures.plt.close(
+            learned.fig_learning(trained, figs["learning_curves"], title="training on the train distribution")
+        )
+    trig = {s: learned.rl_trigger_target(front_cv.get((s, primary), {})) for s in FRONT_SCENARIOS}
+    ppo = learned.rl_ppo_target(
+        {m: vals(js) for m, js in tuned_jobs.get(("paper_wc1", primary), {}).items()}, path_recs
+    )
+    learned_md = learned.section(trained, trig, ppo, figs.get("learning_curves"), out)
+
     t2 = {s: tables.table2(prim, s, methods) for s in FRONT_SCENARIOS}
     t3 = {s: tables.table3(prim, s, methods) for s in FRONT_SCENARIOS}
     cl = _front_claim_rows(front_claims) + claims(records, methods)
@@ -484,13 +505,17 @@ def reproduce(
         "noise_free": [R[j] for j in parts["noise_free"] if j in R],
         "grid": grid,
         "conditions": labels,
+        "learned": learned_md if learned_names else [],
     }
     md = _report_md(summary, methods, t2, t3, cl, figs, out, records, extra)
     (out / "REPORT.md").write_text(md)
     (out / "report.html").write_text(_html(md, out))
     from .runner import dumps
 
-    (out / "summary.json").write_text(dumps({"summary": summary, "claims": cl}, indent=1))
+    targets = {"rl_trigger": {s: _strip_rows(t) for s, t in trig.items()}, "rl_ppo": ppo}
+    (out / "summary.json").write_text(
+        dumps({"summary": summary, "claims": cl, "learned_targets": targets}, indent=1)
+    )
     return {
         "summary": summary,
         "claims": cl,
@@ -770,6 +795,7 @@ def _report_md(summary, methods, t2, t3, cl, figs, out, records, extra) -> str:
         )
         L.append("")
     L += extra["matched"]
+    L += extra.get("learned", [])
     L += ["## Errors at the tuned points, transient and steady state apart", ""]
     L += [
         "The paper's MSE over the whole run measures the start-up transient, and it averages m² with "

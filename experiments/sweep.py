@@ -200,7 +200,7 @@ def provenance(job: Job) -> dict:
         "method_params_sha256": _digest(method_params(job.method, dict(job.params), sc.action_mode)),
         "env_semantics": ENV_SEMANTICS,
         "policies_version": POLICIES_VERSION,
-        **({"trained_sha256": d} if (d := trained_digest(job.method)) else {}),
+        **({"trained_sha256": d} if (d := trained_digest(job.method, dict(job.params))) else {}),
     }
 
 

@@ -118,13 +118,26 @@ class LearnedVecEnv(VecEnvWrapper):
         return np.stack(out), rews, dones, infos
 
 
-def make_env(kind: str, seed: int, n_episodes: int = HYPER["n_episodes"], distribution: str = "train"):
-    """The normalised, wrapped vector env of ``kind`` on draws of ``distribution``."""
+def make_env(
+    kind: str,
+    seed: int,
+    n_episodes: int = HYPER["n_episodes"],
+    distribution: str = "train",
+    trigger_price: float | None = None,
+):
+    """The normalised, wrapped vector env of ``kind`` on draws of ``distribution`` (its reward's
+    trigger price replaced by ``trigger_price`` when given)."""
+    import dataclasses
+
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from auv_marl.distributions import load_distribution
     from auv_marl.vector import FormationVecEnv
 
-    base = FormationVecEnv(distribution=distribution, n_episodes=n_episodes, seed=seed)
+    dist = load_distribution(distribution)
+    if trigger_price is not None:
+        dist = dataclasses.replace(dist, trigger_price=float(trigger_price))
+    base = FormationVecEnv(distribution=dist, n_episodes=n_episodes, seed=seed)
     return VecNormalize(LearnedVecEnv(base, kind), norm_obs=True, norm_reward=True, gamma=HYPER["gamma"])
 
 
@@ -243,9 +256,11 @@ def train(
     checkpoint_s: float = 180.0,
     progress=None,
     hyper: dict | None = None,
+    trigger_price: float | None = None,
 ) -> dict:
-    """Train (or resume) ``kind`` for ``timesteps`` agent-steps in all; returns the run's summary
-    (also written to ``DIR/run.json``); the model and its normaliser go to ``DIR/model.zip`` and
+    """Train (or resume) ``kind`` for ``timesteps`` agent-steps in all, at the ``train``
+    distribution's trigger price or at ``trigger_price``; returns the run's summary (also written
+    to ``DIR/run.json``); the model and its normaliser go to ``DIR/model.zip`` and
     ``DIR/normaliser.pkl``."""
     from auv_marl.policies.rl import RL_METHODS
 
@@ -253,6 +268,10 @@ def train(
         raise ValueError(f"unknown learned method {kind!r}; valid: {', '.join(RL_METHODS)}")
     if isinstance(timesteps, bool) or int(timesteps) != timesteps or timesteps < 1:
         raise ValueError(f"timesteps: a positive integer, got {timesteps!r}")
+    if trigger_price is not None:
+        trigger_price = float(trigger_price)
+        if not (np.isfinite(trigger_price) and trigger_price >= 0):
+            raise ValueError(f"trigger_price: a finite number >= 0, got {trigger_price!r}")
     out = Path(out_dir)
     try:  # an unwritable directory fails here, before any training
         out.mkdir(parents=True, exist_ok=True)
@@ -267,15 +286,24 @@ def train(
     t0 = time.perf_counter()
     if resume and ckpt.exists():
         model, meta = load_checkpoint(ckpt, out / "logs")
-        if (meta["kind"], meta["seed"], meta["timesteps"]) != (kind, seed, int(timesteps)):
+        got = (meta["kind"], meta["seed"], meta["timesteps"], meta.get("trigger_price"))
+        if got != (kind, seed, int(timesteps), trigger_price):
             raise ValueError(
                 f"--resume: the checkpoint in {out} is of {meta['kind']}, seed {meta['seed']}, "
-                f"{meta['timesteps']} timesteps; this command asks for {kind}, seed {seed}, {timesteps}"
+                f"{meta['timesteps']} timesteps, trigger price {meta.get('trigger_price')}; this command "
+                f"asks for {kind}, seed {seed}, {timesteps}, trigger price {trigger_price}"
             )
     else:
-        env = make_env(kind, seed, h["n_episodes"])
+        env = make_env(kind, seed, h["n_episodes"], trigger_price=trigger_price)
         model = make_model(env, seed, out / "logs", h)
-        meta = {"kind": kind, "seed": seed, "timesteps": int(timesteps), "hyper": h, "wall_s": 0.0}
+        meta = {
+            "kind": kind,
+            "seed": seed,
+            "timesteps": int(timesteps),
+            "trigger_price": trigger_price,
+            "hyper": h,
+            "wall_s": 0.0,
+        }
     done_before = int(model.num_timesteps)
     wall_before = float(meta.get("wall_s", 0.0))
 
@@ -293,11 +321,13 @@ def train(
     from auv_marl.policies.rl import signature
 
     venv = model.get_env().venv.venv  # the FormationVecEnv under the features and the normaliser
+    flag = "" if trigger_price is None else f" --trigger-price {trigger_price:g}"
     summary = {
         **meta_of(model),
         "agent_steps_per_s": (model.num_timesteps - done_before) / max(time.perf_counter() - t0, 1e-9),
         "signature": signature(venv.layout, kind),
-        "command": f"auv-marl train -m {kind} --timesteps {int(timesteps)} --seed {seed} -o {out}",
+        "trained_price": float(venv.core.scenarios[0].reward.trigger),
+        "command": f"auv-marl train -m {kind}{flag} --timesteps {int(timesteps)} --seed {seed} -o {out}",
     }
     (out / "run.json").write_text(json.dumps(summary, indent=1, default=str))
     summary["evaluation"] = evaluate(out)
@@ -311,8 +341,9 @@ the training directory)."""
 
 
 def ship(out_dir) -> Path:
-    """Copy a finished training run's policy into ``policies/trained/<method>/``, where the
-    registry finds it; returns that folder."""
+    """Copy a finished training run's policy into ``policies/trained/<method>/`` (or, trained at
+    another trigger price P, ``<method>@triggerP/``), where the registry finds it; returns that
+    folder."""
     import shutil
 
     from auv_marl.policies.registry import trained_dir
@@ -323,7 +354,7 @@ def ship(out_dir) -> Path:
         raise ValueError(
             f"{src}: the run is not finished ({run.get('done')} of {run['timesteps']} agent-steps)"
         )
-    dst = trained_dir(run["kind"])
+    dst = trained_dir(run["kind"], run.get("trigger_price"))
     dst.mkdir(parents=True, exist_ok=True)
     for name in SHIPPED:
         shutil.copyfile(src / name, dst / Path(name).name)

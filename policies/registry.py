@@ -53,6 +53,8 @@ __all__ = [
     "period_params",
     "TRAINED_DIR",
     "trained_dir",
+    "trained_prices",
+    "PRICE_KEY",
     "trained_digest",
     "is_available",
 ]
@@ -336,17 +338,41 @@ TRAINED_DIR = Path(__file__).with_name("trained")
 """Where the shipped learned policies live, one folder per method (``auv-marl train``'s output)."""
 
 
-def trained_dir(name: str) -> Path:
-    return TRAINED_DIR / name
+PRICE_KEY = "trained.trigger_price"
+"""A learned method's one parameter: the trigger price its policy was trained at (absent: the
+scenario's own price, the headline policy). Each price is its own shipped policy."""
 
 
-def is_available(name: str) -> bool:
-    """A scripted method always; a learned one when its checkpoint is there."""
+def trained_dir(name: str, price: float | None = None) -> Path:
+    """The folder of ``name``'s shipped policy, trained at the scenario's trigger price or at
+    ``price``."""
+    return TRAINED_DIR / (name if price is None else f"{name}@trigger{float(price):g}")
+
+
+def trained_prices(name: str) -> list[float]:
+    """The other trigger prices ``name`` has a shipped policy for, ascending."""
+    out = []
+    for d in TRAINED_DIR.glob(f"{name}@trigger*"):
+        if (d / "model.zip").is_file():
+            out.append(float(d.name.split("@trigger", 1)[1]))
+    return sorted(out)
+
+
+def _price(name: str, params: dict | None) -> float | None:
+    params = dict(params or {})
+    price = params.pop(PRICE_KEY, None)
+    if params:
+        raise ValueError(f"{name}: a learned method takes only {PRICE_KEY!r}, got {sorted(params)}")
+    return None if price is None else float(price)
+
+
+def is_available(name: str, params: dict | None = None) -> bool:
+    """A scripted method always; a learned one when its checkpoint (at that price) is there."""
     spec = SPECS[name]
-    return not spec.learned or (trained_dir(name) / "model.zip").is_file()
+    return not spec.learned or (trained_dir(name, _price(name, params)) / "model.zip").is_file()
 
 
-def trained_digest(name: str) -> str | None:
+def trained_digest(name: str, params: dict | None = None) -> str | None:
     """SHA-256 of a learned method's checkpoint (model and normaliser): part of a stored result's
     provenance, so that a retrained policy's results are recomputed."""
     import hashlib
@@ -355,7 +381,7 @@ def trained_digest(name: str) -> str | None:
         return None
     h = hashlib.sha256()
     for f in ("model.zip", "normaliser.pkl"):
-        p = trained_dir(name) / f
+        p = trained_dir(name, _price(name, params)) / f
         h.update(p.read_bytes() if p.is_file() else b"missing")
     return h.hexdigest()
 
@@ -379,12 +405,11 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
     if spec is None:
         raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
     if spec.learned:
-        if params:
-            raise ValueError(f"{name}: a learned method takes no parameters, got {sorted(params)}")
-        _check_available(name)
+        price = _price(name, params)
+        _check_available(name, params)
         from .rl import load_team
 
-        return load_team(trained_dir(name), scenario, layout)
+        return load_team(trained_dir(name, price), scenario, layout)
     P = {**spec.defaults, **dict(params or {})}
     every = P.pop("trig.every", None)
     if every is not None and (isinstance(every, bool) or int(every) != every or every < 1):
@@ -484,16 +509,18 @@ def method_params(name: str, overrides: dict[str, Any] | None = None, mode: str 
     if name not in SPECS:
         raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
     if SPECS[name].learned:
-        _check_available(name)
+        _check_available(name, overrides)
         return dict(overrides or {})
     return {**load_tuned(name, mode), **dict(overrides or {})}
 
 
-def _check_available(name: str) -> None:
-    if not is_available(name):
+def _check_available(name: str, params: dict | None = None) -> None:
+    if not is_available(name, params):
+        price = _price(name, params)
+        flag = "" if price is None else f" --trigger-price {price:g}"
         raise ValueError(
-            f"{name}: no trained policy in {trained_dir(name)}; train one with "
-            f"`auv-marl train -m {name} --timesteps N -o {trained_dir(name)}`"
+            f"{name}: no trained policy in {trained_dir(name, price)}; train one with "
+            f"`auv-marl train -m {name}{flag} --timesteps N -o DIR --ship`"
         )
 
 

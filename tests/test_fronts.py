@@ -188,3 +188,43 @@ def test_reproduce_plan_runs_resumes_and_reports(tmp_path):
     again = reproduce.reproduce(tmp_path, methods=methods, plan_=p, workers=1, log=lambda *a: None)
     assert again["summary"]["episodes_run_now"] == 0
     assert again["claims"] == res["claims"]
+
+
+def _curve(rates, errs):
+    return (np.asarray(rates, float), np.asarray(errs, float), np.zeros(len(rates)))
+
+
+def test_learned_targets_read_the_hand_rules_fronts_at_the_learned_error():
+    from auv_marl.experiments import learned
+
+    # per seed: periodic backstepping from every step (1.0, 10 cm) to P64; the ETM's front; the
+    # learned rule at 10.5 cm with 4 % of steps
+    cv = {
+        "backstepping_periodic": {s: _curve([1 / 64, 1 / 8, 1.0], [0.4, 0.2, 0.10]) for s in (0, 1)},
+        "backstepping": {s: _curve([0.05, 0.1, 0.2], [0.3, 0.2, 0.10]) for s in (0, 1)},
+        "rl_trigger": {0: _curve([0.04], [0.105]), 1: _curve([0.04], [0.105])},
+    }
+    t = learned.rl_trigger_target(cv)
+    assert t["seeds"] == 2 and t["error_ok"]  # 10.5 cm against 10 cm: within 10 %
+    for row in t["rows"]:
+        assert row["base_error"] == 0.10
+        # the ETM reaches 10.5 cm between 10 % and 20 % (log-rate interpolation); periodic later
+        assert 0.1 < row["hand"]["backstepping"] < 0.2 < row["hand"]["backstepping_periodic"] <= 1.0
+        assert row["best"] == row["hand"]["backstepping"]
+    assert t["triggers_ok"]  # 4 % is under half of the ETM's ~19 %
+    cv["rl_trigger"] = {0: _curve([0.04], [0.05]), 1: _curve([0.15], [0.12])}  # more accurate than any
+    t = learned.rl_trigger_target(cv)
+    assert t["never"] == 1 and not t["triggers_ok"]  # seed 1: 15 % against the ETM's ~14 %
+    assert learned.rl_trigger_target({"backstepping": cv["backstepping"]}) is None  # not trained
+
+    def pts(errs):
+        return [{"seed": s, "steady": e} for s, e in enumerate(errs)]
+
+    rec = {"method": "rl_ppo", "scenario": "obstacles", "metrics": {"collision_steps": [0, 0, 3, 0, 0]}}
+    p = learned.rl_ppo_target({"rl_ppo": pts([0.3, 0.3]), "etm_mpc": pts([0.2, 0.25])}, [rec])
+    assert p["ratio"][0] == pytest.approx((1.5 + 1.2) / 2) and p["error_ok"]  # 1.35 <= 1.5
+    assert p["collided_episodes"] == 1 and not p["collision_ok"]
+    p = learned.rl_ppo_target({"rl_ppo": pts([0.4, 0.4]), "etm_mpc": pts([0.2, 0.25])}, [])
+    assert not p["error_ok"] and not p["collision_ok"]  # 1.8x; and no obstacle run is no evidence
+    lines = learned.section([], {}, None, None, None)
+    assert any("make train" in x for x in lines)

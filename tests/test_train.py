@@ -120,7 +120,7 @@ def test_a_learned_method_runs_from_the_registry_once_trained(tmp_path, monkeypa
     assert rec["steps"] == 25 and traj.trig[0].all()  # the first step triggers, as every rule's
     causes = rec["metrics"]["trigger_causes"]
     assert set(causes) <= {"learned"} and sum(causes.values()) == int(traj.trig.sum())
-    with pytest.raises(ValueError, match="takes no parameters"):
+    with pytest.raises(ValueError, match="takes only 'trained.trigger_price'"):
         run_episode(sc, "rl_trigger", 0, params={"etm.eps": 0.1})
     p1 = provenance(Job("paper_wc1", "rl_trigger", 0))
     tr.train("rl_trigger", 160, seed=3, out_dir=tmp_path / "rl_trigger", hyper=TINY)  # retrained
@@ -152,3 +152,53 @@ def test_ship_copies_a_finished_run_where_the_registry_finds_it(tmp_path, monkey
     (unfinished / "run.json").write_text('{"kind": "rl_ppo", "timesteps": 1000, "done": 160}')
     with pytest.raises(ValueError, match="not finished"):
         tr.ship(unfinished)
+
+
+def test_a_policy_trained_at_another_trigger_price_is_a_point_of_its_own_front(tmp_path, monkeypatch):
+    from auv_marl.experiments import fronts
+    from auv_marl.experiments.runner import run_episode
+    from auv_marl.policies import registry
+    from auv_marl.scenarios import load_scenario
+
+    monkeypatch.setattr(registry, "TRAINED_DIR", tmp_path / "trained")
+    env = tr.make_env("rl_trigger", 0, 2, trigger_price=0.2)
+    assert {s.reward.trigger for s in env.venv.venv.core.scenarios} == {0.2}  # every draw priced anew
+    with pytest.raises(ValueError, match="trigger_price"):
+        tr.train("rl_trigger", 160, 0, tmp_path / "x", trigger_price=-1.0)
+    run = tr.train("rl_trigger", 160, seed=0, out_dir=tmp_path / "run", hyper=TINY, trigger_price=0.2)
+    assert run["trained_price"] == 0.2 and "--trigger-price 0.2" in run["command"]
+    with pytest.raises(ValueError, match="trigger price"):  # a resume must not change the price
+        tr.train("rl_trigger", 160, seed=0, out_dir=tmp_path / "run", hyper=TINY, resume=True)
+    assert tr.ship(tmp_path / "run") == tmp_path / "trained" / "rl_trigger@trigger0.2"
+    assert not registry.is_available("rl_trigger")  # the headline policy is another one
+    assert registry.is_available("rl_trigger", {registry.PRICE_KEY: 0.2})
+    assert fronts.front_points("rl_trigger", "heading") == [
+        ("trained", {}),
+        ("price 0.2", {registry.PRICE_KEY: 0.2}),
+    ]
+    sc = load_scenario("paper_wc1").replace(duration=0.5)
+    _, rec = run_episode(sc, "rl_trigger", 0, params={registry.PRICE_KEY: 0.2})
+    assert rec["steps"] == 25
+    with pytest.raises(ValueError, match=r"--trigger-price 0.5"):
+        run_episode(sc, "rl_trigger", 0, params={registry.PRICE_KEY: 0.5})
+
+
+def _shipped():
+    from auv_marl.policies.registry import TRAINED_DIR
+
+    return sorted(d for d in TRAINED_DIR.glob("*") if (d / "model.zip").is_file())
+
+
+@pytest.mark.parametrize("directory", _shipped(), ids=lambda d: d.name)
+def test_each_shipped_policy_reproduces_its_recorded_evaluation(directory):
+    """The shipped checkpoint, loaded as the registry loads it, scores what its run recorded. The
+    tolerance (1e-3 relative) allows another CPU's float rounding in the MLP to flip a decision or
+    two in 1,000 agent-steps; nothing larger."""
+    import json
+
+    run = json.loads((directory / "run.json").read_text())
+    got = tr.evaluate(directory)
+    want = run["evaluation"]
+    assert got.keys() == want.keys()
+    for k, v in want.items():
+        assert got[k] == (pytest.approx(v, rel=1e-3, abs=1e-9) if isinstance(v, float) else v), k
