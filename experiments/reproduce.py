@@ -80,8 +80,9 @@ class Plan:
         )
 
 
-#: the moment-mode panel at 3 seeds and the randomised layout at 5: the 2-hour budget on 2 cores
-FULL = Plan(moment_seeds=3, randomised_seeds=5)
+#: the moment-mode panel at 3 seeds, the randomised layout at 5 and the channel grid at 3: what the
+#: 2-hour budget on 2 cores comes closest to (the full plan measured ~2.5 h of episodes all the same)
+FULL = Plan(moment_seeds=3, randomised_seeds=5, robustness_seeds=3)
 QUICK = Plan(
     seeds=1,
     moment_seeds=1,
@@ -119,7 +120,10 @@ def plan(methods, p: Plan = FULL) -> dict[str, list]:
     """The jobs of every part, by part (a job may be in several parts: it runs once).
 
     ``fronts``: [(scenario, mode, method, label, [jobs over seeds])]; ``paths``, ``robustness``
-    ([(condition, method, jobs)]), ``randomised``, ``noise_free``: job lists."""
+    ([(condition, method, jobs)]), ``randomised``, ``noise_free``: job lists. A learned policy is
+    trained in one action mode (the scenarios'), so the other mode's panel has no learned rows."""
+    from auv_marl.policies.registry import SPECS
+
     out: dict[str, list] = {"fronts": [], "paths": [], "robustness": [], "randomised": [], "noise_free": []}
     for mode in MODES:
         env = _mode_env(mode)
@@ -127,6 +131,8 @@ def plan(methods, p: Plan = FULL) -> dict[str, list]:
         n = p.seeds if mode == MODES[0] else p.moment_seeds
         for s in scen:
             for m in methods:
+                if SPECS[m].learned and mode != MODES[0]:
+                    continue
                 for label, over in fronts.front_points(m, mode, p.factors, p.periods):
                     jobs = [Job(s, m, k, p.duration, params=over, env=env) for k in range(n)]
                     out["fronts"].append((s, mode, m, label, jobs))

@@ -85,6 +85,14 @@ class LearnedVecEnv(VecEnvWrapper):
             venv.action_space if kind == "rl_ppo" else gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
         )
         super().__init__(venv, observation_space=obs_space, action_space=act_space)
+        self.seconds = {"env": 0.0, "features": 0.0}
+        """Wall time spent in the vector env's steps and in the method's features (its base
+        controller included): the env's share of PPO's throughput."""
+
+    def _clock(self, key: str, t0: float) -> None:
+        if not hasattr(self, "seconds"):  # a checkpoint from before the clock
+            self.seconds = {"env": 0.0, "features": 0.0}
+        self.seconds[key] += time.perf_counter() - t0
 
     def __getstate__(self):
         state = self.__dict__.copy()
@@ -104,17 +112,24 @@ class LearnedVecEnv(VecEnvWrapper):
         return np.stack([f.features(o) for f, o in zip(self.feats, obs)])
 
     def step_async(self, actions):
+        t0 = time.perf_counter()
         acts = np.asarray(actions)
-        self.venv.step_async(np.stack([f.action(a) for f, a in zip(self.feats, acts)]))
+        env_actions = np.stack([f.action(a) for f, a in zip(self.feats, acts)])
+        self._clock("features", t0)
+        self.venv.step_async(env_actions)
 
     def step_wait(self):
+        t0 = time.perf_counter()
         obs, rews, dones, infos = self.venv.step_wait()
+        self._clock("env", t0)
+        t0 = time.perf_counter()
         out = []
         for j, (f, o) in enumerate(zip(self.feats, obs)):
             if dones[j]:
                 infos[j]["terminal_observation"] = f.peek(infos[j]["terminal_observation"])
                 f.reset(None)
             out.append(f.features(o))
+        self._clock("features", t0)
         return np.stack(out), rews, dones, infos
 
 
@@ -312,6 +327,7 @@ def train(
 
     cb = _callback(ckpt, meta_of, checkpoint_s, progress)
     remaining = int(timesteps) - done_before
+    model.get_env().venv.seconds = {"env": 0.0, "features": 0.0}  # this session's clock
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=done_before == 0)
     save_checkpoint(model, ckpt, meta_of(model))
@@ -322,9 +338,14 @@ def train(
 
     venv = model.get_env().venv.venv  # the FormationVecEnv under the features and the normaliser
     flag = "" if trigger_price is None else f" --trigger-price {trigger_price:g}"
+    wall = max(time.perf_counter() - t0, 1e-9)
+    clock = getattr(model.get_env().venv, "seconds", {"env": 0.0, "features": 0.0})
     summary = {
         **meta_of(model),
-        "agent_steps_per_s": (model.num_timesteps - done_before) / max(time.perf_counter() - t0, 1e-9),
+        "agent_steps_per_s": (model.num_timesteps - done_before) / wall,
+        # shares of this session's wall time (a resumed run's clock restarts with it)
+        "env_share": clock["env"] / wall,
+        "features_share": clock["features"] / wall,
         "signature": signature(venv.layout, kind),
         "trained_price": float(venv.core.scenarios[0].reward.trigger),
         "command": f"auv-marl train -m {kind}{flag} --timesteps {int(timesteps)} --seed {seed} -o {out}",

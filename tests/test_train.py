@@ -128,7 +128,9 @@ def test_a_learned_method_runs_from_the_registry_once_trained(tmp_path, monkeypa
 
 
 def test_training_writes_csv_and_tensorboard_logs(tmp_path):
-    tr.train("rl_ppo", 160, seed=0, out_dir=tmp_path, hyper=TINY)
+    run = tr.train("rl_ppo", 160, seed=0, out_dir=tmp_path, hyper=TINY)
+    assert run["agent_steps_per_s"] > 0
+    assert 0 < run["env_share"] and 0 < run["features_share"] and run["env_share"] + run["features_share"] < 1
     logs = tmp_path / "logs"
     assert (logs / "progress.csv").is_file() and (logs / "progress.csv").read_text().strip()
     pytest.importorskip("tensorboard")
