@@ -101,6 +101,17 @@ def test_wheel_contents(wheel):
     assert "auv_marl/policies/registry.py" in names and "auv_marl/experiments/cli.py" in names
     assert any(n.startswith("auv_marl/scenario_files/") and n.endswith(".toml") for n in names)
     assert any(n.startswith("auv_marl/policies/tuned/") and n.endswith(".toml") for n in names)
+    for pkg in ("auv_marl", "auv_marl/policies", "auv_marl/experiments"):  # PEP 561: typed packages
+        assert f"{pkg}/py.typed" in names, pkg
+    shipped = sorted(
+        f"auv_marl/policies/trained/{p.relative_to(ROOT / 'policies' / 'trained').as_posix()}"
+        for p in (ROOT / "policies" / "trained").glob("*/*")
+        if p.is_file()
+    )
+    assert set(shipped) <= names, "a shipped policy's file is missing from the wheel"
+    import auv_marl
+
+    assert re.search(rf"auv_marl-{re.escape(auv_marl.__version__)}-", wheel.name)  # one version
     top = {n.split("/")[0] for n in names if not n.startswith("auv_marl-")}
     assert top == {"auv_marl"}, f"the wheel installs top-level names besides auv_marl: {top}"
 
