@@ -61,3 +61,45 @@ def test_render_takes_rllibs_call_and_refuses_another_mode():
     assert frame.ndim == 3 and frame.shape[2] == 3
     with pytest.raises(ValueError, match="render_mode"):
         p.render("human")
+
+
+def test_supersuit_route_seeds_bootstraps_time_limits_and_keeps_final_infos():
+    """SB3 through SuperSuit (auv_marl.wrappers.sb3_vec_env): PPO(seed=) works and is seeded; a
+    time-limit end is flagged truncated (SB3 bootstraps from it) with its terminal observation; the
+    final step's infos are the final step's, the reset's travel apart; VecMonitor sees episodes."""
+    pytest.importorskip("supersuit")
+    sb3 = pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from auv_marl.scenarios import load_scenario
+    from auv_marl.wrappers import RESET_INFO, sb3_vec_env
+
+    sc = load_scenario("paper_wc1").replace(duration=0.2)  # 10 steps
+    with pytest.raises(ValueError, match="n_envs"):
+        sb3_vec_env(sc, n_envs=0)
+
+    def weights(seed):
+        venv = VecMonitor(sb3_vec_env(sc, n_envs=2))
+        model = sb3.PPO("MlpPolicy", venv, seed=seed, n_steps=8, batch_size=40, n_epochs=1, device="cpu")
+        model.learn(16)
+        return [p.detach().numpy().copy() for p in model.policy.parameters()]
+
+    a, b, c = weights(0), weights(0), weights(1)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert not all(np.array_equal(x, y) for x, y in zip(a, c))
+
+    venv = VecMonitor(sb3_vec_env(sc, n_envs=2))
+    assert venv.num_envs == 2 * sc.n_agents
+    venv.seed(5)
+    first = venv.reset()
+    venv.seed(5)
+    np.testing.assert_array_equal(venv.reset(), first)  # the seed reaches the formations
+    for k in range(10):
+        obs, _, dones, infos = venv.step(np.zeros((venv.num_envs, 5), np.float32))
+        if k < 9:
+            assert not dones.any()
+    assert dones.all()
+    for info in infos:
+        assert info["TimeLimit.truncated"] is True and info["terminal_observation"].shape == obs.shape[1:]
+        assert info["t"] == pytest.approx(0.2) and info[RESET_INFO].get("t", 0.0) == 0.0
+        assert info["episode"]["l"] == 10

@@ -1,0 +1,106 @@
+"""Routes into third-party training libraries, with what they get wrong fixed.
+
+:func:`sb3_vec_env` is SuperSuit's route from a PettingZoo parallel env to a stable-baselines3
+vector env (``pettingzoo_env_to_vec_env_v1`` then ``concat_vec_envs_v1(...,
+base_class="stable_baselines3")``: every agent of every formation a sub-env, one shared policy),
+with three faults of SuperSuit 3.11 fixed:
+
+- **Seeding.** ``PPO(..., seed=S)`` calls ``env.seed(S)``, which SuperSuit's ``ConcatVecEnv`` does
+  not have (AttributeError; SuperSuit's seeding moved to ``reset(seed=)``, Farama-Foundation/SuperSuit
+  issues 160 and 168). Here ``seed(S)`` is kept for the next reset, which seeds formation ``i`` with
+  ``S + i``.
+- **Time-limit ends.** The SB3 wrapper folds termination and truncation into one ``done`` and drops
+  the difference, so SB3 treats the end of every episode (ours end by their time limit) as terminal
+  and never bootstraps from the final observation (PettingZoo issue 1126 tracks it for this route).
+  Here each ended sub-env's info carries ``TimeLimit.truncated`` (truncated and not terminated), SB3's
+  convention, beside the ``terminal_observation`` SuperSuit already puts there.
+- **Final-step infos.** On an episode's end the vector env resets the formation at once and merges
+  the reset's infos into the final step's (``{**final, **reset}``); ours share keys (``t``,
+  ``triggers``, ...), so the last step's values were overwritten by the reset's (``t = 0``). Here the
+  reset's infos arrive under their own key, ``reset_info``, and the final step's stay as they were.
+
+Infos stay SB3's list of per-sub-env dicts: use SB3's ``VecMonitor`` for episode statistics
+(Gymnasium's ``RecordEpisodeStatistics`` expects a Gymnasium vector env's dict of arrays).
+
+For training at scale prefer :class:`~auv_marl.vector.FormationVecEnv` (the batched core, no
+per-agent Python); this route is for code that already speaks PettingZoo and SuperSuit.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+from pettingzoo.utils.wrappers import BaseParallelWrapper
+
+__all__ = ["sb3_vec_env", "ResetInfoKey", "RESET_INFO"]
+
+RESET_INFO = "reset_info"
+"""The info key under which a reset's infos travel in :func:`sb3_vec_env`."""
+
+
+class ResetInfoKey(BaseParallelWrapper):
+    """A PettingZoo parallel env whose ``reset`` infos come as ``{agent: {RESET_INFO: info}}``, so
+    that a vector env which merges them into the final step's infos cannot overwrite anything.
+    Everything else is the wrapped env's."""
+
+    def reset(self, seed=None, options=None):
+        obs, infos = self.env.reset(seed=seed, options=options)
+        return obs, {a: {RESET_INFO: info} for a, info in infos.items()}
+
+
+@cache
+def _route_class():
+    import numpy as np
+    from supersuit.vector.sb3_vector_wrapper import SB3VecEnvWrapper
+
+    class SB3Route(SB3VecEnvWrapper):
+        """SuperSuit's SB3 wrapper with SB3's seeding and truncation conventions."""
+
+        def __init__(self, venv):
+            super().__init__(venv)
+            self._seed = None
+
+        def get_attr(self, attr_name, indices=None):
+            if attr_name == "render_mode":  # SuperSuit's concatenated env does not answer it
+                return [self.render_mode] * self.num_envs
+            return super().get_attr(attr_name, indices)
+
+        def seed(self, seed=None):
+            self._seed = seed
+            n = self.num_envs
+            return [None] * n if seed is None else [int(seed) + i for i in range(n)]
+
+        def reset(self, seed=None, options=None):
+            if seed is not None:
+                self._seed = seed
+            observations, self.reset_infos = self.venv.reset(seed=self._seed, options=options)
+            self._seed = None
+            return observations
+
+        def step_wait(self):
+            observations, rewards, terms, truncs, infos = self.venv.step_wait()
+            terms, truncs = np.asarray(terms, bool), np.asarray(truncs, bool)
+            dones = terms | truncs
+            for i in np.flatnonzero(dones):
+                infos[i]["TimeLimit.truncated"] = bool(truncs[i] and not terms[i])
+            return observations, rewards, dones, infos
+
+    return SB3Route
+
+
+def sb3_vec_env(scenario="paper_wc1", n_envs: int = 1, max_cycles: int | None = None, **env_kwargs):
+    """``n_envs`` formations of ``scenario`` as one SB3 vector env of ``n_envs x N`` sub-envs (one
+    per agent), through SuperSuit, with the faults above fixed. Needs ``supersuit`` and
+    ``stable-baselines3``."""
+    if isinstance(n_envs, bool) or int(n_envs) != n_envs or n_envs < 1:
+        raise ValueError(f"n_envs: a positive integer, got {n_envs!r}")
+    try:
+        import supersuit as ss
+    except ImportError as e:
+        raise ImportError("sb3_vec_env needs SuperSuit: pip install supersuit stable-baselines3") from e
+    from . import parallel_env
+
+    par = ResetInfoKey(parallel_env(scenario, max_cycles=max_cycles, **env_kwargs))
+    vec = ss.pettingzoo_env_to_vec_env_v1(par)
+    concat = ss.concat_vec_envs_v1(vec, int(n_envs), num_cpus=0, base_class="gymnasium")
+    return _route_class()(concat)
