@@ -10,7 +10,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 export NUMBA_NUM_THREADS ?= 1
 
-.PHONY: run reproduce test lint format bench tune train stress clean
+.PHONY: run reproduce test test-routes lint format bench tune train stress clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -33,7 +33,16 @@ tune: $(BIN)/.installed
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -q -n 2
+	$(BIN)/python -m pytest -q -n 2 -m "not routes"
+
+# the heavy third-party routes (Ray; tests marked `routes`), after the suite: their extras
+# installed here, one xdist group per shared cluster
+$(BIN)/.routes: $(BIN)/.installed pyproject.toml
+	$(BIN)/pip install --quiet -e '.[test,bench,sb3,ray]'
+	touch $@
+
+test-routes: $(BIN)/.routes
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m routes
 
 format: $(BIN)/.installed
 	$(BIN)/ruff check --fix .
@@ -51,8 +60,9 @@ clean:
 
 # the learned methods: two resumable jobs in parallel (rerun to continue after an interruption),
 # each shipped to policies/trained/ when done; fails if either fails
-RL_STEPS ?= 3000000
+RL_PPO_STEPS ?= 3000000
+RL_TRIGGER_STEPS ?= 1200000
 train: $(BIN)/.installed
-	$(BIN)/auv-marl train -m rl_ppo --timesteps $(RL_STEPS) --seed 0 -o $(OUT)/train/rl_ppo --resume --ship -q & p1=$$!; \
-	$(BIN)/auv-marl train -m rl_trigger --timesteps $(RL_STEPS) --seed 0 -o $(OUT)/train/rl_trigger --resume --ship -q & p2=$$!; \
+	$(BIN)/auv-marl train -m rl_ppo --timesteps $(RL_PPO_STEPS) --seed 0 -o $(OUT)/train/rl_ppo --resume --ship -q & p1=$$!; \
+	$(BIN)/auv-marl train -m rl_trigger --timesteps $(RL_TRIGGER_STEPS) --seed 0 -o $(OUT)/train/rl_trigger --resume --ship -q & p2=$$!; \
 	wait $$p1 && wait $$p2

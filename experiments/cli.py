@@ -103,6 +103,31 @@ def list_cmd(as_json):
         click.echo(f"  {k:<12} {v}")
 
 
+def _backend_options(f):
+    """``--backend {local,ray}`` and ``--address`` for the commands that run sweeps."""
+
+    def check(ctx, param, value):
+        if value is not None and ctx.params.get("backend") != "ray":
+            raise click.BadParameter("only with --backend ray", param_hint="--address")
+        return value
+
+    f = click.option(
+        "--address",
+        default=None,
+        callback=check,
+        help="With --backend ray: the Ray cluster to run on (e.g. ray://head:10001, or 'auto' "
+        "for the cluster this machine belongs to); none starts a local Ray of --jobs CPUs.",
+    )(f)
+    return click.option(
+        "--backend",
+        type=click.Choice(["local", "ray"]),
+        default="local",
+        show_default=True,
+        is_eager=True,
+        help="Where episodes run: the local process pool, or Ray tasks (results written here).",
+    )(f)
+
+
 @main.command()
 @click.option(
     "-s",
@@ -238,7 +263,10 @@ def _progress_cb(progress, task):
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the tables as JSON.")
 @click.option("-q", "--quiet", is_flag=True)
-def compare(scenarios, methods, seeds, jobs, out, duration, params, randomise, mode, as_json, quiet):
+@_backend_options
+def compare(
+    scenarios, methods, seeds, jobs, out, duration, params, randomise, mode, as_json, quiet, backend, address
+):
     """Run every (scenario, method, seed) and write the Table 2/3 analogues."""
     from rich.progress import Progress
 
@@ -267,7 +295,9 @@ def compare(scenarios, methods, seeds, jobs, out, duration, params, randomise, m
     ]
     with Progress(disable=quiet or as_json, transient=True) as progress:
         task = progress.add_task("episodes", total=len(todo))
-        records, ran = sweep(todo, out_dir / "runs", jobs, _progress_cb(progress, task))
+        records, ran = sweep(
+            todo, out_dir / "runs", jobs, _progress_cb(progress, task), backend=backend, address=address
+        )
     result = {
         s: {
             "table2": tables.table2(records, s, list(methods)),
@@ -309,7 +339,8 @@ def compare(scenarios, methods, seeds, jobs, out, duration, params, randomise, m
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the claims and summary as JSON.")
 @click.option("-q", "--quiet", is_flag=True)
-def reproduce(out, quick, seeds, jobs, as_json, quiet):
+@_backend_options
+def reproduce(out, quick, seeds, jobs, as_json, quiet, backend, address):
     """The paper's whole evaluation: every method on the four scenarios, figures, tables, report."""
     from rich.progress import Progress
 
@@ -323,7 +354,13 @@ def reproduce(out, quick, seeds, jobs, as_json, quiet):
     with Progress(disable=quiet or as_json, transient=False) as progress:
         task = progress.add_task("episodes", total=n)
         res = run_reproduce(
-            out_dir, quick=quick, seeds=seeds, workers=jobs, progress=_progress_cb(progress, task)
+            out_dir,
+            quick=quick,
+            seeds=seeds,
+            workers=jobs,
+            progress=_progress_cb(progress, task),
+            backend=backend,
+            address=address,
         )
     if as_json:
         from auv_marl.experiments.runner import dumps

@@ -19,7 +19,11 @@ Point              Where
                    log not yet written.
 ``mid_npz``        Half of the npz's bytes written to its temporary file.
 ``npz_json``       The npz renamed to its final name, the JSON not yet written.
+``ray_task``       In a Ray task, its episode run, its result not yet returned to the driver.
 =================  ==============================================================================
+
+Targets: ``parent`` (the sweep's parent), ``group`` (its process group), ``self`` (the process
+that reached the point: a Ray worker dying mid-task, which Ray retries).
 """
 
 from __future__ import annotations
@@ -33,9 +37,9 @@ __all__ = ["ENV_VAR", "DIR_VAR", "POINTS", "SIGNALS", "TARGETS", "fault_point", 
 
 ENV_VAR = "AUV_MARL_FAULT"
 DIR_VAR = "AUV_MARL_FAULT_DIR"
-POINTS = ("submitted", "done_unlogged", "mid_npz", "npz_json")
+POINTS = ("submitted", "done_unlogged", "mid_npz", "npz_json", "ray_task")
 SIGNALS = ("SIGINT", "SIGTERM", "SIGKILL")
-TARGETS = ("parent", "group")
+TARGETS = ("parent", "group", "self")
 #: how long a process that signalled waits for the signal's effect before giving up loudly
 _WAIT_S = 120.0
 
@@ -95,6 +99,8 @@ def fault_point(name: str) -> None:
     print(f"fault injection: {spec} in pid {os.getpid()}", file=sys.stderr, flush=True)
     if target == "group":
         os.killpg(os.getpgrp(), signum)
+    elif target == "self":
+        os.kill(os.getpid(), signum)
     else:
         os.kill(parent, signum)
     # the signal ends this process (or its handler raises here); a worker that signalled its

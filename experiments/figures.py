@@ -27,6 +27,7 @@ __all__ = [
     "fig_disturbance",
     "fig_triggers",
     "fig_inter_event",
+    "fig_learning",
     "METHOD_COLOURS",
     "DPI",
 ]
@@ -290,4 +291,22 @@ def fig_robustness(grid: dict, conditions: list[str], path=None, title=""):
     axes[0].legend(fontsize=6, loc="best")
     fig.suptitle(title or "robustness to the channel", fontsize=10)
     fig.tight_layout()
+    return _save(fig, path)
+
+
+def fig_learning(records, path=None, title=""):
+    """Mean episode return (per agent, SB3's 100-episode window) against agent-steps."""
+    fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
+    for rec in records:
+        x, y = rec["curve"]
+        if x.size:
+            base = rec["name"].split("@")[0]
+            ls = "-" if "@" not in rec["name"] else "--"
+            ax.plot(x, y, ls, color=METHOD_COLOURS.get(base), label=rec["name"])
+    ax.set_xlabel("agent-steps")
+    ax.set_ylabel("mean episode return per agent")
+    ax.grid(alpha=0.3)
+    if records:
+        ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
     return _save(fig, path)

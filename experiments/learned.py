@@ -22,7 +22,7 @@ import numpy as np
 
 from . import fronts, tables
 
-__all__ = ["training_records", "fig_learning", "rl_trigger_target", "rl_ppo_target", "section"]
+__all__ = ["training_records", "rl_trigger_target", "rl_ppo_target", "section"]
 
 BASE = "backstepping"
 """The learned trigger's base controller (:data:`auv_marl.policies.rl.BASE_METHOD`)."""
@@ -53,26 +53,6 @@ def training_records(names) -> list[dict]:
                             ret.append(float(r))
             out.append({"name": d.name, "dir": d, "run": run, "curve": (np.asarray(steps), np.asarray(ret))})
     return out
-
-
-def fig_learning(records, path=None, title=""):
-    """Mean episode return (per agent, SB3's 100-episode window) against agent-steps."""
-    from .figures import METHOD_COLOURS, _save, plt
-
-    fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
-    for rec in records:
-        x, y = rec["curve"]
-        if x.size:
-            base = rec["name"].split("@")[0]
-            ls = "-" if "@" not in rec["name"] else "--"
-            ax.plot(x, y, ls, color=METHOD_COLOURS.get(base), label=rec["name"])
-    ax.set_xlabel("agent-steps")
-    ax.set_ylabel("mean episode return per agent")
-    ax.grid(alpha=0.3)
-    if records:
-        ax.legend(fontsize=8)
-    ax.set_title(title, fontsize=9)
-    return _save(fig, path)
 
 
 def rl_trigger_target(cv: dict, learned: str = "rl_trigger") -> dict | None:

@@ -333,8 +333,11 @@ def reproduce(
     progress=None,
     log=print,
     plan_: Plan | None = None,
+    backend: str = "local",
+    address: str | None = None,
 ) -> dict:
-    """Run (or resume) the plan's sweep and write the report; returns its summary and claims."""
+    """Run (or resume) the plan's sweep (on ``backend``: the local pool or Ray, see
+    :func:`~auv_marl.experiments.sweep.sweep`) and write the report; returns its summary and claims."""
     from auv_marl.policies.registry import METHODS
 
     out = Path(out_dir)
@@ -346,7 +349,7 @@ def reproduce(
     parts = plan(methods, p)
     jobs = all_jobs(parts)
     t0 = time.perf_counter()
-    _, ran = sweep(jobs, run_dir, workers, progress)
+    _, ran = sweep(jobs, run_dir, workers, progress, backend=backend, address=address)
     sweep_s = time.perf_counter() - t0
     R = _records(run_dir, jobs)
     primary = MODES[0]
@@ -475,7 +478,7 @@ def reproduce(
     if trained:
         figs["learning_curves"] = fig_dir / "learning_curves.png"
         figures.plt.close(
-            learned.fig_learning(trained, figs["learning_curves"], title="training on the train distribution")
+            figures.fig_learning(trained, figs["learning_curves"], title="training on the train distribution")
         )
     trig = {s: learned.rl_trigger_target(front_cv.get((s, primary), {})) for s in FRONT_SCENARIOS}
     ppo = learned.rl_ppo_target(

@@ -56,6 +56,7 @@ __all__ = [
     "ENV_OVERRIDES",
     "job_scenario",
     "SweepLocked",
+    "BACKENDS",
 ]
 
 #: One line per episode actually run (appended by the worker that ran it), for auditing resumption.
@@ -274,13 +275,25 @@ def is_complete(out_dir: str | Path, job: Job, current: dict | None = None) -> b
         return False
 
 
+BACKENDS = ("local", "ray")
+"""Where a sweep's episodes run: the local process pool, or Ray tasks (:func:`_ray_run`)."""
+
+
 def sweep(
     jobs: Iterable[Job],
     out_dir: str | Path,
     workers: int = 1,
     progress: Callable[[Job, dict | None], None] | None = None,
+    backend: str = "local",
+    address: str | None = None,
 ) -> tuple[list[dict], int]:
-    """Run every job whose result is not complete; returns (records of all jobs, episodes run)."""
+    """Run every job whose result is not complete; returns (records of all jobs, episodes run).
+    ``backend="ray"`` runs them as Ray tasks on the cluster at ``address`` (none: a local Ray of
+    ``workers`` CPUs), the results written here by this process."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: one of {', '.join(BACKENDS)}, got {backend!r}")
+    if address is not None and backend != "ray":
+        raise ValueError("address: only for backend='ray'")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     jobs = list(dict.fromkeys(jobs))
@@ -312,7 +325,10 @@ def sweep(
                 if progress:
                     progress(job, rec)
 
-            if workers <= 1 or len(todo) <= 1:
+            if backend == "ray":
+                if todo:
+                    _ray_run(todo, out, workers, finished, address)
+            elif workers <= 1 or len(todo) <= 1:
                 for j in todo:
                     fault_point("submitted")
                     finished(j, run_job(j, str(out)))
@@ -321,6 +337,91 @@ def sweep(
     finally:
         os.close(lock)
     return load_records(out, jobs), ran
+
+
+def _ray_episode(job: Job) -> tuple:
+    """One episode on a Ray worker: (trajectory, record), nothing written (a cluster node cannot
+    write the driver's directory; the driver stores it)."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    from auv_marl.experiments.runner import run_episode
+
+    traj, record = run_episode(job_scenario(job), job.method, job.seed, params=dict(job.params))
+    record["job"] = job.to_dict()
+    record["provenance"] = provenance(job)
+    record["ray_worker"] = {"pid": os.getpid(), "node": os.uname().nodename}
+    fault_point("ray_task")
+    return traj, record
+
+
+def _ray_run(todo: list[Job], out: Path, workers: int, finished, address: str | None) -> None:
+    """Run ``todo`` as Ray tasks; store each result here as the local pool's workers do (atomic,
+    digested, one run-log line).
+
+    Idempotent under Ray's at-least-once execution: a task whose worker died is retried (up to
+    :data:`RAY_RETRIES` times), and a result is stored only when its job is not complete already,
+    so a retried or duplicated task never lands twice. Without ``address`` a local Ray is started
+    (``workers`` CPUs, bound to 127.0.0.1, no dashboard) and shut down at the end; an already
+    initialised Ray (a test session's, a user's) is used as it is and left running. ``ray.init``
+    installs its own SIGTERM handler: the sweep's is put back, so SIGTERM still stops the sweep
+    (pending tasks cancelled, nothing half-stored)."""
+    import signal
+
+    try:
+        import ray
+    except ImportError as e:
+        raise ImportError("backend='ray' needs Ray: pip install 'auv-marl[ray]'") from e
+    from .runner import save_run
+
+    started = not ray.is_initialized()
+    if started:
+        handler = signal.getsignal(signal.SIGTERM)
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:  # "local": a new local instance, never another process's cluster found on this machine
+            ray.init(
+                address="local",
+                num_cpus=workers,
+                include_dashboard=False,
+                _node_ip_address="127.0.0.1",
+                log_to_driver=False,
+            )
+        if handler is not None:
+            signal.signal(signal.SIGTERM, handler)
+    # the fault-injection settings travel with the tasks (workers of a running cluster do not
+    # have this process's environment)
+    env_vars = {k: v for k, v in os.environ.items() if k.startswith("AUV_MARL_FAULT")}
+    remote = ray.remote(num_cpus=1, max_retries=RAY_RETRIES, retry_exceptions=False)(_ray_episode)
+    if env_vars:
+        remote = remote.options(runtime_env={"env_vars": env_vars})
+    refs: dict = {}
+    try:
+        cpus = int(ray.cluster_resources().get("CPU", workers))
+        pending = list(reversed(todo))
+        while pending or refs:
+            while pending and len(refs) < 2 * max(cpus, 1):
+                job = pending.pop()
+                refs[remote.remote(job)] = job
+                fault_point("submitted")
+            (ready,), _ = ray.wait(list(refs), num_returns=1)
+            job = refs.pop(ready)
+            traj, record = ray.get(ready)
+            if is_complete(out, job):  # already stored (a duplicate): nothing to do
+                continue
+            save_run(out, job.stem, traj, record)
+            log_finished(out, job, record)
+            finished(job, {k: v for k, v in record.items() if k != "config"})
+    except BaseException:
+        for ref in refs:
+            ray.cancel(ref, force=True)
+        raise
+    finally:
+        if started:
+            ray.shutdown()
+
+
+RAY_RETRIES = 3
+"""How often Ray reruns a task whose worker died."""
 
 
 def _pool_run(todo: list[Job], out: Path, workers: int, finished) -> None:

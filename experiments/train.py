@@ -37,6 +37,7 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "HYPER",
+    "KIND_HYPER",
     "EVALUATION",
 ]
 
@@ -50,6 +51,12 @@ HYPER = {
     "learning_rate": 3e-4,
     "net_arch": [128, 128],
 }
+KIND_HYPER = {"rl_trigger": {"log_std_init": -1.5}, "rl_ppo": {"log_std_init": -1.0}}
+"""Each method's initial action spread (log of the Gaussian's std; SB3's default is 0, std 1).
+Measured: at std ~1 the trigger policy learned to trigger at random (58 % of steps, 9.6 cm on
+paper_wc1 when sampled) with a mean just below the threshold, so the deterministic policy that is
+evaluated almost never triggered (3.1 %, 9.4 m). A small spread keeps what is trained close to
+what is evaluated."""
 CHECKPOINT = "checkpoint.pkl"
 
 
@@ -168,7 +175,7 @@ def make_model(env, seed: int, log_dir: Path | None = None, hyper: dict | None =
         n_epochs=h["n_epochs"],
         gamma=h["gamma"],
         learning_rate=h["learning_rate"],
-        policy_kwargs={"net_arch": list(h["net_arch"])},
+        policy_kwargs={"net_arch": list(h["net_arch"]), "log_std_init": float(h.get("log_std_init", 0.0))},
         seed=seed,
         verbose=0,
         device="cpu",
@@ -296,7 +303,7 @@ def train(
     except OSError as e:
         raise ValueError(f"output directory {out}: cannot write there ({e.strerror or e})") from e
     _one_thread()
-    h = {**HYPER, **(hyper or {})}
+    h = {**HYPER, **KIND_HYPER[kind], **(hyper or {})}
     ckpt = out / CHECKPOINT
     t0 = time.perf_counter()
     if resume and ckpt.exists():

@@ -5,8 +5,10 @@ pairs, :mod:`auv_marl.vector`):
 
 - ``rl_ppo``: end-to-end. The policy's action is the env's own ``[X, Y, Z, N, trigger]`` (a
   Gaussian action whose fifth component the env thresholds at 0: SB3 has no hybrid action
-  spaces). A memoryless MLP cannot cancel a constant current without an integrator, so it also sees
-  a leaky integral of its own formation-error estimate (:data:`INTEGRAL_TIME`).
+  spaces). It sees its formation-error estimate (position and velocity against the desired motion
+  every scripted controller computes from the same observation) and, since a memoryless MLP cannot
+  cancel a constant current without an integrator, a leaky integral of the position error
+  (:data:`INTEGRAL_TIME`).
 - ``rl_trigger``: learned event triggering (Baumann, Zhu, Martius & Trimpe 2018, "Deep
   reinforcement learning for event-triggered control", CDC): the policy chooses only *whether to
   trigger* (one action component, thresholded at 0); the command on a trigger comes from one fixed
@@ -55,7 +57,7 @@ INTEGRAL_TIME = 10.0
 
 def extra_size(kind: str) -> int:
     """How many numbers :class:`AgentFeatures` appends to the observation."""
-    return {"rl_ppo": 3, "rl_trigger": 6 + 4}[kind]
+    return {"rl_ppo": 6 + 3, "rl_trigger": 6 + 4}[kind]
 
 
 def make_base_controller(scenario, layout: ObsLayout):
@@ -99,7 +101,7 @@ class AgentFeatures:
 
     def _extra(self) -> np.ndarray:
         if self.kind == "rl_ppo":
-            return self._integral / INTEGRAL_TIME
+            return np.concatenate([self._err, self._integral / INTEGRAL_TIME])
         return np.concatenate([self._err - self._err_k, self._now - self._held])
 
     def features(self, obs) -> np.ndarray:
@@ -110,6 +112,7 @@ class AgentFeatures:
         if self.kind == "rl_ppo":
             decay = math.exp(-self.dt / INTEGRAL_TIME)
             self._integral = decay * self._integral + self.dt * err[:3]
+            self._err = err
         else:
             self.base.observe(f, self.dt)
             cmd, _ = self.base.compute(f)

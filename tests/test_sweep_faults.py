@@ -18,7 +18,8 @@ from .sweep_trials import reference_metrics, trial
 
 # the occurrence at which each point fires: after some work is done where the point allows it
 OCCURRENCE = {"submitted": 2, "done_unlogged": 1, "mid_npz": 2, "npz_json": 1}
-MATRIX = list(itertools.product(faults.POINTS, faults.SIGNALS, faults.TARGETS, (1, 2)))
+# the local pool's points and targets (``ray_task`` and ``self`` are the Ray backend's: test_ray.py)
+MATRIX = list(itertools.product(OCCURRENCE, faults.SIGNALS, ("parent", "group"), (1, 2)))
 
 
 @pytest.fixture(scope="module")
