@@ -37,6 +37,7 @@ __all__ = [
     "INTEGRAL_TIME",
     "AgentFeatures",
     "LearnedPolicy",
+    "TRIGGER_INDEX",
     "load_team",
     "signature",
     "check_signature",
@@ -139,30 +140,55 @@ class AgentFeatures:
         return np.concatenate([self._held, [1.0 if trig else -1.0]]).astype(np.float32)
 
 
+TRIGGER_INDEX = {"rl_ppo": 4, "rl_trigger": 0}
+"""Which component of each method's action is its trigger (thresholded at 0)."""
+
+
 class LearnedPolicy:
     """One agent's learned policy in the scripted methods' interface (``reset``, ``act``,
-    ``info``): its :class:`AgentFeatures`, the observation normaliser saved with the model, and
-    the model's deterministic action."""
+    ``info``): its :class:`AgentFeatures`, the observation normaliser saved with the model, and the
+    model's action.
+
+    The command components are the policy's mean (SB3's deterministic action). The trigger is
+    drawn as it was trained: PPO's Gaussian thresholded at 0 triggers with probability
+    p(s) = Phi(mu(s) / sigma), and the trained policies keep mu near the threshold, so the mean
+    alone is another policy (measured on ``paper_wc1``: the trigger policy, its mean thresholded,
+    triggered on 3 % of steps and drifted 9 m away; sampled, 54 % and 9.6 cm). The draw uses the
+    agent's episode generator (``reset(rng)``), so a seed fixes every decision."""
 
     def __init__(self, kind: str, model, obs_rms, clip_obs: float, layout: ObsLayout, dt: float, base=None):
         self.features = AgentFeatures(kind, layout, dt, base)
+        self.kind = kind
         self.model, self.obs_rms, self.clip_obs = model, obs_rms, float(clip_obs)
         self.controller = base
         self.info: dict = {}
+        self.rng = np.random.default_rng(0)
+        self.p_trigger = math.nan
 
     def reset(self, rng) -> None:
         self.features.reset(rng)
+        self.rng = rng if rng is not None else np.random.default_rng(0)
 
     def act(self, obs) -> np.ndarray:
+        import torch
+
         x = self.features.features(obs).astype(np.float64)
         if self.obs_rms is not None:
             x = np.clip(
                 (x - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8), -self.clip_obs, self.clip_obs
             )
-        a, _ = self.model.predict(x.astype(np.float32)[None], deterministic=True)
-        env_action = self.features.action(np.asarray(a)[0])
+        with torch.no_grad():
+            t, _ = self.model.policy.obs_to_tensor(x.astype(np.float32)[None])
+            dist = self.model.policy.get_distribution(t).distribution
+            mu = dist.mean.numpy()[0].astype(np.float64)
+            sigma = dist.stddev.numpy()[0].astype(np.float64)
+        k = TRIGGER_INDEX[self.kind]
+        self.p_trigger = 0.5 * math.erfc(-mu[k] / (sigma[k] * math.sqrt(2.0)))  # Phi(mu / sigma)
+        a = np.clip(mu, -1.0, 1.0)
+        a[k] = 1.0 if self.rng.random() < self.p_trigger else -1.0
+        env_action = self.features.action(a)
         trig = bool(env_action[4] > 0)
-        self.info = {"triggered": trig, "cause": "learned" if trig else None}
+        self.info = {"triggered": trig, "cause": "learned" if trig else None, "p_trigger": self.p_trigger}
         return env_action
 
 
