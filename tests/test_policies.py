@@ -28,7 +28,7 @@ from auv_marl.policies.common import CommandFilter, NominalModel, sig
 from auv_marl.policies.mpc import MPCConfig, MPCController, terminal_weight
 from auv_marl.policies.pd import PDController
 from auv_marl.policies.rbfnn import RBFConfig, RBFNNEstimator
-from auv_marl.policies.registry import METHODS, build, load_tuned, make_team
+from auv_marl.policies.registry import METHODS, SPECS, build, load_tuned, make_team
 from auv_marl.policies.triggers import DynamicETM, Periodic, PredictionErrorETM, StaticETM
 from auv_marl.reference import Line
 from auv_marl.scenarios import Formation, Initial, Mismatch, Scenario, load_scenario
@@ -1004,16 +1004,20 @@ def test_etm_mpc_halves_the_triggers_of_mpc_at_comparable_formation_error(runs):
     )
 
 
+SCRIPTED = sorted(m for m in METHODS if not SPECS[m].learned)
+"""The scripted methods (the shipped learned ones are tested against their records: test_train)."""
+
+
 def test_registry_lists_the_six_methods():
     assert set(SIX) <= set(METHODS)
     sc = single(SETPOINT)
     layout = FormationEnv(sc).layout
-    for m in METHODS:
+    for m in SCRIPTED:
         team = build(m, sc, layout)
         assert list(team.policies) == ["auv_0"]
 
 
-@pytest.mark.parametrize("method", sorted(METHODS))
+@pytest.mark.parametrize("method", SCRIPTED)
 def test_a_team_pickled_mid_episode_continues_exactly(method):
     """A team (and the env) pickled after 60 steps of `obstacles` and unpickled elsewhere (a Ray
     worker, a checkpoint) goes on giving the same actions as the original, bit for bit: every
