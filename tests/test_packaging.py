@@ -10,6 +10,7 @@ editable finder is *not* active there: ``auv_marl`` can only come from the wheel
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import shutil
@@ -29,6 +30,24 @@ ENV.pop("PYTHONPATH", None)
 
 def readme_python_blocks() -> list[str]:
     return re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
+
+
+def requirements(block: str) -> list[str]:
+    """A snippet's ``# requires: a, b`` first line (the optional packages it needs)."""
+    m = re.match(r"# requires: (.*)\n", block)
+    return [x.strip() for x in m.group(1).split(",")] if m else []
+
+
+def runnable(blocks: list[str], timesteps: int = 256) -> list[str]:
+    """The snippets whose optional packages are installed here, training ones run small (their
+    ``TIMESTEPS = ...`` line set to ``timesteps``)."""
+    import importlib.util
+
+    out = []
+    for b in blocks:
+        if all(importlib.util.find_spec(r) is not None for r in requirements(b)):
+            out.append(re.sub(r"^TIMESTEPS = .*$", f"TIMESTEPS = {timesteps}", b, flags=re.M))
+    return out
 
 
 def copy_tree(dst: Path) -> Path:
@@ -125,8 +144,9 @@ def test_wheel_in_user_project_runs_readme(wheel, tmp_path):
     )
     path, mine = where.stdout.split()
     assert Path(path).is_relative_to(tmp_path / "venv") and mine == "policies"
-    blocks = readme_python_blocks()
+    blocks = runnable(readme_python_blocks())
     assert blocks and any("auv_marl.policies" in b for b in blocks)
+    assert any("sb3_vec_env" in b for b in blocks) or importlib.util.find_spec("supersuit") is None
     script = proj / "readme_snippets.py"
     script.write_text(
         "\n\n".join(blocks) + "\nimport policies, experiments\nassert policies.MINE == 'policies'\n"
