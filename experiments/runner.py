@@ -142,14 +142,17 @@ def rollout(
     diverged = any(bool(inf.get("diverged", False)) for inf in infos.values())
     policies = getattr(team, "policies", {})
     qp = [getattr(getattr(policies.get(a), "controller", None), "qp_solves", 0) for a in names]
-    return Trajectory(
-        **rec,
-        extra={
-            "diverged": np.array(diverged),
-            "cause": causes[: rec["trig"].shape[0]],
-            "qp_solves": np.array(qp),
-        },
-    )
+    extra = {
+        "diverged": np.array(diverged),
+        "cause": causes[: rec["trig"].shape[0]],
+        "qp_solves": np.array(qp),
+    }
+    # a policy that computes a command on steps that do not trigger counts them itself (a learned
+    # trigger's base controller and the policy network run every step)
+    comp = [getattr(policies.get(a), "computations", None) for a in names]
+    if any(c is not None for c in comp):
+        extra["computations"] = np.array([-1 if c is None else int(c) for c in comp])
+    return Trajectory(**rec, extra=extra)
 
 
 def episode_metrics(traj: Trajectory, scenario: Scenario, tol: float = 0.2) -> dict:
@@ -170,13 +173,18 @@ def episode_metrics(traj: Trajectory, scenario: Scenario, tol: float = 0.2) -> d
         heading_error=heading_error,
     )
     # Table 3's columns: one trigger = one broadcast + one actuator update (the env's rule); the
-    # controller computes once per trigger; QP solves are the MPC's real ones (the exact
-    # unconstrained shortcut solves none)
+    # controller computes once per trigger (unless the policy counted otherwise); QP solves are
+    # the MPC's real ones (the exact unconstrained shortcut solves none)
     from auv_marl.policies.triggers import CAUSES
 
     codes = np.asarray(traj.extra.get("cause", np.full(traj.trig.shape, -1)))
     out["trigger_causes"] = {c: int(np.sum(codes == i)) for i, c in enumerate(CAUSES) if np.any(codes == i)}
-    out["computations"] = out["triggers"]
+    comp = traj.extra.get("computations")
+    out["computations"] = (
+        out["triggers"]
+        if comp is None
+        else [int(c) if c >= 0 else int(t) for c, t in zip(np.asarray(comp), out["triggers"])]
+    )
     out["return"] = np.asarray(traj.reward).sum(axis=0).tolist()  # each agent's env return
     out["qp_solves"] = (
         np.asarray(traj.extra.get("qp_solves", np.zeros(traj.trig.shape[1]))).astype(int).tolist()

@@ -164,10 +164,14 @@ class LearnedPolicy:
         self.info: dict = {}
         self.rng = np.random.default_rng(0)
         self.p_trigger = math.nan
+        self.computations = 0
+        """Command computations this episode: every step (the network, and ``rl_trigger``'s base
+        controller, run whether or not the step triggers); Table 3 counts them."""
 
     def reset(self, rng) -> None:
         self.features.reset(rng)
         self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.computations = 0
 
     def act(self, obs) -> np.ndarray:
         import torch
@@ -182,6 +186,7 @@ class LearnedPolicy:
             dist = self.model.policy.get_distribution(t).distribution
             mu = dist.mean.numpy()[0].astype(np.float64)
             sigma = dist.stddev.numpy()[0].astype(np.float64)
+        self.computations += 1
         k = TRIGGER_INDEX[self.kind]
         self.p_trigger = 0.5 * math.erfc(-mu[k] / (sigma[k] * math.sqrt(2.0)))  # Phi(mu / sigma)
         a = np.clip(mu, -1.0, 1.0)

@@ -120,6 +120,7 @@ def test_a_learned_method_runs_from_the_registry_once_trained(tmp_path, monkeypa
     assert rec["steps"] == 25 and traj.trig[0].all()  # the first step triggers, as every rule's
     causes = rec["metrics"]["trigger_causes"]
     assert set(causes) <= {"learned"} and sum(causes.values()) == int(traj.trig.sum())
+    assert rec["metrics"]["computations"] == [25] * 5  # the base controller runs every step
     with pytest.raises(ValueError, match="takes only 'trained.trigger_price'"):
         run_episode(sc, "rl_trigger", 0, params={"etm.eps": 0.1})
     p1 = provenance(Job("paper_wc1", "rl_trigger", 0))
