@@ -58,11 +58,16 @@ bench: $(BIN)/.installed
 clean:
 	rm -rf $(VENV) $(OUT)
 
-# the learned methods: two resumable jobs in parallel (rerun to continue after an interruption),
-# each shipped to policies/trained/ when done; fails if either fails
+# the learned methods: resumable jobs, two at a time (rerun to continue after an interruption),
+# each shipped to policies/trained/ when done; then rl_trigger at two more trigger prices (its own
+# small front); fails if any fails
 RL_PPO_STEPS ?= 3000000
 RL_TRIGGER_STEPS ?= 1200000
+RL_PRICE_STEPS ?= 600000
 train: $(BIN)/.installed
 	$(BIN)/auv-marl train -m rl_ppo --timesteps $(RL_PPO_STEPS) --seed 0 -o $(OUT)/train/rl_ppo --resume --ship -q & p1=$$!; \
 	$(BIN)/auv-marl train -m rl_trigger --timesteps $(RL_TRIGGER_STEPS) --seed 0 -o $(OUT)/train/rl_trigger --resume --ship -q & p2=$$!; \
+	wait $$p1 && wait $$p2
+	$(BIN)/auv-marl train -m rl_trigger --trigger-price 0.003 --timesteps $(RL_PRICE_STEPS) --seed 0 -o $(OUT)/train/rl_trigger@trigger0.003 --resume --ship -q & p1=$$!; \
+	$(BIN)/auv-marl train -m rl_trigger --trigger-price 0.03 --timesteps $(RL_PRICE_STEPS) --seed 0 -o $(OUT)/train/rl_trigger@trigger0.03 --resume --ship -q & p2=$$!; \
 	wait $$p1 && wait $$p2
