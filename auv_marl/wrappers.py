@@ -8,7 +8,8 @@ with three faults of SuperSuit 3.11 fixed:
 - **Seeding.** ``PPO(..., seed=S)`` calls ``env.seed(S)``, which SuperSuit's ``ConcatVecEnv`` does
   not have (AttributeError; SuperSuit's seeding moved to ``reset(seed=)``, Farama-Foundation/SuperSuit
   issues 160 and 168). Here ``seed(S)`` is kept for the next reset, which seeds formation ``i`` with
-  ``S + i``.
+  ``S + i``; without a seed the first reset draws a random base (SuperSuit's copies of one env
+  would otherwise share its random streams and run identical episodes).
 - **Time-limit ends.** The SB3 wrapper folds termination and truncation into one ``done`` and drops
   the difference, so SB3 treats the end of every episode (ours end by their time limit) as terminal
   and never bootstraps from the final observation (PettingZoo issue 1126 tracks it for this route).
@@ -58,7 +59,7 @@ def _route_class():
 
         def __init__(self, venv):
             super().__init__(venv)
-            self._seed = None
+            self.seed(None)
 
         def get_attr(self, attr_name, indices=None):
             if attr_name == "render_mode":  # SuperSuit's concatenated env does not answer it
@@ -66,14 +67,22 @@ def _route_class():
             return super().get_attr(attr_name, indices)
 
         def seed(self, seed=None):
-            self._seed = seed
-            n = self.num_envs
-            return [None] * n if seed is None else [int(seed) + i for i in range(n)]
+            """The next reset seeds formation ``i`` with ``seed + i`` (no seed: a random base, as
+            SB3's own vector envs draw, since SuperSuit's copies of one env share its streams)."""
+            if seed is None:
+                seed = int(np.random.SeedSequence().generate_state(1)[0])
+            self._seed = int(seed)
+            return [self._seed + i // self._agents for i in range(self.num_envs)]
+
+        @property
+        def _agents(self) -> int:
+            return max(self.num_envs // max(len(self.venv.vec_envs), 1), 1)
 
         def reset(self, seed=None, options=None):
             if seed is not None:
-                self._seed = seed
-            observations, self.reset_infos = self.venv.reset(seed=self._seed, options=options)
+                self._seed = int(seed)
+            observations, infos = self.venv.reset(seed=self._seed, options=options)
+            self.reset_infos = [i.get(RESET_INFO, i) for i in infos]  # SB3's: the reset's own infos
             self._seed = None
             return observations
 

@@ -23,7 +23,9 @@ Point              Where
 =================  ==============================================================================
 
 Targets: ``parent`` (the sweep's parent), ``group`` (its process group), ``self`` (the process
-that reached the point: a Ray worker dying mid-task, which Ray retries).
+that reached the point: a Ray worker dying mid-task, which Ray retries). At ``ray_task`` use
+``self``: a Ray worker does not know the sweep's parent (``parent`` would be itself), and a local
+Ray's workers share the driver's process group.
 """
 
 from __future__ import annotations

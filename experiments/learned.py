@@ -27,8 +27,9 @@ __all__ = ["training_records", "rl_trigger_target", "rl_ppo_target", "section"]
 BASE = "backstepping"
 """The learned trigger's base controller (:data:`auv_marl.policies.rl.BASE_METHOD`)."""
 HAND_RULES = ("backstepping", "backstepping_periodic")
-EVERY_STEP = "backstepping_periodic"
-"""Whose every-step point (P = 1) is the base controller's own error."""
+BASE_EVERY_STEP = {"trig.every": 1}
+"""The base controller sending every step: ``backstepping`` with its own tuned gains, its rule
+replaced by sampling every step (the reference error of the ``rl_trigger`` target)."""
 
 
 def training_records(names) -> list[dict]:
@@ -55,47 +56,62 @@ def training_records(names) -> list[dict]:
     return out
 
 
-def rl_trigger_target(cv: dict, learned: str = "rl_trigger") -> dict | None:
+def rl_trigger_target(cv: dict, base: dict[int, float], learned: str = "rl_trigger") -> dict | None:
     """The learned rule against its base controller and the hand rules on it, per seed, on one
-    front's curves (:func:`fronts.curves`; the learned method's headline point is its first)."""
-    if learned not in cv or EVERY_STEP not in cv:
+    front's curves (:func:`fronts.curves`; the learned method's headline point is its first).
+    ``base``: {seed: the base controller's steady-state error when it sends every step} (the
+    ``backstepping`` law with its own tuned gains, as ``rl_trigger`` uses it).
+
+    Per seed the hand rules' rate for the learned rule's error is read off their fronts: "never"
+    (no hand rule gets that accurate in its measured range) counts for the learned rule; "at the
+    floor" (already reached at a hand rule's lowest measured rate, so it may need fewer triggers
+    than measured) decides nothing and counts against the target; a failed episode of the learned
+    rule fails both targets."""
+    if learned not in cv:
         return None
     rows = []
     for seed, (rates, steady, _) in cv[learned].items():
-        if not rates.size:
+        if not rates.size or seed not in base:
             continue
         rate, err = float(rates[0]), float(steady[0])
-        every = cv[EVERY_STEP].get(seed)
-        if every is None or not math.isfinite(err):
+        row = {"seed": seed, "rate": rate, "error": err, "base_error": float(base[seed]), "failed": False}
+        if not math.isfinite(err):
+            rows.append({**row, "failed": True, "hand": {}, "best": math.nan, "floor": False})
             continue
-        base_err = float(every[1][int(np.argmax(every[0]))])  # its highest rate: every step
-        hand = {}
+        hand, floor = {}, {}
         for m in HAND_RULES:
             c = cv.get(m, {}).get(seed)
-            hand[m] = fronts.rate_at_error(c[0], c[1], err) if c is not None else math.nan
-        best = min((v for v in hand.values() if not math.isnan(v)), default=math.nan)
-        rows.append(
-            {"seed": seed, "rate": rate, "error": err, "base_error": base_err, "hand": hand, "best": best}
-        )
+            if c is None:
+                continue
+            hand[m] = fronts.rate_at_error(c[0], c[1], err)
+            ok = np.isfinite(c[0]) & np.isfinite(c[1]) & (c[0] > 0)
+            floor[m] = bool(ok.any() and math.isfinite(hand[m]) and hand[m] <= float(np.min(c[0][ok])))
+        finite = {m: v for m, v in hand.items() if not math.isnan(v)}
+        best_m = min(finite, key=finite.get) if finite else None
+        best = finite[best_m] if best_m else math.nan
+        rows.append({**row, "hand": hand, "best": best, "floor": bool(best_m and floor[best_m])})
     if not rows:
         return None
-    ratio = np.array([r["error"] / r["base_error"] for r in rows])
-    share = np.array([r["rate"] / r["best"] if r["best"] > 0 else math.nan for r in rows])
+    ok = [r for r in rows if not r["failed"]]
+    ratio = np.array([r["error"] / r["base_error"] for r in ok])
+    measured = [r for r in ok if math.isfinite(r["best"]) and r["best"] > 0]
+    share = np.array([r["rate"] / r["best"] for r in measured])
+    failed = len(rows) - len(ok)
+    never = sum(math.isinf(r["best"]) for r in ok)
+    at_floor = sum(r["floor"] for r in measured)
     return {
         "seeds": len(rows),
+        "failed": failed,
         "rate": tables.mean_ci([r["rate"] for r in rows]),
-        "error": tables.mean_ci([r["error"] for r in rows]),
+        "error": tables.mean_ci([r["error"] for r in ok]),
         "base_error": tables.mean_ci([r["base_error"] for r in rows]),
-        "error_ratio": tables.mean_ci(ratio),
-        "never": int(sum(math.isinf(r["best"]) for r in rows)),
-        "rate_share": tables.mean_ci(share[np.isfinite(share)])
-        if np.isfinite(share).any()
-        else (math.nan,) * 2,
-        "best_rate": tables.mean_ci([r["best"] for r in rows if math.isfinite(r["best"])])
-        if any(math.isfinite(r["best"]) for r in rows)
-        else (math.nan, math.nan),
-        "error_ok": bool(np.mean(ratio) <= 1.1),
-        "triggers_ok": bool(np.all((share <= 0.5) | ~np.isfinite(share))) and bool(np.isfinite(share).any()),
+        "error_ratio": tables.mean_ci(ratio) if ratio.size else (math.nan, math.nan),
+        "never": int(never),
+        "at_floor": int(at_floor),
+        "rate_share": tables.mean_ci(share) if share.size else (math.nan, math.nan),
+        "best_rate": tables.mean_ci([r["best"] for r in measured]) if measured else (math.nan, math.nan),
+        "error_ok": bool(failed == 0 and ratio.size and np.mean(ratio) <= 1.1),
+        "triggers_ok": bool(failed == 0 and at_floor == 0 and (share.size or never) and np.all(share <= 0.5)),
         "rows": rows,
     }
 
@@ -170,7 +186,7 @@ def section(records, trig: dict, ppo: dict | None, figure: Path | None, out: Pat
         L += [
             f"**rl_trigger against its base controller on {s}** ({t['seeds']} paired seeds, mean ± 95 % CI): "
             f"{_cm(t['error'])} cm steady ‖z1‖ RMS at {_pct(t['rate'])} % of steps; the base controller "
-            f"every step {_cm(t['base_error'])} cm (ratio "
+            f"(backstepping with its tuned gains) every step {_cm(t['base_error'])} cm (ratio "
             f"{t['error_ratio'][0]:.2f} ± {t['error_ratio'][1]:.2f}; target ≤ 1.10: {_yes(t['error_ok'])}). "
             "The best hand rule on backstepping needs "
             + (
@@ -180,6 +196,13 @@ def section(records, trig: dict, ppo: dict | None, figure: Path | None, out: Pat
                 else "a rate outside its measured range"
             )
             + (f"; on {t['never']} seed(s) no hand rule reaches it" if t["never"] else "")
+            + (
+                f"; on {t['at_floor']} seed(s) a hand rule reaches it at its lowest measured rate "
+                "(it may need fewer: undecided, counted against the target)"
+                if t["at_floor"]
+                else ""
+            )
+            + (f"; {t['failed']} failed episode(s)" if t["failed"] else "")
             + f" (target ≤ 0.5 on every seed: {_yes(t['triggers_ok'])}).",
             "",
         ]

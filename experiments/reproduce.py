@@ -124,7 +124,14 @@ def plan(methods, p: Plan = FULL) -> dict[str, list]:
     trained in one action mode (the scenarios'), so the other mode's panel has no learned rows."""
     from auv_marl.policies.registry import SPECS
 
-    out: dict[str, list] = {"fronts": [], "paths": [], "robustness": [], "randomised": [], "noise_free": []}
+    out: dict[str, list] = {
+        "fronts": [],
+        "paths": [],
+        "robustness": [],
+        "randomised": [],
+        "noise_free": [],
+        "base": [],
+    }
     for mode in MODES:
         env = _mode_env(mode)
         scen = FRONT_SCENARIOS if mode == MODES[0] else p.moment_scenarios
@@ -149,6 +156,12 @@ def plan(methods, p: Plan = FULL) -> dict[str, list]:
             methods, FRONT_SCENARIOS, p.randomised_seeds, p.duration, {"randomise": True}
         )
     out["noise_free"] = plan_jobs(methods, ("paper_wc2",), p.seeds, p.duration, {"noise_free": True})
+    if "rl_trigger" in methods:  # the learned rule's base controller sending every step (its target)
+        out["base"] = [
+            Job(s, learned.BASE, k, p.duration, params=learned.BASE_EVERY_STEP, env=_mode_env(MODES[0]))
+            for s in FRONT_SCENARIOS
+            for k in range(p.seeds)
+        ]
     return out
 
 
@@ -159,7 +172,7 @@ def all_jobs(parts: dict) -> list[Job]:
     jobs += parts["paths"] + parts["noise_free"]
     for *_, js in parts["robustness"]:
         jobs += js
-    jobs += parts["randomised"]
+    jobs += parts["randomised"] + parts.get("base", [])
     return list(dict.fromkeys(jobs))
 
 
@@ -480,7 +493,11 @@ def reproduce(
         figures.plt.close(
             figures.fig_learning(trained, figs["learning_curves"], title="training on the train distribution")
         )
-    trig = {s: learned.rl_trigger_target(front_cv.get((s, primary), {})) for s in FRONT_SCENARIOS}
+    base = {s: {} for s in FRONT_SCENARIOS}
+    for j in parts["base"]:
+        if j in R:
+            base[j.scenario][j.seed] = _values(R[j])["steady"]
+    trig = {s: learned.rl_trigger_target(front_cv.get((s, primary), {}), base[s]) for s in FRONT_SCENARIOS}
     ppo = learned.rl_ppo_target(
         {m: vals(js) for m, js in tuned_jobs.get(("paper_wc1", primary), {}).items()}, path_recs
     )

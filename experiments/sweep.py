@@ -12,7 +12,8 @@ produced under other ones is not complete. A job's stem names its parameter over
 (``Job.params``, by digest), so threshold variants and retuned methods never share a file.
 
 The run log (:data:`RUN_LOG`) is exact: one line per episode whose result landed, written by the
-process that ran it; a sweep first adds the lines a killed process could not write
+process that stored it (the worker that ran it; on Ray, the driver, the worker named in the
+record's ``ray_worker``); a sweep first adds the lines a killed process could not write
 (``"recovered": true``), so every complete result has exactly one line.
 
 Stopping and overlapping: with ``workers > 1`` the jobs run on a pool of ``fork``-ed worker
@@ -327,7 +328,7 @@ def sweep(
 
             if backend == "ray":
                 if todo:
-                    _ray_run(todo, out, workers, finished, address)
+                    _ray_run(todo, out, workers, finished, address, {j: current[key(j)] for j in todo})
             elif workers <= 1 or len(todo) <= 1:
                 for j in todo:
                     fault_point("submitted")
@@ -354,18 +355,23 @@ def _ray_episode(job: Job) -> tuple:
     return traj, record
 
 
-def _ray_run(todo: list[Job], out: Path, workers: int, finished, address: str | None) -> None:
+def _ray_run(
+    todo: list[Job], out: Path, workers: int, finished, address: str | None, current: dict[Job, dict]
+) -> None:
     """Run ``todo`` as Ray tasks; store each result here as the local pool's workers do (atomic,
-    digested, one run-log line).
+    digested, one run-log line, written by this process: a cluster node cannot write here).
 
-    Idempotent under Ray's at-least-once execution: a task whose worker died is retried (up to
-    :data:`RAY_RETRIES` times), and a result is stored only when its job is not complete already,
-    so a retried or duplicated task never lands twice. Without ``address`` a local Ray is started
-    (``workers`` CPUs, bound to 127.0.0.1, no dashboard) and shut down at the end; an already
-    initialised Ray (a test session's, a user's) is used as it is and left running. ``ray.init``
-    installs its own SIGTERM handler: the sweep's is put back, so SIGTERM still stops the sweep
-    (pending tasks cancelled, nothing half-stored)."""
+    Once each: a job is submitted once (the sweep's lock keeps out a second sweep), Ray reruns a
+    task whose worker died (up to :data:`RAY_RETRIES` times) and delivers one result per task, and
+    the driver stores that one. A result whose provenance is not the driver's ``current`` one (a
+    node with other code or another shipped policy) is refused with an error, never stored as if
+    it were current. Without ``address`` a local Ray is started (``workers`` CPUs, bound to
+    127.0.0.1, no dashboard) and shut down at the end; an already initialised Ray (a test
+    session's, a user's) is used as it is and left running. ``ray.init`` installs its own SIGTERM
+    handler: the sweep's is put back (main thread), so SIGTERM still stops the sweep (pending tasks
+    cancelled, nothing half-stored)."""
     import signal
+    import threading
 
     try:
         import ray
@@ -374,8 +380,9 @@ def _ray_run(todo: list[Job], out: Path, workers: int, finished, address: str | 
     from .runner import save_run
 
     started = not ray.is_initialized()
+    main = threading.current_thread() is threading.main_thread()
+    handler = signal.getsignal(signal.SIGTERM) if main else None
     if started:
-        handler = signal.getsignal(signal.SIGTERM)
         if address:
             ray.init(address=address, log_to_driver=False)
         else:  # "local": a new local instance, never another process's cluster found on this machine
@@ -386,34 +393,41 @@ def _ray_run(todo: list[Job], out: Path, workers: int, finished, address: str | 
                 _node_ip_address="127.0.0.1",
                 log_to_driver=False,
             )
-        if handler is not None:
-            signal.signal(signal.SIGTERM, handler)
-    # the fault-injection settings travel with the tasks (workers of a running cluster do not
-    # have this process's environment)
-    env_vars = {k: v for k, v in os.environ.items() if k.startswith("AUV_MARL_FAULT")}
-    remote = ray.remote(num_cpus=1, max_retries=RAY_RETRIES, retry_exceptions=False)(_ray_episode)
-    if env_vars:
-        remote = remote.options(runtime_env={"env_vars": env_vars})
     refs: dict = {}
     try:
+        if started and handler is not None:
+            signal.signal(signal.SIGTERM, handler)
+        # the fault-injection settings travel with the tasks (workers of a running cluster do not
+        # have this process's environment)
+        env_vars = {k: v for k, v in os.environ.items() if k.startswith("AUV_MARL_FAULT")}
+        remote = ray.remote(num_cpus=1, max_retries=RAY_RETRIES, retry_exceptions=False)(_ray_episode)
+        if env_vars:
+            remote = remote.options(runtime_env={"env_vars": env_vars})
         cpus = int(ray.cluster_resources().get("CPU", workers))
         pending = list(reversed(todo))
         while pending or refs:
-            while pending and len(refs) < 2 * max(cpus, 1):
+            while pending and len(refs) < 2 * max(cpus, 1):  # bounded: results are held until stored
                 job = pending.pop()
                 refs[remote.remote(job)] = job
                 fault_point("submitted")
             (ready,), _ = ray.wait(list(refs), num_returns=1)
             job = refs.pop(ready)
             traj, record = ray.get(ready)
-            if is_complete(out, job):  # already stored (a duplicate): nothing to do
-                continue
+            if record.get("provenance") != current[job]:
+                raise RuntimeError(
+                    f"{job.stem}: the Ray worker ran other code or another shipped policy than this "
+                    f"driver (provenance {record.get('provenance')} against {current[job]}); install "
+                    "the same auv-marl on every node"
+                )
             save_run(out, job.stem, traj, record)
             log_finished(out, job, record)
             finished(job, {k: v for k, v in record.items() if k != "config"})
     except BaseException:
         for ref in refs:
-            ray.cancel(ref, force=True)
+            try:
+                ray.cancel(ref, force=True)
+            except Exception:  # the cluster may be going down with us (a signal to the group)
+                pass
         raise
     finally:
         if started:

@@ -382,13 +382,14 @@ def ship(out_dir) -> Path:
         raise ValueError(
             f"{src}: the run is not finished ({run.get('done')} of {run['timesteps']} agent-steps)"
         )
+    # the record a shipped policy reproduces is scored by the code that ships it (the policy's
+    # acting may have changed since its training run recorded one); scored before anything is
+    # copied, so a policy that does not load leaves the shipped folder as it was
+    fresh = evaluate(src)
     dst = trained_dir(run["kind"], run.get("trigger_price"))
     dst.mkdir(parents=True, exist_ok=True)
     for name in SHIPPED:
         shutil.copyfile(src / name, dst / Path(name).name)
-    # the record a shipped policy reproduces is scored by the code that ships it (the policy's
-    # acting may have changed since its training run recorded one)
-    fresh = evaluate(dst)
     if fresh != run["evaluation"]:
         run = {**run, "evaluation_when_trained": run["evaluation"], "evaluation": fresh}
         (dst / "run.json").write_text(json.dumps(run, indent=1, default=str))

@@ -353,8 +353,12 @@ def trained_prices(name: str) -> list[float]:
     """The other trigger prices ``name`` has a shipped policy for, ascending."""
     out = []
     for d in TRAINED_DIR.glob(f"{name}@trigger*"):
+        try:
+            price = float(d.name.split("@trigger", 1)[1])
+        except ValueError:  # not one of ours
+            continue
         if (d / "model.zip").is_file():
-            out.append(float(d.name.split("@trigger", 1)[1]))
+            out.append(price)
     return sorted(out)
 
 

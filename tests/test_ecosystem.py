@@ -94,6 +94,12 @@ def test_supersuit_route_seeds_bootstraps_time_limits_and_keeps_final_infos():
     first = venv.reset()
     venv.seed(5)
     np.testing.assert_array_equal(venv.reset(), first)  # the seed reaches the formations
+    assert "reset_info" not in venv.venv.reset_infos[0]  # SB3 sees the reset's own infos
+    unseeded = sb3_vec_env(sc, n_envs=2)  # no seed: the formations' draws still differ
+    unseeded.reset()
+    for _ in range(3):
+        o, *_ = unseeded.step(np.zeros((unseeded.num_envs, 5), np.float32))
+    assert not np.array_equal(o[:5], o[5:])
     for k in range(10):
         obs, _, dones, infos = venv.step(np.zeros((venv.num_envs, 5), np.float32))
         if k < 9:
@@ -101,5 +107,5 @@ def test_supersuit_route_seeds_bootstraps_time_limits_and_keeps_final_infos():
     assert dones.all()
     for info in infos:
         assert info["TimeLimit.truncated"] is True and info["terminal_observation"].shape == obs.shape[1:]
-        assert info["t"] == pytest.approx(0.2) and info[RESET_INFO].get("t", 0.0) == 0.0
+        assert info["t"] == pytest.approx(0.2) and info[RESET_INFO]["t"] == 0.0
         assert info["episode"]["l"] == 10

@@ -197,25 +197,32 @@ def _curve(rates, errs):
 def test_learned_targets_read_the_hand_rules_fronts_at_the_learned_error():
     from auv_marl.experiments import learned
 
-    # per seed: periodic backstepping from every step (1.0, 10 cm) to P64; the ETM's front; the
-    # learned rule at 10.5 cm with 4 % of steps
+    # per seed: periodic backstepping from every step down to P64; the ETM's front; the base
+    # controller every step at 10 cm; the learned rule at 10.5 cm with 4 % of steps
     cv = {
-        "backstepping_periodic": {s: _curve([1 / 64, 1 / 8, 1.0], [0.4, 0.2, 0.10]) for s in (0, 1)},
+        "backstepping_periodic": {s: _curve([1 / 64, 1 / 8, 1.0], [0.4, 0.2, 0.09]) for s in (0, 1)},
         "backstepping": {s: _curve([0.05, 0.1, 0.2], [0.3, 0.2, 0.10]) for s in (0, 1)},
         "rl_trigger": {0: _curve([0.04], [0.105]), 1: _curve([0.04], [0.105])},
     }
-    t = learned.rl_trigger_target(cv)
+    base = {0: 0.10, 1: 0.10}
+    t = learned.rl_trigger_target(cv, base)
     assert t["seeds"] == 2 and t["error_ok"]  # 10.5 cm against 10 cm: within 10 %
     for row in t["rows"]:
-        assert row["base_error"] == 0.10
+        assert row["base_error"] == 0.10  # the base controller's own run, not a front's point
         # the ETM reaches 10.5 cm between 10 % and 20 % (log-rate interpolation); periodic later
         assert 0.1 < row["hand"]["backstepping"] < 0.2 < row["hand"]["backstepping_periodic"] <= 1.0
-        assert row["best"] == row["hand"]["backstepping"]
+        assert row["best"] == row["hand"]["backstepping"] and not row["floor"]
     assert t["triggers_ok"]  # 4 % is under half of the ETM's ~19 %
-    cv["rl_trigger"] = {0: _curve([0.04], [0.05]), 1: _curve([0.15], [0.12])}  # more accurate than any
-    t = learned.rl_trigger_target(cv)
-    assert t["never"] == 1 and not t["triggers_ok"]  # seed 1: 15 % against the ETM's ~14 %
-    assert learned.rl_trigger_target({"backstepping": cv["backstepping"]}) is None  # not trained
+    cv["rl_trigger"] = {0: _curve([0.04], [0.05]), 1: _curve([0.15], [0.12])}  # seed 0: beyond any
+    t = learned.rl_trigger_target(cv, base)
+    assert t["never"] == 1 and t["rate_share"][0] > 0.5 and not t["triggers_ok"]  # seed 1: 15 % vs ~14 %
+    cv["rl_trigger"] = {0: _curve([0.01], [0.45]), 1: _curve([0.01], [0.45])}  # reached at the floor
+    t = learned.rl_trigger_target(cv, base)
+    assert t["at_floor"] == 2 and not t["triggers_ok"] and not t["error_ok"]
+    cv["rl_trigger"] = {0: _curve([0.04], [0.105]), 1: _curve([0.04], [math.nan])}  # seed 1 failed
+    t = learned.rl_trigger_target(cv, base)
+    assert t["failed"] == 1 and not t["error_ok"] and not t["triggers_ok"]
+    assert learned.rl_trigger_target({"backstepping": cv["backstepping"]}, base) is None  # not trained
 
     def pts(errs):
         return [{"seed": s, "steady": e} for s, e in enumerate(errs)]

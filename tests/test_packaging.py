@@ -144,7 +144,8 @@ def test_wheel_in_user_project_runs_readme(wheel, tmp_path):
     )
     path, mine = where.stdout.split()
     assert Path(path).is_relative_to(tmp_path / "venv") and mine == "policies"
-    blocks = runnable(readme_python_blocks())
+    # the Ray snippet is run by the routes step (test_ray.py), not inside the 15-minute suite
+    blocks = [b for b in runnable(readme_python_blocks()) if "ray" not in requirements(b)]
     assert blocks and any("auv_marl.policies" in b for b in blocks)
     assert any("sb3_vec_env" in b for b in blocks) or importlib.util.find_spec("supersuit") is None
     script = proj / "readme_snippets.py"
