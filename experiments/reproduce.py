@@ -66,6 +66,10 @@ class Plan:
     robustness: tuple[tuple[float, float], ...] = ROBUSTNESS
     randomised: bool = True
     randomised_seeds: int = 10
+    path_seeds: int = 10
+    """Seeds of the obstacle scenarios (the paths, collisions and clearances)."""
+    noise_seeds: int = 10
+    """Seeds of the noise-free check of paper_wc2."""
 
     def with_seeds(self, seeds: int | None) -> Plan:
         """The plan with ``seeds`` paired seeds (``--seeds``); the smaller parts never get more."""
@@ -77,14 +81,19 @@ class Plan:
             moment_seeds=min(seeds, self.moment_seeds),
             robustness_seeds=min(seeds, self.robustness_seeds),
             randomised_seeds=min(seeds, self.randomised_seeds),
+            path_seeds=min(seeds, self.path_seeds),
+            noise_seeds=min(seeds, self.noise_seeds),
         )
 
 
-#: the moment-mode panel at 3 seeds, the randomised layout at 5 and the channel grid at 3: what the
-#: 2-hour budget on 2 cores comes closest to (the full plan measured ~2.5 h of episodes all the same)
-FULL = Plan(moment_seeds=3, randomised_seeds=5, robustness_seeds=3)
+#: the fronts and their paired tests at 10 seeds; the moment-mode panel, the randomised layout and
+#: the channel grid at 3, 3 and 2, the obstacle runs and the noise check at 5: what the 2-hour
+#: budget on 2 cores comes closest to (measured: the plan's episodes take 2.5-3 h all the same)
+FULL = Plan(moment_seeds=3, randomised_seeds=3, robustness_seeds=2, path_seeds=5, noise_seeds=5)
 QUICK = Plan(
     seeds=1,
+    path_seeds=1,
+    noise_seeds=1,
     moment_seeds=1,
     moment_scenarios=("paper_wc1",),
     robustness_seeds=1,
@@ -143,7 +152,7 @@ def plan(methods, p: Plan = FULL) -> dict[str, list]:
                 for label, over in fronts.front_points(m, mode, p.factors, p.periods):
                     jobs = [Job(s, m, k, p.duration, params=over, env=env) for k in range(n)]
                     out["fronts"].append((s, mode, m, label, jobs))
-    out["paths"] = plan_jobs(methods, PATH_SCENARIOS, p.seeds, p.path_duration)
+    out["paths"] = plan_jobs(methods, PATH_SCENARIOS, p.path_seeds, p.path_duration)
     for loss, delay in p.robustness:
         for m in methods:
             jobs = [
@@ -155,7 +164,7 @@ def plan(methods, p: Plan = FULL) -> dict[str, list]:
         out["randomised"] = plan_jobs(
             methods, FRONT_SCENARIOS, p.randomised_seeds, p.duration, {"randomise": True}
         )
-    out["noise_free"] = plan_jobs(methods, ("paper_wc2",), p.seeds, p.duration, {"noise_free": True})
+    out["noise_free"] = plan_jobs(methods, ("paper_wc2",), p.noise_seeds, p.duration, {"noise_free": True})
     if "rl_trigger" in methods:  # the learned rule's base controller sending every step (its target)
         out["base"] = [
             Job(s, learned.BASE, k, p.duration, params=learned.BASE_EVERY_STEP, env=_mode_env(MODES[0]))
@@ -759,7 +768,8 @@ def _report_md(summary, methods, t2, t3, cl, figs, out, records, extra) -> str:
         f"{summary['log_span_s'] / 3600:.2f} h from the first episode's landing to the last). "
         f"Fronts and tuned-point tables: {summary['seeds']} paired seeds ({prim} mode), "
         f"{summary['moment_seeds']} ({mom} mode); robustness: {summary['robustness_seeds']} seeds; "
-        f"randomised layout: {summary['plan']['randomised_seeds']} seeds; "
+        f"randomised layout: {summary['plan']['randomised_seeds']} seeds; obstacle scenarios: "
+        f"{summary['plan']['path_seeds']} seeds; noise-free check: {summary['plan']['noise_seeds']} seeds; "
         f"{summary['duration']:g} s episodes.",
         "",
         f"**Modes.** The paper scenarios run in the *{prim} set-point mode* (their states are "
