@@ -66,10 +66,18 @@ class Plan:
     robustness: tuple[tuple[float, float], ...] = ROBUSTNESS
     randomised: bool = True
     randomised_seeds: int = 10
-    path_seeds: int = 10
-    """Seeds of the obstacle scenarios (the paths, collisions and clearances)."""
-    noise_seeds: int = 10
-    """Seeds of the noise-free check of paper_wc2."""
+    path_seeds: int | None = None
+    """Seeds of the obstacle scenarios (the paths, collisions and clearances); None: ``seeds``."""
+    noise_seeds: int | None = None
+    """Seeds of the noise-free check of paper_wc2; None: ``seeds``."""
+
+    @property
+    def n_path(self) -> int:
+        return self.seeds if self.path_seeds is None else self.path_seeds
+
+    @property
+    def n_noise(self) -> int:
+        return self.seeds if self.noise_seeds is None else self.noise_seeds
 
     def with_seeds(self, seeds: int | None) -> Plan:
         """The plan with ``seeds`` paired seeds (``--seeds``); the smaller parts never get more."""
@@ -81,8 +89,8 @@ class Plan:
             moment_seeds=min(seeds, self.moment_seeds),
             robustness_seeds=min(seeds, self.robustness_seeds),
             randomised_seeds=min(seeds, self.randomised_seeds),
-            path_seeds=min(seeds, self.path_seeds),
-            noise_seeds=min(seeds, self.noise_seeds),
+            path_seeds=None if self.path_seeds is None else min(seeds, self.path_seeds),
+            noise_seeds=None if self.noise_seeds is None else min(seeds, self.noise_seeds),
         )
 
 
@@ -92,8 +100,6 @@ class Plan:
 FULL = Plan(moment_seeds=3, randomised_seeds=3, robustness_seeds=2, path_seeds=5, noise_seeds=5)
 QUICK = Plan(
     seeds=1,
-    path_seeds=1,
-    noise_seeds=1,
     moment_seeds=1,
     moment_scenarios=("paper_wc1",),
     robustness_seeds=1,
@@ -152,7 +158,7 @@ def plan(methods, p: Plan = FULL) -> dict[str, list]:
                 for label, over in fronts.front_points(m, mode, p.factors, p.periods):
                     jobs = [Job(s, m, k, p.duration, params=over, env=env) for k in range(n)]
                     out["fronts"].append((s, mode, m, label, jobs))
-    out["paths"] = plan_jobs(methods, PATH_SCENARIOS, p.path_seeds, p.path_duration)
+    out["paths"] = plan_jobs(methods, PATH_SCENARIOS, p.n_path, p.path_duration)
     for loss, delay in p.robustness:
         for m in methods:
             jobs = [
@@ -164,7 +170,7 @@ def plan(methods, p: Plan = FULL) -> dict[str, list]:
         out["randomised"] = plan_jobs(
             methods, FRONT_SCENARIOS, p.randomised_seeds, p.duration, {"randomise": True}
         )
-    out["noise_free"] = plan_jobs(methods, ("paper_wc2",), p.noise_seeds, p.duration, {"noise_free": True})
+    out["noise_free"] = plan_jobs(methods, ("paper_wc2",), p.n_noise, p.duration, {"noise_free": True})
     if "rl_trigger" in methods:  # the learned rule's base controller sending every step (its target)
         out["base"] = [
             Job(s, learned.BASE, k, p.duration, params=learned.BASE_EVERY_STEP, env=_mode_env(MODES[0]))
@@ -525,6 +531,8 @@ def reproduce(
         **_log_span(run_dir, jobs),
         "seeds": p.seeds,
         "moment_seeds": p.moment_seeds,
+        "path_seeds": p.n_path,
+        "noise_seeds": p.n_noise,
         "robustness_seeds": p.robustness_seeds,
         "quick": quick,
         "plan": dataclasses.asdict(p),
@@ -769,7 +777,7 @@ def _report_md(summary, methods, t2, t3, cl, figs, out, records, extra) -> str:
         f"Fronts and tuned-point tables: {summary['seeds']} paired seeds ({prim} mode), "
         f"{summary['moment_seeds']} ({mom} mode); robustness: {summary['robustness_seeds']} seeds; "
         f"randomised layout: {summary['plan']['randomised_seeds']} seeds; obstacle scenarios: "
-        f"{summary['plan']['path_seeds']} seeds; noise-free check: {summary['plan']['noise_seeds']} seeds; "
+        f"{summary['path_seeds']} seeds; noise-free check: {summary['noise_seeds']} seeds; "
         f"{summary['duration']:g} s episodes.",
         "",
         f"**Modes.** The paper scenarios run in the *{prim} set-point mode* (their states are "
