@@ -720,7 +720,13 @@ def _tuning_lines(methods) -> list[str]:
         "held-out: steady, rate | command |",
         "|---|---|---|---|---|---|---|",
     ]
+    from auv_marl.policies.registry import SPECS
+
     for m, mode in ((m, mode) for m in methods for mode in MODES):
+        if SPECS[m].learned:
+            if mode == MODES[0]:
+                L.append(f"| {m} | {mode}: a trained policy, not tuned (see the learned methods) | | | | | |")
+            continue
         path = tuned_source(m, mode)
         if path is None:
             L.append(f"| {m} | not tuned (defaults) | | | | | |")
