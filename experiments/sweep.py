@@ -206,15 +206,23 @@ def provenance(job: Job) -> dict:
     }
 
 
-def run_job(job: Job, out_dir: str) -> dict:
-    """Run one episode, store it, return its record without the config (picklable, small)."""
+def _episode(job: Job) -> tuple:
+    """Run one job's episode: (trajectory, record naming the job and its provenance)."""
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-    from auv_marl.experiments.runner import run_episode, save_run
+    from auv_marl.experiments.runner import run_episode
 
     traj, record = run_episode(job_scenario(job), job.method, job.seed, params=dict(job.params))
     record["job"] = job.to_dict()
     record["provenance"] = provenance(job)
+    return traj, record
+
+
+def run_job(job: Job, out_dir: str) -> dict:
+    """Run one episode, store it, return its record without the config (picklable, small)."""
+    from auv_marl.experiments.runner import save_run
+
+    traj, record = _episode(job)
     save_run(out_dir, job.stem, traj, record)
     fault_point("done_unlogged")
     log_finished(out_dir, job, record)
@@ -343,13 +351,7 @@ def sweep(
 def _ray_episode(job: Job) -> tuple:
     """One episode on a Ray worker: (trajectory, record), nothing written (a cluster node cannot
     write the driver's directory; the driver stores it)."""
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    from auv_marl.experiments.runner import run_episode
-
-    traj, record = run_episode(job_scenario(job), job.method, job.seed, params=dict(job.params))
-    record["job"] = job.to_dict()
-    record["provenance"] = provenance(job)
+    traj, record = _episode(job)
     record["ray_worker"] = {"pid": os.getpid(), "node": os.uname().nodename}
     fault_point("ray_task")
     return traj, record
