@@ -25,6 +25,24 @@ Infos stay SB3's list of per-sub-env dicts: use SB3's ``VecMonitor`` for episode
 
 For training at scale prefer :class:`~auv_marl.vector.FormationVecEnv` (the batched core, no
 per-agent Python); this route is for code that already speaks PettingZoo and SuperSuit.
+
+:func:`rllib_env` is RLlib's ``ParallelPettingZooEnv`` over the parallel env, an env creator for
+``ray.tune.registry.register_env``. RLlib 2.61's wrapper takes its agent list from a ``set``, so the
+order of ``env.agents`` and of its space dicts changed with the interpreter's string hashing from
+one process to the next (its env runners are other processes); here it is the env's own order,
+``auv_0`` (the leader) first, and ``agents`` follows the live agents.
+
+:func:`torchrl_env` is TorchRL's ``PettingZooWrapper`` over the parallel env with the settings its
+semantics need (all agents in one group ``"auv"``, so one shared network maps over the agent axis):
+
+- ``use_mask=True``: an AUV that collides or diverges (with ``terminate_on_collision``) leaves
+  ``env.agents`` while the others go on. Without a mask TorchRL raises at that step; with it the
+  group carries a ``"mask"`` entry that is False for the agents no longer live.
+- ``done_on_any=False``: the formation's episode lasts while any AUV is live (the env's own
+  semantics, and the time limit ends all of them together). TorchRL's default for parallel envs,
+  ``any``, would reset the whole formation when its first AUV ended.
+- ``dead_actions="ignore"``: TorchRL sends an action for every agent of the group at every step,
+  live or not; the env drops the ones for agents no longer live instead of refusing them.
 """
 
 from __future__ import annotations
@@ -33,7 +51,7 @@ from functools import cache
 
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-__all__ = ["sb3_vec_env", "ResetInfoKey", "RESET_INFO"]
+__all__ = ["sb3_vec_env", "rllib_env", "torchrl_env", "ResetInfoKey", "RESET_INFO"]
 
 RESET_INFO = "reset_info"
 """The info key under which a reset's infos travel in :func:`sb3_vec_env`."""
@@ -113,3 +131,79 @@ def sb3_vec_env(scenario="paper_wc1", n_envs: int = 1, max_cycles: int | None = 
     vec = ss.pettingzoo_env_to_vec_env_v1(par)
     concat = ss.concat_vec_envs_v1(vec, int(n_envs), num_cpus=0, base_class="gymnasium")
     return _route_class()(concat)
+
+
+def _env_args(config, where: str) -> dict:
+    """The parallel env's keyword arguments from a route's config mapping, unknown keys refused."""
+    cfg = dict(config or {})
+    known = ("scenario", "max_cycles", "render_mode")
+    unknown = sorted(set(cfg) - set(known))
+    if unknown:
+        names = ", ".join(map(repr, unknown))
+        raise ValueError(f"{where}: unknown key(s) {names}; known: {', '.join(known)}")
+    return cfg
+
+
+@cache
+def _rllib_class():
+    from gymnasium.spaces import Dict
+    from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
+
+    class RLlibFormation(ParallelPettingZooEnv):
+        """RLlib's wrapper with the env's agent order (not a set's) and the live agents in ``agents``."""
+
+        def __init__(self, env):
+            super().__init__(env)
+            order = list(env.possible_agents)
+            self.possible_agents = order
+            self.agents = list(env.agents)
+            self._agent_ids = set(order)
+            self.observation_space = Dict([(a, env.observation_space(a)) for a in order])
+            self.action_space = Dict([(a, env.action_space(a)) for a in order])
+
+        def reset(self, *, seed=None, options=None):
+            out = super().reset(seed=seed, options=options)
+            self.agents = list(self.par_env.agents)
+            return out
+
+        def step(self, action_dict):
+            out = super().step(action_dict)
+            self.agents = list(self.par_env.agents)
+            return out
+
+    return RLlibFormation
+
+
+def rllib_env(config=None):
+    """The formation as an RLlib ``MultiAgentEnv`` (``ParallelPettingZooEnv`` with a stable agent
+    order); ``config`` is RLlib's ``env_config``: ``scenario`` (a preset name or a Scenario),
+    ``max_cycles``, ``render_mode``. Register it with
+    ``ray.tune.registry.register_env("auv_formation", rllib_env)``. Needs ``ray[rllib]``."""
+    args = _env_args(config, "rllib_env")
+    try:
+        cls = _rllib_class()
+    except ImportError as e:
+        raise ImportError("rllib_env needs RLlib: pip install 'auv-marl[rllib]'") from e
+    from . import parallel_env
+
+    return cls(parallel_env(**args))
+
+
+def torchrl_env(
+    scenario="paper_wc1", max_cycles: int | None = None, seed: int | None = None, **wrapper_kwargs
+):
+    """The formation as a TorchRL env: ``PettingZooWrapper`` with ``use_mask=True`` and
+    ``done_on_any=False`` over the parallel env made with ``dead_actions="ignore"`` (why: the
+    module docstring). ``wrapper_kwargs`` go to the wrapper (``return_state=True`` adds the global
+    state for a centralised critic, ``device=...``). Needs ``torchrl``."""
+    for k in ("use_mask", "done_on_any"):
+        if k in wrapper_kwargs:
+            raise ValueError(f"torchrl_env: {k} is fixed by the env's semantics (see auv_marl.wrappers)")
+    try:
+        from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+    except ImportError as e:
+        raise ImportError("torchrl_env needs TorchRL: pip install 'auv-marl[torchrl]'") from e
+    from . import parallel_env
+
+    par = parallel_env(scenario, max_cycles=max_cycles, dead_actions="ignore")
+    return PettingZooWrapper(par, use_mask=True, done_on_any=False, seed=seed, **wrapper_kwargs)

@@ -32,22 +32,60 @@ def readme_python_blocks() -> list[str]:
     return re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
 
 
+#: The snippets of the heavy third-party routes, run by the routes steps (``test_ray``,
+#: ``test_rllib``, ``test_torchrl``), not inside the 15-minute suite.
+ROUTES = ("ray", "ray[rllib]", "torchrl")
+
+
 def requirements(block: str) -> list[str]:
-    """A snippet's ``# requires: a, b`` first line (the optional packages it needs)."""
+    """A snippet's ``# requires: a, b`` first line (the optional packages it needs; ``dist[extra]``
+    for a distribution's extra)."""
     m = re.match(r"# requires: (.*)\n", block)
     return [x.strip() for x in m.group(1).split(",")] if m else []
+
+
+def available(requirement: str) -> bool:
+    """A module is importable, or (``dist[extra]``) a distribution and every package its extra
+    asks for are installed (ray's wheel carries ``ray.rllib`` whether or not ``ray[rllib]`` was)."""
+    import importlib.metadata
+
+    from packaging.requirements import Requirement
+
+    name, _, extra = requirement.partition("[")
+    if not extra:
+        return importlib.util.find_spec(name) is not None
+    try:
+        dist = importlib.metadata.distribution(name)
+    except importlib.metadata.PackageNotFoundError:
+        return False
+    for line in dist.requires or []:
+        req = Requirement(line)
+        if req.marker is not None and req.marker.evaluate({"extra": extra.rstrip("]")}):
+            try:
+                importlib.metadata.distribution(req.name)
+            except importlib.metadata.PackageNotFoundError:
+                return False
+    return True
 
 
 def runnable(blocks: list[str], timesteps: int = 256) -> list[str]:
     """The snippets whose optional packages are installed here, training ones run small (their
     ``TIMESTEPS = ...`` line set to ``timesteps``)."""
-    import importlib.util
-
     out = []
     for b in blocks:
-        if all(importlib.util.find_spec(r) is not None for r in requirements(b)):
+        if all(available(r) for r in requirements(b)):
             out.append(re.sub(r"^TIMESTEPS = .*$", f"TIMESTEPS = {timesteps}", b, flags=re.M))
     return out
+
+
+def run_route_snippets(route: str, cwd: Path, timesteps: int = 256) -> subprocess.CompletedProcess:
+    """The README's snippets that need ``route`` (one of :data:`ROUTES`), run as one script in
+    ``cwd`` (training ones small); fails the test if there is none or it fails."""
+    blocks = [b for b in runnable(readme_python_blocks(), timesteps) if route in requirements(b)]
+    assert blocks, f"the README has no runnable {route} snippet here"
+    script = cwd / f"snippet_{re.sub(r'[^a-z]', '_', route)}.py"
+    script.write_text("\n\n".join(blocks))
+    return run([sys.executable, str(script)], cwd)
 
 
 def copy_tree(dst: Path) -> Path:
@@ -144,8 +182,7 @@ def test_wheel_in_user_project_runs_readme(wheel, tmp_path):
     )
     path, mine = where.stdout.split()
     assert Path(path).is_relative_to(tmp_path / "venv") and mine == "policies"
-    # the Ray snippet is run by the routes step (test_ray.py), not inside the 15-minute suite
-    blocks = [b for b in runnable(readme_python_blocks()) if "ray" not in requirements(b)]
+    blocks = [b for b in runnable(readme_python_blocks()) if not set(ROUTES) & set(requirements(b))]
     assert blocks and any("auv_marl.policies" in b for b in blocks)
     assert any("sb3_vec_env" in b for b in blocks) or importlib.util.find_spec("supersuit") is None
     script = proj / "readme_snippets.py"

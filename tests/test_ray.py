@@ -112,17 +112,7 @@ def test_compare_on_ray_stops_on_sigterm_as_the_local_pool_does_and_then_resumes
 
 
 def test_the_readmes_ray_snippets_run(tmp_path):
-    import subprocess
-    import sys
+    from .test_packaging import run_route_snippets
 
-    from .test_packaging import ENV, readme_python_blocks, requirements, runnable
-
-    blocks = [b for b in runnable(readme_python_blocks()) if "ray" in requirements(b)]
-    assert blocks, "the README has no Ray snippet"
-    script = tmp_path / "snippet.py"
-    script.write_text("\n\n".join(blocks))
-    r = subprocess.run(
-        [sys.executable, str(script)], cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=600
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
+    run_route_snippets("ray", tmp_path)
     assert (tmp_path / "results" / "ray-demo").is_dir()
