@@ -57,12 +57,12 @@ def trigger_counts(trig) -> np.ndarray:
 
 
 def max_errors(z1, z2) -> tuple[float, float]:
-    """Largest position error norm |z1| (m) and velocity error norm |z2| (m/s) over agents and time."""
+    """Largest position error norm ‖z1‖ (m) and velocity error norm ‖z2‖ (m/s) over agents and time."""
     return float(np.linalg.norm(z1, axis=-1).max()), float(np.linalg.norm(z2, axis=-1).max())
 
 
 def convergence_time(t, z1, tol: float) -> np.ndarray:
-    """Per agent, the first time after which |z1| stays below ``tol`` to the end (inf if never;
+    """Per agent, the first time after which ‖z1‖ stays below ``tol`` to the end (inf if never;
     t[0] if always). t (T,), z1 (T, N, 3) -> (N,)."""
     t = np.asarray(t, dtype=float)
     e = np.linalg.norm(np.asarray(z1, dtype=float), axis=-1)
@@ -129,7 +129,7 @@ def one_sample_share(trig) -> np.ndarray:
 
 
 def control_energy(tau, dt: float, tau_max=None) -> np.ndarray:
-    """Per agent, integral of |tau|^2 dt (normalised by tau_max per DOF when given). tau (T, N, m)."""
+    """Per agent, integral of ‖tau‖^2 dt (normalised by tau_max per DOF when given). tau (T, N, m)."""
     tau = np.asarray(tau, dtype=float)
     if tau_max is not None:
         tau = tau / np.asarray(tau_max, dtype=float)

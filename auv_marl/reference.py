@@ -229,7 +229,7 @@ REFERENCE_KINDS: dict[str, type] = {
 
 
 def max_speed(ref: Reference, duration: float, samples: int = 2001) -> float:
-    """Largest |v| in m/s of `ref` over `samples` evenly spaced times on [0, `duration`] s."""
+    """Largest ‖v‖ in m/s of `ref` over `samples` evenly spaced times on [0, `duration`] s."""
     duration = number("duration", duration, 0.0, strict=False)
     try:
         if isinstance(samples, bool):

@@ -112,9 +112,9 @@ class Mismatch:
 
 @dataclass(frozen=True)
 class RewardWeights:
-    """Weights of the per-agent reward r = -(w_z1 |z1|^2 + w_z2 |z2|^2 + w_heading e_psi^2
-    + w_effort |tau/tau_max|^2 / 4 + w_trigger [triggered] + w_collision [collided]
-    + w_barrier b(clearance)): every quantity the evaluation scores is priced."""
+    """Weights of the per-agent reward ``r = -(w_z1 ‖z1‖^2 + w_z2 ‖z2‖^2 + w_heading e_psi^2
+    + w_effort ‖tau/tau_max‖^2 / 4 + w_trigger [triggered] + w_collision [collided]
+    + w_barrier b(clearance))``: every quantity the evaluation scores is priced."""
 
     z1: float = 1.0
     """Per m^2 of squared position (formation) error."""

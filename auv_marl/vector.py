@@ -23,8 +23,9 @@ Seeding                   ``seed(s)``: episode b is seeded ``s + b`` at the next
                           is bit for bit ``FormationEnv.reset(seed=s + b)``; later auto-resets
                           continue each episode's own random streams (as ``reset(seed=None)``).
                           The returned list has one seed per sub-env (the episode's).
-``get_attr``/``env_method``  The sub-envs are views of one vector env: these read, set or call the
-                          attribute of the vector env itself, one result per requested index.
+Attributes                ``get_attr``, ``set_attr``, ``env_method``: the sub-envs are views of one
+                          vector env, so these read, set or call the attribute of the vector env
+                          itself, one result per requested index.
 ========================  =========================================================================
 
 Needs stable-baselines3 (``pip install auv-marl[sb3]``); nothing else of ``auv_marl`` imports this

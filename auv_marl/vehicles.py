@@ -67,9 +67,11 @@ class Vehicle:
         0.47,
         1.5,
     )
-    """Magnitudes of X_u|u|, Y_v|v|, Z_w|w| (N s^2/m^2), K_p|p|, M_q|q|, N_r|r| (N m s^2) (Table A1)."""
+    """Magnitudes of ``X_u|u|, Y_v|v|, Z_w|w|`` (N s^2/m^2), ``K_p|p|, M_q|q|, N_r|r|`` (N m s^2)
+    (Table A1)."""
     tau_max: tuple[float, float, float, float, float, float] = (85.0, 85.0, 120.0, 26.0, 14.0, 22.0)
-    """Generalised force limits |X|, |Y|, |Z| (N) and |K|, |M|, |N| (N m) (von Benzon 2022, Table 4)."""
+    """Generalised force limits ``|X|, |Y|, |Z|`` (N) and ``|K|, |M|, |N|`` (N m) (von Benzon 2022,
+    Table 4)."""
     radius: float = 0.4
     """Radius of the collision sphere, m. The BlueROV2 Heavy frame is 0.457 x 0.575 x 0.254 m
     (Blue Robotics datasheet); half its diagonal is 0.39 m."""

@@ -7,7 +7,7 @@ scenario, read at matched rates, and the paper's trigger claim decided on it wit
   sweep, :data:`PERIODS`, each period with its own tuned gains (the tuned file's ``periods``
   table); a method triggered every step is one point.
 - **Per-episode values** (:func:`point_values`): triggers per AUV per second, steady-state RMS of
-  |z1| (t >= 10 s, m), transient ISE of z1 (t < 10 s, m² s) and steady heading RMS (rad), each
+  ‖z1‖ (t >= 10 s, m), transient ISE of z1 (t < 10 s, m² s) and steady heading RMS (rad), each
   the mean over the AUVs; a failed (diverged) episode is nan in every error and counted apart.
 - **Matched rates** (:func:`matched`): each seed's curve read at a trigger rate by
   :func:`~auv_marl.experiments.stats.at_rate` (inside its measured range only), then mean and CI

@@ -3,7 +3,7 @@ Optuna study (NSGA-II; Deb et al. 2002) per method and action mode, on draws of 
 distribution that the RL methods train on (never on an evaluation scenario).
 
 Objectives, each in its own unit, all minimised (no weighted sum that the start-up transient
-would dominate): the steady-state RMS of |z1| (t >= 10 s, m), the transient integral of |z1|^2
+would dominate): the steady-state RMS of ‖z1‖ (t >= 10 s, m), the transient integral of ‖z1‖^2
 (t < 10 s, m^2 s), the steady-state heading RMS (rad), and the trigger rate (share of steps).
 Every trial runs the same :data:`TUNING_SEEDS` draws (20 s episodes) and scores their mean; a
 trial whose episode diverges or collides is stopped there and fails (multi-objective studies have

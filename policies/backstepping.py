@@ -9,7 +9,7 @@ the source it follows):
   reference; follower: the leader's extrapolated packet plus the offset), optionally blended with a
   neighbour-consensus term (``consensus``) for the distributed variant.
 - Eq. (14) mu1 = -k1 z1 - alpha1 sig^p(z1) - beta1 sig^q(z1) + x_d_dot (+ the APF push), with
-  sig^p(z) = |z|^p sign(z), 0 < p < 1 < q (the printed z^p, z^q, and its stray lambda1 z1_dot term,
+  ``sig^p(z) = |z|^p sign(z)``, 0 < p < 1 < q (the printed z^p, z^q, and its stray lambda1 z1_dot term,
   dropped: it makes Eq. 14 implicit). Eq. (11) read as z1_dot = x2 - x_d_dot.
 - Eq. (8)  the second-order command filter of Farrell et al. 2009 (IEEE TAC 54(6)), t -> omega_n,
   kappa -> zeta: x_c = phi1 filters mu1, x_c_dot = wn phi2.

@@ -55,7 +55,7 @@ def _cross(a, b) -> np.ndarray:
 
 
 def sig(z, p):
-    """sig^p(z) = |z|^p sign(z), elementwise (the paper's z^p in Eq. 14)."""
+    """``sig^p(z) = |z|^p sign(z)``, elementwise (the paper's z^p in Eq. 14)."""
     z = np.asarray(z, dtype=float)
     return np.abs(z) ** p * np.sign(z)
 
@@ -305,10 +305,10 @@ def heading_command(
 class HeadingLaw:
     """The heading law every method shares, with a yaw disturbance observer.
 
-    The nominal yaw axis is J_z r_dot = N - d_l r - d_q |r| r + J_z delta, with delta the unknown yaw
+    The nominal yaw axis is ``J_z r_dot = N - d_l r - d_q |r| r + J_z delta``, with delta the unknown yaw
     acceleration (external moment, model mismatch, coupling). A nonlinear disturbance observer
     (Chen 2000, "A nonlinear disturbance observer for robotic manipulators", IEEE TIE 47(4)):
-    delta_hat = z + L r, z_dot = -L z - L (L r + (N - d_l r - d_q |r| r) / J_z), so that
+    ``delta_hat = z + L r, z_dot = -L z - L (L r + (N - d_l r - d_q |r| r) / J_z)``, so that
     delta_hat_dot = L (delta - delta_hat) without differentiating the measured rate. The moment is
     :func:`heading_command` minus J_z delta_hat. N is the moment actually held over the last step
     (:meth:`commit`), so event-triggered holds are accounted for. ``observer_wn = 0`` disables the

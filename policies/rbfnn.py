@@ -11,6 +11,7 @@ translational NED acceleration minus the nominal model's at the same state and c
 mismatch + external force + current), which the env reports as ``info["lumped"]``.
 
 Our choices (documented, tuned on the `tuning` scenario only):
+
 - Input Z = the agent's measured NED velocity (3), the variable the mismatch (damping, Coriolis,
   current drag) depends on; 3 centres per axis on [-span, span] (27 nodes) plus a constant node that
   carries the slowly varying part (current, the low-frequency force).

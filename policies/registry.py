@@ -1,15 +1,44 @@
 """Named methods: ``make_team(name, scenario, layout)`` builds a team for a scenario.
 
-| name | the paper's name | controller | trigger |
-|---|---|---|---|
-| ``etm_mpc`` | This paper | MPC + RBFNN estimate + command filter | distributed error-state dynamic ETM |
-| ``etm_mpc_prediction`` | (variant) | the same | prediction-error ETM |
-| ``rbfnn`` | Method 1 | adaptive RBFNN command-filtered fixed-time backstepping | static ETM |
-| ``detm`` | Method 2 | command-filtered fixed-time backstepping, distributed (consensus) | static ETM |
-| ``backstepping`` | Backstepping | dynamic-surface backstepping (nominal model) | fixed-threshold ETM |
-| ``backstepping_periodic`` | (periodic) | the same dynamic-surface backstepping | periodic, period tuned |
-| ``mpc`` | (periodic) | the same MPC as etm_mpc | periodic, period tuned |
-| ``pd`` | (reference) | PD with nominal feedforward | periodic, every step |
+.. list-table::
+   :header-rows: 1
+
+   * - name
+     - the paper's name
+     - controller
+     - trigger
+   * - ``etm_mpc``
+     - This paper
+     - MPC + RBFNN estimate + command filter
+     - distributed error-state dynamic ETM
+   * - ``etm_mpc_prediction``
+     - (variant)
+     - the same
+     - prediction-error ETM
+   * - ``rbfnn``
+     - Method 1
+     - adaptive RBFNN command-filtered fixed-time backstepping
+     - static ETM
+   * - ``detm``
+     - Method 2
+     - command-filtered fixed-time backstepping, distributed (consensus)
+     - static ETM
+   * - ``backstepping``
+     - Backstepping
+     - dynamic-surface backstepping (nominal model)
+     - fixed-threshold ETM
+   * - ``backstepping_periodic``
+     - (periodic)
+     - the same dynamic-surface backstepping
+     - periodic, period tuned
+   * - ``mpc``
+     - (periodic)
+     - the same MPC as etm_mpc
+     - periodic, period tuned
+   * - ``pd``
+     - (reference)
+     - PD with nominal feedforward
+     - periodic, every step
 
 Every method is declared once, as a :class:`MethodSpec` in :data:`SPECS` (description, the
 paper's label, colour, controller family, rule, tuning search space, defaults); the method list,

@@ -321,7 +321,7 @@ class PredictionErrorETM(_Timed):
     used up. The prediction runs the nominal 6-DOF model (the controller's estimate of the unknown
     translational term added as a body-frame force; not the heading law's yaw estimate, which is
     taken against the yaw axis alone and holds the 6-DOF coupling this model already has) with the
-    same RK4 kernel as the env. Distances: sqrt(|dp|^2 + w_v |dv|^2 + w_psi dpsi^2)."""
+    same RK4 kernel as the env. Distances: ``sqrt(‖dp‖^2 + w_v ‖dv‖^2 + w_psi dpsi^2)``."""
 
     def __init__(
         self,

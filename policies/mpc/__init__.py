@@ -2,7 +2,7 @@
 
 The model is the paper's Eq. (6): through the nominal inverse dynamics (plus the RBFNN estimate f_hat
 of the unknown term) each vehicle's NED translation is a double integrator p_ddot = u. Over a
-horizon of N steps of length h, with u held over each step (exact discretisation):
+horizon of N steps of length h, with u held over each step (exact discretisation)::
 
     minimise   sum_{k=1}^{N-1} q_p |p_k - p_ref,k|^2 + q_v |v_k - v_ref,k|^2      (stage)
              + sum_axes [p_N - p_ref,N; v_N - v_ref,N]^T P_f [.]                    (terminal, DARE)

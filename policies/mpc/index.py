@@ -78,7 +78,7 @@ class QPData(NamedTuple):
     b_f: np.ndarray
     """Its offset (3,), N."""
     tau_hi: np.ndarray
-    """Force limits kept, |tau_xyz| <= tau_hi (3,), N."""
+    """Force limits kept, ``|tau_xyz| <= tau_hi`` (3,), N."""
     normals: np.ndarray
     """Half-space normals n_jk (ns, N, 3) (an inactive slot: 0)."""
     centres: np.ndarray
