@@ -36,7 +36,18 @@ from . import figures, fronts, learned, stats, tables
 from .runner import load_run
 from .sweep import Job, sweep
 
-__all__ = ["EVAL_SCENARIOS", "Plan", "FULL", "QUICK", "plan", "all_jobs", "plan_jobs", "reproduce", "claims"]
+__all__ = [
+    "EVAL_SCENARIOS",
+    "Plan",
+    "FULL",
+    "QUICK",
+    "plan",
+    "all_jobs",
+    "plan_jobs",
+    "reproduce",
+    "claims",
+    "report_html",
+]
 
 EVAL_SCENARIOS = ("paper_wc1", "paper_wc2", "obstacles", "cluttered")
 PAPER_ORDER = tuple(tables.PAPER_METHODS)  # the paper's methods, in the registry's order
@@ -552,7 +563,7 @@ def reproduce(
     }
     md = _report_md(summary, methods, t2, t3, cl, figs, out, records, extra)
     (out / "REPORT.md").write_text(md)
-    (out / "report.html").write_text(_html(md, out))
+    (out / "report.html").write_text(report_html(md, out))
     from .runner import dumps
 
     targets = {"rl_trigger": {s: _strip_rows(t) for s, t in trig.items()}, "rl_ppo": ppo}
@@ -936,7 +947,9 @@ def _report_md(summary, methods, t2, t3, cl, figs, out, records, extra) -> str:
     return "\n".join(L) + "\n"
 
 
-def _html(md: str, out: Path) -> str:
+def report_html(md: str, out: Path) -> str:
+    """The report's Markdown as one self-contained HTML page: every figure it links (PNG paths
+    relative to ``out``) embedded as a data URI, so the page opens anywhere without its folder."""
     import re
 
     import markdown
