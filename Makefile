@@ -10,7 +10,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 export NUMBA_NUM_THREADS ?= 1
 
-.PHONY: run reproduce test test-routes lint format bench tune train stress clean
+.PHONY: run reproduce test test-routes test-rllib docs lint format bench tune train stress clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -35,14 +35,33 @@ test: $(BIN)/.installed
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q -n 2 -m "not routes"
 
-# the heavy third-party routes (Ray; tests marked `routes`), after the suite: their extras
-# installed here, one xdist group per shared cluster
+# the heavy third-party routes (tests marked `routes`: Ray sweeps, TorchRL, the API reference,
+# the report in headless Chromium), after the suite: their extras installed here, one xdist group
+# per shared cluster. RLlib's tests skip here (ray[rllib] pins another gymnasium: test-rllib).
 $(BIN)/.routes: $(BIN)/.installed pyproject.toml
-	$(BIN)/pip install --quiet -e '.[test,bench,sb3,ray]'
+	$(BIN)/pip install --quiet -e '.[test,bench,sb3,ray,torchrl,docs,browser]'
 	touch $@
 
 test-routes: $(BIN)/.routes
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m routes
+
+# RLlib's route in its own virtual environment, since ray[rllib] 2.61 pins gymnasium 1.2.2 while
+# .venv runs 1.4; the Gymnasium and PettingZoo conformance tests run again there on 1.2.2
+RLLIB_VENV ?= .venv-rllib
+$(RLLIB_VENV)/bin/.installed: pyproject.toml
+	$(PYTHON) -m venv $(RLLIB_VENV)
+	$(RLLIB_VENV)/bin/pip install --quiet --upgrade pip
+	$(RLLIB_VENV)/bin/pip install --quiet torch==2.13.0
+	$(RLLIB_VENV)/bin/pip install --quiet -e '.[test,sb3,rllib]'
+	touch $@
+
+test-rllib: $(RLLIB_VENV)/bin/.installed
+	$(RLLIB_VENV)/bin/python -m pytest -q -n 2 --dist loadgroup tests/test_rllib.py \
+		tests/test_ecosystem.py tests/test_env.py tests/test_dead_agents.py tests/test_vector.py
+
+# the API reference from the docstrings, warnings as errors -> docs/api/_build/index.html
+docs: $(BIN)/.routes
+	$(BIN)/python -m sphinx -W --keep-going -q -b html docs/api docs/api/_build
 
 format: $(BIN)/.installed
 	$(BIN)/ruff check --fix .
@@ -56,7 +75,7 @@ bench: $(BIN)/.installed
 	$(BIN)/auv-marl bench all
 
 clean:
-	rm -rf $(VENV) $(OUT)
+	rm -rf $(VENV) $(RLLIB_VENV) $(OUT) docs/api/_build
 
 # the learned methods: resumable jobs, two at a time (rerun to continue after an interruption),
 # each shipped to policies/trained/ when done; then rl_trigger at two more trigger prices (its own
