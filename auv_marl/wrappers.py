@@ -30,7 +30,8 @@ per-agent Python); this route is for code that already speaks PettingZoo and Sup
 ``ray.tune.registry.register_env``. RLlib 2.61's wrapper takes its agent list from a ``set``, so the
 order of ``env.agents`` and of its space dicts changed with the interpreter's string hashing from
 one process to the next (its env runners are other processes); here it is the env's own order,
-``auv_0`` (the leader) first, and ``agents`` follows the live agents.
+``auv_0`` (the leader) first. An AUV that collides (with ``terminate_on_collision``) is terminated
+in the step's dicts and acts no more; the others go on to the time limit.
 
 :func:`torchrl_env` is TorchRL's ``PettingZooWrapper`` over the parallel env with the settings its
 semantics need (all agents in one group ``"auv"``, so one shared network maps over the agent axis):
@@ -150,26 +151,19 @@ def _rllib_class():
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
     class RLlibFormation(ParallelPettingZooEnv):
-        """RLlib's wrapper with the env's agent order (not a set's) and the live agents in ``agents``."""
+        """RLlib's wrapper with the env's agent order, not a set's."""
 
         def __init__(self, env):
             super().__init__(env)
             order = list(env.possible_agents)
-            self.possible_agents = order
-            self.agents = list(env.agents)
+            # every agent, as RLlib's wrapper keeps it: which agents act is told by the step's dicts
+            # (an AUV that ended is in them once more, with its last observation, and RLlib's env
+            # check refuses a key that is not in ``agents``)
+            self.agents = list(order)
+            self.possible_agents = list(order)
             self._agent_ids = set(order)
             self.observation_space = Dict([(a, env.observation_space(a)) for a in order])
             self.action_space = Dict([(a, env.action_space(a)) for a in order])
-
-        def reset(self, *, seed=None, options=None):
-            out = super().reset(seed=seed, options=options)
-            self.agents = list(self.par_env.agents)
-            return out
-
-        def step(self, action_dict):
-            out = super().step(action_dict)
-            self.agents = list(self.par_env.agents)
-            return out
 
     return RLlibFormation
 

@@ -1,5 +1,6 @@
 """RLlib's route (``auv_marl.wrappers.rllib_env``, RLlib's ``ParallelPettingZooEnv`` underneath):
-the agent order is the env's in every process, whatever the string hashing; a shared PPO policy
+the agent order is the env's in every process, whatever the string hashing; an AUV that collides
+ends alone while the others go on; a shared PPO policy
 (``policy_mapping_fn``) trains for two iterations on local Ray with one remote env runner, and a
 checkpoint restores to the same weights and the same greedy actions.
 
@@ -23,6 +24,7 @@ torch = pytest.importorskip("torch")
 
 from auv_marl.wrappers import rllib_env  # noqa: E402
 
+from .test_dead_agents import trap  # noqa: E402
 from .test_packaging import ENV  # noqa: E402
 
 pytestmark = [pytest.mark.routes, pytest.mark.xdist_group("ray")]
@@ -44,14 +46,17 @@ def test_agent_order_is_the_envs_in_every_process():
     assert len(seen) == 1 and json.loads(seen.pop()) == [AGENTS] * 4
 
 
-def test_live_agents_and_bad_config():
-    env = rllib_env({"scenario": "paper_wc1", "max_cycles": 2})
+def test_an_auv_that_collides_ends_alone_and_bad_config_is_refused():
+    env = rllib_env({"scenario": trap(duration=0.1)})  # 5 steps; auv_2 starts on a sphere
     obs, _ = env.reset(seed=0)
     assert list(obs) == AGENTS
-    _, _, term, trunc, _ = env.step({a: np.zeros(5, np.float32) for a in env.agents})
-    assert env.agents == AGENTS and not term["__all__"] and not trunc["__all__"]
-    _, _, term, trunc, _ = env.step({a: np.zeros(5, np.float32) for a in env.agents})
-    assert trunc["__all__"] and env.agents == []
+    obs, _, term, trunc, _ = env.step({a: np.zeros(5, np.float32) for a in obs})
+    assert term["auv_2"] and not term["__all__"] and not trunc["__all__"] and set(obs) == set(AGENTS)
+    acting = [a for a in AGENTS if a != "auv_2"]
+    for _ in range(4):
+        obs, _, term, trunc, _ = env.step({a: np.zeros(5, np.float32) for a in acting})
+        assert list(obs) == acting
+    assert trunc["__all__"] and env.agents == AGENTS
     with pytest.raises(ValueError, match="max_cyles"):
         rllib_env({"max_cyles": 3})
 
@@ -88,7 +93,9 @@ def test_shared_ppo_trains_on_ray_and_restores_from_its_checkpoint(ray_local, tm
     register_env("auv_formation", rllib_env)
     config = (
         PPOConfig()
-        .environment("auv_formation", env_config={"scenario": "paper_wc1", "max_cycles": 50})
+        # auv_2 collides on its first step of every episode and the others go on: RLlib's env
+        # runner and its env check take an agent that ends alone
+        .environment("auv_formation", env_config={"scenario": trap(duration=1.0)})
         .multi_agent(policies={"shared"}, policy_mapping_fn=lambda agent_id, episode, **kw: "shared")
         .env_runners(num_env_runners=1, rollout_fragment_length=50, num_cpus_per_env_runner=1)
         .learners(num_learners=0)
@@ -104,6 +111,8 @@ def test_shared_ppo_trains_on_ray_and_restores_from_its_checkpoint(ray_local, tm
         assert runners["num_env_steps_sampled_lifetime"] == 1000
         assert set(runners["num_module_steps_sampled"]) == {"shared"}  # one policy for all five
         assert set(runners["agent_episode_returns_mean"]) == set(AGENTS)
+        steps = runners["num_agent_steps_sampled"]
+        assert steps["auv_2"] < steps["auv_0"] == steps["auv_4"]
         assert np.isfinite(runners["episode_return_mean"])
         module = algo.get_module("shared")
         before = {k: v.clone() for k, v in module.state_dict().items()}
