@@ -29,9 +29,10 @@ per-agent Python); this route is for code that already speaks PettingZoo and Sup
 :func:`rllib_env` is RLlib's ``ParallelPettingZooEnv`` over the parallel env, an env creator for
 ``ray.tune.registry.register_env``. RLlib 2.61's wrapper takes its agent list from a ``set``, so the
 order of ``env.agents`` and of its space dicts changed with the interpreter's string hashing from
-one process to the next (its env runners are other processes); here it is the env's own order,
-``auv_0`` (the leader) first. An AUV that collides (with ``terminate_on_collision``) is terminated
-in the step's dicts and acts no more; the others go on to the time limit.
+one process to the next (its env runners are other processes); here it is the env's own index
+order, ``auv_0`` (the leader), ``auv_1``, ... (sorted by index, also beyond ten agents). An AUV
+that collides (with ``terminate_on_collision``) is terminated in the step's dicts and acts no more;
+the others go on to the time limit.
 
 :func:`torchrl_env` is TorchRL's ``PettingZooWrapper`` over the parallel env with the settings its
 semantics need (all agents in one group ``"auv"``, so one shared network maps over the agent axis):
@@ -44,6 +45,14 @@ semantics need (all agents in one group ``"auv"``, so one shared network maps ov
   ``any``, would reset the whole formation when its first AUV ended.
 - ``dead_actions="ignore"``: TorchRL sends an action for every agent of the group at every step,
   live or not; the env drops the ones for agents no longer live instead of refusing them.
+
+An AUV's ending step has its own ``terminated`` (or ``truncated``) flag; on the steps after it
+TorchRL fills both flags True for it (its convention for agents absent from the step's dicts), so
+use the ``mask`` and the ending step's ``terminated`` for value targets. Seeding is TorchRL's: the
+``seed`` (or ``env.set_seed(s)``) resets once with it and the episodes rolled out after are the ones
+that follow a native ``reset(seed=s)``, deterministic for the seed; to run exactly the native
+``reset(seed=s)`` episode, ``td = env.reset(seed=s)`` then ``env.rollout(n, policy,
+auto_reset=False, tensordict=td)``.
 """
 
 from __future__ import annotations

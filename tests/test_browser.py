@@ -7,19 +7,32 @@ network refuses."""
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
 import pytest
 
-webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed")
-
 CHROMIUM, DRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
+# set by .ci/run once it has installed Chromium: then a missing piece is a failure, not a skip
+REQUIRED = os.environ.get("AUV_MARL_REQUIRE_BROWSER") == "1"
+
+
+def _unavailable(why: str):
+    if REQUIRED:
+        raise RuntimeError(f"AUV_MARL_REQUIRE_BROWSER=1 but {why}")
+    pytest.skip(why, allow_module_level=True)
+
+
+try:
+    from selenium import webdriver
+    from selenium.webdriver.support.ui import WebDriverWait
+except ImportError:
+    _unavailable("selenium is not installed (pip install 'auv-marl[browser]')")
 if not (Path(CHROMIUM).exists() and Path(DRIVER).exists()):
-    pytest.skip(
+    _unavailable(
         f"headless Chromium needs Debian's chromium and chromium-driver ({CHROMIUM}, {DRIVER}): "
-        "apt-get install chromium chromium-driver",
-        allow_module_level=True,
+        "apt-get install chromium chromium-driver"
     )
 
 pytestmark = pytest.mark.routes
@@ -85,6 +98,13 @@ def small_report(tmp_path_factory) -> Path:
 def check_page(driver, page: Path, min_images: int):
     driver.get_log("browser")  # drop what an earlier page left
     driver.get(page.as_uri())
+    # get() can return before a large page has parsed: wait (no fixed sleep) for the whole document
+    # and for every image to have finished, loaded or broken, before reading them
+    WebDriverWait(driver, 120).until(
+        lambda d: d.execute_script(
+            "return document.readyState === 'complete' && Array.from(document.images).every(i => i.complete);"
+        )
+    )
     images = driver.execute_script(
         "return Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth, i.naturalHeight]);"
     )

@@ -46,7 +46,8 @@ def requirements(block: str) -> list[str]:
 
 def available(requirement: str) -> bool:
     """A module is importable, or (``dist[extra]``) a distribution and every package its extra
-    asks for are installed (ray's wheel carries ``ray.rllib`` whether or not ``ray[rllib]`` was)."""
+    asks for are installed at versions it admits (ray's wheel carries ``ray.rllib`` whether or not
+    ``ray[rllib]`` was, and ray[rllib] pins gymnasium)."""
     import importlib.metadata
 
     from packaging.requirements import Requirement
@@ -62,8 +63,10 @@ def available(requirement: str) -> bool:
         req = Requirement(line)
         if req.marker is not None and req.marker.evaluate({"extra": extra.rstrip("]")}):
             try:
-                importlib.metadata.distribution(req.name)
+                have = importlib.metadata.version(req.name)
             except importlib.metadata.PackageNotFoundError:
+                return False
+            if not req.specifier.contains(have, prereleases=True):
                 return False
     return True
 

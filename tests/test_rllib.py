@@ -39,7 +39,11 @@ def test_agent_order_is_the_envs_in_every_process():
     seen = set()
     for h in ("1", "2", "3"):
         r = subprocess.run(
-            [sys.executable, "-c", code], env={**ENV, "PYTHONHASHSEED": h}, capture_output=True, text=True
+            [sys.executable, "-c", code],
+            env={**ENV, "PYTHONHASHSEED": h},
+            capture_output=True,
+            text=True,
+            timeout=300,
         )
         assert r.returncode == 0, r.stderr[-2000:]
         seen.add(r.stdout.strip())

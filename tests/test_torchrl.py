@@ -35,12 +35,14 @@ def constant(td):
     return td
 
 
-def native_rewards(scenario, seed):
-    """The native env's per-step rewards (NaN once an agent has ended) for the same episode: the
-    wrapper's seed resets once with it, then the rollout resets again (the next episode)."""
+def native_rewards(scenario, seed, after_seeding=True):
+    """The native env's per-step rewards (NaN once an agent has ended): the episode after a
+    ``reset(seed=seed)`` (what a wrapper made with ``seed`` rolls out: TorchRL seeds by resetting
+    once), or that seeded episode itself."""
     env = auv_marl.parallel_env(scenario)
     env.reset(seed=seed)
-    env.reset()
+    if after_seeding:
+        env.reset()
     out = []
     while env.agents:
         _, r, *_ = env.step({a: ACTION for a in env.agents})
@@ -69,11 +71,27 @@ def test_a_rollout_is_the_native_episode_and_a_collided_auv_is_masked_out():
     mask = td["next", "auv", "mask"]
     assert not mask[:, 2].any()  # auv_2 hit the sphere on its first step
     assert mask[:-1][:, [0, 1, 3, 4]].all()  # the others stay live until the end
-    assert td["next", "auv", "terminated"][0, 2].item() and not td["next", "terminated"][0].item()
+    term, trunc = td["next", "auv", "terminated"][:, 2, 0], td["next", "auv", "truncated"][:, 2, 0]
+    assert term[0] and not trunc[0] and not td["next", "terminated"][0].item()  # its own ending step
+    assert term[1:].all() and trunc[1:].all()  # then TorchRL's fill for an absent agent: both True
     ours = td["next", "auv", "reward"].squeeze(-1).numpy()
     ref = native_rewards(sc, seed=0)
     live = [0, 1, 3, 4]
     np.testing.assert_allclose(ours[:, live], ref[:, live], rtol=1e-5, atol=1e-5)
+
+
+def test_a_seed_fixes_the_episodes_and_reset_with_a_seed_is_the_native_seeded_episode():
+    sc = trap(duration=0.4)
+    a, b = (torchrl_env(sc, seed=7).rollout(100, constant) for _ in range(2))
+    torch.testing.assert_close(a["next", "auv", "observation"], b["next", "auv", "observation"])
+    env = torchrl_env(sc, seed=0)
+    td = env.rollout(100, constant, auto_reset=False, tensordict=env.reset(seed=7))
+    live = [0, 1, 3, 4]
+    ours = td["next", "auv", "reward"].squeeze(-1).numpy()[:, live]
+    np.testing.assert_allclose(
+        ours, native_rewards(sc, 7, after_seeding=False)[:, live], rtol=1e-5, atol=1e-5
+    )
+    assert not np.allclose(ours, native_rewards(sc, 7)[:, live], rtol=1e-5, atol=1e-5)
 
 
 def test_the_readmes_torchrl_snippet_runs(tmp_path):
