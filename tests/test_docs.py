@@ -52,6 +52,26 @@ def test_reference_builds_without_warnings_and_documents_every_module(built):
     assert "FormationEnv" in env and "FormationCore" in env and "Truncation" in env
 
 
+def test_no_module_is_left_out(built):
+    """Every module of the three packages has its entry, but the CLI's (its own page) and those a
+    package re-exports whole (documented there, once)."""
+    import importlib
+    import pkgutil
+
+    index = (built / "py-modindex.html").read_text()
+    missing = []
+    for pkg in ("auv_marl", "auv_marl.policies", "auv_marl.experiments"):
+        for info in pkgutil.walk_packages(importlib.import_module(pkg).__path__, pkg + "."):
+            if info.name == "auv_marl.experiments.cli" or f">{info.name}<" in index:
+                continue
+            mod = importlib.import_module(info.name)
+            parent = importlib.import_module(info.name.rpartition(".")[0])
+            names = set(getattr(mod, "__all__", ()))
+            if not (names and names <= set(getattr(parent, "__all__", ()))):
+                missing.append(info.name)
+    assert not missing, f"add these to docs/api: {missing}"
+
+
 def test_tables_are_the_codes(built):
     tables = text(built / "tables.html")
     layout = auv_marl.parallel_env("paper_wc1").layout

@@ -16,18 +16,14 @@ import auv_marl
 
 project = "auv-marl"
 release = version = auv_marl.__version__
-extensions = ["sphinx.ext.autodoc", "sphinx.ext.intersphinx", "sphinx_click"]
+extensions = ["sphinx.ext.autodoc", "sphinx_click"]
 autodoc_member_order = "bysource"
 autodoc_default_options = {"members": True, "show-inheritance": True}
 autodoc_typehints = "description"
 autodoc_inherit_docstrings = False  # the third-party base classes' docstrings are in other formats
-# the docstrings cite third-party names (gymnasium, pettingzoo, torch) that this build has no
-# inventory for: intersphinx would fetch them over the network, so no mapping is configured
-intersphinx_mapping: dict = {}
-nitpicky = False
+# no intersphinx: its inventories would be fetched over the network at every build
 exclude_patterns = ["_build"]
 html_theme = "alabaster"
-suppress_warnings = ["config.cache"]  # the table directive's callables are not picklable
 
 
 def _rows(kind: str) -> tuple[list[str], list[list[str]]]:
