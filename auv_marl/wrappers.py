@@ -143,17 +143,6 @@ def sb3_vec_env(scenario="paper_wc1", n_envs: int = 1, max_cycles: int | None = 
     return _route_class()(concat)
 
 
-def _env_args(config, where: str) -> dict:
-    """The parallel env's keyword arguments from a route's config mapping, unknown keys refused."""
-    cfg = dict(config or {})
-    known = ("scenario", "max_cycles", "render_mode")
-    unknown = sorted(set(cfg) - set(known))
-    if unknown:
-        names = ", ".join(map(repr, unknown))
-        raise ValueError(f"{where}: unknown key(s) {names}; known: {', '.join(known)}")
-    return cfg
-
-
 @cache
 def _rllib_class():
     from gymnasium.spaces import Dict
@@ -182,7 +171,11 @@ def rllib_env(config=None):
     order); ``config`` is RLlib's ``env_config``: ``scenario`` (a preset name or a Scenario),
     ``max_cycles``, ``render_mode``. Register it with
     ``ray.tune.registry.register_env("auv_formation", rllib_env)``. Needs ``ray[rllib]``."""
-    args = _env_args(config, "rllib_env")
+    args = dict(config or {})
+    known = ("scenario", "max_cycles", "render_mode")
+    unknown = ", ".join(repr(k) for k in sorted(set(args) - set(known)))
+    if unknown:
+        raise ValueError(f"rllib_env: unknown key(s) {unknown}; known: {', '.join(known)}")
     try:
         cls = _rllib_class()
     except ImportError as e:

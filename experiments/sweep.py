@@ -387,14 +387,8 @@ def _ray_run(
     if started:
         if address:
             ray.init(address=address, log_to_driver=False)
-        else:  # "local": a new local instance, never another process's cluster found on this machine
-            ray.init(
-                address="local",
-                num_cpus=workers,
-                include_dashboard=False,
-                _node_ip_address="127.0.0.1",
-                log_to_driver=False,
-            )
+        else:
+            start_local_ray(workers)
     refs: dict = {}
     try:
         if started and handler is not None:
@@ -438,6 +432,21 @@ def _ray_run(
 
 RAY_RETRIES = 3
 """How often Ray reruns a task whose worker died."""
+
+
+def start_local_ray(num_cpus: int) -> None:
+    """Start a new local Ray of ``num_cpus`` CPUs bound to 127.0.0.1 with no dashboard (never
+    another process's cluster found on this machine): the sweep's backend without an address, and
+    the tests' shared cluster."""
+    import ray
+
+    ray.init(
+        address="local",
+        num_cpus=num_cpus,
+        include_dashboard=False,
+        _node_ip_address="127.0.0.1",
+        log_to_driver=False,
+    )
 
 
 def _pool_run(todo: list[Job], out: Path, workers: int, finished) -> None:

@@ -23,20 +23,6 @@ JOBS = [Job("paper_wc1", m, s, 1.0) for m in ("pd", "backstepping") for s in (0,
 
 
 @pytest.fixture(scope="module")
-def cluster():
-    if not ray.is_initialized():
-        ray.init(
-            address="local",
-            num_cpus=2,
-            include_dashboard=False,
-            _node_ip_address="127.0.0.1",
-            log_to_driver=False,
-        )
-    yield
-    ray.shutdown()
-
-
-@pytest.fixture(scope="module")
 def local_results(tmp_path_factory):
     d = tmp_path_factory.mktemp("local")
     records, ran = sweep(JOBS, d, workers=1)
@@ -48,7 +34,7 @@ def _log(d):
     return [json.loads(x)["stem"] for x in (d / RUN_LOG).read_text().splitlines()]
 
 
-def test_a_ray_sweep_gives_the_local_numbers_and_resumes(cluster, local_results, tmp_path):
+def test_a_ray_sweep_gives_the_local_numbers_and_resumes(ray_cluster, local_results, tmp_path):
     local_dir, local = local_results
     records, ran = sweep(JOBS, tmp_path, workers=2, backend="ray")
     assert ran == len(JOBS) and all(is_complete(tmp_path, j) for j in JOBS)
@@ -66,7 +52,7 @@ def test_a_ray_sweep_gives_the_local_numbers_and_resumes(cluster, local_results,
 
 
 def test_a_worker_killed_mid_task_is_retried_and_nothing_is_lost(
-    cluster, local_results, tmp_path, monkeypatch
+    ray_cluster, local_results, tmp_path, monkeypatch
 ):
     _, local = local_results
     counts = tmp_path / "counts"

@@ -72,23 +72,7 @@ def test_the_readmes_rllib_snippet_runs(tmp_path):
     assert (tmp_path / "results" / "rllib-ppo").is_dir()
 
 
-@pytest.fixture(scope="module")
-def ray_local():
-    import ray
-
-    if not ray.is_initialized():
-        ray.init(
-            address="local",
-            num_cpus=2,
-            include_dashboard=False,
-            _node_ip_address="127.0.0.1",
-            log_to_driver=False,
-        )
-    yield
-    ray.shutdown()
-
-
-def test_shared_ppo_trains_on_ray_and_restores_from_its_checkpoint(ray_local, tmp_path):
+def test_shared_ppo_trains_on_ray_and_restores_from_its_checkpoint(ray_cluster, tmp_path):
     from ray.rllib.algorithms.algorithm import Algorithm
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.columns import Columns
