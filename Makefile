@@ -10,7 +10,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 export NUMBA_NUM_THREADS ?= 1
 
-.PHONY: run reproduce test test-routes test-rllib docs lint format bench tune train stress clean
+.PHONY: run reproduce test test-faults test-routes test-rllib docs lint format bench tune train stress clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,12 +28,16 @@ reproduce: $(BIN)/.installed
 	$(BIN)/auv-marl reproduce -o $(OUT)/full
 
 tune: $(BIN)/.installed
-	$(BIN)/auv-marl tune --budget 32 -j 2
+	$(BIN)/auv-marl tune --budget 32 -j 2 --ship
 
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -q -n 2 -m "not routes"
+	$(BIN)/python -m pytest -q -n 2 -m "not routes and not faults"
+
+# kill-and-resume trials of the tuning and the training (tests marked `faults`), after the suite
+test-faults: $(BIN)/.installed
+	$(BIN)/python -m pytest -q -n 2 -m faults
 
 # the heavy third-party routes (tests marked `routes`: Ray sweeps, TorchRL, the API reference,
 # the report in headless Chromium), after the suite: their extras installed here, one xdist group

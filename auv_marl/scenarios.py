@@ -29,7 +29,7 @@ from .disturbances import CompositeForce, OceanCurrent, SensorNoise
 from .layout import ACTION_MODES, POSITION_BOUND, TIME_BOUND
 from .obstacles import Cylinder, ObstacleSet, Sphere, random_field
 from .reference import Helix, Line, Sinusoid, Waypoints
-from .validation import check_allocation, integer, number, vector
+from .validation import check_allocation, integer, number, path_component, vector
 from .vehicles import Vehicle
 
 __all__ = [
@@ -178,7 +178,9 @@ class Scenario:
     """One episode's world. See the README's scenario table for the presets."""
 
     name: str = "custom"
-    """Label."""
+    """Label, and the stem of the files a run of it is stored in: 1-100 letters, digits and
+    ``. _ - + @``, not starting with ``.`` or ``-`` (:func:`~auv_marl.validation.path_component`),
+    so that no name can place a file outside the output directory."""
     description: str = ""
     """One line for ``auv-marl list``."""
     dt: float = 0.02
@@ -226,6 +228,10 @@ class Scenario:
 
     def __post_init__(self):
         _check_fields(self, "scenario")
+        try:
+            path_component("scenario.name", self.name)
+        except ValueError as e:
+            raise ScenarioError(str(e)) from None
         _finite_positive("dt", self.dt)
         _finite_positive("duration", self.duration)
         _finite_positive("arena", self.arena)

@@ -7,12 +7,27 @@ store exactly what it checked (``object.__setattr__`` in ``__post_init__``).
 
 from __future__ import annotations
 
+import json
 import math
 import operator
+import re
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["vector", "number", "integer", "boolean", "choice", "MAX_ALLOCATION", "check_allocation"]
+__all__ = [
+    "vector",
+    "number",
+    "integer",
+    "boolean",
+    "choice",
+    "MAX_ALLOCATION",
+    "check_allocation",
+    "json_loads",
+    "json_load",
+    "path_component",
+    "NAME_CHARACTERS",
+]
 
 MAX_ALLOCATION = 1 << 30
 """Bytes a configuration may make the env allocate (1 GiB): a scenario whose estimated footprint
@@ -109,3 +124,48 @@ def check_allocation(estimates: dict[str, float], limit: float | None = None) ->
             f"{limit / 2**30:g} GiB limit (auv_marl.validation.MAX_ALLOCATION); {key} accounts for "
             f"{estimates[key] / 2**30:.3g} GiB"
         )
+
+
+def _no_constant(token: str):
+    raise ValueError(f"{token} is not JSON (strict JSON has no NaN or Infinity)")
+
+
+def json_loads(text: str | bytes, name: str = "JSON"):
+    """Strict JSON: ``NaN``, ``Infinity`` and ``-Infinity`` tokens (which Python's ``json`` accepts
+    and other parsers reject) are refused, as is anything unparsable; a ValueError naming
+    ``name`` and the place."""
+    try:
+        return json.loads(text, parse_constant=_no_constant)
+    except RecursionError:
+        raise ValueError(f"{name}: nested too deeply") from None
+    except ValueError as e:  # json.JSONDecodeError is one; so is _no_constant's
+        raise ValueError(f"{name}: not strict JSON: {e}") from None
+
+
+def json_load(path: str | Path):
+    """:func:`json_loads` of a file; a missing file, a directory in its place or unreadable bytes
+    are a ValueError naming the path."""
+    path = Path(path)
+    try:
+        text = path.read_bytes()
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read it ({e.strerror or e})") from None
+    return json_loads(text, str(path))
+
+
+#: the characters a name that becomes part of a file name may hold
+NAME_CHARACTERS = "letters, digits and . _ - + @"
+_NAME_RE = re.compile(r"[A-Za-z0-9_+@][A-Za-z0-9._+@-]{0,99}")
+
+
+def path_component(name: str, value) -> str:
+    """``value`` if it is a safe single path component (1-100 of :data:`NAME_CHARACTERS`, not
+    starting with ``.`` or ``-``): a scenario or method name that output files are named after can
+    then never leave the output directory (``..``, ``/``, an absolute path) or hide a file. Else a
+    ValueError naming ``name`` and the allowed characters."""
+    if not isinstance(value, str) or not _NAME_RE.fullmatch(value):
+        raise ValueError(
+            f"{name} must be 1-100 characters of {NAME_CHARACTERS}, not starting with '.' or '-' "
+            f"(it names output files), got {value!r}"
+        )
+    return value

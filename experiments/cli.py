@@ -38,16 +38,20 @@ def _check_method(ctx, param, value):
 
 
 def _parse_params(values) -> dict:
-    """``KEY=VALUE`` strings to a dict: integers, then floats, then true/false; a usage error
-    naming the bad one otherwise."""
-    out = {}
+    """``KEY=VALUE`` strings to a dict: integers, then floats, then true/false, else the text (a
+    choice such as ``bs.filter=first_order``); a usage error naming the bad one otherwise, and for
+    a key given twice. The methods check keys, types and ranges (:func:`_check_params`)."""
+    out: dict = {}
     for item in values:
         key, sep, raw = item.partition("=")
-        if not sep or not key.strip() or "." not in key:
-            raise click.BadParameter(f"{item!r}: expected KEY=VALUE with a dotted key, e.g. etm.delta=0.02")
-        raw = raw.strip()
+        key, raw = key.strip(), raw.strip()
+        if not sep or not key or "." not in key or not raw:
+            raise click.BadParameter(f"{item!r}: expected KEY=VALUE with a dotted key, e.g. etm.sigma=0.05")
+        if key in out:
+            raise click.BadParameter(f"{key!r} is given twice ({out[key]!r} and {raw!r}); give it once")
+        value: object
         if raw.lower() in ("true", "false"):
-            value: object = raw.lower() == "true"
+            value = raw.lower() == "true"
         else:
             try:
                 value = int(raw)
@@ -55,11 +59,23 @@ def _parse_params(values) -> dict:
                 try:
                     value = float(raw)
                 except ValueError:
-                    raise click.BadParameter(f"{item!r}: the value must be a number or true/false") from None
+                    value = raw
             if isinstance(value, float) and not math.isfinite(value):
                 raise click.BadParameter(f"{item!r}: the value must be finite")
-        out[key.strip()] = value
+        out[key] = value
     return out
+
+
+def _check_params(methods, params: dict) -> None:
+    """Each method takes every ``-p`` key, with a value of its type and range: a usage error naming
+    the method and the key otherwise (before anything runs)."""
+    from auv_marl.policies.registry import method_params
+
+    for m in methods:
+        try:
+            method_params(m, params)
+        except ValueError as e:
+            raise click.BadParameter(str(e), param_hint="'-p' / '--param'") from e
 
 
 def _out_dir(path: str) -> Path:
@@ -74,7 +90,32 @@ def _out_dir(path: str) -> Path:
     return p
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _Group(click.Group):
+    """The command group: a reported error (:class:`~auv_marl.experiments.errors.ReportedError`, a
+    :class:`~auv_marl.scenarios.ScenarioError`) or a file system error (a directory where a result
+    file belongs, a file where a directory does) is a message naming it, exit 1."""
+
+    def invoke(self, ctx):
+        from auv_marl.experiments.errors import ReportedError
+        from auv_marl.scenarios import ScenarioError
+
+        try:
+            return super().invoke(ctx)
+        except (ReportedError, ScenarioError) as e:
+            raise click.ClickException(str(e)) from e
+        except (IsADirectoryError, NotADirectoryError, FileExistsError, PermissionError) as e:
+            what = {
+                IsADirectoryError: "a directory is where a file belongs",
+                NotADirectoryError: "a file is where a directory belongs",
+                FileExistsError: "a file is where a directory belongs",
+                PermissionError: "permission denied",
+            }[type(e)]
+            raise click.ClickException(
+                f"cannot write {e.filename}: {what}; move it away (or fix the permissions) and run again"
+            ) from e
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="auv-marl")
 def main():
     """Multi-AUV formation control where every control update and broadcast costs something."""
@@ -170,9 +211,11 @@ def run(scenario, method, seed, out, steps, as_json, quiet):
     record = make_record(traj, scenario, method, seed, wall)
     m = record["metrics"]
     if out_dir:
+        from auv_marl.experiments.paths import confined
+
         stem = f"{scenario.name}__{method}__seed{seed}"
         save_run(out_dir, stem, traj, record)
-        top_view(traj, scenario, out_dir / f"{stem}_top.png", obstacles=env.obstacles)
+        top_view(traj, scenario, confined(out_dir, f"{stem}_top.png"), obstacles=env.obstacles)
     if as_json:
         click.echo(dumps({k: v for k, v in record.items() if k != "config"}, indent=1))
         return
@@ -245,8 +288,9 @@ def _progress_cb(progress, task):
     "params",
     multiple=True,
     callback=lambda c, p, v: _parse_params(v),
-    help="Override a parameter of every method, KEY=VALUE (repeatable), e.g. etm.delta=0.02 or "
-    "trig.every=8; the results are stored apart from the tuned ones.",
+    help="Override a parameter of every method, KEY=VALUE (repeatable), e.g. etm.sigma=0.05 or "
+    "trig.every=8 (each method must take the key; see the API reference's method parameters); the "
+    "results are stored apart from the tuned ones.",
 )
 @click.option(
     "--randomise-layout",
@@ -285,6 +329,7 @@ def compare(
                 load_scenario(spec).replace(duration=duration)
             except ScenarioError as e:
                 raise click.BadParameter(f"{name}: {e}", param_hint="--duration") from e
+    _check_params(methods, params)
     out_dir = _out_dir(out)
     env = {**({"randomise": True} if randomise else {}), **({"action_mode": mode} if mode else {})}
     todo = [
@@ -482,16 +527,25 @@ def bench(which, quick, as_json, no_peer):
     "-j", "--jobs", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel trials."
 )
 @click.option(
-    "--study-dir",
+    "-o",
+    "--out",
+    "out",
     default="results/tuning",
     show_default=True,
-    help="Where the studies' SQLite files live (a rerun resumes them).",
+    help="Output directory: each study's journal (a rerun resumes it) and its front and chosen "
+    "point, METHOD[.heading].toml.",
+)
+@click.option(
+    "--ship",
+    is_flag=True,
+    help="At the end, copy each result to policies/tuned/ (where the registry reads it): a "
+    "developer's step in a source checkout, refused for an installed package.",
 )
 @click.option("-q", "--quiet", is_flag=True)
-def tune(methods, budget, seed, mode, jobs, study_dir, quiet):
+def tune(methods, budget, seed, mode, jobs, out, ship, quiet):
     """Tune gains and thresholds with a seeded multi-objective Optuna study (NSGA-II) on draws of
     the `train` distribution (same objectives, budget rule and choice rule for every method); the
-    front and the chosen point go to policies/tuned/METHOD[.heading].toml. Resumable."""
+    front and the chosen point go to OUT/METHOD[.heading].toml. Resumable."""
     from rich.progress import Progress
 
     from auv_marl.experiments.tune import SPACES, TRIALS_PER_DIMENSION
@@ -503,7 +557,12 @@ def tune(methods, budget, seed, mode, jobs, study_dir, quiet):
             raise click.BadParameter(
                 f"unknown method {m!r}; tunable methods: {', '.join(SPACES)}", param_hint="--method"
             )
-    _out_dir(study_dir)
+    _out_dir(out)
+    if ship:  # refused before the tuning, not after it
+        from auv_marl.experiments.paths import refuse_installed
+        from auv_marl.policies.registry import TUNED_DIR
+
+        refuse_installed(TUNED_DIR, "--ship: the tuned parameters")
     for m in methods:
         total = budget or TRIALS_PER_DIMENSION * len(SPACES[m])
         with Progress(disable=quiet, transient=True) as progress:
@@ -514,7 +573,7 @@ def tune(methods, budget, seed, mode, jobs, study_dir, quiet):
                 seed=seed,
                 jobs=jobs,
                 mode=mode,
-                study_dir=study_dir,
+                out_dir=out,
                 progress=lambda task=task: progress.advance(task),
             )
         v, h = res["values"], res["heldout"]
@@ -523,6 +582,10 @@ def tune(methods, budget, seed, mode, jobs, study_dir, quiet):
             f"{m:<16} front of {len(res['front'])}; chosen trial {res['meta']['chosen_trial']}: steady |z1| "
             f"{100 * v['steady_rms_z1']:.2f} cm at {v['trigger_rate']:.1%} of steps (held-out draws: {held})"
         )
+        if ship:
+            from auv_marl.experiments.tune import ship as ship_tuned
+
+            click.echo(f"shipped to {ship_tuned(out, m, mode)}")
 
 
 @main.command()
@@ -564,14 +627,16 @@ def train(method, timesteps, seed, out, resume, checkpoint_every, ship, trigger_
     from rich.progress import Progress
 
     out_dir = _out_dir(out)
-    try:
-        from auv_marl.experiments.train import train as run_train
-    except ImportError as e:  # stable-baselines3 missing
-        raise click.ClickException(f"{e}; install the training extra: pip install 'auv-marl[sb3]'") from e
+    if ship:  # refused before the training, not after it
+        from auv_marl.experiments.paths import refuse_installed
+        from auv_marl.policies.registry import trained_dir
+
+        refuse_installed(trained_dir(method, trigger_price), f"--ship: the {method} policy")
+    train_module = _training()
     with Progress(disable=quiet, transient=False) as progress:
         task = progress.add_task(method, total=timesteps)
         try:
-            res = run_train(
+            res = train_module.train(
                 method,
                 timesteps,
                 seed,
@@ -585,15 +650,71 @@ def train(method, timesteps, seed, out, resume, checkpoint_every, ship, trigger_
             raise click.UsageError(str(e)) from e
     ev = res["evaluation"]
     if ship:
-        from auv_marl.experiments.train import ship as ship_run
-
-        click.echo(f"shipped to {ship_run(out_dir)}")
+        click.echo(f"shipped to {train_module.ship(out_dir)}")
     click.echo(
         f"{method}: {res['done']} agent-steps in {res['wall_s']:.0f} s ({res['agent_steps_per_s']:.0f}/s); "
+        f"{_evaluation_line(ev)}; wrote {out_dir}"
+    )
+
+
+def _training():
+    """The training module, or the ``pip install`` line when its extra is missing."""
+    try:
+        from auv_marl.experiments import train
+    except ImportError as e:  # stable-baselines3 or torch missing
+        raise click.ClickException(
+            f"{e}; install the training extra (torch's CPU build first): "
+            "pip install torch==2.13.0 'auv-marl[sb3]'"
+        ) from e
+    return train
+
+
+def _evaluation_line(ev: dict) -> str:
+    return (
         f"{ev['scenario']} seed {ev['seed']}, {ev['duration']:g} s: steady |z1| RMS "
         f"{100 * ev['steady_rms_z1_norm']:.1f} cm, {100 * ev['trigger_fraction']:.1f} % of steps triggered, "
-        f"{ev['collision_steps']} collision steps; wrote {out_dir}"
+        f"{ev['collision_steps']} collision steps, return {ev['return']:.1f}"
     )
+
+
+@main.command()
+@click.argument("directory", type=click.Path(exists=True, file_okay=False))
+@click.option(
+    "-s",
+    "--scenario",
+    "scenario",
+    default=None,
+    callback=lambda c, p, v: None if v is None else (_check_scenario(c, p, v), v)[1],
+    help="Scenario preset or .toml path (default: the training's fixed evaluation, paper_wc1).",
+)
+@click.option("--seed", default=None, type=click.IntRange(min=0), help="Episode seed (default 0).")
+@click.option(
+    "--duration",
+    default=None,
+    type=click.FloatRange(min=0, min_open=True),
+    help="Episode length, s (default 20).",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print the evaluation as JSON.")
+def evaluate(directory, scenario, seed, duration, as_json):
+    """Score a trained policy's folder (auv-marl train's output, or a shipped one) without shipping
+    it: one episode with the scripted methods' metrics. Nothing in the folder is unpickled."""
+    train_module = _training()
+    ev = dict(train_module.EVALUATION)
+    ev.update(
+        {k: v for k, v in (("scenario", scenario), ("seed", seed), ("duration", duration)) if v is not None}
+    )
+    if not math.isfinite(ev["duration"]):
+        raise click.BadParameter(f"{duration!r}: must be a finite number of seconds", param_hint="--duration")
+    try:
+        res = train_module.evaluate(directory, ev["scenario"], ev["seed"], ev["duration"])
+    except ValueError as e:
+        raise click.ClickException(str(e)) from e
+    if as_json:
+        from auv_marl.experiments.runner import dumps
+
+        click.echo(dumps(res, indent=1))
+    else:
+        click.echo(f"{directory}: {_evaluation_line(res)}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,4 +1,5 @@
-"""Deterministic fault injection for the sweep machinery (the reliability tests and ``make stress``).
+"""Deterministic fault injection for the sweep, tuning and training machinery (the reliability
+tests, ``make test-faults`` and ``make stress``).
 
 With ``AUV_MARL_FAULT=<point>:<SIGNAL>:<target>[@<k>]`` in the environment, the process that
 reaches the named point of a sweep for the k-th time (default the first; counted across all the
@@ -20,6 +21,13 @@ Point              Where
 ``mid_npz``        Half of the npz's bytes written to its temporary file.
 ``npz_json``       The npz renamed to its final name, the JSON not yet written.
 ``ray_task``       In a Ray task, its episode run, its result not yet returned to the driver.
+``tune_ask``       Inside a tuning trial's ``study.ask`` (the sampler drawing a parameter).
+``tune_evaluate``  A tuning trial's evaluation starting (in a trial worker with ``-j 2``).
+``tune_tell``      Inside a batch's tells: a trial told to the study, the batch's line unwritten.
+``tune_journal``   Half of a batch's journal line written.
+``tune_told``      A batch's journal line landed, the next batch not yet asked.
+``train_rollout``  A training rollout started (a checkpoint of its start may have been written).
+``train_ckpt``     Half of a training checkpoint's bytes written to its temporary file.
 =================  ==============================================================================
 
 Targets: ``parent`` (the sweep's parent), ``group`` (its process group), ``self`` (the process
@@ -39,7 +47,20 @@ __all__ = ["ENV_VAR", "DIR_VAR", "POINTS", "SIGNALS", "TARGETS", "fault_point", 
 
 ENV_VAR = "AUV_MARL_FAULT"
 DIR_VAR = "AUV_MARL_FAULT_DIR"
-POINTS = ("submitted", "done_unlogged", "mid_npz", "npz_json", "ray_task")
+POINTS = (
+    "submitted",
+    "done_unlogged",
+    "mid_npz",
+    "npz_json",
+    "ray_task",
+    "tune_ask",
+    "tune_evaluate",
+    "tune_tell",
+    "tune_journal",
+    "tune_told",
+    "train_rollout",
+    "train_ckpt",
+)
 SIGNALS = ("SIGINT", "SIGTERM", "SIGKILL")
 TARGETS = ("parent", "group", "self")
 #: how long a process that signalled waits for the signal's effect before giving up loudly

@@ -353,14 +353,9 @@ def _load_traj(run_dir, job):
 
 
 def _records(run_dir: Path, jobs) -> dict:
-    import json
+    from .sweep import load_record
 
-    out = {}
-    for j in jobs:
-        p = run_dir / f"{j.stem}.json"
-        if p.is_file():
-            out[j] = json.loads(p.read_text())
-    return out
+    return {j: r for j in jobs if (r := load_record(run_dir, j)) is not None}
 
 
 def reproduce(

@@ -28,7 +28,7 @@ from auv_marl.scenarios import Scenario, load_scenario, scenario_to_dict
 
 from .faults import fault_point
 
-__all__ = ["Trajectory", "rollout", "run_episode", "save_run", "load_run"]
+__all__ = ["Trajectory", "rollout", "run_episode", "save_run", "load_run", "derived_fields", "make_record"]
 
 
 @dataclass
@@ -216,6 +216,16 @@ def run_episode(
     return traj, make_record(traj, sc, method, seed, wall)
 
 
+def derived_fields(traj: Trajectory, sc: Scenario) -> dict:
+    """What a stored run's JSON says that its trajectory determines (step count, failure, every
+    metric): a sweep re-derives them from the npz and recomputes a run whose JSON disagrees."""
+    return {
+        "steps": int(traj.trig.shape[0]),
+        "failed": bool(traj.extra.get("diverged", False)),
+        "metrics": episode_metrics(traj, sc),
+    }
+
+
 def make_record(traj: Trajectory, sc: Scenario, method: str, seed: int, wall: float) -> dict:
     """The JSON side of a stored run: what ran, its metrics, its full config and versions."""
     return {
@@ -223,9 +233,7 @@ def make_record(traj: Trajectory, sc: Scenario, method: str, seed: int, wall: fl
         "method": method,
         "seed": seed,
         "wall_time_s": wall,
-        "steps": int(traj.trig.shape[0]),
-        "failed": bool(traj.extra.get("diverged", False)),
-        "metrics": episode_metrics(traj, sc),
+        **derived_fields(traj, sc),
         "config": scenario_to_dict(sc),
         "versions": _versions(),
     }
@@ -270,9 +278,11 @@ def file_digest(path: str | Path) -> str:
 def save_run(directory: str | Path, stem: str, traj: Trajectory, record: dict) -> tuple[Path, Path]:
     """Write ``stem.npz`` then ``stem.json`` atomically; the JSON (written last) marks completion
     and proves the npz whole: it records the npz's SHA-256 and every array's shape (``"npz"``)."""
+    from .paths import confined
+
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    npz, js = directory / f"{stem}.npz", directory / f"{stem}.json"
+    npz, js = confined(directory, f"{stem}.npz", "run name"), confined(directory, f"{stem}.json", "run name")
     arrays = traj.arrays()
 
     def write_npz(tmp):
@@ -296,9 +306,11 @@ def save_run(directory: str | Path, stem: str, traj: Trajectory, record: dict) -
 
 
 def load_run(directory: str | Path, stem: str) -> tuple[Trajectory, dict]:
+    from auv_marl.validation import json_load
+
     directory = Path(directory)
-    record = json.loads((directory / f"{stem}.json").read_text())
-    with np.load(directory / f"{stem}.npz") as z:
+    record = json_load(directory / f"{stem}.json")
+    with np.load(directory / f"{stem}.npz", allow_pickle=False) as z:
         traj = Trajectory.from_arrays({k: z[k] for k in z.files})
     return traj, record
 

@@ -36,6 +36,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
@@ -43,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import SweepLocked
 from .faults import fault_point, set_sweep_parent
 
 __all__ = [
@@ -52,22 +54,21 @@ __all__ = [
     "is_complete",
     "sweep",
     "load_records",
+    "load_record",
     "RUN_LOG",
     "LOCK_FILE",
     "ENV_OVERRIDES",
     "job_scenario",
     "SweepLocked",
     "BACKENDS",
+    "pool_map",
+    "sigterm_raises",
 ]
 
 #: One line per episode actually run (appended by the worker that ran it), for auditing resumption.
 RUN_LOG = "runs.log.jsonl"
 #: The lock a running sweep holds on its directory.
 LOCK_FILE = ".sweep.lock"
-
-
-class SweepLocked(RuntimeError):
-    """Another sweep (or the workers of a killed one) still runs on the directory."""
 
 
 def _digest(obj) -> str:
@@ -108,8 +109,9 @@ class Job:
     def stem(self) -> str:
         d = "" if self.duration is None else f"__{self.duration:g}s"
         s = self.scenario
-        if s.endswith(".toml"):  # a scenario file: its stem plus a digest of its path
-            s = f"{Path(s).stem}-{hashlib.sha1(str(Path(s).resolve()).encode()).hexdigest()[:8]}"
+        if s.endswith(".toml"):  # a scenario file: its stem (made a safe name) plus a digest of its path
+            name = re.sub(r"[^A-Za-z0-9._+@-]", "_", Path(s).stem).lstrip(".-")[:60] or "scenario"
+            s = f"{name}-{hashlib.sha1(str(Path(s).resolve()).encode()).hexdigest()[:8]}"
         p = f"__p{_digest(dict(self.params))[:10]}" if self.params else ""
         e = f"__e{_digest(dict(self.env))[:10]}" if self.env else ""
         return f"{s}{e}__{self.method}{p}__seed{self.seed}{d}"
@@ -254,20 +256,26 @@ NEEDED = frozenset({"t", "eta", "nu", "z1", "z2", "trig", "tau", "tau_d", "lumpe
 """Arrays every stored run has."""
 
 
-def is_complete(out_dir: str | Path, job: Job, current: dict | None = None) -> bool:
-    """The job's JSON parses and names it, was produced under the current :func:`provenance`
-    (``current``, computed when not given), and proves its npz whole: the npz's SHA-256 is the one
-    the JSON recorded (a file copied from another job, cut short or with a flipped byte is not),
-    and every member decompresses to the recorded shape. Anything else -- a missing file, an old
-    record without the digests, any decoding error -- means "not complete, recompute"."""
-    from .runner import file_digest
+def is_complete(out_dir: str | Path, job: Job, current: dict | None = None, scenario=None) -> bool:
+    """The job's JSON parses (strictly: no NaN or Infinity tokens) and names it, was produced under
+    the current :func:`provenance` (``current``, computed when not given), and is proven by its
+    npz: the npz's SHA-256 is the one the JSON recorded (a file copied from another job, cut short
+    or with a flipped byte is not), every member decompresses to the recorded shape, and the JSON's
+    metrics, step count and failure flag are those the npz's trajectory gives
+    (:func:`~auv_marl.experiments.runner.episode_metrics` on ``scenario``, the job's scenario when
+    not given), so an edited number in the JSON is recomputed, never reported. Anything else -- a
+    missing file, a directory in its place, an old record without the digests, any decoding error
+    -- means "not complete, recompute"."""
+    from auv_marl.validation import json_loads
+
+    from .runner import Trajectory, derived_fields, dumps, file_digest
 
     d = Path(out_dir)
     js, npz = d / f"{job.stem}.json", d / f"{job.stem}.npz"
     if not (js.is_file() and npz.is_file()):
         return False
     try:
-        rec = json.loads(js.read_text())
+        rec = json_loads(js.read_bytes(), str(js))
         if not isinstance(rec, dict) or rec.get("job") != job.to_dict() or "metrics" not in rec:
             return False
         if rec.get("provenance") != (provenance(job) if current is None else current):
@@ -276,10 +284,14 @@ def is_complete(out_dir: str | Path, job: Job, current: dict | None = None) -> b
         if not isinstance(meta, dict) or meta.get("sha256") != file_digest(npz):
             return False
         shapes = meta.get("shapes")
-        with np.load(npz) as z:
+        with np.load(npz, allow_pickle=False) as z:
             if not NEEDED <= set(z.files) or set(z.files) != set(shapes):
                 return False
-            return all(list(z[k].shape) == shapes[k] for k in z.files)  # decompresses every member
+            if not all(list(z[k].shape) == shapes[k] for k in z.files):  # decompresses every member
+                return False
+            traj = Trajectory.from_arrays({k: z[k] for k in z.files})
+        derived = json.loads(dumps(derived_fields(traj, job_scenario(job) if scenario is None else scenario)))
+        return all(rec.get(k) == v for k, v in derived.items())
     except Exception:  # any decoding or reading error: recompute (zlib.error, BadZipFile, ...)
         return False
 
@@ -308,7 +320,7 @@ def sweep(
     jobs = list(dict.fromkeys(jobs))
     lock = _lock(out)
     try:
-        with _sigterm_raises():
+        with sigterm_raises():
             set_sweep_parent(os.getpid())
             for stale in out.glob(".*.tmp"):  # left by a process killed mid-write
                 stale.unlink(missing_ok=True)
@@ -317,10 +329,12 @@ def sweep(
             def key(j):  # one provenance per (scenario, changes, duration, method, params)
                 return (j.scenario, j.env, j.duration, j.method, j.params, j.seed if j.env else None)
 
+            scenarios: dict = {}
             for j in jobs:
                 if key(j) not in current:
                     current[key(j)] = provenance(j)
-            complete = {j for j in jobs if is_complete(out, j, current[key(j)])}
+                    scenarios[key(j)] = job_scenario(j)
+            complete = {j for j in jobs if is_complete(out, j, current[key(j)], scenarios[key(j)])}
             _recover_log(out, [j for j in jobs if j in complete])
             todo = [j for j in jobs if j not in complete]
             for j in jobs:
@@ -450,20 +464,30 @@ def start_local_ray(num_cpus: int) -> None:
 
 
 def _pool_run(todo: list[Job], out: Path, workers: int, finished) -> None:
-    """Run ``todo`` on ``workers`` forked worker processes, one job handed to an idle worker at a
-    time over its own pipe (so an interrupted sweep has nothing queued to cancel, and no lock is
-    shared that a killed worker could leave held: ``multiprocessing.Pool.terminate`` deadlocks on
-    the task queue's lock when a worker died holding it, as a SIGTERM to the process group does).
-    Any exception (Ctrl-C, SIGTERM, a job's error, a worker that died) kills every worker at once."""
+    """Run ``todo`` on ``workers`` forked worker processes (:func:`pool_map` of :func:`run_job`)."""
+    import functools
+
+    pool_map(functools.partial(run_job, out_dir=str(out)), todo, workers, finished)
+
+
+def pool_map(fn: Callable, items: list, workers: int, finished: Callable) -> None:
+    """Call ``fn(item)`` for every item on ``workers`` forked worker processes, ``finished(item,
+    result)`` in this process as each returns. One item is handed to an idle worker at a time over
+    its own pipe (so an interrupted run has nothing queued to cancel, and no lock is shared that a
+    killed worker could leave held: ``multiprocessing.Pool.terminate`` deadlocks on the task
+    queue's lock when a worker died holding it, as a SIGTERM to the process group does). Workers
+    ignore SIGINT and die with this process. Any exception (Ctrl-C, SIGTERM, an item's error, a
+    worker that died) kills every worker at once and goes on to the caller. The sweep's episodes
+    and the tuning's trials run on it."""
     import multiprocessing
     from multiprocessing.connection import wait
 
     ctx = multiprocessing.get_context("fork")
     pool: list[_Worker] = []
     try:
-        for _ in range(workers):
-            pool.append(_Worker(ctx, str(out)))
-        pending, idle, busy = list(reversed(todo)), list(pool), {}
+        for _ in range(min(workers, len(items))):
+            pool.append(_Worker(ctx, fn))
+        pending, idle, busy = list(reversed(items)), list(pool), {}
         while pending or busy:
             while pending and idle:
                 w = idle.pop()
@@ -472,7 +496,7 @@ def _pool_run(todo: list[Job], out: Path, workers: int, finished) -> None:
                 fault_point("submitted")
             for conn in wait(list(busy)):
                 w = busy.pop(conn)
-                finished(w.job, w.result())
+                finished(w.item, w.result())
                 idle.append(w)
         for w in pool:
             w.stop()
@@ -486,26 +510,26 @@ def _pool_run(todo: list[Job], out: Path, workers: int, finished) -> None:
 
 
 class _Worker:
-    """A forked worker running jobs it is sent over its pipe (see :func:`_pool_run`)."""
+    """A forked worker calling ``fn`` on the items it is sent over its pipe (:func:`pool_map`)."""
 
-    def __init__(self, ctx, out: str):
+    def __init__(self, ctx, fn: Callable):
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_loop, args=(child, out, os.getpid()), daemon=True)
+        self.proc = ctx.Process(target=_worker_loop, args=(child, fn, os.getpid()), daemon=True)
         self.proc.start()
         child.close()  # the worker's death then reads as EOF here
-        self.job: Job | None = None
+        self.item = None
 
-    def give(self, job: Job) -> None:
-        self.job = job
-        self.conn.send(job)
+    def give(self, item) -> None:
+        self.item = item
+        self.conn.send(item)
 
-    def result(self) -> dict:
+    def result(self):
         try:
             kind, value = self.conn.recv()
         except EOFError:
             self.proc.join(5)
             raise RuntimeError(
-                f"the worker running {self.job.stem} (pid {self.proc.pid}) died "
+                f"the worker running {_label(self.item)} (pid {self.proc.pid}) died "
                 f"(exit code {self.proc.exitcode}) before reporting"
             ) from None
         if kind == "error":
@@ -527,17 +551,21 @@ class _Worker:
         self.conn.close()
 
 
-def _worker_loop(conn, out: str, parent: int) -> None:
+def _label(item) -> str:
+    return getattr(item, "stem", None) or repr(item)[:200]
+
+
+def _worker_loop(conn, fn: Callable, parent: int) -> None:
     _worker_init(parent)
     while True:
         try:
-            job = conn.recv()
+            item = conn.recv()
         except EOFError:  # the parent is gone
             return
-        if job is None:
+        if item is None:
             return
         try:
-            reply = ("ok", run_job(job, out))
+            reply = ("ok", fn(item))
         except BaseException as e:
             import traceback
 
@@ -547,11 +575,11 @@ def _worker_loop(conn, out: str, parent: int) -> None:
 
                 pickle.dumps(e)
             except Exception:
-                reply = ("error", RuntimeError(f"{job.stem}: {traceback.format_exc()}"))
+                reply = ("error", RuntimeError(f"{_label(item)}: {traceback.format_exc()}"))
         conn.send(reply)
 
 
-class _sigterm_raises:
+class sigterm_raises:
     """Within the block (main thread only), SIGTERM raises ``SystemExit(143)`` so that the sweep
     stops as on Ctrl-C: the pool ended, the lock released; the previous handler is restored."""
 
@@ -593,8 +621,7 @@ def _recover_log(out: Path, complete: list[Job]) -> None:
                 continue
     for j in complete:
         if j.stem not in logged:
-            rec = json.loads((out / f"{j.stem}.json").read_text())
-            log_finished(out, j, rec, recovered=True)
+            log_finished(out, j, load_record(out, j), recovered=True)
 
 
 def _lock(out: Path) -> int:
@@ -634,11 +661,15 @@ def _worker_init(parent: int) -> None:
         os._exit(1)
 
 
+def load_record(out_dir: str | Path, job: Job) -> dict | None:
+    """The job's stored record (strict JSON), or None when there is none."""
+    from auv_marl.validation import json_load
+
+    p = Path(out_dir) / f"{job.stem}.json"
+    return json_load(p) if p.is_file() else None
+
+
 def load_records(out_dir: str | Path, jobs: Iterable[Job]) -> list[dict]:
-    out = Path(out_dir)
-    recs = []
-    for j in jobs:
-        p = out / f"{j.stem}.json"
-        if p.is_file():
-            recs.append(json.loads(p.read_text()))
-    return recs
+    """The stored records of ``jobs`` that have one, in order (after a :func:`sweep`, every one is
+    proven by its npz: :func:`is_complete`)."""
+    return [r for j in jobs if (r := load_record(out_dir, j)) is not None]

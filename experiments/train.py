@@ -6,25 +6,38 @@ on draws of the ``train`` distribution, on the env's own reward (trigger cost in
   :class:`~auv_marl.policies.rl.AgentFeatures`: the method's extra inputs and action mapping) and
   by SB3's ``VecNormalize`` (observation and reward normalisation, saved with the model).
 - Seeded: the same seed and command give the same weights (torch on one thread).
-- Checkpoints (:func:`save_checkpoint`) at rollout boundaries, every ``checkpoint_s`` seconds and
-  at the end: the model (policy and optimiser), the normaliser, the whole wrapped vector env (its
-  episodes, random streams and every agent's features and base controller), PPO's own counters and
-  last observation, and the torch, numpy and Python random states. ``resume=True`` continues from
-  the last one, bit for bit as the uninterrupted run would have gone on.
+- Checkpoints (:func:`save_checkpoint`, one zip file written atomically) at rollout boundaries,
+  every ``checkpoint_s`` seconds and at the end: the policy's and optimiser's weights (a torch
+  state dict, read back with ``weights_only=True``), PPO's counters, last observation and the
+  logger's pending values (JSON and npz), the torch, numpy and Python random states (arrays and
+  JSON), and the wrapped vector env with its normaliser (its episodes, random streams and every
+  agent's features and base controller). The env is the one pickled member: it is read by an
+  allow-list unpickler (:data:`CHECKPOINT_GLOBALS`) that refuses every global it does not name, so
+  a planted checkpoint cannot run code. ``resume=True`` continues from the last one, bit for bit as
+  the uninterrupted run would have gone on, its CSV log kept up to the checkpoint.
+- Output (:data:`~auv_marl.policies.rl.POLICY_FILES`): the policy's weights, its architecture as
+  JSON and the normaliser's statistics as arrays, none unpickled when loaded; ``model.zip`` too,
+  SB3's own format for a user's ``PPO.load`` (which unpickles: auv-marl never reads it).
 - Logs: CSV (and TensorBoard when installed) in ``DIR/logs``.
+- Shipping (:func:`ship`) into ``policies/trained/`` is a developer's step in a source checkout;
+  it refuses an installed copy of the package. :func:`evaluate` scores any trained folder.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import pickle
 import random
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
+
+from .errors import CheckpointError
 
 __all__ = [
     "LearnedVecEnv",
@@ -36,6 +49,8 @@ __all__ = [
     "SHIPPED",
     "save_checkpoint",
     "load_checkpoint",
+    "CHECKPOINT_GLOBALS",
+    "CheckpointError",
     "HYPER",
     "KIND_HYPER",
     "EVALUATION",
@@ -57,7 +72,9 @@ Measured: at std ~1 the trigger policy learned to trigger at random (58 % of ste
 paper_wc1 when sampled) with a mean just below the threshold, so the deterministic policy that is
 evaluated almost never triggered (3.1 %, 9.4 m). A small spread keeps what is trained close to
 what is evaluated."""
-CHECKPOINT = "checkpoint.pkl"
+CHECKPOINT = "checkpoint.zip"
+OLD_CHECKPOINT = "checkpoint.pkl"
+"""The pickled checkpoint of earlier versions: refused (unpickling it could run code)."""
 
 
 def _one_thread():
@@ -163,7 +180,11 @@ def make_env(
     return VecNormalize(LearnedVecEnv(base, kind), norm_obs=True, norm_reward=True, gamma=HYPER["gamma"])
 
 
-def make_model(env, seed: int, log_dir: Path | None = None, hyper: dict | None = None):
+def make_model(
+    env, seed: int, log_dir: Path | None = None, hyper: dict | None = None, csv_rows: int | None = None
+):
+    """PPO on ``env`` with :data:`HYPER` (over ``hyper``), logging to ``log_dir``: a new CSV log, or
+    with ``csv_rows`` (a resumed run) the existing one kept up to that many data rows."""
     from stable_baselines3 import PPO
 
     h = {**HYPER, **(hyper or {})}
@@ -181,67 +202,249 @@ def make_model(env, seed: int, log_dir: Path | None = None, hyper: dict | None =
         device="cpu",
     )
     if log_dir is not None:
-        from stable_baselines3.common.logger import configure
+        from stable_baselines3.common.logger import Logger, make_output_format
 
-        formats = ["csv"]
+        Path(log_dir).mkdir(parents=True, exist_ok=True)
+        formats = [_csv_log(Path(log_dir) / "progress.csv", csv_rows)]
         try:
             import tensorboard  # noqa: F401
 
-            formats.append("tensorboard")
+            formats.append(make_output_format("tensorboard", str(log_dir)))
         except ImportError:
             pass
-        model.set_logger(configure(str(log_dir), formats))
+        model.set_logger(Logger(str(log_dir), formats))
     return model
 
 
-_PPO_STATE = ("num_timesteps", "_n_updates", "_last_obs", "_last_episode_starts", "_episode_num")
+def _csv_log(path: Path, keep_rows: int | None):
+    """SB3's CSV writer on ``path``: a new file, or (resuming) the existing one cut to its header
+    and first ``keep_rows`` data rows (those written up to the checkpoint; later ones the resumed
+    run writes again) and continued with the same columns."""
+    from stable_baselines3.common.logger import CSVOutputFormat
+
+    if keep_rows is None or not path.is_file():
+        return CSVOutputFormat(str(path))
+    lines = path.read_text().splitlines(keepends=True)
+    fmt = CSVOutputFormat.__new__(CSVOutputFormat)
+    fmt.separator, fmt.quotechar = ",", '"'
+    fmt.keys = lines[0].rstrip("\n").split(",") if lines else []
+    fmt.file = open(path, "w+")
+    fmt.file.writelines(lines[: 1 + keep_rows])
+    fmt.file.flush()
+    return fmt
+
+
+_PPO_STATE = ("num_timesteps", "_n_updates", "_episode_num")
+_PPO_ARRAYS = ("_last_obs", "_last_episode_starts")
+
+
+CHECKPOINT_GLOBALS = frozenset(
+    [
+        *(("auv_marl.channel", n) for n in ("BatchChannel", "ChannelConfig")),
+        *(("auv_marl.core", n) for n in ("EpisodeStreams", "FormationCore")),
+        ("auv_marl.distributions", "ScenarioDistribution"),
+        *(("auv_marl.disturbances", n) for n in ("CompositeForce", "OceanCurrent", "SensorNoise")),
+        ("auv_marl.experiments.train", "LearnedVecEnv"),
+        ("auv_marl.layout", "ObsLayout"),
+        *(("auv_marl.obstacles", n) for n in ("Cylinder", "ObstacleSet", "PaddedObstacles", "Sphere")),
+        ("auv_marl.policies.avoidance", "APF"),
+        *(("auv_marl.policies.backstepping", n) for n in ("BacksteppingController", "BacksteppingGains")),
+        *(("auv_marl.policies.common", n) for n in ("DesiredMotion", "HeadingLaw", "NominalModel")),
+        ("auv_marl.policies.rl", "AgentFeatures"),
+        *(("auv_marl.reference", n) for n in ("Helix", "Line", "Sinusoid", "Waypoints")),
+        *(
+            ("auv_marl.scenarios", n)
+            for n in (
+                "Formation",
+                "Initial",
+                "Mismatch",
+                "ObservationConfig",
+                "ObstacleField",
+                "RewardWeights",
+                "Scenario",
+            )
+        ),
+        ("auv_marl.vector", "FormationVecEnv"),
+        ("auv_marl.vehicles", "Vehicle"),
+        ("builtins", "slice"),
+        ("collections", "OrderedDict"),
+        ("gymnasium.spaces.box", "Box"),
+        *((m, n) for m in ("numpy", "numpy.core", "numpy._core") for n in ("dtype", "ndarray")),
+        *(
+            (m, n)
+            for m in ("numpy.core.multiarray", "numpy._core.multiarray")
+            for n in ("_reconstruct", "scalar")
+        ),
+        ("numpy.random._pcg64", "PCG64"),
+        ("numpy.random._pickle", "__bit_generator_ctor"),
+        ("numpy.random._pickle", "__generator_ctor"),
+        ("numpy.random.bit_generator", "SeedSequence"),
+        ("numpy.random.bit_generator", "__pyx_unpickle_SeedSequence"),
+        ("stable_baselines3.common.running_mean_std", "RunningMeanStd"),
+        ("stable_baselines3.common.vec_env.vec_normalize", "VecNormalize"),
+    ]
+)
+"""Every global the training checkpoint's pickled env may name (the vector env, its episodes and
+random streams, the learned method's features and base controller, the normaliser): the
+allow-list unpickler refuses any other, so a planted checkpoint cannot reach ``os.system`` or
+any other callable. A stopgap until the controllers' state lives in arrays (the batched control
+stack), when the checkpoint becomes pickle-free."""
+
+
+class _AllowListUnpickler(pickle.Unpickler):
+    def find_class(self, module, name):
+        if (module, name) not in CHECKPOINT_GLOBALS:
+            raise CheckpointError(
+                f"the checkpoint names the global {module}.{name}, which a training checkpoint never "
+                "holds: refused without running it (see auv_marl.experiments.train.CHECKPOINT_GLOBALS)"
+            )
+        return super().find_class(module, name)
+
+
+def _typed(value):
+    """A logger value as JSON: its type kept, so the CSV row it becomes is written the same."""
+    if isinstance(value, np.generic):
+        return [type(value).__name__, value.item()]
+    if isinstance(value, (bool, int, float, str)) or value is None:
+        return [type(value).__name__, value]
+    raise TypeError(f"a logger value of type {type(value).__name__}")
+
+
+_TYPES = {"bool": bool, "int": int, "float": float, "str": str, "NoneType": lambda v: None}
+
+
+def _untyped(pair):
+    kind, value = pair
+    if kind in _TYPES:
+        return _TYPES[kind](value)
+    if kind in ("float64", "float32", "int64", "int32", "bool_"):
+        return getattr(np, kind)(value)
+    raise CheckpointError(f"a logger value of unknown type {kind!r}")
+
+
+def _log_rows(model) -> int:
+    """Data rows of the CSV log written so far (the checkpoint keeps the log up to them)."""
+    from stable_baselines3.common.logger import CSVOutputFormat
+
+    for fmt in model.logger.output_formats:
+        if isinstance(fmt, CSVOutputFormat):
+            fmt.file.flush()
+            with open(fmt.file.name) as fh:
+                return max(0, sum(1 for _ in fh) - 1)
+    return 0
 
 
 def save_checkpoint(model, path: Path, meta: dict) -> None:
-    """Everything a resumed run needs, written atomically (temporary file, then rename)."""
+    """Everything a resumed run needs, in one zip written atomically (temporary file, then
+    rename): see the module docstring."""
     import torch
 
     env = model.get_env()
+    logger = model.logger
+    legacy = np.random.get_state()
     state = {
+        "format": 1,
         "meta": meta,
-        "parameters": model.get_parameters(),
-        "ppo": {k: getattr(model, k) for k in _PPO_STATE},
-        "ep_info_buffer": list(model.ep_info_buffer or []),
-        "ep_success_buffer": list(model.ep_success_buffer or []),
-        "normaliser": pickle.dumps(env),  # VecNormalize pickles without its venv and returns
-        "returns": np.array(env.returns, copy=True),  # the discounted returns its reward scaling tracks
-        "venv": pickle.dumps(env.venv),
-        "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
+        "ppo": {k: int(getattr(model, k)) for k in _PPO_STATE},
+        "ep_info_buffer": [{k: _typed(v) for k, v in e.items()} for e in (model.ep_info_buffer or [])],
+        "ep_success_buffer": [_typed(v) for v in (model.ep_success_buffer or [])],
+        "logger": {
+            "values": {k: _typed(v) for k, v in logger.name_to_value.items()},
+            "counts": dict(logger.name_to_count),
+            "excluded": {k: list(v) for k, v in logger.name_to_excluded.items()},
+            "csv_rows": _log_rows(model),
+        },
+        "rng": {
+            "python": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]],
+            "numpy": {
+                "pos": int(legacy[2]),
+                "has_gauss": int(legacy[3]),
+                "cached_gaussian": float(legacy[4]),
+            },
+        },
     }
+    arrays = {
+        **{k: np.asarray(getattr(model, k)) for k in _PPO_ARRAYS},
+        "returns": np.array(env.returns, copy=True),  # the discounted returns its reward scaling tracks
+        "numpy_key": np.asarray(legacy[1]),
+        "torch_rng": torch.get_rng_state().numpy(),
+    }
+    params = io.BytesIO()
+    torch.save(model.get_parameters(), params)
+    npz = io.BytesIO()
+    np.savez(npz, **arrays)
+    # VecNormalize pickles without its venv (and returns, stored above); the allow-list reads both
+    envs = pickle.dumps({"normaliser": env, "venv": env.venv})
+    from .faults import fault_point
+
     path = Path(path)
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "wb") as fh:
-        pickle.dump(state, fh)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as z:
+        z.writestr("state.json", json.dumps(state, allow_nan=False))
+        z.writestr("arrays.npz", npz.getvalue())
+        z.writestr("parameters.pt", params.getvalue())
+        fault_point("train_ckpt")
+        z.writestr("env.pkl", envs)
     os.replace(tmp, path)
 
 
+def _read_checkpoint(path: Path) -> tuple[dict, dict, dict, dict]:
+    """(state, arrays, parameters, envs) from a checkpoint, or a :class:`CheckpointError` saying
+    what is wrong with it; nothing outside :data:`CHECKPOINT_GLOBALS` is unpickled."""
+    import torch
+
+    from auv_marl.validation import json_loads
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            state = json_loads(z.read("state.json"), f"{path}: state.json")
+            with np.load(io.BytesIO(z.read("arrays.npz")), allow_pickle=False) as a:
+                arrays = {k: a[k] for k in a.files}
+            params = torch.load(io.BytesIO(z.read("parameters.pt")), map_location="cpu", weights_only=True)
+            envs = _AllowListUnpickler(io.BytesIO(z.read("env.pkl"))).load()
+    except CheckpointError as e:
+        raise CheckpointError(f"{path}: {e}") from None
+    except Exception as e:  # truncated, not a zip, a member missing or damaged, a weights file refused
+        raise CheckpointError(
+            f"{path}: damaged or not a training checkpoint ({type(e).__name__}: {e}); delete it to "
+            "start the run again"
+        ) from None
+    if not isinstance(state, dict) or state.get("format") != 1 or not isinstance(envs, dict):
+        raise CheckpointError(f"{path}: not a training checkpoint of format 1")
+    return state, arrays, params, envs
+
+
 def load_checkpoint(path: Path, log_dir: Path | None = None):
-    """(model, meta) from a checkpoint: the run continues where it was saved."""
+    """(model, meta) from a checkpoint: the run continues where it was saved (its CSV log kept up
+    to the checkpoint's rows)."""
     from collections import deque
 
     import torch
 
-    with open(path, "rb") as fh:
-        state = pickle.load(fh)
-    venv = pickle.loads(state["venv"])
-    env = pickle.loads(state["normaliser"])
+    state, arrays, params, envs = _read_checkpoint(Path(path))
+    env, venv = envs["normaliser"], envs["venv"]
     env.set_venv(venv)
-    env.returns = state["returns"]
+    env.returns = arrays["returns"]
     meta = state["meta"]
-    model = make_model(env, meta["seed"], log_dir, meta.get("hyper"))
-    model.set_parameters(state["parameters"], exact_match=True)
+    lg = state["logger"]
+    model = make_model(env, meta["seed"], log_dir, meta.get("hyper"), csv_rows=lg["csv_rows"])
+    model.set_parameters(params, exact_match=True)
     for k, v in state["ppo"].items():
         setattr(model, k, v)
-    model.ep_info_buffer = deque(state["ep_info_buffer"], maxlen=100)
-    model.ep_success_buffer = deque(state["ep_success_buffer"], maxlen=100)
-    torch.set_rng_state(state["rng"]["torch"])
-    np.random.set_state(state["rng"]["numpy"])
-    random.setstate(state["rng"]["python"])
+    for k in _PPO_ARRAYS:
+        setattr(model, k, arrays[k])
+    model.ep_info_buffer = deque(
+        ({k: _untyped(v) for k, v in e.items()} for e in state["ep_info_buffer"]), maxlen=100
+    )
+    model.ep_success_buffer = deque((_untyped(v) for v in state["ep_success_buffer"]), maxlen=100)
+    model.logger.name_to_value.update({k: _untyped(v) for k, v in lg["values"].items()})
+    model.logger.name_to_count.update(lg["counts"])
+    model.logger.name_to_excluded.update({k: tuple(v) for k, v in lg["excluded"].items()})
+    torch.set_rng_state(torch.from_numpy(np.array(arrays["torch_rng"], dtype=np.uint8)))
+    r = state["rng"]["numpy"]
+    np.random.set_state(("MT19937", arrays["numpy_key"], r["pos"], r["has_gauss"], r["cached_gaussian"]))
+    version, internal, gauss = state["rng"]["python"]
+    random.setstate((version, tuple(internal), gauss))
     return model, meta
 
 
@@ -257,9 +460,12 @@ def _callback(path: Path, meta_of, every_s: float, progress):
             self.last = time.monotonic()
 
         def _on_rollout_start(self) -> None:
+            from .faults import fault_point
+
             if time.monotonic() - self.last >= every_s:
                 save_checkpoint(self.model, path, meta_of(self.model))
                 self.last = time.monotonic()
+            fault_point("train_rollout")
 
         def _on_step(self) -> bool:
             if progress is not None:
@@ -282,8 +488,8 @@ def train(
 ) -> dict:
     """Train (or resume) ``kind`` for ``timesteps`` agent-steps in all, at the ``train``
     distribution's trigger price or at ``trigger_price``; returns the run's summary (also written
-    to ``DIR/run.json``); the model and its normaliser go to ``DIR/model.zip`` and
-    ``DIR/normaliser.pkl``."""
+    to ``DIR/run.json``); the policy goes to ``DIR`` (:data:`~auv_marl.policies.rl.POLICY_FILES`,
+    and SB3's ``model.zip``)."""
     from auv_marl.policies.rl import RL_METHODS
 
     if kind not in RL_METHODS:
@@ -306,7 +512,14 @@ def train(
     h = {**HYPER, **KIND_HYPER[kind], **(hyper or {})}
     ckpt = out / CHECKPOINT
     t0 = time.perf_counter()
-    if resume and ckpt.exists():
+    if resume and not ckpt.exists() and (out / OLD_CHECKPOINT).exists():
+        raise CheckpointError(
+            f"{out / OLD_CHECKPOINT}: a pickled checkpoint of an earlier auv-marl, which this version "
+            "never loads (unpickling a file can run code); start the run again without --resume "
+            "in a new directory"
+        )
+    resumed = resume and ckpt.exists()
+    if resumed:
         model, meta = load_checkpoint(ckpt, out / "logs")
         got = (meta["kind"], meta["seed"], meta["timesteps"], meta.get("trigger_price"))
         if got != (kind, seed, int(timesteps), trigger_price):
@@ -336,12 +549,13 @@ def train(
     remaining = int(timesteps) - done_before
     model.get_env().venv.seconds = {"env": 0.0, "features": 0.0}  # this session's clock
     if remaining > 0:
-        model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=done_before == 0)
+        # a resumed run continues its episodes and counters, even from a checkpoint at 0 steps
+        model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=not resumed)
     save_checkpoint(model, ckpt, meta_of(model))
-    model.save(out / "model.zip")
-    with open(out / "normaliser.pkl", "wb") as fh:
-        pickle.dump(model.get_env(), fh)
-    from auv_marl.policies.rl import signature
+    from auv_marl.policies.rl import save_policy, signature
+
+    save_policy(out, model.policy, model.get_env())
+    model.save(out / "model.zip")  # SB3's format, for a user's PPO.load; auv-marl never reads it
 
     venv = model.get_env().venv.venv  # the FormationVecEnv under the features and the normaliser
     flag = "" if trigger_price is None else f" --trigger-price {trigger_price:g}"
@@ -363,30 +577,37 @@ def train(
     return summary
 
 
-SHIPPED = ("model.zip", "normaliser.pkl", "run.json", "logs/progress.csv")
-"""What a shipped policy consists of (a few hundred kB; the checkpoint with the whole env stays in
-the training directory)."""
+SHIPPED = ("policy.pt", "policy.json", "normaliser.npz", "run.json", "logs/progress.csv")
+"""What a shipped policy consists of (a few hundred kB, nothing unpickled when loaded; the
+checkpoint with the whole env stays in the training directory)."""
 
 
 def ship(out_dir) -> Path:
     """Copy a finished training run's policy into ``policies/trained/<method>/`` (or, trained at
     another trigger price P, ``<method>@triggerP/``), where the registry finds it; returns that
-    folder."""
+    folder. A developer's step in a source checkout: an installed copy of the package is refused
+    (:func:`~auv_marl.experiments.paths.refuse_installed`), naming where it would write."""
     import shutil
 
     from auv_marl.policies.registry import trained_dir
+    from auv_marl.validation import json_load
+
+    from .paths import refuse_installed
 
     src = Path(out_dir)
-    run = json.loads((src / "run.json").read_text())
+    run = json_load(src / "run.json")
+    if not isinstance(run, dict) or "kind" not in run or "timesteps" not in run:
+        raise ValueError(f"{src / 'run.json'}: not a training run's record")
     if int(run.get("done", 0)) < int(run["timesteps"]) or "evaluation" not in run:
         raise ValueError(
             f"{src}: the run is not finished ({run.get('done')} of {run['timesteps']} agent-steps)"
         )
+    dst = trained_dir(run["kind"], run.get("trigger_price"))
+    refuse_installed(dst, f"the {run['kind']} policy")
     # the record a shipped policy reproduces is scored by the code that ships it (the policy's
     # acting may have changed since its training run recorded one); scored before anything is
     # copied, so a policy that does not load leaves the shipped folder as it was
     fresh = evaluate(src)
-    dst = trained_dir(run["kind"], run.get("trigger_price"))
     dst.mkdir(parents=True, exist_ok=True)
     for name in SHIPPED:
         shutil.copyfile(src / name, dst / Path(name).name)

@@ -10,27 +10,43 @@ trial whose episode diverges or collides is stopped there and fails (multi-objec
 no pruner).
 
 Budget: :data:`TRIALS_PER_DIMENSION` trials per search-space dimension. Trials are asked in
-batches of ``jobs``, evaluated in parallel and told in trial order, with the sampler re-seeded
-from (seed, batch) for each batch, so a seed reproduces the study, and a study interrupted and
-resumed from its SQLite file (``results/tuning/<method>.<mode>.db``) continues as the
-uninterrupted one would.
+batches of ``jobs``, evaluated in parallel (:func:`~auv_marl.experiments.sweep.pool_map`) and told
+in trial order, with the sampler re-seeded from (seed, trial number) for each trial, so a seed
+reproduces the study.
+
+Resumable whatever the kill point: the study's record is its journal
+(``OUT/<method>.<mode>.seed<seed>.jsonl``, :class:`Journal`), one line per *whole batch* (every
+trial's parameters and values), appended in one write and synced after the batch is told. A
+resumed study rebuilds the in-memory Optuna study by asking every journalled trial again in the
+same order and with the same seeds (the asked parameters must equal the journalled ones, else the
+journal is of other code and is refused) and telling it its journalled values, then goes on; a
+batch killed anywhere before its line landed (inside ``ask``, during the evaluations, inside
+``tell``, half-way through the line) is asked again from the same state, so the resumed study
+equals the uninterrupted one, trial for trial. SIGTERM stops it as Ctrl-C does (the trial
+workers killed, nothing half-written).
+
+Output: the front and the chosen point go to ``OUT/<method>[.heading].toml``; ``--ship`` (a
+developer's step in a source checkout, :func:`ship`) copies them to ``policies/tuned/``, where the
+registry reads them, and refuses an installed copy of the package.
 
 The registry's single tuned point is chosen from the Pareto front by one rule for every method
 (:data:`CHOICE_RULE`): the lowest steady-state RMS among the front's points with a trigger rate
 of at most :data:`TRIGGER_CAP` (time-triggered methods: among all), and re-checked on the held-out
-draws :data:`HELDOUT_SEEDS`. The whole front is stored with it in
-``policies/tuned/<method>[.heading].toml``.
+draws :data:`HELDOUT_SEEDS`. The whole front is stored with it.
 """
 
 from __future__ import annotations
 
 import datetime
+import json
 import math
 import os
 from pathlib import Path
 
 import numpy as np
 import tomli_w
+
+from .errors import JournalError
 
 __all__ = [
     "SPACES",
@@ -44,6 +60,9 @@ __all__ = [
     "choose",
     "per_period",
     "tune",
+    "ship",
+    "Journal",
+    "JournalError",
 ]
 
 
@@ -164,80 +183,196 @@ def choose(front: list[dict], every_step: bool) -> dict:
     return min(pool, key=lambda p: p["values"]["steady_rms_z1"])
 
 
+class Journal:
+    """A tuning study's record: a header line naming the study, then one JSON line per batch of
+    trials (``{"first": n, "trials": [{"params": {...}, "values": [...] | null}, ...]}``, null for
+    a failed trial), each appended in one ``write`` and synced. A last line cut short by a kill is
+    dropped on opening (its batch was not finished); any other damage is a :class:`JournalError`."""
+
+    def __init__(self, path: Path, header: dict):
+        from auv_marl.validation import json_loads
+
+        self.path = Path(path)
+        self.batches: list[dict] = []
+        if self.path.exists():
+            data = self.path.read_bytes()
+            if data and not data.endswith(b"\n"):  # a line cut by a kill: its batch never landed
+                data = data[: data.rfind(b"\n") + 1]
+                with open(self.path, "r+b") as fh:
+                    fh.truncate(len(data))
+            lines = data.decode("utf-8", errors="strict").splitlines() if data else []
+            rows = [json_loads(line, f"{self.path}, line {i + 1}") for i, line in enumerate(lines)]
+            if rows and rows[0] != {"study": header}:
+                raise JournalError(
+                    f"{self.path}: the journal of another study ({rows[0].get('study')!r}); this run is "
+                    f"{header!r}: use another output directory, or delete the journal to start over"
+                )
+            self.batches = rows[1:]
+            for i, b in enumerate(self.batches):
+                if not (isinstance(b, dict) and isinstance(b.get("trials"), list) and "first" in b):
+                    raise JournalError(f"{self.path}, line {i + 2}: not a batch of trials")
+        if not self.batches and not (self.path.exists() and self.path.stat().st_size):
+            self._append({"study": header})
+
+    def _append(self, row: dict) -> None:
+        from .faults import fault_point
+
+        data = (json.dumps(row, allow_nan=False, sort_keys=True) + "\n").encode()
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            half = len(data) // 2
+            os.write(fd, data[:half])
+            fault_point("tune_journal")
+            os.write(fd, data[half:])
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+    def append_batch(self, first: int, trials: list[dict]) -> None:
+        row = {"first": first, "trials": trials}
+        self._append(row)
+        self.batches.append(row)
+
+
+def _sampler(seed: int, k: int, population: int):
+    """Trial ``k``'s sampler: NSGA-II seeded by (seed, k); a fault point inside its ask."""
+    import optuna
+
+    from .faults import fault_point
+
+    class Sampler(optuna.samplers.NSGAIISampler):
+        def sample_relative(self, study, trial, search_space):
+            fault_point("tune_ask")
+            return super().sample_relative(study, trial, search_space)
+
+        def sample_independent(self, study, trial, name, dist):
+            fault_point("tune_ask")
+            return super().sample_independent(study, trial, name, dist)
+
+    return Sampler(
+        population_size=population, seed=int(np.random.SeedSequence([seed, k]).generate_state(1)[0])
+    )
+
+
+def _evaluate_trial(args):
+    from .faults import fault_point
+
+    fault_point("tune_evaluate")
+    return evaluate(*args)
+
+
+def _evaluate_numbered(item):
+    return _evaluate_trial(item[1])
+
+
 def tune(
     method: str,
     budget: int | None = None,
     seed: int = 0,
     jobs: int = 1,
     mode: str = "moment",
-    study_dir: Path | str = "results/tuning",
-    out_dir: Path | None = None,
+    out_dir: Path | str = "results/tuning",
     seeds=TUNING_SEEDS,
     heldout=HELDOUT_SEEDS,
     duration: float = TUNING_DURATION,
     progress=None,
 ) -> dict:
-    """Run (or resume) the method's study, store its front and chosen point; returns the result."""
+    """Run (or resume) the method's study in ``out_dir`` (its journal, and the front and chosen
+    point as ``<method>[.heading].toml``); returns the result. Nothing is written elsewhere:
+    :func:`ship` puts the result where the registry reads it."""
     import time
 
     import optuna
     from optuna.trial import TrialState
 
-    from auv_marl.policies.registry import METHODS, TUNED_DIR, tuned_file
+    from auv_marl.policies.registry import METHODS, SPECS, tuned_file
+    from auv_marl.validation import integer
+
+    from .faults import fault_point, set_sweep_parent
+    from .sweep import pool_map, sigterm_raises
 
     if method not in SPACES:
         raise ValueError(f"unknown method {method!r}; tunable methods: {', '.join(SPACES)}")
     if mode not in ("moment", "heading"):
         raise ValueError(f"mode: 'moment' or 'heading', got {mode!r}")
     space = SPACES[method]
-    budget = TRIALS_PER_DIMENSION * len(space) if budget is None else int(budget)
-    study_dir = Path(study_dir)
-    study_dir.mkdir(parents=True, exist_ok=True)
+    budget = TRIALS_PER_DIMENSION * len(space) if budget is None else integer("budget", budget, 1)
+    jobs = integer("jobs", jobs, 1)
+    seed = integer("seed", seed, 0)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    storage = f"sqlite:///{(study_dir / f'{method}.{mode}.db').resolve()}"
-    study = optuna.create_study(
-        study_name=f"{method}.{mode}.seed{seed}",
-        storage=storage,
-        directions=["minimize"] * len(OBJECTIVES),
-        load_if_exists=True,
-    )
     dists = distributions(space)
     population = max(8, 2 * len(space))
+    header = {
+        "method": method,
+        "mode": mode,
+        "seed": seed,
+        "space": {k: list(v) for k, v in space.items()},
+        "tuning_seeds": list(seeds),
+        "duration": duration,
+        "population": population,
+        "optuna": optuna.__version__,
+    }
     t0 = time.perf_counter()
-    pool = None
-    if jobs > 1:
-        import multiprocessing
+    with sigterm_raises():
+        set_sweep_parent(os.getpid())
+        journal = Journal(out / f"{method}.{mode}.seed{seed}.jsonl", header)
+        study = optuna.create_study(directions=["minimize"] * len(OBJECTIVES))
 
-        pool = multiprocessing.get_context("fork").Pool(jobs)
-
-    def run(trials):
-        args = [(method, dict(tr.params), tuple(seeds), mode, duration) for tr in trials]
-        results = pool.map(_eval_star, args) if pool is not None else [_eval_star(a) for a in args]
-        for tr, res in zip(trials, results):  # told in trial order
-            if res is None:
-                study.tell(tr.number, state=TrialState.FAIL)
-            else:
-                study.tell(tr.number, list(res))
-            if progress:
-                progress()
-
-    try:
-        # trials a kill left running hold their asked parameters: evaluate them now, as the
-        # uninterrupted study did, so that a resumed study continues as it would have
-        run(study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)))
-        while (n := len(study.trials)) < budget:
+        def ask(first: int, count: int):
             trials = []
-            for k in range(n, min(n + jobs, budget)):  # each trial's sampler seeded by (seed, trial)
-                study.sampler = optuna.samplers.NSGAIISampler(
-                    population_size=population,
-                    seed=int(np.random.SeedSequence([seed, k]).generate_state(1)[0]),
-                )
+            for k in range(first, first + count):
+                study.sampler = _sampler(seed, k, population)
                 trials.append(study.ask(dists))
-            run(trials)
-    finally:
-        if pool is not None:
-            pool.terminate()
-            pool.join()
+            return trials
+
+        def tell(trials, results) -> None:
+            for tr, res in zip(trials, results):  # told in trial order
+                if res is None:
+                    study.tell(tr.number, state=TrialState.FAIL)
+                else:
+                    study.tell(tr.number, list(res))
+                fault_point("tune_tell")
+
+        for b in journal.batches:  # replay: the same asks, the journalled values
+            trials = ask(int(b["first"]), len(b["trials"]))
+            for tr, rec in zip(trials, b["trials"]):
+                if dict(tr.params) != rec["params"]:
+                    raise JournalError(
+                        f"{journal.path}: trial {tr.number} was asked {tr.params}, journalled "
+                        f"{rec['params']}: the journal is of other code; delete it to start over"
+                    )
+            tell(trials, [None if r["values"] is None else tuple(r["values"]) for r in b["trials"]])
+            if progress:
+                for _ in trials:
+                    progress()
+        while (n := len(study.trials)) < budget:
+            trials = ask(n, min(jobs, budget - n))
+            args = [(method, dict(tr.params), tuple(seeds), mode, duration) for tr in trials]
+            if jobs > 1 and len(args) > 1:
+                got: dict[int, object] = {}
+                pool_map(
+                    _evaluate_numbered,
+                    list(enumerate(args)),
+                    jobs,
+                    lambda a, r, got=got: got.update({a[0]: r}),
+                )
+                results_list = [got[i] for i in range(len(args))]
+            else:
+                results_list = [_evaluate_trial(a) for a in args]
+            tell(trials, results_list)
+            journal.append_batch(
+                n,
+                [
+                    {"params": dict(tr.params), "values": None if r is None else list(r)}
+                    for tr, r in zip(trials, results_list)
+                ],
+            )
+            fault_point("tune_told")
+            if progress:
+                for _ in trials:
+                    progress()
     complete = [t for t in study.trials if t.state == TrialState.COMPLETE]
     if not complete:
         raise RuntimeError(f"{method}: every trial failed (diverged or collided); widen the search space")
@@ -246,8 +381,6 @@ def tune(
         return {"trial": t.number, "params": dict(t.params), "values": dict(zip(OBJECTIVES, t.values))}
 
     front = [point(t) for t in sorted(study.best_trials, key=lambda t: t.values[3])]
-    from auv_marl.policies.registry import SPECS
-
     chosen = choose(front, SPECS[method].every_step)
     check = evaluate(method, chosen["params"], tuple(heldout), mode, duration)
     result = {
@@ -278,10 +411,33 @@ def tune(
     }
     if SPECS[method].periodic:  # every period's own gains, for the fronts at periods 1, 2, ..., 64
         result["periods"] = per_period([point(t) for t in complete])
-    out = Path(out_dir) if out_dir else TUNED_DIR
-    out.mkdir(parents=True, exist_ok=True)
     path = out / tuned_file(method, mode).name
-    path.write_text(
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(
         f"# Written by `{result['meta']['command']}`; do not edit by hand.\n" + tomli_w.dumps(result)
     )
+    os.replace(tmp, path)
     return result
+
+
+def ship(out_dir: Path | str, method: str, mode: str = "moment") -> Path:
+    """Copy a tuning result (``OUT/<method>[.heading].toml``, :func:`tune`'s output) to
+    ``policies/tuned/``, where the registry reads it; a developer's step in a source checkout (an
+    installed copy of the package is refused, naming where it would write). Returns the target."""
+    import shutil
+
+    from auv_marl.policies.registry import TUNED_DIR, tuned_file
+
+    from .paths import refuse_installed
+
+    name = tuned_file(method, mode).name
+    src = Path(out_dir) / name
+    if not src.is_file():
+        raise ValueError(
+            f"{src}: no tuning result to ship (run auv-marl tune -m {method} --mode {mode} first)"
+        )
+    dst = refuse_installed(TUNED_DIR, "the tuned parameters") / name
+    tmp = dst.with_name(f".{name}.tmp")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+    return dst

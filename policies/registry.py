@@ -62,6 +62,7 @@ from auv_marl.layout import ObsLayout
 from auv_marl.scenarios import Scenario
 
 from .base import EventTriggered, Team
+from .parameters import check_params
 
 __all__ = [
     "make_team",
@@ -386,7 +387,7 @@ def trained_prices(name: str) -> list[float]:
             price = float(d.name.split("@trigger", 1)[1])
         except ValueError:  # not one of ours
             continue
-        if (d / "model.zip").is_file():
+        if (d / "policy.pt").is_file():
             out.append(price)
     return sorted(out)
 
@@ -402,18 +403,20 @@ def _price(name: str, params: dict | None) -> float | None:
 def is_available(name: str, params: dict | None = None) -> bool:
     """A scripted method always; a learned one when its checkpoint (at that price) is there."""
     spec = SPECS[name]
-    return not spec.learned or (trained_dir(name, _price(name, params)) / "model.zip").is_file()
+    return not spec.learned or (trained_dir(name, _price(name, params)) / "policy.pt").is_file()
 
 
 def trained_digest(name: str, params: dict | None = None) -> str | None:
-    """SHA-256 of a learned method's checkpoint (model and normaliser): part of a stored result's
-    provenance, so that a retrained policy's results are recomputed."""
+    """SHA-256 of a learned method's stored policy (weights, architecture and normaliser): part of
+    a stored result's provenance, so that a retrained policy's results are recomputed."""
     import hashlib
+
+    from .rl import POLICY_FILES
 
     if not SPECS[name].learned:
         return None
     h = hashlib.sha256()
-    for f in ("model.zip", "normaliser.pkl"):
+    for f in POLICY_FILES:
         p = trained_dir(name, _price(name, params)) / f
         h.update(p.read_bytes() if p.is_file() else b"missing")
     return h.hexdigest()
@@ -443,10 +446,8 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
         from .rl import load_team
 
         return load_team(trained_dir(name, price), scenario, layout)
-    P = {**spec.defaults, **dict(params or {})}
+    P = {**spec.defaults, **check_params(spec, params)}
     every = P.pop("trig.every", None)
-    if every is not None and (isinstance(every, bool) or int(every) != every or every < 1):
-        raise ValueError(f"trig.every: a sampling period in control steps, >= 1; got {every!r}")
     if every is None and spec.rule == "periodic":
         every = 1
     setpoint = scenario.action_mode == "heading"
@@ -544,7 +545,7 @@ def method_params(name: str, overrides: dict[str, Any] | None = None, mode: str 
     if SPECS[name].learned:
         _check_available(name, overrides)
         return dict(overrides or {})
-    return {**load_tuned(name, mode), **dict(overrides or {})}
+    return check_params(SPECS[name], {**load_tuned(name, mode), **check_params(SPECS[name], overrides)})
 
 
 def _check_available(name: str, params: dict | None = None) -> None:
@@ -559,5 +560,5 @@ def _check_available(name: str, params: dict | None = None) -> None:
 
 def make_team(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, Any] | None = None) -> Team:
     """The named method with its stored tuned parameters for the scenario's action mode,
-    overridden by ``params``."""
+    overridden by ``params`` (each checked: :func:`~auv_marl.policies.parameters.check_params`)."""
     return build(name, scenario, layout, method_params(name, params, scenario.action_mode))

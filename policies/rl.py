@@ -39,6 +39,10 @@ __all__ = [
     "LearnedPolicy",
     "TRIGGER_INDEX",
     "load_team",
+    "load_policy",
+    "save_policy",
+    "StoredPolicy",
+    "POLICY_FILES",
     "signature",
     "check_signature",
     "extra_size",
@@ -146,8 +150,8 @@ TRIGGER_INDEX = {"rl_ppo": 4, "rl_trigger": 0}
 
 class LearnedPolicy:
     """One agent's learned policy in the scripted methods' interface (``reset``, ``act``,
-    ``info``): its :class:`AgentFeatures`, the observation normaliser saved with the model, and the
-    model's action.
+    ``info``): its :class:`AgentFeatures`, the observation normaliser saved with the policy, and
+    the policy network's action (a :class:`StoredPolicy`).
 
     The command components are the policy's mean (SB3's deterministic action). The trigger is
     drawn as it was trained: PPO's Gaussian thresholded at 0 triggers with probability
@@ -156,10 +160,10 @@ class LearnedPolicy:
     triggered on 3 % of steps and drifted 9 m away; sampled, 54 % and 9.6 cm). The draw uses the
     agent's episode generator (``reset(rng)``), so a seed fixes every decision."""
 
-    def __init__(self, kind: str, model, obs_rms, clip_obs: float, layout: ObsLayout, dt: float, base=None):
+    def __init__(self, kind: str, stored: StoredPolicy, layout: ObsLayout, dt: float, base=None):
         self.features = AgentFeatures(kind, layout, dt, base)
         self.kind = kind
-        self.model, self.obs_rms, self.clip_obs = model, obs_rms, float(clip_obs)
+        self.stored = stored
         self.controller = base
         self.info: dict = {}
         self.rng = np.random.default_rng(0)
@@ -174,18 +178,7 @@ class LearnedPolicy:
         self.computations = 0
 
     def act(self, obs) -> np.ndarray:
-        import torch
-
-        x = self.features.features(obs).astype(np.float64)
-        if self.obs_rms is not None:
-            x = np.clip(
-                (x - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8), -self.clip_obs, self.clip_obs
-            )
-        with torch.no_grad():
-            t, _ = self.model.policy.obs_to_tensor(x.astype(np.float32)[None])
-            dist = self.model.policy.get_distribution(t).distribution
-            mu = dist.mean.numpy()[0].astype(np.float64)
-            sigma = dist.stddev.numpy()[0].astype(np.float64)
+        mu, sigma = self.stored.distribution(self.features.features(obs))
         self.computations += 1
         k = TRIGGER_INDEX[self.kind]
         self.p_trigger = 0.5 * math.erfc(-mu[k] / (sigma[k] * math.sqrt(2.0)))  # Phi(mu / sigma)
@@ -195,6 +188,166 @@ class LearnedPolicy:
         trig = bool(env_action[4] > 0)
         self.info = {"triggered": trig, "cause": "learned" if trig else None, "p_trigger": self.p_trigger}
         return env_action
+
+
+# --------------------------------------------------------------- the stored policy, pickle-free
+POLICY_FILES = ("policy.pt", "policy.json", "normaliser.npz")
+"""What a trained policy is on disk (``auv-marl train`` writes them; :func:`load_policy` reads
+them): the policy network's weights (a torch state dict, read with ``weights_only=True``), its
+architecture as JSON (the network is rebuilt from it, never unpickled), and the observation
+normaliser's statistics as arrays. Nothing in them is unpickled, so a file planted in a results
+directory cannot run code (SB3's ``model.zip`` and a pickled ``VecNormalize`` can: auv-marl
+never reads either)."""
+POLICY_FORMAT = 1
+_ACTIVATIONS = ("Tanh", "ReLU")
+_NORMALISER_KEYS = ("obs_mean", "obs_var", "obs_count", "clip_obs", "epsilon", "norm_obs")
+
+
+class StoredPolicy:
+    """A trained policy network with its observation normaliser, as :func:`load_policy` rebuilds
+    it: ``distribution(x)`` is the Gaussian's (mean, std) at the raw (unnormalised) input ``x``."""
+
+    def __init__(self, network, obs_mean, obs_var, clip_obs: float, epsilon: float, norm_obs: bool):
+        self.network = network
+        self.obs_mean, self.obs_var = np.asarray(obs_mean, float), np.asarray(obs_var, float)
+        self.clip_obs, self.epsilon, self.norm_obs = float(clip_obs), float(epsilon), bool(norm_obs)
+
+    def normalise(self, x) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        if not self.norm_obs:
+            return x
+        return np.clip(
+            (x - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon), -self.clip_obs, self.clip_obs
+        )
+
+    def distribution(self, x) -> tuple[np.ndarray, np.ndarray]:
+        import torch
+
+        with torch.no_grad():
+            t, _ = self.network.obs_to_tensor(self.normalise(x).astype(np.float32)[None])
+            dist = self.network.get_distribution(t).distribution
+            return dist.mean.numpy()[0].astype(np.float64), dist.stddev.numpy()[0].astype(np.float64)
+
+
+def _network(observation_size: int, action_size: int, net_arch, log_std_init: float, activation: str):
+    import gymnasium
+    import torch
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    return ActorCriticPolicy(
+        gymnasium.spaces.Box(-np.inf, np.inf, (observation_size,), np.float32),
+        gymnasium.spaces.Box(-1.0, 1.0, (action_size,), np.float32),
+        lambda _: 0.0,
+        net_arch=net_arch,
+        activation_fn=getattr(torch.nn, activation),
+        log_std_init=log_std_init,
+    )
+
+
+def save_policy(directory, network, normaliser) -> None:
+    """Write :data:`POLICY_FILES` for an SB3 ``ActorCriticPolicy`` (``network``) trained behind a
+    ``VecNormalize`` (``normaliser``) into ``directory``, each file atomically."""
+    import json
+    import os
+    from pathlib import Path
+
+    import torch
+
+    d = Path(directory)
+    activation = network.activation_fn.__name__
+    if activation not in _ACTIVATIONS:
+        raise ValueError(f"save_policy: activation {activation}: one of {_ACTIVATIONS} is supported")
+    config = {
+        "format": POLICY_FORMAT,
+        "class": "stable_baselines3 ActorCriticPolicy",
+        "observation_size": int(network.observation_space.shape[0]),
+        "action_size": int(network.action_space.shape[0]),
+        "net_arch": network.net_arch,
+        "activation": activation,
+        "log_std_init": float(network.log_std_init),
+    }
+    rms = normaliser.obs_rms
+    arrays = {
+        "obs_mean": np.asarray(rms.mean, np.float64),
+        "obs_var": np.asarray(rms.var, np.float64),
+        "obs_count": np.asarray(rms.count, np.float64),
+        "clip_obs": np.asarray(normaliser.clip_obs, np.float64),
+        "epsilon": np.asarray(normaliser.epsilon, np.float64),
+        "norm_obs": np.asarray(bool(normaliser.norm_obs)),
+    }
+
+    def atomic(name, write):
+        tmp = d / f".{name}.tmp"
+        write(tmp)
+        os.replace(tmp, d / name)
+
+    atomic("policy.pt", lambda p: torch.save(network.state_dict(), p))
+    atomic("policy.json", lambda p: p.write_text(json.dumps(config, indent=1) + "\n"))
+
+    def npz(p):
+        with open(p, "wb") as fh:
+            np.savez(fh, **arrays)
+
+    atomic("normaliser.npz", npz)
+
+
+def load_policy(directory) -> StoredPolicy:
+    """The policy stored in ``directory`` (:data:`POLICY_FILES`), rebuilt from its JSON config and
+    weights without unpickling anything; a missing, damaged or inconsistent file is a ValueError
+    naming it."""
+    from pathlib import Path
+
+    import torch
+
+    from auv_marl.validation import integer, json_load, number
+
+    d = Path(directory)
+    for name in POLICY_FILES:
+        if not (d / name).is_file():
+            raise ValueError(f"{d}: no {name} (a trained policy is {', '.join(POLICY_FILES)})")
+    where = d / "policy.json"
+    cfg = json_load(where)
+    if not isinstance(cfg, dict) or cfg.get("format") != POLICY_FORMAT:
+        raise ValueError(f"{where}: not a policy config of format {POLICY_FORMAT}")
+    try:
+        n_obs = integer("observation_size", cfg.get("observation_size"), 1, 1 << 20)
+        n_act = integer("action_size", cfg.get("action_size"), 1, 64)
+        log_std = number("log_std_init", cfg.get("log_std_init"), -20.0, high=20.0)
+        arch = cfg.get("net_arch")
+        nets = [arch] if isinstance(arch, list) else list(arch.values()) if isinstance(arch, dict) else None
+        if nets is None or (isinstance(arch, dict) and set(arch) != {"pi", "vf"}):
+            raise ValueError(
+                f"net_arch must be a list of layer sizes or {{pi: [...], vf: [...]}}, got {arch!r}"
+            )
+        for net in nets:
+            if not isinstance(net, list):
+                raise ValueError(f"net_arch must hold lists of layer sizes, got {arch!r}")
+            for w in net:
+                integer("net_arch's layer size", w, 1, 1 << 16)
+        if cfg.get("activation") not in _ACTIVATIONS:
+            raise ValueError(f"activation must be one of {_ACTIVATIONS}, got {cfg.get('activation')!r}")
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
+    network = _network(n_obs, n_act, arch, log_std, cfg["activation"])
+    try:  # weights only: a planted pickle is refused here without running
+        state = torch.load(d / "policy.pt", map_location="cpu", weights_only=True)
+        if not isinstance(state, dict):
+            raise TypeError(f"a {type(state).__name__}, not a state dict")
+        network.load_state_dict(state, strict=True)
+    except Exception as e:
+        raise ValueError(f"{d / 'policy.pt'}: not the weights of {where}'s network ({e})") from None
+    network.set_training_mode(False)
+    try:
+        with np.load(d / "normaliser.npz", allow_pickle=False) as z:
+            got = {k: np.asarray(z[k]) for k in _NORMALISER_KEYS}
+        if got["obs_mean"].shape != (n_obs,) or got["obs_var"].shape != (n_obs,):
+            raise ValueError(f"statistics of size {n_obs} expected")
+        if not all(np.all(np.isfinite(got[k])) for k in ("obs_mean", "obs_var", "clip_obs", "epsilon")):
+            raise ValueError("non-finite statistics")
+    except Exception as e:
+        raise ValueError(f"{d / 'normaliser.npz'}: not the normaliser's arrays ({e})") from None
+    clip, eps, on = float(got["clip_obs"]), float(got["epsilon"]), bool(got["norm_obs"])
+    return StoredPolicy(network, got["obs_mean"], got["obs_var"], clip, eps, on)
 
 
 def signature(layout: ObsLayout, kind: str) -> dict:
@@ -229,31 +382,34 @@ def check_signature(stored: dict, wanted: dict) -> None:
 
 
 def load_team(directory, scenario, layout: ObsLayout):
-    """A team of the learned policy stored in ``directory`` (``model.zip``, ``normaliser.pkl``,
-    ``run.json`` as ``auv-marl train`` writes them), checked against the env's signature. Imports
-    torch (through stable-baselines3) only here."""
-    import json
-    import pickle
+    """A team of the learned policy stored in ``directory`` (:data:`POLICY_FILES` and
+    ``run.json``, as ``auv-marl train`` writes them), checked against the env's signature. Imports
+    torch and stable-baselines3 (the ``[sb3]`` extra) only here; nothing is unpickled."""
     from pathlib import Path
 
-    from stable_baselines3 import PPO
+    from auv_marl.validation import json_load
 
     from .base import Team
 
     d = Path(directory)
-    run = json.loads((d / "run.json").read_text())
-    kind = run["kind"]
-    check_signature(run["signature"], signature(layout, kind))
-    model = PPO.load(d / "model.zip", device="cpu")
-    with open(d / "normaliser.pkl", "rb") as fh:
-        norm = pickle.load(fh)
+    if not (d / "run.json").is_file():
+        raise ValueError(f"{d}: no run.json (not a trained policy's folder)")
+    run = json_load(d / "run.json")
+    kind = run.get("kind") if isinstance(run, dict) else None
+    if kind not in RL_METHODS:
+        raise ValueError(f"{d / 'run.json'}: kind must be one of {RL_METHODS}, got {kind!r}")
+    check_signature(run.get("signature", {}), signature(layout, kind))
+    try:
+        stored = load_policy(d)
+    except ImportError as e:
+        raise ImportError(
+            f"{kind} needs stable-baselines3 and torch: pip install torch==2.13.0 'auv-marl[sb3]' ({e})"
+        ) from e
     names = [f"auv_{i}" for i in range(scenario.n_agents)]
     policies = {
         a: LearnedPolicy(
             kind,
-            model,
-            norm.obs_rms if norm.norm_obs else None,
-            norm.clip_obs,
+            stored,
             layout,
             scenario.dt,
             make_base_controller(scenario, layout) if kind == "rl_trigger" else None,

@@ -1021,8 +1021,22 @@ def test_run_log_recovers_a_result_whose_line_was_never_written(tmp_path):
     assert [e.get("recovered", False) for e in entries] == [False, True]
 
 
-def test_a_failing_job_stops_a_parallel_sweep_with_its_error(tmp_path):
-    jobs = [Job("paper_wc1", "pd", k, 0.5, params={"pd.no_such_gain": 1.0}) for k in range(3)]
+def test_a_failing_job_stops_a_parallel_sweep_with_its_error(tmp_path, monkeypatch):
+    from auv_marl.experiments import sweep as sweep_module
+
+    bad = [Job("paper_wc1", "pd", k, 0.5, params={"pd.no_such_gain": 1.0}) for k in range(3)]
+    with pytest.raises(ValueError, match="pd: unknown parameter 'pd.no_such_gain'"):
+        sweep(bad, tmp_path, workers=2)  # refused before any episode runs
+    assert not any(tmp_path.glob("*.npz"))
+    run_job = sweep_module.run_job
+
+    def fails_on_seed_1(job, out_dir):  # the forked workers inherit it
+        if job.seed == 1:
+            raise TypeError(f"{job.stem}: no_such_gain")
+        return run_job(job, out_dir)
+
+    monkeypatch.setattr(sweep_module, "run_job", fails_on_seed_1)
+    jobs = [Job("paper_wc1", "pd", k, 0.5) for k in range(3)]
     with pytest.raises(TypeError, match="no_such_gain"):
         sweep(jobs, tmp_path, workers=2)
     import multiprocessing
@@ -1097,8 +1111,7 @@ def _tune_small(tmp_path, budget, name="a", jobs=1):
         budget=budget,
         seed=3,
         jobs=jobs,
-        study_dir=tmp_path / name / "studies",
-        out_dir=tmp_path / name / "tuned",
+        out_dir=tmp_path / name,
         seeds=(1000,),
         heldout=(2000,),
         duration=10.4,
@@ -1119,7 +1132,7 @@ def test_tuning_study_is_seeded_resumable_and_stores_its_front(tmp_path):
     assert params(resumed) == params(fresh), "a resumed study continues as the uninterrupted one"
     assert params(again) == params(fresh), "each trial's sampler is seeded by (seed, trial number)"
     assert resumed["front"] == fresh["front"]
-    stored = tomllib.loads((tmp_path / "a" / "tuned" / "pd.toml").read_text())
+    stored = tomllib.loads((tmp_path / "a" / "pd.toml").read_text())
     assert stored["meta"]["optimiser"].startswith("optuna") and stored["meta"]["rule"] == tuning.CHOICE_RULE
     assert stored["params"] == resumed["params"] and set(stored["values"]) == set(tuning.OBJECTIVES)
     assert stored["front"] and all(set(p["values"]) == set(tuning.OBJECTIVES) for p in stored["front"])

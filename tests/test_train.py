@@ -15,10 +15,10 @@ TINY = {"n_episodes": 2, "n_steps": 16, "batch_size": 80, "n_epochs": 1, "net_ar
 
 
 def _weights(path):
-    from stable_baselines3 import PPO
+    import torch
 
-    model = PPO.load(path / "model.zip", device="cpu")
-    return {k: v.detach().numpy().copy() for k, v in model.policy.state_dict().items()}
+    state = torch.load(path / "policy.pt", map_location="cpu", weights_only=True)
+    return {k: v.detach().numpy().copy() for k, v in state.items()}
 
 
 class _Kill(Exception):
@@ -101,7 +101,7 @@ def test_train_command_rejects_bad_arguments_before_training(tmp_path):
     ):
         r = cli("train", *args)
         assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
-        assert not (tmp_path / "a" / "checkpoint.pkl").exists()
+        assert not (tmp_path / "a" / "checkpoint.zip").exists()
 
 
 def test_a_learned_method_runs_from_the_registry_once_trained(tmp_path, monkeypatch):
@@ -189,7 +189,7 @@ def test_a_policy_trained_at_another_trigger_price_is_a_point_of_its_own_front(t
 def _shipped():
     from auv_marl.policies.registry import TRAINED_DIR
 
-    return sorted(d for d in TRAINED_DIR.glob("*") if (d / "model.zip").is_file())
+    return sorted(d for d in TRAINED_DIR.glob("*") if (d / "policy.pt").is_file())
 
 
 @pytest.mark.parametrize("directory", _shipped(), ids=lambda d: d.name)
