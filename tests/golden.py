@@ -3,7 +3,9 @@
 Regenerate after an intended change of the physics, the scenario presets or the env's semantics
 with ``python -m tests.golden`` (from the repository root) and say why in the commit. It rewrites
 the three files in ``tests/data`` and prints, per env run, whether its digests changed: a
-regeneration that nothing moved leaves ``golden_env.json``'s digests as they were.
+regeneration that nothing moved leaves the files as they were, byte for byte (except the machine's
+signature in the JSON, when regenerated elsewhere). ``python -m tests.golden --measure`` measures
+the tolerance (:data:`TOLERANCE`) against the stored runs.
 
 **The physics golden** (``golden_paper_wc2_pd_seed3.npz``): the true states of a closed-loop PD
 episode, compared at 1e-8 as do-mpc's tests do (``tests/test_substeps.py``).
@@ -590,14 +592,14 @@ ACTION = "action"
 """The field holding the driver's actions (not an env return: outside the digests)."""
 TOLERANCE = {"rtol": 1e-6, "atol": 1e-9}
 """The numerical comparison away from the recording machine's signature, of the env driven open
-loop by the recorded actions (:func:`check_env_run`). Measured on the stored runs (the largest
-``|got - want| / (atol + rtol |want|)`` over each of the 15 runs' float fields): another machine's
-rounding, modelled as every vehicle state nudged by +-1 ulp at every step, uses at most 1e-4 of it,
-and a sustained nudge of 1e-12 relative per step 0.2, while 1e-10 per step fails every run (1.4 to
-24 times over); a change of the physics by 1e-8 relative (the plant's parameters, or the step)
-exceeds it 3.4 to 19 times in every run (1e-9: 0.3 to 1.7). No decision moved under any of them. An
-x86-64 without AVX-512 (``NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL AVX512_SPR"``) moves only
-the heading reward, by an ulp."""
+loop by the recorded actions (:func:`check_env_run`). Measured on the stored runs with ``python -m
+tests.golden --measure`` (the largest ``|got - want| / (atol + rtol |want|)`` over each of the 15
+runs' float fields): another machine's rounding, modelled as every vehicle state nudged by +-1 ulp
+at every step, uses at most 1e-4 of it, and a sustained nudge of 1e-12 relative per step 0.2, while
+1e-10 per step fails every run (1.4 to 24 times over); a change of the physics by 1e-8 relative
+(the plant's parameters, or the step) exceeds it 3.4 to 19 times in every run (1e-9: 0.3 to 1.7).
+No decision moved under any of them. An x86-64 without AVX-512 (``NPY_DISABLE_CPU_FEATURES="X86_V4
+AVX512_ICL AVX512_SPR"``) moves only the heading reward, by an ulp."""
 MARGIN_FLOOR = 1e-9
 """A decision whose recorded margin is below this may flip off the recording machine."""
 
@@ -741,7 +743,81 @@ def check_env_run(
     return got, None if rep.ok else rep
 
 
-def main():
+def _used_tolerance(got: np.ndarray, want: np.ndarray, mask: np.ndarray) -> float:
+    """The largest ``|got - want| / (atol + rtol |want|)`` of a float field (0 for the others)."""
+    if want.dtype.kind != "f" or not mask.any():
+        return 0.0
+    g, w = got[mask].astype(float), want[mask].astype(float)
+    return float((np.abs(g - w) / (TOLERANCE["atol"] + TOLERANCE["rtol"] * np.abs(w))).max())
+
+
+def measure_tolerance(keys: Sequence[str] | None = None) -> dict[str, float]:
+    """The worst, over the stored env runs replayed open loop, of ``|got - want| / (atol + rtol
+    |want|)`` (:data:`TOLERANCE`) under perturbations: rounding-like nudges of the vehicle states
+    and small changes of the physics. Also checks that every decision stays as recorded."""
+    import auv_marl.dynamics as dyn
+
+    runs = load_trajectories(ENV_TRAJECTORIES, keys)
+    rk4 = dyn.rk4_batch
+    rng = np.random.default_rng(0)
+
+    def nudge(scale, ulp=False):
+        def step(*a):
+            out = rk4(*a)
+            n = (
+                rng.integers(-1, 2, a[-1].shape) * 2.0**-52
+                if ulp
+                else rng.uniform(-1, 1, a[-1].shape) * scale
+            )
+            a[-1][:] *= 1 + n
+            return out
+
+        return step
+
+    def scaled(index, rel):
+        def step(*a):
+            a = list(a)
+            a[index] = a[index] * (1 + rel)
+            return rk4(*a)
+
+        return step
+
+    cases = {
+        "states nudged by +-1 ulp per step": nudge(0, ulp=True),
+        "states nudged by 1e-12 per step": nudge(1e-12),
+        "states nudged by 1e-10 per step": nudge(1e-10),
+        "plant parameters x (1 + 1e-9)": scaled(5, 1e-9),
+        "plant parameters x (1 + 1e-8)": scaled(5, 1e-8),
+        "step x (1 + 1e-8)": scaled(6, 1e-8),
+    }
+    worst = {}
+    try:
+        for name, fn in cases.items():
+            dyn.rk4_batch = fn
+            ratios, decided = [], True
+            for key, want in runs.items():
+                got = record_env_episode(*key.split("/"), replay=want)
+                r = max(_used_tolerance(got.fields[n], w, want.mask(n)) for n, w in want.fields.items())
+                ratios.append(r)
+                decided &= all(np.array_equal(got.fields[n], want.fields[n]) for n in ENV_DECISIONS)
+            worst[name] = max(ratios)
+            print(
+                f"{name:36s} {min(ratios):9.3g} to {max(ratios):9.3g} of the tolerance; decisions "
+                f"{'as recorded' if decided else 'MOVED'}"
+            )
+    finally:
+        dyn.rk4_batch = rk4
+    return worst
+
+
+def main(argv: Sequence[str] | None = None):
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m tests.golden", description=__doc__.split("\n")[0])
+    ap.add_argument("--measure", action="store_true", help="measure the tolerance against the stored runs")
+    if ap.parse_args(argv).measure:
+        measure_tolerance()
+        return
     _, xs, _, _, _ = record_pd_episode(steps=STEPS)
     GOLDEN.parent.mkdir(exist_ok=True)
     np.savez_compressed(GOLDEN, states=xs[::EVERY])
