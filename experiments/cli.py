@@ -104,20 +104,44 @@ def list_cmd(as_json):
 
 
 def _backend_options(f):
-    """``--backend {local,ray}`` and ``--address`` for the commands that run sweeps."""
+    """``--backend {local,ray}``, ``--address`` and ``--ray-allow-network`` for the commands that
+    run sweeps; the Ray backend's refusals (a local Ray listening on the network) end the command
+    with their message, not a traceback."""
+    import functools
+
+    @functools.wraps(f)
+    def run(*args, **kwargs):
+        from auv_marl.experiments.sweep import RayBackendError
+
+        if kwargs["ray_allow_network"] and (kwargs["backend"] != "ray" or kwargs["address"]):
+            raise click.BadParameter(
+                "only with --backend ray and no --address (it is about the local Ray)",
+                param_hint="--ray-allow-network",
+            )
+        try:
+            return f(*args, **kwargs)
+        except RayBackendError as e:
+            raise click.ClickException(str(e)) from e
 
     def check(ctx, param, value):
         if value is not None and ctx.params.get("backend") != "ray":
             raise click.BadParameter("only with --backend ray", param_hint="--address")
         return value
 
-    f = click.option(
+    run = click.option(
+        "--ray-allow-network",
+        is_flag=True,
+        help="With --backend ray and no --address: run the local Ray even if some of its services "
+        "would listen on the network (by default the sweep refuses to start, naming them).",
+    )(run)
+    run = click.option(
         "--address",
         default=None,
         callback=check,
         help="With --backend ray: the Ray cluster to run on (e.g. ray://head:10001, or 'auto' "
-        "for the cluster this machine belongs to); none starts a local Ray of --jobs CPUs.",
-    )(f)
+        "for the cluster this machine belongs to); none starts a local Ray of --jobs CPUs "
+        "listening on 127.0.0.1 only.",
+    )(run)
     return click.option(
         "--backend",
         type=click.Choice(["local", "ray"]),
@@ -125,7 +149,7 @@ def _backend_options(f):
         show_default=True,
         is_eager=True,
         help="Where episodes run: the local process pool, or Ray tasks (results written here).",
-    )(f)
+    )(run)
 
 
 @main.command()
@@ -265,7 +289,20 @@ def _progress_cb(progress, task):
 @click.option("-q", "--quiet", is_flag=True)
 @_backend_options
 def compare(
-    scenarios, methods, seeds, jobs, out, duration, params, randomise, mode, as_json, quiet, backend, address
+    scenarios,
+    methods,
+    seeds,
+    jobs,
+    out,
+    duration,
+    params,
+    randomise,
+    mode,
+    as_json,
+    quiet,
+    backend,
+    address,
+    ray_allow_network,
 ):
     """Run every (scenario, method, seed) and write the Table 2/3 analogues."""
     from rich.progress import Progress
@@ -296,7 +333,13 @@ def compare(
     with Progress(disable=quiet or as_json, transient=True) as progress:
         task = progress.add_task("episodes", total=len(todo))
         records, ran = sweep(
-            todo, out_dir / "runs", jobs, _progress_cb(progress, task), backend=backend, address=address
+            todo,
+            out_dir / "runs",
+            jobs,
+            _progress_cb(progress, task),
+            backend=backend,
+            address=address,
+            allow_network=ray_allow_network,
         )
     result = {
         s: {
@@ -340,7 +383,7 @@ def compare(
 @click.option("--json", "as_json", is_flag=True, help="Print the claims and summary as JSON.")
 @click.option("-q", "--quiet", is_flag=True)
 @_backend_options
-def reproduce(out, quick, seeds, jobs, as_json, quiet, backend, address):
+def reproduce(out, quick, seeds, jobs, as_json, quiet, backend, address, ray_allow_network):
     """The paper's whole evaluation: every method on the four scenarios, figures, tables, report."""
     from rich.progress import Progress
 
@@ -361,6 +404,7 @@ def reproduce(out, quick, seeds, jobs, as_json, quiet, backend, address):
             progress=_progress_cb(progress, task),
             backend=backend,
             address=address,
+            allow_network=ray_allow_network,
         )
     if as_json:
         from auv_marl.experiments.runner import dumps

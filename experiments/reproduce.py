@@ -374,9 +374,11 @@ def reproduce(
     plan_: Plan | None = None,
     backend: str = "local",
     address: str | None = None,
+    allow_network: bool = False,
 ) -> dict:
     """Run (or resume) the plan's sweep (on ``backend``: the local pool or Ray, see
-    :func:`~auv_marl.experiments.sweep.sweep`) and write the report; returns its summary and claims."""
+    :func:`~auv_marl.experiments.sweep.sweep`, which also takes ``address`` and ``allow_network``)
+    and write the report; returns its summary and claims."""
     from auv_marl.policies.registry import METHODS
 
     out = Path(out_dir)
@@ -388,7 +390,9 @@ def reproduce(
     parts = plan(methods, p)
     jobs = all_jobs(parts)
     t0 = time.perf_counter()
-    _, ran = sweep(jobs, run_dir, workers, progress, backend=backend, address=address)
+    _, ran = sweep(
+        jobs, run_dir, workers, progress, backend=backend, address=address, allow_network=allow_network
+    )
     sweep_s = time.perf_counter() - t0
     R = _records(run_dir, jobs)
     primary = MODES[0]

@@ -58,6 +58,9 @@ __all__ = [
     "job_scenario",
     "SweepLocked",
     "BACKENDS",
+    "RayBackendError",
+    "RayListensOnNetwork",
+    "start_local_ray",
 ]
 
 #: One line per episode actually run (appended by the worker that ran it), for auditing resumption.
@@ -68,6 +71,20 @@ LOCK_FILE = ".sweep.lock"
 
 class SweepLocked(RuntimeError):
     """Another sweep (or the workers of a killed one) still runs on the directory."""
+
+
+class RayBackendError(RuntimeError):
+    """The Ray backend cannot run as asked; the message says why and what to check."""
+
+
+class RayListensOnNetwork(RayBackendError):
+    """The local Ray opened sockets that accept connections from other machines (not only on
+    127.0.0.1/::1); it has been shut down before any job ran. ``listeners`` holds them, as
+    ``(service, pid, protocol, address)``."""
+
+    def __init__(self, message: str, listeners: list[tuple[str, int, str, str]]):
+        super().__init__(message)
+        self.listeners = listeners
 
 
 def _digest(obj) -> str:
@@ -295,14 +312,19 @@ def sweep(
     progress: Callable[[Job, dict | None], None] | None = None,
     backend: str = "local",
     address: str | None = None,
+    allow_network: bool = False,
 ) -> tuple[list[dict], int]:
     """Run every job whose result is not complete; returns (records of all jobs, episodes run).
     ``backend="ray"`` runs them as Ray tasks on the cluster at ``address`` (none: a local Ray of
-    ``workers`` CPUs), the results written here by this process."""
+    ``workers`` CPUs, listening on 127.0.0.1 only or refused, see :func:`start_local_ray`;
+    ``allow_network=True`` runs it even where Ray listens on the network), the results written here
+    by this process."""
     if backend not in BACKENDS:
         raise ValueError(f"backend: one of {', '.join(BACKENDS)}, got {backend!r}")
     if address is not None and backend != "ray":
         raise ValueError("address: only for backend='ray'")
+    if allow_network and (backend != "ray" or address is not None):
+        raise ValueError("allow_network: only for the local Ray (backend='ray' without an address)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     jobs = list(dict.fromkeys(jobs))
@@ -336,7 +358,15 @@ def sweep(
 
             if backend == "ray":
                 if todo:
-                    _ray_run(todo, out, workers, finished, address, {j: current[key(j)] for j in todo})
+                    _ray_run(
+                        todo,
+                        out,
+                        workers,
+                        finished,
+                        address,
+                        {j: current[key(j)] for j in todo},
+                        allow_network,
+                    )
             elif workers <= 1 or len(todo) <= 1:
                 for j in todo:
                     fault_point("submitted")
@@ -358,7 +388,13 @@ def _ray_episode(job: Job) -> tuple:
 
 
 def _ray_run(
-    todo: list[Job], out: Path, workers: int, finished, address: str | None, current: dict[Job, dict]
+    todo: list[Job],
+    out: Path,
+    workers: int,
+    finished,
+    address: str | None,
+    current: dict[Job, dict],
+    allow_network: bool = False,
 ) -> None:
     """Run ``todo`` as Ray tasks; store each result here as the local pool's workers do (atomic,
     digested, one run-log line, written by this process: a cluster node cannot write here).
@@ -367,11 +403,12 @@ def _ray_run(
     task whose worker died (up to :data:`RAY_RETRIES` times) and delivers one result per task, and
     the driver stores that one. A result whose provenance is not the driver's ``current`` one (a
     node with other code or another shipped policy) is refused with an error, never stored as if
-    it were current. Without ``address`` a local Ray is started (``workers`` CPUs, bound to
-    127.0.0.1, no dashboard) and shut down at the end; an already initialised Ray (a test
-    session's, a user's) is used as it is and left running. ``ray.init`` installs its own SIGTERM
-    handler: the sweep's is put back (main thread), so SIGTERM still stops the sweep (pending tasks
-    cancelled, nothing half-stored)."""
+    it were current. Without ``address`` a local Ray is started (:func:`start_local_ray`: ``workers``
+    CPUs, listening on loopback only or refused unless ``allow_network``, no dashboard) and shut
+    down at the end; an already initialised Ray (a test session's, a user's) is used as it is and
+    left running. ``ray.init`` installs its own SIGTERM handler: the sweep's is
+    put back (main thread), so SIGTERM still stops the sweep (pending tasks cancelled, nothing
+    half-stored)."""
     import signal
     import threading
 
@@ -385,14 +422,16 @@ def _ray_run(
     main = threading.current_thread() is threading.main_thread()
     handler = signal.getsignal(signal.SIGTERM) if main else None
     if started:
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            start_local_ray(workers)
+        try:
+            if address:
+                ray.init(address=address, log_to_driver=False)
+            else:
+                start_local_ray(workers, allow_network=allow_network)
+        finally:
+            if handler is not None:
+                signal.signal(signal.SIGTERM, handler)
     refs: dict = {}
     try:
-        if started and handler is not None:
-            signal.signal(signal.SIGTERM, handler)
         # the fault-injection settings travel with the tasks (workers of a running cluster do not
         # have this process's environment)
         env_vars = {k: v for k, v in os.environ.items() if k.startswith("AUV_MARL_FAULT")}
@@ -434,19 +473,204 @@ RAY_RETRIES = 3
 """How often Ray reruns a task whose worker died."""
 
 
-def start_local_ray(num_cpus: int) -> None:
-    """Start a new local Ray of ``num_cpus`` CPUs bound to 127.0.0.1 with no dashboard (never
-    another process's cluster found on this machine): the sweep's backend without an address, and
-    the tests' shared cluster."""
+RAY_START_TIMEOUT_S = 120.0
+"""How long the local Ray may take to run its first (trivial) task before the sweep gives up."""
+
+
+def start_local_ray(num_cpus: int, allow_network: bool = False) -> None:
+    """Start a new local Ray of ``num_cpus`` CPUs, listening on 127.0.0.1 only, with no dashboard
+    (never another process's cluster found on this machine): the sweep's backend without an
+    address, and the tests' shared cluster.
+
+    Loopback: Ray turns ``_node_ip_address="127.0.0.1"`` into the machine's routable address
+    (``resolve_ip_for_localhost``), and its servers listen on the node address, or on every
+    interface when that is not loopback (Ray 2.61: the GCS, the raylet, every worker and this
+    driver on ``*:port``, the runtime-env agent on the external address). It keeps 127.0.0.1 when
+    ``ray_constants.ENABLE_RAY_CLUSTER`` is false (what ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``
+    sets: a Ray of one machine), so that is set while Ray starts; every service then binds to
+    127.0.0.1 (Ray has no bind-address setting; see :class:`_loopback_node_ip`).
+
+    Checked, not assumed: once Ray runs, a trivial task of this module is run (so a worker exists;
+    workers start lazily) and every listening TCP socket and bound UDP socket of the session's
+    processes (the GCS, the raylet and the processes it started: agents and workers, Ray's other
+    services, and the sockets this driver opened in ``ray.init``) is listed. Any of them not on
+    127.0.0.1/::1 makes this raise :class:`RayListensOnNetwork` naming them, after shutting Ray
+    down: nothing of the caller's has run. The workers Ray starts later are started by the same
+    raylet with the same node address, so they listen as the checked one does. ``allow_network``
+    skips the check (Ray then runs however it listens)."""
     import ray
 
-    ray.init(
-        address="local",
-        num_cpus=num_cpus,
-        include_dashboard=False,
-        _node_ip_address="127.0.0.1",
-        log_to_driver=False,
-    )
+    before = _listening(_psutil().Process()) if not allow_network else set()
+    with _loopback_node_ip():
+        ray.init(
+            address="local",
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            _node_ip_address="127.0.0.1",
+            log_to_driver=False,
+        )
+    if allow_network:
+        return
+    try:
+        ray.get(ray.remote(num_cpus=1)(_ray_ready).remote(), timeout=RAY_START_TIMEOUT_S)
+        exposed = [x for x in _ray_listeners(before) if not _loopback(x[3])]
+    except ray.exceptions.GetTimeoutError:
+        ray.shutdown()
+        raise RayBackendError(
+            f"the local Ray ran no task within {RAY_START_TIMEOUT_S:g} s of starting; see its logs "
+            "under /tmp/ray/session_latest/logs"
+        ) from None
+    except BaseException:
+        ray.shutdown()
+        raise
+    if exposed:
+        ray.shutdown()
+        where = "; ".join(
+            f"{s} (pid {pid}) on {addr} ({proto}{', every interface' if _anywhere(addr) else ''})"
+            for s, pid, proto, addr in exposed
+        )
+        raise RayListensOnNetwork(
+            f"the local Ray (ray {ray.__version__}) listens beyond this machine, not only on "
+            f"127.0.0.1/::1: {where}. It has been shut down before any job ran. Run with "
+            "--ray-allow-network (sweep(..., allow_network=True)) to accept that on a network you "
+            "trust, or run on a cluster you secured (--address)",
+            exposed,
+        )
+
+
+def _ray_ready() -> int:
+    """The trivial task :func:`start_local_ray` runs first, so that a worker exists."""
+    return os.getpid()
+
+
+class _loopback_node_ip:
+    """While Ray starts here: ``ray._private.ray_constants.ENABLE_RAY_CLUSTER`` false, so that
+    Ray keeps the node address 127.0.0.1 it is given (``services.get_node_ip_address`` answers
+    loopback, the value ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` gives it at import); the GCS, the
+    raylet, the agents and the workers are started with that address and bind to it. Put back
+    afterwards. A Ray without that constant is left alone (the listener check then tells)."""
+
+    _MISSING = object()
+
+    def __enter__(self):
+        try:
+            from ray._private import ray_constants
+        except ImportError:  # pragma: no cover - a Ray without the module
+            self._mod = None
+            return self
+        self._mod = ray_constants
+        self._old = getattr(ray_constants, "ENABLE_RAY_CLUSTER", self._MISSING)
+        ray_constants.ENABLE_RAY_CLUSTER = False
+        return self
+
+    def __exit__(self, *exc):
+        if self._mod is not None:
+            if self._old is self._MISSING:
+                del self._mod.ENABLE_RAY_CLUSTER
+            else:
+                self._mod.ENABLE_RAY_CLUSTER = self._old
+        return False
+
+
+def _psutil():
+    """psutil: Ray ships it (``ray/thirdparty_files``, on the path once ``ray`` is imported)."""
+    import importlib
+
+    import ray  # noqa: F401  (puts Ray's thirdparty_files on sys.path)
+
+    return importlib.import_module("psutil")
+
+
+def _listening(proc) -> set[tuple[str, str]]:
+    """A process's listening TCP and bound, unconnected UDP sockets, as ``(protocol, address)``."""
+    import socket
+
+    psutil = _psutil()
+    conns = getattr(proc, "net_connections", None) or proc.connections  # psutil < 6: connections
+    found = set()
+    for c in conns(kind="inet"):
+        if c.type == socket.SOCK_STREAM and c.status == psutil.CONN_LISTEN:
+            proto = "TCP"
+        elif c.type == socket.SOCK_DGRAM and not c.raddr:
+            proto = "UDP"
+        else:
+            continue
+        ip, port = c.laddr[0], c.laddr[1]
+        found.add((proto, f"[{ip}]:{port}" if ":" in ip else f"{ip}:{port}"))
+    return found
+
+
+def _ray_listeners(driver_before: set = frozenset()) -> list[tuple[str, int, str, str]]:
+    """``(service, pid, protocol, address)`` of every listening socket of this driver's local Ray:
+    the processes Ray's node records (GCS, raylet, monitor, log monitor, dashboard) and their
+    descendants (the raylet's agents and workers), and this driver's sockets not among
+    ``driver_before`` (those Ray opened in it). Without Ray's record: the driver's descendants."""
+    import ray
+
+    psutil = _psutil()
+    me = psutil.Process()
+    try:
+        recorded = ray._private.worker._global_node.all_processes  # {service: [ProcessInfo]}
+        roots = [info.process.pid for infos in recorded.values() for info in infos]
+    except AttributeError:  # pragma: no cover - another Ray's internals
+        roots = []
+    procs: dict[int, object] = {}
+    for pid in roots or [me.pid]:
+        try:
+            p = psutil.Process(pid)
+            procs.setdefault(pid, p)
+            for c in p.children(recursive=True):
+                procs.setdefault(c.pid, c)
+        except psutil.NoSuchProcess:
+            continue
+    procs[me.pid] = me
+    out = []
+    for pid, p in sorted(procs.items()):
+        try:
+            name = _service_name(p)
+            socks = _listening(p)
+        except psutil.NoSuchProcess:
+            continue
+        except psutil.AccessDenied:
+            out.append((f"pid {pid}", pid, "?", "unknown (its sockets cannot be read)"))
+            continue
+        if pid == me.pid:
+            socks -= set(driver_before)
+        out += [(name, pid, proto, addr) for proto, addr in sorted(socks)]
+    return out
+
+
+def _service_name(p) -> str:
+    """A Ray process's name: its own (``gcs_server``, ``raylet``, ``ray::IDLE``,
+    ``ray::RuntimeEnvAgent``), a Python service's script (``dashboard``, ``monitor``), or
+    ``driver`` for this process."""
+    if p.pid == os.getpid():
+        return "driver"
+    name = p.name()
+    if name.startswith("python"):
+        script = next((a for a in p.cmdline()[1:] if a.endswith(".py")), None)
+        if script:
+            return Path(script).stem
+    return name
+
+
+def _loopback(address: str) -> bool:
+    """An ``ip:port`` (``[ip]:port`` for IPv6) on 127.0.0.0/8 or ::1 (or ::ffff:127.x.y.z)."""
+    import ipaddress
+
+    host = address.rpartition(":")[0].strip("[]").split("%")[0]
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+        ip = ip.ipv4_mapped
+    return ip.is_loopback
+
+
+def _anywhere(address: str) -> bool:
+    """An ``ip:port`` on the unspecified address (0.0.0.0 or ::): every interface."""
+    return address.rpartition(":")[0].strip("[]") in ("0.0.0.0", "::")
 
 
 def _pool_run(todo: list[Job], out: Path, workers: int, finished) -> None:

@@ -7,8 +7,9 @@ import pytest
 
 @pytest.fixture(scope="module")
 def ray_cluster():
-    """One local Ray for a test module (2 CPUs, 127.0.0.1, no dashboard), shut down after it; the
-    modules that use it are in the ``ray`` xdist group, so one worker runs them in turn."""
+    """One local Ray for a test module (2 CPUs, no dashboard, listening on 127.0.0.1 only or
+    refused by :func:`start_local_ray`), shut down after it; the modules that use it are in the
+    ``ray`` xdist group, so one worker runs them in turn."""
     ray = pytest.importorskip("ray")
     from auv_marl.experiments.sweep import start_local_ray
 
