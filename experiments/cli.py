@@ -105,8 +105,8 @@ def list_cmd(as_json):
 
 def _backend_options(f):
     """``--backend {local,ray}``, ``--address`` and ``--ray-allow-network`` for the commands that
-    run sweeps; the Ray backend's refusals (a local Ray listening on the network) end the command
-    with their message, not a traceback."""
+    run sweeps; the Ray backend's refusals (a local Ray listening on the network, an address that
+    does not answer) end the command with their message, not a traceback."""
     import functools
 
     @functools.wraps(f)

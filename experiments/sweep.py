@@ -60,6 +60,8 @@ __all__ = [
     "BACKENDS",
     "RayBackendError",
     "RayListensOnNetwork",
+    "RayUnreachable",
+    "RAY_CONNECT_TIMEOUT_S",
     "start_local_ray",
 ]
 
@@ -85,6 +87,11 @@ class RayListensOnNetwork(RayBackendError):
     def __init__(self, message: str, listeners: list[tuple[str, int, str, str]]):
         super().__init__(message)
         self.listeners = listeners
+
+
+class RayUnreachable(RayBackendError, ConnectionError):
+    """No Ray cluster answered at the address given (within :data:`RAY_CONNECT_TIMEOUT_S` for the
+    TCP connection)."""
 
 
 def _digest(obj) -> str:
@@ -318,7 +325,7 @@ def sweep(
     ``backend="ray"`` runs them as Ray tasks on the cluster at ``address`` (none: a local Ray of
     ``workers`` CPUs, listening on 127.0.0.1 only or refused, see :func:`start_local_ray`;
     ``allow_network=True`` runs it even where Ray listens on the network), the results written here
-    by this process."""
+    by this process. An ``address`` that does not answer is :class:`RayUnreachable`."""
     if backend not in BACKENDS:
         raise ValueError(f"backend: one of {', '.join(BACKENDS)}, got {backend!r}")
     if address is not None and backend != "ray":
@@ -405,8 +412,9 @@ def _ray_run(
     node with other code or another shipped policy) is refused with an error, never stored as if
     it were current. Without ``address`` a local Ray is started (:func:`start_local_ray`: ``workers``
     CPUs, listening on loopback only or refused unless ``allow_network``, no dashboard) and shut
-    down at the end; an already initialised Ray (a test session's, a user's) is used as it is and
-    left running. ``ray.init`` installs its own SIGTERM handler: the sweep's is
+    down at the end; with one, it is connected to (:func:`connect_ray`: an address that does not
+    answer fails within a bounded time); an already initialised Ray (a test session's, a user's) is
+    used as it is and left running. ``ray.init`` installs its own SIGTERM handler: the sweep's is
     put back (main thread), so SIGTERM still stops the sweep (pending tasks cancelled, nothing
     half-stored)."""
     import signal
@@ -424,7 +432,7 @@ def _ray_run(
     if started:
         try:
             if address:
-                ray.init(address=address, log_to_driver=False)
+                connect_ray(address)
             else:
                 start_local_ray(workers, allow_network=allow_network)
         finally:
@@ -472,6 +480,9 @@ def _ray_run(
 RAY_RETRIES = 3
 """How often Ray reruns a task whose worker died."""
 
+
+RAY_CONNECT_TIMEOUT_S = 20.0
+"""How long a sweep waits for the TCP connection to a Ray cluster's address before giving up."""
 
 RAY_START_TIMEOUT_S = 120.0
 """How long the local Ray may take to run its first (trivial) task before the sweep gives up."""
@@ -671,6 +682,87 @@ def _loopback(address: str) -> bool:
 def _anywhere(address: str) -> bool:
     """An ``ip:port`` on the unspecified address (0.0.0.0 or ::): every interface."""
     return address.rpartition(":")[0].strip("[]") in ("0.0.0.0", "::")
+
+
+def connect_ray(address: str) -> None:
+    """``ray.init`` on the cluster at ``address`` (``host:port``, ``ray://host[:port]`` or
+    ``auto``), bounded: the address Ray would connect to (``auto`` resolved as Ray resolves it) is
+    first reached by a plain TCP connection within :data:`RAY_CONNECT_TIMEOUT_S` (Ray 2.61 retries
+    an unreachable GCS address for many minutes, and SIGTERM does not stop it), and Ray's own
+    retries are cut to one attempt (``RAY_gcs_server_port_wait_time_s``, unless set) for an
+    address that accepts the connection but is no Ray. :class:`RayUnreachable` names the address
+    and what to check."""
+    import socket
+
+    import ray
+
+    target = _ray_target(address)
+    if target is not None:
+        try:
+            with socket.create_connection(target, timeout=RAY_CONNECT_TIMEOUT_S):
+                pass
+        except OSError as e:
+            hp = _hostport(*target)
+            seen = "" if hp in address else f" (Ray connects to it as {hp})"
+            why = (
+                f"timed out after {RAY_CONNECT_TIMEOUT_S:g} s"
+                if isinstance(e, TimeoutError)
+                else f"failed: {e.strerror or e}"
+            )
+            raise RayUnreachable(
+                f"no Ray cluster answers at {address!r}{seen}: a TCP connection to it {why}. "
+                f"{_CHECK_CLUSTER}, and that no firewall blocks the port"
+            ) from None
+    env = os.environ
+    set_wait = "RAY_gcs_server_port_wait_time_s" not in env
+    if set_wait:
+        env["RAY_gcs_server_port_wait_time_s"] = "1"
+    try:
+        ray.init(address=address, log_to_driver=False)
+    except ConnectionError as e:
+        raise RayUnreachable(f"no Ray cluster answers at {address!r}: {e}. {_CHECK_CLUSTER}") from e
+    finally:
+        if set_wait:
+            env.pop("RAY_gcs_server_port_wait_time_s", None)
+
+
+_CHECK_CLUSTER = (
+    "Check that the cluster is up (ray status on its head) and that the address is its GCS "
+    "(HEAD:6379) or Ray Client (ray://HEAD:10001) address"
+)
+
+
+def _hostport(host: str, port: int) -> str:
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
+def _ray_target(address: str) -> tuple[str, int] | None:
+    """``(host, port)`` that ``ray.init(address)`` connects to, or None when it is not known here
+    (``auto`` with no cluster found, an address Ray will refuse itself)."""
+    if address.startswith("ray://"):
+        host, sep, port = address[len("ray://") :].partition("/")[0].rpartition(":")
+        if not sep:
+            host, port = port, "10001"  # Ray Client's default port
+        return (host.strip("[]"), int(port)) if port.isdigit() and host else None
+    try:
+        from ray._private import services
+
+        if address == "auto":
+            found = services.get_ray_address_from_environment("auto", None)
+            if not found or found == "auto":
+                return None
+            if found.startswith("ray://"):
+                return _ray_target(found)
+            address = found
+        address = services.canonicalize_bootstrap_address(address) or ""
+    except Exception:  # Ray's own resolution fails: ray.init reports it
+        return None if address == "auto" else _split(address)
+    return _split(address)
+
+
+def _split(address: str) -> tuple[str, int] | None:
+    host, sep, port = address.rpartition(":")
+    return (host.strip("[]"), int(port)) if sep and host and port.isdigit() else None
 
 
 def _pool_run(todo: list[Job], out: Path, workers: int, finished) -> None:

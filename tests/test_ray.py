@@ -4,8 +4,8 @@ pool's atomic, digested storage; the same numbers as the local backend; a worker
 
 One local Ray cluster serves the whole module (and, with ``--dist loadgroup``, every test of the
 ``ray`` group runs in one xdist worker), listening on 127.0.0.1 only (checked as it starts) with no
-dashboard. The local Ray's listeners and its refusal to run on the network are tested in child
-processes, each with its own Ray."""
+dashboard. The local Ray's listeners, its refusal to run on the network and the bounded connection
+to an address are tested in child processes, each with its own Ray."""
 
 from __future__ import annotations
 
@@ -321,3 +321,34 @@ def test_the_clis_ray_allow_network_reaches_the_sweep_and_is_only_for_the_local_
             n = len(calls)
             r = run(cli.main, [*argv, *bad])
             assert r.exit_code == 2 and "--ray-allow-network" in r.output and len(calls) == n, r.output
+
+
+def test_an_address_where_no_ray_answers_fails_fast_with_a_clear_message(tmp_path, monkeypatch):
+    """A port on 127.0.0.1 nobody listens on (bound, then closed), as a GCS address and as a Ray
+    Client address: the command ends with a message naming the address and what to check, no
+    traceback, well within a minute (Ray alone retried for many minutes)."""
+    import socket
+    import time
+
+    from .test_experiments import cli
+
+    with socket.socket() as s:
+        s.bind(("", 0))
+        port = s.getsockname()[1]
+    args = ("compare", "-s", "paper_wc1", "-m", "pd", "--seeds", 1, "--duration", 0.5, "-o", tmp_path)
+    for address in (f"127.0.0.1:{port}", f"ray://127.0.0.1:{port}"):
+        t0 = time.monotonic()
+        r = cli(*args, "--backend", "ray", "--address", address, timeout=120)
+        assert time.monotonic() - t0 < 60
+        assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr[-3000:]
+        assert f"no Ray cluster answers at {address!r}" in r.stderr and "ray status" in r.stderr
+    assert not (tmp_path / "runs" / RUN_LOG).exists()
+    # 'auto' is probed where Ray resolves it (here RAY_ADDRESS); the error is a ConnectionError too
+    from auv_marl.experiments.sweep import RayUnreachable, _ray_target, connect_ray
+
+    monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{port}")
+    with pytest.raises(RayUnreachable, match=rf"at 'auto' \(Ray connects to it as .*:{port}\)") as e:
+        connect_ray("auto")
+    assert isinstance(e.value, ConnectionError)
+    assert _ray_target("ray://head") == ("head", 10001)  # Ray Client's default port
+    assert _ray_target("ray://[::1]:10001") == ("::1", 10001)
