@@ -15,7 +15,6 @@ from functools import cached_property
 from typing import Union
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from .validation import number, vector
 
@@ -189,8 +188,11 @@ class Waypoints(_Trajectory):
         )
 
     @cached_property
-    def _spline(self) -> CubicSpline:
-        # cached in the instance __dict__ (not a field: excluded from eq, hash, repr, pickle)
+    def _spline(self):
+        # cached in the instance __dict__ (not a field: excluded from eq, hash, repr, pickle);
+        # scipy.interpolate imported here: it is half a second of every process's start-up
+        from scipy.interpolate import CubicSpline
+
         pts = np.asarray(self.points)
         chord = np.linalg.norm(np.diff(pts, axis=0), axis=1)
         knots = np.concatenate([[0.0], np.cumsum(chord)]) / self.speed

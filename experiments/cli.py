@@ -475,7 +475,8 @@ def reproduce(out, quick, seeds, jobs, as_json, quiet, backend, address, ray_all
     "--every", default=10, show_default=True, type=click.IntRange(min=1), help="Draw every N-th control step."
 )
 @click.option("--steps", default=None, type=click.IntRange(min=1), help="Stop after this many control steps.")
-def render(scenario, method, seed, out, every, steps):
+@click.option("-q", "--quiet", is_flag=True, help="No progress output.")
+def render(scenario, method, seed, out, every, steps, quiet):
     """An animation of one episode (top view)."""
     import shutil
 
@@ -492,17 +493,22 @@ def render(scenario, method, seed, out, every, steps):
     if path.suffix == ".mp4" and shutil.which("ffmpeg") is None:
         raise click.UsageError("writing .mp4 needs ffmpeg on PATH (apt-get install ffmpeg); use .gif instead")
     _out_dir(str(path.parent) if str(path.parent) else ".")
+    from rich.progress import Progress
+
     env = FormationEnv(scenario, render_mode="rgb_array", max_cycles=steps)
     team = make_team(method, scenario, env.layout)
     obs, _ = env.reset(seed=seed)
     team.reset(seed)
     frames = [env.render()]
     k = 0
-    while env.agents:
-        obs, *_ = env.step(team.act(obs, env.agents))
-        k += 1
-        if k % every == 0 or not env.agents:
-            frames.append(env.render())
+    with Progress(disable=quiet, transient=True) as progress:
+        task = progress.add_task(f"{scenario.name} / {method}: stepping and drawing", total=env.max_cycles)
+        while env.agents:
+            obs, *_ = env.step(team.act(obs, env.agents))
+            k += 1
+            if k % every == 0 or not env.agents:
+                frames.append(env.render())
+            progress.update(task, completed=k)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -514,10 +520,12 @@ def render(scenario, method, seed, out, every, steps):
     im = ax.imshow(frames[0])
     fps = max(1, int(round(1.0 / (scenario.dt * every))))
     writer = PillowWriter(fps=fps) if path.suffix == ".gif" else FFMpegWriter(fps=fps)
-    with writer.saving(fig, str(path), dpi=100):
+    with writer.saving(fig, str(path), dpi=100), Progress(disable=quiet, transient=True) as progress:
+        task = progress.add_task(f"writing {path.name}", total=len(frames))
         for fr in frames:
             im.set_data(fr)
             writer.grab_frame()
+            progress.advance(task)
     plt.close(fig)
     click.echo(f"wrote {path} ({len(frames)} frames, {fps} fps)")
 

@@ -68,6 +68,8 @@ __all__ = [
     "RayUnreachable",
     "RAY_CONNECT_TIMEOUT_S",
     "start_local_ray",
+    "connect_ray",
+    "ray_target",
 ]
 
 #: One line per episode actually run (appended by the worker that ran it), for auditing resumption.
@@ -710,7 +712,7 @@ def connect_ray(address: str) -> None:
 
     import ray
 
-    target = _ray_target(address)
+    target = ray_target(address)
     if target is not None:
         try:
             with socket.create_connection(target, timeout=RAY_CONNECT_TIMEOUT_S):
@@ -750,7 +752,7 @@ def _hostport(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
 
-def _ray_target(address: str) -> tuple[str, int] | None:
+def ray_target(address: str) -> tuple[str, int] | None:
     """``(host, port)`` that ``ray.init(address)`` connects to, or None when it is not known here
     (``auto`` with no cluster found, an address Ray will refuse itself)."""
     if address.startswith("ray://"):
@@ -766,7 +768,7 @@ def _ray_target(address: str) -> tuple[str, int] | None:
             if not found or found == "auto":
                 return None
             if found.startswith("ray://"):
-                return _ray_target(found)
+                return ray_target(found)
             address = found
         address = services.canonicalize_bootstrap_address(address) or ""
     except Exception:  # Ray's own resolution fails: ray.init reports it

@@ -1,4 +1,5 @@
-"""Tests of the experiments package: the ``auv-marl`` CLI end to end (as a subprocess), resumable
+"""Tests of the experiments package: the ``auv-marl`` CLI end to end (in this process through click's
+``CliRunner``; as a subprocess where signals or the process are tested, and once as a smoke test), resumable
 sweeps (including a killed ``compare``), the figures (read back from the returned Figures), the
 Table 2/3 analogues (against metrics recomputed from the stored runs) and the report's claims.
 
@@ -64,10 +65,37 @@ def cli_cmd(*args) -> list[str]:
     return [sys.executable, "-m", "auv_marl.experiments.cli", *map(str, args)]
 
 
-def cli(*args, env=None, timeout=120) -> subprocess.CompletedProcess:
+def cli_subprocess(*args, env=None, timeout=120) -> subprocess.CompletedProcess:
+    """The command in a process of its own, as a user runs it (the smoke test, and where signals,
+    the environment or the process's own state are what is tested)."""
     return subprocess.run(
         cli_cmd(*args), cwd=REPO, env=env or ENV, capture_output=True, text=True, timeout=timeout
     )
+
+
+def cli(*args, env=None, timeout=120) -> subprocess.CompletedProcess:
+    """The command run in this process by click's ``CliRunner`` (no interpreter start-up per call),
+    its result shaped as a finished process's; an exception the command did not turn into a
+    message is a traceback on stderr and exit 1, as the real process would show it. ``env`` (a
+    process environment) runs it in a subprocess instead."""
+    import traceback
+
+    from click.testing import CliRunner
+
+    from auv_marl.experiments.cli import main
+
+    if env is not None:
+        return cli_subprocess(*args, env=env, timeout=timeout)
+    cwd = os.getcwd()
+    os.chdir(REPO)
+    try:
+        r = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=True)
+    finally:
+        os.chdir(cwd)
+    stderr = r.stderr
+    if r.exception is not None and not isinstance(r.exception, SystemExit):
+        stderr += "Traceback (most recent call last):\n" + "".join(traceback.format_exception(r.exception))
+    return subprocess.CompletedProcess(cli_cmd(*args), r.exit_code, r.stdout, stderr)
 
 
 def log_stems(run_dir: Path) -> list[str]:
@@ -102,7 +130,7 @@ def low_dpi(monkeypatch):
 
 # =============================================================================== CLI end to end
 def test_list_text_and_json():
-    r = cli("list")
+    r = cli_subprocess("list")  # the smoke test: the installed command in a process of its own
     assert r.returncode == 0, r.stderr
     for name in (*PRESETS, *METHODS):
         assert name in r.stdout

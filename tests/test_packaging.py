@@ -6,6 +6,9 @@ The clean environment has no pip packages of its own: a ``.pth`` file lends it t
 site-packages for the dependencies (numpy, cvxpy, ...), so nothing is downloaded. ``.pth`` lines
 only add directories, they do not run the ``.pth`` files inside them, so the development install's
 editable finder is *not* active there: ``auv_marl`` can only come from the wheel.
+
+The wheel's tests are marked ``routes`` (CI's routes step, ``make test-routes``): they build and
+install the package, which the 15-minute suite need not pay for at every run.
 """
 
 from __future__ import annotations
@@ -153,6 +156,7 @@ def user_project(path: Path) -> Path:
     return path
 
 
+@pytest.mark.routes  # a wheel built and installed: the routes step, not the suite
 def test_wheel_contents(wheel):
     import zipfile
 
@@ -176,6 +180,7 @@ def test_wheel_contents(wheel):
     assert top == {"auv_marl"}, f"the wheel installs top-level names besides auv_marl: {top}"
 
 
+@pytest.mark.routes  # a wheel built and installed: the routes step, not the suite
 def test_wheel_in_user_project_runs_readme(wheel, tmp_path):
     py = clean_venv(tmp_path / "venv")
     run([str(py), "-m", "pip", "install", "--no-deps", "-q", str(wheel)], tmp_path)
@@ -197,6 +202,7 @@ def test_wheel_in_user_project_runs_readme(wheel, tmp_path):
     assert "paper_wc1" in r.stdout and "etm_mpc" in r.stdout
 
 
+@pytest.mark.routes  # a wheel built and installed: the routes step, not the suite
 def test_install_uninstall_then_editable(wheel, tmp_path):
     """numba's cache must not stay behind in site-packages after ``pip uninstall`` (it made the
     next editable install import ``auv_marl`` as an empty namespace package)."""

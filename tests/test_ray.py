@@ -344,11 +344,11 @@ def test_an_address_where_no_ray_answers_fails_fast_with_a_clear_message(tmp_pat
         assert f"no Ray cluster answers at {address!r}" in r.stderr and "ray status" in r.stderr
     assert not (tmp_path / "runs" / RUN_LOG).exists()
     # 'auto' is probed where Ray resolves it (here RAY_ADDRESS); the error is a ConnectionError too
-    from auv_marl.experiments.sweep import RayUnreachable, _ray_target, connect_ray
+    from auv_marl.experiments.sweep import RayUnreachable, ray_target, connect_ray
 
     monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{port}")
     with pytest.raises(RayUnreachable, match=rf"at 'auto' \(Ray connects to it as .*:{port}\)") as e:
         connect_ray("auto")
     assert isinstance(e.value, ConnectionError)
-    assert _ray_target("ray://head") == ("head", 10001)  # Ray Client's default port
-    assert _ray_target("ray://[::1]:10001") == ("::1", 10001)
+    assert ray_target("ray://head") == ("head", 10001)  # Ray Client's default port
+    assert ray_target("ray://[::1]:10001") == ("::1", 10001)
