@@ -344,7 +344,7 @@ def test_an_address_where_no_ray_answers_fails_fast_with_a_clear_message(tmp_pat
         assert f"no Ray cluster answers at {address!r}" in r.stderr and "ray status" in r.stderr
     assert not (tmp_path / "runs" / RUN_LOG).exists()
     # 'auto' is probed where Ray resolves it (here RAY_ADDRESS); the error is a ConnectionError too
-    from auv_marl.experiments.sweep import RayUnreachable, ray_target, connect_ray
+    from auv_marl.experiments.sweep import RayUnreachable, connect_ray, ray_target
 
     monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{port}")
     with pytest.raises(RayUnreachable, match=rf"at 'auto' \(Ray connects to it as .*:{port}\)") as e:
