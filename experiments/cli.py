@@ -110,8 +110,9 @@ class _Group(click.Group):
                 FileExistsError: "a file is where a directory belongs",
                 PermissionError: "permission denied",
             }[type(e)]
+            where = e.filename2 or e.filename  # a rename names its target second
             raise click.ClickException(
-                f"cannot write {e.filename}: {what}; move it away (or fix the permissions) and run again"
+                f"cannot write {where}: {what}; move it away (or fix the permissions) and run again"
             ) from e
 
 
