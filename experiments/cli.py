@@ -747,14 +747,10 @@ def evaluate(directory, scenario, seed, duration, as_json):
     """Score a trained policy's folder (auv-marl train's output, or a shipped one) without shipping
     it: one episode with the scripted methods' metrics. Nothing in the folder is unpickled."""
     train_module = _training()
-    ev = dict(train_module.EVALUATION)
-    ev.update(
-        {k: v for k, v in (("scenario", scenario), ("seed", seed), ("duration", duration)) if v is not None}
-    )
-    if not math.isfinite(ev["duration"]):
+    if duration is not None and not math.isfinite(duration):
         raise click.BadParameter(f"{duration!r}: must be a finite number of seconds", param_hint="--duration")
     try:
-        res = train_module.evaluate(directory, ev["scenario"], ev["seed"], ev["duration"])
+        res = train_module.evaluate(directory, scenario, seed, duration)
     except ValueError as e:
         raise click.ClickException(str(e)) from e
     if as_json:

@@ -38,6 +38,7 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from .errors import CheckpointError
+from .runner import dumps
 
 __all__ = [
     "LearnedVecEnv",
@@ -571,9 +572,9 @@ def train(
         "trained_price": float(venv.core.scenarios[0].reward.trigger),
         "command": f"auv-marl train -m {kind}{flag} --timesteps {int(timesteps)} --seed {seed} -o {out}",
     }
-    (out / "run.json").write_text(json.dumps(summary, indent=1, default=str))
+    (out / "run.json").write_text(dumps(summary, indent=1, default=str))
     summary["evaluation"] = evaluate(out)
-    (out / "run.json").write_text(json.dumps(summary, indent=1, default=str))
+    (out / "run.json").write_text(dumps(summary, indent=1, default=str))
     return summary
 
 
@@ -613,7 +614,7 @@ def ship(out_dir) -> Path:
         shutil.copyfile(src / name, dst / Path(name).name)
     if fresh != run["evaluation"]:
         run = {**run, "evaluation_when_trained": run["evaluation"], "evaluation": fresh}
-        (dst / "run.json").write_text(json.dumps(run, indent=1, default=str))
+        (dst / "run.json").write_text(dumps(run, indent=1, default=str))
     return dst
 
 
@@ -622,17 +623,19 @@ EVALUATION = {"scenario": "paper_wc1", "seed": 0, "duration": 20.0}
 
 
 def evaluate(
-    directory,
-    scenario: str = EVALUATION["scenario"],
-    seed: int = EVALUATION["seed"],
-    duration: float = EVALUATION["duration"],
+    directory, scenario: str | None = None, seed: int | None = None, duration: float | None = None
 ) -> dict:
-    """The stored policy on ``scenario`` (``duration`` s, ``seed``), with the scripted methods'
-    metrics: steady-state and transient errors, trigger rate, collisions, env return."""
+    """The stored policy on ``scenario`` (``duration`` s, ``seed``; each by default
+    :data:`EVALUATION`'s), with the scripted methods' metrics: steady-state and transient errors,
+    trigger rate, collisions, env return."""
     from auv_marl.experiments.runner import episode_metrics, rollout
     from auv_marl.formation import FormationEnv
     from auv_marl.policies.rl import load_team
     from auv_marl.scenarios import load_scenario
+
+    scenario = EVALUATION["scenario"] if scenario is None else scenario
+    seed = EVALUATION["seed"] if seed is None else seed
+    duration = EVALUATION["duration"] if duration is None else duration
 
     sc = load_scenario(scenario).replace(duration=duration)
     env = FormationEnv(sc)

@@ -14,6 +14,14 @@ from auv_marl.experiments import train as tr  # noqa: E402
 TINY = {"n_episodes": 2, "n_steps": 16, "batch_size": 80, "n_epochs": 1, "net_arch": [16]}
 
 
+@pytest.fixture(autouse=True)
+def _short_evaluation(request, monkeypatch):
+    """A tiny run's final evaluation over 12 s (2 s of steady state), not the recorded 20 s (the
+    shipped policies' test reproduces the real one)."""
+    if "shipped" not in request.node.name:
+        monkeypatch.setitem(tr.EVALUATION, "duration", 12.0)
+
+
 def _weights(path):
     import torch
 
