@@ -9,15 +9,62 @@ from __future__ import annotations
 
 import math
 import operator
+import reprlib
 
 import numpy as np
 
-__all__ = ["vector", "number", "integer", "boolean", "choice", "MAX_ALLOCATION", "check_allocation"]
+__all__ = [
+    "vector",
+    "number",
+    "integer",
+    "boolean",
+    "choice",
+    "show",
+    "MAX_ALLOCATION",
+    "MAX_INT",
+    "check_allocation",
+]
 
 MAX_ALLOCATION = 1 << 30
 """Bytes a configuration may make the env allocate (1 GiB): a scenario whose estimated footprint
 is larger (long channel delays x listening pairs, huge obstacle counts) is refused before any
 allocation, naming the key that makes it so."""
+
+MAX_INT = 2**53
+"""The largest count or delay (in steps) a configuration may give: the largest integer a float
+holds exactly. Counts enter float arithmetic (allocation estimates, times), where a larger one
+would overflow deep inside; far larger than any allocation the limit lets through anyway."""
+
+
+class _Short(reprlib.Repr):
+    """A bounded ``repr`` for error messages: long strings and arrays are cut, deep nesting is
+    shown as ``[...]`` (no RecursionError), and an integer too long for Python's int-to-str limit
+    (4,300 digits) is described instead of printed."""
+
+    def __init__(self):
+        super().__init__()
+        self.maxlevel, self.maxlist, self.maxtuple, self.maxdict = 4, 12, 12, 8
+        self.maxstring, self.maxother, self.maxlong = 80, 80, 60
+
+    def repr_int(self, x, level):
+        if x.bit_length() > 1000:  # ~301 digits: never printed in full
+            return f"<a {int(x.bit_length() * math.log10(2)) + 1}-digit integer>"
+        return super().repr_int(x, level)
+
+    def repr_bool(self, x, level):
+        return repr(x)
+
+
+_SHORT = _Short()
+
+
+def show(value) -> str:
+    """``value`` for an error message: its ``repr``, bounded in length and nesting depth (a
+    5,000-deep list, a megabyte string or a 10**5000 integer each print as a short line)."""
+    try:
+        return _SHORT.repr(value)
+    except Exception:  # a hostile __repr__: describe the type only
+        return f"<{type(value).__name__}>"
 
 
 def vector(
@@ -29,14 +76,17 @@ def vector(
         if isinstance(value, (str, bytes)) or any(isinstance(v, (bool, np.bool_, str, bytes)) for v in value):
             raise TypeError
         arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be {size} numbers, got {value!r}") from None
+    except OverflowError:  # an integer beyond the float range (10**400)
+        raise ValueError(f"{name} must be {size} finite numbers, got {show(value)}") from None
+    except (TypeError, ValueError, RecursionError):
+        raise ValueError(f"{name} must be {size} numbers, got {show(value)}") from None
     if arr.shape != (size,):
-        raise ValueError(f"{name} must have length {size}, got {value!r}")
+        raise ValueError(f"{name} must have length {size}, got {show(value)}")
     if not np.isfinite(arr).all():
-        raise ValueError(f"{name} must be finite, got {value!r}")
+        raise ValueError(f"{name} must be finite, got {show(value)}")
     if low is not None and ((arr <= low).any() if strict else (arr < low).any()):
-        raise ValueError(f"{name} must be {'>' if strict else '>='} {low:g} in every entry, got {value!r}")
+        rel = ">" if strict else ">="
+        raise ValueError(f"{name} must be {rel} {low:g} in every entry, got {show(value)}")
     return tuple(float(x) for x in arr)
 
 
@@ -56,8 +106,10 @@ def number(
         if isinstance(value, (str, bytes, bool, np.bool_)):
             raise TypeError
         x = float(value)
+    except OverflowError:  # an integer beyond the float range (10**400)
+        raise ValueError(f"{name} must be a number within the float range, got {show(value)}") from None
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
+        raise ValueError(f"{name} must be a number, got {show(value)}") from None
     bad = math.isnan(x) or (finite and not math.isfinite(x))
     bad |= low is not None and (x <= low if strict else x < low)
     bad |= high is not None and (x >= high if high_strict else x > high)
@@ -65,7 +117,8 @@ def number(
         parts = [] if low is None else [f"{'>' if strict else '>='} {low:g}"]
         parts += [] if high is None else [f"{'<' if high_strict else '<='} {high:g}"]
         kind = "a finite number" if finite else "a number"
-        raise ValueError(f"{name} must be {kind}{' ' + ' and '.join(parts) if parts else ''}, got {value!r}")
+        bounds = " " + " and ".join(parts) if parts else ""
+        raise ValueError(f"{name} must be {kind}{bounds}, got {show(value)}")
     return x
 
 
@@ -76,24 +129,24 @@ def integer(name: str, value, low: int, high: int | None = None) -> int:
             raise TypeError
         n = operator.index(value)
     except TypeError:
-        raise ValueError(f"{name} must be an integer, got {value!r}") from None
+        raise ValueError(f"{name} must be an integer, got {show(value)}") from None
     if n < low or (high is not None and n > high):
         rng = f">= {low}" if high is None else f"in [{low}, {high}]"
-        raise ValueError(f"{name} must be {rng}, got {value!r}")
+        raise ValueError(f"{name} must be {rng}, got {show(value)}")
     return int(n)
 
 
 def boolean(name: str, value) -> bool:
     """``value`` if it is a bool (a string such as "no" is not), else ValueError naming ``name``."""
     if not isinstance(value, (bool, np.bool_)):
-        raise ValueError(f"{name} must be true or false, got {type(value).__name__} {value!r}")
+        raise ValueError(f"{name} must be true or false, got {type(value).__name__} {show(value)}")
     return bool(value)
 
 
 def choice(name: str, value, options) -> str:
     """``value`` if it is one of ``options``, else ValueError naming ``name`` and the options."""
     if not isinstance(value, str) or value not in options:
-        raise ValueError(f"{name} must be one of {tuple(options)}, got {value!r}")
+        raise ValueError(f"{name} must be one of {tuple(options)}, got {show(value)}")
     return value
 
 
