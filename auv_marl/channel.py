@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .validation import choice, integer, number
+from .validation import MAX_INT, choice, integer, number
 
 __all__ = [
     "PACKET_SIZE",
@@ -170,11 +170,13 @@ class ChannelConfig:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        set_(self, "delay_steps", integer("ChannelConfig.delay_steps", self.delay_steps, 0))
+        # at most MAX_INT (2**53) steps: past the allocation limit long before, but the bound keeps
+        # the buffer's size arithmetic in floats that never overflow
+        set_(self, "delay_steps", integer("ChannelConfig.delay_steps", self.delay_steps, 0, MAX_INT))
         set_(
             self,
             "delay_jitter_steps",
-            integer("ChannelConfig.delay_jitter_steps", self.delay_jitter_steps, 0),
+            integer("ChannelConfig.delay_jitter_steps", self.delay_jitter_steps, 0, MAX_INT),
         )
         set_(
             self,
@@ -318,7 +320,8 @@ class BatchChannel:
         self._delay[b] = 1 + config.delay_steps
         self._jitter[b] = config.delay_jitter_steps
         self._loss[b] = config.loss_prob
-        self._range2[b] = config.max_range**2
+        r = config.max_range  # a range past 1e150 m is unlimited (its square would overflow)
+        self._range2[b] = r**2 if r < 1e150 else math.inf
         self._n_draws[b] = int(config.loss_prob > 0.0) + int(config.delay_jitter_steps > 0)
         self._ranged = bool(np.isfinite(self._range2).any())
         self._random = bool(self._n_draws.any())

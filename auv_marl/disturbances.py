@@ -12,9 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .layout import POSITION_BOUND, SPEED_BOUND
 from .validation import integer, number, vector
 
-__all__ = ["OceanCurrent", "CompositeForce", "SensorNoise"]
+__all__ = ["OceanCurrent", "CompositeForce", "SensorNoise", "MAX_FORCE_FRACTION"]
 
 
 @dataclass(frozen=True)
@@ -37,7 +38,10 @@ class OceanCurrent:
     def __post_init__(self):
         set_ = object.__setattr__
         set_(self, "velocity", vector("current.velocity", self.velocity, 3))
-        set_(self, "speed_std", number("current.speed_std", self.speed_std, 0.0, strict=False))
+        if max(map(abs, self.velocity)) > SPEED_BOUND:  # as fast as no vehicle may be
+            raise ValueError(f"current.velocity must be within +-{SPEED_BOUND:g} m/s, got {self.velocity}")
+        speed_std = number("current.speed_std", self.speed_std, 0.0, strict=False, high=SPEED_BOUND)
+        set_(self, "speed_std", speed_std)
         set_(self, "direction_std", number("current.direction_std", self.direction_std, 0.0, strict=False))
         set_(self, "time_constant", number("current.time_constant", self.time_constant, 0.0))
 
@@ -70,6 +74,11 @@ class OceanCurrent:
         return state, self.velocity_of(state)
 
 
+MAX_FORCE_FRACTION = 100.0
+"""The largest disturbance (sinusoid peak or noise standard deviation) as a fraction of the force
+limits: 100 x tau_max, far beyond what any vehicle rejects (the presets' largest is 0.08)."""
+
+
 @dataclass(frozen=True)
 class CompositeForce:
     """The unknown external force tau_d(t) in body axes: per agent and per DOF, a sum of sinusoids
@@ -88,8 +97,13 @@ class CompositeForce:
 
     def __post_init__(self):
         set_ = object.__setattr__
-        set_(self, "amplitude", vector("force.amplitude", self.amplitude, 6, 0.0))
-        set_(self, "noise", vector("force.noise", self.noise, 6, 0.0))
+        for f in ("amplitude", "noise"):
+            v = vector(f"force.{f}", getattr(self, f), 6, 0.0)
+            if max(v) > MAX_FORCE_FRACTION:
+                raise ValueError(
+                    f"force.{f} must be at most {MAX_FORCE_FRACTION:g} (x tau_max) in every entry, got {v}"
+                )
+            set_(self, f, v)
         set_(
             self,
             "frequency_range",
@@ -136,8 +150,17 @@ class SensorNoise:
     """rad/s."""
 
     def __post_init__(self):
-        for f in ("position", "attitude", "linear_velocity", "angular_velocity"):
-            object.__setattr__(self, f, number(f"noise.{f}", getattr(self, f), 0.0, strict=False))
+        # bounded as what they perturb: positions, angles (beyond pi the noise is uniform anyway)
+        # and speeds no vehicle may exceed
+        highs = {
+            "position": POSITION_BOUND,
+            "attitude": math.pi,
+            "linear_velocity": SPEED_BOUND,
+            "angular_velocity": SPEED_BOUND,
+        }
+        for f, high in highs.items():
+            v = number(f"noise.{f}", getattr(self, f), 0.0, strict=False, high=high)
+            object.__setattr__(self, f, v)
 
     @property
     def std(self) -> np.ndarray:

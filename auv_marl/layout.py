@@ -27,6 +27,7 @@ __all__ = [
     "ACTION_MODES",
     "POSITION_BOUND",
     "TIME_BOUND",
+    "SPEED_BOUND",
 ]
 
 OBS_VERSION = 1
@@ -39,6 +40,9 @@ POSITION_BOUND = 1000.0
 TIME_BOUND = 3600.0
 """s: bound of every time-like field (time, ages, time since trigger); the age of a packet never
 received. A scenario's episode may not be longer."""
+SPEED_BOUND = 50.0
+"""m/s or rad/s beyond which a vehicle's state is not sane (the core truncates the episode as
+diverged: :data:`auv_marl.core.V_BOUND`); a scenario's reference path may not be faster."""
 
 #: What each field holds (units); the README's observation table is generated from this.
 FIELD_DOCS = {

@@ -14,6 +14,7 @@ from typing import Union
 
 import numpy as np
 
+from .layout import POSITION_BOUND
 from .validation import integer, number, vector
 
 SPHERE = 0
@@ -41,6 +42,16 @@ def _check_set(obstacles) -> ObstacleSet:
     return obstacles
 
 
+def _center(name: str, value, size: int) -> tuple[float, ...]:
+    """An obstacle's centre: finite, within the observation's position bound (so that its offset
+    from any vehicle in the arena is within the observation's ``obs_rel`` bound); radii likewise
+    at most :data:`~auv_marl.layout.POSITION_BOUND`."""
+    c = vector(name, value, size)
+    if max(map(abs, c)) > POSITION_BOUND:
+        raise ValueError(f"{name} must be within +-{POSITION_BOUND:g} m in every entry, got {c}")
+    return c
+
+
 @dataclass(frozen=True)
 class Sphere:
     """A spherical obstacle."""
@@ -51,8 +62,8 @@ class Sphere:
     """Radius in m, > 0."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "center", vector("Sphere.center", self.center, 3))
-        object.__setattr__(self, "radius", number("Sphere.radius", self.radius, 0.0))
+        object.__setattr__(self, "center", _center("Sphere.center", self.center, 3))
+        object.__setattr__(self, "radius", number("Sphere.radius", self.radius, 0.0, high=POSITION_BOUND))
 
 
 @dataclass(frozen=True)
@@ -65,8 +76,8 @@ class Cylinder:
     """Radius in m, > 0."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "center", vector("Cylinder.center", self.center, 2))
-        object.__setattr__(self, "radius", number("Cylinder.radius", self.radius, 0.0))
+        object.__setattr__(self, "center", _center("Cylinder.center", self.center, 2))
+        object.__setattr__(self, "radius", number("Cylinder.radius", self.radius, 0.0, high=POSITION_BOUND))
 
 
 Shape = Union[Sphere, Cylinder]

@@ -17,7 +17,7 @@ from typing import Union
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from .validation import number, vector
+from .validation import number, show, vector
 
 _STILL = 1e-6  # horizontal speed (m/s) / acceleration (m/s^2) treated as zero by `heading`
 
@@ -171,14 +171,14 @@ class Waypoints(_Trajectory):
     def __post_init__(self) -> None:
         try:
             pts = np.asarray(self.points, dtype=float)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError, RecursionError):
             raise ValueError(
-                f"Waypoints.points must be a sequence of (x, y, z), got {self.points!r}"
+                f"Waypoints.points must be a sequence of (x, y, z), got {show(self.points)}"
             ) from None
         if pts.ndim != 2 or pts.shape[0] < 2 or pts.shape[1] != 3:
             raise ValueError(f"Waypoints.points must be at least 2 points (x, y, z), got shape {pts.shape}")
         if not np.isfinite(pts).all():
-            raise ValueError(f"Waypoints.points must be finite, got {self.points!r}")
+            raise ValueError(f"Waypoints.points must be finite, got {show(self.points)}")
         same = np.flatnonzero(np.linalg.norm(np.diff(pts, axis=0), axis=1) == 0.0)
         if same.size:
             raise ValueError(f"Waypoints.points[{same[0]}] and points[{same[0] + 1}] coincide")

@@ -12,7 +12,6 @@ Loading is strict: an unknown key, a value of the wrong type or an impossible va
 from __future__ import annotations
 
 import dataclasses
-import math
 import numbers
 import sys
 import tomllib
@@ -26,10 +25,10 @@ import tomli_w
 
 from .channel import ChannelConfig
 from .disturbances import CompositeForce, OceanCurrent, SensorNoise
-from .layout import ACTION_MODES, POSITION_BOUND, TIME_BOUND
+from .layout import ACTION_MODES, POSITION_BOUND, SPEED_BOUND, TIME_BOUND, ObsLayout
 from .obstacles import Cylinder, ObstacleSet, Sphere, random_field
 from .reference import Helix, Line, Sinusoid, Waypoints
-from .validation import check_allocation, integer, number, vector
+from .validation import MAX_INT, check_allocation, integer, number, show, vector
 from .vehicles import Vehicle
 
 __all__ = [
@@ -55,8 +54,45 @@ SCENARIO_DIR = Path(__file__).with_name("scenario_files")
 PRESETS = ("paper_wc1", "paper_wc2", "obstacles", "cluttered", "tuning")
 
 
+MIN_DT = 1e-4
+"""s: the shortest control period a scenario may have. 100x finer than the presets' 0.02 s (and
+than any rate the vehicles' 10 rad/s stabiliser and autopilot need); with the episode at most
+:data:`~auv_marl.layout.TIME_BOUND` long it also bounds the step count (36 million), so that
+``duration / dt`` never overflows."""
+MAX_SUBSTEPS = 64
+"""The most RK4 substeps per control period. The substep-halving test shows 2 already hold a
+50 s replay within 0.2 mm; each substep costs a full pass of the physics kernel, so 64 is 32x the
+presets' cost per step (a few ms for five vehicles), while 10**5 would be a second per step."""
+MAX_OBS_SLOTS = 1000
+"""The most slots each of ``observation.preview_points``, ``neighbours`` and ``obstacles`` may
+have (the presets: 20, 4 and 4; 1,000 preview points at 0.2 s are 200 s of preview): a bound on the
+observation's size, which every agent's buffers and spaces repeat."""
+MAX_FIELD_COUNT = 1000
+"""The most obstacles an ``obstacle_field`` may ask for: the field is placed when the scenario is
+loaded, one candidate at a time against those already placed (quadratic: 1,000 take about 0.1 s,
+10,000 seconds), and within :func:`~auv_marl.obstacles.random_field`'s 10,000 candidates."""
+MAX_MISMATCH = 10.0
+"""The largest relative model error (``mismatch.*``): the true plant at 11 x the nominal one."""
+MAX_WEIGHT = 1e6
+"""The largest reward weight (the presets' are 0.01 to 10): with the errors bounded by the arena
+and the speeds by :data:`~auv_marl.layout.SPEED_BOUND`, every reward stays finite."""
+MIN_SAFE_DISTANCE = 1e-3
+"""m: the smallest ``reward.safe_distance`` (the barrier divides the clearance by it)."""
+MAX_FILE_BYTES = 1 << 20
+"""The largest scenario file :func:`load_scenario` reads: 1 MiB, about half a second for Python's
+TOML parser (the presets are 2-3 KB; a thousand inline obstacles are about 60 KB)."""
+
+
 class ScenarioError(ValueError):
     """A scenario that cannot be built; the message names the offending key."""
+
+
+def _scenario_check(check, *args, **kwargs):
+    """A :mod:`~auv_marl.validation` check whose ValueError becomes a ScenarioError."""
+    try:
+        return check(*args, **kwargs)
+    except ValueError as e:
+        raise ScenarioError(str(e)) from None
 
 
 Reference = Union[Line, Sinusoid, Helix, Waypoints]
@@ -182,12 +218,15 @@ class Scenario:
     description: str = ""
     """One line for ``auv-marl list``."""
     dt: float = 0.02
-    """Control period, s. The paper states none; its Table 3 (up to 2,075 triggers in 50 s) bounds
-    it at <= 0.024 s, so the paper scenarios use 0.02 s (2,500 steps)."""
+    """Control period, s, at least :data:`MIN_DT` (1e-4 s). The paper states none; its Table 3 (up
+    to 2,075 triggers in 50 s) bounds it at <= 0.024 s, so the paper scenarios use 0.02 s (2,500
+    steps)."""
     duration: float = 50.0
-    """Episode length, s (truncation)."""
+    """Episode length, s (truncation), a whole number of dt, at most
+    :data:`~auv_marl.layout.TIME_BOUND`."""
     substeps: int = 1
-    """RK4 substeps per control period (the substep-halving test shows what accuracy this buys)."""
+    """RK4 substeps per control period, 1 to :data:`MAX_SUBSTEPS` (64: each costs a full physics
+    pass; the substep-halving test shows 2 already hold a 50 s replay within 0.2 mm)."""
     vehicle: Vehicle = field(default_factory=Vehicle)
     """The nominal vehicle (every agent; controllers are built from it)."""
     mismatch: Mismatch = field(default_factory=Mismatch)
@@ -229,9 +268,10 @@ class Scenario:
         _finite_positive("dt", self.dt)
         _finite_positive("duration", self.duration)
         _finite_positive("arena", self.arena)
+        _scenario_check(number, "scenario.dt", self.dt, MIN_DT, strict=False)
         if self.action_mode not in ACTION_MODES:
             raise ScenarioError(
-                f"scenario.action_mode: must be one of {ACTION_MODES}, got {self.action_mode!r}"
+                f"scenario.action_mode: must be one of {ACTION_MODES}, got {show(self.action_mode)}"
             )
         if self.arena > POSITION_BOUND:
             raise ScenarioError(
@@ -243,9 +283,9 @@ class Scenario:
                 f"scenario.duration: at most {TIME_BOUND:g} s (the observation's time bound), "
                 f"got {self.duration!r}"
             )
-        if not (isinstance(self.substeps, int) and self.substeps >= 1):
-            raise ScenarioError(f"scenario.substeps: must be a positive integer, got {self.substeps!r}")
-        steps = self.duration / self.dt
+        substeps = _scenario_check(integer, "scenario.substeps", self.substeps, 1, MAX_SUBSTEPS)
+        object.__setattr__(self, "substeps", substeps)
+        steps = self.duration / self.dt  # finite: dt >= MIN_DT, duration <= TIME_BOUND
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps) or round(steps) < 1:
             raise ScenarioError(
                 f"scenario.duration: must be a whole number (at least 1) of dt ({self.dt}), "
@@ -261,7 +301,7 @@ class Scenario:
             )
         if self.initial.headings and not np.all(np.isfinite(np.asarray(self.initial.headings, dtype=float))):
             raise ScenarioError(
-                f"scenario.initial.headings: values must be finite, got {self.initial.headings}"
+                f"scenario.initial.headings: values must be finite, got {show(self.initial.headings)}"
             )
         if self.initial.headings and len(self.initial.headings) != n:
             raise ScenarioError(
@@ -276,28 +316,42 @@ class Scenario:
                 raise ScenarioError(f"scenario.{key}: values must be finite")
         o = self.observation
         for key in ("preview_points", "neighbours", "obstacles"):
-            if getattr(o, key) < 0:
-                raise ScenarioError(f"scenario.observation.{key}: must be >= 0, got {getattr(o, key)}")
-        _finite_positive("observation.preview_dt", o.preview_dt)
-        _finite_positive("observation.sensor_range", o.sensor_range)
+            _scenario_check(integer, f"scenario.observation.{key}", getattr(o, key), 0, MAX_OBS_SLOTS)
+        # the preview's times and the sensed distances within the observation's bounds
+        _scenario_check(number, "scenario.observation.preview_dt", o.preview_dt, 0.0, high=TIME_BOUND)
+        _scenario_check(number, "scenario.observation.sensor_range", o.sensor_range, 0.0, high=POSITION_BOUND)
         for f in fields(RewardWeights):
-            _finite_positive(
-                f"reward.{f.name}", getattr(self.reward, f.name), allow_zero=f.name != "safe_distance"
-            )
+            name, value = f"scenario.reward.{f.name}", getattr(self.reward, f.name)
+            if f.name == "safe_distance":
+                _scenario_check(number, name, value, MIN_SAFE_DISTANCE, strict=False, high=POSITION_BOUND)
+            else:
+                _scenario_check(number, name, value, 0.0, strict=False, high=MAX_WEIGHT)
         for f in fields(Mismatch):
             v = getattr(self.mismatch, f.name)
-            if not (math.isfinite(v) and v > -1):
-                raise ScenarioError(f"scenario.mismatch.{f.name}: relative error must be > -1, got {v!r}")
+            _scenario_check(
+                number, f"scenario.mismatch.{f.name} (a relative error)", v, -1.0, high=MAX_MISMATCH
+            )
+        try:
+            self.plant  # noqa: B018 - the true vehicle must be a valid one too
+        except ValueError as e:
+            raise ScenarioError(f"scenario.mismatch: the true plant is not a valid vehicle: {e}") from None
         of = self.obstacle_field
         try:
             integer("scenario.obstacle_field.seed", of.seed, 0)
+            integer("scenario.obstacle_field.count", of.count, 0, MAX_INT)
             for key in ("low", "high", "radius_range"):
-                vector(f"scenario.obstacle_field.{key}", getattr(of, key), 2 if key == "radius_range" else 3)
+                v = vector(
+                    f"scenario.obstacle_field.{key}", getattr(of, key), 2 if key == "radius_range" else 3
+                )
+                if max(map(abs, v)) > POSITION_BOUND:  # the field's obstacles within the bound
+                    raise ValueError(
+                        f"scenario.obstacle_field.{key} must be within +-{POSITION_BOUND:g} m (the "
+                        f"observation's position bound), got {v}"
+                    )
             number("scenario.obstacle_field.cylinder_fraction", of.cylinder_fraction, 0.0, strict=False)
+            number("scenario.obstacle_field.path_margin", of.path_margin, 0.0, strict=False)
         except ValueError as e:
             raise ScenarioError(str(e)) from None
-        if of.count < 0:
-            raise ScenarioError(f"scenario.obstacle_field.count: must be >= 0, got {of.count}")
         if of.count and not (0 < of.radius_range[0] <= of.radius_range[1]):
             raise ScenarioError(
                 f"scenario.obstacle_field.radius_range: need 0 < low <= high, got {of.radius_range}"
@@ -307,8 +361,6 @@ class Scenario:
                 f"scenario.obstacle_field.high: must be >= low componentwise, got low={of.low}, "
                 f"high={of.high}"
             )
-        if not (math.isfinite(of.path_margin) and of.path_margin >= 0):
-            raise ScenarioError(f"scenario.obstacle_field.path_margin: must be >= 0, got {of.path_margin!r}")
         if not 0 <= of.cylinder_fraction <= 1:
             raise ScenarioError(
                 f"scenario.obstacle_field.cylinder_fraction: must be in [0, 1], got {of.cylinder_fraction}"
@@ -322,10 +374,60 @@ class Scenario:
                 f"scenario.initial.positions[{i}]: {starts[i].tolist()} lies outside the arena "
                 f"(|x|, |y|, |z| < arena = {self.arena:g} m)"
             )
+        offsets = np.asarray(self.formation.offsets, dtype=float).reshape(-1, 3)
+        far = np.flatnonzero(np.abs(offsets).max(axis=1) > 2 * POSITION_BOUND)
+        if far.size:
+            i = int(far[0])
+            raise ScenarioError(
+                f"scenario.formation.offsets[{i}]: {offsets[i].tolist()} puts the slot beyond every arena "
+                f"(each component within +-{2 * POSITION_BOUND:g} m, twice the position bound)"
+            )
+        self._check_reference()
         try:
             check_allocation(self.allocation_estimate())
         except ValueError as e:
             raise ScenarioError(f"scenario.{e}") from None
+        if of.count > MAX_FIELD_COUNT:
+            raise ScenarioError(
+                f"scenario.obstacle_field.count: at most {MAX_FIELD_COUNT} obstacles "
+                f"(auv_marl.scenarios.MAX_FIELD_COUNT), got {show(of.count)}"
+            )
+        if of.count:  # placed now, so that a field that cannot be placed is refused at load
+            try:
+                field_set = self._random_field()
+            except ValueError as e:
+                raise ScenarioError(f"scenario.obstacle_field: {e}") from None
+            object.__setattr__(self, "_field_set", field_set)
+
+    def _check_reference(self) -> None:
+        """The leader's reference over the episode (sampled as the obstacle field's clearance
+        test samples it) is finite, within the observation's position bound (no arena is larger)
+        and no faster than :data:`~auv_marl.layout.SPEED_BOUND` (what no vehicle may exceed)."""
+        t = np.linspace(0.0, self.duration, max(200, int(self.duration * 4)))
+        try:
+            with np.errstate(all="ignore"):
+                p, v, a = (np.asarray(x, dtype=float) for x in self.reference.evaluate(t))
+        except ArithmeticError as e:  # e.g. (2 pi / period)**2 beyond the float range
+            raise ScenarioError(f"scenario.reference: cannot be evaluated over the episode ({e})") from None
+        for what, arr in (("position", p), ("velocity", v), ("acceleration", a)):
+            bad = np.flatnonzero(~np.isfinite(arr).all(axis=-1))
+            if bad.size:
+                raise ScenarioError(f"scenario.reference: its {what} is not finite at t = {t[bad[0]]:g} s")
+        far = np.flatnonzero(np.abs(p).max(axis=-1) > POSITION_BOUND)
+        if far.size:
+            i = int(far[0])
+            raise ScenarioError(
+                f"scenario.reference: the path reaches {p[i].tolist()} at t = {t[i]:g} s, beyond the "
+                f"observation's position bound (+-{POSITION_BOUND:g} m; no arena is larger)"
+            )
+        speed = np.linalg.norm(v, axis=-1)
+        fast = np.flatnonzero(speed > SPEED_BOUND)
+        if fast.size:
+            i = int(fast[0])
+            raise ScenarioError(
+                f"scenario.reference: its speed reaches {speed[i]:.3g} m/s at t = {t[i]:g} s, beyond "
+                f"{SPEED_BOUND:g} m/s (auv_marl.layout.SPEED_BOUND: a vehicle that fast has diverged)"
+            )
 
     def allocation_estimate(self) -> dict[str, float]:
         """Bytes one episode of this scenario allocates beyond a fixed overhead, by the key that
@@ -338,11 +440,16 @@ class Scenario:
         shapes = len(self.obstacles) + max(self.obstacle_field.count, 0)
         path_points = max(200, int(self.duration * 4))
         steps = self.duration / self.dt
+        o = self.observation
+        size = ObsLayout(o.preview_points, o.neighbours, o.obstacles, n, action_mode=self.action_mode).size
         return {
             "channel.delay_steps": 8.0 * slots * n * n * 16,
             "obstacle_field.count": 8.0 * shapes * (16 + 4 * n)
             + 8.0 * max(self.obstacle_field.count, 0) * (path_points + n) * 2,
             "duration": 8.0 * steps * n * 64,
+            # float32 entries: the buffer, every agent's space bounds, the returned copies and the
+            # builder's float64 temporaries
+            "observation": 4.0 * n * size * 8,
         }
 
     # ------------------------------------------------------------------ derived
@@ -364,22 +471,27 @@ class Scenario:
     def obstacle_set(self) -> ObstacleSet:
         """Fixed obstacles plus the seeded field (deterministic)."""
         shapes = list(self.obstacles)
-        of = self.obstacle_field
-        if of.count:
-            t = np.linspace(0.0, self.duration, max(200, int(self.duration * 4)))
-            path = np.asarray(self.reference.evaluate(t)[0])
-            starts = np.asarray(self.initial.positions, dtype=float)
-            field_set = random_field(
-                np.random.default_rng(of.seed),
-                of.count,
-                of.low,
-                of.high,
-                of.radius_range,
-                of.cylinder_fraction,
-                keep_clear=[(path, of.path_margin), (starts, of.path_margin)],
-            )
+        if self.obstacle_field.count:
+            field_set = self.__dict__.get("_field_set")
+            field_set = self._random_field() if field_set is None else field_set
             shapes += list(field_set.shapes())
         return ObstacleSet.from_shapes(shapes)
+
+    def _random_field(self) -> ObstacleSet:
+        """The seeded field (placed at load: :meth:`obstacle_set` reuses it)."""
+        of = self.obstacle_field
+        t = np.linspace(0.0, self.duration, max(200, int(self.duration * 4)))
+        path = np.asarray(self.reference.evaluate(t)[0])
+        starts = np.asarray(self.initial.positions, dtype=float)
+        return random_field(
+            np.random.default_rng(of.seed),
+            of.count,
+            of.low,
+            of.high,
+            of.radius_range,
+            of.cylinder_fraction,
+            keep_clear=[(path, of.path_margin), (starts, of.path_margin)],
+        )
 
     def replace(self, **changes) -> Scenario:
         """A copy with some top-level fields changed (validated again, with the TOML path's type
@@ -396,22 +508,29 @@ def _type_name(tp) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
+def _as_float(value, path: str) -> float:
+    try:
+        return float(value)
+    except OverflowError:  # an integer such as 10**400
+        raise ScenarioError(f"{path}: {show(value)} is beyond the float range (|x| < 1.8e308)") from None
+
+
 def _convert(value, tp, path: str):
     origin = get_origin(tp)
     if tp is Any:
         return value
     if tp in _KINDS:
         if not isinstance(value, dict):
-            raise ScenarioError(f"{path}: expected a table with a 'kind' key, got {value!r}")
+            raise ScenarioError(f"{path}: expected a table with a 'kind' key, got {show(value)}")
         kinds = _KINDS[tp]
         kind = value.get("kind")
-        if kind not in kinds:
-            raise ScenarioError(f"{path}.kind: unknown kind {kind!r}; valid kinds: {', '.join(kinds)}")
+        if not isinstance(kind, str) or kind not in kinds:
+            raise ScenarioError(f"{path}.kind: unknown kind {show(kind)}; valid kinds: {', '.join(kinds)}")
         body = {k: v for k, v in value.items() if k != "kind"}
         return _build(kinds[kind], body, path)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
-            raise ScenarioError(f"{path}: expected a table, got {type(value).__name__} {value!r}")
+            raise ScenarioError(f"{path}: expected a table, got {type(value).__name__} {show(value)}")
         return _build(tp, value, path)
     if origin in (Union, types.UnionType):
         errors = []
@@ -423,32 +542,32 @@ def _convert(value, tp, path: str):
         raise ScenarioError(errors[0] if errors else f"{path}: no matching type")
     if origin is Literal:
         if value not in get_args(tp):
-            raise ScenarioError(f"{path}: must be one of {list(get_args(tp))}, got {value!r}")
+            raise ScenarioError(f"{path}: must be one of {list(get_args(tp))}, got {show(value)}")
         return value
     if origin is tuple:
         args = get_args(tp)
         if not isinstance(value, (list, tuple)):
-            raise ScenarioError(f"{path}: expected an array, got {type(value).__name__} {value!r}")
+            raise ScenarioError(f"{path}: expected an array, got {type(value).__name__} {show(value)}")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_convert(v, args[0], f"{path}[{i}]") for i, v in enumerate(value))
         if len(value) != len(args):
-            raise ScenarioError(f"{path}: expected {len(args)} values, got {len(value)}: {list(value)!r}")
+            raise ScenarioError(f"{path}: expected {len(args)} values, got {len(value)}: {show(value)}")
         return tuple(_convert(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ScenarioError(f"{path}: expected a number, got {type(value).__name__} {value!r}")
-        return float(value)
+            raise ScenarioError(f"{path}: expected a number, got {type(value).__name__} {show(value)}")
+        return _as_float(value, path)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ScenarioError(f"{path}: expected an integer, got {type(value).__name__} {value!r}")
+            raise ScenarioError(f"{path}: expected an integer, got {type(value).__name__} {show(value)}")
         return value
     if tp is bool:
         if not isinstance(value, bool):
-            raise ScenarioError(f"{path}: expected true or false, got {type(value).__name__} {value!r}")
+            raise ScenarioError(f"{path}: expected true or false, got {type(value).__name__} {show(value)}")
         return value
     if tp is str:
         if not isinstance(value, str):
-            raise ScenarioError(f"{path}: expected a string, got {type(value).__name__} {value!r}")
+            raise ScenarioError(f"{path}: expected a string, got {type(value).__name__} {show(value)}")
         return value
     raise ScenarioError(f"{path}: unsupported type {_type_name(tp)}")  # pragma: no cover
 
@@ -468,11 +587,11 @@ def _check(value, tp, path: str) -> None:
         classes = tuple(_KINDS[tp].values())
         if not isinstance(value, classes):
             names = ", ".join(c.__name__ for c in classes)
-            raise ScenarioError(f"{path}: expected one of {names}, got {type(value).__name__} {value!r}")
+            raise ScenarioError(f"{path}: expected one of {names}, got {type(value).__name__} {show(value)}")
         return _check_fields(value, path)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, tp):
-            raise ScenarioError(f"{path}: expected a {tp.__name__}, got {type(value).__name__} {value!r}")
+            raise ScenarioError(f"{path}: expected a {tp.__name__}, got {type(value).__name__} {show(value)}")
         return _check_fields(value, path)
     if origin in (Union, types.UnionType):
         errors = []
@@ -484,36 +603,37 @@ def _check(value, tp, path: str) -> None:
         raise ScenarioError(errors[0] if errors else f"{path}: no matching type")
     if origin is Literal:
         if value not in get_args(tp):
-            raise ScenarioError(f"{path}: must be one of {list(get_args(tp))}, got {value!r}")
+            raise ScenarioError(f"{path}: must be one of {list(get_args(tp))}, got {show(value)}")
         return
     if origin is tuple:
         args = get_args(tp)
         if not isinstance(value, (list, tuple)):
-            raise ScenarioError(f"{path}: expected an array, got {type(value).__name__} {value!r}")
+            raise ScenarioError(f"{path}: expected an array, got {type(value).__name__} {show(value)}")
         if len(args) == 2 and args[1] is Ellipsis:
             for i, v in enumerate(value):
                 _check(v, args[0], f"{path}[{i}]")
             return
         if len(value) != len(args):
-            raise ScenarioError(f"{path}: expected {len(args)} values, got {len(value)}: {list(value)!r}")
+            raise ScenarioError(f"{path}: expected {len(args)} values, got {len(value)}: {show(value)}")
         for i, (v, a) in enumerate(zip(value, args)):
             _check(v, a, f"{path}[{i}]")
         return
     if tp is float:
         if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-            raise ScenarioError(f"{path}: expected a number, got {type(value).__name__} {value!r}")
+            raise ScenarioError(f"{path}: expected a number, got {type(value).__name__} {show(value)}")
+        _as_float(value, path)
         return
     if tp is int:
         if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
-            raise ScenarioError(f"{path}: expected an integer, got {type(value).__name__} {value!r}")
+            raise ScenarioError(f"{path}: expected an integer, got {type(value).__name__} {show(value)}")
         return
     if tp is bool:
         if not isinstance(value, (bool, np.bool_)):
-            raise ScenarioError(f"{path}: expected true or false, got {type(value).__name__} {value!r}")
+            raise ScenarioError(f"{path}: expected true or false, got {type(value).__name__} {show(value)}")
         return
     if tp is str:
         if not isinstance(value, str):
-            raise ScenarioError(f"{path}: expected a string, got {type(value).__name__} {value!r}")
+            raise ScenarioError(f"{path}: expected a string, got {type(value).__name__} {show(value)}")
         return
     raise ScenarioError(f"{path}: unsupported type {_type_name(tp)}")  # pragma: no cover
 
@@ -540,9 +660,47 @@ def _build(cls, data: dict, path: str):
         raise ScenarioError(f"{path}: {e}") from e
 
 
+#: How deep a scenario's plain data may nest (arrays and tables): the deepest a valid one goes is 3
+#: (``reference.points``, ``obstacles[i].center``); deeper data is refused naming the key before
+#: the converter walks it (a 5,000-deep array would exhaust Python's recursion limit).
+MAX_DEPTH = 32
+
+
+def _too_deep(data, path: str) -> str | None:
+    """The dotted path of the first array or table nested more than :data:`MAX_DEPTH` deep in
+    ``data``, or None (an iterative walk: no recursion of its own; the path is built only for the
+    one it reports)."""
+    containers = (dict, list, tuple)
+    stack = [(data, 0, None)]  # (value, depth, (parent trail, key))
+    while stack:
+        value, depth, trail = stack.pop()
+        if depth > MAX_DEPTH:
+            keys = []
+            while trail is not None:
+                trail, key = trail
+                keys.append(key)
+            return path + "".join(f".{k}" if isinstance(k, str) else f"[{k}]" for k in reversed(keys))
+        items = value.items() if isinstance(value, dict) else enumerate(value)
+        for k, v in items:
+            if isinstance(v, containers):
+                stack.append((v, depth + 1, (trail, k)))
+    return None
+
+
 def scenario_from_dict(data: dict) -> Scenario:
     """Build a scenario from plain data (e.g. parsed TOML), strictly."""
-    return _build(Scenario, data, "scenario")
+    if not isinstance(data, dict):
+        raise ScenarioError(f"scenario: expected a table, got {type(data).__name__} {show(data)}")
+    deep = _too_deep(data, "scenario")
+    if deep is not None:
+        raise ScenarioError(
+            f"{deep.split('[')[0]}: arrays or tables nested more than {MAX_DEPTH} deep (at {deep}); "
+            "a scenario's values nest at most 3 deep"
+        )
+    try:
+        return _build(Scenario, data, "scenario")
+    except RecursionError:  # pragma: no cover - the depth check above comes first
+        raise ScenarioError("scenario: nested too deeply to check") from None
 
 
 def _plain(value):
@@ -581,28 +739,62 @@ def list_scenarios() -> dict[str, str]:
     return {name: load_scenario(name).description for name in PRESETS}
 
 
+def _deep_line(text: str) -> str:
+    """Where the nesting of a TOML text first exceeds :data:`MAX_DEPTH`: ``line N (key K)``, for
+    the message of a file too deep for the TOML parser (a rough scan: quoted brackets count)."""
+    depth, key = 0, "?"
+    for number_, line in enumerate(text.splitlines(), 1):
+        if depth == 0 and "=" in line:
+            key = line.split("=", 1)[0].strip() or key
+        for ch in line:
+            depth += ch in "[{"
+            depth -= ch in "]}"
+            if depth > MAX_DEPTH:
+                return f"line {number_} (key {show(key)})"
+    return "somewhere"
+
+
 def load_scenario(name_or_path: str | Path, **overrides) -> Scenario:
-    """A preset by name, or a TOML file by path; ``overrides`` replace top-level fields."""
+    """A preset by name, or a TOML file by path (UTF-8, at most :data:`MAX_FILE_BYTES`);
+    ``overrides`` replace top-level fields."""
     s = str(name_or_path)
-    if s in PRESETS:
-        path = SCENARIO_DIR / f"{s}.toml"
-    elif s.endswith(".toml") or Path(s).exists():
-        path = Path(s)
-        if not path.is_file():
-            raise ScenarioError(f"scenario file not found: {path}")
-    else:
-        raise ScenarioError(
-            f"unknown scenario {s!r}; valid scenarios: {', '.join(PRESETS)} (or a path to a .toml file)"
-        )
     try:
-        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+        if s in PRESETS:
+            path = SCENARIO_DIR / f"{s}.toml"
+        elif s.endswith(".toml") or Path(s).exists():
+            path = Path(s)
+            if not path.is_file():
+                raise ScenarioError(f"scenario file not found: {show(str(path))}")
+        else:
+            raise ScenarioError(
+                f"unknown scenario {show(s)}; valid scenarios: {', '.join(PRESETS)} "
+                "(or a path to a .toml file)"
+            )
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ScenarioError(
+                f"{path}: {size} bytes, larger than a scenario file may be "
+                f"({MAX_FILE_BYTES >> 20} MiB, auv_marl.scenarios.MAX_FILE_BYTES)"
+            )
+        raw = path.read_bytes()
+    except OSError as e:  # a name too long, a device that cannot be read, permissions
+        raise ScenarioError(f"scenario file {show(s)}: cannot be read: {e.strerror or e}") from None
+    try:
+        text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
         raise ScenarioError(
             f"{path}: not UTF-8 text (TOML files are UTF-8): "
             f"byte {e.start} is {e.object[e.start : e.start + 1]!r}"
         ) from None
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(f"{path}: not valid TOML: {e}") from e
+    try:
+        data = tomllib.loads(text)
+    except RecursionError:
+        raise ScenarioError(
+            f"{path}: not valid here: arrays or tables nested too deeply for the TOML parser at "
+            f"{_deep_line(text)}; a scenario's values nest at most 3 deep"
+        ) from None
+    except ValueError as e:  # TOMLDecodeError, or an integer beyond Python's 4,300-digit limit
+        raise ScenarioError(f"{path}: not valid TOML: {e}") from None
     scenario = scenario_from_dict(data)
     if overrides:
         unknown = sorted(set(overrides) - {f.name for f in fields(Scenario)})

@@ -24,9 +24,16 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from .dynamics import N_PARAMS
+from .layout import POSITION_BOUND
 from .validation import number, vector
 
-__all__ = ["Vehicle", "bluerov2_heavy", "PARAM_SIZE", "VEHICLE_PRESETS"]
+__all__ = ["Vehicle", "bluerov2_heavy", "PARAM_SIZE", "VEHICLE_PRESETS", "MAX_PARAMETER"]
+
+
+MAX_PARAMETER = 1e6
+"""The largest magnitude of any vehicle parameter, in its SI unit (a thousand tonnes, a
+meganewton, 10^6 rad/s; the BlueROV2's largest is 1,000 kg/m^3 of water): beyond it the model's
+products (inertia x wn^2, m x r_g^2) would leave the float range long before they mean anything."""
 
 
 @dataclass(frozen=True)
@@ -105,10 +112,19 @@ class Vehicle:
             set_(self, f, vector(f"vehicle.{f}", getattr(self, f), 3))
         for f in ("added_mass", "linear_damping", "quadratic_damping"):  # magnitudes
             set_(self, f, vector(f"vehicle.{f}", getattr(self, f), 6, 0.0))
-        for f in ("mass", "volume", "rho", "gravity", "radius"):
+        for f in ("mass", "volume", "rho", "gravity"):
             set_(self, f, number(f"vehicle.{f}", getattr(self, f), 0.0))
+        # at most the observation's position bound, so that every clearance stays finite
+        set_(self, "radius", number("vehicle.radius", self.radius, 0.0, high=POSITION_BOUND))
         for f in ("stabiliser_wn", "stabiliser_zeta", "heading_wn", "heading_zeta"):
             set_(self, f, number(f"vehicle.{f}", getattr(self, f), 0.0, strict=False))
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name != "name" and max(map(abs, v if isinstance(v, tuple) else (v,))) > MAX_PARAMETER:
+                raise ValueError(
+                    f"vehicle.{f.name} must be at most {MAX_PARAMETER:g} in magnitude "
+                    f"(auv_marl.vehicles.MAX_PARAMETER), got {v}"
+                )
 
     # ----------------------------------------------------------------- derived quantities
     @property

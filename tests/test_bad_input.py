@@ -7,10 +7,15 @@ core's reset, the vector, Gymnasium and AEC faces, and a small fixed slice of th
 from __future__ import annotations
 
 import copy
+import re
 
+import numpy as np
 import pytest
 
-from auv_marl.scenarios import load_scenario, scenario_to_dict
+import auv_marl
+from auv_marl import scenarios as scn
+from auv_marl.obstacles import Sphere
+from auv_marl.scenarios import ScenarioError, load_scenario, scenario_from_dict, scenario_to_dict
 from auv_marl.validation import integer, number, show, vector
 
 WC1 = scenario_to_dict(load_scenario("paper_wc1"))
@@ -64,3 +69,249 @@ def test_an_integer_beyond_the_float_range_is_a_value_error_naming_the_key(value
 def test_integer_names_the_range():
     with pytest.raises(ValueError, match=r"k must be in \[1, 64\], got <a 5001-digit integer>"):
         integer("k", 10**5000, 1, 64)
+
+
+# ------------------------------------------------------------------ item 9: substeps, dt
+@pytest.mark.parametrize("value", [65, 10**5, 10**9, 2**70, 10**23])
+def test_substeps_beyond_the_bound_are_refused_naming_the_range(value, tmp_path):
+    """10**9 hung, 2**70 was a numba TypingError, a 23-digit value an OverflowError."""
+    with pytest.raises(ScenarioError, match=r"scenario\.substeps must be in \[1, 64\]"):
+        load_scenario(_file(tmp_path, _wc1_text(substeps=str(value))))
+    with pytest.raises(ScenarioError, match=r"scenario\.substeps must be in \[1, 64\]"):
+        load_scenario("paper_wc1").replace(substeps=value)
+
+
+def test_the_largest_substeps_loads_and_steps():
+    sc = load_scenario("paper_wc1").replace(substeps=scn.MAX_SUBSTEPS)
+    env = auv_marl.parallel_env(sc, max_cycles=2)
+    env.reset(seed=0)
+    env.step({a: np.zeros(5, np.float32) for a in env.agents})
+    assert type(load_scenario("paper_wc1").replace(substeps=np.int64(3)).substeps) is int
+
+
+@pytest.mark.parametrize("dt", [1e-320, 5e-324, 1e-300, 1e-5])
+def test_a_control_period_below_the_bound_is_refused_naming_dt(dt, tmp_path):
+    """1e-320 overflowed duration / dt (OverflowError)."""
+    with pytest.raises(ScenarioError, match=r"scenario\.dt must be a finite number >= 0\.0001"):
+        scenario_from_dict(_with("dt", dt))
+    with pytest.raises(ScenarioError, match=r"scenario\.dt"):
+        load_scenario(_file(tmp_path, _wc1_text(dt=repr(dt))))
+
+
+def test_the_shortest_control_period_is_accepted():
+    sc = scenario_from_dict(_with("duration", 0.01, _with("dt", scn.MIN_DT)))
+    assert sc.steps == 100
+
+
+# ------------------------------------------------------------------ item 9: deep nesting
+def test_a_5000_deep_array_in_a_file_is_a_scenario_error_naming_file_and_key(tmp_path):
+    path = _file(tmp_path, "[initial]\npositions = " + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(ScenarioError, match=r"nested too deeply.*line 2 \(key 'positions'\)") as e:
+        load_scenario(path)
+    assert str(path) in str(e.value)
+
+
+@pytest.mark.parametrize("depth", [40, 300, 5000])
+@pytest.mark.parametrize("key", ["initial.positions", "name", "reference.start", "obstacles"])
+def test_deep_nesting_in_plain_data_names_the_key(key, depth):
+    deep = 0.0
+    for _ in range(depth):
+        deep = [deep]
+    with pytest.raises(ScenarioError, match=rf"^scenario\.{key}: arrays or tables nested more than 32"):
+        scenario_from_dict(_with(key, deep))
+
+
+def test_deep_nesting_through_the_python_api_is_refused_without_recursion():
+    deep = "x"
+    for _ in range(5000):
+        deep = [deep]
+    with pytest.raises(ScenarioError, match=r"scenario\.name: expected a string, got list \[\[\["):
+        load_scenario("paper_wc1").replace(name=deep)
+
+
+def test_a_moderately_deep_file_parsed_by_tomllib_is_refused_naming_the_key(tmp_path):
+    path = _file(tmp_path, _wc1_text(description="[" * 200 + "]" * 200))
+    with pytest.raises(ScenarioError, match=r"^scenario\.description: arrays or tables nested"):
+        load_scenario(path)
+
+
+# ------------------------------------------------------------------ item 9: huge numbers anywhere
+HUGE_FLOAT_KEYS = [
+    "dt",
+    "duration",
+    "arena",
+    "vehicle.mass",
+    "mismatch.mass",
+    "reference.period",
+    "channel.loss_prob",
+    "channel.max_range",
+    "current.speed_std",
+    "reward.z1",
+    "observation.sensor_range",
+    "obstacle_field.path_margin",
+]
+
+
+@pytest.mark.parametrize("key", HUGE_FLOAT_KEYS)
+def test_an_integer_beyond_the_float_range_in_a_float_key_is_named(key):
+    """float(10**400) raises OverflowError; it was a bare OverflowError from the converter."""
+    with pytest.raises(ScenarioError, match=rf"scenario\.{re.escape(key)}\b.*float range"):
+        scenario_from_dict(_with(key, 10**400))
+
+
+@pytest.mark.parametrize(
+    "key", ["initial.positions", "formation.offsets", "initial.headings", "force.amplitude"]
+)
+def test_an_integer_beyond_the_float_range_in_an_array_names_the_entry(key):
+    data = copy.deepcopy(WC1)
+    node = data
+    for k in key.split("."):
+        node = node[k]
+    if isinstance(node[0], list):
+        node[0][1] = 10**400
+    else:
+        node[0] = 10**400
+    with pytest.raises(ScenarioError, match=rf"scenario\.{re.escape(key)}\[0\]"):
+        scenario_from_dict(data)
+
+
+@pytest.mark.parametrize(
+    "key, value, words",
+    [
+        ("dt", 10**400, "scenario.dt"),
+        ("duration", 10**400, "scenario.duration"),
+        ("arena", 10**400, "scenario.arena"),
+    ],
+)
+def test_huge_integers_through_the_python_api_are_named(key, value, words):
+    with pytest.raises(ScenarioError, match=words.replace(".", r"\.")):
+        load_scenario("paper_wc1").replace(**{key: value})
+
+
+def test_a_huge_mismatch_through_the_python_api_is_named():
+    sc = load_scenario("paper_wc1")
+    with pytest.raises(ScenarioError, match=r"scenario\.mismatch\.mass"):
+        sc.replace(mismatch=scn.Mismatch(mass=10**400))
+    with pytest.raises(ScenarioError, match=r"scenario\.mismatch\.mass"):
+        sc.replace(mismatch=scn.Mismatch(mass=1e300))  # the plant's mass would be inf
+
+
+@pytest.mark.parametrize(
+    "key, value, words",
+    [
+        ("observation.preview_points", 10**9, r"observation\.preview_points must be in \[0, 1000\]"),
+        ("observation.neighbours", 10**30, r"observation\.neighbours must be in \[0, 1000\]"),
+        ("observation.obstacles", 2**64, r"observation\.obstacles must be in \[0, 1000\]"),
+        ("obstacle_field.count", 10**400, r"obstacle_field\.count must be in \[0, 9007199254740992\]"),
+        ("obstacle_field.count", 5000, r"obstacle_field\.count: at most 1000 obstacles"),
+        ("channel.delay_steps", 10**400, r"delay_steps must be in \[0, 9007199254740992\]"),
+        ("channel.delay_jitter_steps", 10**30, r"delay_jitter_steps must be in \[0, 9007199254740992\]"),
+    ],
+)
+def test_huge_integers_in_integer_keys_are_refused_naming_the_range(key, value, words):
+    """preview_points = 10**9 was accepted (a 24 GB observation at reset); count and delays of
+    10**400 overflowed the allocation estimate."""
+    data = _with(key, value)
+    with pytest.raises(ScenarioError, match=words):
+        scenario_from_dict(data)
+
+
+def test_an_integer_too_long_for_python_in_a_file_is_a_scenario_error(tmp_path):
+    """tomllib raises a bare ValueError (int-to-str limit) for a 5,000-digit integer."""
+    path = _file(tmp_path, _wc1_text(dt="1" + "0" * 5000))
+    with pytest.raises(ScenarioError, match=r"not valid TOML.*4300 digits") as e:
+        load_scenario(path)
+    assert str(path) in str(e.value)
+
+
+def test_error_messages_stay_short_for_long_values():
+    with pytest.raises(ScenarioError) as e:
+        scenario_from_dict(_with("action_mode", "x" * 10**6))
+    assert len(str(e.value)) < 300
+    with pytest.raises(ScenarioError) as e:
+        scenario_from_dict(_with("reference", {"kind": [[0.0] * 3] * 10**4}))
+    assert "scenario.reference.kind: unknown kind" in str(e.value) and len(str(e.value)) < 300
+
+
+def test_an_unhashable_kind_is_a_scenario_error():
+    """A list as an obstacle's kind was a TypeError (unhashable) from the kinds' dict."""
+    data = scenario_to_dict(load_scenario("obstacles"))
+    data["obstacles"][0]["kind"] = [1, 2]
+    with pytest.raises(ScenarioError, match=r"scenario\.obstacles\[0\]\.kind: unknown kind"):
+        scenario_from_dict(data)
+
+
+# ------------------------------------------------------------------ item 9: files
+def test_a_name_too_long_for_the_file_system_is_a_scenario_error():
+    with pytest.raises(ScenarioError, match=r"cannot be read: File name too long"):
+        load_scenario("x" * 5000 + ".toml")
+
+
+def test_a_file_over_the_size_limit_is_refused_before_parsing(tmp_path, monkeypatch):
+    monkeypatch.setattr(scn, "MAX_FILE_BYTES", 1000)
+    path = _file(tmp_path, _wc1_text())
+    with pytest.raises(ScenarioError, match=r"larger than a scenario file may be"):
+        load_scenario(path)
+
+
+# ------------------------------------------------------------------ item 9: what loads must run
+def test_an_obstacle_field_that_cannot_be_placed_is_refused_at_load():
+    """It loaded, and FormationEnv failed later with random_field's ValueError."""
+    data = scenario_to_dict(load_scenario("cluttered"))
+    data["obstacle_field"]["count"] = 500
+    with pytest.raises(ScenarioError, match=r"scenario\.obstacle_field: random_field could not place"):
+        scenario_from_dict(data)
+
+
+def test_the_field_is_placed_once_and_reused():
+    sc = load_scenario("cluttered")
+    assert sc.__dict__["_field_set"] is not None
+    again = sc.obstacle_set()
+    assert again == sc.obstacle_set() and len(again) == len(sc.obstacles) + sc.obstacle_field.count
+    assert sc == load_scenario("cluttered")  # not part of equality
+
+
+@pytest.mark.parametrize(
+    "key, value, words",
+    [
+        ("formation.offsets", [[1e308, 0.0, 0.0]] * 4, r"formation\.offsets\[0\].*beyond every arena"),
+        ("reference.start", [1e200, 0.0, 0.0], r"scenario\.reference: the path reaches"),
+        ("reference.velocity", [1e4, 0.0, 0.0], r"scenario\.reference: the path reaches"),
+        ("reference.period", 1e-300, r"scenario\.reference: (its speed|cannot be evaluated)"),
+        ("reference.amplitude", [0.0, 400.0, 0.0], r"scenario\.reference: its speed reaches 50\.3"),
+        ("reward.barrier", 1e308, r"scenario\.reward\.barrier must be .*<= 1e\+06"),
+        ("reward.safe_distance", 1e-300, r"scenario\.reward\.safe_distance must be .*>= 0\.001"),
+        ("noise.linear_velocity", 1e308, r"noise\.linear_velocity must be .*<= 50"),
+        ("noise.attitude", 1e10, r"noise\.attitude"),
+        ("current.velocity", [1e10, 0.0, 0.0], r"current\.velocity must be within"),
+        ("force.amplitude", [1e308] * 6, r"force\.amplitude must be at most 100"),
+        ("vehicle.stabiliser_wn", 1e200, r"vehicle\.stabiliser_wn must be at most 1e\+06"),
+        ("vehicle.radius", 1e308, r"vehicle\.radius"),
+        ("observation.sensor_range", 1e308, r"observation\.sensor_range must be .*<= 1000"),
+        ("observation.preview_dt", 1e300, r"observation\.preview_dt"),
+        ("mismatch.damping", 1e6, r"scenario\.mismatch\.damping"),
+        ("channel.max_range", 1e200, None),  # accepted: beyond any distance, unlimited in effect
+    ],
+)
+def test_values_that_would_make_an_accepted_scenario_fail_or_go_non_finite(key, value, words):
+    """Each was accepted and then raised in FormationEnv (wn**2, max_range**2 overflows) or gave
+    -inf rewards or observations outside the space (NaN) within a few steps."""
+    data = _with(key, value)
+    if words is None:
+        sc = scenario_from_dict(data)
+        env = auv_marl.parallel_env(sc, max_cycles=3)
+        env.reset(seed=0)
+        while env.agents:
+            obs, rew, *_ = env.step({a: np.full(5, 0.5, np.float32) for a in env.agents})
+            assert all(np.isfinite(list(rew.values())))
+        return
+    with pytest.raises(ScenarioError, match=words):
+        scenario_from_dict(data)
+
+
+@pytest.mark.parametrize("center", [(1e308, 0.0, 0.0), (2000.0, 0.0, 0.0)])
+def test_obstacles_beyond_the_observation_bounds_are_refused(center):
+    with pytest.raises(ValueError, match=r"Sphere\.center must be within"):
+        Sphere(center=center, radius=1.0)
+    with pytest.raises(ValueError, match=r"Sphere\.radius"):
+        Sphere(center=(0.0, 0.0, 0.0), radius=1e308)
