@@ -37,10 +37,11 @@ import numpy as np
 
 from . import dynamics
 from .channel import PACKET_SIZE, PKT_PSI, PKT_R, BatchChannel, make_packets
-from .layout import OBS_VERSION, TIME_BOUND, ObsInputs, ObsLayout, build_observation
+from .layout import OBS_VERSION, SPEED_BOUND, TIME_BOUND, ObsInputs, ObsLayout, build_observation
 from .obstacles import nearest_from_distances, padded_obstacles
 from .reward import formation_errors, reward_terms
 from .scenarios import Scenario, ScenarioError, load_scenario
+from .validation import check_allocation, integer, show
 
 __all__ = ["FormationCore", "StepResult", "EpisodeStreams", "V_BOUND", "SEMANTICS_VERSION", "ENV_SEMANTICS"]
 
@@ -53,7 +54,7 @@ ENV_SEMANTICS = f"core-v{SEMANTICS_VERSION}/obs-v{OBS_VERSION}"
 """The env semantics a stored result was produced under (the core's and the observation layout's
 versions): a result recorded under another is not current."""
 
-V_BOUND = 50.0
+V_BOUND = SPEED_BOUND
 """m/s or rad/s beyond which a state is not sane (the episode is truncated as diverged)."""
 
 #: fields of a scenario that every episode of a batch must share (the structure)
@@ -133,6 +134,8 @@ class FormationCore:
         scenarios = [load_scenario(s) if isinstance(s, str) else s for s in scenarios]
         if not scenarios:
             raise ValueError("scenarios: need at least one episode")
+        if isinstance(scenarios[0], Scenario):
+            self.check_batch(scenarios[0], len(scenarios), "scenarios")
         for i, s in enumerate(scenarios):
             if not isinstance(s, Scenario):
                 raise TypeError(
@@ -144,7 +147,7 @@ class FormationCore:
             self._check_structure(s, f"scenarios[{i}]")
         B, n = len(scenarios), first.n_agents
         self.batch, self.n = B, n
-        self._fixed_cycles = None if max_cycles is None else int(max_cycles)
+        self._fixed_cycles = None if max_cycles is None else self._check_cycles(max_cycles, first.dt)
         self.distribution = distribution
         self.heading_mode = first.action_mode == "heading"
         # per-episode parameters, written by set_episode
@@ -184,6 +187,20 @@ class FormationCore:
         self.tick = 0  # global step counter (the channel's clock)
         self.obs = np.zeros((B, n, self.layout.size), dtype=np.float32)
         self._allocate()
+
+    @staticmethod
+    def _check_cycles(max_cycles, dt: float) -> int:
+        """``max_cycles`` as a positive int (an integral float is accepted) whose episode fits the
+        observation's time bound, else ValueError (ScenarioError past the bound) naming it."""
+        if isinstance(max_cycles, (float, np.floating)) and float(max_cycles).is_integer():
+            max_cycles = int(max_cycles)
+        cycles = integer("max_cycles", max_cycles, 1)
+        if cycles > 2**53 or float(cycles) * dt > TIME_BOUND:
+            raise ScenarioError(
+                f"max_cycles: {show(cycles)} steps of {dt:g} s exceed the observation's time bound "
+                f"{TIME_BOUND:g} s"
+            )
+        return cycles
 
     def _check_structure(self, s: Scenario, where: str) -> None:
         first = self.scenario
@@ -261,21 +278,85 @@ class FormationCore:
         from .distributions import load_distribution
 
         dist = load_distribution(distribution) if isinstance(distribution, str) else distribution
-        return cls([dist.template()] * int(batch), max_cycles=max_cycles, distribution=dist)
+        template = dist.template()
+        batch = cls.check_batch(template, batch)
+        return cls([template] * batch, max_cycles=max_cycles, distribution=dist)
+
+    @staticmethod
+    def check_batch(scenario: Scenario, batch, name: str = "batch") -> int:
+        """``batch`` as a positive int whose episodes of ``scenario`` fit the allocation limit
+        (:data:`~auv_marl.validation.MAX_ALLOCATION`: per episode, the scenario's channel,
+        obstacle and observation buffers and the per-agent state), else ValueError naming
+        ``name``; checked before anything is allocated (a list of 10**9 episodes would be)."""
+        batch = integer(name, batch, 1)
+        est = scenario.allocation_estimate()
+        n, K = scenario.n_agents, scenario.force.components
+        per_episode = sum(v for k, v in est.items() if k != "duration") + 8.0 * n * (256 + 18 * K)
+        check_allocation({name: float(batch) * per_episode})
+        return batch
 
     # ------------------------------------------------------------------ reset
-    def reset(self, seeds=None, episodes=None) -> StepResult:
-        """Start ``episodes`` (indices; default: all) anew. ``seeds`` (one per reset episode, or
-        one for a single episode) re-seeds their generators; ``None`` keeps each generator's
-        stream going, as a PettingZoo ``reset(seed=None)`` does. Returns the observations and
-        diagnostics of every episode (the others unchanged since their last step)."""
-        idx = (
-            np.arange(self.batch) if episodes is None else np.atleast_1d(np.asarray(episodes, dtype=np.int64))
-        )
-        if seeds is not None:
+    def _episode_indices(self, episodes) -> np.ndarray:
+        """``episodes`` as distinct indices in [0, B - 1] (an int64 array), else ValueError naming
+        ``episodes`` and the range: no negative index counting from the end, no booleans, no
+        floats, no index twice."""
+        B = self.batch
+        if episodes is None:
+            return np.arange(B)
+        rng = f"[0, {B - 1}] (this batch has {B} episode{'s' * (B != 1)}), each at most once"
+        if isinstance(episodes, np.ndarray) and episodes.ndim <= 1 and episodes.dtype.kind in "iu":
+            idx = np.atleast_1d(episodes).astype(np.int64)  # the vector env's path: checked at once
+            bad = np.flatnonzero((idx < 0) | (idx >= B))
+            if bad.size:
+                raise ValueError(f"episodes[{bad[0]}]: {idx[bad[0]]} is not an episode index; allowed: {rng}")
+        else:
+            if isinstance(episodes, (str, bytes, dict, set, frozenset)):
+                raise ValueError(f"episodes: expected episode indices in {rng}, got {show(episodes)}")
+            try:
+                items = [episodes] if np.ndim(episodes) == 0 else list(episodes)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"episodes: expected episode indices in {rng}, got {show(episodes)}"
+                ) from None
+            try:
+                idx = np.array(
+                    [integer(f"episodes[{i}]", e, 0, B - 1) for i, e in enumerate(items)], dtype=np.int64
+                )
+            except ValueError as e:
+                raise ValueError(f"{e}; allowed: {rng}") from None
+        if np.unique(idx).size != idx.size:
+            uniq, counts = np.unique(idx, return_counts=True)
+            raise ValueError(f"episodes: {int(uniq[counts > 1][0])} is given twice; allowed: {rng}")
+        return idx
+
+    @staticmethod
+    def _seeds(seeds, count: int) -> list | None:
+        """``seeds`` as one entry per reset episode, each None or a non-negative integer, else
+        ValueError naming ``seeds``."""
+        if seeds is None:
+            return None
+        if isinstance(seeds, (str, bytes, dict, set, frozenset)):
+            raise ValueError(f"seeds: expected {count} seed(s), None or integers >= 0, got {show(seeds)}")
+        try:
             seeds = [seeds] if np.ndim(seeds) == 0 else list(seeds)
-            if len(seeds) != idx.size:
-                raise ValueError(f"seeds: {len(seeds)} given for {idx.size} episode(s)")
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"seeds: expected {count} seed(s), None or integers >= 0, got {show(seeds)}"
+            ) from None
+        if len(seeds) != count:
+            raise ValueError(f"seeds: {len(seeds)} given for {count} episode(s); give one per reset episode")
+        return [None if s is None else integer(f"seeds[{i}]", s, 0) for i, s in enumerate(seeds)]
+
+    def reset(self, seeds=None, episodes=None) -> StepResult:
+        """Start ``episodes`` (distinct indices in [0, B - 1]; default: all) anew. ``seeds`` (one
+        per reset episode, or one for a single episode; each None or an integer >= 0) re-seeds
+        their generators; ``None`` keeps each generator's stream going, as a PettingZoo
+        ``reset(seed=None)`` does. Bad indices or seeds are a ValueError naming them, raised before
+        anything changes. Returns the observations and diagnostics of every episode (the others
+        unchanged since their last step)."""
+        idx = self._episode_indices(episodes)  # both checked before anything changes
+        seeds = self._seeds(seeds, idx.size)
+        if seeds is not None:
             for b, s in zip(idx.tolist(), seeds):
                 if s is not None:
                     self.streams[b] = EpisodeStreams.spawn(s)

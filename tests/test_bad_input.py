@@ -14,6 +14,7 @@ import pytest
 
 import auv_marl
 from auv_marl import scenarios as scn
+from auv_marl.core import FormationCore
 from auv_marl.obstacles import Sphere
 from auv_marl.scenarios import ScenarioError, load_scenario, scenario_from_dict, scenario_to_dict
 from auv_marl.validation import integer, number, show, vector
@@ -315,3 +316,103 @@ def test_obstacles_beyond_the_observation_bounds_are_refused(center):
         Sphere(center=center, radius=1.0)
     with pytest.raises(ValueError, match=r"Sphere\.radius"):
         Sphere(center=(0.0, 0.0, 0.0), radius=1e308)
+
+
+# ------------------------------------------------------------------ item 12: the core's reset
+def _stepped_core(batch=2):
+    core = FormationCore(["paper_wc1"] * batch)
+    core.reset(seeds=list(range(batch)))
+    act = np.zeros((batch, core.n, 5))
+    act[..., 0], act[..., 4] = 0.3, 1.0
+    for _ in range(3):
+        core.step(act)
+    return core
+
+
+def _snapshot(core):
+    arrays = {k: v.copy() for k, v in vars(core).items() if isinstance(v, np.ndarray)}
+    streams = [[g.bit_generator.state for g in s] for s in core.streams]
+    return arrays, streams, core.tick
+
+
+@pytest.mark.parametrize(
+    "episodes, words",
+    [
+        ([-1], r"episodes\[0\] must be in \[0, 1\]"),
+        ([5], r"episodes\[0\] must be in \[0, 1\]"),
+        (np.array([2]), r"episodes\[0\]: 2 is not an episode index"),
+        (np.array([-1]), r"episodes\[0\]: -1 is not an episode index"),
+        ([0, 0], r"episodes: 0 is given twice"),
+        (np.array([1, 1]), r"episodes: 1 is given twice"),
+        ([0.5], r"episodes\[0\] must be an integer"),
+        ([1.0], r"episodes\[0\] must be an integer"),
+        (np.array([0.0]), r"episodes\[0\] must be an integer"),
+        ([True], r"episodes\[0\] must be an integer"),
+        (np.array([True, False]), r"episodes\[0\] must be an integer"),
+        ("0", r"episodes: expected episode indices"),
+        ([[0]], r"episodes\[0\] must be an integer"),
+        ({0: 1}, r"episodes: expected episode indices"),
+    ],
+)
+def test_bad_episode_indices_are_refused_and_leave_the_core_untouched(episodes, words):
+    """episodes=[-1] silently reset the last episode, [5] was a bare IndexError, [0.5] reset
+    episode 0, duplicates reset twice."""
+    core = _stepped_core()
+    before = _snapshot(core)
+    with pytest.raises(ValueError, match=words) as e:
+        core.reset(episodes=episodes)
+    assert "allowed" in str(e.value) or "expected" in str(e.value)
+    after = _snapshot(core)
+    assert before[1] == after[1] and before[2] == after[2]
+    for k, v in before[0].items():
+        np.testing.assert_array_equal(v, after[0][k], err_msg=k)
+
+
+@pytest.mark.parametrize(
+    "seeds, episodes, words",
+    [
+        ([-1], [0], r"seeds\[0\] must be >= 0, got -1"),
+        ([1.5], [0], r"seeds\[0\] must be an integer"),
+        ([True], [0], r"seeds\[0\] must be an integer"),
+        (["abc"], [0], r"seeds\[0\] must be an integer"),
+        ("abc", [0], r"seeds: expected 1 seed"),
+        ([1, 2], [0], r"seeds: 2 given for 1 episode"),
+        ([1], None, r"seeds: 1 given for 2 episode"),
+        ([0, -5], None, r"seeds\[1\] must be >= 0"),
+    ],
+)
+def test_bad_seeds_are_refused_and_leave_the_core_untouched(seeds, episodes, words):
+    """seeds=[-1] was numpy's 'expected non-negative integer'; a bad seed after a good one
+    re-seeded the good one's episode before failing."""
+    core = _stepped_core()
+    before = _snapshot(core)
+    with pytest.raises(ValueError, match=words):
+        core.reset(seeds=seeds, episodes=episodes)
+    after = _snapshot(core)
+    assert before[1] == after[1] and before[2] == after[2]
+    for k, v in before[0].items():
+        np.testing.assert_array_equal(v, after[0][k], err_msg=k)
+
+
+def test_valid_episode_indices_in_every_form_reset_the_same():
+    outs = []
+    for episodes in ([1], 1, np.int64(1), np.array([1]), np.array(1), (1,), [np.int32(1)]):
+        core = _stepped_core()
+        outs.append(core.reset(seeds=[7], episodes=episodes).obs.copy())
+    for o in outs[1:]:
+        np.testing.assert_array_equal(o, outs[0])
+    core = _stepped_core()
+    core.reset(seeds=[None, 3], episodes=[1, 0])  # any order, None keeps a stream going
+    core.reset(episodes=[])  # nothing to reset
+
+
+@pytest.mark.parametrize("max_cycles", [10**30, 2.5, "10", True, 0])
+def test_bad_max_cycles_of_the_core_name_it(max_cycles):
+    """10**30 was an OverflowError assigning to an int64 array."""
+    with pytest.raises(ValueError, match="max_cycles"):
+        FormationCore("paper_wc1", max_cycles=max_cycles)
+
+
+def test_huge_max_cycles_of_the_env_name_it():
+    with pytest.raises(ScenarioError, match=r"max_cycles: .*time bound"):
+        auv_marl.parallel_env("paper_wc1", max_cycles=1e30)
