@@ -42,20 +42,24 @@ def parallel_env(
     return FormationEnv(scenario, render_mode=render_mode, max_cycles=max_cycles, dead_actions=dead_actions)
 
 
-def raw_env(scenario="paper_wc1", render_mode=None, max_cycles=None):
-    """The AEC form without the order-enforcing wrapper; each action is validated when given."""
+def raw_env(scenario="paper_wc1", render_mode=None, max_cycles=None, dead_actions="raise"):
+    """The AEC form without the order-enforcing wrapper; each action is validated when given.
+    ``dead_actions``: what an action other than ``None`` for an agent no longer live gets, "raise"
+    (default: an error naming the agent; PettingZoo's AEC convention steps it with ``None``) or
+    "ignore" (dropped)."""
     from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
     from .formation import ValidatedAEC
 
-    return ValidatedAEC(parallel_to_aec_wrapper(parallel_env(scenario, render_mode, max_cycles)))
+    par = parallel_env(scenario, render_mode, max_cycles)
+    return ValidatedAEC(parallel_to_aec_wrapper(par), dead_actions=dead_actions)
 
 
-def env(scenario="paper_wc1", render_mode=None, max_cycles=None):
+def env(scenario="paper_wc1", render_mode=None, max_cycles=None, dead_actions="raise"):
     """The AEC form: :func:`raw_env` inside PettingZoo's order-enforcing wrapper."""
     from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
-    return OrderEnforcingWrapper(raw_env(scenario, render_mode, max_cycles))
+    return OrderEnforcingWrapper(raw_env(scenario, render_mode, max_cycles, dead_actions))
 
 
 def _register() -> None:

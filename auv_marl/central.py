@@ -14,6 +14,7 @@ import gymnasium
 import numpy as np
 
 from .formation import FormationEnv
+from .validation import show
 
 __all__ = ["CentralFormationEnv", "ENV_ID"]
 
@@ -55,7 +56,15 @@ class CentralFormationEnv(gymnasium.Env):
         return self._joint(obs), {"agents": infos}
 
     def step(self, action):
-        a = np.asarray(action, dtype=np.float32)
+        try:
+            raw = np.asarray(action)
+        except (TypeError, ValueError):  # ragged nesting
+            raise ValueError(
+                f"action: expected {self.action_space.shape} real numbers, got {show(action)}"
+            ) from None
+        if raw.dtype.kind not in "fiu":  # as the PettingZoo face: no complex, boolean or string values
+            raise ValueError(f"action: expected real numbers, got {raw.dtype} values: {show(action)}")
+        a = np.asarray(raw, dtype=np.float32)
         if a.shape != self.action_space.shape:
             raise ValueError(f"action: expected shape {self.action_space.shape}, got {a.shape}")
         per = a.reshape(len(self.agents), 5)

@@ -46,6 +46,7 @@ from .core import FormationCore, StepResult
 from .layout import POSITION_BOUND, TIME_BOUND
 from .reward import REWARD_TERMS
 from .scenarios import Scenario, load_scenario
+from .validation import show
 
 __all__ = ["FormationEnv", "INFO_KEYS", "DEAD_ACTIONS", "ValidatedAEC"]
 
@@ -215,9 +216,11 @@ class FormationEnv(ParallelEnv):
         try:
             raw = np.asarray(action)
         except (TypeError, ValueError) as e:
-            raise ValueError(f"actions[{agent!r}]: not a numeric array: {action!r}") from e
+            raise ValueError(f"actions[{agent!r}]: not a numeric array: {show(action)}") from e
         if raw.dtype.kind not in "fiu":  # no strings, booleans, complex numbers or objects
-            raise ValueError(f"actions[{agent!r}]: expected real numbers, got {raw.dtype} values {action!r}")
+            raise ValueError(
+                f"actions[{agent!r}]: expected real numbers, got {raw.dtype} values {show(action)}"
+            )
         arr = raw.astype(float)
         if arr.shape != (5,):
             raise ValueError(
@@ -352,10 +355,29 @@ class ValidatedAEC(BaseWrapper):
     (:meth:`FormationEnv.check_action`), so a bad one is refused at its own ``step`` with the
     agent's name and leaves nothing behind (PettingZoo's ``parallel_to_aec`` collects the actions
     of a cycle and only the parallel step at its end would see them: the error would name the
-    wrong moment and every later step would fail until ``reset``)."""
+    wrong moment and every later step would fail until ``reset``).
+
+    An agent that has ended is stepped with ``None`` (PettingZoo's AEC convention); another action
+    for it is, by ``dead_actions`` (:data:`DEAD_ACTIONS`), a ValueError naming the agent and the fix
+    ("raise", the default) or dropped ("ignore"), as the parallel form's option does."""
+
+    def __init__(self, env, dead_actions: str = "raise"):
+        if dead_actions not in DEAD_ACTIONS:
+            raise ValueError(f"dead_actions: {dead_actions!r} is not one of {DEAD_ACTIONS}")
+        super().__init__(env)
+        self.dead_actions = dead_actions
 
     def step(self, action):
         agent = self.agent_selection
-        if not (self.terminations[agent] or self.truncations[agent]):
+        if self.terminations[agent] or self.truncations[agent]:
+            if action is not None:
+                if self.dead_actions == "raise":
+                    raise ValueError(
+                        f"action for {agent!r}: the agent is no longer live (terminated or truncated); "
+                        "in the AEC form an ended agent is stepped with None (env.step(None)), or make "
+                        "the env with dead_actions='ignore'"
+                    )
+                action = None
+        else:
             self.unwrapped.check_action(agent, action)
         super().step(action)

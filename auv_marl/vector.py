@@ -38,10 +38,15 @@ from collections.abc import Sequence
 
 import gymnasium
 import numpy as np
-from stable_baselines3.common.vec_env import VecEnv
+
+try:
+    from stable_baselines3.common.vec_env import VecEnv
+except ImportError as e:  # the one line a user needs, not a traceback into our import
+    raise ImportError("auv_marl.vector needs stable-baselines3: pip install 'auv-marl[sb3]'") from e
 
 from .core import FormationCore
 from .scenarios import Scenario, load_scenario
+from .validation import integer, show
 
 __all__ = ["FormationVecEnv"]
 
@@ -63,14 +68,14 @@ class FormationVecEnv(VecEnv):
         distribution=None,
     ):
         if distribution is not None:
-            if isinstance(n_episodes, bool) or int(n_episodes) != n_episodes or n_episodes < 1:
-                raise ValueError(f"n_episodes: must be a positive integer, got {n_episodes!r}")
-            self.core = FormationCore.from_distribution(distribution, int(n_episodes), max_cycles=max_cycles)
+            n_episodes = integer("n_episodes", n_episodes, 1)
+            self.core = FormationCore.from_distribution(distribution, n_episodes, max_cycles=max_cycles)
         elif scenarios is None:
-            if isinstance(n_episodes, bool) or int(n_episodes) != n_episodes or n_episodes < 1:
-                raise ValueError(f"n_episodes: must be a positive integer, got {n_episodes!r}")
             sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-            self.core = FormationCore([sc] * int(n_episodes), max_cycles=max_cycles)
+            if not isinstance(sc, Scenario):
+                raise TypeError(f"scenario: expected a Scenario or a preset name, got {type(sc).__name__}")
+            batch = FormationCore.check_batch(sc, n_episodes, "n_episodes")
+            self.core = FormationCore([sc] * batch, max_cycles=max_cycles)
         else:
             self.core = FormationCore(scenarios, max_cycles=max_cycles)
         self.n_episodes, self.n_agents = self.core.batch, self.core.n
@@ -94,9 +99,8 @@ class FormationVecEnv(VecEnv):
         """Episode b gets ``seed + b`` at the next :meth:`reset`; one seed per sub-env returned."""
         if seed is None:
             seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))
-        if isinstance(seed, bool) or int(seed) != seed or seed < 0:
-            raise ValueError(f"seed: must be a non-negative integer, got {seed!r}")
-        self._episode_seeds = [int(seed) + b for b in range(self.n_episodes)]
+        seed = integer("seed", seed, 0)
+        self._episode_seeds = [seed + b for b in range(self.n_episodes)]
         return [s for s in self._episode_seeds for _ in range(self.n_agents)]
 
     def reset(self) -> np.ndarray:
@@ -109,9 +113,21 @@ class FormationVecEnv(VecEnv):
 
     # ------------------------------------------------------------------ step
     def step_async(self, actions: np.ndarray) -> None:
-        a = np.asarray(actions, dtype=float)
-        if a.shape != (self.num_envs, 5):
-            raise ValueError(f"actions: expected shape ({self.num_envs}, 5), got {a.shape}")
+        """Validated as the PettingZoo face validates one agent's action: real numbers (no
+        complex, boolean, string or object values), shape (num_envs, 5), finite; else ValueError."""
+        try:
+            raw = np.asarray(actions)
+        except (TypeError, ValueError):  # ragged nesting
+            raise ValueError(
+                f"actions: expected a ({self.num_envs}, 5) array of real numbers, got {show(actions)}"
+            ) from None
+        if raw.dtype.kind not in "fiu":  # no strings, booleans, complex numbers or objects
+            raise ValueError(
+                f"actions: expected real numbers, got {raw.dtype} values (shape {raw.shape}): {show(actions)}"
+            )
+        if raw.shape != (self.num_envs, 5):
+            raise ValueError(f"actions: expected shape ({self.num_envs}, 5), got {raw.shape}")
+        a = np.asarray(raw, dtype=float)
         bad = ~np.isfinite(a).all(axis=1)
         if bad.any():
             j = int(np.flatnonzero(bad)[0])

@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import copy
 import re
+import subprocess
+import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -416,3 +419,162 @@ def test_bad_max_cycles_of_the_core_name_it(max_cycles):
 def test_huge_max_cycles_of_the_env_name_it():
     with pytest.raises(ScenarioError, match=r"max_cycles: .*time bound"):
         auv_marl.parallel_env("paper_wc1", max_cycles=1e30)
+
+
+# ------------------------------------------------------------------ item 12: the vector env
+def FormationVecEnv(*args, **kwargs):
+    pytest.importorskip("stable_baselines3")
+    from auv_marl.vector import FormationVecEnv
+
+    return FormationVecEnv(*args, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def venv():
+    v = FormationVecEnv("paper_wc1", n_episodes=2, max_cycles=50, seed=0)
+    v.reset()
+    return v
+
+
+def _bad_actions(n):
+    good = np.zeros((n, 5))
+    ragged = [[0.0] * 5] * (n - 1) + [[0.0] * 4]
+    return [
+        (good.astype(complex), "real numbers, got complex128"),
+        (good + 1j, "real numbers, got complex128"),
+        (good.astype(object), "real numbers, got object"),
+        (np.full((n, 5), "0.1"), "real numbers, got <U3"),
+        (good.astype(bool), "real numbers, got bool"),
+        (ragged, r"a \(10, 5\) array of real numbers"),
+        (np.zeros((n, 4)), r"expected shape \(10, 5\), got \(10, 4\)"),
+        (np.zeros(5), r"expected shape \(10, 5\), got \(5,\)"),
+        (np.where(np.eye(n, 5) > 0, np.nan, 0.0), r"actions\[0\] \(episode 0, agent 0\): non-finite"),
+        (np.where(np.eye(n, 5) > 0, np.inf, 0.0), r"actions\[0\] \(episode 0, agent 0\): non-finite"),
+    ]
+
+
+@pytest.mark.parametrize("case", range(10))
+def test_the_vector_env_refuses_actions_that_are_not_finite_reals_of_its_shape(venv, case):
+    """Complex actions were accepted with only numpy's ComplexWarning (the imaginary part
+    dropped)."""
+    actions, words = _bad_actions(venv.num_envs)[case]
+    state = venv.core.x.copy()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # and no ComplexWarning on the way
+        with pytest.raises(ValueError, match=words):
+            venv.step_async(actions)
+    assert venv._actions is None
+    np.testing.assert_array_equal(venv.core.x, state)
+
+
+def test_the_vector_env_still_steps_int_float32_and_float64_actions(venv):
+    for dtype in (np.int64, np.float32, np.float64):
+        venv.step(np.zeros((venv.num_envs, 5), dtype))
+
+
+@pytest.mark.parametrize(
+    "n_episodes, words",
+    [(10**9, r"n_episodes: the configuration would allocate"), (2.5, "n_episodes"), ("4", "n_episodes")],
+)
+def test_bad_episode_counts_are_refused_before_allocating(n_episodes, words):
+    with pytest.raises(ValueError, match=words):
+        FormationVecEnv("paper_wc1", n_episodes=n_episodes)
+
+
+def test_a_bad_vector_seed_names_seed():
+    with pytest.raises(ValueError, match=r"seed must be an integer"):
+        FormationVecEnv("paper_wc1", n_episodes=1).seed("abc")
+
+
+def test_the_vector_env_without_stable_baselines3_says_what_to_install():
+    """It was a bare ModuleNotFoundError traceback from the module's import line."""
+    code = (
+        "import sys; sys.modules['stable_baselines3'] = None\n"
+        "try:\n"
+        "    import auv_marl.vector\n"
+        "except ImportError as e:\n"
+        "    print(type(e).__name__, '|', e)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert (
+        r.stdout.strip()
+        == "ImportError | auv_marl.vector needs stable-baselines3: pip install 'auv-marl[sb3]'"
+    )
+
+
+# ------------------------------------------------------------------ item 12: the other faces
+@pytest.mark.parametrize(
+    "action, words",
+    [
+        (np.zeros(5, complex), "real numbers, got complex128"),
+        (np.array([0.1, 0, 0, 0, 1j]), "real numbers, got complex128"),
+        (np.array(["a"] * 5), "real numbers"),
+    ],
+)
+def test_the_parallel_face_refuses_complex_actions_as_the_vector_env_does(action, words):
+    env = auv_marl.parallel_env("paper_wc1", max_cycles=5)
+    env.reset(seed=0)
+    acts = {a: np.zeros(5, np.float32) for a in env.agents}
+    acts["auv_1"] = action
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ValueError, match=r"actions\['auv_1'\]: expected " + words):
+            env.step(acts)
+
+
+def test_the_central_gymnasium_face_refuses_complex_actions():
+    """It cast to float32 with a ComplexWarning and stepped."""
+    import gymnasium
+
+    env = gymnasium.make("auv_marl/Formation-v0", scenario="paper_wc1", max_cycles=5).unwrapped
+    env.reset(seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ValueError, match=r"action: expected real numbers, got complex128"):
+            env.step(np.zeros(env.action_space.shape, complex))
+    assert env.par.time == 0.0
+
+
+def _trap():
+    """paper_wc1 ending auv_2's episode on collision at its first step (a sphere on its start)."""
+    base = load_scenario("paper_wc1").replace(terminate_on_collision=True, duration=2.0)
+    p2 = base.initial.positions[2]
+    return base.replace(obstacles=(Sphere(center=(p2[0] + 0.55, p2[1], p2[2]), radius=0.4),))
+
+
+def _play_aec(env, dead_action, stop_at_dead=False):
+    env.reset(seed=1)
+    good = np.r_[0.2, 0.0, 0.0, 0.0, 1.0].astype(np.float32)
+    seen_dead = False
+    for agent in env.agent_iter(max_iter=60):
+        _, _, term, trunc, _ = env.last()
+        if term or trunc:
+            if agent == "auv_2" and term and not seen_dead:
+                seen_dead = True
+                if stop_at_dead:
+                    return agent
+                env.step(dead_action)
+                continue
+            env.step(None)
+        else:
+            env.step(good)
+    return env.unwrapped.true_states
+
+
+def test_an_aec_action_for_a_dead_agent_names_it_and_the_fix():
+    """It was an AssertionError without a message from PettingZoo's parallel_to_aec."""
+    env = auv_marl.env(_trap())
+    assert _play_aec(env, None, stop_at_dead=True) == "auv_2"
+    with pytest.raises(ValueError, match=r"'auv_2'.*no longer live.*step\(None\).*dead_actions='ignore'"):
+        env.step(np.zeros(5, np.float32))
+    env.step(None)  # the refused action left nothing behind: the convention's step goes on
+
+
+def test_the_aec_dead_actions_option_drops_a_dead_agents_action():
+    ignored = _play_aec(auv_marl.env(_trap(), dead_actions="ignore"), np.zeros(5, np.float32))
+    twin = _play_aec(auv_marl.env(_trap()), None)
+    np.testing.assert_array_equal(ignored, twin)
+    with pytest.raises(ValueError, match="dead_actions"):
+        auv_marl.env("paper_wc1", dead_actions="drop")
+    assert auv_marl.raw_env("paper_wc1", dead_actions="ignore").dead_actions == "ignore"
