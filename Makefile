@@ -10,7 +10,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 export NUMBA_NUM_THREADS ?= 1
 
-.PHONY: run reproduce test test-routes test-rllib docs lint format bench tune train stress clean
+.PHONY: run reproduce test test-routes test-rllib docs lint format bench tune train stress fuzz clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -70,6 +70,11 @@ format: $(BIN)/.installed
 # randomised kill-and-rerun trials of a sweep (not in the suite): TRIALS=40 SEED=0
 stress: $(BIN)/.installed
 	$(BIN)/python -m tests.stress_sweep --trials $(or $(TRIALS),40) --seed $(or $(SEED),0)
+
+# randomised scenario files (not in the suite; tests/test_bad_input.py runs 30 of its cases): each
+# must be a ScenarioError or a scenario that resets and steps, each within 5 s. CASES=500 SEED=0
+fuzz: $(BIN)/.installed
+	$(BIN)/python -m tests.fuzz_scenarios --cases $(or $(CASES),500) --seed $(or $(SEED),0)
 
 bench: $(BIN)/.installed
 	$(BIN)/auv-marl bench all

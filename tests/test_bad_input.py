@@ -578,3 +578,28 @@ def test_the_aec_dead_actions_option_drops_a_dead_agents_action():
     with pytest.raises(ValueError, match="dead_actions"):
         auv_marl.env("paper_wc1", dead_actions="drop")
     assert auv_marl.raw_env("paper_wc1", dead_actions="ignore").dead_actions == "ignore"
+
+
+# ------------------------------------------------------------------ the fuzz, a fixed slice
+def test_a_fixed_slice_of_the_scenario_fuzz():
+    """30 cases of ``python -m tests.fuzz_scenarios --seed 0`` (``make fuzz`` runs 500): each
+    a ScenarioError or a scenario that resets and steps sanely, each within the 5 s cap (generous:
+    cases take well under a second)."""
+    from tests.fuzz_scenarios import run
+
+    res = run(30, seed=0)
+    assert res.failures == [], res.failures
+    assert res.counts["scenario_error"] > 0 and res.counts["sane"] > 0, res.counts
+
+
+def test_every_fuzz_outcome_kind_is_reachable_from_the_generator():
+    from tests.fuzz_scenarios import generate
+
+    logs = " ".join(" ".join(generate(0, i)[1]) for i in range(120))
+    for kind in ("wrong_type", "huge", "tiny", "negative", "nonfinite", "deep", "unknown_key", "perturb"):
+        assert kind in logs
+    for kind in ("missing_key", "long_string", "huge_array", "bigint", "more_agents"):
+        assert kind in logs
+    for kind in ("random_bytes", "bytes_inserted", "truncated"):
+        assert kind in logs
+    assert generate(0, 7) == generate(0, 7)  # deterministic
