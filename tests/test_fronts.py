@@ -146,10 +146,14 @@ def test_randomised_layout_is_seeded_bounded_and_keeps_the_rest():
 
 
 # ============================================================================ the plan, end to end
-def test_reproduce_plan_runs_resumes_and_reports(tmp_path):
+def test_reproduce_plan_runs_resumes_and_reports(tmp_path, monkeypatch):
     """A tiny plan (the paper's method and one baseline, two seeds, 11 s) through the whole
     pipeline: fronts in both modes, the tables, robustness, the randomised layout and the noise
-    check; a second run runs nothing and writes the same claims."""
+    check; a second run runs nothing and writes the same claims. Figures at 30 dpi (their pixels
+    are not what is tested here; saving at 200 dpi was a third of the test)."""
+    from auv_marl.experiments import figures
+
+    monkeypatch.setattr(figures, "DPI", 30)
     p = reproduce.Plan(
         seeds=2,
         moment_seeds=2,
