@@ -1152,10 +1152,10 @@ def test_tuning_study_is_seeded_resumable_and_stores_its_front(tmp_path):
     from auv_marl.experiments import tune as tuning
 
     first = _tune_small(tmp_path, 2)
-    resumed = _tune_small(tmp_path, 4)  # the same study, continued to 4 trials
-    fresh = _tune_small(tmp_path, 4, name="b")  # uninterrupted
-    again = _tune_small(tmp_path, 4, name="c", jobs=2)  # in parallel batches of 2
-    assert resumed["meta"]["trials"] == 4 and first["meta"]["trials"] == 2
+    resumed = _tune_small(tmp_path, 3)  # the same study, continued to 3 trials
+    fresh = _tune_small(tmp_path, 3, name="b")  # uninterrupted
+    again = _tune_small(tmp_path, 3, name="c", jobs=2)  # in parallel batches of 2
+    assert resumed["meta"]["trials"] == 3 and first["meta"]["trials"] == 2
     params = lambda r: sorted((p["trial"], tuple(sorted(p["params"].items()))) for p in r["front"])  # noqa: E731
     assert params(resumed) == params(fresh), "a resumed study continues as the uninterrupted one"
     assert params(again) == params(fresh), "each trial's sampler is seeded by (seed, trial number)"

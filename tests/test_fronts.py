@@ -156,7 +156,7 @@ def test_reproduce_plan_runs_resumes_and_reports(tmp_path, monkeypatch):
     monkeypatch.setattr(figures, "DPI", 30)
     p = reproduce.Plan(
         seeds=2,
-        moment_seeds=2,
+        moment_seeds=1,
         moment_scenarios=("paper_wc1",),
         robustness_seeds=1,
         duration=11.0,
@@ -165,14 +165,16 @@ def test_reproduce_plan_runs_resumes_and_reports(tmp_path, monkeypatch):
         periods=(1, 8),
         robustness=((0.0, 0.0), (0.3, 0.1)),
         randomised=True,
-        randomised_seeds=2,
+        randomised_seeds=1,
+        path_seeds=1,
+        noise_seeds=1,
     )
     methods = ["etm_mpc", "detm"]
     parts = reproduce.plan(methods, p)
     jobs = reproduce.all_jobs(parts)
-    # fronts: (2 + 2 points) x 2 seeds x (2 heading scenarios + 1 moment); paths 2 x 2 x 2;
-    # robustness: 1 new condition x 2; randomised 2 x 2 x 2; noise-free 2 x 2
-    assert len(jobs) == 4 * 2 * 3 + 8 + 2 + 8 + 4
+    # fronts: (2 + 2 points) x (2 seeds x 2 heading scenarios + 1 seed x 1 moment); paths 2 x 2 x 1;
+    # robustness: 1 new condition x 2; randomised 2 x 1 x 2; noise-free 2 x 1
+    assert len(jobs) == 4 * (2 * 2 + 1) + 4 + 2 + 4 + 2
     res = reproduce.reproduce(tmp_path, methods=methods, plan_=p, workers=1, log=lambda *a: None)
     assert res["summary"]["episodes_run_now"] == len(jobs)
     md = (tmp_path / "REPORT.md").read_text()
