@@ -33,11 +33,11 @@ tune: $(BIN)/.installed
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -q -n 2 -m "not routes and not faults"
+	$(BIN)/python -m pytest -q -n 2 -m "not routes and not faults and not stress"
 
 # kill-and-resume trials of the tuning and the training (tests marked `faults`), after the suite
 test-faults: $(BIN)/.installed
-	$(BIN)/python -m pytest -q -n 2 -m faults
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m faults
 
 # the heavy third-party routes (tests marked `routes`: Ray sweeps, TorchRL, the API reference,
 # the report in headless Chromium), after the suite: their extras installed here, one xdist group
@@ -71,8 +71,10 @@ format: $(BIN)/.installed
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
 
-# randomised kill-and-rerun trials of a sweep (not in the suite): TRIALS=40 SEED=0
+# the sweep's whole kill-and-rerun matrix (the suite runs a subset covering every pair), then
+# randomised trials (not in CI): TRIALS=40 SEED=0
 stress: $(BIN)/.installed
+	$(BIN)/python -m pytest -q -n 2 -m stress
 	$(BIN)/python -m tests.stress_sweep --trials $(or $(TRIALS),40) --seed $(or $(SEED),0)
 
 # randomised scenario files (not in the suite; tests/test_bad_input.py runs 30 of its cases): each

@@ -92,8 +92,9 @@ def _out_dir(path: str) -> Path:
 
 class _Group(click.Group):
     """The command group: a reported error (:class:`~auv_marl.experiments.errors.ReportedError`, a
-    :class:`~auv_marl.scenarios.ScenarioError`) or a file system error (a directory where a result
-    file belongs, a file where a directory does) is a message naming it, exit 1."""
+    :class:`~auv_marl.scenarios.ScenarioError`), a missing optional extra (an ImportError that
+    names its ``pip install`` line) or a file system error (a directory where a result file
+    belongs, a file where a directory does) is a message naming it, exit 1."""
 
     def invoke(self, ctx):
         from auv_marl.experiments.errors import ReportedError
@@ -102,6 +103,10 @@ class _Group(click.Group):
         try:
             return super().invoke(ctx)
         except (ReportedError, ScenarioError) as e:
+            raise click.ClickException(str(e)) from e
+        except ImportError as e:
+            if "pip install" not in str(e):  # not an optional extra's: a real fault, shown whole
+                raise
             raise click.ClickException(str(e)) from e
         except (IsADirectoryError, NotADirectoryError, FileExistsError, PermissionError) as e:
             what = {

@@ -85,3 +85,16 @@ def test_render_shows_its_progress(tmp_path, monkeypatch):
     )
     assert r.exit_code == 0, r.output
     assert seen[-1] == 20 and len(seen) >= 20
+
+
+def test_a_learned_method_without_its_extra_names_the_pip_line(monkeypatch):
+    import sys
+
+    from auv_marl.experiments.cli import main
+
+    for mod in [m for m in sys.modules if m == "stable_baselines3" or m.startswith("stable_baselines3.")]:
+        monkeypatch.delitem(sys.modules, mod)
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)  # as if not installed
+    r = CliRunner().invoke(main, ["run", "-s", "paper_wc1", "-m", "rl_ppo", "--steps", "2", "-q"])
+    assert r.exit_code == 1, r.output
+    assert "pip install" in r.output and "auv-marl[sb3]" in r.output and "Traceback" not in r.output

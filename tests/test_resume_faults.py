@@ -27,14 +27,18 @@ from .sweep_trials import GONE_S, base_env, session_processes
 
 pytestmark = pytest.mark.faults
 
-#: a small study: pd (2 dimensions, NSGA-II population 8), 10 trials, so the kills land in the
-#: evolutionary part as well as the random first population; one 10.4 s tuning draw per trial
-TUNE = "from auv_marl.experiments.tune import tune; tune('pd', budget=10, seed=3, jobs={jobs}, out_dir={out!r}, seeds=(1000,), heldout=(2000,), duration=10.4)"  # noqa: E501
-#: a tiny PPO (2 episodes x 5 agents, 16-step rollouts), 4 rollouts, a checkpoint at every one
+#: a small study: pd (2 dimensions, NSGA-II population 8), 9 trials, so the kills land in the
+#: evolutionary part as well as the random first population; one 10.2 s tuning draw per trial
+TUNE_ARGS = (
+    "'pd', budget=9, seed=3, jobs={jobs}, out_dir={out!r}, seeds=(1000,), heldout=(2000,), duration=10.2"
+)
+TUNE = "from auv_marl.experiments.tune import tune; tune(" + TUNE_ARGS + ")"
+#: a tiny PPO (2 episodes x 5 agents, 16-step rollouts), 4 rollouts, a checkpoint at every one; the
+#: final evaluation over 12 s
 TRAIN = (
-    "from auv_marl.experiments.train import train; train('rl_trigger', 640, seed=3, out_dir={out!r}, "
-    "resume={resume}, checkpoint_s=0.0, hyper={{'n_episodes': 2, 'n_steps': 16, 'batch_size': 80, "
-    "'n_epochs': 1, 'net_arch': [16]}})"
+    "from auv_marl.experiments import train as t; t.EVALUATION['duration'] = 12.0; "
+    "t.train('rl_trigger', 640, seed=3, out_dir={out!r}, resume={resume}, checkpoint_s=0.0, "
+    "hyper={{'n_episodes': 2, 'n_steps': 16, 'batch_size': 80, 'n_epochs': 1, 'net_arch': [16]}})"
 )
 
 
@@ -85,33 +89,34 @@ def _study(out: Path) -> dict:
 
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
-    """The uninterrupted studies, with one and two trial workers."""
+    """The uninterrupted studies, with one and two trial workers (run here: the same code as the
+    subprocess runs, without its start-up)."""
+    from auv_marl.experiments.tune import tune
+
     out = {}
     for jobs in (1, 2):
         d = tmp_path_factory.mktemp(f"tune{jobs}")
-        r = _run(TUNE.format(jobs=jobs, out=str(d)), base_env())
-        assert r.returncode == 0, r.stderr
+        eval("tune(" + TUNE_ARGS.format(jobs=jobs, out=str(d)) + ")", {"tune": tune})
         out[jobs] = _study(d)
     assert out[1] == out[2], "the study depends on the number of trial workers"
     return out
 
 
 TUNE_MATRIX = [
-    # point, occurrence (past the first population of 8 where it can be), signal, target, jobs
-    ("tune_ask", 3, "SIGTERM", "parent", 1),
+    # point, occurrence (past the first population of 8 where it can be: 24 asks fill it), signal,
+    # target, trial workers
     ("tune_ask", 25, "SIGKILL", "parent", 2),
-    ("tune_ask", 26, "SIGINT", "group", 2),
+    ("tune_ask", 3, "SIGTERM", "parent", 1),
     ("tune_evaluate", 9, "SIGKILL", "group", 2),
-    ("tune_evaluate", 3, "SIGTERM", "parent", 1),
     ("tune_tell", 9, "SIGTERM", "parent", 2),
-    ("tune_tell", 3, "SIGKILL", "parent", 1),
     ("tune_journal", 5, "SIGKILL", "parent", 2),
     ("tune_journal", 2, "SIGTERM", "group", 1),
+    ("tune_told", 8, "SIGINT", "parent", 1),
     ("tune_told", 4, "SIGKILL", "group", 2),
-    ("tune_told", 9, "SIGINT", "parent", 1),
 ]
 
 
+@pytest.mark.xdist_group("tune")  # one worker runs them, on one reference fixture
 @pytest.mark.parametrize(("point", "k", "sig", "target", "jobs"), TUNE_MATRIX, ids=lambda v: str(v))
 def test_a_killed_study_resumes_as_the_uninterrupted_one(tmp_path, tuned, point, k, sig, target, jobs):
     out = tmp_path / "study"

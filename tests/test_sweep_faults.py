@@ -2,7 +2,7 @@
 (after a submit; a worker done but not yet logged; mid-npz; between npz and JSON), each of
 SIGINT, SIGTERM and SIGKILL, sent to the sweep's parent alone or to its whole process group,
 with ``-j 1`` and ``-j 2``; then a rerun (the suite runs a subset covering every pair of these;
-``make test-faults`` the 48). After each: 0 results lost, 0 episodes run twice, 0
+``make stress`` the 48). After each: 0 results lost, 0 episodes run twice, 0
 processes left behind, every damaged file recomputed (:mod:`tests.sweep_trials`). No timing
 decides anything: the fault fires at a point of the code, not at a moment."""
 
@@ -22,13 +22,13 @@ OCCURRENCE = {"submitted": 2, "done_unlogged": 1, "mid_npz": 2, "npz_json": 1}
 # the local pool's points and targets (``ray_task`` and ``self`` are the Ray backend's: test_ray.py)
 MATRIX = list(itertools.product(OCCURRENCE, faults.SIGNALS, ("parent", "group"), (1, 2)))
 # the suite runs a covering subset: every point with every signal, and every pair of any two of
-# (point, signal, target, workers) at least once (12 of the 48 trials); the whole matrix runs in
-# `make test-faults` (marked ``faults``)
+# (point, signal, target, workers) at least once (12 of the 48 trials); the other 36 are marked
+# ``stress`` and run with the randomised trials in `make stress`
 _TW = {"A": ("parent", 1), "B": ("parent", 2), "C": ("group", 1), "D": ("group", 2)}
 _DESIGN = {"submitted": "ADB", "done_unlogged": "DAC", "mid_npz": "BCD", "npz_json": "CBA"}
 PAIRWISE = [(pt, sig, *_TW[c]) for pt, cs in _DESIGN.items() for sig, c in zip(faults.SIGNALS, cs)]
 MATRIX_PARAMS = [
-    pytest.param(*m, id=str(m), marks=() if m in PAIRWISE else pytest.mark.faults) for m in MATRIX
+    pytest.param(*m, id=str(m), marks=() if m in PAIRWISE else pytest.mark.stress) for m in MATRIX
 ]
 
 

@@ -44,13 +44,24 @@ def _rows(kind: str) -> tuple[list[str], list[list[str]]]:
         from auv_marl.policies.registry import list_methods
 
         return ["method", "what it is"], [[f"``{m}``", d] for m, d in list_methods().items()]
+    if kind == "parameters":
+        from auv_marl.policies.parameters import RANGES, method_keys
+        from auv_marl.policies.registry import SPECS
+
+        scripted = [s for s in SPECS.values() if not s.learned]
+        rows = []
+        for key, rng in RANGES.items():
+            takers = [s.name for s in scripted if key in method_keys(s)]
+            rows.append([f"``{key}``", rng.describe(), ", ".join(takers)])
+        return ["parameter", "type and range", "methods that take it"], rows
     if kind == "scenarios":
         return ["preset", "what it is"], [[f"``{n}``", d] for n, d in auv_marl.list_scenarios().items()]
     raise ValueError(f"auv-table: unknown table {kind!r}")
 
 
 class AuvTable(Directive):
-    """``.. auv-table:: observation | info | methods | scenarios``: a table computed from the code."""
+    """``.. auv-table:: observation | info | methods | parameters | scenarios``: a table computed
+    from the code."""
 
     required_arguments = 1
     option_spec = {"caption": directives.unchanged}
