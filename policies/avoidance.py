@@ -135,3 +135,117 @@ def safety_filter_acceleration(u: np.ndarray, f: Mapping[str, np.ndarray], cfg: 
         if short > 0:
             u = u + short * n
     return u
+
+
+# ====================================================================== batched (M rows at once)
+def _slot(v) -> np.ndarray | float:
+    """A config value against (M, K) slot arrays: a per-row array as (M, 1), a scalar as it is."""
+    v = np.asarray(v, float)
+    return v[:, None] if v.ndim else float(v)
+
+
+def _push_rows(d: np.ndarray, n: np.ndarray, mask: np.ndarray, cfg) -> np.ndarray:
+    """:func:`_push` for every row: d (M, K), n (M, K, 3), mask (M, K) of the slots that count."""
+    d = np.maximum(d, 0.05)
+    inf, gain = _slot(cfg.influence), _slot(cfg.gain)
+    mag = np.where(mask & (d < inf), gain * (1.0 / d - 1.0 / inf) / d**2, 0.0)
+    out = np.zeros((d.shape[0], 3))
+    for k in range(d.shape[1]):  # slot by slot, as the per-agent sum over the valid ones
+        out = out + np.where(mask[:, k, None], mag[:, k, None] * n[:, k], 0.0)
+    return out
+
+
+def _neighbour_rows(F, cfg):
+    """(outward unit normal (M, K, 3), distance (M, K), velocity (M, K, 3), valid (M, K)) of the
+    neighbours' extrapolated packets."""
+    vj = F["nb_vel"]
+    rel = F["pos"][:, None, :] - (F["nb_pos"] + vj * F["nb_age"][..., None])
+    dist = np.linalg.norm(rel, axis=-1)
+    n = rel / np.maximum(dist, 1e-9)[..., None]
+    return n, dist, vj, F["nb_valid"] > 0.5
+
+
+def apf_velocities(F, cfg) -> np.ndarray:
+    """:func:`apf_velocity` for every row (M, 3); ``cfg`` an :class:`APF` (per-row arrays where
+    stacked)."""
+    R = _slot(cfg.vehicle_radius)
+    valid = (F["obs_valid"] > 0.5) & (F["obs_distance"] - R < _slot(cfg.influence))
+    rel = F["obs_rel"]
+    dist = np.linalg.norm(rel, axis=-1)
+    n = -rel / np.maximum(dist, 1e-9)[..., None]
+    v = np.zeros((F.rows, 3)) + _push_rows(F["obs_distance"] - R, n, valid, cfg)
+    if cfg.neighbours:
+        nn, nd, _, nv = _neighbour_rows(F, cfg)
+        v = v + _push_rows(nd - 2 * R, nn, nv, cfg)
+    norm = np.sqrt(np.einsum("mi,mi->m", v, v))
+    v_max = np.asarray(cfg.v_max, float)
+    scale = np.where(norm <= v_max, 1.0, v_max / np.maximum(norm, 1e-300))
+    return np.where((norm <= v_max)[:, None], v, v * scale[:, None])
+
+
+def _barrier_slots(F, cfg):
+    """Each slot's (outward normal (M, 3), h (M,), other body's velocity (M, 3), active (M,)) in
+    :func:`_barrier_rows`'s order: the obstacles, then the neighbours."""
+    R, margin, inf = _slot(cfg.vehicle_radius), _slot(cfg.barrier_margin), _slot(cfg.influence)
+    valid = (F["obs_valid"] > 0.5) & (F["obs_distance"] - R < inf)
+    rel = F["obs_rel"]
+    dist = np.linalg.norm(rel, axis=-1)
+    keep = valid & (dist > 1e-9)
+    n = -rel / np.where(keep, dist, 1.0)[..., None]
+    h = F["obs_distance"] - R - margin
+    zero = np.zeros((F.rows, 3))
+    slots = [(n[:, k], h[:, k], zero, keep[:, k]) for k in range(rel.shape[1])]
+    if cfg.neighbours:
+        vj = F["nb_vel"]
+        relj = F["pos"][:, None, :] - (F["nb_pos"] + vj * F["nb_age"][..., None])
+        dj = np.linalg.norm(relj, axis=-1)
+        hj = dj - 2 * R - margin
+        act = (F["nb_valid"] > 0.5) & (dj > 1e-9) & (hj < inf)
+        nj = relj / np.where(act, dj, 1.0)[..., None]
+        slots += [(nj[:, k], hj[:, k], vj[:, k], act[:, k]) for k in range(relj.shape[1])]
+    return slots
+
+
+def _dot(a, b):
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
+def safety_filters(mu: np.ndarray, F, cfg) -> np.ndarray:
+    """:func:`safety_filter` for every row: ``mu`` (M, 3) changed least, slot by slot."""
+    rate = np.asarray(cfg.barrier_rate, float)
+    on = rate > 0
+    if not np.any(on):
+        return mu
+    mu = np.array(mu, dtype=float)
+    for n, h, v_other, act in _barrier_slots(F, cfg):
+        short = -rate * h - _dot(n, mu - v_other)
+        fix = act & on & (short > 0)
+        mu = np.where(fix[:, None], mu + short[:, None] * n, mu)
+    return mu
+
+
+def safety_filters_acceleration(u: np.ndarray, F, cfg) -> np.ndarray:
+    """:func:`safety_filter_acceleration` for every row: ``u`` (M, 3) changed least, slot by slot."""
+    a = np.asarray(cfg.barrier_rate, float)
+    on = a > 0
+    if not np.any(on):
+        return u
+    u = np.array(u, dtype=float)
+    v = F["vel_ned"]
+    for n, h, v_other, act in _barrier_slots(F, cfg):
+        h_dot = _dot(n, v - v_other)
+        short = -2 * a * h_dot - a * a * h - _dot(n, u)
+        fix = act & on & (short > 0)
+        u = np.where(fix[:, None], u + short[:, None] * n, u)
+    return u
+
+
+def obstacle_barrier_rows(F, radius, margin, influence=math.inf):
+    """:func:`obstacle_barriers` for every row: outward normals (M, Ko, 3), barriers (M, Ko) and
+    which slots count (M, Ko)."""
+    valid = (F["obs_valid"] > 0.5) & (F["obs_distance"] - radius < influence)
+    rel = F["obs_rel"]
+    dist = np.linalg.norm(rel, axis=-1)
+    keep = valid & (dist > 1e-9)
+    n = -rel / np.where(keep, dist, 1.0)[..., None]
+    return n, F["obs_distance"] - radius - margin, keep

@@ -215,3 +215,147 @@ class BacksteppingController(Controller):
         self.heading.commit(command)
         if self.estimator is not None:
             self.model.track_estimate(self.estimator, f, command, self._dt)
+
+
+def sig_rows(z: np.ndarray, p) -> np.ndarray:
+    """``sig^p(z)`` with the exponent per row (z (M, 3), p (M,) or scalar)."""
+    p = np.asarray(p, float)
+    return np.abs(z) ** (p[:, None] if p.ndim else p) * np.sign(z)
+
+
+class BacksteppingBatch:
+    """:class:`BacksteppingController` for M rows, its gains per row (a stacked
+    :class:`BacksteppingGains`; ``filter`` one kind for the batch), the APF per row."""
+
+    def __init__(self, model, rows: int, gains, estimator=None, avoidance=None):
+        from .common import CommandFilters, HeadingLaws
+        from .rbfnn import RBFNNEstimators
+
+        self.model, self.rows, self.g, self.avoidance = model, rows, gains, avoidance
+        self.estimator = RBFNNEstimators(estimator, rows) if estimator is not None else None
+        self.second_order = gains.filter == "second_order"
+        self.filter = CommandFilters(rows, gains.filter_wn, gains.filter_zeta) if self.second_order else None
+        self.heading = self._own_heading = HeadingLaws(
+            model, rows, gains.heading_wn, 1.0, gains.heading_observer_wn
+        )
+        self._col = lambda v: np.broadcast_to(np.asarray(v, float), (rows,))[:, None]
+        self.started = np.zeros(rows, bool)
+        self.xi = np.zeros((rows, 3))
+        self.x_c = np.zeros((rows, 3))
+        self.x_c_dot = np.zeros((rows, 3))
+
+    def reset(self, rows) -> None:
+        if self.heading is self._own_heading:  # an MPC that uses this law as its fallback shares its own
+            self.heading.reset(rows)
+        self.started[rows] = False
+        self.xi[rows] = 0.0
+        self.x_c[rows] = 0.0
+        self.x_c_dot[rows] = 0.0
+        if self.estimator is not None:
+            self.estimator.reset(rows)
+
+    def _z1(self, F, d) -> np.ndarray:
+        z1 = F["pos"] - d.p
+        c = np.broadcast_to(np.asarray(self.g.consensus, float), (self.rows,))
+        use = (c > 0) & (F["role"] < 0.5)
+        if use.any():
+            nv = F["nb_valid"] > 0.5
+            count = nv.sum(axis=1)
+            use = use & (count > 0)
+            pj = F["nb_pos"] + F["nb_vel"] * F["nb_age"][..., None]
+            terms = F["pos"][:, None, :] - pj - (F["offset"][:, None, :] - F["nb_offset"])
+            total = np.zeros((self.rows, 3))
+            for k in range(nv.shape[1]):
+                total = total + np.where(nv[:, k, None], terms[:, k], 0.0)
+            cons = total / np.maximum(count, 1)[:, None]
+            cc = c[:, None]
+            z1 = np.where(use[:, None], (1 - cc) * z1 + cc * cons, z1)
+        return z1
+
+    def _mu1(self, z1, d, F) -> np.ndarray:
+        from .avoidance import apf_velocities, safety_filters
+
+        g, col = self.g, self._col
+        mu = -col(g.k1) * z1 + d.v
+        ft = col(g.alpha1)[:, 0] > 0
+        if ft.any():
+            mu = np.where(
+                ft[:, None], mu - col(g.alpha1) * sig_rows(z1, g.p) - col(g.beta1) * sig_rows(z1, g.q), mu
+            )
+        if self.avoidance is not None:
+            mu = safety_filters(mu + apf_velocities(F, self.avoidance), F, self.avoidance)
+        return mu
+
+    def observe(self, F, dt):
+        d = F.desired()
+        z1 = self._z1(F, d)
+        mu1 = self._mu1(z1, d, F)
+        g, col = self.g, self._col
+        first = ~self.started
+        later = self.started.copy()
+        self.started[:] = True
+        if self.second_order:
+            x_c, x_c_dot = self.filter.step(mu1, dt, later)
+            self.filter.reset(first, mu1)
+            self.x_c = np.where(first[:, None], mu1, x_c)
+            self.x_c_dot = np.where(first[:, None], 0.0, x_c_dot)
+            filt_err = self.x_c - mu1
+            dz2 = np.broadcast_to(np.asarray(g.deadzone, float) ** 2, (self.rows,))
+            busy = (np.einsum("mi,mi->m", self.xi, self.xi) > dz2) | (
+                np.einsum("mi,mi->m", filt_err, filt_err) > dz2
+            )
+            xi_dot = -col(g.k1) * self.xi + filt_err
+            comp = col(g.alpha2)[:, 0] > 0
+            xi_dot = np.where(
+                comp[:, None],
+                xi_dot - (col(g.alpha2) * sig_rows(self.xi, g.p) + col(g.beta2) * sig_rows(self.xi, g.q)),
+                xi_dot,
+            )
+            self.xi = np.where(busy[:, None], self.xi + dt * xi_dot, 0.0)
+        else:
+            x_c_dot = col(g.filter_wn) * (mu1 - self.x_c)
+            self.x_c_dot = np.where(first[:, None], 0.0, x_c_dot)
+            self.x_c = np.where(first[:, None], mu1, self.x_c + dt * x_c_dot)
+        self._dt = dt
+        self._d, self._z1v = d, z1
+        info = {"V": 0.5 * np.einsum("mi,mi->m", z1, z1), "yaw_estimate": self.heading.observe(F, dt)}
+        if self.estimator is not None:
+            info["estimate"] = self.estimator.correct(F["vel_ned"], dt).copy()
+        return info
+
+    def law(self, F) -> tuple[np.ndarray, dict]:
+        from .avoidance import safety_filters_acceleration
+        from .common import body_forces, commands, saturate_rows
+
+        g, col = self.g, self._col
+        z1 = self._z1v
+        z2 = F["vel_ned"] - self.x_c
+        v1 = z1 - self.xi if self.second_order else z1
+        u = -col(g.k2) * z2 - v1 + self.x_c_dot
+        ft = col(g.alpha1)[:, 0] > 0
+        if ft.any():
+            u = np.where(
+                ft[:, None], u - col(g.alpha1) * sig_rows(z2, g.p) - col(g.beta1) * sig_rows(z2, g.q), u
+            )
+        if self.avoidance is not None:
+            u = safety_filters_acceleration(u, F, self.avoidance)
+        f_hat = self.estimator.estimate if self.estimator is not None else None
+        tau = body_forces(self.model, F, u, f_hat)
+        n_yaw = self.heading.command(F["euler"][:, 2], F["nu"][:, 5], self._d.psi, self._d.r)
+        raw = commands(self.model, tau, n_yaw)
+        cmd = saturate_rows(self.model, raw)
+        V = 0.5 * (np.einsum("mi,mi->m", z1, z1) + np.einsum("mi,mi->m", z2, z2))
+        return cmd, {"V": V, "saturated": np.any(np.abs(raw) > 1, axis=1), "z2_internal": z2}
+
+    def compute(self, F, rows):
+        return self.law(F)
+
+    def commit(self, F, command, triggered) -> None:
+        from .common import ned_accelerations, setpoint_inputs, tau6_rows
+
+        self.heading.commit(command)
+        if self.estimator is not None:
+            a_nom = ned_accelerations(
+                self.model, F, tau6_rows(self.model, command), setpoint_inputs(self.model, command, F)
+            )
+            self.estimator.predict(F["vel_ned"], a_nom, F["vel_ned"], self._dt)

@@ -9,6 +9,7 @@ cheap internal estimates every step (:meth:`Controller.observe`), e.g. an adapti
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -46,6 +47,11 @@ class TriggerRule:
     that does not say is logged as "unspecified"."""
 
     cause: str | None = None
+    margin: float = math.inf
+    """The decision's margin: the smallest distance, in the compared quantity's own units, of any
+    state-dependent comparison this step's decision made from its threshold (inf: none, e.g. a
+    schedule). A replay of the decision by other arithmetic may differ only where it is tiny (the
+    controller goldens record it)."""
 
     def reset(self) -> None:
         """Start of an episode."""
@@ -70,6 +76,12 @@ class EventTriggered:
         self.rule.reset()
         self._command = np.zeros(4)
 
+    @property
+    def command(self) -> np.ndarray:
+        """The normalised command (4,) the actuator holds, in float64 (the action carries it as
+        float32)."""
+        return self._command.copy()
+
     def act(self, obs: np.ndarray) -> np.ndarray:
         f = self.layout.unpack(np.asarray(obs, dtype=np.float64))
         info = dict(self.controller.observe(f, self.dt))
@@ -87,6 +99,7 @@ class EventTriggered:
         self.controller.commit(f, self._command, trig)
         info["triggered"] = trig
         info["cause"] = (getattr(self.rule, "cause", None) or "unspecified") if trig else None
+        info["margin"] = float(getattr(self.rule, "margin", math.inf))
         self.info = info
         return np.concatenate([self._command, [1.0 if trig else -1.0]]).astype(np.float32)
 

@@ -416,3 +416,204 @@ class CommandFilter:
     @property
     def output(self) -> tuple[np.ndarray, np.ndarray]:
         return self.phi1.copy(), self.wn * self.phi2
+
+
+# ====================================================================== batched (M rows at once)
+def rotations(euler: np.ndarray) -> np.ndarray:
+    """Rzyx for every row of ``euler`` (M, 3) -> (M, 3, 3) (:func:`rotation`, row-wise)."""
+    phi, theta, psi = euler[:, 0], euler[:, 1], euler[:, 2]
+    cphi, sphi = np.cos(phi), np.sin(phi)
+    cth, sth = np.cos(theta), np.sin(theta)
+    cpsi, spsi = np.cos(psi), np.sin(psi)
+    R = np.empty((euler.shape[0], 3, 3))
+    R[:, 0, 0] = cpsi * cth
+    R[:, 0, 1] = -spsi * cphi + cpsi * sth * sphi
+    R[:, 0, 2] = spsi * sphi + cpsi * cphi * sth
+    R[:, 1, 0] = spsi * cth
+    R[:, 1, 1] = cpsi * cphi + sphi * sth * spsi
+    R[:, 1, 2] = -cpsi * sphi + sth * spsi * cphi
+    R[:, 2, 0] = -sth
+    R[:, 2, 1] = cth * sphi
+    R[:, 2, 2] = cth * cphi
+    return R
+
+
+def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for every row (M, 3) (:func:`_cross`, row-wise)."""
+    out = np.empty_like(a, dtype=float)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def force_maps(model: NominalModel, F, f_hat: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(A (M, 3, 3), b (M, 3)) with tau_xyz = A u + b for every row (:meth:`NominalModel.force_map`)."""
+    euler, nu = F["euler"], F["nu"]
+    v, w = nu[:, :3], nu[:, 3:6]
+    R = rotations(euler)
+    Rt = R.transpose(0, 2, 1)
+    m = model.m
+    A = m[None, :, None] * Rt
+    acc_b = cross_rows(w, v) if f_hat is None else np.einsum("mij,mj->mi", Rt, f_hat) + cross_rows(w, v)
+    wb = model.W_minus_B
+    theta, phi = euler[:, 1], euler[:, 0]
+    cth = np.cos(theta)
+    g = np.stack([wb * np.sin(theta), -wb * cth * np.sin(phi), -wb * cth * np.cos(phi)], axis=1)
+    b = -m * acc_b + cross_rows(w, m * v) + model.dl[:3] * v + model.dq[:3] * np.abs(v) * v + g
+    return A, b
+
+
+def body_forces(model: NominalModel, F, u: np.ndarray, f_hat: np.ndarray | None = None) -> np.ndarray:
+    """The body force (M, 3) realising NED acceleration ``u`` (M, 3) (:meth:`NominalModel.body_force`)."""
+    A, b = force_maps(model, F, f_hat)
+    return np.einsum("mij,mj->mi", A, u) + b
+
+
+def commands(model: NominalModel, tau_xyz: np.ndarray, n_yaw: np.ndarray) -> np.ndarray:
+    """Normalised (X, Y, Z, N) commands (M, 4), not yet clipped (:meth:`NominalModel.command`)."""
+    out = np.concatenate([tau_xyz, n_yaw[:, None]], axis=1) / model.cmd_scale
+    if model.heading_setpoint:
+        out[:, 3] = n_yaw
+    return out
+
+
+class HeadingLaws:
+    """:class:`HeadingLaw` for M rows, its gains per row: the shared heading law with its yaw
+    disturbance observer, state in arrays. Updating twice at one time stamp is a no-op for that
+    row (a controller and its fallback share one)."""
+
+    def __init__(self, model: NominalModel, rows: int, wn, zeta=1.0, observer_wn=3.0):
+        self.model, self.rows = model, rows
+        self.wn = np.broadcast_to(np.asarray(wn, float), (rows,)).copy()
+        self.zeta = np.broadcast_to(np.asarray(zeta, float), (rows,)).copy()
+        self.L = np.broadcast_to(np.asarray(observer_wn, float), (rows,)).copy()
+        if np.any(self.wn <= 0) or np.any(self.zeta <= 0) or np.any(self.L < 0):
+            raise ValueError("HeadingLaws: need wn, zeta > 0 and observer_wn >= 0 in every row")
+        self.z = np.zeros(rows)
+        self.t = np.full(rows, np.nan)
+        self.r = np.zeros(rows)
+        self.n = np.zeros(rows)
+        self.estimate = np.zeros(rows)
+
+    def reset(self, rows: np.ndarray) -> None:
+        self.z[rows] = 0.0
+        self.t[rows] = np.nan
+        self.r[rows] = 0.0
+        self.n[rows] = 0.0
+        self.estimate[rows] = 0.0
+
+    def observe(self, F, dt: float) -> np.ndarray:
+        if self.model.heading_setpoint:
+            return np.zeros(self.rows)
+        t, r = F["time"], F["nu"][:, 5]
+        new = ~(t == self.t)  # (NaN: never updated)
+        fresh = new & np.isnan(self.t)
+        step = new & ~fresh & (self.L > 0)
+        L, m = self.L, self.model
+        if step.any():
+            rp, n = self.r, self.n
+            known = (n - m.dq[5] * np.abs(rp) * rp - m.dl[5] * rp) / m.jz
+            z = self.z + dt * (-L * self.z - L * (L * rp + known))
+            self.z = np.where(step, z, self.z)
+        self.z = np.where(fresh & (L > 0), -L * r, self.z)
+        upd = new & (L > 0)
+        self.estimate = np.where(upd, self.z + L * r, self.estimate)
+        self.t = np.where(new, t, self.t)
+        self.r = np.where(new, r, self.r)
+        return self.estimate.copy()
+
+    def command(self, psi, r, psi_d, r_d) -> np.ndarray:
+        m = self.model
+        if m.heading_setpoint:
+            return ((psi_d + math.pi) % (2 * math.pi) - math.pi) / math.pi
+        e = (psi_d - psi + math.pi) % (2 * math.pi) - math.pi
+        wn, zeta = self.wn, self.zeta
+        n = m.jz * (wn * wn * e + 2 * zeta * wn * (r_d - r)) + m.dq[5] * np.abs(r) * r + m.dl[5] * r
+        return n - m.jz * self.estimate
+
+    def commit(self, command: np.ndarray) -> None:
+        if self.model.heading_setpoint:
+            return
+        self.n = np.clip(command[:, 3], -1.0, 1.0) * float(self.model.cmd_scale[3])
+
+
+class CommandFilters:
+    """:class:`CommandFilter` for M rows (3-vectors each), ``wn`` and ``zeta`` per row; the exact
+    discretisation per distinct (wn, zeta, dt)."""
+
+    def __init__(self, rows: int, wn, zeta=1.0):
+        self.rows = rows
+        self.wn = np.broadcast_to(np.asarray(wn, float), (rows,)).copy()
+        self.zeta = np.broadcast_to(np.asarray(zeta, float), (rows,)).copy()
+        if np.any(self.wn <= 0) or np.any(self.zeta <= 0):
+            raise ValueError("CommandFilters: wn and zeta must be > 0 in every row")
+        self.phi1 = np.zeros((rows, 3))
+        self.phi2 = np.zeros((rows, 3))
+        self._dt: float | None = None
+
+    def reset(self, rows, x0) -> None:
+        self.phi1[rows] = x0[rows]
+        self.phi2[rows] = 0.0
+
+    def _discrete(self, dt: float) -> None:
+        if self._dt == dt:
+            return
+        self._Ad = np.empty((self.rows, 2, 2))
+        self._Bd = np.empty((self.rows, 2))
+        for wn, zeta in set(zip(self.wn.tolist(), self.zeta.tolist())):
+            one = CommandFilter(wn, zeta)
+            Ad, Bd = one._discrete(dt)
+            rows = (self.wn == wn) & (self.zeta == zeta)
+            self._Ad[rows], self._Bd[rows] = Ad, Bd
+        self._dt = dt
+
+    def step(self, mu: np.ndarray, dt: float, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Advance the ``rows`` by dt with their input mu held; returns (x_c, x_c_dot) of every row."""
+        self._discrete(float(dt))
+        Ad, Bd = self._Ad, self._Bd
+        p1 = Ad[:, 0, 0, None] * self.phi1 + Ad[:, 0, 1, None] * self.phi2 + Bd[:, 0, None] * mu
+        p2 = Ad[:, 1, 0, None] * self.phi1 + Ad[:, 1, 1, None] * self.phi2 + Bd[:, 1, None] * mu
+        r = rows[:, None]
+        self.phi1, self.phi2 = np.where(r, p1, self.phi1), np.where(r, p2, self.phi2)
+        return self.phi1.copy(), self.wn[:, None] * self.phi2
+
+
+def saturate_rows(model: NominalModel, raw: np.ndarray) -> np.ndarray:
+    """:meth:`NominalModel.saturate` for every row (M, 4)."""
+    out = np.tanh(raw)
+    if model.heading_setpoint:
+        out[:, 3] = raw[:, 3]
+    return out
+
+
+def tau6_rows(model: NominalModel, command: np.ndarray) -> np.ndarray:
+    """:meth:`NominalModel.tau6` for every row: (M, 4) normalised -> (M, 6) body command."""
+    s = model.cmd_scale
+    out = np.zeros((command.shape[0], 6))
+    out[:, 0], out[:, 1], out[:, 2] = command[:, 0] * s[0], command[:, 1] * s[1], command[:, 2] * s[2]
+    if not model.heading_setpoint:
+        out[:, 5] = command[:, 3] * s[3]
+    return out
+
+
+def setpoint_inputs(model: NominalModel, command: np.ndarray, F, since=0.0) -> np.ndarray | None:
+    """:meth:`NominalModel.setpoint_input` for every row: (M, 2) (set-point, rate), or None in the
+    moment mode."""
+    if not model.heading_setpoint:
+        return None
+    r_ff = F["ref_r"]
+    sp = math.pi * command[:, 3] + r_ff * since
+    return np.stack([(sp + math.pi) % (2 * math.pi) - math.pi, r_ff], axis=1)
+
+
+def ned_accelerations(model: NominalModel, F, tau6: np.ndarray, hs: np.ndarray | None) -> np.ndarray:
+    """:meth:`NominalModel.ned_acceleration` at every row's measured state (M, 3)."""
+    M = tau6.shape[0]
+    x = np.concatenate([F["pos"], F["euler"], F["nu"]], axis=1)
+    p = np.broadcast_to(model.params, (M, model.params.size)).copy()
+    acc, lumped = np.empty((M, 3)), np.empty((M, 3))
+    z6, z3 = np.zeros((M, 6)), np.zeros((M, 3))
+    hs = np.zeros((M, 2)) if hs is None else np.ascontiguousarray(hs, dtype=float)
+    dynamics.diagnostics_batch(x, np.ascontiguousarray(tau6), hs, z6, z3, p, p, acc, lumped)
+    return acc

@@ -59,3 +59,37 @@ def pd_team(scenario: Scenario, layout, wn: float = 0.8) -> Team:
     model = NominalModel(scenario.vehicle)
     names = [f"auv_{i}" for i in range(scenario.n_agents)]
     return Team({a: EventTriggered(PDController(model, wn), Periodic(1), layout, scenario.dt) for a in names})
+
+
+class PDBatch:
+    """:class:`PDController` for M rows, gains per row (``wn``, ``zeta``, the heading law's)."""
+
+    def __init__(
+        self, model: NominalModel, rows: int, wn=0.8, zeta=1.0, heading_wn=4.0, heading_observer_wn=3.0
+    ):
+        from .common import HeadingLaws
+
+        self.model, self.rows = model, rows
+        self.wn = np.broadcast_to(np.asarray(wn, float), (rows,)).copy()
+        self.zeta = np.broadcast_to(np.asarray(zeta, float), (rows,)).copy()
+        self.heading = HeadingLaws(model, rows, heading_wn, 1.0, heading_observer_wn)
+
+    def reset(self, rows) -> None:
+        self.heading.reset(rows)
+
+    def observe(self, F, dt):
+        return {"yaw_estimate": self.heading.observe(F, dt)}
+
+    def compute(self, F, rows):
+        from .common import body_forces, commands
+
+        d = F.desired()
+        kp, kd = (self.wn**2)[:, None], (2 * self.zeta * self.wn)[:, None]
+        a_star = d.a + kp * (d.p - F["pos"]) + kd * (d.v - F["vel_ned"])
+        tau = body_forces(self.model, F, a_star)
+        n_yaw = self.heading.command(F["euler"][:, 2], F["nu"][:, 5], d.psi, d.r)
+        cmd = commands(self.model, tau, n_yaw)
+        return cmd, {"valid_reference": d.valid, "saturated": np.any(np.abs(cmd) > 1, axis=1)}
+
+    def commit(self, F, command, triggered) -> None:
+        self.heading.commit(command)

@@ -118,3 +118,60 @@ class RBFNNEstimator:
             np.asarray(a_nom, dtype=float) + self.estimate + self.config.observer_gain * (v - v_hat)
         )
         return self.estimate
+
+
+class RBFNNEstimators:
+    """:class:`RBFNNEstimator` for M rows: the same grid of centres, weights (M, nodes, 3), the
+    gains per row (a stacked :class:`RBFConfig`)."""
+
+    def __init__(self, config, rows: int, dim: int = 3):
+        per_axis = np.unique(np.asarray(config.centres_per_axis))
+        span, width = np.unique(np.asarray(config.span)), np.unique(np.asarray(config.width))
+        if per_axis.size != 1 or span.size != 1 or width.size != 1:
+            raise ValueError(
+                "RBFNNEstimators: one grid (centres_per_axis, span, width) for every row of a batch"
+            )
+        self.config, self.rows = config, rows
+        self.net = RBFNetwork.grid(dim, int(per_axis[0]), float(span[0]), float(width[0]))
+        self.W = np.zeros((rows, self.net.n_nodes, 3))
+        self.v_hat = np.zeros((rows, 3))
+        self.has_v_hat = np.zeros(rows, bool)
+        self.S = np.zeros((rows, self.net.n_nodes))
+        self.estimate = np.zeros((rows, 3))
+
+    def reset(self, rows) -> None:
+        self.W[rows] = 0.0
+        self.v_hat[rows] = 0.0
+        self.has_v_hat[rows] = False
+        self.S[rows] = 0.0
+        self.estimate[rows] = 0.0
+
+    def _features(self, Z: np.ndarray) -> np.ndarray:
+        c, w = self.net.centres, self.net.width
+        d2 = np.sum(np.square(Z[:, None, :] - c[None]), axis=-1)
+        return np.concatenate([np.exp(-d2 / (2 * w**2)), np.ones((Z.shape[0], 1))], axis=1)
+
+    def correct(self, v_meas: np.ndarray, dt: float) -> np.ndarray:
+        """Adapt with the identifier error of last step's prediction (rows that made one)."""
+        on = self.has_v_hat
+        if on.any():
+            c = self.config
+            gain = np.broadcast_to(np.asarray(c.gain, float), (self.rows,))[:, None, None]
+            leak = np.broadcast_to(np.asarray(c.leakage, float), (self.rows,))[:, None, None]
+            w_max = np.broadcast_to(np.asarray(c.w_max, float), (self.rows,))[:, None]
+            error = v_meas - self.v_hat
+            W = self.W + dt * gain * (self.S[:, :, None] * error[:, None, :] - leak * self.W)
+            norms = np.sqrt(np.einsum("mij,mij->mj", W, W))
+            over = norms > w_max
+            W = np.where(over[:, None, :], W * (w_max / np.where(over, norms, 1.0))[:, None, :], W)
+            self.W = np.where(on[:, None, None], W, self.W)
+        return self.estimate
+
+    def predict(self, v_meas: np.ndarray, a_nom: np.ndarray, Z: np.ndarray, dt: float) -> np.ndarray:
+        self.S = self._features(Z)
+        self.estimate = np.einsum("mi,mij->mj", self.S, self.W)
+        v_hat = np.where(self.has_v_hat[:, None], self.v_hat, v_meas)
+        ko = np.broadcast_to(np.asarray(self.config.observer_gain, float), (self.rows,))[:, None]
+        self.v_hat = v_hat + dt * (a_nom + self.estimate + ko * (v_meas - v_hat))
+        self.has_v_hat[:] = True
+        return self.estimate

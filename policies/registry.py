@@ -58,14 +58,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from auv_marl.layout import ObsLayout
 from auv_marl.scenarios import Scenario
 
 from .base import EventTriggered, Team
-from .parameters import check_params
+from .parameters import check_params, method_keys
 
 __all__ = [
     "make_team",
+    "build_batch",
     "method_params",
     "list_methods",
     "METHODS",
@@ -562,3 +565,71 @@ def make_team(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str
     """The named method with its stored tuned parameters for the scenario's action mode,
     overridden by ``params`` (each checked: :func:`~auv_marl.policies.parameters.check_params`)."""
     return build(name, scenario, layout, method_params(name, params, scenario.action_mode))
+
+
+def build_batch(
+    name: str, scenario: Scenario, layout: ObsLayout, rows: int, params: dict[str, Any] | list | None = None
+):
+    """Method ``name`` over ``rows`` agent rows (B episodes x N agents, row = b N + i) as one
+    :class:`~auv_marl.policies.batch.BatchPolicy`, with ``params`` for every row or one dict per
+    row (each checked as :func:`build` checks them, over the spec's defaults)."""
+    from .avoidance import APF
+    from .backstepping import BacksteppingBatch, BacksteppingGains
+    from .batch import BatchPolicy, stack_params
+    from .common import NominalModel
+    from .pd import PDBatch
+    from .rbfnn import RBFConfig
+    from .triggers import DynamicETMBatch, PeriodicBatch, StaticETMBatch
+
+    spec = SPECS.get(name)
+    if spec is None or spec.learned:
+        scripted = ", ".join(n for n, s in SPECS.items() if not s.learned)
+        raise ValueError(f"build_batch: a scripted method, one of {scripted}; got {name!r}")
+    per_row = params if isinstance(params, list) else [params] * rows
+    if len(per_row) != rows:
+        raise ValueError(f"{name}: {len(per_row)} parameter sets for {rows} rows")
+    P = [{**spec.defaults, **check_params(spec, p)} for p in per_row]
+    every = [p.get("trig.every", 1 if spec.rule == "periodic" else None) for p in P]
+    if len({e is None for e in every}) > 1:
+        raise ValueError(
+            f"{name}: a batch is all periodic or all event-triggered (trig.every in some rows only)"
+        )
+    model = NominalModel(scenario.vehicle, heading_setpoint=scenario.action_mode == "heading")
+    defaults = method_keys(spec)
+
+    def col(key: str):
+        """(rows,) values of ``key``: each row's, else the class's default."""
+        return np.array([p.get(key, defaults[key]) for p in P], dtype=float)
+
+    setpoint = scenario.action_mode == "heading"
+    safety = {"safety_rate": SAFETY_RATE, "radius": scenario.vehicle.radius, **NOMINAL_SENSOR}
+    if setpoint:
+        safety["heading_weight"] = 0.0
+
+    def rule():
+        if every[0] is not None:
+            return PeriodicBatch(rows, np.array(every, dtype=np.int64))
+        cls = {"static": StaticETMBatch, "dynamic": DynamicETMBatch}.get(spec.rule)
+        if cls is None:
+            raise NotImplementedError(f"build_batch: the {spec.rule} rule is not batched yet")
+        kw = [{**safety, **_prefixed(p, "etm.")} for p in P]
+        keys = set().union(*kw)
+        return cls(
+            rows, **{k: np.array([d.get(k, defaults[f"etm.{k}"]) for d in kw], dtype=float) for k in keys}
+        )
+
+    def stacked(prefix: str, cls, **fixed):
+        return stack_params([cls(**{**fixed, **_prefixed(p, prefix)}) for p in P])
+
+    if spec.family == "pd":
+        ctrl = PDBatch(
+            model, rows, col("pd.wn"), col("pd.zeta"), col("pd.heading_wn"), col("pd.heading_observer_wn")
+        )
+        return BatchPolicy(ctrl, rule(), layout, scenario.dt, rows)
+    if spec.family == "backstepping":
+        gains = stacked("bs.", BacksteppingGains)
+        est = stacked("nn.", RBFConfig) if spec.estimator else None
+        apf = stacked("apf.", APF, vehicle_radius=scenario.vehicle.radius)
+        ctrl = BacksteppingBatch(model, rows, gains, est, apf)
+        return BatchPolicy(ctrl, rule(), layout, scenario.dt, rows)
+    raise NotImplementedError(f"build_batch: {name} is not batched yet")

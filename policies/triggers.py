@@ -31,6 +31,7 @@ __all__ = [
     "PredictionErrorETM",
     "error_state",
     "barrier_violated",
+    "barrier_test",
     "CAUSES",
 ]
 
@@ -83,9 +84,16 @@ class _NoiseGate:
         self.active = bool(np.all(sig > 0))
         self.inv_var = 1.0 / np.where(sig > 0, sig, 1.0) ** 2
         self.quantile = float(chi2.ppf(1.0 - false_alarm, sig.size))
+        self.margin = math.inf
+        """The last test's |statistic - quantile| (inf when the gate is open)."""
 
     def inconsistent(self, r: np.ndarray) -> bool:
-        return (not self.active) or float(r * r @ self.inv_var) > self.quantile
+        if not self.active:
+            self.margin = math.inf
+            return True
+        stat = float(r * r @ self.inv_var)
+        self.margin = abs(stat - self.quantile)
+        return stat > self.quantile
 
 
 def _weights(heading_weight: float) -> np.ndarray:
@@ -102,17 +110,27 @@ def _error_gate(position, attitude, velocity, rate, false_alarm) -> _NoiseGate:
     return _NoiseGate(sig, false_alarm)
 
 
-def _error_cause(e: np.ndarray) -> str:
-    """An error-state event's cause: which part of ||e||^2 is the larger, (p, v) or (psi, r)."""
-    return "error_heading" if float(e[6:] @ e[6:]) > float(e[:6] @ e[:6]) else "error_translation"
+def _error_cause(e: np.ndarray) -> tuple[str, float]:
+    """An error-state event's cause: which part of ||e||^2 is the larger, (p, v) or (psi, r); and
+    that comparison's margin."""
+    heading, translation = float(e[6:] @ e[6:]), float(e[:6] @ e[:6])
+    return ("error_heading" if heading > translation else "error_translation"), abs(heading - translation)
 
 
 def barrier_violated(f: Mapping[str, np.ndarray], radius: float, rate: float, margin: float) -> bool:
     """Whether the agent closes on an obstacle in its observation faster than the first-order
     barrier condition allows: h_dot < -rate h, with h the surface clearance minus ``margin`` and
     h_dot the measured velocity along the obstacle's outward normal."""
+    return barrier_test(f, radius, rate, margin)[0]
+
+
+def barrier_test(
+    f: Mapping[str, np.ndarray], radius: float, rate: float, margin: float
+) -> tuple[bool, float]:
+    """:func:`barrier_violated` and its margin: the smallest |h_dot + rate h| over the obstacles."""
     n, h = obstacle_barriers(f, radius, margin)
-    return bool(np.any(n @ np.asarray(f["vel_ned"], float) < -rate * h))
+    h_dot, floor = n @ np.asarray(f["vel_ned"], float), -rate * h  # violated where h_dot < floor
+    return bool(np.any(h_dot < floor)), (float(np.min(np.abs(h_dot - floor))) if h.size else math.inf)
 
 
 class _Timed(TriggerRule):
@@ -154,6 +172,7 @@ class _Timed(TriggerRule):
         first = math.isinf(self._since)
         self._since = 0.0 if first else self._since + dt
         self.cause = None
+        self.margin = math.inf
         if first:
             self.cause = "first"
             return True
@@ -164,11 +183,17 @@ class _Timed(TriggerRule):
             self._tick(f, dt, info)  # the prediction (and eta) must reach this step before a restart
             self.cause = "heartbeat"
             return True
-        if self.safety_rate > 0 and barrier_violated(f, self.radius, self.safety_rate, self.safety_margin):
-            self._tick(f, dt, info)
-            self.cause = "safety"
-            return True
+        if self.safety_rate > 0:
+            violated, self.margin = barrier_test(f, self.radius, self.safety_rate, self.safety_margin)
+            if violated:
+                self._tick(f, dt, info)
+                self.cause = "safety"
+                return True
         return self._event(f, dt, info)
+
+    def _near(self, a: float, b: float) -> None:
+        """Record a state-dependent comparison of ``a`` with threshold ``b`` in :attr:`margin`."""
+        self.margin = min(self.margin, abs(a - b))
 
     def triggered(self, f, command, info) -> None:
         self._since = 0.0
@@ -255,10 +280,15 @@ class StaticETM(_ErrorStateRule):
 
     def _event(self, f, dt, info) -> bool:
         x, e = self._state(f)
-        fire = bool(math.sqrt(float(e @ e)) >= self.sigma * math.sqrt(float(x @ x)) + self.eps)
-        fire = fire and self.gate.inconsistent(e)
+        lhs, rhs = math.sqrt(float(e @ e)), self.sigma * math.sqrt(float(x @ x)) + self.eps
+        self._near(lhs, rhs)
+        fire = bool(lhs >= rhs)
         if fire:
-            self.cause = _error_cause(e)
+            fire = self.gate.inconsistent(e)
+            self._near(self.gate.margin, 0.0)
+        if fire:
+            self.cause, m = _error_cause(e)
+            self._near(m, 0.0)
         return fire
 
 
@@ -303,11 +333,17 @@ class DynamicETM(_ErrorStateRule):
     def _event(self, f, dt, info) -> bool:
         x, e = self._state(f)  # once per step
         m = self._margin(x, e)
-        fire = self.eta + self.theta * m <= 0.0 and self.gate.inconsistent(e)
+        test = self.eta + self.theta * m
+        self._near(test, 0.0)
+        fire = test <= 0.0
+        if fire:
+            fire = self.gate.inconsistent(e)
+            self._near(self.gate.margin, 0.0)
         if not fire:
             self.eta = max(self.eta + dt * (-self.lam * self.eta + m), 0.0)
         else:
-            self.cause = _error_cause(e)
+            self.cause, cm = _error_cause(e)
+            self._near(cm, 0.0)
         return bool(fire)
 
 
@@ -438,11 +474,19 @@ class PredictionErrorETM(_Timed):
     def _event(self, f, dt, info) -> bool:
         self._advance(dt)
         self._filter(f, dt)
-        if self.prediction_error() > self.delta and self.gate.inconsistent(self._res):
-            self.cause = "prediction_error"
-            return True
+        pe = self.prediction_error()
+        self._near(pe, self.delta)
+        if pe > self.delta:
+            consistent = not self.gate.inconsistent(self._res)
+            self._near(self.gate.margin, 0.0)
+            if not consistent:
+                self.cause = "prediction_error"
+                return True
         d2_heading, d2_position = self._plan_parts()
-        if math.sqrt(d2_heading + d2_position) > self.delta:
+        plan = math.sqrt(d2_heading + d2_position)
+        self._near(plan, self.delta)
+        if plan > self.delta:
+            self._near(d2_heading, d2_position)
             self.cause = "plan_heading" if d2_heading > d2_position else "plan_position"
             return True
         return False
@@ -483,3 +527,284 @@ class PredictionErrorETM(_Timed):
             self._plan = (times, np.asarray(plan, float) + dp + times[:, None] * dv)
         else:
             self._plan = None
+
+
+class PeriodicBatch:
+    """:class:`Periodic` for M rows (the period per row)."""
+
+    def __init__(self, rows: int, every=1):
+        every = np.broadcast_to(np.asarray(every), (rows,))
+        if np.any(every < 1) or np.any(np.asarray(every, float) != np.round(every)):
+            raise ValueError(f"Periodic.every: positive integers, got {np.unique(every)}")
+        self.rows, self.every = rows, every.astype(np.int64)
+        self.k = np.zeros(rows, np.int64)
+
+    def reset(self, rows) -> None:
+        self.k[rows] = 0
+
+    def decide(self, F, dt, info):
+        from .batch import CAUSE_CODES, Decision
+
+        trig = self.k % self.every == 0
+        cause = np.where(self.k == 0, CAUSE_CODES["first"], CAUSE_CODES["periodic"]).astype(np.int8)
+        self.k += 1
+        return Decision(trig, np.where(trig, cause, -1).astype(np.int8), np.full(self.rows, math.inf))
+
+    def triggered(self, F, command, info, rows) -> None:
+        pass
+
+
+# ====================================================================== batched (M rows at once)
+def _rowcol(v, rows: int) -> np.ndarray:
+    return np.broadcast_to(np.asarray(v, float), (rows,)).copy()
+
+
+class NoiseGates:
+    """:class:`_NoiseGate` for M rows: the chi-square test of a watched vector (M, k) against each
+    row's nominal sensor specification (sigmas (M, k))."""
+
+    def __init__(self, sigmas: np.ndarray, false_alarm):
+        from scipy.stats import chi2
+
+        sig = np.asarray(sigmas, float)
+        fa = np.broadcast_to(np.asarray(false_alarm, float), sig.shape[:1])
+        if np.any((fa <= 0) | (fa >= 1)):
+            raise ValueError(f"false_alarm: must be in (0, 1), got {np.unique(fa)}")
+        if np.any(sig < 0):
+            raise ValueError("nominal sensor standard deviations must be >= 0")
+        self.active = np.all(sig > 0, axis=1)
+        self.inv_var = 1.0 / np.where(sig > 0, sig, 1.0) ** 2
+        self.quantile = chi2.ppf(1.0 - fa, sig.shape[1])
+
+    def test(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(inconsistent (M,), margin |statistic - quantile| (M,), inf where the gate is open)."""
+        stat = np.einsum("mi,mi->m", r * r, self.inv_var)
+        return ~self.active | (stat > self.quantile), np.where(
+            self.active, np.abs(stat - self.quantile), math.inf
+        )
+
+
+def error_states(F) -> np.ndarray:
+    """:func:`error_state` for every row (M, 8)."""
+    d = F.desired()
+    e_psi = (F["euler"][:, 2] - d.psi + math.pi) % (2 * math.pi) - math.pi
+    return np.concatenate(
+        [F["pos"] - d.p, F["vel_ned"] - d.v, e_psi[:, None], (F["nu"][:, 5] - d.r)[:, None]], axis=1
+    )
+
+
+class TimedBatch:
+    """:class:`_Timed` for M rows: the first-step trigger, the minimum and maximum inter-event
+    times and the safety event, per row; a subclass decides the event (:meth:`_event`) for the
+    rows these leave open, and keeps its internal variables running (:meth:`_tick`) where they
+    block or fire."""
+
+    def __init__(
+        self,
+        rows: int,
+        min_interval=0.0,
+        max_interval=math.inf,
+        safety_rate=0.0,
+        safety_margin=0.2,
+        radius=0.4,
+    ):
+        self.rows = rows
+        self.min_interval, self.max_interval = _rowcol(min_interval, rows), _rowcol(max_interval, rows)
+        if (
+            np.any(self.min_interval < 0)
+            or np.any(self.max_interval <= 0)
+            or np.any(self.max_interval < self.min_interval)
+        ):
+            raise ValueError(f"{type(self).__name__}: need 0 <= min_interval <= max_interval in every row")
+        self.safety_rate, self.safety_margin = _rowcol(safety_rate, rows), _rowcol(safety_margin, rows)
+        self.radius = _rowcol(radius, rows)
+        if np.any(self.safety_rate < 0) or np.any(self.safety_margin < 0) or np.any(self.radius < 0):
+            raise ValueError(f"{type(self).__name__}: need safety_rate, safety_margin, radius >= 0")
+        self.since = np.full(rows, math.inf)
+
+    def reset(self, rows) -> None:
+        self.since[rows] = math.inf
+
+    def decide(self, F, dt, info):
+        from .avoidance import obstacle_barrier_rows
+        from .batch import CAUSE_CODES, Decision
+
+        first = np.isinf(self.since)
+        self.since = np.where(first, 0.0, self.since + dt)
+        margin = np.full(self.rows, math.inf)
+        cause = np.full(self.rows, -1, np.int8)
+        trig = first.copy()
+        cause[first] = CAUSE_CODES["first"]
+        blocked = ~first & (self.since + 1e-9 < self.min_interval)
+        beat = ~first & ~blocked & (self.since + 1e-9 >= self.max_interval)
+        trig |= beat
+        cause[beat] = CAUSE_CODES["heartbeat"]
+        open_ = ~first & ~blocked & ~beat
+        safe = open_ & (self.safety_rate > 0)
+        safety = np.zeros(self.rows, bool)
+        if safe.any():
+            # one radius and margin per batch row (the registry gives every row the same)
+            n, h, keep = obstacle_barrier_rows(F, self.radius[:, None], self.safety_margin[:, None])
+            h_dot = np.einsum("mki,mi->mk", n, F["vel_ned"])
+            floor = -self.safety_rate[:, None] * h
+            viol = keep & (h_dot < floor)
+            gap = np.where(keep, np.abs(h_dot - floor), math.inf).min(axis=1, initial=math.inf)
+            safety = safe & viol.any(axis=1)
+            margin = np.where(safe, gap, margin)
+            trig |= safety
+            cause[safety] = CAUSE_CODES["safety"]
+        self._tick(F, dt, info, blocked | beat | safety)
+        event = open_ & ~safety
+        fire, ecause, emargin = self._event(F, dt, info, event)
+        trig |= event & fire
+        cause = np.where(event & fire, ecause, cause).astype(np.int8)
+        margin = np.where(event, np.minimum(margin, emargin), margin)
+        return Decision(trig, cause, margin)
+
+    def triggered(self, F, command, info, rows) -> None:
+        self.since = np.where(rows, 0.0, self.since)
+        self._on_trigger(F, command, info, rows)
+
+    def _tick(self, F, dt, info, rows) -> None:
+        """Keep internal variables running in ``rows`` (blocked, heartbeat, safety)."""
+
+    def _event(self, F, dt, info, rows):
+        """(fire, cause, margin) per row, for ``rows``."""
+        raise NotImplementedError
+
+    def _on_trigger(self, F, command, info, rows) -> None:
+        pass
+
+
+class ErrorStateBatch(TimedBatch):
+    """:class:`_ErrorStateRule` for M rows: the weighted error state and its noise gate."""
+
+    def __init__(
+        self,
+        rows: int,
+        min_interval,
+        max_interval,
+        noise_position=0.0,
+        noise_attitude=0.0,
+        noise_velocity=0.0,
+        noise_rate=0.0,
+        false_alarm=1e-3,
+        heading_weight=1.0,
+        **safety,
+    ):
+        super().__init__(rows, min_interval, max_interval, **safety)
+        cols = [_rowcol(v, rows) for v in (noise_position, noise_velocity, noise_attitude, noise_rate)]
+        pos, vel, att, rate = cols
+        self.gate = NoiseGates(
+            np.stack([pos, pos, pos, vel, vel, vel, att, rate], 1) * math.sqrt(2.0), false_alarm
+        )
+        hw = _rowcol(heading_weight, rows)
+        if np.any(~np.isfinite(hw)) or np.any(hw < 0):
+            raise ValueError("heading_weight: must be a finite number >= 0 in every row")
+        self.w = np.concatenate([np.ones((rows, 6)), hw[:, None], hw[:, None]], axis=1)
+        self.x_k = np.zeros((rows, 8))
+        self.has_x_k = np.zeros(rows, bool)
+
+    def reset(self, rows) -> None:
+        super().reset(rows)
+        self.x_k[rows] = 0.0
+        self.has_x_k[rows] = False
+
+    def _state(self, F) -> tuple[np.ndarray, np.ndarray]:
+        x = error_states(F) * self.w
+        return x, self.x_k - x
+
+    @staticmethod
+    def _cause(e) -> tuple[np.ndarray, np.ndarray]:
+        from .batch import CAUSE_CODES
+
+        heading = np.einsum("mi,mi->m", e[:, 6:], e[:, 6:])
+        translation = np.einsum("mi,mi->m", e[:, :6], e[:, :6])
+        code = np.where(heading > translation, CAUSE_CODES["error_heading"], CAUSE_CODES["error_translation"])
+        return code.astype(np.int8), np.abs(heading - translation)
+
+    def _on_trigger(self, F, command, info, rows) -> None:
+        x = error_states(F) * self.w
+        self.x_k = np.where(rows[:, None], x, self.x_k)
+        self.has_x_k |= rows
+
+
+class StaticETMBatch(ErrorStateBatch):
+    """:class:`StaticETM` for M rows (sigma and eps per row)."""
+
+    def __init__(self, rows: int, sigma=0.1, eps=0.02, min_interval=0.0, max_interval=1.0, **kw):
+        super().__init__(rows, min_interval, max_interval, **kw)
+        self.sigma, self.eps = _rowcol(sigma, rows), _rowcol(eps, rows)
+        if np.any(self.sigma < 0) or np.any(self.eps < 0) or np.any((self.sigma == 0) & (self.eps == 0)):
+            raise ValueError("StaticETM: need sigma, eps >= 0, not both 0, in every row")
+
+    def _event(self, F, dt, info, rows):
+        x, e = self._state(F)
+        lhs = np.sqrt(np.einsum("mi,mi->m", e, e))
+        rhs = self.sigma * np.sqrt(np.einsum("mi,mi->m", x, x)) + self.eps
+        margin = np.abs(lhs - rhs)
+        fire = lhs >= rhs
+        inc, gm = self.gate.test(e)
+        margin = np.where(fire, np.minimum(margin, gm), margin)
+        fire = fire & inc
+        code, cm = self._cause(e)
+        margin = np.where(fire, np.minimum(margin, cm), margin)
+        return fire, code, margin
+
+
+class DynamicETMBatch(ErrorStateBatch):
+    """:class:`DynamicETM` for M rows (Girard 2015; sigma, lam, theta, eta0, eps per row)."""
+
+    def __init__(
+        self,
+        rows: int,
+        sigma=0.1,
+        lam=1.0,
+        theta=1.0,
+        eta0=0.01,
+        eps=0.01,
+        min_interval=0.0,
+        max_interval=1.0,
+        **kw,
+    ):
+        super().__init__(rows, min_interval, max_interval, **kw)
+        self.sigma, self.lam, self.theta = _rowcol(sigma, rows), _rowcol(lam, rows), _rowcol(theta, rows)
+        self.eta0, self.eps = _rowcol(eta0, rows), _rowcol(eps, rows)
+        if (
+            np.any(self.sigma <= 0)
+            or np.any(self.lam <= 0)
+            or np.any(self.theta <= 0)
+            or np.any(self.eta0 < 0)
+            or np.any(self.eps < 0)
+        ):
+            raise ValueError("DynamicETM: need sigma, lam, theta > 0 and eta0, eps >= 0 in every row")
+        self.eta = self.eta0.copy()
+
+    def reset(self, rows) -> None:
+        super().reset(rows)
+        self.eta = np.where(rows, self.eta0, self.eta)
+
+    def _margin(self, x, e) -> np.ndarray:
+        return self.sigma * np.einsum("mi,mi->m", x, x) + self.eps**2 - np.einsum("mi,mi->m", e, e)
+
+    def _tick(self, F, dt, info, rows) -> None:
+        rows = rows & self.has_x_k
+        if rows.any():
+            m = self._margin(*self._state(F))
+            eta = np.maximum(self.eta + dt * (-self.lam * self.eta + m), 0.0)
+            self.eta = np.where(rows, eta, self.eta)
+
+    def _event(self, F, dt, info, rows):
+        x, e = self._state(F)
+        m = self._margin(x, e)
+        test = self.eta + self.theta * m
+        margin = np.abs(test)
+        fire = test <= 0.0
+        inc, gm = self.gate.test(e)
+        margin = np.where(fire, np.minimum(margin, gm), margin)
+        fire = fire & inc
+        eta = np.maximum(self.eta + dt * (-self.lam * self.eta + m), 0.0)
+        self.eta = np.where(rows & ~fire, eta, self.eta)
+        code, cm = self._cause(e)
+        margin = np.where(fire, np.minimum(margin, cm), margin)
+        return fire, code, margin

@@ -1,0 +1,342 @@
+"""The batched control stack: every scripted method over M = B x N rows (episodes x agents) at once.
+
+A *controller* and a *trigger rule* keep their state in arrays with one row per agent, and read
+one step's observations of every row through :class:`Fields` (named float64 arrays, one copy per
+step, no per-agent dict unpacking). :class:`BatchPolicy` composes them as the per-agent
+:class:`~auv_marl.policies.base.EventTriggered` does (the rule decides on what each agent observes
+now; the controller computes only for the rows that trigger; every row commits the command its
+actuator will hold). Parameters are per row (:func:`stack_params`): one batch can hold a threshold
+sweep x seeds, or many tuning trials, of one method.
+
+- :class:`BatchController`: ``reset(rows)``, ``observe(F, dt) -> info``, ``compute(F, rows) ->
+  (command (M, 4), info)`` (only ``rows`` need be right), ``commit(F, command, triggered)``.
+- :class:`BatchRule`: ``reset(rows)``, ``decide(F, dt, info) -> Decision`` (trigger, cause and
+  margin per row), ``triggered(F, command, info, rows)``.
+
+The per-agent interfaces of :mod:`auv_marl.policies.base` stay for a user's own controller or rule
+(the README's snippet): :class:`PerAgentController` and :class:`PerAgentRule` run them row by row
+inside a batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from auv_marl.layout import ObsLayout
+
+__all__ = [
+    "Fields",
+    "Desired",
+    "BatchController",
+    "BatchRule",
+    "Decision",
+    "BatchPolicy",
+    "stack_params",
+    "PerAgentController",
+    "PerAgentRule",
+    "wrap",
+    "CAUSE_CODES",
+]
+
+
+def wrap(a):
+    """Angles wrapped to [-pi, pi), as every per-agent law wraps them: ``(a + pi) % 2pi - pi``."""
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+class Desired(NamedTuple):
+    """What each row should do now (:meth:`Fields.desired`), every array with a leading row axis."""
+
+    p: np.ndarray
+    """(M, 3) desired NED position, m."""
+    v: np.ndarray
+    """(M, 3) desired NED velocity, m/s."""
+    a: np.ndarray
+    """(M, 3) desired NED acceleration, m/s^2."""
+    psi: np.ndarray
+    """(M,) desired heading, rad."""
+    valid: np.ndarray
+    """(M,) bool: a reference (the leader's own, or a packet from it) exists."""
+    r: np.ndarray
+    """(M,) desired yaw rate, rad/s."""
+
+
+class Fields:
+    """One step's observations of M rows as named float64 arrays (``F["pos"]`` is (M, 3)), read
+    through the layout from one float64 copy, with the quantities several parts ask for memoised
+    (:meth:`desired`)."""
+
+    def __init__(self, layout: ObsLayout, obs):
+        x = np.asarray(obs, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != layout.size:
+            raise ValueError(f"observations: expected (rows, {layout.size}), got shape {np.shape(obs)}")
+        self.layout, self.x, self.rows = layout, x, x.shape[0]
+        self._f = layout.unpack(x)
+        self._desired: Desired | None = None
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self._f[name]
+
+    def row(self, i: int) -> dict[str, np.ndarray]:
+        """Row ``i``'s fields as the per-agent interfaces see them (``layout.unpack`` of one)."""
+        return self.layout.unpack(self.x[i])
+
+    def desired(self) -> Desired:
+        """The reference (leader) or the leader's last packet extrapolated over its age plus the
+        formation offset (follower); hold position without any (the per-agent
+        :func:`~auv_marl.policies.common.desired_motion`, row-wise)."""
+        if self._desired is None:
+            self._desired = _desired(self)
+        return self._desired
+
+
+_R_MAX = 0.5  # bound on the desired heading rate, rad/s (common._R_MAX)
+_V_MIN = 0.1  # horizontal speed below which a path's heading rate is regularised, m/s
+
+
+def _desired(F: Fields) -> Desired:
+    pos, euler = F["pos"], F["euler"]
+    valid = F["ref_valid"] >= 0.5
+    leader = F["role"] > 0.5
+    rp, rv, ra = F["ref_pos"], F["ref_vel"], F["ref_acc"]
+    # a follower: the packet extrapolated over its age (common.extrapolate_packet, its acceleration
+    # decaying with tau_a = 1 s), plus the offset
+    age = F["ref_age"]
+    e = np.exp(-age / 1.0)[:, None]
+    fv = rv + ra * 1.0 * (1 - e)
+    fp = rp + rv * age[:, None] + ra * 1.0 * (age[:, None] - 1.0 * (1 - e)) + F["offset"]
+    fa = ra * e
+    lead = leader[:, None]
+    p = np.where(lead, rp, fp)
+    v = np.where(lead, rv, fv)
+    a = np.where(lead, ra, fa)
+    # the leader: its path's heading rate; a follower: the packet's heading advanced at its rate
+    h2 = np.maximum(rv[:, 0] * rv[:, 0] + rv[:, 1] * rv[:, 1], _V_MIN * _V_MIN)
+    r_lead = np.clip((rv[:, 0] * ra[:, 1] - rv[:, 1] * ra[:, 0]) / h2, -_R_MAX, _R_MAX)
+    r_fol = np.clip(F["ref_r"], -_R_MAX, _R_MAX)
+    r = np.where(leader, r_lead, r_fol)
+    psi = np.where(leader, F["ref_psi"], F["ref_psi"] + r_fol * age)
+    inv = ~valid
+    if inv.any():
+        ii = inv[:, None]
+        p, v, a = np.where(ii, pos, p), np.where(ii, 0.0, v), np.where(ii, 0.0, a)
+        psi, r = np.where(inv, euler[:, 2], psi), np.where(inv, 0.0, r)
+    return Desired(p, v, a, psi, valid, r)
+
+
+class Decision(NamedTuple):
+    """A rule's decision for every row."""
+
+    trigger: np.ndarray
+    """(M,) bool."""
+    cause: np.ndarray
+    """(M,) int8: the index into :data:`~auv_marl.policies.triggers.CAUSES`, -1 without a trigger."""
+    margin: np.ndarray
+    """(M,) the smallest distance of any state-dependent test from its threshold (inf: none)."""
+
+
+def _causes() -> dict[str, int]:
+    from .triggers import CAUSES
+
+    return {c: i for i, c in enumerate(CAUSES)}
+
+
+CAUSE_CODES = _causes()
+
+
+class BatchController:
+    """Computes normalised commands (X, Y, Z, N in [-1, 1]) for M rows (module docstring)."""
+
+    rows: int
+
+    def reset(self, rows: np.ndarray) -> None:
+        """Start of an episode for the rows where ``rows`` (M,) is True."""
+
+    def observe(self, F: Fields, dt: float) -> dict[str, np.ndarray]:
+        """Every step, before the decision: update internal estimates; per-row diagnostics."""
+        return {}
+
+    def compute(self, F: Fields, rows: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The new command (M, 4) for the triggering ``rows`` (other rows' values are ignored)."""
+        raise NotImplementedError
+
+    def commit(self, F: Fields, command: np.ndarray, triggered: np.ndarray) -> None:
+        """Every step, after the decision: the command each row's actuator holds next (M, 4)."""
+
+
+class BatchRule:
+    """Decides for M rows whether each triggers now (module docstring)."""
+
+    def reset(self, rows: np.ndarray) -> None:
+        """Start of an episode for the rows where ``rows`` is True."""
+
+    def decide(self, F: Fields, dt: float, info: Mapping[str, np.ndarray]) -> Decision:
+        raise NotImplementedError
+
+    def triggered(
+        self, F: Fields, command: np.ndarray, info: Mapping[str, np.ndarray], rows: np.ndarray
+    ) -> None:
+        """After the decision, for the rows that triggered, with their new commands."""
+
+
+class BatchPolicy:
+    """A method over M rows: ``rule`` decides, ``controller`` computes for the rows that trigger
+    (the batched :class:`~auv_marl.policies.base.EventTriggered`). :meth:`act` takes (M, D)
+    observations and which rows are live, and returns (M, 5) actions and per-row diagnostics; a
+    row that is not live neither triggers nor changes its held command."""
+
+    def __init__(self, controller: BatchController, rule: BatchRule, layout: ObsLayout, dt: float, rows: int):
+        self.controller, self.rule, self.layout, self.dt, self.rows = (
+            controller,
+            rule,
+            layout,
+            float(dt),
+            rows,
+        )
+        self.command = np.zeros((rows, 4))
+        self.info: dict[str, np.ndarray] = {}
+
+    def reset(self, rows: np.ndarray | None = None) -> None:
+        rows = np.ones(self.rows, bool) if rows is None else np.asarray(rows, bool)
+        self.controller.reset(rows)
+        self.rule.reset(rows)
+        self.command[rows] = 0.0
+
+    def act(self, obs, live: np.ndarray | None = None) -> np.ndarray:
+        F = Fields(self.layout, obs)
+        live = np.ones(self.rows, bool) if live is None else np.asarray(live, bool)
+        info = dict(self.controller.observe(F, self.dt))
+        d = self.rule.decide(F, self.dt, info)
+        trig = d.trigger & live
+        if trig.any():
+            cmd, cinfo = self.controller.compute(F, trig)
+            new = np.asarray(cmd, dtype=float)[trig]
+            if new.shape[1:] != (4,) or not np.all(np.isfinite(new)):
+                bad = np.flatnonzero(trig)[~np.all(np.isfinite(new), axis=1)]
+                raise ValueError(
+                    f"{type(self.controller).__name__}.compute returned a non-finite command for rows "
+                    f"{bad.tolist()}: {new[~np.all(np.isfinite(new), axis=1)][:3].tolist()}"
+                )
+            self.command[trig] = np.clip(new, -1.0, 1.0)
+            info.update(cinfo)
+            self.rule.triggered(F, self.command, info, trig)
+        self.controller.commit(F, self.command, trig)
+        cause = np.where(trig, d.cause, -1).astype(np.int8)
+        self.info = {**info, "triggered": trig, "cause": cause, "margin": d.margin}
+        return np.concatenate([self.command, np.where(trig, 1.0, -1.0)[:, None]], axis=1).astype(np.float32)
+
+
+def stack_params(configs: Sequence[Any]) -> Any:
+    """One config per row (frozen dataclasses of one class) as one object whose numeric fields are
+    (M,) arrays and whose other fields (strings, booleans) are the rows' common value; rows that
+    differ in a non-numeric field are a ValueError (a batch holds one variant of a method)."""
+    first = configs[0]
+    if not all(type(c) is type(first) for c in configs):
+        raise ValueError(
+            f"stack_params: configs of one class expected, got {sorted({type(c).__name__ for c in configs})}"
+        )
+    out = {}
+    for f in dataclasses.fields(first):
+        vals = [getattr(c, f.name) for c in configs]
+        v0 = vals[0]
+        if isinstance(v0, (bool, str)) or v0 is None:
+            if any(v != v0 for v in vals):
+                raise ValueError(
+                    f"stack_params: {type(first).__name__}.{f.name} differs between rows: {set(vals)}"
+                )
+            out[f.name] = v0
+        else:
+            out[f.name] = np.asarray(vals, dtype=float)
+    return _Stacked(type(first).__name__, out)
+
+
+class _Stacked:
+    def __init__(self, name: str, values: dict):
+        self._name = name
+        self.__dict__.update(values)
+
+    def __repr__(self) -> str:
+        return f"stacked {self._name}"
+
+
+class PerAgentController(BatchController):
+    """A user's per-agent :class:`~auv_marl.policies.base.Controller` objects, one per row, run
+    row by row in a batch."""
+
+    def __init__(self, controllers: Sequence[Any], rngs: Sequence[np.random.Generator] | None = None):
+        self.controllers = list(controllers)
+        self.rows = len(self.controllers)
+        self.rngs = list(rngs) if rngs is not None else [np.random.default_rng(i) for i in range(self.rows)]
+        self._f: list = [None] * self.rows
+
+    def reset(self, rows):
+        for i in np.flatnonzero(rows):
+            self.controllers[i].reset(self.rngs[i])
+
+    def observe(self, F, dt):
+        self._f = [F.row(i) for i in range(self.rows)]
+        return _stack_infos([c.observe(f, dt) for c, f in zip(self.controllers, self._f)], self.rows)
+
+    def compute(self, F, rows):
+        out = np.zeros((self.rows, 4))
+        infos: list[dict] = [{} for _ in range(self.rows)]
+        for i in np.flatnonzero(rows):
+            cmd, infos[i] = self.controllers[i].compute(self._f[i])
+            out[i] = np.asarray(cmd, dtype=float)
+        return out, _stack_infos(infos, self.rows)
+
+    def commit(self, F, command, triggered):
+        for i, c in enumerate(self.controllers):
+            c.commit(self._f[i], command[i], bool(triggered[i]))
+
+
+class PerAgentRule(BatchRule):
+    """A user's per-agent :class:`~auv_marl.policies.base.TriggerRule` objects, one per row."""
+
+    def __init__(self, rules: Sequence[Any]):
+        self.rules = list(rules)
+        self.rows = len(self.rules)
+        self._f: list = [None] * self.rows
+
+    def reset(self, rows):
+        for i in np.flatnonzero(rows):
+            self.rules[i].reset()
+
+    def decide(self, F, dt, info):
+        self._f = [F.row(i) for i in range(self.rows)]
+        trig = np.zeros(self.rows, bool)
+        cause = np.full(self.rows, -1, np.int8)
+        margin = np.full(self.rows, math.inf)
+        for i, (r, f) in enumerate(zip(self.rules, self._f)):
+            row_info = {k: v[i] for k, v in info.items()}
+            trig[i] = bool(r.should_trigger(f, dt, row_info))
+            if trig[i]:
+                name = getattr(r, "cause", None) or "unspecified"
+                cause[i] = CAUSE_CODES.get(name, CAUSE_CODES["unspecified"])
+            margin[i] = float(getattr(r, "margin", math.inf))
+        return Decision(trig, cause, margin)
+
+    def triggered(self, F, command, info, rows):
+        for i in np.flatnonzero(rows):
+            self.rules[i].triggered(self._f[i], command[i], {k: v[i] for k, v in info.items()})
+
+
+def _stack_infos(infos: Sequence[Mapping[str, Any]], rows: int) -> dict[str, np.ndarray]:
+    """Per-row info dicts as arrays per key (rows without the key: NaN, or False for a bool)."""
+    keys = {k for d in infos for k in d}
+    out = {}
+    for k in keys:
+        vals = [d.get(k) for d in infos]
+        sample = next(v for v in vals if v is not None)
+        arr = np.asarray(sample)
+        if arr.dtype == bool:
+            out[k] = np.array([bool(v) if v is not None else False for v in vals])
+        elif np.issubdtype(arr.dtype, np.number):
+            fill = np.full(arr.shape, np.nan)
+            out[k] = np.stack([np.asarray(v, float) if v is not None else fill for v in vals])
+    return out
