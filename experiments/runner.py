@@ -15,7 +15,7 @@ import os
 import platform
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,7 +28,16 @@ from auv_marl.scenarios import Scenario, load_scenario, scenario_to_dict
 
 from .faults import fault_point
 
-__all__ = ["Trajectory", "rollout", "run_episode", "save_run", "load_run", "derived_fields", "make_record"]
+__all__ = [
+    "Trajectory",
+    "rollout",
+    "rollout_batch",
+    "run_episode",
+    "save_run",
+    "load_run",
+    "derived_fields",
+    "make_record",
+]
 
 
 @dataclass
@@ -140,19 +149,117 @@ def rollout(
         for key in rec:
             rec[key] = rec[key][: k + 1] if rec[key].shape[0] == T1 else rec[key][:k]
     diverged = any(bool(inf.get("diverged", False)) for inf in infos.values())
-    policies = getattr(team, "policies", {})
-    qp = [getattr(getattr(policies.get(a), "controller", None), "qp_solves", 0) for a in names]
+    counts = team.counts()
     extra = {
         "diverged": np.array(diverged),
         "cause": causes[: rec["trig"].shape[0]],
-        "qp_solves": np.array(qp),
+        "qp_solves": np.array(counts["qp_solves"]),
     }
     # a policy that computes a command on steps that do not trigger counts them itself (a learned
     # trigger's base controller and the policy network run every step)
-    comp = [getattr(policies.get(a), "computations", None) for a in names]
-    if any(c is not None for c in comp):
+    comp = counts["computations"]
+    if comp is not None:
         extra["computations"] = np.array([-1 if c is None else int(c) for c in comp])
     return Trajectory(**rec, extra=extra)
+
+
+def rollout_batch(
+    scenarios: Sequence[Scenario],
+    policy,
+    seeds: Sequence[int],
+    max_steps: int | None = None,
+    on_step: Callable[[int], None] | None = None,
+) -> list[Trajectory]:
+    """Episodes of one batched method (a :class:`~auv_marl.policies.batch.BatchPolicy` over B x N
+    rows) on the batched core, one per (scenario, seed), stepped together; each
+    :class:`Trajectory` is the one :func:`rollout` records for that episode alone (the core's
+    episode b is bit for bit its seed run alone, and the policy's rows are independent). The
+    scenarios share their structure (:meth:`~auv_marl.core.FormationCore.check_batch`)."""
+    from auv_marl.core import FormationCore
+    from auv_marl.policies.triggers import CAUSES
+
+    B = len(seeds)
+    core = FormationCore(list(scenarios), max_cycles=max_steps)
+    sc = core.scenario
+    out = core.reset(seeds=[int(s) for s in seeds])
+    n = core.n
+    if policy.rows != B * n:
+        raise ValueError(f"rollout_batch: a policy of {policy.rows} rows for {B} episodes of {n} agents")
+    policy.reset()
+    longest = int(core.max_cycles.max())  # episodes of one duration end together (others: see ends)
+    steps = longest if max_steps is None else min(max_steps, longest)
+    T1 = steps + 1
+    rec = {
+        "t": np.zeros((B, T1)),
+        "eta": np.zeros((B, T1, n, 6)),
+        "nu": np.zeros((B, T1, n, 6)),
+        "z1": np.zeros((B, T1, n, 3)),
+        "z2": np.zeros((B, T1, n, 3)),
+        "clearance": np.zeros((B, T1, n)),
+        "collided": np.zeros((B, T1, n), bool),
+        "tau": np.zeros((B, steps, n, 6)),
+        "trig": np.zeros((B, steps, n), bool),
+        "tau_d": np.zeros((B, steps, n, 6)),
+        "lumped": np.zeros((B, steps, n, 3)),
+        "reward": np.zeros((B, steps, n)),
+        "estimate": np.full((B, steps, n, 3), np.nan),
+        "ref_pos": np.zeros((B, T1, 3)),
+    }
+    causes = np.full((B, steps, n), -1, np.int8)
+    unspecified = CAUSES.index("unspecified")
+    ends = np.full(B, steps)  # steps each episode ran
+    done = np.zeros(B, bool)
+
+    def record_state(k, out, rows):
+        x = core.x
+        for b in np.flatnonzero(~done):
+            rec["t"][b, k] = core.t[b]
+            rec["eta"][b, k], rec["nu"][b, k] = x[b, :, :6], x[b, :, 6:]
+            rec["ref_pos"][b, k] = sc.reference.evaluate(float(core.t[b]))[0]
+            r = rows[b]
+            rec["z1"][b, k][r], rec["z2"][b, k][r] = out.z1[b][r], out.z2[b][r]
+            rec["clearance"][b, k][r], rec["collided"][b, k][r] = out.clearance[b][r], out.collided[b][r]
+
+    record_state(0, out, np.ones((B, n), bool))
+    diverged = np.zeros(B, bool)
+    for k in range(steps):
+        live = core.alive & ~done[:, None]
+        acts = policy.act(np.asarray(out.obs).reshape(B * n, -1), live.reshape(-1)).reshape(B, n, 5)
+        info = policy.info
+        code = info["cause"].reshape(B, n)
+        causes[:, k] = np.where(code >= 0, code, np.where(info["triggered"].reshape(B, n), unspecified, -1))
+        est = info.get("estimate")
+        if est is not None and np.shape(est)[-1:] == (3,):
+            rec["estimate"][:, k] = np.where(live[..., None], np.asarray(est).reshape(B, n, 3), np.nan)
+        out = core.step(acts)
+        for b in np.flatnonzero(~done):
+            r = live[b]
+            rec["tau"][b, k][r], rec["trig"][b, k][r] = out.tau[b][r], out.triggered[b][r]
+            rec["tau_d"][b, k][r], rec["lumped"][b, k][r] = out.tau_d[b][r], out.lumped[b][r]
+            rec["reward"][b, k][r] = out.reward[b][r]
+        record_state(k + 1, out, live)
+        if on_step is not None:
+            on_step(k + 1)
+        over = ~done & ~core.alive.any(axis=1)
+        if over.any():
+            diverged |= over & core.diverged
+            ends[over] = k + 1
+            done |= over
+            if done.all():
+                break
+            core.reset(episodes=np.flatnonzero(over), seeds=[int(seeds[b]) for b in np.flatnonzero(over)])
+    counts = policy.controller
+    qp = np.asarray(getattr(counts, "qp_solves", np.zeros(B * n)), dtype=int).reshape(B, n)
+    trajs = []
+    for b in range(B):
+        K = int(ends[b])
+        arr = {}
+        for key, v in rec.items():
+            v = v[b]
+            arr[key] = v[: K + 1] if v.shape[0] == T1 else v[:K]
+        extra = {"diverged": np.array(bool(diverged[b])), "cause": causes[b, :K], "qp_solves": qp[b]}
+        trajs.append(Trajectory(**arr, extra=extra))
+    return trajs
 
 
 def episode_metrics(traj: Trajectory, scenario: Scenario, tol: float = 0.2) -> dict:
@@ -204,14 +311,22 @@ def run_episode(
     ``params`` override the method's tuned parameters (registry methods only)."""
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
     env = FormationEnv(sc)
-    if team_factory is None:
-        from auv_marl.policies.registry import make_team
+    if team_factory is None and is_batched(method):
+        from auv_marl.policies.registry import build_batch, method_params
 
-        team = make_team(method, sc, env.layout, params)
+        mp = method_params(method, params, sc.action_mode)
+        policy = build_batch(method, sc, env.layout, sc.n_agents, mp)
+        t0 = time.perf_counter()
+        (traj,) = rollout_batch([sc], policy, [seed], max_steps=max_steps)
     else:
-        team = team_factory(sc, env.layout)
-    t0 = time.perf_counter()
-    traj = rollout(env, team, seed, max_steps=max_steps)
+        if team_factory is None:
+            from auv_marl.policies.registry import make_team
+
+            team = make_team(method, sc, env.layout, params)
+        else:
+            team = team_factory(sc, env.layout)
+        t0 = time.perf_counter()
+        traj = rollout(env, team, seed, max_steps=max_steps)
     wall = time.perf_counter() - t0
     return traj, make_record(traj, sc, method, seed, wall)
 
@@ -224,6 +339,14 @@ def derived_fields(traj: Trajectory, sc: Scenario) -> dict:
         "failed": bool(traj.extra.get("diverged", False)),
         "metrics": episode_metrics(traj, sc),
     }
+
+
+def is_batched(method: str) -> bool:
+    """Whether a registry method runs on the batched control stack (:func:`rollout_batch`)."""
+    from auv_marl.policies.registry import SPECS
+
+    spec = SPECS.get(method)
+    return spec is not None and not spec.learned and spec.family != "mpc"
 
 
 def make_record(traj: Trajectory, sc: Scenario, method: str, seed: int, wall: float) -> dict:

@@ -130,3 +130,12 @@ class Team:
         actions = {a: self.policies[a].act(o) for a, o in observations.items()}
         self.infos = {a: self.policies[a].info for a in observations}
         return actions
+
+    def counts(self) -> dict[str, list[int] | None]:
+        """Per agent: the QP solves its controller made (``qp_solves``) and, where a policy counts
+        them itself (a learned policy's network runs every step), its command computations
+        (``computations``, None: one per trigger)."""
+        pols = list(self.policies.values())
+        qp = [int(getattr(getattr(p, "controller", None), "qp_solves", 0)) for p in pols]
+        comp = [getattr(p, "computations", None) for p in pols]
+        return {"qp_solves": qp, "computations": None if all(c is None for c in comp) else comp}

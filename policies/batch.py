@@ -340,3 +340,67 @@ def _stack_infos(infos: Sequence[Mapping[str, Any]], rows: int) -> dict[str, np.
             fill = np.full(arr.shape, np.nan)
             out[k] = np.stack([np.asarray(v, float) if v is not None else fill for v in vals])
     return out
+
+
+class BatchTeam:
+    """One episode's team of a batched method: the B = 1 face of a :class:`BatchPolicy` over its N
+    agents (what :func:`~auv_marl.policies.registry.make_team` returns), with the per-agent
+    :class:`~auv_marl.policies.base.Team`'s interface: ``reset(seed)``, ``act(observations,
+    agents)``, ``infos`` (per agent: triggered, cause, margin, the controller's per-row
+    diagnostics) and :meth:`counts`."""
+
+    def __init__(self, policy: BatchPolicy, agents: Sequence[str]):
+        if len(agents) != policy.rows:
+            raise ValueError(f"BatchTeam: {len(agents)} agents for a policy of {policy.rows} rows")
+        self.policy, self.agents = policy, list(agents)
+        self._index = {a: i for i, a in enumerate(self.agents)}
+        self._obs = np.zeros((policy.rows, policy.layout.size), np.float32)
+        self.infos: dict[str, dict[str, Any]] = {}
+
+    def reset(self, seed: int | None = None) -> None:
+        self.policy.reset()
+        self._obs[:] = 0.0
+        self.infos = {}
+
+    def act(self, observations: Mapping[str, np.ndarray], agents=None) -> dict[str, np.ndarray]:
+        """Actions for the observed agents, or only for ``agents`` among them (the env's live ones);
+        an agent without an observation this step keeps its last one and does not act."""
+        from .triggers import CAUSES
+
+        unknown = set(observations) - set(self._index)
+        if unknown:
+            raise KeyError(f"no policy for agent(s) {sorted(unknown)}; team has {self.agents}")
+        acting = [a for a in observations if agents is None or a in set(agents)]
+        live = np.zeros(self.policy.rows, bool)
+        for a, o in observations.items():
+            self._obs[self._index[a]] = o
+        for a in acting:
+            live[self._index[a]] = True
+        act = self.policy.act(self._obs, live)
+        info = self.policy.info
+        keys = [
+            k for k, v in info.items() if isinstance(v, np.ndarray) and v.shape[:1] == (self.policy.rows,)
+        ]
+        self.infos = {}
+        for a in acting:
+            i = self._index[a]
+            row = {k: (info[k][i].item() if info[k][i].ndim == 0 else info[k][i]) for k in keys}
+            row["triggered"] = bool(info["triggered"][i])
+            row["cause"] = CAUSES[int(info["cause"][i])] if row["triggered"] else None
+            row["margin"] = float(info["margin"][i])
+            self.infos[a] = row
+        return {a: act[self._index[a]] for a in acting}
+
+    def counts(self) -> dict[str, list[int] | None]:
+        """Per agent: the QP solves its controller made (``qp_solves``) and the command computations
+        when they differ from its triggers (``computations``, None: one per trigger)."""
+        qp = getattr(self.policy.controller, "qp_solves", None)
+        return {
+            "qp_solves": [0] * self.policy.rows if qp is None else [int(q) for q in np.asarray(qp)],
+            "computations": None,
+        }
+
+    @property
+    def command(self) -> np.ndarray:
+        """(N, 4) the commands the actuators hold, float64."""
+        return self.policy.command.copy()

@@ -449,6 +449,11 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
         from .rl import load_team
 
         return load_team(trained_dir(name, price), scenario, layout)
+    if spec.family != "mpc":  # the batched stack, its B = 1 face
+        from .batch import BatchTeam
+
+        names = [f"auv_{i}" for i in range(scenario.n_agents)]
+        return BatchTeam(build_batch(name, scenario, layout, len(names), params), names)
     P = {**spec.defaults, **check_params(spec, params)}
     every = P.pop("trig.every", None)
     if every is None and spec.rule == "periodic":

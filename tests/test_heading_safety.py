@@ -416,8 +416,13 @@ def test_registry_rules_carry_the_safety_event():
     sc = load_scenario("obstacles")
     layout = FormationEnv(sc).layout
     for m in ("backstepping", "detm", "rbfnn", "etm_mpc", "etm_mpc_prediction"):
-        rule = build(m, sc, layout, load_tuned(m)).policies["auv_1"].rule
-        assert rule.safety_rate > 0 and rule.radius == sc.vehicle.radius, m
+        team = build(m, sc, layout, load_tuned(m))
+        if hasattr(team, "policy"):  # the batched stack: per row (auv_1 is row 1)
+            rule = team.policy.rule
+            assert rule.safety_rate[1] > 0 and rule.radius[1] == sc.vehicle.radius, m
+        else:
+            rule = team.policies["auv_1"].rule
+            assert rule.safety_rate > 0 and rule.radius == sc.vehicle.radius, m
 
 
 def test_safety_parameters_must_be_nonnegative():

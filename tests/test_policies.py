@@ -22,14 +22,19 @@ from auv_marl.disturbances import CompositeForce, OceanCurrent
 from auv_marl.experiments.runner import load_run, rollout, save_run
 from auv_marl.formation import FormationEnv
 from auv_marl.policies.avoidance import APF
-from auv_marl.policies.backstepping import BacksteppingController, BacksteppingGains, fixed_time_bound
+from auv_marl.policies.backstepping import (
+    BacksteppingBatch,
+    BacksteppingController,
+    BacksteppingGains,
+    fixed_time_bound,
+)
 from auv_marl.policies.base import Controller, EventTriggered, Team, TriggerRule
 from auv_marl.policies.common import CommandFilter, NominalModel, sig
 from auv_marl.policies.mpc import MPCConfig, MPCController, terminal_weight
-from auv_marl.policies.pd import PDController
+from auv_marl.policies.pd import PDBatch, PDController
 from auv_marl.policies.rbfnn import RBFConfig, RBFNNEstimator
 from auv_marl.policies.registry import METHODS, SPECS, build, load_tuned, make_team
-from auv_marl.policies.triggers import DynamicETM, Periodic, PredictionErrorETM, StaticETM
+from auv_marl.policies.triggers import DynamicETM, Periodic, PeriodicBatch, PredictionErrorETM, StaticETM
 from auv_marl.reference import Line
 from auv_marl.scenarios import Formation, Initial, Mismatch, Scenario, load_scenario
 from auv_marl.vehicles import Vehicle
@@ -924,7 +929,17 @@ def closed_loop_stiffness(method: str, sc: Scenario, layout) -> float:
     - mpc family: unconstrained, the MPC with the DARE terminal weight is the LQR u = -K x of one
       axis of the discretised double integrator  ->  K = K_pos
     """
-    ctrl = make_team(method, sc, layout).policies["auv_0"].controller
+    team = make_team(method, sc, layout)
+    if hasattr(team, "policy"):  # the batched stack: the gains are per row (the leader's, row 0)
+        ctrl = team.policy.controller
+        if isinstance(ctrl, PDBatch):
+            return float(ctrl.wn[0] ** 2)
+        if isinstance(ctrl, BacksteppingBatch):
+            return float(
+                np.broadcast_to(ctrl.g.k1, (ctrl.rows,))[0] * np.broadcast_to(ctrl.g.k2, (ctrl.rows,))[0]
+                + 1.0
+            )
+    ctrl = team.policies["auv_0"].controller
     if isinstance(ctrl, PDController):
         return ctrl.wn**2
     if isinstance(ctrl, BacksteppingController):
@@ -1014,7 +1029,7 @@ def test_registry_lists_the_six_methods():
     layout = FormationEnv(sc).layout
     for m in SCRIPTED:
         team = build(m, sc, layout)
-        assert list(team.policies) == ["auv_0"]
+        assert list(getattr(team, "agents", None) or team.policies) == ["auv_0"]
 
 
 @pytest.mark.parametrize("method", SCRIPTED)
@@ -1110,6 +1125,9 @@ def test_any_method_sampled_periodically_and_the_mpc_blocks_its_first_move_over_
     layout = FormationEnv(sc).layout
     for method in ("mpc", "backstepping", "etm_mpc", "rbfnn"):
         team = build(method, sc, layout, {"trig.every": 16})
+        if hasattr(team, "policy"):  # the batched stack: one periodic rule over the rows
+            assert isinstance(team.policy.rule, PeriodicBatch) and set(team.policy.rule.every) == {16}, method
+            continue
         rules = [p.rule for p in team.policies.values()]
         assert all(isinstance(r, Periodic) and r.every == 16 for r in rules), method
     mpc = build("mpc", sc, layout, {"trig.every": 16}).policies["auv_1"].controller
