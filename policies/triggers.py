@@ -20,9 +20,11 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from auv_marl import dynamics
+
 from .avoidance import obstacle_barriers
 from .base import TriggerRule
-from .common import NominalModel, desired_motion, rotation
+from .common import NominalModel, desired_motion, rotation, rotations, setpoint_inputs, tau6_rows
 
 __all__ = [
     "Periodic",
@@ -808,3 +810,310 @@ class DynamicETMBatch(ErrorStateBatch):
         code, cm = self._cause(e)
         margin = np.where(fire, np.minimum(margin, cm), margin)
         return fire, code, margin
+
+
+def _wrap(a):
+    """Angles wrapped to [-pi, pi) as every per-agent law wraps them (:func:`auv_marl.policies.batch.wrap`,
+    which imports this module)."""
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def _require(rule: str, name: str, values: np.ndarray, ok: np.ndarray, need: str) -> None:
+    """A ValueError naming the parameter, what it must be, and the rows (and values) where not."""
+    bad = np.flatnonzero(~np.asarray(ok, bool))
+    if bad.size:
+        more = f" (and {bad.size - 8} more)" if bad.size > 8 else ""
+        raise ValueError(
+            f"{rule}: {name} must be {need}; rows {bad[:8].tolist()}{more} have "
+            f"{np.asarray(values)[bad[:8]].tolist()}"
+        )
+
+
+class PredictionErrorETMBatch(TimedBatch):
+    """:class:`PredictionErrorETM` for M rows: the nominal 6-DOF prediction under each row's held
+    command (one :func:`~auv_marl.dynamics.rk4_batch` call per step for every row that has one),
+    the filtered residual and its noise gate, the deviation of the prediction from the MPC's plan
+    (moved to the filtered anchor) and from the heading law's planned response; ``delta``,
+    ``horizon`` (which caps ``max_interval``), ``velocity_weight``, ``heading_weight``,
+    ``heading_wn``, ``residual_filter`` and the noise keywords per row.
+
+    The controller's diagnostics it reads (``info``) are per row, NaN where a row has none (a
+    :class:`~auv_marl.policies.batch.PerAgentController`'s stacking): ``estimate`` (M, 3), the
+    translational estimate taken as a body force, and ``plan_pos`` (M, K, 3), the plan's positions
+    over ``horizon`` (a row without it, e.g. one on the MPC's fallback, compares its heading only)."""
+
+    def __init__(
+        self,
+        rows: int,
+        model: NominalModel,
+        delta=0.05,
+        horizon=4.0,
+        min_interval=0.0,
+        max_interval=math.inf,
+        velocity_weight=0.5,
+        heading_weight=1.0,
+        heading_wn=4.0,
+        residual_filter=0.1,
+        noise_position=0.0,
+        noise_attitude=0.0,
+        noise_velocity=0.0,
+        noise_rate=0.0,
+        false_alarm=1e-3,
+        dt=0.02,
+        **safety,
+    ):
+        name = "PredictionErrorETM"
+
+        def _col(k, v):
+            try:
+                return _rowcol(v, rows)
+            except ValueError:
+                raise ValueError(
+                    f"{name}: {k} must be one value or one per row ({rows}), got shape {np.shape(v)}"
+                ) from None
+
+        col = {
+            k: _col(k, v)
+            for k, v in (
+                ("delta", delta),
+                ("horizon", horizon),
+                ("min_interval", min_interval),
+                ("max_interval", max_interval),
+                ("velocity_weight", velocity_weight),
+                ("heading_weight", heading_weight),
+                ("heading_wn", heading_wn),
+                ("residual_filter", residual_filter),
+                ("noise_position", noise_position),
+                ("noise_attitude", noise_attitude),
+                ("noise_velocity", noise_velocity),
+                ("noise_rate", noise_rate),
+                ("false_alarm", false_alarm),
+                ("dt", dt),
+            )
+        }
+        fin = {k: np.isfinite(v) for k, v in col.items()}
+        for k in ("delta", "horizon", "heading_wn", "dt"):
+            _require(name, k, col[k], fin[k] & (col[k] > 0), "a finite number > 0")
+        for k in ("velocity_weight", "heading_weight", "residual_filter", "min_interval"):
+            _require(name, k, col[k], fin[k] & (col[k] >= 0), "a finite number >= 0")
+        for k in ("noise_position", "noise_attitude", "noise_velocity", "noise_rate"):
+            _require(name, k, col[k], fin[k] & (col[k] >= 0), "a finite standard deviation >= 0")
+        fa = col["false_alarm"]
+        _require(name, "false_alarm", fa, (fa > 0) & (fa < 1), "in (0, 1)")
+        cap = np.minimum(col["max_interval"], col["horizon"])  # the horizon caps the heartbeat
+        _require(name, "max_interval", col["max_interval"], col["max_interval"] > 0, "> 0")
+        _require(
+            name,
+            "min_interval",
+            col["min_interval"],
+            col["min_interval"] <= cap,
+            "<= max_interval and <= the horizon",
+        )
+        super().__init__(rows, col["min_interval"], cap, **safety)
+        self.model = model
+        self.delta, self.horizon, self.rf = col["delta"], col["horizon"], col["residual_filter"]
+        self.vw, self.hw, self.heading_wn = col["velocity_weight"], col["heading_weight"], col["heading_wn"]
+        # the filtered residual's noise (PredictionErrorETM): an EWMA of weight a passes a / (2 - a)
+        # of a white noise's variance; (dp, dv, dpsi) against (position, velocity, attitude)
+        a = np.where(self.rf > 0, np.minimum(1.0, col["dt"] / np.where(self.rf > 0, self.rf, 1.0)), 1.0)
+        shrink = np.sqrt(a / (2.0 - a))
+        pos, vel, att = col["noise_position"], col["noise_velocity"], col["noise_attitude"]
+        sig = np.stack([pos, pos, pos, vel, vel, vel, att], axis=1) * shrink[:, None]
+        self.gate = NoiseGates(sig, fa)  # the residual holds no rate component
+        self._p = np.ascontiguousarray(np.broadcast_to(model.params, (rows, model.params.size)))
+        self.x_pred = np.zeros((rows, 12))
+        self.has_pred = np.zeros(rows, bool)
+        self.res = np.zeros((rows, 7))
+        self.tau = np.zeros((rows, 6))
+        self.td = np.zeros((rows, 6))
+        self.hs0 = np.zeros((rows, 2))
+        self.psi_plan, self.r_plan = np.zeros(rows), np.zeros(rows)
+        self.e_psi0, self.ed_psi0 = np.zeros(rows), np.zeros(rows)
+        self.plan_t: np.ndarray | None = None  # (M, K) the plan's times, s since the trigger
+        self.plan_p: np.ndarray | None = None  # (M, K, 3) its positions, moved to the anchor
+        self.has_plan = np.zeros(rows, bool)
+
+    def reset(self, rows) -> None:
+        super().reset(rows)
+        self.has_pred[rows] = False
+        self.has_plan[rows] = False
+        for a in (self.x_pred, self.res, self.tau, self.td):
+            a[rows] = 0.0
+
+    # ------------------------------------------------------------------ every step
+    def decide(self, F, dt, info):
+        # Every row with a prediction is past its first step, so TimedBatch gives it either _tick
+        # (blocked, heartbeat, safety) or _event, and both begin by advancing the prediction and
+        # filtering the residual (PredictionErrorETM): done here for all of them at once, with the
+        # time since the trigger that TimedBatch.decide is about to set.
+        idx = np.flatnonzero(self.has_pred)
+        if idx.size:
+            sel = slice(None) if idx.size == self.rows else idx  # (no copies when every row has one)
+            self._advance(sel, idx.size, self.since[sel] + dt, dt)
+            self._filter(F, sel, dt)
+        return super().decide(F, dt, info)
+
+    def _advance(self, idx, n, since, dt) -> None:
+        """One nominal RK4 step of the predictions of the ``n`` rows ``idx`` under their held
+        commands."""
+        hs = np.zeros((n, 2))
+        if self.model.heading_setpoint:  # the autopilot's set-point advances at its rate
+            sp0, r_ff = self.hs0[idx, 0], self.hs0[idx, 1]
+            hs[:, 0], hs[:, 1] = _wrap(sp0 + r_ff * np.maximum(since - dt, 0.0)), r_ff
+        out = np.empty((n, 12))
+        p = self._p if n == self.rows else self._p[:n]  # every row holds the same nominal params
+        dynamics.rk4_batch(self.x_pred[idx], self.tau[idx], hs, self.td[idx], np.zeros((n, 3)), p, dt, 1, out)
+        self.x_pred[idx] = out
+
+    def _filter(self, F, idx, dt) -> None:
+        """The exponentially weighted residual, measured minus predicted (dp, dv, dpsi), of rows
+        ``idx`` (:meth:`PredictionErrorETM._filter`)."""
+        xp = self.x_pred[idx]
+        v_pred = np.einsum("mij,mj->mi", rotations(xp[:, 3:6]), xp[:, 6:9])
+        raw = np.concatenate(
+            [
+                F["pos"][idx] - xp[:, :3],
+                F["vel_ned"][idx] - v_pred,
+                _wrap(F["euler"][idx, 2] - xp[:, 5])[:, None],
+            ],
+            axis=1,
+        )
+        rf, old = self.rf[idx], self.res[idx]
+        a = np.minimum(1.0, dt / np.where(rf > 0, rf, 1.0))
+        self.res[idx] = np.where((rf > 0)[:, None], old + a[:, None] * (raw - old), raw)
+
+    def prediction_error(self) -> np.ndarray:
+        """(M,) measured state against the held-command prediction (the filtered residual)."""
+        r = self.res
+        dpsi = r[:, 6]
+        return np.sqrt(
+            np.einsum("mi,mi->m", r[:, :3], r[:, :3])
+            + self.vw * np.einsum("mi,mi->m", r[:, 3:6], r[:, 3:6])
+            + self.hw * dpsi * dpsi
+        )
+
+    def _plan_parts(self) -> tuple[np.ndarray, np.ndarray]:
+        """(weighted squared heading part, squared position part) (M,) of the plan deviation."""
+        tau = np.where(self.has_pred, self.since, 0.0)
+        e0, ed0, wn = self.e_psi0, self.ed_psi0, self.heading_wn
+        e_plan = (e0 + (ed0 + wn * e0) * tau) * np.exp(-wn * tau)  # the heading law's own response
+        psi_plan = self.psi_plan + self.r_plan * tau + e_plan
+        dpsi = _wrap(self.x_pred[:, 5] - psi_plan)
+        d2_heading = np.where(self.has_pred, self.hw * dpsi * dpsi, 0.0)
+        d2_position = np.zeros(self.rows)
+        use = self.has_pred & self.has_plan
+        if use.any():
+            i = np.flatnonzero(use)
+            d = self.x_pred[i, :3] - _interp_rows(tau[i], self.plan_t[i], self.plan_p[i])
+            d2_position[i] = np.einsum("mi,mi->m", d, d)
+        return d2_heading, d2_position
+
+    def _event(self, F, dt, info, rows):
+        from .batch import CAUSE_CODES
+
+        pe = self.prediction_error()
+        margin = np.abs(pe - self.delta)
+        over = pe > self.delta
+        inconsistent, gm = self.gate.test(self.res)
+        margin = np.where(over, np.minimum(margin, gm), margin)
+        pred = over & inconsistent
+        d2_heading, d2_position = self._plan_parts()
+        plan = np.sqrt(d2_heading + d2_position)
+        margin = np.where(pred, margin, np.minimum(margin, np.abs(plan - self.delta)))
+        off = ~pred & (plan > self.delta)
+        margin = np.where(off, np.minimum(margin, np.abs(d2_heading - d2_position)), margin)
+        cause = np.where(
+            pred,
+            CAUSE_CODES["prediction_error"],
+            np.where(d2_heading > d2_position, CAUSE_CODES["plan_heading"], CAUSE_CODES["plan_position"]),
+        )
+        return pred | off, cause.astype(np.int8), margin
+
+    # ------------------------------------------------------------------ at a trigger
+    def _on_trigger(self, F, command, info, rows) -> None:
+        idx = np.flatnonzero(rows)
+        if not idx.size:
+            return
+        x = np.concatenate([F["pos"], F["euler"], F["nu"]], axis=1)[idx]
+        # restart the prediction from the old one moved by the filtered residual, not from the raw
+        # measurement (PredictionErrorETM._on_trigger)
+        anchor = self.has_pred[idx] & (self.rf[idx] > 0)
+        if anchor.any():
+            j = idx[anchor]
+            xp, res = self.x_pred[j], self.res[j]
+            xa = x[anchor]
+            xa[:, :3] = xp[:, :3] + res[:, :3]
+            xa[:, 5] = xp[:, 5] + res[:, 6]
+            v_ned = np.einsum("mij,mj->mi", rotations(xp[:, 3:6]), xp[:, 6:9]) + res[:, 3:6]
+            xa[:, 6:9] = np.einsum("mji,mj->mi", rotations(xa[:, 3:6]), v_ned)
+            x[anchor] = xa
+        self.x_pred[idx] = x
+        self.has_pred[idx] = True
+        self.res[idx] = 0.0
+        self.tau[idx] = tau6_rows(self.model, command[idx])
+        hs0 = setpoint_inputs(self.model, command, F)
+        if hs0 is not None:
+            self.hs0[idx] = hs0[idx]
+        self.td[idx] = 0.0
+        est = info.get("estimate")
+        if est is not None:
+            est = np.asarray(est, float)[idx]
+            has = np.all(np.isfinite(est), axis=1)
+            if has.any():
+                R = rotations(F["euler"][idx[has]])
+                self.td[idx[has], :3] = self.model.m * np.einsum("mji,mj->mi", R, est[has])
+        d = F.desired()
+        self.psi_plan[idx], self.r_plan[idx] = d.psi[idx], d.r[idx]
+        self.e_psi0[idx] = _wrap(F["euler"][idx, 2] - d.psi[idx])
+        self.ed_psi0[idx] = F["nu"][idx, 5] - d.r[idx]
+        self.has_plan[idx] = False
+        plan = info.get("plan_pos")
+        if plan is None:
+            return
+        plan = np.asarray(plan, float)
+        if plan.ndim != 3 or plan.shape[0] != self.rows or plan.shape[2] != 3:
+            raise ValueError(f"PredictionErrorETM: plan_pos must be (rows, K, 3), got {plan.shape}")
+        has = np.all(np.isfinite(plan[idx]), axis=(1, 2))
+        if not has.any():
+            return
+        K = plan.shape[1]
+        if self.plan_t is None or self.plan_t.shape[1] != K:
+            held = self.has_plan & ~rows
+            if held.any():
+                raise ValueError(
+                    f"PredictionErrorETM: plan_pos has {K} points, the plans held in rows "
+                    f"{np.flatnonzero(held)[:8].tolist()} have {self.plan_t.shape[1]}"
+                )
+            self.plan_t, self.plan_p = np.zeros((self.rows, K)), np.zeros((self.rows, K, 3))
+        j, xj = idx[has], x[has]
+        # np.linspace(0, horizon, K) per row, as its arithmetic: k * (horizon / (K - 1)), the last
+        # point the horizon itself
+        times = np.arange(K, dtype=float)[None, :] * (self.horizon[j] / max(K - 1, 1))[:, None] + 0.0
+        times[:, -1] = self.horizon[j]
+        if K == 1:
+            times[:, 0] = 0.0
+        # the MPC planned from the raw measurement; moved to the anchor xj, as the double
+        # integrator it plans on moves under a start offset (dp, dv): by dp + dv t
+        dp = xj[:, :3] - F["pos"][j]
+        dv = np.einsum("mij,mj->mi", rotations(xj[:, 3:6]), xj[:, 6:9]) - F["vel_ned"][j]
+        self.plan_t[j] = times
+        self.plan_p[j] = plan[j] + dp[:, None, :] + times[:, :, None] * dv[:, None, :]
+        self.has_plan[j] = True
+
+
+def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+    """``np.interp(x[m], xp[m], fp[m, :, i])`` for every row m and component i, by its arithmetic:
+    x (M,), increasing xp (M, K), fp (M, K, 3) -> (M, 3) (the end values outside [xp_0, xp_K-1])."""
+    M, K = xp.shape
+    rows = np.arange(M)
+    if K == 1:
+        return fp[:, 0].copy()
+    j = np.count_nonzero(xp <= x[:, None], axis=1) - 1  # xp[j] <= x < xp[j + 1]
+    lo = np.clip(j, 0, K - 2)
+    x0, x1 = xp[rows, lo], xp[rows, lo + 1]
+    f0, f1 = fp[rows, lo], fp[rows, lo + 1]
+    slope = (f1 - f0) / (x1 - x0)[:, None]
+    out = slope * (x - x0)[:, None] + f0
+    edge = np.clip(j, 0, K - 1)
+    exact = (j < 0) | (j >= K - 1) | (x0 == x)
+    return np.where(exact[:, None], fp[rows, edge], out)

@@ -10,6 +10,7 @@ The closed-loop episodes are shortened to what still shows the effect (runtime: 
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -25,6 +26,7 @@ from auv_marl.policies.registry import build, load_tuned
 from auv_marl.policies.triggers import (
     DynamicETM,
     PredictionErrorETM,
+    PredictionErrorETMBatch,
     StaticETM,
     barrier_violated,
 )
@@ -460,6 +462,31 @@ def test_residual_filter_keeps_the_prediction_rule_quiet_on_sensor_noise():
 def test_residual_filter_must_be_nonnegative():
     with pytest.raises(ValueError):
         PredictionErrorETM(NominalModel(Vehicle()), residual_filter=-0.1)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "words"),
+    [
+        (
+            "residual_filter",
+            [0.1, -0.1, 0.1, np.nan],
+            "residual_filter must be a finite number >= 0; rows [1, 3]",
+        ),
+        ("delta", [0.05, 0.05, 0.0, 0.05], "delta must be a finite number > 0; rows [2]"),
+        ("heading_weight", [1.0, np.inf, 1.0, 1.0], "heading_weight must be a finite number >= 0; rows [1]"),
+        (
+            "min_interval",
+            [0.0, 0.0, 0.0, 5.0],
+            "min_interval must be <= max_interval and <= the horizon; rows [3]",
+        ),
+        ("noise_velocity", [0.01, -1.0, 0.01, 0.01], "noise_velocity must be a finite standard deviation"),
+        ("false_alarm", [1e-3, 1e-3, 1.0, 1e-3], "false_alarm must be in (0, 1); rows [2]"),
+        ("delta", [0.05, 0.05, 0.05], "delta must be one value or one per row (4), got shape (3,)"),
+    ],
+)
+def test_the_batched_prediction_rule_names_the_parameter_and_the_rows(key, value, words):
+    with pytest.raises(ValueError, match=re.escape(words)):
+        PredictionErrorETMBatch(4, NominalModel(Vehicle()), **{key: np.array(value)})
 
 
 def test_prediction_stays_exact_across_the_heartbeat_on_the_nominal_plant():
