@@ -568,18 +568,28 @@ def make_team(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str
 
 
 def build_batch(
-    name: str, scenario: Scenario, layout: ObsLayout, rows: int, params: dict[str, Any] | list | None = None
+    name: str,
+    scenario: Scenario,
+    layout: ObsLayout,
+    rows: int,
+    params: dict[str, Any] | list | None = None,
+    *,
+    controller=None,
 ):
     """Method ``name`` over ``rows`` agent rows (B episodes x N agents, row = b N + i) as one
     :class:`~auv_marl.policies.batch.BatchPolicy`, with ``params`` for every row or one dict per
-    row (each checked as :func:`build` checks them, over the spec's defaults)."""
+    row (each checked as :func:`build` checks them, over the spec's defaults). ``controller``: a
+    :class:`~auv_marl.policies.batch.BatchController` over the rows to run instead of the method's
+    own, under the method's batched rule (e.g. a
+    :class:`~auv_marl.policies.batch.PerAgentController` of the per-agent controllers of a family
+    not batched yet)."""
     from .avoidance import APF
     from .backstepping import BacksteppingBatch, BacksteppingGains
     from .batch import BatchPolicy, stack_params
     from .common import NominalModel
     from .pd import PDBatch
     from .rbfnn import RBFConfig
-    from .triggers import DynamicETMBatch, PeriodicBatch, StaticETMBatch
+    from .triggers import DynamicETMBatch, PeriodicBatch, PredictionErrorETMBatch, StaticETMBatch
 
     spec = SPECS.get(name)
     if spec is None or spec.learned:
@@ -609,18 +619,32 @@ def build_batch(
     def rule():
         if every[0] is not None:
             return PeriodicBatch(rows, np.array(every, dtype=np.int64))
-        cls = {"static": StaticETMBatch, "dynamic": DynamicETMBatch}.get(spec.rule)
-        if cls is None:
-            raise NotImplementedError(f"build_batch: the {spec.rule} rule is not batched yet")
+        args: tuple = ()
         kw = [{**safety, **_prefixed(p, "etm.")} for p in P]
+        if spec.rule == "prediction":  # as build: the MPC's span is the horizon, its heading law's wn
+            from .mpc import MPCConfig
+
+            cfgs = [MPCConfig(**_prefixed(p, "mpc.")) for p in P]
+            kw = [
+                {"horizon": c.horizon * c.step, "heading_wn": c.heading_wn, "dt": scenario.dt, **d}
+                for c, d in zip(cfgs, kw)
+            ]
+            cls, args = PredictionErrorETMBatch, (model,)
+        else:
+            cls = {"static": StaticETMBatch, "dynamic": DynamicETMBatch}.get(spec.rule)
+            if cls is None:
+                raise NotImplementedError(f"build_batch: the {spec.rule} rule is not batched yet")
         keys = set().union(*kw)
-        return cls(
-            rows, **{k: np.array([d.get(k, defaults[f"etm.{k}"]) for d in kw], dtype=float) for k in keys}
-        )
+        cols = {k: [d[k] if k in d else defaults[f"etm.{k}"] for d in kw] for k in keys}
+        return cls(rows, *args, **{k: np.array(v, dtype=float) for k, v in cols.items()})
 
     def stacked(prefix: str, cls, **fixed):
         return stack_params([cls(**{**fixed, **_prefixed(p, prefix)}) for p in P])
 
+    if controller is not None:
+        if getattr(controller, "rows", rows) != rows:
+            raise ValueError(f"{name}: the controller has {controller.rows} rows, the batch {rows}")
+        return BatchPolicy(controller, rule(), layout, scenario.dt, rows)
     if spec.family == "pd":
         ctrl = PDBatch(
             model, rows, col("pd.wn"), col("pd.zeta"), col("pd.heading_wn"), col("pd.heading_observer_wn")
