@@ -50,6 +50,10 @@ from .faults import fault_point, set_sweep_parent
 __all__ = [
     "Job",
     "run_job",
+    "run_batch",
+    "batches",
+    "batch_key",
+    "MAX_BATCH",
     "provenance",
     "is_complete",
     "sweep",
@@ -248,13 +252,83 @@ def _episode(job: Job) -> tuple:
 
 def run_job(job: Job, out_dir: str) -> dict:
     """Run one episode, store it, return its record without the config (picklable, small)."""
+    return run_batch([job], out_dir)[0]
+
+
+MAX_BATCH = 32
+"""Episodes one batched rollout holds at most (:func:`batches`)."""
+
+
+def batch_key(job: Job) -> tuple | None:
+    """Jobs with one key run as one batch on the batched core and control stack: the same
+    scenario, changes, duration and method, and the same parameter names (values may differ: a
+    threshold sweep); None for a job that runs alone (a method not on the batched stack, a
+    randomised layout, whose reference differs per seed)."""
+    from auv_marl.experiments.runner import is_batched
+
+    if not is_batched(job.method) or dict(job.env).get("randomise"):
+        return None
+    return (job.scenario, job.env, job.duration, job.method, tuple(k for k, _ in job.params))
+
+
+def batches(jobs: list[Job], workers: int = 1) -> list[list[Job]]:
+    """``jobs`` grouped into batches (:func:`batch_key`), in order of their first job, each at most
+    :data:`MAX_BATCH` and split so that ``workers`` have work each."""
+    groups: dict = {}
+    for i, j in enumerate(jobs):
+        k = batch_key(j)
+        groups.setdefault(("alone", i) if k is None else k, []).append(j)
+    out = []
+    for group in groups.values():
+        size = max(1, min(MAX_BATCH, math.ceil(len(group) / max(1, workers))))
+        out += [group[i : i + size] for i in range(0, len(group), size)]
+    return out
+
+
+def _episodes(jobs: list[Job]) -> list[tuple]:
+    """Run a batch of jobs (:func:`batches`): (trajectory, record) per job, each the same as the job
+    run alone (the batched core's episodes and the batched stack's rows are independent)."""
+    if len(jobs) == 1:
+        return [_episode(jobs[0])]
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    import time as _time
+
+    from auv_marl.formation import FormationEnv
+    from auv_marl.policies.registry import build_batch, method_params
+
+    from .runner import make_record, rollout_batch
+
+    scs = [job_scenario(j) for j in jobs]
+    sc = scs[0]
+    n = sc.n_agents
+    layout = FormationEnv(sc).layout
+    params = [method_params(j.method, dict(j.params), sc.action_mode) for j in jobs]
+    policy = build_batch(jobs[0].method, sc, layout, len(jobs) * n, [p for p in params for _ in range(n)])
+    t0 = _time.perf_counter()
+    trajs = rollout_batch(scs, policy, [j.seed for j in jobs])
+    wall = (_time.perf_counter() - t0) / len(jobs)  # each episode's share of the batch's time
+    out = []
+    for j, jsc, traj in zip(jobs, scs, trajs):
+        record = make_record(traj, jsc, j.method, j.seed, wall)
+        record["job"] = j.to_dict()
+        record["provenance"] = provenance(j)
+        out.append((traj, record))
+    return out
+
+
+def run_batch(jobs: list[Job], out_dir: str) -> list[dict]:
+    """Run a batch (:func:`batches`), store each episode as its own result, log each once; the
+    records without their configs."""
     from auv_marl.experiments.runner import save_run
 
-    traj, record = _episode(job)
-    save_run(out_dir, job.stem, traj, record)
-    fault_point("done_unlogged")
-    log_finished(out_dir, job, record)
-    return {k: v for k, v in record.items() if k != "config"}
+    out = []
+    for job, (traj, record) in zip(jobs, _episodes(jobs)):
+        save_run(out_dir, job.stem, traj, record)
+        fault_point("done_unlogged")
+        log_finished(out_dir, job, record)
+        out.append({k: v for k, v in record.items() if k != "config"})
+    return out
 
 
 def log_finished(out_dir: str | Path, job: Job, record: dict, recovered: bool = False) -> None:
@@ -391,11 +465,13 @@ def sweep(
                         allow_network,
                     )
             elif workers <= 1 or len(todo) <= 1:
-                for j in todo:
-                    fault_point("submitted")
-                    finished(j, run_job(j, str(out)))
+                for b in batches(todo):
+                    for _ in b:  # (the point counts jobs, as the pool's counts what it hands out)
+                        fault_point("submitted")
+                    for j, rec in zip(b, run_batch(b, str(out))):
+                        finished(j, rec)
             else:
-                _pool_run(todo, out, min(workers, len(todo)), finished)
+                _pool_run(todo, out, workers, finished)
     finally:
         os.close(lock)
     return load_records(out, jobs), ran
@@ -782,10 +858,18 @@ def _split(address: str) -> tuple[str, int] | None:
 
 
 def _pool_run(todo: list[Job], out: Path, workers: int, finished) -> None:
-    """Run ``todo`` on ``workers`` forked worker processes (:func:`pool_map` of :func:`run_job`)."""
+    """Run ``todo`` in batches (:func:`batches`) on ``workers`` forked worker processes
+    (:func:`pool_map` of :func:`run_batch`)."""
     import functools
 
-    pool_map(functools.partial(run_job, out_dir=str(out)), todo, workers, finished)
+    def done(batch, records):
+        for j, rec in zip(batch, records):
+            finished(j, rec)
+
+    todo_batches = batches(todo, workers)
+    pool_map(
+        functools.partial(run_batch, out_dir=str(out)), todo_batches, min(workers, len(todo_batches)), done
+    )
 
 
 def pool_map(fn: Callable, items: list, workers: int, finished: Callable) -> None:
@@ -870,6 +954,8 @@ class _Worker:
 
 
 def _label(item) -> str:
+    if isinstance(item, list) and item and hasattr(item[0], "stem"):  # a batch of jobs
+        return ", ".join(j.stem for j in item[:3]) + (f" and {len(item) - 3} more" if len(item) > 3 else "")
     return getattr(item, "stem", None) or repr(item)[:200]
 
 

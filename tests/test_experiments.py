@@ -359,7 +359,9 @@ def test_sweep_in_process_resume_and_corruption(tmp_path):
     seen = []
     records, ran = sweep(jobs, out, workers=1, progress=lambda j, r: seen.append((j, r is None)))
     assert ran == 4 and len(records) == 4
-    assert [j for j, _ in seen] == jobs and not any(skipped for _, skipped in seen)
+    # every job once (in batches of one method, so not in the jobs' order)
+    assert sorted(j.stem for j, _ in seen) == sorted(j.stem for j in jobs)
+    assert not any(skipped for _, skipped in seen)
     assert all(is_complete(out, j) for j in jobs)
     assert collections.Counter(log_stems(out)) == {j.stem: 1 for j in jobs}
     assert {(r["method"], r["seed"]) for r in records} == {(j.method, j.seed) for j in jobs}
@@ -953,13 +955,16 @@ def test_a_second_sweep_on_a_locked_directory_is_refused(tmp_path):
     assert ran == 1
 
 
-def test_an_interrupted_parallel_sweep_stops_at_once_and_leaves_nothing(tmp_path):
+def test_an_interrupted_parallel_sweep_stops_at_once_and_leaves_nothing(tmp_path, monkeypatch):
     """Ctrl-C in a -j 2 sweep (raised here, deterministically, when the first result arrives): no
-    pending job starts, the jobs in flight are ended, no worker process is left, the lock is free;
-    the rerun completes the rest, and each episode is logged once (one in flight at the interrupt
-    may have finished unlogged)."""
+    pending batch starts, the batches in flight are ended, no worker process is left, the lock is
+    free; the rerun completes the rest, and each episode is logged once (one in flight at the
+    interrupt may have finished unlogged). Batches of 2 episodes here, so 4 of the 8 are pending."""
     import multiprocessing
 
+    from auv_marl.experiments import sweep as sweep_module
+
+    monkeypatch.setattr(sweep_module, "MAX_BATCH", 2)
     out = tmp_path / "runs"
     jobs = [Job("paper_wc1", "pd", k, 1.0) for k in range(8)]
 
@@ -971,7 +976,7 @@ def test_an_interrupted_parallel_sweep_stops_at_once_and_leaves_nothing(tmp_path
         sweep(jobs, out, workers=2, progress=interrupt)
     assert multiprocessing.active_children() == []
     done = [j for j in jobs if is_complete(out, j)]
-    assert 1 <= len(done) <= 3  # the first result, and at most the two in flight
+    assert 1 <= len(done) <= 4  # the first batch, and at most the other one in flight
     _, ran = sweep(jobs, out, workers=2)
     assert ran == len(jobs) - len(done) and all(is_complete(out, j) for j in jobs)
     counts = collections.Counter(log_stems(out))
@@ -1056,14 +1061,14 @@ def test_a_failing_job_stops_a_parallel_sweep_with_its_error(tmp_path, monkeypat
     with pytest.raises(ValueError, match="pd: unknown parameter 'pd.no_such_gain'"):
         sweep(bad, tmp_path, workers=2)  # refused before any episode runs
     assert not any(tmp_path.glob("*.npz"))
-    run_job = sweep_module.run_job
+    run_batch = sweep_module.run_batch
 
-    def fails_on_seed_1(job, out_dir):  # the forked workers inherit it
-        if job.seed == 1:
-            raise TypeError(f"{job.stem}: no_such_gain")
-        return run_job(job, out_dir)
+    def fails_on_seed_1(jobs, out_dir):  # the forked workers inherit it
+        if any(job.seed == 1 for job in jobs):
+            raise TypeError(f"{jobs[0].stem}: no_such_gain")
+        return run_batch(jobs, out_dir)
 
-    monkeypatch.setattr(sweep_module, "run_job", fails_on_seed_1)
+    monkeypatch.setattr(sweep_module, "run_batch", fails_on_seed_1)
     jobs = [Job("paper_wc1", "pd", k, 0.5) for k in range(3)]
     with pytest.raises(TypeError, match="no_such_gain"):
         sweep(jobs, tmp_path, workers=2)
