@@ -84,6 +84,56 @@ class CondensedQP:
         lhs = np.einsum("jki,ki->jk", qp.normals, p) - np.einsum("jki,jki->jk", qp.normals, qp.centres)
         return bool(np.all(lhs >= qp.dists[:, None] - tol))
 
+    # ------------------------------------------------------------------ many rows at once
+    def unconstrained_rows(self, p0, v0, pr, vr, ar):
+        """:meth:`unconstrained` for R rows of this config at once (p0, v0 (R, 3); pr, vr, ar
+        (R, N, 3)): one Cholesky factor, the 3R right-hand sides solved together. Returns u, p, v
+        (R, N, 3) and which rows' data were finite (a non-finite row's result is NaN; the
+        per-row solve raises on it)."""
+        N, R = self.ix.N, p0.shape[0]
+        kh = self._kh[None, :, None]
+        p_free = p0[:, None, :] + kh * v0[:, None, :]
+        v_free = np.broadcast_to(v0[:, None, :], (R, N, 3))
+        ep, ev = p_free - pr, v_free - vr
+        g = (
+            _left(self.Sp.T, self._Qp[None, :, None] * ep)
+            + _left(self.Sv.T, self._Qv[None, :, None] * ev)
+            - self.cfg.r_acc * ar
+        )
+        Pf = self.Pf
+        t0 = Pf[0, 0] * ep[:, -1] + Pf[0, 1] * ev[:, -1]
+        t1 = Pf[1, 0] * ep[:, -1] + Pf[1, 1] * ev[:, -1]
+        g += self.Sp[-1][None, :, None] * t0[:, None, :] + self.Sv[-1][None, :, None] * t1[:, None, :]
+        finite = np.isfinite(g).all(axis=(1, 2))
+        if not finite.all():
+            g = np.where(finite[:, None, None], g, 0.0)
+        rhs = g.transpose(1, 0, 2).reshape(N, 3 * R)
+        u = -scipy.linalg.cho_solve(self._H_cho, rhs, check_finite=False).reshape(N, R, 3).transpose(1, 0, 2)
+        if not finite.all():
+            u = np.where(finite[:, None, None], u, np.nan)
+        return u, p_free + _left(self.Sp, u), v_free + _left(self.Sv, u), finite
+
+    @staticmethod
+    def feasible_rows(u, p, A_f, b_f, tau_hi, normals, centres, dists, tol=1e-9) -> np.ndarray:
+        """:meth:`feasible` for R rows: u, p (R, N, 3), A_f (R, 3, 3), b_f (R, 3), normals and
+        centres (R, ns, N, 3), dists (R, ns); (R,) bool."""
+        force = np.einsum("rkj,rij->rki", u, A_f) + b_f[:, None, :]
+        ok = ~np.any(np.abs(force) > tau_hi + tol, axis=(1, 2))
+        if normals.shape[1]:
+            lhs = np.einsum("rjki,rki->rjk", normals, p) - np.einsum("rjki,rjki->rjk", normals, centres)
+            ok &= np.all(lhs >= dists[:, :, None] - tol, axis=(1, 2))
+        return ok
+
+    @property
+    def workspace(self):
+        """The DAQP model warm-starting the next :meth:`solve` (None: the next one sets up afresh);
+        a batch of rows swaps in each row's own."""
+        return self._daqp
+
+    @workspace.setter
+    def workspace(self, model) -> None:
+        self._daqp = model
+
     def solve(self, qp: QPData) -> Solution:
         """The condensed QP by DAQP (warm started from the last working set); the time covers
         building the condensed data and the solve."""
@@ -131,3 +181,10 @@ class CondensedQP:
         state = self.__dict__.copy()
         state["_daqp"] = None  # the solver's workspace is rebuilt on the next solve
         return state
+
+
+def _left(S: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """S @ X[r] for every row r of X (R, n, 3), as one product (S (m, n))."""
+    R, n, _ = X.shape
+    out = S @ X.transpose(1, 0, 2).reshape(n, 3 * R)
+    return out.reshape(S.shape[0], R, 3).transpose(1, 0, 2)

@@ -162,6 +162,16 @@ class SparseQP:
         dt = time.perf_counter() - t0
         return np.asarray(sol.x), str(sol.status), int(sol.iterations), dt
 
+    @property
+    def workspace(self):
+        """The Clarabel solver the next :meth:`solve` updates (None: the next one sets up afresh,
+        with that problem's equilibration); a batch of rows swaps in each row's own."""
+        return self._solver
+
+    @workspace.setter
+    def workspace(self, solver) -> None:
+        self._solver = solver
+
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_solver"] = state["cones"] = state["settings"] = state["_clarabel"] = None
