@@ -238,11 +238,14 @@ class BacksteppingBatch:
         self.heading = self._own_heading = HeadingLaws(
             model, rows, gains.heading_wn, 1.0, gains.heading_observer_wn
         )
-        self._col = lambda v: np.broadcast_to(np.asarray(v, float), (rows,))[:, None]
         self.started = np.zeros(rows, bool)
         self.xi = np.zeros((rows, 3))
         self.x_c = np.zeros((rows, 3))
         self.x_c_dot = np.zeros((rows, 3))
+
+    def _col(self, v) -> np.ndarray:
+        """A gain per row as a column (M, 1) (a method, not a lambda: the batch pickles)."""
+        return np.broadcast_to(np.asarray(v, float), (self.rows,))[:, None]
 
     def reset(self, rows) -> None:
         if self.heading is self._own_heading:  # an MPC that uses this law as its fallback shares its own
