@@ -472,11 +472,7 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
     if spec.family == "mpc":
         from .mpc import MPCConfig, MPCController
 
-        cfg = take("mpc.", MPCConfig)
-        hold = (1 if every is None else int(every)) * scenario.dt
-        if hold > cfg.step + 1e-12:  # the first move is held as long as the command is: block it so
-            span = cfg.horizon * cfg.step  # the same prediction span, in steps of the hold
-            cfg = dataclasses.replace(cfg, step=hold, horizon=max(2, round(span / hold)))
+        cfg = _blocked(take("mpc.", MPCConfig), every, scenario.dt)
 
     def rule():
         if every is not None:
@@ -502,6 +498,17 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
         return MPCController(model, cfg, scenario, est, fallback=fallback), rule()
 
     return _team(scenario, layout, make)
+
+
+def _blocked(cfg, every: int | None, dt: float):
+    """An MPC config sampled every ``every`` control steps (None: event-triggered, every step
+    possible): when the hold is longer than the MPC's step, the first move is held as long as the
+    command is, so the config plans in steps of the hold over the same prediction span."""
+    hold = (1 if every is None else int(every)) * dt
+    if hold > cfg.step + 1e-12:
+        span = cfg.horizon * cfg.step
+        cfg = dataclasses.replace(cfg, step=hold, horizon=max(2, round(span / hold)))
+    return cfg
 
 
 def _prefixed(P: dict, prefix: str) -> dict:
@@ -632,4 +639,26 @@ def build_batch(
         apf = stacked("apf.", APF, vehicle_radius=scenario.vehicle.radius)
         ctrl = BacksteppingBatch(model, rows, gains, est, apf)
         return BatchPolicy(ctrl, rule(), layout, scenario.dt, rows)
+    if spec.family == "mpc":
+        from .mpc import MPCBatch, MPCConfig
+
+        for key in ("nn.centres_per_axis", "nn.span", "nn.width", "bs.filter"):
+            _one_value(name, key, [p.get(key, defaults.get(key)) for p in P])
+        cfgs = [_blocked(MPCConfig(**_prefixed(p, "mpc.")), e, scenario.dt) for p, e in zip(P, every)]
+        apf = stacked("apf.", APF, vehicle_radius=scenario.vehicle.radius)
+        fallback = BacksteppingBatch(model, rows, stacked("bs.", BacksteppingGains), None, apf)
+        ctrl = MPCBatch(model, cfgs, scenario, rows, stacked("nn.", RBFConfig), fallback=fallback)
+        return BatchPolicy(ctrl, rule(), layout, scenario.dt, rows)
     raise NotImplementedError(f"build_batch: {name} is not batched yet")
+
+
+def _one_value(name: str, key: str, values: list) -> None:
+    """A parameter one batch must share (a grid, a filter kind): a ValueError naming the rows that
+    differ from row 0."""
+    differ = [i for i, v in enumerate(values) if v != values[0]]
+    if differ:
+        more = " ..." if len(differ) > 10 else ""
+        raise ValueError(
+            f"{name}: {key} must be one value for every row of a batch; row 0 has {values[0]!r}, rows "
+            f"{differ[:10]}{more} have {sorted({repr(values[i]) for i in differ})}"
+        )

@@ -23,9 +23,10 @@ from auv_marl.policies.mpc import MPCConfig, MPCController, MPCProblem, QPData, 
 from auv_marl.policies.registry import build, make_team, period_params
 from auv_marl.policies.triggers import Periodic
 from auv_marl.reference import Line
+from auv_marl.scenarios import load_scenario
 from auv_marl.vehicles import Vehicle
 
-from .test_policies import SEED, runs, single  # noqa: F401  (runs: the session-wide run cache fixture)
+from .test_policies import LINE, SEED, runs, single  # noqa: F401  (runs: the session-wide run cache fixture)
 
 #: the MPC sampled every step, with the gains tuned for period 1
 MPC_EVERY_STEP = period_params("mpc", 1, "heading")
@@ -524,3 +525,188 @@ def test_mpc_commands_nothing_to_an_auv_exactly_on_a_steady_line(filter_wn):
         pol.act(obs)
     u0 = pol.info["u0"]
     assert np.linalg.norm(u0) < 1e-3, f"u0 = {u0} m/s^2 for an AUV exactly on its reference"
+
+
+# ============================================================================ the batched MPC
+def _lockstep(sc, method, episode_params, steps, seeds=None, patch=None):
+    """Per-agent teams (one per episode, each with its own parameters) and one batched policy over
+    every row (B episodes x N agents, the episodes' parameters per row), fed the same observations
+    (the per-agent actions step the core); every step, each triggered row's command, solver status,
+    fallback flag, iterations, counters, plan and first input agree. ``patch(per_agent_controllers,
+    batch_controller)`` may replace solvers on both. Returns (batched policy, per-agent controllers)."""
+    from auv_marl.core import FormationCore
+    from auv_marl.policies.mpc import SOLVER_STATUS
+    from auv_marl.policies.registry import build_batch
+
+    B = len(episode_params)
+    seeds = [SEED + b for b in range(B)] if seeds is None else seeds
+    core = FormationCore([sc] * B, max_cycles=steps)
+    res = core.reset(seeds=seeds)
+    N = core.n
+    teams = [build(method, sc, core.layout, p) for p in episode_params]
+    pol = build_batch(method, sc, core.layout, B * N, [p for p in episode_params for _ in range(N)])
+    for team, s in zip(teams, seeds):
+        team.reset(s)
+    pol.reset()
+    per_agent = [team.policies[f"auv_{i}"] for team in teams for i in range(N)]
+    ctrls = [p.controller for p in per_agent]
+    batch = pol.controller
+    if patch is not None:
+        patch(ctrls, batch)
+    for _ in range(steps):
+        if not core.alive.any(axis=1).all():
+            break
+        live = core.alive.copy()
+        obs = np.array(res.obs).reshape(B * N, -1)
+        pol.act(obs, live.reshape(-1))
+        acts = np.zeros((B * N, 5), np.float32)
+        for m in np.flatnonzero(live.reshape(-1)):
+            acts[m] = per_agent[m].act(obs[m])
+            want, info = per_agent[m].command, per_agent[m].info
+            got = pol.command[m]
+            assert bool(pol.info["triggered"][m]) == info["triggered"], m
+            np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9, err_msg=f"row {m}")
+            c = ctrls[m]
+            for name in ("qp_solves", "shortcuts", "fallbacks", "solver_retries"):
+                assert getattr(batch, name)[m] == getattr(c, name), (m, name)
+            if not info["triggered"]:
+                continue
+            status = info["solver_status"]
+            assert batch.status_text[m] == status, m
+            code = pol.info["solver_status"][m]
+            assert SOLVER_STATUS[code] in (status, "error", "other"), (m, status)
+            assert bool(pol.info["fallback"][m]) == info["fallback"], m
+            assert pol.info["iterations"][m] == info["iterations"], m
+            assert pol.info["fallbacks"][m] == info["fallbacks"], m
+            assert pol.info["solver_retries"][m] == info["solver_retries"], m
+            if info["fallback"]:
+                assert np.isnan(pol.info["plan_pos"][m]).all() and np.isnan(pol.info["u0"][m]).all()
+                continue
+            n1 = info["plan_pos"].shape[0]
+            np.testing.assert_allclose(pol.info["plan_pos"][m, :n1], info["plan_pos"], rtol=1e-9, atol=1e-9)
+            assert np.isnan(pol.info["plan_pos"][m, n1:]).all(), "a shorter horizon's tail is NaN"
+            np.testing.assert_allclose(pol.info["u0"][m], info["u0"], rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(pol.info["command_raw"][m], info["command_raw"], rtol=1e-9, atol=1e-9)
+        res = core.step(acts.reshape(B, N, 5))
+    return pol, ctrls
+
+
+def test_batched_mpc_groups_rows_of_different_configs():
+    """Two episodes of the cluttered preset in one batch, the MPC sampled every step (horizon 20)
+    in one and every 16 steps (re-blocked: horizon 12, its own gains) in the other: one problem per
+    config, each row as the per-agent controller, QPs (DAQP) and shortcuts both taken."""
+    sc = load_scenario("cluttered")
+    every16 = period_params("mpc", 16, "heading")
+    pol, ctrls = _lockstep(sc, "mpc", [MPC_EVERY_STEP, every16], steps=120)
+    batch = pol.controller
+    assert len(batch.groups) == 2 and sorted(g.N for g in batch.groups) == [12, 20]
+    assert batch.qp_solves.sum() > 0 and batch.shortcuts.sum() > 0
+
+
+def test_batched_mpc_falls_back_per_row():
+    """Hard constraints started inside an obstacle fall back to the backstepping law (cold-started
+    at the first failure) in that row only; the soft row beside it keeps the MPC."""
+    sc = _inside_obstacle_scenario()
+    hard = {**MPC_EVERY_STEP, "mpc.slack_penalty": 0.0}
+    pol, _ = _lockstep(sc, "mpc", [hard, MPC_EVERY_STEP, hard], steps=sc.steps)
+    fb = pol.controller.fallbacks
+    assert fb[0] >= 1 and fb[2] >= 1 and fb[1] == 0
+
+
+def test_batched_mpc_retries_a_daqp_failure_with_clarabel():
+    """DAQP failing on every QP: each row's QP goes to its own Clarabel solver, the command kept
+    (solver_retries counted), as the per-agent controller does."""
+    sc = _inside_obstacle_scenario()
+
+    def patch(ctrls, batch):
+        def failing(qp):
+            N = qp.pr.shape[0]
+            u = np.zeros((N, 3))
+            return u, u, u, np.zeros(qp.dists.shape[0]), "MaxIterations", 1000, 0.01
+
+        for c in ctrls:
+            c.shortcut = False
+            c.problem.solve_daqp = failing
+        batch.shortcut = False
+        for g in batch.groups:
+            g.problem.solve_daqp = failing
+
+    pol, _ = _lockstep(
+        sc, "mpc", [MPC_EVERY_STEP, MPC_EVERY_STEP], steps=10, seeds=[SEED, SEED + 1], patch=patch
+    )
+    batch = pol.controller
+    assert np.all(batch.solver_retries == 10) and np.all(batch.fallbacks == 0)
+
+
+@pytest.mark.parametrize("with_fallback", [True, False], ids=["backstepping", "none"])
+def test_batched_mpc_solver_crash_falls_back(with_fallback):
+    sc = _inside_obstacle_scenario()
+
+    def patch(ctrls, batch):
+        def broken(*data):
+            raise RuntimeError("solver exploded")
+
+        for c in ctrls:
+            c.shortcut = False
+            c.problem.solve_daqp = c.problem.solve = broken
+            if not with_fallback:
+                c.fallback = None
+        batch.shortcut = False
+        for g in batch.groups:
+            g.problem.solve_daqp = g.problem.solve = broken
+        if not with_fallback:
+            batch.fallback = None
+
+    pol, _ = _lockstep(sc, "mpc", [MPC_EVERY_STEP], steps=3, patch=patch)
+    batch = pol.controller
+    assert batch.fallbacks[0] == 3
+    assert "solver exploded" in batch.status_text[0]
+    if not with_fallback:
+        np.testing.assert_array_equal(pol.command[0], 0.0)
+
+
+def test_batched_mpc_refuses_inconsistent_rows():
+    from auv_marl.policies.registry import build_batch
+
+    sc = load_scenario("paper_wc1")
+    layout = FormationEnv(sc).layout
+    rows = [dict(MPC_EVERY_STEP) for _ in range(4)]
+    rows[2]["nn.span"] = 3.0
+    with pytest.raises(ValueError, match=r"mpc: nn.span .* rows \[2\]"):
+        build_batch("mpc", sc, layout, 4, rows)
+    with pytest.raises(NotImplementedError, match="prediction"):
+        build_batch("etm_mpc_prediction", sc, layout, 5, None)
+
+
+@pytest.mark.parametrize("mode", ["moment", "heading"])
+def test_batched_mpc_without_a_preview(mode):
+    """A leader without a preview (its packet extrapolated) in either action mode (the moment mode's
+    yaw observer running), the estimator on in one episode and off in the other."""
+    from auv_marl.scenarios import ObservationConfig
+
+    sc = single(LINE, duration=1.0, action_mode=mode, observation=ObservationConfig(preview_points=0))
+    _lockstep(sc, "mpc", [MPC_EVERY_STEP, {**MPC_EVERY_STEP, "mpc.use_estimator": False}], steps=sc.steps)
+
+
+def test_a_used_batched_mpc_pickles_and_computes_the_same_after():
+    """The rows' DAQP models and Clarabel solvers are dropped on pickling (rebuilt at the next
+    solve), as the per-agent problem's are: a batch can be sent to a worker process mid-run."""
+    import pickle
+
+    from auv_marl.core import FormationCore
+    from auv_marl.policies.registry import build_batch
+
+    sc = _inside_obstacle_scenario()
+    core = FormationCore([sc, sc], max_cycles=10)
+    res = core.reset(seeds=[SEED, SEED + 1])
+    pol = build_batch("mpc", sc, core.layout, 2, MPC_EVERY_STEP)
+    pol.reset()
+    for _ in range(5):
+        act = pol.act(np.array(res.obs).reshape(2, -1))
+        res = core.step(act.reshape(2, 1, 5))
+    assert pol.controller.qp_solves.min() > 0
+    copy = pickle.loads(pickle.dumps(pol))
+    obs = np.array(res.obs).reshape(2, -1)
+    pol.act(obs), copy.act(obs)
+    np.testing.assert_allclose(copy.command, pol.command, atol=1e-6)
+    np.testing.assert_array_equal(copy.controller.qp_solves, pol.controller.qp_solves)
