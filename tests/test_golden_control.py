@@ -11,7 +11,7 @@ from auv_marl.policies.registry import build_batch, method_params
 
 from .golden_control import METHODS, SCENARIOS, load, replay
 
-BATCHED = ("pd", "backstepping", "backstepping_periodic", "detm", "rbfnn")
+BATCHED = ("pd", "backstepping", "backstepping_periodic", "detm", "rbfnn", "etm_mpc", "mpc")
 """The methods ported to the batched stack so far (the others are the per-agent code's)."""
 
 
