@@ -389,7 +389,6 @@ class MPCBatch(BatchController):
             lin = pr.copy()
             lin[hp] = shifted
         pos = F["pos"][gi]
-        r_ = np.arange(R)
         valid = F["obs_valid"][gi] > 0.5
         rank = np.cumsum(valid, axis=1) - 1
         for s in range(min(cfg.n_obstacles, valid.shape[1])):
@@ -398,8 +397,8 @@ class MPCBatch(BatchController):
             if not has.any():
                 break
             j = sel.argmax(axis=1)
-            c = pos + F["obs_rel"][gi][r_, j]
-            cyl = F["obs_kind"][gi][r_, j] > 0.5
+            c = pos + F["obs_rel"][gi, j]
+            cyl = F["obs_kind"][gi, j] > 0.5
             diff = lin - c[:, None]
             diff[..., 2] = np.where(cyl[:, None], 0.0, diff[..., 2])
             nrm = np.linalg.norm(diff, axis=-1, keepdims=True)
@@ -408,7 +407,7 @@ class MPCBatch(BatchController):
             away = away / np.maximum(np.linalg.norm(away, axis=-1), 1e-9)[:, None]
             n = np.where(nrm > 1e-6, diff / np.maximum(nrm, 1e-9), away[:, None])
             normals[has, s], centres[has, s] = n[has], c[has][:, None]
-            dists[has, s] = F["obs_radius"][gi][r_, j][has] + self.radius + cfg.obstacle_margin
+            dists[has, s] = F["obs_radius"][gi, j][has] + self.radius + cfg.obstacle_margin
         valid = F["nb_valid"][gi] > 0.5
         rank = np.cumsum(valid, axis=1) - 1
         for s in range(min(cfg.n_neighbours, valid.shape[1])):
@@ -417,10 +416,10 @@ class MPCBatch(BatchController):
             if not has.any():
                 break
             j = sel.argmax(axis=1)
-            age = F["nb_age"][gi][r_, j]
+            age = F["nb_age"][gi, j]
             cj = (
-                F["nb_pos"][gi][r_, j][:, None]
-                + (age[:, None] + g.times)[..., None] * F["nb_vel"][gi][r_, j][:, None]
+                F["nb_pos"][gi, j][:, None]
+                + (age[:, None] + g.times)[..., None] * F["nb_vel"][gi, j][:, None]
             )
             diff = lin - cj
             nrm = np.linalg.norm(diff, axis=-1, keepdims=True)
