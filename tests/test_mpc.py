@@ -528,12 +528,13 @@ def test_mpc_commands_nothing_to_an_auv_exactly_on_a_steady_line(filter_wn):
 
 
 # ============================================================================ the batched MPC
-def _lockstep(sc, method, episode_params, steps, seeds=None, patch=None):
+def _lockstep(sc, method, episode_params, steps, seeds=None, patch=None, tol=1e-9):
     """Per-agent teams (one per episode, each with its own parameters) and one batched policy over
     every row (B episodes x N agents, the episodes' parameters per row), fed the same observations
     (the per-agent actions step the core); every step, each triggered row's command, solver status,
     fallback flag, iterations, counters, plan and first input agree. ``patch(per_agent_controllers,
-    batch_controller)`` may replace solvers on both. Returns (batched policy, per-agent controllers)."""
+    batch_controller)`` may replace solvers on both; ``tol`` the agreement (relative, or absolute
+    below 1). Returns (batched policy, per-agent controllers)."""
     from auv_marl.core import FormationCore
     from auv_marl.policies.mpc import SOLVER_STATUS
     from auv_marl.policies.registry import build_batch
@@ -565,7 +566,7 @@ def _lockstep(sc, method, episode_params, steps, seeds=None, patch=None):
             want, info = per_agent[m].command, per_agent[m].info
             got = pol.command[m]
             assert bool(pol.info["triggered"][m]) == info["triggered"], m
-            np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9, err_msg=f"row {m}")
+            np.testing.assert_allclose(got, want, rtol=tol, atol=tol, err_msg=f"row {m}")
             c = ctrls[m]
             for name in ("qp_solves", "shortcuts", "fallbacks", "solver_retries"):
                 assert getattr(batch, name)[m] == getattr(c, name), (m, name)
@@ -583,10 +584,10 @@ def _lockstep(sc, method, episode_params, steps, seeds=None, patch=None):
                 assert np.isnan(pol.info["plan_pos"][m]).all() and np.isnan(pol.info["u0"][m]).all()
                 continue
             n1 = info["plan_pos"].shape[0]
-            np.testing.assert_allclose(pol.info["plan_pos"][m, :n1], info["plan_pos"], rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(pol.info["plan_pos"][m, :n1], info["plan_pos"], rtol=tol, atol=tol)
             assert np.isnan(pol.info["plan_pos"][m, n1:]).all(), "a shorter horizon's tail is NaN"
-            np.testing.assert_allclose(pol.info["u0"][m], info["u0"], rtol=1e-9, atol=1e-9)
-            np.testing.assert_allclose(pol.info["command_raw"][m], info["command_raw"], rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(pol.info["u0"][m], info["u0"], rtol=tol, atol=tol)
+            np.testing.assert_allclose(pol.info["command_raw"][m], info["command_raw"], rtol=tol, atol=tol)
         res = core.step(acts.reshape(B, N, 5))
     return pol, ctrls
 
@@ -613,23 +614,36 @@ def test_batched_mpc_falls_back_per_row():
     assert fb[0] >= 1 and fb[2] >= 1 and fb[1] == 0
 
 
+def test_batched_mpc_rows_of_either_solver():
+    """Rows whose config solves by Clarabel (each row its own solver) beside rows by DAQP. An
+    interior-point solve is exact to its tolerance only (~1e-8 on the plan): the data the batch
+    forms differ from the per-agent ones in the last bits."""
+    sc = _inside_obstacle_scenario()
+    clarabel = {**MPC_EVERY_STEP, "mpc.qp_solver": "clarabel"}
+    pol, _ = _lockstep(sc, "mpc", [clarabel, MPC_EVERY_STEP], steps=sc.steps, tol=1e-6)
+    assert {g.cfg.qp_solver for g in pol.controller.groups} == {"daqp", "clarabel"}
+    assert pol.controller.qp_solves.min() > 0
+
+
 def test_batched_mpc_retries_a_daqp_failure_with_clarabel():
     """DAQP failing on every QP: each row's QP goes to its own Clarabel solver, the command kept
     (solver_retries counted), as the per-agent controller does."""
     sc = _inside_obstacle_scenario()
 
-    def patch(ctrls, batch):
-        def failing(qp):
-            N = qp.pr.shape[0]
-            u = np.zeros((N, 3))
-            return u, u, u, np.zeros(qp.dists.shape[0]), "MaxIterations", 1000, 0.01
+    def failing(prob):
+        def solve(*data):
+            u = np.zeros((prob.N, 3))
+            return u, u, u, np.zeros(prob.ns), "MaxIterations", 1000, 0.01
 
+        return solve
+
+    def patch(ctrls, batch):
         for c in ctrls:
             c.shortcut = False
-            c.problem.solve_daqp = failing
+            c.problem.solve_daqp = failing(c.problem)
         batch.shortcut = False
         for g in batch.groups:
-            g.problem.solve_daqp = failing
+            g.problem.solve_daqp_prepared = failing(g.problem)
 
     pol, _ = _lockstep(
         sc, "mpc", [MPC_EVERY_STEP, MPC_EVERY_STEP], steps=10, seeds=[SEED, SEED + 1], patch=patch
@@ -653,7 +667,7 @@ def test_batched_mpc_solver_crash_falls_back(with_fallback):
                 c.fallback = None
         batch.shortcut = False
         for g in batch.groups:
-            g.problem.solve_daqp = g.problem.solve = broken
+            g.problem.solve_daqp_prepared = g.problem.solve = broken
         if not with_fallback:
             batch.fallback = None
 

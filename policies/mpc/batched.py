@@ -439,7 +439,7 @@ class MPCBatch(BatchController):
         cq = g.problem.condensed
         todo = np.ones(R, bool)
         t0 = time.perf_counter()
-        u, p, v, finite = cq.unconstrained_rows(p0, v0, pr, vr, ar)
+        u, p, v, finite, grad = cq.unconstrained_rows(p0, v0, pr, vr, ar)
         if not finite.all():  # the per-row solve raises on non-finite data: those rows fall back
             bad = gi[~finite]
             self.status_text[bad] = "error: ValueError: array must not contain infs or NaNs"
@@ -460,14 +460,26 @@ class MPCBatch(BatchController):
                 plan_p[fi, 0], plan_p[fi, 1 : N + 1] = p0[feas], p[feas]
                 plan_v[fi, 0], plan_v[fi, 1 : N + 1] = v0[feas], v[feas]
                 todo &= ~feas
-        for k in np.flatnonzero(todo):  # the rows whose constraints bind: a QP each
+        qi = np.flatnonzero(todo)  # the rows whose constraints bind: a QP each
+        if not qi.size:
+            return
+        prepared, build = None, 0.0
+        if g.cfg.qp_solver == "daqp":  # their condensed data at once; the loop only solves
+            tb = time.perf_counter()
+            qg = gi[qi]
+            prepared = cq.qp_rows(
+                grad[qi], p0[qi], v0[qi], A_f[qg], b_f[qg], g.tau_hi, normals[qi], centres[qi], dists[qi]
+            )
+            build = (time.perf_counter() - tb) / qi.size
+        for n, k in enumerate(qi):
             i = gi[k]
             qp = QPData(
                 p0[k], v0[k], pr[k], vr[k], ar[k], A_f[i], b_f[i], g.tau_hi, normals[k], centres[k], dists[k]
             )
             self.qp_solves[i] += 1
             try:
-                uu, pp, pv, st, it, sec, slack = self._solve(g, i, qp)
+                row = None if prepared is None else tuple(a[n] for a in prepared)
+                uu, pp, pv, st, it, sec, slack = self._solve(g, i, qp, row, build)
                 good = (st.startswith("Solved") or st == "AlmostSolved") and bool(np.all(np.isfinite(uu)))
                 if good and g.hard:
                     good = bool(np.all(slack <= 1e-6)) if slack.size else True
@@ -478,12 +490,12 @@ class MPCBatch(BatchController):
             if good:
                 u0[i] = uu[0]
                 plan_p[i, : N + 1], plan_v[i, : N + 1] = pp, pv
-        return None
 
-    def _solve(self, g: _Group, i: int, qp: QPData):
-        """One row's QP as MPCController.plan solves it: DAQP with the row's own warm-started
-        model, Clarabel (the row's own solver) when DAQP fails. Returns (u, p_0..p_N, v_0..v_N,
-        status, iterations, seconds, slacks)."""
+    def _solve(self, g: _Group, i: int, qp: QPData, prepared, build: float):
+        """One row's QP as MPCController.plan solves it: DAQP on the row's ``prepared`` condensed
+        data with its own warm-started model (``build``: its share of the batched data's time),
+        Clarabel (the row's own solver) when DAQP fails. Returns (u, p_0..p_N, v_0..v_N, status,
+        iterations, seconds, slacks)."""
         prob, N = g.problem, g.N
         p0, v0 = np.asarray(qp.p0, float), np.asarray(qp.v0, float)
         secs = 0.0
@@ -491,9 +503,10 @@ class MPCBatch(BatchController):
             cq = prob.condensed
             cq.workspace = self._daqp[i]
             try:
-                sol = Solution(*prob.solve_daqp(qp))
+                sol = Solution(*prob.solve_daqp_prepared(*prepared))
             finally:
                 self._daqp[i], cq.workspace = cq.workspace, None
+            sol = sol._replace(seconds=sol.seconds + build)
             if sol.status.startswith("Solved") and np.all(np.isfinite(sol.u)):
                 return (
                     sol.u,

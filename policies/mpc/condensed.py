@@ -88,8 +88,8 @@ class CondensedQP:
     def unconstrained_rows(self, p0, v0, pr, vr, ar):
         """:meth:`unconstrained` for R rows of this config at once (p0, v0 (R, 3); pr, vr, ar
         (R, N, 3)): one Cholesky factor, the 3R right-hand sides solved together. Returns u, p, v
-        (R, N, 3) and which rows' data were finite (a non-finite row's result is NaN; the
-        per-row solve raises on it)."""
+        (R, N, 3), which rows' data were finite (a non-finite row's result is NaN; the per-row
+        solve raises on it) and the gradients g (R, N, 3) (:meth:`qp_rows` takes them)."""
         N, R = self.ix.N, p0.shape[0]
         kh = self._kh[None, :, None]
         p_free = p0[:, None, :] + kh * v0[:, None, :]
@@ -111,7 +111,55 @@ class CondensedQP:
         u = -scipy.linalg.cho_solve(self._H_cho, rhs, check_finite=False).reshape(N, R, 3).transpose(1, 0, 2)
         if not finite.all():
             u = np.where(finite[:, None, None], u, np.nan)
-        return u, p_free + _left(self.Sp, u), v_free + _left(self.Sv, u), finite
+        return u, p_free + _left(self.Sp, u), v_free + _left(self.Sv, u), finite, g
+
+    def qp_rows(self, g, p0, v0, A_f, b_f, tau_hi, normals, centres, dists):
+        """The condensed QP data of R rows at once, as :meth:`solve` builds one row's: (f (R, n),
+        A (R, mA, n), bupper, blower (R, m), p_free, v_free (R, N, 3)), from the rows' gradients
+        (:meth:`unconstrained_rows`) and their force maps and half-spaces."""
+        N, ns, nu, R = self.ix.N, self.ix.ns, self.ix.nu, p0.shape[0]
+        p_free = p0[:, None, :] + self._kh[None, :, None] * v0[:, None, :]
+        v_free = np.broadcast_to(v0[:, None, :], (R, N, 3))
+        f = np.empty((R, ns + nu))
+        f[:, :ns] = self.rho
+        f[:, ns:] = 2 * g.reshape(R, -1)
+        A = np.repeat(self._Ac[None], R, axis=0)
+        for k in range(N):
+            A[:, 3 * k : 3 * k + 3, ns + 3 * k : ns + 3 * k + 3] = A_f
+        bu = np.repeat(self._bu[None], R, axis=0)
+        bl = np.repeat(self._bl[None], R, axis=0)
+        bu[:, ns : ns + nu] = np.tile(tau_hi - b_f, (1, N))
+        bl[:, ns : ns + nu] = np.tile(-tau_hi - b_f, (1, N))
+        if ns:
+            A[:, nu:, ns:] = np.einsum("rjki,kl->rjkli", normals, self.Sp).reshape(R, ns * N, nu)
+            lo = dists[:, :, None] + np.einsum("rjki,rjki->rjk", normals, centres - p_free[:, None])
+            bl[:, ns + nu :] = lo.reshape(R, -1)
+        return f, A, bu, bl, p_free, v_free
+
+    def solve_prepared(self, f, A, bu, bl, p_free, v_free) -> Solution:
+        """:meth:`solve` on one row's prepared data (:meth:`qp_rows`), the DAQP model of
+        :attr:`workspace` warm-started; the time covers the solve only."""
+        import daqp
+
+        t0 = time.perf_counter()
+        N, ns = self.ix.N, self.ix.ns
+        if self._daqp is None:
+            self._daqp = daqp.Model()
+            flag, _ = self._daqp.setup(self._Hc, f, A, bu, bl)
+            if flag < 0:
+                raise RuntimeError(f"DAQP setup failed (exit flag {flag})")
+        else:
+            self._daqp.update(f=f, A=A, bupper=bu, blower=bl)
+        x, _, flag, info = self._daqp.solve()
+        secs = time.perf_counter() - t0
+        x = np.asarray(x)
+        u = x[ns:].reshape(N, 3)
+        status = DAQP_STATUS.get(int(flag), f"DAQP exit flag {int(flag)}")
+        if flag < 1:
+            self._daqp = None  # start the next solve from an empty working set
+        return Solution(
+            u, p_free + self.Sp @ u, v_free + self.Sv @ u, x[:ns], status, int(info["iterations"]), secs
+        )
 
     @staticmethod
     def feasible_rows(u, p, A_f, b_f, tau_hi, normals, centres, dists, tol=1e-9) -> np.ndarray:

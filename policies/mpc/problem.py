@@ -48,6 +48,11 @@ class MPCProblem:
         """The condensed QP by DAQP (:meth:`CondensedQP.solve`)."""
         return self.condensed.solve(qp)
 
+    def solve_daqp_prepared(self, f, A, bu, bl, p_free, v_free) -> Solution:
+        """The condensed QP by DAQP from one row's prepared data (:meth:`CondensedQP.qp_rows`,
+        :meth:`CondensedQP.solve_prepared`): the batched MPC's per-row solve."""
+        return self.condensed.solve_prepared(f, A, bu, bl, p_free, v_free)
+
     def unconstrained(self, p0, v0, pr, vr, ar):
         """The minimiser without inequality constraints: u (N,3), p (N,3), v (N,3)."""
         return self.condensed.unconstrained(p0, v0, pr, vr, ar)
