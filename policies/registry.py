@@ -642,8 +642,13 @@ def build_batch(
     if spec.family == "mpc":
         from .mpc import MPCBatch, MPCConfig
 
-        for key in ("nn.centres_per_axis", "nn.span", "nn.width", "bs.filter"):
-            _one_value(name, key, [p.get(key, defaults.get(key)) for p in P])
+        # one RBF grid, one kind of fallback filter and APF for the batch (the MPC's own strings
+        # and booleans, qp_solver and use_estimator, may differ: rows group by config)
+        fallback_kinds = [
+            k for k, v in defaults.items() if k.startswith(("bs.", "apf.")) and isinstance(v, (bool, str))
+        ]
+        for key in ("nn.centres_per_axis", "nn.span", "nn.width", *fallback_kinds):
+            _one_value(name, key, [p.get(key, defaults[key]) for p in P])
         cfgs = [_blocked(MPCConfig(**_prefixed(p, "mpc.")), e, scenario.dt) for p, e in zip(P, every)]
         apf = stacked("apf.", APF, vehicle_radius=scenario.vehicle.radius)
         fallback = BacksteppingBatch(model, rows, stacked("bs.", BacksteppingGains), None, apf)

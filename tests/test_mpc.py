@@ -688,6 +688,10 @@ def test_batched_mpc_refuses_inconsistent_rows():
     rows[2]["nn.span"] = 3.0
     with pytest.raises(ValueError, match=r"mpc: nn.span .* rows \[2\]"):
         build_batch("mpc", sc, layout, 4, rows)
+    rows = [dict(MPC_EVERY_STEP) for _ in range(4)]
+    rows[1]["bs.filter"] = rows[3]["bs.filter"] = "first_order"
+    with pytest.raises(ValueError, match=r"mpc: bs.filter .* rows \[1, 3\]"):
+        build_batch("mpc", sc, layout, 4, rows)
     with pytest.raises(NotImplementedError, match="prediction"):
         build_batch("etm_mpc_prediction", sc, layout, 5, None)
 
