@@ -346,7 +346,7 @@ def is_batched(method: str) -> bool:
     from auv_marl.policies.registry import SPECS
 
     spec = SPECS.get(method)
-    return spec is not None and not spec.learned and spec.family != "mpc"
+    return spec is not None and not spec.learned
 
 
 def make_record(traj: Trajectory, sc: Scenario, method: str, seed: int, wall: float) -> dict:

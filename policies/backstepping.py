@@ -244,7 +244,7 @@ class BacksteppingBatch:
         self.x_c_dot = np.zeros((rows, 3))
 
     def _col(self, v) -> np.ndarray:
-        """A gain as an (M, 1) column (a scalar or a per-row array)."""
+        """A gain per row as a column (M, 1) (a method, not a lambda: the batch pickles)."""
         return np.broadcast_to(np.asarray(v, float), (self.rows,))[:, None]
 
     def reset(self, rows) -> None:

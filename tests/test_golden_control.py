@@ -14,7 +14,7 @@ from auv_marl.policies.triggers import PredictionErrorETMBatch
 
 from .golden_control import METHODS, SCENARIOS, SEEDS, load, replay
 
-BATCHED = ("pd", "backstepping", "backstepping_periodic", "detm", "rbfnn")
+BATCHED = ("pd", "backstepping", "backstepping_periodic", "detm", "rbfnn", "etm_mpc", "mpc")
 """The methods ported to the batched stack so far (the others are the per-agent code's)."""
 
 
