@@ -1,6 +1,8 @@
 """Top view of the formation (east to the right, north up), drawn with matplotlib's Agg canvas:
 obstacles, the leader's reference path, trails, formation links and slots, and a depth cue (marker
-colour = depth, on a fixed colour scale)."""
+fill colour = depth z, m, down positive, on a fixed colour scale with a labelled colour bar). Each
+AUV's colour is keyed in a legend by its agent name and the paper's number (:func:`agent_label`:
+``auv_0 (AUV1, leader)``, ``auv_1 (AUV2)``, ...), as in every experiment figure."""
 
 from __future__ import annotations
 
@@ -8,20 +10,49 @@ from collections import deque
 
 import numpy as np
 
-__all__ = ["TopViewRenderer", "AGENT_COLOURS"]
+__all__ = ["TopViewRenderer", "AGENT_COLOURS", "DEPTH_LABEL", "agent_name", "agent_label"]
 
 #: One colour per AUV, shared with the experiment figures.
 AGENT_COLOURS = ("#d62728", "#1f77b4", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f")
+#: What the frame's colour scale encodes, and its unit.
+DEPTH_LABEL = "marker fill: depth z [m] (down positive)"
+
+
+def agent_name(i: int) -> str:
+    """The env's name of AUV ``i`` (``FormationEnv.possible_agents``): ``auv_0`` is the leader."""
+    return f"auv_{i}"
+
+
+def agent_label(i: int, role: bool = True) -> str:
+    """The name of AUV ``i`` in every legend, axis and table: the env's agent name, then the
+    paper's number (the paper counts from 1): ``auv_0 (AUV1, leader)``, ``auv_1 (AUV2)``, ...
+    (without ``role``, ``auv_0 (AUV1)``)."""
+    return f"{agent_name(i)} (AUV{i + 1}{', leader' if i == 0 and role else ''})"
 
 
 class TopViewRenderer:
     def __init__(self, env, size=(640, 640), dpi=100, trail=750):
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
+        from matplotlib.lines import Line2D
 
         self.fig = Figure(figsize=(size[0] / dpi, size[1] / dpi), dpi=dpi)
         self.canvas = FigureCanvasAgg(self.fig)
-        self.ax = self.fig.add_axes((0.1, 0.08, 0.85, 0.85))
+        # the map, and to its right the colour bar (with its label) above the AUVs' key, all
+        # inside the frame
+        self.ax = self.fig.add_axes((0.09, 0.1, 0.7, 0.76))
+        self.cax = self.fig.add_axes((0.83, 0.46, 0.03, 0.4))
+        n = len(env.possible_agents)
+        handles = [Line2D([], [], color=AGENT_COLOURS[i % len(AGENT_COLOURS)], lw=2) for i in range(n)]
+        handles.append(Line2D([], [], color="k", ls="--", lw=0.8))
+        self.fig.legend(
+            handles,
+            [agent_label(i) for i in range(n)] + ["leader reference"],
+            loc="lower right",
+            bbox_to_anchor=(0.995, 0.1),
+            fontsize=6,
+            frameon=False,
+        )
         self.trails = deque(maxlen=trail)
         sc = env.scenario
         t = np.linspace(0.0, sc.duration, 400)
@@ -109,7 +140,9 @@ class TopViewRenderer:
                 zorder=5,
             )
         if not hasattr(self, "_cbar"):
-            self._cbar = self.fig.colorbar(sc, ax=ax, fraction=0.04, pad=0.02, label="depth z [m]")
+            self._cbar = self.fig.colorbar(sc, cax=self.cax)
+            self._cbar.set_label(DEPTH_LABEL, fontsize=7)
+            self.cax.tick_params(labelsize=7)
         self.canvas.draw()
         return np.asarray(self.canvas.buffer_rgba())[..., :3].copy()
 

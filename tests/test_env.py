@@ -141,6 +141,29 @@ def test_render_frames_change_and_no_render_mode_returns_none():
         assert plain.render() is None
 
 
+def test_the_frames_colour_scale_and_agents_are_labelled_inside_the_frame():
+    """The rgb_array frame's colour bar says what it encodes and in which unit, and its label is
+    drawn inside the frame (it used to fall off its right edge); a legend keys each AUV's colour
+    by the env's agent name (with the paper's number)."""
+    env = auv_marl.parallel_env(short("obstacles"), render_mode="rgb_array")
+    env.reset(seed=0)
+    env.render()
+    r = env._renderer
+    label = r._cbar.ax.yaxis.label
+    assert "depth" in label.get_text() and "[m]" in label.get_text()
+    renderer = r.canvas.get_renderer()
+    frame = r.fig.bbox
+    for artist in (label, *r.fig.legends[0].get_texts()):
+        box = artist.get_window_extent(renderer)
+        assert frame.x0 <= box.x0 and box.x1 <= frame.x1 and frame.y0 <= box.y0 and box.y1 <= frame.y1, (
+            artist.get_text()
+        )
+    names = [t.get_text() for t in r.fig.legends[0].get_texts()]
+    assert [n.split(" ")[0] for n in names[:-1]] == env.possible_agents
+    assert names[0] == "auv_0 (AUV1, leader)" and names[-1] == "leader reference"
+    env.close()
+
+
 def test_max_cycles():
     max_cycles_test(auv_marl)
 
