@@ -38,7 +38,8 @@ def parallel_env(
     scenario="paper_wc1", render_mode=None, max_cycles=None, dead_actions="raise"
 ) -> FormationEnv:
     """The PettingZoo parallel environment (the native form). ``dead_actions``: what an action for
-    an agent no longer live gets, "raise" (default) or "ignore"."""
+    an agent no longer live gets, "raise" (default: a ValueError naming the agent; act for
+    ``env.agents`` only) or "ignore" (dropped), as in the AEC form (:func:`env`)."""
     return FormationEnv(scenario, render_mode=render_mode, max_cycles=max_cycles, dead_actions=dead_actions)
 
 
@@ -56,7 +57,10 @@ def raw_env(scenario="paper_wc1", render_mode=None, max_cycles=None, dead_action
 
 
 def env(scenario="paper_wc1", render_mode=None, max_cycles=None, dead_actions="raise"):
-    """The AEC form: :func:`raw_env` inside PettingZoo's order-enforcing wrapper."""
+    """The AEC form: :func:`raw_env` inside PettingZoo's order-enforcing wrapper. ``dead_actions``:
+    what an action other than ``None`` for an agent no longer live gets, "raise" (default: a
+    ValueError naming the agent; PettingZoo's AEC convention steps it with ``None``) or "ignore"
+    (dropped), as in the parallel form (:func:`parallel_env`)."""
     from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
     return OrderEnforcingWrapper(raw_env(scenario, render_mode, max_cycles, dead_actions))

@@ -164,6 +164,25 @@ def test_the_frames_colour_scale_and_agents_are_labelled_inside_the_frame():
     env.close()
 
 
+def test_both_faces_take_dead_actions_alike():
+    """``dead_actions`` is one option of both faces (parallel and AEC, and PettingZoo's module
+    convention), with the same default and values, refused alike when unknown, and documented
+    in each factory."""
+    import inspect
+
+    from auv_marl import formation_v0
+    from auv_marl.formation import DEAD_ACTIONS
+
+    assert DEAD_ACTIONS == ("raise", "ignore")
+    for factory in (auv_marl.parallel_env, auv_marl.env, auv_marl.raw_env, formation_v0.env):
+        assert inspect.signature(factory).parameters["dead_actions"].default == "raise"
+        assert "dead_actions" in factory.__doc__ and '"ignore"' in factory.__doc__, factory
+        with pytest.raises(ValueError, match="dead_actions: 'drop' is not one of"):
+            factory("paper_wc1", dead_actions="drop")
+    assert auv_marl.parallel_env("paper_wc1", dead_actions="ignore").dead_actions == "ignore"
+    assert auv_marl.env("paper_wc1", dead_actions="ignore").env.dead_actions == "ignore"  # its ValidatedAEC
+
+
 def test_max_cycles():
     max_cycles_test(auv_marl)
 
