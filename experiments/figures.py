@@ -3,6 +3,11 @@
 Every function takes :class:`~auv_marl.experiments.runner.Trajectory` objects (and the scenario), returns
 the matplotlib ``Figure`` (so tests can read back what was plotted) and saves it when ``path`` is
 given. Colours: one per AUV (:data:`auv_marl.render.AGENT_COLOURS`), one per method (:data:`METHOD_COLOURS`).
+Every AUV is named as the env names it, with the paper's number beside it
+(:func:`auv_marl.render.agent_label`: ``auv_0 (AUV1, leader)``, ``auv_1 (AUV2)``, ...), in every
+legend, axis label and tick. No figure here has a continuous colour scale (the colours are
+categorical and keyed in legends); the env's own frame has one, labelled
+(:data:`auv_marl.render.DEPTH_LABEL`).
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
 from auv_marl.policies.registry import SPECS  # noqa: E402
-from auv_marl.render import AGENT_COLOURS  # noqa: E402
+from auv_marl.render import AGENT_COLOURS, agent_label  # noqa: E402
 
 __all__ = [
     "top_view",
@@ -34,10 +39,6 @@ __all__ = [
 
 DPI = 200
 METHOD_COLOURS = {name: spec.colour for name, spec in SPECS.items()}
-
-
-def _agent_label(i: int) -> str:
-    return f"AUV{i + 1} (leader)" if i == 0 else f"AUV{i + 1}"
 
 
 def _colour(i):
@@ -92,7 +93,7 @@ def top_view(traj, scenario, path=None, obstacles=None, title: str | None = None
     )
     for i in range(traj.eta.shape[1]):
         p = traj.eta[:, i, :3]
-        ax.plot(p[:, 1], p[:, 0], color=_colour(i), lw=1.4, label=_agent_label(i), zorder=3)
+        ax.plot(p[:, 1], p[:, 0], color=_colour(i), lw=1.4, label=agent_label(i), zorder=3)
         ax.plot(p[0, 1], p[0, 0], "o", color=_colour(i), ms=5, zorder=4)
         if i > 0:
             d = traj.eta[:, 0, :3] + _offset_ned(
@@ -143,7 +144,7 @@ def fig_states(traj, kind: str, path=None, title=""):
     fig, axes = plt.subplots(3, 1, figsize=(7.0, 6.5), sharex=True)
     for c, ax in enumerate(axes):
         for i in range(data.shape[1]):
-            ax.plot(t, data[:, i, c], color=_colour(i), lw=1.0, label=_agent_label(i))
+            ax.plot(t, data[:, i, c], color=_colour(i), lw=1.0, label=agent_label(i))
         ax.set_ylabel(f"{names[c]} [{unit}]")
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time t [s]")
@@ -167,7 +168,7 @@ def fig_disturbance(traj, path=None, title=""):
                 ax.plot(t, traj.estimate[:, i, c], color=_colour(i), lw=0.9, label="estimate")
             ax.grid(alpha=0.3)
             if c == 0:
-                ax.set_ylabel(f"AUV{i + 1}\n[m/s²]", fontsize=7)
+                ax.set_ylabel(f"{agent_label(i)}\n[m/s²]", fontsize=6)
             if i == 0:
                 ax.set_title(("north", "east", "down")[c], fontsize=8)
     for c in range(3):
@@ -188,7 +189,7 @@ def fig_triggers(trajs: dict, path=None, title=""):
             ti = t[tr.trig[:, i]]
             ax.vlines(ti, i + 0.6, i + 1.4, color=_colour(i), lw=0.4)
         ax.set_yticks(
-            range(1, tr.trig.shape[1] + 1), [f"AUV{i + 1}" for i in range(tr.trig.shape[1])], fontsize=6
+            range(1, tr.trig.shape[1] + 1), [agent_label(i) for i in range(tr.trig.shape[1])], fontsize=6
         )
         ax.set_ylabel(m, fontsize=7, color=METHOD_COLOURS.get(m, "k"))
         ax.set_ylim(0.4, tr.trig.shape[1] + 0.6)

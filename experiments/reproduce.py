@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from auv_marl import metrics
+from auv_marl.render import agent_label
 from auv_marl.scenarios import load_scenario
 
 from . import figures, fronts, learned, stats, tables
@@ -282,10 +283,10 @@ def claims(records, methods) -> list[dict]:
             per = np.mean([r["metrics"]["triggers"] for r in em], axis=0)
             out.append(
                 {
-                    "claim": f"the leader AUV1 triggers least ({s}, ETM-MPC)",
+                    "claim": f"the leader {agent_label(0, role=False)} triggers least ({s}, ETM-MPC)",
                     "holds": bool(np.argmin(per) == 0),
                     "detail": "mean triggers per AUV: "
-                    + ", ".join(f"AUV{i + 1} {c:.0f}" for i, c in enumerate(per)),
+                    + ", ".join(f"{agent_label(i)} {c:.0f}" for i, c in enumerate(per)),
                 }
             )
     for s in ("obstacles", "cluttered"):

@@ -469,8 +469,11 @@ def trajs(wc1):
     return {m: run_episode(wc1, m, 0, max_steps=100)[0] for m in CHEAP}
 
 
+AGENT_LABELS = ["auv_0 (AUV1, leader)", "auv_1 (AUV2)", "auv_2 (AUV3)", "auv_3 (AUV4)", "auv_4 (AUV5)"]
+
+
 def _agent_lines(ax):
-    return [ln for ln in ax.lines if ln.get_label().startswith("AUV")]
+    return [ln for ln in ax.lines if ln.get_label().startswith("auv_")]
 
 
 def test_top_view_plots_the_recorded_paths(trajs, wc1, tmp_path, low_dpi):
@@ -480,7 +483,7 @@ def test_top_view_plots_the_recorded_paths(trajs, wc1, tmp_path, low_dpi):
     fig = figures.top_view(tr, wc1, png, obstacles=obst)
     ax = fig.axes[0]
     lines = _agent_lines(ax)
-    assert [ln.get_label() for ln in lines] == ["AUV1 (leader)", "AUV2", "AUV3", "AUV4", "AUV5"]
+    assert [ln.get_label() for ln in lines] == AGENT_LABELS
     for i, ln in enumerate(lines):  # east right, north up
         np.testing.assert_array_equal(ln.get_xdata(), tr.eta[:, i, 1])
         np.testing.assert_array_equal(ln.get_ydata(), tr.eta[:, i, 0])
@@ -537,7 +540,7 @@ def test_fig_states_plots_the_recorded_arrays(trajs, kind, getter, unit, tmp_pat
     assert len(fig.axes) == 3
     for c, ax in enumerate(fig.axes):
         assert len(ax.lines) == 5
-        assert [ln.get_label() for ln in ax.lines] == ["AUV1 (leader)", "AUV2", "AUV3", "AUV4", "AUV5"]
+        assert [ln.get_label() for ln in ax.lines] == AGENT_LABELS
         for i, ln in enumerate(ax.lines):
             np.testing.assert_array_equal(ln.get_xdata(), tr.t)
             np.testing.assert_array_equal(ln.get_ydata(), data[:, i, c])
@@ -564,7 +567,7 @@ def test_fig_disturbance_plots_lumped_and_estimate(trajs, tmp_path, low_dpi):
             assert len(ax.lines) == 1
             np.testing.assert_array_equal(ax.lines[0].get_xdata(), tr.t[:T])
             np.testing.assert_array_equal(ax.lines[0].get_ydata(), tr.lumped[:, i, c])
-        assert "[m/s²]" in fig.axes[3 * i].get_ylabel() and f"AUV{i + 1}" in fig.axes[3 * i].get_ylabel()
+        assert fig.axes[3 * i].get_ylabel() == f"{AGENT_LABELS[i]}\n[m/s²]"
     assert all("[s]" in ax.get_xlabel() for ax in fig.axes[-3:])
     assert_png(png)
 
@@ -587,7 +590,7 @@ def test_fig_triggers_one_panel_per_method(trajs, tmp_path, low_dpi):
     assert len(fig.axes) == len(trajs)
     for ax, (m, tr) in zip(fig.axes, trajs.items()):
         assert ax.get_ylabel() == m
-        assert [t.get_text() for t in ax.get_yticklabels()] == [f"AUV{i + 1}" for i in range(5)]
+        assert [t.get_text() for t in ax.get_yticklabels()] == AGENT_LABELS
         assert len(ax.collections) == 5
         t = tr.t[: tr.trig.shape[0]]
         for i, coll in enumerate(ax.collections):
@@ -787,7 +790,8 @@ def test_claims_follow_the_numbers():
     assert best["holds"] is True and best["detail"].startswith("etm_mpc 5.35") and "pd" not in best["detail"]
     assert "p_Holm = 0.0156" in best["detail"]  # 2 / 2^8, times 2 hypotheses
     assert _claim(cl, "ETM-MPC has the fewest triggers at the tuned points (paper_wc2")["holds"] is True
-    assert _claim(cl, "the leader AUV1 triggers least (paper_wc2")["holds"] is True
+    leader = _claim(cl, "the leader auv_0 (AUV1) triggers least (paper_wc2")
+    assert leader["holds"] is True and "auv_0 (AUV1, leader) 5, auv_1 (AUV2) 8" in leader["detail"]
     assert not [c for c in cl if "paper_wc1" in c["claim"] or "obstacles" in c["claim"]]
 
     few = reproduce.claims([r for r in team(0.05, 0.04) if r["seed"] < 2], methods)
