@@ -78,6 +78,43 @@ def _check_params(methods, params: dict) -> None:
             raise click.BadParameter(str(e), param_hint="'-p' / '--param'") from e
 
 
+def _console():
+    """A rich console on standard output, for the terminal tables: its width is the terminal's
+    (``COLUMNS`` overrides it; 80 when the output is not a terminal), colour only on a terminal
+    (and never with ``NO_COLOR``)."""
+    from rich.console import Console
+
+    return Console(highlight=False)
+
+
+def _print_tables(tables) -> None:
+    """Terminal tables (:class:`~auv_marl.experiments.tables.TextTable`), one after the other, the
+    padding rich adds at the end of each line removed. A table whose cells would have to wrap is
+    shown transposed when that fits the terminal, or is narrower (the measures table of a few
+    methods: one column per method)."""
+    from rich.measure import Measurement
+
+    console = _console()
+    unbounded = console.options.update_width(1 << 16)
+
+    def widths(table) -> tuple[int, int]:  # (every cell on one line, every cell wrapped at spaces)
+        m = Measurement.get(console, unbounded, table)
+        return m.maximum, m.minimum
+
+    for t in tables:
+        parts = t.rich()
+        wide, least = widths(parts[1])
+        if wide > console.width and t.transposable:  # it would wrap: swapped, if that fits or is narrower
+            other = t.transposed().rich()
+            other_wide, other_least = widths(other[1])
+            if other_wide <= console.width or other_least < least:
+                parts = other
+        with console.capture() as out:
+            for part in parts:
+                console.print(part)
+        click.echo("\n".join(line.rstrip() for line in out.get().splitlines()).rstrip("\n") + "\n")
+
+
 def _out_dir(path: str) -> Path:
     p = Path(path)
     try:
@@ -130,24 +167,56 @@ def main():
 @main.command("list")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def list_cmd(as_json):
-    """List the scenarios, scenario distributions and methods, one line each."""
-    from auv_marl.distributions import list_distributions
-    from auv_marl.policies.registry import list_methods
-    from auv_marl.scenarios import list_scenarios
+    """List the scenarios, scenario distributions and methods, a table each; a method that needs an
+    optional extra names it (and says when it is not installed)."""
+    from auv_marl.experiments.output import list_doc
+    from auv_marl.experiments.tables import TextTable
 
-    scen, dist, meth = list_scenarios(), list_distributions(), list_methods()
+    doc = list_doc()
     if as_json:
-        click.echo(json.dumps({"scenarios": scen, "distributions": dist, "methods": meth}, indent=1))
+        click.echo(json.dumps(doc, indent=1))
         return
-    click.echo("scenarios:")
-    for k, v in scen.items():
-        click.echo(f"  {k:<12} {v}")
-    click.echo("scenario distributions (training and tuning draws):")
-    for k, v in dist.items():
-        click.echo(f"  {k:<12} {v}")
-    click.echo("methods:")
-    for k, v in meth.items():
-        click.echo(f"  {k:<12} {v}")
+    extras = doc["extras"]
+
+    def needs(m):
+        e = m["extra"]
+        if e is None:
+            return ""
+        return f"[{e}] extra" + ("" if extras[e]["installed"] else ": not installed")
+
+    notes = [
+        f"[{e}]: {' + '.join(x['packages'])}"
+        + ("" if x["installed"] else " (not installed)")
+        + f"; {x['install']}"
+        for e, x in extras.items()
+        if any(m["extra"] == e for m in doc["methods"].values())
+    ]
+    _print_tables(
+        [
+            TextTable(
+                "Scenarios",
+                "",
+                ["scenario", "what"],
+                [[k, v] for k, v in doc["scenarios"].items()],
+                transposable=False,
+            ),
+            TextTable(
+                "Scenario distributions",
+                "(training and tuning draws)",
+                ["distribution", "what"],
+                [[k, v] for k, v in doc["distributions"].items()],
+                transposable=False,
+            ),
+            TextTable(
+                "Methods",
+                "",
+                ["method", "what", "needs"],
+                [[k, m["description"], needs(m)] for k, m in doc["methods"].items()],
+                "\n".join(notes),
+                transposable=False,
+            ),
+        ]
+    )
 
 
 def _backend_options(f):
@@ -242,20 +311,47 @@ def run(scenario, method, seed, out, steps, as_json, quiet):
         save_run(out_dir, stem, traj, record)
         top_view(traj, scenario, confined(out_dir, f"{stem}_top.png"), obstacles=env.obstacles)
     if as_json:
-        click.echo(dumps({k: v for k, v in record.items() if k != "config"}, indent=1))
+        from auv_marl.experiments.output import run_doc
+
+        click.echo(dumps(run_doc(record), indent=1))
         return
-    click.echo(f"{scenario.name} / {method} / seed {seed}: {record['steps']} steps in {wall:.1f} s")
-    click.echo(
-        f"{'agent':<8}{'MSE z1 [m^2]':>14}{'final |z1| [m]':>16}{'conv. t [s]':>13}{'triggers':>10}{'min clear [m]':>15}"  # noqa: E501
-    )
-    for i in range(len(m["triggers"])):
-        click.echo(
-            f"auv_{i:<4}{m['mse_z1_per_agent'][i]:>14.4f}{m['final_position_error'][i]:>16.3f}"
-            f"{m['convergence_time'][i]:>13.2f}{m['triggers'][i]:>10d}{m['min_clearance'][i]:>15.2f}"
-        )
-    click.echo(
-        f"max |z1| {m['max_position_error']:.3f} m, max |z2| {m['max_velocity_error']:.3f} m/s "
-        f"(convergence: |z1| < {m['convergence_tol']} m for good)"
+    from auv_marl.experiments.tables import TextTable
+    from auv_marl.render import agent_label
+
+    def conv(t):
+        return "never" if not math.isfinite(t) else f"{t:.2f}"
+
+    rows = [
+        [
+            agent_label(i),
+            f"{m['mse_z1_per_agent'][i]:.4f}",
+            f"{m['final_position_error'][i]:.3f}",
+            conv(m["convergence_time"][i]),
+            str(m["triggers"][i]),
+            f"{100 * m['trigger_fraction'][i]:.1f}",
+            f"{m['min_clearance'][i]:.2f}",
+        ]
+        for i in range(len(m["triggers"]))
+    ]
+    _print_tables(
+        [
+            TextTable(
+                f"{scenario.name} / {method} / seed {seed}",
+                f"({record['steps']} steps in {wall:.1f} s)",
+                [
+                    "agent",
+                    "MSE z1 [m²]",
+                    "final ‖z1‖ [m]",
+                    "conv. t [s]",
+                    "triggers",
+                    "triggers [% of steps]",
+                    "min clear [m]",
+                ],
+                rows,
+                f"max ‖z1‖ {m['max_position_error']:.3f} m, max ‖z2‖ {m['max_velocity_error']:.3f} m/s; "
+                f"conv. t: from when ‖z1‖ < {m['convergence_tol']} m for good",
+            )
+        ]
     )
     if out_dir:
         click.echo(f"wrote {out_dir}/{stem}.npz, .json and {stem}_top.png")
@@ -387,29 +483,35 @@ def compare(
             address=address,
             allow_network=ray_allow_network,
         )
-    result = {
-        s: {
-            "table2": tables.table2(records, s, list(methods)),
-            "table3": tables.table3(records, s, list(methods)),
-            "measures": tables.measures(records, s, list(methods)),
-        }
-        for _, s in scenarios
-    }
-    md = "\n".join(
-        tables.measures_markdown(r["measures"], s)
-        + "\n"
-        + tables.to_markdown(r["table2"], r["table3"], s)
-        + tables.causes_markdown(r["table3"], s)
-        for s, r in result.items()
-    )
-    (out_dir / "tables.md").write_text(md)
+    from auv_marl.experiments.output import compare_doc
     from auv_marl.experiments.runner import dumps
+    from auv_marl.render import agent_name
 
-    (out_dir / "tables.json").write_text(dumps(result, indent=1))
+    result, text = {}, {}
+    for _, s in scenarios:
+        mine = [r for r in records if r["scenario"] == s]
+        duration = tables.run_length(mine, s)
+        t3 = tables.table3(mine, s, list(methods))
+        result[s] = {
+            "duration_s": duration,
+            "agents": [agent_name(i) for i in range(len(mine[0]["metrics"]["triggers"]))] if mine else [],
+            "table2": tables.table2(mine, s, list(methods)),
+            "table3": t3,
+            "measures": tables.measures(mine, s, list(methods)),
+        }
+        text[s] = (
+            tables.measures_tables(result[s]["measures"], s)
+            + tables.paper_tables(result[s]["table2"], t3, s, duration)
+            + [tables.causes_table(t3, s)]
+        )
+    md = "\n".join("\n".join(t.markdown() for t in ts) for ts in text.values())
+    (out_dir / "tables.md").write_text(md)
+    doc = compare_doc(result, len(todo), ran)
+    (out_dir / "tables.json").write_text(dumps(doc, indent=1))
     if as_json:
-        click.echo(dumps({"episodes": len(todo), "run_now": ran, "tables": result}, indent=1))
+        click.echo(dumps(doc, indent=1))
     else:
-        click.echo(md)
+        _print_tables([t for ts in text.values() for t in ts])
         click.echo(f"{len(todo)} episodes ({ran} run now); wrote {out_dir}/tables.md and tables.json")
 
 
@@ -453,9 +555,10 @@ def reproduce(out, quick, seeds, jobs, as_json, quiet, backend, address, ray_all
             allow_network=ray_allow_network,
         )
     if as_json:
+        from auv_marl.experiments.output import reproduce_doc
         from auv_marl.experiments.runner import dumps
 
-        click.echo(dumps({"summary": res["summary"], "claims": res["claims"]}, indent=1))
+        click.echo(dumps(reproduce_doc(res["summary"], res["claims"]), indent=1))
         return
     for c in res["claims"]:
         v = "n/a" if c["holds"] is None else ("holds" if c["holds"] else "DOES NOT HOLD")

@@ -560,15 +560,17 @@ def reproduce(
         "grid": grid,
         "conditions": labels,
         "learned": learned_md if learned_names else [],
+        "durations": {s: tables.run_length(prim, s) for s in FRONT_SCENARIOS},
     }
     md = _report_md(summary, methods, t2, t3, cl, figs, out, records, extra)
     (out / "REPORT.md").write_text(md)
     (out / "report.html").write_text(report_html(md, out))
+    from .output import reproduce_doc
     from .runner import dumps
 
     targets = {"rl_trigger": {s: _strip_rows(t) for s, t in trig.items()}, "rl_ppo": ppo}
     (out / "summary.json").write_text(
-        dumps({"summary": summary, "claims": cl, "learned_targets": targets}, indent=1)
+        dumps({**reproduce_doc(summary, cl), "learned_targets": targets}, indent=1)
     )
     return {
         "summary": summary,
@@ -904,13 +906,18 @@ def _report_md(summary, methods, t2, t3, cl, figs, out, records, extra) -> str:
         "their mean).",
         "",
     ]
-    L.append(tables.to_markdown(t2=t2["paper_wc1"], scenario="paper_wc1"))
-    L += ["## Table 2 analogue (paper_wc2)", "", tables.to_markdown(t2=t2["paper_wc2"], scenario="paper_wc2")]
+    dur = extra["durations"]
+    L.append(tables.to_markdown(t2=t2["paper_wc1"], scenario="paper_wc1", duration=dur["paper_wc1"]))
+    L += [
+        "## Table 2 analogue (paper_wc2)",
+        "",
+        tables.to_markdown(t2=t2["paper_wc2"], scenario="paper_wc2", duration=dur["paper_wc2"]),
+    ]
     L += [
         "## Table 3 analogue",
         "",
-        tables.to_markdown(t3=t3["paper_wc1"], scenario="paper_wc1"),
-        tables.to_markdown(t3=t3["paper_wc2"], scenario="paper_wc2"),
+        tables.to_markdown(t3=t3["paper_wc1"], scenario="paper_wc1", duration=dur["paper_wc1"]),
+        tables.to_markdown(t3=t3["paper_wc2"], scenario="paper_wc2", duration=dur["paper_wc2"]),
         tables.causes_markdown(t3["paper_wc1"], "paper_wc1"),
         tables.causes_markdown(t3["paper_wc2"], "paper_wc2"),
     ]

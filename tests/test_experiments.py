@@ -28,9 +28,11 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from scipy import optimize, stats  # noqa: E402
 
+import auv_marl  # noqa: E402
 from auv_marl import metrics  # noqa: E402
 from auv_marl.experiments import (  # noqa: E402
     figures,
+    output,
     reproduce,
     runner,  # noqa: E402
     tables,
@@ -98,6 +100,46 @@ def cli(*args, env=None, timeout=120) -> subprocess.CompletedProcess:
     return subprocess.CompletedProcess(cli_cmd(*args), r.exit_code, r.stdout, stderr)
 
 
+def _unit_of(path, units):
+    """The unit of the number at ``path`` in a document with these ``units``: that of the last
+    quantity key on the path (a component's under ``mse_*``)."""
+    unit = None
+    for k in path:
+        if isinstance(k, str) and k in units:
+            unit = units[k]
+        elif isinstance(unit, dict) and k in unit:
+            unit = unit[k]
+    return unit
+
+
+def _numbers(o, path=()):
+    if isinstance(o, bool) or o is None or isinstance(o, str):
+        return
+    if isinstance(o, (int, float)):
+        yield path, o
+        return
+    for k, v in o.items() if isinstance(o, dict) else enumerate(o):
+        yield from _numbers(v, (*path, k))
+
+
+def validate(doc: dict, kind: str) -> None:
+    """``doc`` is a valid ``kind`` document of the output schema (as its own definition and as one
+    of the schema's documents), and every number in it is labelled: its key path has a unit in
+    the document's ``units``, which are :data:`~auv_marl.experiments.output.UNITS`' (one unit per
+    quantity in every document)."""
+    import jsonschema
+
+    schema = output.schema()
+    jsonschema.Draft202012Validator.check_schema(schema)
+    jsonschema.validate(doc, {"$ref": f"#/$defs/{kind}", "$defs": schema["$defs"]})
+    jsonschema.validate(doc, schema)
+    assert doc["schema"] == f"auv-marl/{kind}/1"
+    units = doc.get("units", {})
+    assert all(output.UNITS[k] == u for k, u in units.items()), units
+    unlabelled = [p for p, _ in _numbers(doc) if not isinstance(_unit_of(p, units), str)]
+    assert not unlabelled, f"numbers without a unit: {unlabelled[:5]}"
+
+
 def log_stems(run_dir: Path) -> list[str]:
     p = Path(run_dir) / RUN_LOG
     if not p.exists():
@@ -140,7 +182,9 @@ def test_list_text_and_json():
     assert {"paper_wc1", "paper_wc2", "obstacles", "cluttered", "tuning"} <= set(d["scenarios"])
     assert set(d["methods"]) == set(METHODS) and set(d["distributions"]) == {"train"}
     assert {"etm_mpc", "rbfnn", "detm", "backstepping", "mpc", "pd"} <= set(d["methods"])
-    assert all(isinstance(v, str) and v for v in [*d["scenarios"].values(), *d["methods"].values()])
+    assert all(isinstance(v, str) and v for v in [*d["scenarios"].values(), *d["distributions"].values()])
+    assert all(isinstance(m["description"], str) and m["description"] for m in d["methods"].values())
+    validate(d, "list")
 
 
 @pytest.mark.parametrize("sub", ("", *SUBCOMMANDS))
@@ -166,6 +210,8 @@ def test_run_writes_files_and_json(tmp_path):
     d = json.loads(r.stdout)
     assert (d["scenario"], d["method"], d["seed"], d["steps"]) == ("paper_wc1", "pd", 0, 50)
     assert "config" not in d
+    validate(d, "run")
+    assert d["agents"] == auv_marl.parallel_env("paper_wc1").possible_agents
     m = d["metrics"]
     for key in (
         "mse_max",
@@ -196,7 +242,7 @@ def test_run_writes_files_and_json(tmp_path):
 def test_run_text_output():
     r = cli("run", "-s", "paper_wc1", "-m", "backstepping", "--steps", 50, "-q")
     assert r.returncode == 0, r.stderr
-    assert "paper_wc1 / backstepping / seed 0: 50 steps" in r.stdout
+    assert r.stdout.startswith("paper_wc1 / backstepping / seed 0 (50 steps in ")
     for i in range(5):
         assert f"auv_{i}" in r.stdout
     assert "wrote" not in r.stdout  # no -o: nothing written
@@ -225,13 +271,17 @@ def test_compare_writes_tables_and_resumes(tmp_path):
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert d["episodes"] == 4 and d["run_now"] == 4
+    validate(d, "compare")
     t = d["tables"]["paper_wc1"]
+    assert t["duration_s"] == 2.0 and t["agents"] == [f"auv_{i}" for i in range(5)]
     assert t["table2"]["seeds"] == {"pd": 2, "backstepping": 2}
     assert set(t["table3"]) == {"pd", "backstepping"}
-    assert t["table3"]["pd"]["count"][0][0] == 100  # 2 s at dt 0.02, periodic
+    assert t["table3"]["pd"]["triggers"]["auv_0"] == {"mean": 100, "ci95": 0, "n": 2}  # 2 s at dt 0.02
     md = (out / "tables.md").read_text()
-    assert "pd (n=2)" in md and "backstepping (n=2)" in md and "Backstepping as printed" in md
-    assert json.loads((out / "tables.json").read_text()) == d["tables"]
+    assert "pd (n=2)" in md and "backstepping (n=2)" in md
+    assert "as printed" not in md and "are not shown: these runs last 2 s" in md  # the paper's are 50 s
+    assert md.startswith("**Steady state and transient apart, paper_wc1**") and "|---|" in md
+    assert json.loads((out / "tables.json").read_text()) == d  # tables.json is the same document
     stems = sorted(log_stems(out / "runs"))
     assert stems == sorted(f"paper_wc1__{m}__seed{k}__2s" for m in CHEAP for k in range(2))
 
@@ -240,6 +290,280 @@ def test_compare_writes_tables_and_resumes(tmp_path):
     d2 = json.loads(r2.stdout)
     assert d2["run_now"] == 0 and d2["tables"] == d["tables"]
     assert len(log_stems(out / "runs")) == 4
+
+
+# =============================================================================== what the user reads
+def _terminal(monkeypatch, columns=120):
+    """Terminal tables as a user at a fixed-width, colourless terminal sees them."""
+    monkeypatch.setenv("COLUMNS", str(columns))
+    monkeypatch.setenv("NO_COLOR", "1")
+
+
+def _table_rec(method, seed, k, duration=50.0, steps=2500):
+    """A stored run's record with every metric the tables read, its numbers a function of the
+    method's index ``k``, the seed and the agent."""
+    n = 5
+    trig = [100 * (k + 1) + 10 * i + seed for i in range(n)]
+    return {
+        "scenario": "paper_wc1",
+        "method": method,
+        "seed": seed,
+        "steps": steps,
+        "failed": False,
+        "config": {"duration": duration, "dt": 0.02},
+        "metrics": {
+            "mse_max": {c: 0.5 * (k + 1) + 0.1 * j + 0.01 * seed for j, c in enumerate(tables.COMPONENTS)},
+            "mse_mean": {c: 0.25 * (k + 1) + 0.1 * j + 0.01 * seed for j, c in enumerate(tables.COMPONENTS)},
+            "triggers": trig,
+            "trigger_fraction": [t / steps for t in trig],
+            "trigger_causes": {
+                "first": n,
+                "heartbeat": 20 + seed,
+                "error_translation": sum(trig) - n - 20 - seed,
+            },
+            "computations": trig,
+            "qp_solves": [t // 2 for t in trig] if method == "etm_mpc" else [0] * n,
+            "steady_rms_z1_norm": [0.05 * (k + 1) + 0.002 * seed] * n,
+            "steady_rms_z2_norm": [0.02 * (k + 1) + 0.001 * seed] * n,
+            "steady_rms_heading": [0.01 + 0.001 * seed] * n,
+            "transient_ise_z1": [[1.0 + k, 0.5, 0.1 * seed]] * n,
+            "return": [-400.0 - 10 * k - seed] * n,
+            "collision_steps": [0] * n,
+        },
+    }
+
+
+def _stub_sweep(monkeypatch, **kw):
+    """``compare``'s sweep, stubbed: it returns a :func:`_table_rec` per job (nothing runs)."""
+    from auv_marl.experiments import sweep as sweep_mod
+
+    def stub(jobs, out_dir, workers, progress=None, **kwargs):
+        order = list(dict.fromkeys(j.method for j in jobs))
+        return [_table_rec(j.method, j.seed, order.index(j.method), **kw) for j in jobs], len(jobs)
+
+    monkeypatch.setattr(sweep_mod, "sweep", stub)
+
+
+COMPARE_ARGS = ("compare", "-s", "paper_wc1", "-m", "etm_mpc", "-m", "pd", "--seeds", 2, "-q")
+
+
+def test_compare_prints_terminal_tables_and_writes_markdown(tmp_path, monkeypatch):
+    """The terminal gets rich's tables (a snapshot at 120 columns, no colour: 50 s runs, so the
+    paper's printed values stand beside the paper's method), ``tables.md`` the same in Markdown."""
+    _terminal(monkeypatch)
+    _stub_sweep(monkeypatch)
+    out = tmp_path / "cmp"
+    r = cli(*COMPARE_ARGS, "-o", out)
+    assert r.returncode == 0, r.stderr
+    text = r.stdout.replace(str(out), "OUT")
+    snapshot = REPO / "tests" / "data" / "compare_terminal_120.txt"
+    if os.environ.get("AUV_MARL_UPDATE_SNAPSHOTS"):
+        snapshot.write_text(text)
+    assert text == snapshot.read_text(), (
+        f"the terminal output changed; if that is meant, rerun with AUV_MARL_UPDATE_SNAPSHOTS=1:\n{text}"
+    )
+    assert "|" not in text and "**" not in text  # not Markdown
+    assert all(len(line) <= 120 and line == line.rstrip() for line in text.splitlines())
+    assert "This paper as printed" in text and "1002" in text  # Table 3's printed count for AUV1
+    md = (out / "tables.md").read_text()
+    assert (
+        sum(line.startswith("|---") for line in md.splitlines()) == 5
+        and "This paper as printed" in md
+        and "| auv_0 (AUV1, leader) |" in md
+    )
+    validate(json.loads((out / "tables.json").read_text()), "compare")
+
+
+def test_the_papers_printed_values_stand_only_beside_runs_of_its_length(tmp_path, monkeypatch):
+    """The paper's runs are 50 s: beside 3 s runs its printed counts (1,503 triggers) would read
+    as ours; they are left out there, and a note says why."""
+    _terminal(monkeypatch)
+    _stub_sweep(monkeypatch, duration=3.0, steps=150)
+    out = tmp_path / "cmp"
+    r = cli(*COMPARE_ARGS, "--duration", 3, "-o", out)
+    assert r.returncode == 0, r.stderr
+    note = "The paper's printed values are of its 50 s runs of working conditions 1 and 2 and are not shown"
+    for text in (r.stdout, (out / "tables.md").read_text()):
+        assert "as printed" not in text and "1002" not in text
+        assert note in " ".join(text.split()) and "these runs last 3 s" in " ".join(text.split())
+    # the same rule from Python: shown at 50 s on the working conditions, never elsewhere
+    t3 = tables.table3([_table_rec("etm_mpc", 0, 0)], "paper_wc1")
+    assert "This paper as printed" in tables.to_markdown(t3=t3, scenario="paper_wc1", duration=50.0)
+    for scenario, duration, why in (
+        ("paper_wc1", 3.0, "these runs last 3 s"),
+        ("paper_wc1", None, "not known"),
+        ("obstacles", 50.0, "obstacles is not one of the paper's working conditions"),
+    ):
+        recs = [{**_table_rec("etm_mpc", 0, 0), "scenario": scenario}]
+        md = tables.to_markdown(
+            tables.table2(recs, scenario), tables.table3(recs, scenario), scenario, duration
+        )
+        assert "as printed" not in md and why in md and md.count("are not shown") == 1
+    assert (
+        tables.run_length([_table_rec("pd", 0, 0), _table_rec("pd", 1, 0, duration=3.0)], "paper_wc1") is None
+    )
+
+
+LIST_SNAPSHOT = """\
+Scenarios
+
+  scenario    what
+ ─────────────────────────────────────────────
+  paper_wc1   the paper's working condition 1
+
+Scenario distributions (training and tuning draws)
+
+  distribution   what
+ ───────────────────────────────
+  train          training draws
+
+Methods
+
+  method                  what                                          needs
+ ──────────────────────────────────────────────────────────────────────────────────────────────────
+  pd                      PD, every step
+  backstepping_periodic   (periodic baseline) backstepping sampled
+                          periodically
+  rl_trigger              (learned) PPO decides when to send            [sb3] extra: not installed
+
+[sb3]: stable-baselines3 + torch (not installed); pip install torch==2.13.0 'auv-marl[sb3]' (torch's
+CPU build first)
+
+"""
+
+
+def test_list_aligns_long_names_and_marks_the_methods_that_need_an_extra(monkeypatch):
+    """``auv-marl list`` at a fixed width (a snapshot, with a stand-in registry so that it does not
+    follow the methods' descriptions): one column per field whatever a name's length, and a
+    learned method names the extra it needs, and says when it is not installed."""
+    from auv_marl import distributions, scenarios
+    from auv_marl.policies import registry
+
+    _terminal(monkeypatch, 100)
+    monkeypatch.setattr(scenarios, "list_scenarios", lambda: {"paper_wc1": "the paper's working condition 1"})
+    monkeypatch.setattr(distributions, "list_distributions", lambda: {"train": "training draws"})
+    methods = {
+        "pd": "PD, every step",
+        "backstepping_periodic": "(periodic baseline) backstepping sampled periodically",
+        "rl_trigger": "(learned) PPO decides when to send",
+    }
+    monkeypatch.setattr(registry, "list_methods", lambda: methods)
+    monkeypatch.setattr(output, "method_extra", lambda name: "sb3" if name.startswith("rl_") else None)
+    monkeypatch.setattr(output, "extra_installed", lambda extra: False)
+    r = cli("list")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == LIST_SNAPSHOT
+    lines = r.stdout.splitlines()
+    rows = {name: next(ln for ln in lines if ln.startswith(f"  {name} ")) for name in methods}
+    starts = {name: row.index(methods[name].split()[0]) for name, row in rows.items()}
+    assert len(set(starts.values())) == 1, starts  # every description in one column
+    assert rows["rl_trigger"].rstrip().endswith("[sb3] extra: not installed")
+    assert "extra" not in rows["pd"] and "extra" not in rows["backstepping_periodic"]
+    assert (
+        "[sb3]: stable-baselines3 + torch (not installed); pip install torch==2.13.0 'auv-marl[sb3]'"
+        in r.stdout
+    )
+    d = json.loads(cli("list", "--json").stdout)
+    validate(d, "list")
+    assert d["methods"]["rl_trigger"] == {
+        "description": methods["rl_trigger"],
+        "extra": "sb3",
+        "installed": False,
+    }
+    assert d["methods"]["pd"]["extra"] is None and d["methods"]["pd"]["installed"] is True
+    assert d["extras"]["sb3"]["packages"] == ["stable-baselines3", "torch"]
+
+
+def test_list_of_the_real_registry_marks_exactly_the_learned_methods(monkeypatch):
+    from auv_marl.policies.registry import SPECS
+
+    real = output.importlib.util.find_spec
+    monkeypatch.setattr(
+        output.importlib.util, "find_spec", lambda m, *a: None if m == "torch" else real(m, *a)
+    )
+    _terminal(monkeypatch)
+    r = cli("list")
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    for name, spec in SPECS.items():
+        row = next(ln for ln in lines if ln.startswith(f"  {name} "))
+        assert row.rstrip().endswith("[sb3] extra: not installed") == spec.learned, row
+    d = json.loads(cli("list", "--json").stdout)
+    assert {m for m, x in d["methods"].items() if x["extra"] == "sb3"} == {
+        m for m, s in SPECS.items() if s.learned
+    }
+    assert not d["extras"]["sb3"]["installed"]
+
+
+def test_run_prints_a_terminal_table_and_labelled_json(monkeypatch):
+    _terminal(monkeypatch)
+    r = cli("run", "-s", "paper_wc1", "-m", "pd", "--steps", 20, "-q")
+    assert r.returncode == 0, r.stderr
+    rows = [ln for ln in r.stdout.splitlines() if ln.startswith("  auv_")]
+    assert [ln.split(")")[0] + ")" for ln in rows] == [f"  {a}" for a in AGENT_LABELS]
+    assert all(ln.split()[-3:-1] == ["20", "100.0"] for ln in rows)  # triggers, and % of steps
+    d = json.loads(cli("run", "-s", "paper_wc1", "-m", "pd", "--steps", 20, "--json").stdout)
+    validate(d, "run")
+    assert d["units"]["trigger_fraction"] == "fraction" and d["metrics"]["trigger_fraction"] == [1.0] * 5
+    assert d["units"]["mse_max"]["z1_x"] == "m^2" and d["units"]["mse_max"]["z2_u"] == "m^2/s^2"
+
+
+def test_every_quantity_has_one_unit_in_every_document(tmp_path, monkeypatch):
+    """A quantity key has the same unit wherever it occurs: a trigger fraction is a 0-1 fraction
+    in the run's metrics, in Table 3 and in the measures alike, an RMS error in m."""
+    _stub_sweep(monkeypatch)
+    d = json.loads(cli(*COMPARE_ARGS, "-o", tmp_path / "c", "--json").stdout)
+    validate(d, "compare")
+    t = d["tables"]["paper_wc1"]
+    recs = [_table_rec("pd", s, 1) for s in range(2)]
+    frac = np.mean([np.mean(r["metrics"]["trigger_fraction"]) for r in recs])
+    assert t["measures"]["pd"]["trigger_fraction"]["mean"] == pytest.approx(frac)
+    assert np.mean([s["mean"] for s in t["table3"]["pd"]["trigger_fraction"].values()]) == pytest.approx(frac)
+    rms = np.mean([r["metrics"]["steady_rms_z1_norm"][0] for r in recs])
+    assert t["measures"]["pd"]["steady_rms_z1_norm"]["mean"] == pytest.approx(rms)  # m, as the metric
+    run = json.loads(cli("run", "-s", "paper_wc1", "-m", "pd", "--steps", 20, "--json").stdout)
+    shared = set(d["units"]) & set(run["units"])
+    assert {"trigger_fraction", "triggers", "steady_rms_z1_norm", "mse_max", "return"} <= shared
+    assert all(d["units"][k] == run["units"][k] == output.UNITS[k] for k in shared)
+    assert run["units"]["trigger_fraction"] == "fraction" and run["units"]["steady_rms_z1_norm"] == "m"
+
+
+def test_reproduce_json_is_labelled(tmp_path, monkeypatch):
+    """``reproduce --json`` (the run stubbed: its summary as :func:`reproduce.reproduce` builds it,
+    its claims judged on tiny records): schema-valid, every number with its unit, the channel
+    grid as labelled pairs. The real summary is checked by the tiny plan in test_fronts.py."""
+    import dataclasses as dc
+
+    plan = reproduce.QUICK
+    summary = {
+        "episodes": 3,
+        "episodes_run_now": 3,
+        "sweep_wall_s": 1.5,
+        "log_span_s": 1.0,
+        "episode_seconds": 2.5,
+        "seeds": plan.seeds,
+        "moment_seeds": plan.moment_seeds,
+        "path_seeds": plan.n_path,
+        "noise_seeds": plan.n_noise,
+        "robustness_seeds": plan.robustness_seeds,
+        "quick": True,
+        "plan": dc.asdict(plan),
+        "duration": plan.duration,
+        "wall_by_scenario_method": {"paper_wc1/etm_mpc": 0.8},
+    }
+    claims = reproduce.claims([_rec("paper_wc1", "etm_mpc", 0.1) for _ in range(2)], ["etm_mpc"])
+
+    def stub(out_dir, **kw):
+        return {"summary": summary, "claims": claims}
+
+    monkeypatch.setattr(reproduce, "reproduce", stub)
+    r = cli("reproduce", "--quick", "-o", tmp_path / "r", "--json")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    validate(d, "reproduce")
+    assert d["summary"]["plan"]["robustness"] == [{"loss": 0.0, "delay": 0.0}, {"loss": 0.3, "delay": 0.5}]
+    assert d["units"]["loss"] == "probability" and d["units"]["delay"] == "s" and d["claims"] == claims
+    assert any(c["holds"] is None for c in d["claims"])  # n/a is null
 
 
 def test_render_gif(tmp_path):
@@ -605,6 +929,46 @@ def test_fig_triggers_one_panel_per_method(trajs, tmp_path, low_dpi):
     assert_png(png)
 
 
+def test_every_figure_names_the_agents_as_the_env_does(trajs, wc1):
+    """One naming: wherever a figure (or a table) names an AUV, it is the env's agent name with the
+    paper's number beside it (auv_0 (AUV1, leader), ...), never the paper's number alone; and a
+    colour-mapped artist would have a labelled colour bar (none of these figures has one)."""
+    import re
+
+    agents = auv_marl.parallel_env("paper_wc1").possible_agents
+    tr = trajs["pd"]
+    figs = {
+        "top_view": figures.top_view(tr, wc1),
+        "fig_paths": figures.fig_paths(trajs, wc1, None),
+        "fig_states": figures.fig_states(tr, "position"),
+        "fig_disturbance": figures.fig_disturbance(tr),
+        "fig_triggers": figures.fig_triggers(trajs),
+        "fig_inter_event": figures.fig_inter_event(trajs, wc1.dt),
+    }
+    for name, fig in figs.items():
+        fig.canvas.draw()
+        named = []
+        for text in fig.findobj(matplotlib.text.Text):
+            t = text.get_text()
+            for m in re.finditer(r"AUV(\d+)", t):
+                k = int(m.group(1)) - 1
+                assert t[: m.start()].endswith(f"{agents[k]} ("), (name, t)  # "auv_k (AUVk+1"
+                named.append(k)
+        if name != "fig_inter_event":
+            assert sorted(set(named)) == list(range(len(agents))), (name, named)
+        for ax in fig.axes:
+            for artist in ax.collections + ax.images:
+                if artist.get_array() is not None and artist.colorbar is None:
+                    raise AssertionError(f"{name}: a colour scale without a colour bar")
+                if artist.get_array() is not None:
+                    assert artist.colorbar.ax.get_ylabel(), name
+    legend = [t.get_text() for t in figs["top_view"].axes[0].get_legend().get_texts()]
+    assert [x.split(" ")[0] for x in legend if x.startswith("auv_")] == agents
+    t3 = tables.table3([{**r, "scenario": "paper_wc1"} for r in [_table_rec("pd", 0, 0)]], "paper_wc1")
+    rows = _md_tables(tables.to_markdown(t3=t3, scenario="paper_wc1"))[0][1:]
+    assert [r[0].split(" ")[0] for r in rows] == agents
+
+
 def test_fig_inter_event_histograms_count_every_interval(trajs, tmp_path, low_dpi):
     png = tmp_path / "iet.png"
     fig = figures.fig_inter_event(trajs, 0.02, png)
@@ -644,7 +1008,7 @@ def test_tables_equal_metrics_recomputed_from_stored_runs(swept):
     records, out, jobs = swept
     t2 = tables.table2(records, "paper_wc1")
     t3 = tables.table3(records, "paper_wc1")
-    assert set(t2["max"]) == set(CHEAP) and t2["seeds"] == {"pd": 2, "backstepping": 2}
+    assert set(t2["mse_max"]) == set(CHEAP) and t2["seeds"] == {"pd": 2, "backstepping": 2}
     for m in CHEAP:
         rows, counts, fracs = [], [], []
         for j in (j for j in jobs if j.method == m):
@@ -655,24 +1019,28 @@ def test_tables_equal_metrics_recomputed_from_stored_runs(swept):
         for kind in ("max", "mean"):
             for c in tables.COMPONENTS:
                 mean, ci = _mean_ci([r[kind][c] for r in rows])
-                got = t2[kind][m][c]
-                assert got[0] == pytest.approx(mean, rel=1e-10, abs=1e-14)
-                assert got[1] == pytest.approx(ci, rel=1e-9, abs=1e-14)
-                assert got[1] >= 0
-        assert t3[m]["seeds"] == 2 and len(t3[m]["count"]) == 5
+                got = t2[f"mse_{kind}"][m][c]
+                assert got["mean"] == pytest.approx(mean, rel=1e-10, abs=1e-14)
+                assert got["ci95"] == pytest.approx(ci, rel=1e-9, abs=1e-14)
+                assert got["ci95"] >= 0 and got["n"] == 2
+        assert t3[m]["seeds"] == 2 and list(t3[m]["triggers"]) == [f"auv_{i}" for i in range(5)]
         for i in range(5):
             mean, ci = _mean_ci([c[i] for c in counts])
-            assert t3[m]["count"][i] == pytest.approx((mean, ci), abs=1e-9)
+            assert t3[m]["triggers"][f"auv_{i}"] == pytest.approx(
+                {"mean": mean, "ci95": ci, "n": 2}, abs=1e-9
+            )
             mean, ci = _mean_ci([f[i] for f in fracs])
-            assert t3[m]["fraction"][i] == pytest.approx((mean, ci), abs=1e-12)
-    assert all(c == (100.0, 0.0) for c in t3["pd"]["count"])
+            got = t3[m]["trigger_fraction"][f"auv_{i}"]
+            assert got == pytest.approx({"mean": mean, "ci95": ci, "n": 2}, abs=1e-12)
+    assert all(c == {"mean": 100.0, "ci95": 0.0, "n": 2} for c in t3["pd"]["triggers"].values())
 
 
 def test_tables_edge_cases(swept):
     records = swept[0]
     t2 = tables.table2(records, "paper_wc1", ["pd", "etm_mpc"])
     assert t2["seeds"] == {"pd": 2, "etm_mpc": 0}
-    assert all(math.isnan(t2["max"]["etm_mpc"][c][0]) for c in tables.COMPONENTS)
+    assert all(math.isnan(t2["mse_max"]["etm_mpc"][c]["mean"]) for c in tables.COMPONENTS)
+    assert all(t2["mse_max"]["etm_mpc"][c]["n"] == 0 for c in tables.COMPONENTS)
     assert "etm_mpc" not in tables.table3(records, "paper_wc1", ["pd", "etm_mpc"])
     assert tables.table3(records, "paper_wc2") == {}
     assert tables.table2(records, "paper_wc2")["seeds"] == {}
@@ -704,28 +1072,26 @@ def test_to_markdown_shows_printed_values_beside_ours(swept):
     relabelled = [{**r, "method": "etm_mpc"} if r["method"] == "pd" else r for r in records]
     t2 = tables.table2(relabelled, "paper_wc1")
     t3 = tables.table3(relabelled, "paper_wc1")
-    md = tables.to_markdown(t2, t3, "paper_wc1")
+    md = tables.to_markdown(t2, t3, "paper_wc1", duration=50.0)  # runs of the paper's length
     mse, avg, trig = _md_tables(md)
     for tab, kind, printed in ((mse, "max", "1.8244"), (avg, "mean", "1.0486")):
         hdr = tab[0]
         assert "This paper as printed" in hdr and "Backstepping as printed" in hdr
         row = next(r for r in tab if r[0] == "z1_x")
         assert row[hdr.index("This paper as printed")] == printed
-        mean, ci = t2[kind]["etm_mpc"]["z1_x"]
-        assert row[hdr.index("etm_mpc (n=2)")] == f"{mean:.4f} ± {ci:.4f}"
+        s = t2[f"mse_{kind}"]["etm_mpc"]["z1_x"]
+        assert row[hdr.index("etm_mpc (n=2)")] == f"{s['mean']:.4f} ± {s['ci95']:.4f}"
     bs_row = next(r for r in mse if r[0] == "z2_w")
     assert bs_row[mse[0].index("Backstepping as printed")] == "3.0135"
     hdr = trig[0]
-    assert [r[0] for r in trig[1:]] == [f"AUV{i}" for i in range(1, 6)]
+    assert [r[0] for r in trig[1:]] == AGENT_LABELS
     assert trig[1][hdr.index("This paper as printed")] == "1002"
     assert trig[5][hdr.index("This paper as printed")] == "1385"
     assert trig[1][hdr.index("Backstepping as printed")] == "1503"
     assert trig[1][hdr.index("etm_mpc (n=2)")] == "100 ± 0 (100.0 %)"
     # other scenarios: working condition 2's printed counts, none for the obstacle scenarios
     t3b = tables.table3([{**r, "scenario": "paper_wc2"} for r in relabelled], "paper_wc2")
-    assert _md_tables(tables.to_markdown(t3=t3b, scenario="paper_wc2"))[0][1][-2] == "701"
-    t3c = tables.table3([{**r, "scenario": "obstacles"} for r in relabelled], "obstacles")
-    assert _md_tables(tables.to_markdown(t3=t3c, scenario="obstacles"))[0][1][-1] == "–"
+    assert _md_tables(tables.to_markdown(t3=t3b, scenario="paper_wc2", duration=50.0))[0][1][-2] == "701"
 
 
 # =============================================================================== report pieces
@@ -1102,12 +1468,15 @@ def test_measures_table_counts_failed_episodes_apart_and_shows_no_ci_for_one_see
     ]
     t = tables.measures(records, "s", ["a", "b"])
     assert t["a"]["seeds"] == 3 and t["a"]["failed"] == 1 and t["a"]["collided"] == 0
-    assert t["a"]["steady_rms_z1_norm"][0] == pytest.approx(3.0)  # cm, the failed seed left out
-    assert t["a"]["transient_ise_z1"][0] == pytest.approx(3.0)  # summed over components
-    assert t["a"]["trigger_fraction"][0] == pytest.approx(20.0)
-    assert t["a"]["steady_rms_heading"][0] == pytest.approx(math.degrees(0.02))
+    assert t["a"]["steady_rms_z1_norm"]["mean"] == pytest.approx(0.03)  # m, the failed seed left out
+    assert t["a"]["steady_rms_z1_norm"]["n"] == 2
+    assert t["a"]["transient_ise_z1"]["mean"] == pytest.approx(3.0)  # summed over components
+    assert t["a"]["trigger_fraction"]["mean"] == pytest.approx(0.2)  # a fraction, as in the metrics
+    assert t["a"]["steady_rms_heading"]["mean"] == pytest.approx(0.02)  # rad
     assert t["b"]["collided"] == 1
     md = tables.measures_markdown(t, "s")
+    row_a = next(line for line in md.splitlines() if line.startswith("| a |"))
+    assert row_a.split(" | ")[4:9:4] == ["3 ± 13", "20 ± 0"]  # shown in cm and % of steps
     row_b = next(line for line in md.splitlines() if line.startswith("| b |"))
     assert "n/a, 1 seed" in row_b and "±" not in row_b
 
@@ -1206,8 +1575,8 @@ def test_compare_param_overrides_run_apart_from_the_tuned_results(tmp_path):
     assert r1.returncode == 0 and r2.returncode == 0, r2.stderr
     t1 = json.loads(r1.stdout)["tables"]["paper_wc1"]["table3"]["backstepping"]
     t2 = json.loads(r2.stdout)["tables"]["paper_wc1"]["table3"]["backstepping"]
-    assert t2["count"][0][0] == 10  # every 5th of 50 steps
-    assert t1["count"][0][0] != 10
+    assert t2["triggers"]["auv_0"]["mean"] == 10  # every 5th of 50 steps
+    assert t1["triggers"]["auv_0"]["mean"] != 10
     assert len(list((out / "runs").glob("*.json"))) == 2  # stored apart
     for bad in ("etm.delta", "delta=1", "etm.delta=abc", "etm.delta=nan"):
         r = cli(*base, "-p", bad)

@@ -191,6 +191,18 @@ def test_reproduce_plan_runs_resumes_and_reports(tmp_path, monkeypatch):
     ):
         assert part in md, part
     assert res["summary"]["episode_seconds"] > 0 and res["summary"]["log_span_s"] > 0
+    # what `reproduce --json` prints of it, and summary.json holds: the output schema's document
+    import json
+
+    from auv_marl.experiments import output
+    from auv_marl.experiments.runner import dumps
+    from tests.test_experiments import validate
+
+    doc = json.loads(dumps(output.reproduce_doc(res["summary"], res["claims"])))
+    validate(doc, "reproduce")
+    written = json.loads((tmp_path / "summary.json").read_text())
+    assert {k: v for k, v in written.items() if k != "learned_targets"} == doc
+    assert "as printed" not in md and "these runs last 11 s" in md  # the paper's values are of 50 s runs
     again = reproduce.reproduce(tmp_path, methods=methods, plan_=p, workers=1, log=lambda *a: None)
     assert again["summary"]["episodes_run_now"] == 0
     assert again["claims"] == res["claims"]
