@@ -95,3 +95,17 @@ def test_every_cli_command_is_documented(built):
             for opt in p.opts:
                 if opt.startswith("--"):
                     assert opt in cli, (name, opt)
+
+
+def test_the_json_output_is_documented(built):
+    """The JSON page holds the rules, every quantity's unit and the schema every ``--json`` and
+    ``tables.json`` is validated against (tests/test_experiments.py)."""
+    from auv_marl.experiments.output import UNITS, schema
+
+    page = text(built / "json.html")
+    assert "Every number is labelled" in page and "A quantity has one unit everywhere" in page
+    for kind in ("compare", "run", "list", "reproduce"):
+        assert f"auv-marl/{kind}/1" in page and f'"{kind}"' in page
+    for key in UNITS:
+        assert f" {key} " in page, key
+    assert set(schema()["$defs"]) >= {"stat", "units", "compare", "run", "list", "reproduce"}

@@ -1,6 +1,7 @@
 """Sphinx configuration of the API reference: built from the docstrings (autodoc), the CLI from
 its click definitions (sphinx-click), and the env's and the registry's tables from the code itself
-(the ``auv-table`` directive below), so that none of them can drift from what runs.
+(the ``auv-table`` directive below), and the JSON output's schema from the file the package ships
+(``auv-schema``), so that none of them can drift from what runs.
 
 Build: ``sphinx-build -W -b html docs/api docs/api/_build`` (``tests/test_docs.py`` does, with
 warnings as errors)."""
@@ -56,6 +57,13 @@ def _rows(kind: str) -> tuple[list[str], list[list[str]]]:
         return ["parameter", "type and range", "methods that take it"], rows
     if kind == "scenarios":
         return ["preset", "what it is"], [[f"``{n}``", d] for n, d in auv_marl.list_scenarios().items()]
+    if kind == "units":
+        from auv_marl.experiments.output import UNITS
+
+        def unit(u):
+            return ", ".join(f"{k}: ``{v}``" for k, v in u.items()) if isinstance(u, dict) else f"``{u}``"
+
+        return ["quantity key", "unit"], [[f"``{k}``", unit(u)] for k, u in UNITS.items()]
     raise ValueError(f"auv-table: unknown table {kind!r}")
 
 
@@ -78,6 +86,19 @@ class AuvTable(Directive):
         return node.children
 
 
+class AuvSchema(Directive):
+    """``.. auv-schema::``: the JSON Schema of the CLI's JSON output, as the package ships it."""
+
+    def run(self):
+        from auv_marl.experiments.output import SCHEMA_PATH
+
+        text = SCHEMA_PATH.read_text()
+        node = nodes.literal_block(text, text)
+        node["language"] = "json"
+        return [node]
+
+
 def setup(app):
     app.add_directive("auv-table", AuvTable)
+    app.add_directive("auv-schema", AuvSchema)
     return {"parallel_read_safe": True}
