@@ -1,4 +1,7 @@
-"""Benchmarks (``auv-marl bench {env,mpc,vec,all}``).
+"""Benchmarks (``auv-marl bench {env,mpc,vec,control,all}``).
+
+``control``: µs per agent-step of each scripted method's batched control at M = 5, 80 and 1,280
+agent rows, beside the env step in the same loop (:func:`bench_control`).
 
 ``env``: env steps/s of ``paper_wc1`` with random actions (sampled before the timed loop), the
 per-step cost for 5, 50 and 500 agents (whole env step and the physics call alone), and, on the
@@ -22,7 +25,17 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
-__all__ = ["bench_env", "bench_vec", "scaled_scenario", "load_peer", "PeerMissing", "PEER_MODULES", "main"]
+__all__ = [
+    "bench_env",
+    "bench_vec",
+    "bench_control",
+    "CONTROL_ROWS",
+    "scaled_scenario",
+    "load_peer",
+    "PeerMissing",
+    "PEER_MODULES",
+    "main",
+]
 
 #: The peer env's module, newest name first (mpe2 1.2 renamed ``simple_spread_v3`` to ``_v4``).
 PEER_MODULES = ("mpe2.simple_spread_v4", "mpe2.simple_spread_v3")
@@ -144,41 +157,45 @@ def bench_env(quick: bool = False, peer: bool = True) -> dict:
 
 def _solve_times(scenario_name: str, steps: int, shortcut: bool, solver: str = "daqp") -> dict:
     """Per-solve latency of the `mpc` team (every agent solves every step) in closed loop, with
-    ``solver`` ("daqp" or "clarabel") for the QP."""
-    import dataclasses
-
+    ``solver`` ("daqp" or "clarabel") for the QP; the batched MPC over one episode's 5 agents."""
+    from auv_marl.experiments.runner import rollout_batch
     from auv_marl.formation import FormationEnv
-    from auv_marl.policies.registry import make_team
+    from auv_marl.policies.mpc import SHORTCUT_STATUS, SOLVER_STATUS
+    from auv_marl.policies.registry import build_batch, method_params
     from auv_marl.scenarios import load_scenario
 
-    env = FormationEnv(load_scenario(scenario_name), max_cycles=steps)
-    team = make_team("mpc", env.scenario, env.layout)
-    for pol in team.policies.values():
-        pol.controller.shortcut = shortcut
-        pol.controller.cfg = dataclasses.replace(pol.controller.cfg, qp_solver=solver)
-    obs, _ = env.reset(seed=0)
-    team.reset(0)
-    times, clarabel, env_time = [], [], 0.0
-    while env.agents:
-        actions = team.act(obs, env.agents)
-        for info in team.infos.values():
-            if "solve_time" in info:
-                times.append(info["solve_time"])
-                if not str(info["solver_status"]).startswith("Solved (unconstrained"):
-                    clarabel.append(info["solve_time"])
-        t0 = time.perf_counter()
-        obs, *_ = env.step(actions)
-        env_time += time.perf_counter() - t0
+    sc = load_scenario(scenario_name)
+    layout = FormationEnv(sc).layout
+    params = {**method_params("mpc", None, sc.action_mode), "mpc.qp_solver": solver, "trig.every": 1}
+    policy = build_batch("mpc", sc, layout, sc.n_agents, params)
+    policy.controller.shortcut = shortcut
+    times, qp = [], []
+    act = policy.act
+
+    def timed_act(obs, live=None):
+        out = act(obs, live)
+        info = policy.info
+        done = np.asarray(info["solver_status"]) >= 0
+        codes = np.asarray(info["solver_status"])[done]
+        secs = np.asarray(info["solve_time"])[done]
+        times.extend(secs.tolist())
+        qp.extend(s for s, c in zip(secs.tolist(), codes.tolist()) if SOLVER_STATUS[c] != SHORTCUT_STATUS)
+        return out
+
+    policy.act = timed_act
+    t0 = time.perf_counter()
+    rollout_batch([sc], policy, [0], max_steps=steps)
+    wall = time.perf_counter() - t0
     t = np.array(times) * 1e3
-    c = np.array(clarabel) * 1e3 if clarabel else np.array([np.nan])
+    c = np.array(qp) * 1e3 if qp else np.array([np.nan])
     return {
         "solves": len(t),
         "median_ms": float(np.median(t)),
         "p95_ms": float(np.percentile(t, 95)),
-        "qp_solves": len(clarabel),
+        "qp_solves": len(qp),
         "qp_median_ms": float(np.median(c)),
         "qp_p95_ms": float(np.percentile(c, 95)),
-        "env_step_ms": env_time / steps * 1e3,
+        "step_ms": wall / steps * 1e3,
     }
 
 
@@ -213,12 +230,12 @@ def bench_mpc(quick: bool = False) -> dict:
 def _print_mpc(r: dict) -> None:
     print("MPC solve latency in closed loop (5 AUVs, every agent solving every step):")
     print(
-        f"{'case':<52}{'solves':>7}{'median ms':>11}{'p95 ms':>9}{'QP solves':>11}{'median':>8}{'p95':>7}{'env step ms':>13}"  # noqa: E501
+        f"{'case':<52}{'solves':>7}{'median ms':>11}{'p95 ms':>9}{'QP solves':>11}{'median':>8}{'p95':>7}{'step ms':>9}"  # noqa: E501
     )
     for k, v in r["solve"].items():
         print(
             f"{k:<52}{v['solves']:>7}{v['median_ms']:>11.3f}{v['p95_ms']:>9.3f}{v['qp_solves']:>11}"
-            f"{v['qp_median_ms']:>8.3f}{v['qp_p95_ms']:>7.3f}{v['env_step_ms']:>13.3f}"
+            f"{v['qp_median_ms']:>8.3f}{v['qp_p95_ms']:>7.3f}{v['step_ms']:>9.3f}"
         )
     print(f"episode wall time, paper_wc1, {r['episode_steps']} steps:")
     for m, s in r["episode_wall_s"].items():
@@ -412,11 +429,92 @@ def _print_vec(r: dict) -> None:
         )
 
 
+#: µs per agent-step of a method's control is measured at these M = B x N rows (paper_wc1: 5 agents)
+CONTROL_ROWS = (5, 80, 1280)
+
+
+def _control_us(
+    method: str, scenario, rows: int, steps: int, params: dict | None = None
+) -> tuple[float, float]:
+    """(control, env) µs per agent-step: the batched method over ``rows`` agent rows (B = rows / N
+    episodes) in closed loop on the core, ``steps`` steps after one warm-up step; the control part
+    is ``policy.act``, the env part ``core.step``, timed apart in the same loop."""
+    from auv_marl.core import FormationCore
+    from auv_marl.formation import FormationEnv
+    from auv_marl.policies.registry import build_batch, method_params
+
+    n = scenario.n_agents
+    B = max(1, rows // n)
+    core = FormationCore([scenario] * B)
+    layout = FormationEnv(scenario).layout
+    p = {**method_params(method, None, scenario.action_mode), **(params or {})}
+    policy = build_batch(method, scenario, layout, B * n, p)
+    out = core.reset(seeds=list(range(B)))
+    policy.reset()
+    t_ctrl = t_env = 0.0
+    for k in range(steps + 1):
+        t0 = time.perf_counter()
+        acts = policy.act(np.asarray(out.obs).reshape(B * n, -1), core.alive.reshape(-1))
+        t1 = time.perf_counter()
+        out = core.step(acts.reshape(B, n, 5))
+        t2 = time.perf_counter()
+        if k:  # the first step (numba and solver set-up) is not timed
+            t_ctrl += t1 - t0
+            t_env += t2 - t1
+    per = 1e6 / (steps * B * n)
+    return t_ctrl * per, t_env * per
+
+
+def bench_control(quick: bool = False, methods=None, rows=CONTROL_ROWS) -> dict:
+    """µs per agent-step of each scripted method's batched control at M = 5, 80 and 1,280 rows
+    on paper_wc1 (its tuned parameters), beside the env's step in the same loop (the ratio is the
+    measure: both vary with the machine); the QP methods also on cluttered at 5 % and 50 % of
+    steps (periodic sampling every 20 and 2 steps, which fixes their rate)."""
+    from auv_marl.policies.registry import SPECS
+    from auv_marl.scenarios import load_scenario
+
+    steps = 40 if quick else 150
+    methods = [m for m, s in SPECS.items() if not s.learned] if methods is None else list(methods)
+    wc1 = load_scenario("paper_wc1")
+    out: dict = {"rows": list(rows), "steps": steps, "paper_wc1": {}, "cluttered": {}}
+    for m in methods:
+        out["paper_wc1"][m] = {}
+        for M in rows:
+            c, e = _control_us(m, wc1, M, steps)
+            out["paper_wc1"][m][M] = {"control_us": c, "env_us": e, "ratio": c / e}
+    cl = load_scenario("cluttered")
+    for m in [m for m in methods if SPECS[m].family == "mpc"]:
+        out["cluttered"][m] = {}
+        for every, label in ((20, "5 %"), (2, "50 %")):
+            c, e = _control_us(m, cl, rows[-1], steps, {"trig.every": every})
+            out["cluttered"][m][label] = {"control_us": c, "env_us": e, "ratio": c / e}
+    return out
+
+
+def _print_control(r: dict) -> None:
+    print(
+        f"control µs per agent-step, batched, against the env's step in the same loop ({r['steps']} steps):"
+    )
+    print(f"{'paper_wc1':<22}" + "".join(f"{f'M = {M}':>26}" for M in r["rows"]))
+    for m, per in r["paper_wc1"].items():
+        cells = "".join(
+            f"{v['control_us']:>9.2f} / {v['env_us']:>6.2f} ({v['ratio']:.2f}x)" for v in per.values()
+        )
+        print(f"{m:<22}{cells}")
+    if r["cluttered"]:
+        print(f"cluttered, M = {r['rows'][-1]}, control / env (ratio):")
+        for m, per in r["cluttered"].items():
+            cells = "   ".join(
+                f"{k}: {v['control_us']:.2f} / {v['env_us']:.2f} ({v['ratio']:.2f}x)" for k, v in per.items()
+            )
+            print(f"  {m:<20} {cells}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m auv_marl.experiments.bench", description=__doc__.splitlines()[0]
     )
-    ap.add_argument("which", choices=["env", "mpc", "vec", "all"], help="which benchmark")
+    ap.add_argument("which", choices=["env", "mpc", "vec", "control", "all"], help="which benchmark")
     ap.add_argument("--quick", action="store_true", help="fewer steps")
     ap.add_argument("--json", action="store_true", help="print JSON")
     ap.add_argument("--no-peer", action="store_true", help="run the env benchmark without its mpe2 peer")
@@ -432,6 +530,8 @@ def main(argv=None) -> int:
         results["mpc"] = bench_mpc(args.quick)
     if args.which in ("vec", "all"):
         results["vec"] = bench_vec(args.quick)
+    if args.which in ("control", "all"):
+        results["control"] = bench_control(args.quick)
     if args.json:
         print(json.dumps(results, indent=1))
         return 0
@@ -441,6 +541,8 @@ def main(argv=None) -> int:
         _print_mpc(results["mpc"])
     if "vec" in results:
         _print_vec(results["vec"])
+    if "control" in results:
+        _print_control(results["control"])
     return 0
 
 

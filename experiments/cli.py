@@ -640,7 +640,7 @@ def render(scenario, method, seed, out, every, steps, quiet):
 
 
 @main.command()
-@click.argument("which", type=click.Choice(["env", "mpc", "vec", "all"]))
+@click.argument("which", type=click.Choice(["env", "mpc", "vec", "control", "all"]))
 @click.option("--quick", is_flag=True, help="Fewer steps.")
 @click.option("--json", "as_json", is_flag=True)
 @click.option(

@@ -3,7 +3,8 @@ on draws of the ``train`` distribution, on the env's own reward (trigger cost in
 
 - The env: :class:`~auv_marl.vector.FormationVecEnv` (``n_episodes`` episodes x N agents, one shared
   policy), wrapped by :class:`LearnedVecEnv` (each sub-env's
-  :class:`~auv_marl.policies.rl.AgentFeatures`: the method's extra inputs and action mapping) and
+  :class:`~auv_marl.policies.rl.Features`, all sub-envs at once: the method's extra inputs and
+  action mapping) and
   by SB3's ``VecNormalize`` (observation and reward normalisation, saved with the model).
 - Seeded: the same seed and command give the same weights (torch on one thread).
 - Checkpoints (:func:`save_checkpoint`, one zip file written atomically) at rollout boundaries,
@@ -93,17 +94,14 @@ class LearnedVecEnv(VecEnvWrapper):
     def __init__(self, venv, kind: str):
         import gymnasium
 
-        from auv_marl.policies.rl import AgentFeatures, extra_size, make_base_controller
+        from auv_marl.policies.rl import Features, extra_size, make_base_controller
 
         sc = venv.core.scenarios[0]
         layout = venv.layout
         self.kind = kind
-        self.feats = [
-            AgentFeatures(
-                kind, layout, sc.dt, make_base_controller(sc, layout) if kind == "rl_trigger" else None
-            )
-            for _ in range(venv.num_envs)
-        ]
+        rows = venv.num_envs  # sub-env j = episode b, agent i: row b N + i, as the batched stack's
+        base = make_base_controller(sc, layout, rows) if kind == "rl_trigger" else None
+        self.feats = Features(kind, layout, sc.dt, rows, base)
         size = venv.observation_space.shape[0] + extra_size(kind)
         obs_space = gymnasium.spaces.Box(-np.inf, np.inf, (size,), np.float32)
         act_space = (
@@ -115,8 +113,6 @@ class LearnedVecEnv(VecEnvWrapper):
         controller included): the env's share of PPO's throughput."""
 
     def _clock(self, key: str, t0: float) -> None:
-        if not hasattr(self, "seconds"):  # a checkpoint from before the clock
-            self.seconds = {"env": 0.0, "features": 0.0}
         self.seconds[key] += time.perf_counter() - t0
 
     def __getstate__(self):
@@ -132,14 +128,12 @@ class LearnedVecEnv(VecEnvWrapper):
 
     def reset(self):
         obs = self.venv.reset()
-        for f in self.feats:
-            f.reset(None)
-        return np.stack([f.features(o) for f, o in zip(self.feats, obs)])
+        self.feats.reset(np.ones(self.num_envs, bool))
+        return self.feats.features(obs)
 
     def step_async(self, actions):
         t0 = time.perf_counter()
-        acts = np.asarray(actions)
-        env_actions = np.stack([f.action(a) for f, a in zip(self.feats, acts)])
+        env_actions = self.feats.action(np.asarray(actions))
         self._clock("features", t0)
         self.venv.step_async(env_actions)
 
@@ -148,14 +142,16 @@ class LearnedVecEnv(VecEnvWrapper):
         obs, rews, dones, infos = self.venv.step_wait()
         self._clock("env", t0)
         t0 = time.perf_counter()
-        out = []
-        for j, (f, o) in enumerate(zip(self.feats, obs)):
-            if dones[j]:
-                infos[j]["terminal_observation"] = f.peek(infos[j]["terminal_observation"])
-                f.reset(None)
-            out.append(f.features(o))
+        done = np.asarray(dones, bool)
+        if done.any():
+            rows = np.flatnonzero(done)
+            terminal = np.stack([infos[j]["terminal_observation"] for j in rows])
+            for j, o in zip(rows, self.feats.peek(rows, terminal)):
+                infos[j]["terminal_observation"] = o
+            self.feats.reset(done)
+        out = self.feats.features(obs)
         self._clock("features", t0)
-        return np.stack(out), rews, dones, infos
+        return out, rews, dones, infos
 
 
 def make_env(
@@ -249,9 +245,10 @@ CHECKPOINT_GLOBALS = frozenset(
         ("auv_marl.layout", "ObsLayout"),
         *(("auv_marl.obstacles", n) for n in ("Cylinder", "ObstacleSet", "PaddedObstacles", "Sphere")),
         ("auv_marl.policies.avoidance", "APF"),
-        *(("auv_marl.policies.backstepping", n) for n in ("BacksteppingController", "BacksteppingGains")),
-        *(("auv_marl.policies.common", n) for n in ("DesiredMotion", "HeadingLaw", "NominalModel")),
-        ("auv_marl.policies.rl", "AgentFeatures"),
+        *(("auv_marl.policies.backstepping", n) for n in ("BacksteppingBatch", "BacksteppingGains")),
+        *(("auv_marl.policies.batch", n) for n in ("Desired", "Fields", "_Stacked")),
+        *(("auv_marl.policies.common", n) for n in ("CommandFilters", "HeadingLaws", "NominalModel")),
+        ("auv_marl.policies.rl", "Features"),
         *(("auv_marl.reference", n) for n in ("Helix", "Line", "Sinusoid", "Waypoints")),
         *(
             ("auv_marl.scenarios", n)

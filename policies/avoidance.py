@@ -184,8 +184,12 @@ def apf_velocities(F, cfg) -> np.ndarray:
 
 
 def _barrier_slots(F, cfg):
-    """Each slot's (outward normal (M, 3), h (M,), other body's velocity (M, 3), active (M,)) in
-    :func:`_barrier_rows`'s order: the obstacles, then the neighbours."""
+    """Every slot's (outward normal (M, S, 3), h (M, S), other body's velocity (M, S, 3), active
+    (M, S)) in :func:`_barrier_rows`'s order, the obstacles then the neighbours (S = Ko + K);
+    computed once per step for a config (memoised in ``F.cache``)."""
+    key = ("barrier_slots", id(cfg))
+    if key in F.cache:
+        return F.cache[key]
     R, margin, inf = _slot(cfg.vehicle_radius), _slot(cfg.barrier_margin), _slot(cfg.influence)
     valid = (F["obs_valid"] > 0.5) & (F["obs_distance"] - R < inf)
     rel = F["obs_rel"]
@@ -193,8 +197,7 @@ def _barrier_slots(F, cfg):
     keep = valid & (dist > 1e-9)
     n = -rel / np.where(keep, dist, 1.0)[..., None]
     h = F["obs_distance"] - R - margin
-    zero = np.zeros((F.rows, 3))
-    slots = [(n[:, k], h[:, k], zero, keep[:, k]) for k in range(rel.shape[1])]
+    parts = [(n, h, np.zeros_like(n), keep)]
     if cfg.neighbours:
         vj = F["nb_vel"]
         relj = F["pos"][:, None, :] - (F["nb_pos"] + vj * F["nb_age"][..., None])
@@ -202,42 +205,55 @@ def _barrier_slots(F, cfg):
         hj = dj - 2 * R - margin
         act = (F["nb_valid"] > 0.5) & (dj > 1e-9) & (hj < inf)
         nj = relj / np.where(act, dj, 1.0)[..., None]
-        slots += [(nj[:, k], hj[:, k], vj[:, k], act[:, k]) for k in range(relj.shape[1])]
-    return slots
+        parts.append((nj, hj, vj, act))
+    out = tuple(np.concatenate([p[i] for p in parts], axis=1) for i in range(4))
+    F.cache[key] = out
+    return out
 
 
 def _dot(a, b):
     return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
+def _project(x: np.ndarray, F, cfg, short_of) -> np.ndarray:
+    """``x`` (M, 3) moved slot by slot onto each active slot's half-space, ``short_of(rows, n, h,
+    v_other, x)`` the shortfall of rows ``rows`` (the per-agent filters' sequential projection);
+    only the rows with an active slot are worked on."""
+    rate = np.broadcast_to(np.asarray(cfg.barrier_rate, float), (F.rows,))
+    n, h, v_other, act = _barrier_slots(F, cfg)
+    rows = np.flatnonzero(act.any(axis=1) & (rate > 0))
+    x = np.array(x, dtype=float)
+    if rows.size == 0:
+        return x
+    xs, ns, hs, vs, acts = x[rows], n[rows], h[rows], v_other[rows], act[rows]
+    for k in range(ns.shape[1]):
+        short = short_of(rows, ns[:, k], hs[:, k], vs[:, k], xs)
+        fix = acts[:, k] & (short > 0)
+        xs = np.where(fix[:, None], xs + short[:, None] * ns[:, k], xs)
+    x[rows] = xs
+    return x
+
+
 def safety_filters(mu: np.ndarray, F, cfg) -> np.ndarray:
     """:func:`safety_filter` for every row: ``mu`` (M, 3) changed least, slot by slot."""
-    rate = np.asarray(cfg.barrier_rate, float)
-    on = rate > 0
-    if not np.any(on):
-        return mu
-    mu = np.array(mu, dtype=float)
-    for n, h, v_other, act in _barrier_slots(F, cfg):
-        short = -rate * h - _dot(n, mu - v_other)
-        fix = act & on & (short > 0)
-        mu = np.where(fix[:, None], mu + short[:, None] * n, mu)
-    return mu
+    rate = np.broadcast_to(np.asarray(cfg.barrier_rate, float), (F.rows,))
+
+    def short(rows, n, h, v_other, mu):
+        return -rate[rows] * h - _dot(n, mu - v_other)
+
+    return _project(mu, F, cfg, short)
 
 
 def safety_filters_acceleration(u: np.ndarray, F, cfg) -> np.ndarray:
     """:func:`safety_filter_acceleration` for every row: ``u`` (M, 3) changed least, slot by slot."""
-    a = np.asarray(cfg.barrier_rate, float)
-    on = a > 0
-    if not np.any(on):
-        return u
-    u = np.array(u, dtype=float)
+    a = np.broadcast_to(np.asarray(cfg.barrier_rate, float), (F.rows,))
     v = F["vel_ned"]
-    for n, h, v_other, act in _barrier_slots(F, cfg):
-        h_dot = _dot(n, v - v_other)
-        short = -2 * a * h_dot - a * a * h - _dot(n, u)
-        fix = act & on & (short > 0)
-        u = np.where(fix[:, None], u + short[:, None] * n, u)
-    return u
+
+    def short(rows, n, h, v_other, u):
+        ar = a[rows]
+        return -2 * ar * _dot(n, v[rows] - v_other) - ar * ar * h - _dot(n, u)
+
+    return _project(u, F, cfg, short)
 
 
 def obstacle_barrier_rows(F, radius, margin, influence=math.inf):

@@ -78,6 +78,8 @@ class Fields:
         self.layout, self.x, self.rows = layout, x, x.shape[0]
         self._f = layout.unpack(x)
         self._desired: Desired | None = None
+        self.cache: dict = {}
+        """What the step's parts compute once and share (e.g. the barrier slots of a config)."""
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self._f[name]

@@ -160,11 +160,18 @@ class RBFNNEstimators:
             leak = np.broadcast_to(np.asarray(c.leakage, float), (self.rows,))[:, None, None]
             w_max = np.broadcast_to(np.asarray(c.w_max, float), (self.rows,))[:, None]
             error = v_meas - self.v_hat
-            W = self.W + dt * gain * (self.S[:, :, None] * error[:, None, :] - leak * self.W)
+            rows = slice(None) if on.all() else np.flatnonzero(on)
+            W = self.W[rows]
+            # W += dt gain (S e' - leakage W), in the per-agent order, with few temporaries
+            step = np.multiply(self.S[rows][:, :, None], error[rows][:, None, :])
+            step -= leak[rows] * W
+            step *= dt * gain[rows]
+            W += step
             norms = np.sqrt(np.einsum("mij,mij->mj", W, W))
-            over = norms > w_max
-            W = np.where(over[:, None, :], W * (w_max / np.where(over, norms, 1.0))[:, None, :], W)
-            self.W = np.where(on[:, None, None], W, self.W)
+            over = norms > w_max[rows]
+            if over.any():
+                W *= np.where(over, w_max[rows] / np.where(over, norms, 1.0), 1.0)[:, None, :]
+            self.W[rows] = W
         return self.estimate
 
     def predict(self, v_meas: np.ndarray, a_nom: np.ndarray, Z: np.ndarray, dt: float) -> np.ndarray:

@@ -17,8 +17,9 @@ pairs, :mod:`auv_marl.vector`):
   state since the agent's last trigger x~(t) - x~(t_k), and the difference between the command the
   controller would send now and the one held.
 
-:class:`AgentFeatures` is that per-agent computation, shared by training (:class:`LearnedVecEnv`,
-an SB3 ``VecEnvWrapper``) and evaluation (the registry's policies), so the two cannot differ.
+:class:`Features` is that computation over agent rows, shared by training (:class:`LearnedVecEnv`,
+an SB3 ``VecEnvWrapper``, all sub-envs at once) and evaluation (:class:`LearnedTeam`), so the two
+cannot differ; ``rl_trigger``'s base controller is the batched one.
 """
 
 from __future__ import annotations
@@ -29,14 +30,12 @@ import numpy as np
 
 from auv_marl.layout import ObsLayout
 
-from .common import desired_motion
-
 __all__ = [
     "RL_METHODS",
     "BASE_METHOD",
     "INTEGRAL_TIME",
-    "AgentFeatures",
-    "LearnedPolicy",
+    "Features",
+    "LearnedTeam",
     "TRIGGER_INDEX",
     "load_team",
     "load_policy",
@@ -65,129 +64,162 @@ def extra_size(kind: str) -> int:
     return {"rl_ppo": 6 + 3, "rl_trigger": 6 + 4}[kind]
 
 
-def make_base_controller(scenario, layout: ObsLayout):
-    """A fresh instance of :data:`BASE_METHOD`'s controller with its tuned parameters."""
-    from .registry import make_team
+def make_base_controller(scenario, layout: ObsLayout, rows: int):
+    """:data:`BASE_METHOD`'s batched controller over ``rows`` agent rows, with its tuned
+    parameters (``rows`` = episodes x agents, row = b N + i)."""
+    from .registry import build_batch, method_params
 
-    team = make_team(BASE_METHOD, scenario, layout)
-    return next(iter(team.policies.values())).controller
+    params = method_params(BASE_METHOD, None, scenario.action_mode)
+    return build_batch(BASE_METHOD, scenario, layout, rows, params).controller
 
 
-class AgentFeatures:
-    """One agent's learned-policy inputs and the env action its decision makes.
+class Features:
+    """The learned-policy inputs of M agent rows and the env actions their decisions make, every
+    state an array with one row per agent (the training's vector env rows, or one episode's N
+    agents in evaluation).
 
-    ``features(obs)`` (every step, before the decision) returns the observation with the method's
-    extra inputs appended; ``action(a)`` turns the policy's action into the env's ``[X, Y, Z, N,
-    trigger]``. ``peek(obs)`` featurises an observation without advancing anything (a terminal
-    observation, which SB3 bootstraps from)."""
+    ``features(obs)`` (every step, before the decision) returns each row's observation with the
+    method's extra inputs appended; ``action(a)`` turns the policy's actions (M, k) into the env's
+    ``[X, Y, Z, N, trigger]`` (M, 5); ``peek(rows, obs)`` featurises observations of some rows
+    without advancing anything (terminal observations, which SB3 bootstraps from)."""
 
-    def __init__(self, kind: str, layout: ObsLayout, dt: float, base=None):
+    def __init__(self, kind: str, layout: ObsLayout, dt: float, rows: int, base=None):
         if kind not in RL_METHODS:
             raise ValueError(f"kind: one of {RL_METHODS}, got {kind!r}")
         if kind == "rl_trigger" and base is None:
             raise ValueError("rl_trigger needs its base controller")
-        self.kind, self.layout, self.dt, self.base = kind, layout, float(dt), base
-        self.reset(None)
+        self.kind, self.layout, self.dt, self.rows, self.base = kind, layout, float(dt), rows, base
+        self.integral = np.zeros((rows, 3))
+        self.held = np.zeros((rows, 4))
+        self.now = np.zeros((rows, 4))
+        self.err = np.zeros((rows, 6))
+        self.err_k = np.zeros((rows, 6))
+        self.fresh = np.ones(rows, bool)
+        self._F = None
+        self.reset(np.ones(rows, bool))
 
-    def reset(self, rng) -> None:
-        self._integral = np.zeros(3)
-        self._held = np.zeros(4)
-        self._now = np.zeros(4)
-        self._err = np.zeros(6)
-        self._err_k = np.zeros(6)
-        self._f = None
-        self._fresh = True
+    def reset(self, rows: np.ndarray) -> None:
+        rows = np.asarray(rows, bool)
+        for a in (self.integral, self.held, self.now, self.err, self.err_k):
+            a[rows] = 0.0
+        self.fresh[rows] = True
         if self.base is not None:
-            self.base.reset(rng)
+            self.base.reset(rows)
 
-    def _error(self, f) -> np.ndarray:
-        d = desired_motion(f)
-        return np.concatenate([np.asarray(f["pos"], float) - d.p, np.asarray(f["vel_ned"], float) - d.v])
-
-    def _extra(self) -> np.ndarray:
+    def _extra(self, rows=slice(None)) -> np.ndarray:
         if self.kind == "rl_ppo":
-            return np.concatenate([self._err, self._integral / INTEGRAL_TIME])
-        return np.concatenate([self._err - self._err_k, self._now - self._held])
+            return np.concatenate([self.err[rows], self.integral[rows] / INTEGRAL_TIME], axis=1)
+        return np.concatenate([self.err[rows] - self.err_k[rows], self.now[rows] - self.held[rows]], axis=1)
 
     def features(self, obs) -> np.ndarray:
-        obs = np.asarray(obs, dtype=np.float64)
-        f = self.layout.unpack(obs)
-        self._f = f
-        err = self._error(f)
-        if self.kind == "rl_ppo":
-            decay = math.exp(-self.dt / INTEGRAL_TIME)
-            self._integral = decay * self._integral + self.dt * err[:3]
-            self._err = err
-        else:
-            self.base.observe(f, self.dt)
-            cmd, _ = self.base.compute(f)
-            self._now = np.clip(np.asarray(cmd, dtype=float), -1.0, 1.0)
-            self._err = err
-            if self._fresh:  # the first step: nothing held yet, the error measured from now
-                self._err_k = err.copy()
-        return np.concatenate([obs, self._extra()]).astype(np.float32)
+        from .batch import Fields
 
-    def peek(self, obs) -> np.ndarray:
-        return np.concatenate([np.asarray(obs, dtype=np.float64), self._extra()]).astype(np.float32)
+        F = Fields(self.layout, np.asarray(obs, dtype=np.float64))
+        self._F = F
+        d = F.desired()
+        err = np.concatenate([F["pos"] - d.p, F["vel_ned"] - d.v], axis=1)
+        if self.kind == "rl_ppo":
+            self.integral = math.exp(-self.dt / INTEGRAL_TIME) * self.integral + self.dt * err[:, :3]
+            self.err = err
+        else:
+            self.base.observe(F, self.dt)
+            cmd, _ = self.base.compute(F, np.ones(self.rows, bool))
+            self.now = np.clip(np.asarray(cmd, dtype=float), -1.0, 1.0)
+            self.err = err
+            self.err_k = np.where(self.fresh[:, None], err, self.err_k)  # the first step: from now
+        return np.concatenate([F.x, self._extra()], axis=1).astype(np.float32)
+
+    def peek(self, rows, obs) -> np.ndarray:
+        """Rows ``rows``' observations ``obs`` (k, D) with their current extra inputs."""
+        return np.concatenate([np.asarray(obs, dtype=np.float64), self._extra(rows)], axis=1).astype(
+            np.float32
+        )
 
     def action(self, a) -> np.ndarray:
-        a = np.asarray(a, dtype=np.float64).reshape(-1)
+        a = np.asarray(a, dtype=np.float64).reshape(self.rows, -1)
         if self.kind == "rl_ppo":
             return a.astype(np.float32)
-        trig = bool(a[0] > 0.0) or self._fresh  # the first step always triggers, as every rule's
-        self._fresh = False
-        if trig:
-            self._held = self._now.copy()
-            self._err_k = self._err.copy()
-        if self._f is not None:
-            self.base.commit(self._f, self._held, trig)
-        return np.concatenate([self._held, [1.0 if trig else -1.0]]).astype(np.float32)
+        trig = (a[:, 0] > 0.0) | self.fresh  # the first step always triggers, as every rule's
+        self.fresh[:] = False
+        self.held = np.where(trig[:, None], self.now, self.held)
+        self.err_k = np.where(trig[:, None], self.err, self.err_k)
+        if self._F is not None:
+            self.base.commit(self._F, self.held, trig)
+        return np.concatenate([self.held, np.where(trig, 1.0, -1.0)[:, None]], axis=1).astype(np.float32)
 
 
 TRIGGER_INDEX = {"rl_ppo": 4, "rl_trigger": 0}
 """Which component of each method's action is its trigger (thresholded at 0)."""
 
 
-class LearnedPolicy:
-    """One agent's learned policy in the scripted methods' interface (``reset``, ``act``,
-    ``info``): its :class:`AgentFeatures`, the observation normaliser saved with the policy, and
-    the policy network's action (a :class:`StoredPolicy`).
+class LearnedTeam:
+    """One episode's team of a learned method, in the scripted teams' interface (``reset(seed)``,
+    ``act(observations, agents)``, ``infos``, ``counts``): the :class:`Features` of its N agents,
+    the observation normaliser saved with the policy, and the policy network's action for each
+    agent (a :class:`StoredPolicy`, evaluated agent by agent as it was when its evaluation was
+    recorded).
 
     The command components are the policy's mean (SB3's deterministic action). The trigger is
     drawn as it was trained: PPO's Gaussian thresholded at 0 triggers with probability
     p(s) = Phi(mu(s) / sigma), and the trained policies keep mu near the threshold, so the mean
     alone is another policy (measured on ``paper_wc1``: the trigger policy, its mean thresholded,
-    triggered on 3 % of steps and drifted 9 m away; sampled, 54 % and 9.6 cm). The draw uses the
-    agent's episode generator (``reset(rng)``), so a seed fixes every decision."""
+    triggered on 3 % of steps and drifted 9 m away; sampled, 54 % and 9.6 cm). The draws use each
+    agent's episode generator (``reset(seed)`` spawns them as the scripted teams do), so a seed
+    fixes every decision."""
 
-    def __init__(self, kind: str, stored: StoredPolicy, layout: ObsLayout, dt: float, base=None):
-        self.features = AgentFeatures(kind, layout, dt, base)
-        self.kind = kind
-        self.stored = stored
-        self.controller = base
-        self.info: dict = {}
-        self.rng = np.random.default_rng(0)
-        self.p_trigger = math.nan
-        self.computations = 0
-        """Command computations this episode: every step (the network, and ``rl_trigger``'s base
-        controller, run whether or not the step triggers); Table 3 counts them."""
+    def __init__(self, kind: str, stored: StoredPolicy, layout: ObsLayout, dt: float, agents, base=None):
+        self.kind, self.stored, self.agents = kind, stored, list(agents)
+        self._index = {a: i for i, a in enumerate(self.agents)}
+        n = len(self.agents)
+        self.features = Features(kind, layout, dt, n, base)
+        self._obs = np.zeros((n, layout.size), np.float32)
+        self.rngs = [np.random.default_rng(0) for _ in range(n)]
+        self.computations = np.zeros(n, np.int64)
+        """Command computations this episode per agent: every step (the network, and
+        ``rl_trigger``'s base controller, run whether or not the step triggers); Table 3 counts them."""
+        self.infos: dict[str, dict] = {}
 
-    def reset(self, rng) -> None:
-        self.features.reset(rng)
-        self.rng = rng if rng is not None else np.random.default_rng(0)
-        self.computations = 0
+    def reset(self, seed: int | None = None) -> None:
+        self.rngs = list(np.random.default_rng(seed).spawn(len(self.agents)))
+        self.features.reset(np.ones(len(self.agents), bool))
+        self.computations[:] = 0
+        self._obs[:] = 0.0
+        self.infos = {}
 
-    def act(self, obs) -> np.ndarray:
-        mu, sigma = self.stored.distribution(self.features.features(obs))
-        self.computations += 1
+    def act(self, observations, agents=None) -> dict[str, np.ndarray]:
+        unknown = set(observations) - set(self._index)
+        if unknown:
+            raise KeyError(f"no policy for agent(s) {sorted(unknown)}; team has {self.agents}")
+        for a, o in observations.items():
+            self._obs[self._index[a]] = o
+        acting = [a for a in observations if agents is None or a in set(agents)]
+        x = self.features.features(self._obs)
         k = TRIGGER_INDEX[self.kind]
-        self.p_trigger = 0.5 * math.erfc(-mu[k] / (sigma[k] * math.sqrt(2.0)))  # Phi(mu / sigma)
-        a = np.clip(mu, -1.0, 1.0)
-        a[k] = 1.0 if self.rng.random() < self.p_trigger else -1.0
-        env_action = self.features.action(a)
-        trig = bool(env_action[4] > 0)
-        self.info = {"triggered": trig, "cause": "learned" if trig else None, "p_trigger": self.p_trigger}
-        return env_action
+        n_act = 5 if self.kind == "rl_ppo" else 1
+        a_all = np.zeros((len(self.agents), n_act))
+        p = np.full(len(self.agents), math.nan)
+        for a in acting:
+            i = self._index[a]
+            mu, sigma = self.stored.distribution(x[i])
+            p[i] = 0.5 * math.erfc(-mu[k] / (sigma[k] * math.sqrt(2.0)))  # Phi(mu / sigma)
+            a_all[i] = np.clip(mu, -1.0, 1.0)
+            a_all[i, k] = 1.0 if self.rngs[i].random() < p[i] else -1.0
+            self.computations[i] += 1
+        env_actions = self.features.action(a_all)
+        out, self.infos = {}, {}
+        for a in acting:
+            i = self._index[a]
+            trig = bool(env_actions[i, 4] > 0)
+            out[a] = env_actions[i]
+            self.infos[a] = {
+                "triggered": trig,
+                "cause": "learned" if trig else None,
+                "p_trigger": float(p[i]),
+            }
+        return out
+
+    def counts(self) -> dict:
+        return {"qp_solves": [0] * len(self.agents), "computations": [int(c) for c in self.computations]}
 
 
 # --------------------------------------------------------------- the stored policy, pickle-free
@@ -381,15 +413,13 @@ def check_signature(stored: dict, wanted: dict) -> None:
         raise ValueError("the trained policy does not fit this env: " + "; ".join(diffs))
 
 
-def load_team(directory, scenario, layout: ObsLayout):
+def load_team(directory, scenario, layout: ObsLayout) -> LearnedTeam:
     """A team of the learned policy stored in ``directory`` (:data:`POLICY_FILES` and
     ``run.json``, as ``auv-marl train`` writes them), checked against the env's signature. Imports
     torch and stable-baselines3 (the ``[sb3]`` extra) only here; nothing is unpickled."""
     from pathlib import Path
 
     from auv_marl.validation import json_load
-
-    from .base import Team
 
     d = Path(directory)
     if not (d / "run.json").is_file():
@@ -406,14 +436,5 @@ def load_team(directory, scenario, layout: ObsLayout):
             f"{kind} needs stable-baselines3 and torch: pip install torch==2.13.0 'auv-marl[sb3]' ({e})"
         ) from e
     names = [f"auv_{i}" for i in range(scenario.n_agents)]
-    policies = {
-        a: LearnedPolicy(
-            kind,
-            stored,
-            layout,
-            scenario.dt,
-            make_base_controller(scenario, layout) if kind == "rl_trigger" else None,
-        )
-        for a in names
-    }
-    return Team(policies)
+    base = make_base_controller(scenario, layout, len(names)) if kind == "rl_trigger" else None
+    return LearnedTeam(kind, stored, layout, scenario.dt, names, base)

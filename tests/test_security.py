@@ -252,14 +252,14 @@ def test_an_edited_or_nan_bearing_result_json_is_recomputed_not_reported(tmp_pat
     out = tmp_path / "cmp"
     first = _compare(out)
     assert first.exit_code == 0, first.output
-    want = json.loads(first.output)["tables"]["paper_wc1"]["table3"]["pd"]["count"]
+    want = json.loads(first.output)["tables"]["paper_wc1"]["table3"]["pd"]["triggers"]
     (js,) = (out / "runs").glob("*.json")
     rec = json.loads(js.read_text())
     rec["metrics"]["triggers"] = [1, 1, 1, 1, 1]
     js.write_text(json.dumps(rec))
     again = _compare(out)
     assert json.loads(again.output)["run_now"] == 1, "an edited metric must be recomputed"
-    assert json.loads(again.output)["tables"]["paper_wc1"]["table3"]["pd"]["count"] == want
+    assert json.loads(again.output)["tables"]["paper_wc1"]["table3"]["pd"]["triggers"] == want
     text = js.read_text()
     js.write_text(text.replace('"wall_time_s": ', '"wall_time_s": NaN, "x": ', 1))
     third = _compare(out)

@@ -48,7 +48,7 @@ infeasibility the controller falls back, for that step, to the backstepping law 
 never raises.
 """
 
-from .batched import SOLVER_STATUS, MPCBatch
+from .batched import SHORTCUT_STATUS, SOLVER_STATUS, MPCBatch
 from .config import MPCConfig, terminal_weight
 from .controller import MPCController, Plan
 from .index import QPData, Solution, VariableIndex
@@ -60,6 +60,7 @@ __all__ = [
     "MPCController",
     "MPCBatch",
     "SOLVER_STATUS",
+    "SHORTCUT_STATUS",
     "terminal_weight",
     "QPData",
     "Solution",
