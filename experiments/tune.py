@@ -55,7 +55,7 @@ __all__ = [
     "HELDOUT_SEEDS",
     "CHOICE_RULE",
     "evaluate",
-    "episode_values",
+    "evaluate_batch",
     "tuning_scenarios",
     "choose",
     "per_period",
@@ -102,51 +102,52 @@ def tuning_scenarios(seeds=TUNING_SEEDS, mode: str = "moment", duration: float =
     ]
 
 
-def episode_values(method: str, params: dict, scenario, seed: int) -> tuple[float, ...] | None:
-    """One episode's objective values, or None when it diverged or collided (stopped there)."""
+def _values(traj, scenario) -> tuple[float, ...] | None:
+    """One episode's objective values, or None when it diverged or collided."""
     from auv_marl import metrics
-    from auv_marl.formation import FormationEnv
-    from auv_marl.policies.registry import build
 
-    env = FormationEnv(scenario)
-    team = build(method, scenario, env.layout, params)
-    obs, infos = env.reset(seed=seed)
-    team.reset(seed)
-    names = env.possible_agents
-    ref = scenario.reference
-    t, z1, head, trig = [0.0], [[infos[a]["z1"] for a in names]], [], []
-    head.append([float(env.true_states[i, 5]) - ref.heading(0.0) for i in range(len(names))])
-    while env.agents:
-        obs, _, _, _, infos = env.step(team.act(obs, env.agents))
-        if any(infos[a]["diverged"] or infos[a]["collided"] for a in infos):
-            return None
-        t.append(env.time)
-        z1.append([infos[a]["z1"] for a in names])
-        trig.append([infos[a]["triggered"] for a in names])
-        head.append([float(env.true_states[i, 5]) - ref.heading(env.time) for i in range(len(names))])
-    t, z1, he = np.asarray(t), np.asarray(z1), metrics.wrap(np.asarray(head))
+    if bool(traj.extra.get("diverged", False)) or bool(np.any(traj.collided[1:])):
+        return None
+    t, z1 = traj.t, traj.z1
+    he = metrics.wrap(traj.eta[..., 5] - np.asarray(scenario.reference.heading(t))[:, None])
     return (
         float(np.mean(metrics.steady_rms(t, np.linalg.norm(z1, axis=-1)))),
         float(np.mean(np.sum(metrics.transient_ise(t, z1, scenario.dt), axis=1))),
         float(np.mean(metrics.steady_rms(t, he))),
-        float(np.mean(trig)),
+        float(np.mean(traj.trig)),
     )
+
+
+def evaluate_batch(
+    method: str, trials: list[dict], seeds=TUNING_SEEDS, mode: str = "moment", duration=TUNING_DURATION
+) -> list[tuple[float, ...] | None]:
+    """Each trial's (parameters') mean objective values over the draws, or None for a trial with a
+    failed episode (diverged or collided): every trial's every draw in one batched rollout
+    (:func:`~auv_marl.experiments.runner.rollout_batch`; a trial's values are the same run alone)."""
+    from auv_marl.experiments.runner import rollout_batch
+    from auv_marl.formation import FormationEnv
+    from auv_marl.policies.registry import build_batch
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    draws = tuning_scenarios(seeds, mode, duration)
+    if not trials:
+        return []
+    n = draws[0].n_agents
+    scs = [sc for _ in trials for sc in draws]
+    rows = [p for p in trials for _ in draws for _ in range(n)]
+    policy = build_batch(method, draws[0], FormationEnv(draws[0]).layout, len(rows), rows)
+    trajs = rollout_batch(scs, policy, [s for _ in trials for s in seeds])
+    out = []
+    for t in range(len(trials)):
+        vals = [_values(tr, sc) for tr, sc in zip(trajs[t * len(draws) : (t + 1) * len(draws)], draws)]
+        ok = all(v is not None and all(math.isfinite(x) for x in v) for v in vals)
+        out.append(tuple(float(x) for x in np.mean(vals, axis=0)) if ok else None)
+    return out
 
 
 def evaluate(method: str, params: dict, seeds=TUNING_SEEDS, mode: str = "moment", duration=TUNING_DURATION):
     """Mean objective values over the draws, or None if any episode failed."""
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    values = []
-    for sc, seed in zip(tuning_scenarios(seeds, mode, duration), seeds):
-        v = episode_values(method, params, sc, seed)
-        if v is None or not all(math.isfinite(x) for x in v):
-            return None
-        values.append(v)
-    return tuple(float(x) for x in np.mean(values, axis=0))
-
-
-def _eval_star(args):
-    return evaluate(*args)
+    return evaluate_batch(method, [dict(params)], seeds, mode, duration)[0]
 
 
 def distributions(space) -> dict:
@@ -255,10 +256,11 @@ def _sampler(seed: int, k: int, population: int):
 
 
 def _evaluate_trial(args):
+    """A share of a batch's trials (``evaluate_batch``'s arguments), with its fault point."""
     from .faults import fault_point
 
     fault_point("tune_evaluate")
-    return evaluate(*args)
+    return evaluate_batch(*args)
 
 
 def _evaluate_numbered(item):
@@ -349,18 +351,24 @@ def tune(
                     progress()
         while (n := len(study.trials)) < budget:
             trials = ask(n, min(jobs, budget - n))
-            args = [(method, dict(tr.params), tuple(seeds), mode, duration) for tr in trials]
-            if jobs > 1 and len(args) > 1:
-                got: dict[int, object] = {}
+            params = [dict(tr.params) for tr in trials]
+            # the batch's trials x draws as batched rollouts: one per worker's share of the trials
+            shares = [params[i::jobs] for i in range(min(jobs, len(params)))]
+            args = [(method, share, tuple(seeds), mode, duration) for share in shares]
+            if len(args) > 1:
+                got: dict[int, list] = {}
                 pool_map(
                     _evaluate_numbered,
                     list(enumerate(args)),
                     jobs,
                     lambda a, r, got=got: got.update({a[0]: r}),
                 )
-                results_list = [got[i] for i in range(len(args))]
+                per_share = [got[i] for i in range(len(args))]
             else:
-                results_list = [_evaluate_trial(a) for a in args]
+                per_share = [_evaluate_trial(args[0])]
+            results_list = [None] * len(params)
+            for i, res in enumerate(per_share):
+                results_list[i :: len(shares)] = res
             tell(trials, results_list)
             journal.append_batch(
                 n,
