@@ -55,7 +55,7 @@ import numpy as np
 
 import auv_marl
 from auv_marl.jit import kernel
-from auv_marl.policies.pd import pd_team
+from auv_marl.policies.registry import build
 
 DATA = Path(__file__).with_name("data")
 GOLDEN = DATA / "golden_paper_wc2_pd_seed3.npz"
@@ -69,7 +69,7 @@ def record_pd_episode(scenario="paper_wc2", seed=SEED, steps=None):
     # the physics check; the heading autopilot has its own kernel test)
     sc = auv_marl.load_scenario(scenario).replace(action_mode="moment")
     env = auv_marl.parallel_env(sc, max_cycles=steps)
-    team = pd_team(env.scenario, env.layout)
+    team = build("pd", env.scenario, env.layout)  # the PD at its defaults, every step
     obs, _ = env.reset(seed=seed)
     team.reset(seed)
     xs, taus, tds, vcs = [env.true_states], [], [], []

@@ -60,7 +60,8 @@ def _obs_digest(o: np.ndarray) -> np.ndarray:
 
 
 def record(method: str, scenario: str, seed: int, steps: int = STEPS) -> Trajectory:
-    """One episode of ``method``'s team (today's per-agent code) as the goldens hold it."""
+    """One episode of ``method``'s team as the goldens hold it (they were recorded from the
+    per-agent code the batched stack replaced; recording again records the batched stack)."""
     from auv_marl.policies.registry import make_team
     from auv_marl.policies.triggers import CAUSES
 
@@ -86,7 +87,7 @@ def record(method: str, scenario: str, seed: int, steps: int = STEPS) -> Traject
             {
                 "obs": obs_digest,
                 "action": [actions[a] for a in live],
-                "command": [team.policies[a].command for a in live],
+                "command": [team.command[team.agents.index(a)] for a in live],
                 "triggered": [np.bool_(infos[a]["triggered"]) for a in live],
                 "cause": cause,
                 "estimate": est,

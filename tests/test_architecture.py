@@ -77,7 +77,7 @@ def test_module_names():
     assert module_name(ROOT / "experiments" / "__init__.py") == "auv_marl.experiments"
     assert module_name(ROOT / "auv_marl" / "formation.py") == "auv_marl.formation"
     rel = imported_modules(ROOT / "policies" / "registry.py")
-    assert "auv_marl.policies.base" in rel  # `from .base import ...` resolved
+    assert "auv_marl.policies.parameters" in rel  # `from .parameters import ...` resolved
 
 
 @pytest.mark.parametrize(

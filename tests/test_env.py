@@ -73,11 +73,12 @@ def assert_steps_equal(out1, out2):
 
 
 def run_team(env, seed: int):
-    """Run the PD team over the whole episode; yield (obs, infos) after every step."""
-    from auv_marl.policies.pd import pd_team
+    """Run the PD team (its defaults, every step) over the whole episode; yield (obs, infos) after
+    every step."""
+    from auv_marl.policies.registry import build
 
     obs, _ = env.reset(seed=seed)
-    team = pd_team(env.scenario, env.layout)
+    team = build("pd", env.scenario, env.layout)
     team.reset(seed)
     while env.agents:
         obs, _, _, _, infos = env.step(team.act(obs))

@@ -1,7 +1,9 @@
 """Tests of the MPC (policies/mpc/): the cvxpy statement is DPP, the direct Clarabel path solves
 the same QP, the unconstrained problem is the finite-horizon LQ of a Riccati recursion, the command
 stays within the force limits, infeasibility and solver failures fall back without raising, no
-collision among the obstacles, solver diagnostics on trigger steps.
+collision among the obstacles, solver diagnostics on trigger steps; and the batched MPC's rows
+(:class:`~auv_marl.policies.mpc.MPCBatch`): a row computes what it computes alone, whatever the
+configs, solvers and failures of the rows beside it.
 
 Closed-loop episodes come from the session-wide run cache of ``tests/test_policies.py`` (the
 paper_wc1 mpc episode is shared with the formation tests there).
@@ -17,11 +19,11 @@ import pytest
 
 from auv_marl.formation import FormationEnv
 from auv_marl.obstacles import Sphere
-from auv_marl.policies.base import EventTriggered
-from auv_marl.policies.common import NominalModel
-from auv_marl.policies.mpc import MPCConfig, MPCController, MPCProblem, QPData, terminal_weight
-from auv_marl.policies.registry import build, make_team, period_params
-from auv_marl.policies.triggers import Periodic
+from auv_marl.policies.batch import BatchPolicy, Fields
+from auv_marl.policies.common import NominalModel, extrapolate_packet, force_maps
+from auv_marl.policies.mpc import SOLVER_STATUS, MPCBatch, MPCConfig, MPCProblem, QPData, terminal_weight
+from auv_marl.policies.registry import build, build_batch, make_team, period_params
+from auv_marl.policies.triggers import PeriodicBatch
 from auv_marl.reference import Line
 from auv_marl.scenarios import load_scenario
 from auv_marl.vehicles import Vehicle
@@ -77,7 +79,8 @@ def _case(rng, kind: str, cfg: MPCConfig):
     model = NominalModel(Vehicle())
     euler = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(-math.pi, math.pi)])
     nu = np.r_[rng.normal(scale=0.2, size=3), rng.normal(scale=0.05, size=3)]
-    A_f, b_f = model.force_map({"euler": euler, "nu": nu}, f_hat=rng.normal(scale=0.2, size=3))
+    A, b = force_maps(model, {"euler": euler[None], "nu": nu[None]}, rng.normal(scale=0.2, size=(1, 3)))
+    A_f, b_f = A[0], b[0]
     tau_hi = cfg.force_fraction * model.tau_max[:3]
     t = h * np.arange(1, N + 1)[:, None]
     p0 = rng.normal(scale=3.0, size=3)
@@ -230,24 +233,27 @@ def test_daqp_failure_is_retried_by_clarabel():
     sc = _inside_obstacle_scenario()
     env = FormationEnv(sc)
     team = build("mpc", sc, env.layout, MPC_EVERY_STEP)
-    ctrl = team.policies["auv_0"].controller
+    ctrl = team.policy.controller
     ctrl.shortcut = False
-    assert ctrl.cfg.qp_solver == "daqp"
-    N = ctrl.problem.N
+    assert ctrl.cfgs[0].qp_solver == "daqp"
+    (group,) = ctrl.groups
+    prob = group.problem
 
     def failing(*data):
-        u = np.zeros((N, 3))
-        return u, u, u, np.zeros(ctrl.problem.ns), "MaxIterations", 1000, 0.01
+        u = np.zeros((prob.N, 3))
+        return u, u, u, np.zeros(prob.ns), "MaxIterations", 1000, 0.01
 
-    ctrl.problem.solve_daqp = failing
+    prob.solve_daqp_prepared = failing
     obs, _ = env.reset(seed=SEED)
     team.reset(SEED)
     for _ in range(3):
         actions = team.act(obs)
         info = team.infos["auv_0"]
-        assert info["fallback"] is False and info["solver_status"].startswith("Solved"), info["solver_status"]
+        status = SOLVER_STATUS[info["solver_status"]]
+        assert info["fallback"] is False and status.startswith("Solved"), status
+        assert ctrl.status_text[0] == status  # Clarabel's words
         obs, *_ = env.step(actions)
-    assert ctrl.solver_retries >= 3 and ctrl.fallbacks == 0
+    assert ctrl.solver_retries[0] >= 3 and ctrl.fallbacks[0] == 0
 
 
 def test_a_used_problem_pickles_and_solves_the_same_after():
@@ -356,7 +362,7 @@ def _force_fraction(method, scenario_key):
     from .test_policies import SCENARIOS
 
     sc = SCENARIOS[scenario_key]()
-    return make_team(method, sc, FormationEnv(sc).layout).policies["auv_0"].controller.cfg.force_fraction
+    return make_team(method, sc, FormationEnv(sc).layout).policy.controller.cfgs[0].force_fraction
 
 
 @pytest.mark.parametrize("scenario_key,method", CLOSED, ids=[f"{s}-{m}" for s, m in CLOSED])
@@ -416,8 +422,8 @@ def test_infeasible_start_falls_back_without_raising(hard):
     if hard:
         params["mpc.slack_penalty"] = 0.0
     team = build("mpc", sc, env.layout, params)
-    ctrl = team.policies["auv_0"].controller
-    assert ctrl.problem.hard_constraints() == hard
+    ctrl = team.policy.controller
+    assert ctrl.groups[0].problem.hard_constraints() == hard
     obs, infos = env.reset(seed=SEED)
     assert infos["auv_0"]["clearance"] < -1.5
     team.reset(SEED)
@@ -433,7 +439,7 @@ def test_infeasible_start_falls_back_without_raising(hard):
         steps += 1
         assert not infos["auv_0"]["diverged"]
     assert steps == sc.steps, "the env kept running"
-    assert ctrl.fallbacks == fallback_steps
+    assert ctrl.fallbacks[0] == fallback_steps
     if hard:
         assert fallback_steps >= 1
         assert ctrl.fallbacks >= 1
@@ -447,34 +453,27 @@ def test_solver_failure_falls_back_without_raising(failure, with_fallback):
     sc = _inside_obstacle_scenario()
     env = FormationEnv(sc)
     team = build("mpc", sc, env.layout, MPC_EVERY_STEP)
-    ctrl = team.policies["auv_0"].controller
+    ctrl = team.policy.controller
     if not with_fallback:
         ctrl.fallback = None
     ctrl.shortcut = False  # force the QP path (DAQP, then Clarabel: both broken here)
+    prob = ctrl.groups[0].problem
 
     def broken(q, b, A):
         if failure == "raise":
             raise RuntimeError("solver exploded")
-        z = np.full(ctrl.problem.nz, np.nan if failure == "nan" else 0.0)
+        z = np.full(prob.nz, np.nan if failure == "nan" else 0.0)
         return z, ("Solved" if failure == "nan" else "MaxIterations"), 100, 0.01
 
     def broken_daqp(*data):
         if failure == "raise":
             raise RuntimeError("solver exploded")
-        N = ctrl.problem.N
-        u = np.full((N, 3), np.nan if failure == "nan" else 0.0)
-        return (
-            u,
-            u,
-            u,
-            np.zeros(ctrl.problem.ns),
-            ("Solved" if failure == "nan" else "MaxIterations"),
-            100,
-            0.01,
-        )
+        u = np.full((prob.N, 3), np.nan if failure == "nan" else 0.0)
+        status = "Solved" if failure == "nan" else "MaxIterations"
+        return u, u, u, np.zeros(prob.ns), status, 100, 0.01
 
-    ctrl.problem.solve = broken
-    ctrl.problem.solve_daqp = broken_daqp
+    prob.solve = broken
+    prob.solve_daqp_prepared = broken_daqp
     obs, _ = env.reset(seed=SEED)
     team.reset(SEED)
     for k in range(3):
@@ -484,11 +483,12 @@ def test_solver_failure_falls_back_without_raising(failure, with_fallback):
         assert info["fallback"] is True and info["fallbacks"] == k + 1
         assert "solver_status" in info and "solve_time" in info and "iterations" in info
         if failure == "raise":
-            assert "solver exploded" in info["solver_status"]
+            assert SOLVER_STATUS[info["solver_status"]] == "error"
+            assert "solver exploded" in ctrl.status_text[0]
         if not with_fallback:
             np.testing.assert_array_equal(act[:4], 0.0)
         obs, *_ = env.step({"auv_0": act})
-    assert ctrl.fallbacks == 3
+    assert ctrl.fallbacks[0] == 3
 
 
 @pytest.mark.parametrize("filter_wn", [1.5, 4.0, 0.0])
@@ -501,9 +501,9 @@ def test_mpc_commands_nothing_to_an_auv_exactly_on_a_steady_line(filter_wn):
     sc = single(Line(start=(0.0, 0.0, 5.0), velocity=(0.25, 0.0, 0.0)), duration=30.0)
     layout = FormationEnv(sc).layout
     model = NominalModel(sc.vehicle)
-    ctrl = MPCController(model, MPCConfig(filter_wn=filter_wn), sc, None)
-    pol = EventTriggered(ctrl, Periodic(1), layout, sc.dt)
-    pol.reset(np.random.default_rng(0))
+    ctrl = MPCBatch(model, MPCConfig(filter_wn=filter_wn), sc, 1, None)
+    pol = BatchPolicy(ctrl, PeriodicBatch(1, 1), layout, sc.dt, 1)
+    pol.reset()
     o = sc.observation
     for k in range(750):  # 15 s: ten filter time constants at 1.5 rad/s
         t = k * sc.dt
@@ -522,85 +522,79 @@ def test_mpc_commands_nothing_to_an_auv_exactly_on_a_steady_line(filter_wn):
             preview_pos=pp,
             preview_vel=pv,
         )
-        pol.act(obs)
-    u0 = pol.info["u0"]
+        pol.act(obs[None])
+    u0 = pol.info["u0"][0]
     assert np.linalg.norm(u0) < 1e-3, f"u0 = {u0} m/s^2 for an AUV exactly on its reference"
 
 
 # ============================================================================ the batched MPC
 def _lockstep(sc, method, episode_params, steps, seeds=None, patch=None, tol=1e-9):
-    """Per-agent teams (one per episode, each with its own parameters) and one batched policy over
-    every row (B episodes x N agents, the episodes' parameters per row), fed the same observations
-    (the per-agent actions step the core); every step, each triggered row's command, solver status,
-    fallback flag, iterations, counters, plan and first input agree. ``patch(per_agent_controllers,
-    batch_controller)`` may replace solvers on both; ``tol`` the agreement (relative, or absolute
-    below 1). Returns (batched policy, per-agent controllers)."""
+    """One batch over every row (B episodes x N agents, the episodes' parameters per row) and each
+    episode's own batch (its N rows, as ``make_team`` builds it), fed the same observations (the
+    joint batch's actions step the core): every step, each row's decision, command, solver status,
+    fallback flag, iterations, counters, plan and first input are what the row computes alone, so
+    rows of other configs, solvers or failures beside it change nothing. ``patch(controller)`` may
+    replace solvers (on every batch); ``tol`` the agreement (relative, or absolute below 1).
+    Returns (joint batch, episode batches)."""
     from auv_marl.core import FormationCore
-    from auv_marl.policies.mpc import SOLVER_STATUS
-    from auv_marl.policies.registry import build_batch
 
     B = len(episode_params)
     seeds = [SEED + b for b in range(B)] if seeds is None else seeds
     core = FormationCore([sc] * B, max_cycles=steps)
     res = core.reset(seeds=seeds)
     N = core.n
-    teams = [build(method, sc, core.layout, p) for p in episode_params]
+    alone = [build_batch(method, sc, core.layout, N, p) for p in episode_params]
     pol = build_batch(method, sc, core.layout, B * N, [p for p in episode_params for _ in range(N)])
-    for team, s in zip(teams, seeds):
-        team.reset(s)
-    pol.reset()
-    per_agent = [team.policies[f"auv_{i}"] for team in teams for i in range(N)]
-    ctrls = [p.controller for p in per_agent]
+    for one in (pol, *alone):
+        one.reset()
+        if patch is not None:
+            patch(one.controller)
     batch = pol.controller
-    if patch is not None:
-        patch(ctrls, batch)
     for _ in range(steps):
         if not core.alive.any(axis=1).all():
             break
         live = core.alive.copy()
         obs = np.array(res.obs).reshape(B * N, -1)
-        pol.act(obs, live.reshape(-1))
-        acts = np.zeros((B * N, 5), np.float32)
-        for m in np.flatnonzero(live.reshape(-1)):
-            acts[m] = per_agent[m].act(obs[m])
-            want, info = per_agent[m].command, per_agent[m].info
-            got = pol.command[m]
-            assert bool(pol.info["triggered"][m]) == info["triggered"], m
-            np.testing.assert_allclose(got, want, rtol=tol, atol=tol, err_msg=f"row {m}")
-            c = ctrls[m]
-            for name in ("qp_solves", "shortcuts", "fallbacks", "solver_retries"):
-                assert getattr(batch, name)[m] == getattr(c, name), (m, name)
-            if not info["triggered"]:
-                continue
-            status = info["solver_status"]
-            assert batch.status_text[m] == status, m
-            code = pol.info["solver_status"][m]
-            assert SOLVER_STATUS[code] in (status, "error", "other"), (m, status)
-            assert bool(pol.info["fallback"][m]) == info["fallback"], m
-            assert pol.info["iterations"][m] == info["iterations"], m
-            assert pol.info["fallbacks"][m] == info["fallbacks"], m
-            assert pol.info["solver_retries"][m] == info["solver_retries"], m
-            if info["fallback"]:
-                assert np.isnan(pol.info["plan_pos"][m]).all() and np.isnan(pol.info["u0"][m]).all()
-                continue
-            n1 = info["plan_pos"].shape[0]
-            np.testing.assert_allclose(pol.info["plan_pos"][m, :n1], info["plan_pos"], rtol=tol, atol=tol)
-            assert np.isnan(pol.info["plan_pos"][m, n1:]).all(), "a shorter horizon's tail is NaN"
-            np.testing.assert_allclose(pol.info["u0"][m], info["u0"], rtol=tol, atol=tol)
-            np.testing.assert_allclose(pol.info["command_raw"][m], info["command_raw"], rtol=tol, atol=tol)
+        acts = pol.act(obs, live.reshape(-1))
+        for b, one in enumerate(alone):
+            one.act(obs[b * N : (b + 1) * N], live[b])
+            ctrl, info, got = one.controller, one.info, pol.info
+            for i in np.flatnonzero(live[b]):
+                m = b * N + i
+                assert bool(got["triggered"][m]) == bool(info["triggered"][i]), m
+                np.testing.assert_allclose(
+                    pol.command[m], one.command[i], rtol=tol, atol=tol, err_msg=f"row {m}"
+                )
+                for name in ("qp_solves", "shortcuts", "fallbacks", "solver_retries"):
+                    assert getattr(batch, name)[m] == getattr(ctrl, name)[i], (m, name)
+                if not info["triggered"][i]:
+                    continue
+                assert batch.status_text[m] == ctrl.status_text[i], m
+                for key in ("solver_status", "fallback", "iterations", "fallbacks", "solver_retries"):
+                    assert got[key][m] == info[key][i], (m, key)
+                if info["fallback"][i]:
+                    assert np.isnan(got["plan_pos"][m]).all() and np.isnan(got["u0"][m]).all()
+                    continue
+                n1 = info["plan_pos"].shape[1]
+                plan = got["plan_pos"][m]
+                np.testing.assert_allclose(plan[:n1], info["plan_pos"][i], rtol=tol, atol=tol)
+                assert np.isnan(plan[n1:]).all(), "a shorter horizon's tail is NaN"
+                for key in ("u0", "command_raw"):
+                    np.testing.assert_allclose(got[key][m], info[key][i], rtol=tol, atol=tol, err_msg=key)
         res = core.step(acts.reshape(B, N, 5))
-    return pol, ctrls
+    return pol, alone
 
 
 def test_batched_mpc_groups_rows_of_different_configs():
     """Two episodes of the cluttered preset in one batch, the MPC sampled every step (horizon 20)
     in one and every 16 steps (re-blocked: horizon 12, its own gains) in the other: one problem per
-    config, each row as the per-agent controller, QPs (DAQP) and shortcuts both taken."""
+    config, each row as alone, QPs (DAQP) and shortcuts both taken."""
     sc = load_scenario("cluttered")
     every16 = period_params("mpc", 16, "heading")
-    pol, ctrls = _lockstep(sc, "mpc", [MPC_EVERY_STEP, every16], steps=120)
+    pol, _ = _lockstep(sc, "mpc", [MPC_EVERY_STEP, every16], steps=120)
     batch = pol.controller
     assert len(batch.groups) == 2 and sorted(g.N for g in batch.groups) == [12, 20]
+    assert batch.horizon == 20 and pol.info["plan_pos"].shape[1] == 21
     assert batch.qp_solves.sum() > 0 and batch.shortcuts.sum() > 0
 
 
@@ -616,8 +610,8 @@ def test_batched_mpc_falls_back_per_row():
 
 def test_batched_mpc_rows_of_either_solver():
     """Rows whose config solves by Clarabel (each row its own solver) beside rows by DAQP. An
-    interior-point solve is exact to its tolerance only (~1e-8 on the plan): the data the batch
-    forms differ from the per-agent ones in the last bits."""
+    interior-point solve is exact to its tolerance only (~1e-8 on the plan): the data a batch
+    forms for some rows and for all differ in the last bits."""
     sc = _inside_obstacle_scenario()
     clarabel = {**MPC_EVERY_STEP, "mpc.qp_solver": "clarabel"}
     pol, _ = _lockstep(sc, "mpc", [clarabel, MPC_EVERY_STEP], steps=sc.steps, tol=1e-6)
@@ -627,7 +621,7 @@ def test_batched_mpc_rows_of_either_solver():
 
 def test_batched_mpc_retries_a_daqp_failure_with_clarabel():
     """DAQP failing on every QP: each row's QP goes to its own Clarabel solver, the command kept
-    (solver_retries counted), as the per-agent controller does."""
+    (solver_retries counted), in every row of the batch."""
     sc = _inside_obstacle_scenario()
 
     def failing(prob):
@@ -637,12 +631,9 @@ def test_batched_mpc_retries_a_daqp_failure_with_clarabel():
 
         return solve
 
-    def patch(ctrls, batch):
-        for c in ctrls:
-            c.shortcut = False
-            c.problem.solve_daqp = failing(c.problem)
-        batch.shortcut = False
-        for g in batch.groups:
+    def patch(ctrl):
+        ctrl.shortcut = False
+        for g in ctrl.groups:
             g.problem.solve_daqp_prepared = failing(g.problem)
 
     pol, _ = _lockstep(
@@ -650,38 +641,35 @@ def test_batched_mpc_retries_a_daqp_failure_with_clarabel():
     )
     batch = pol.controller
     assert np.all(batch.solver_retries == 10) and np.all(batch.fallbacks == 0)
+    assert all(str(t).startswith("Solved") for t in batch.status_text)
 
 
 @pytest.mark.parametrize("with_fallback", [True, False], ids=["backstepping", "none"])
 def test_batched_mpc_solver_crash_falls_back(with_fallback):
     sc = _inside_obstacle_scenario()
 
-    def patch(ctrls, batch):
+    def patch(ctrl):
         def broken(*data):
             raise RuntimeError("solver exploded")
 
-        for c in ctrls:
-            c.shortcut = False
-            c.problem.solve_daqp = c.problem.solve = broken
-            if not with_fallback:
-                c.fallback = None
-        batch.shortcut = False
-        for g in batch.groups:
+        ctrl.shortcut = False
+        for g in ctrl.groups:
             g.problem.solve_daqp_prepared = g.problem.solve = broken
         if not with_fallback:
-            batch.fallback = None
+            ctrl.fallback = None
 
-    pol, _ = _lockstep(sc, "mpc", [MPC_EVERY_STEP], steps=3, patch=patch)
+    pol, _ = _lockstep(sc, "mpc", [MPC_EVERY_STEP, MPC_EVERY_STEP], steps=3, patch=patch)
     batch = pol.controller
-    assert batch.fallbacks[0] == 3
-    assert "solver exploded" in batch.status_text[0]
+    assert np.all(batch.fallbacks == 3)
+    assert all("solver exploded" in t for t in batch.status_text)
+    assert np.all(pol.info["solver_status"] == SOLVER_STATUS.index("error"))
     if not with_fallback:
-        np.testing.assert_array_equal(pol.command[0], 0.0)
+        np.testing.assert_array_equal(pol.command, 0.0)
+    else:
+        assert np.all(np.abs(pol.command[:, :3]).max(axis=1) > 0), "the backstepping law commands"
 
 
 def test_batched_mpc_refuses_inconsistent_rows():
-    from auv_marl.policies.registry import build_batch
-
     sc = load_scenario("paper_wc1")
     layout = FormationEnv(sc).layout
     rows = [dict(MPC_EVERY_STEP) for _ in range(4)]
@@ -692,27 +680,41 @@ def test_batched_mpc_refuses_inconsistent_rows():
     rows[1]["bs.filter"] = rows[3]["bs.filter"] = "first_order"
     with pytest.raises(ValueError, match=r"mpc: bs.filter .* rows \[1, 3\]"):
         build_batch("mpc", sc, layout, 4, rows)
-    with pytest.raises(NotImplementedError, match="prediction"):
-        build_batch("etm_mpc_prediction", sc, layout, 5, None)
+    with pytest.raises(ValueError, match="6 parameter sets for 5 rows"):
+        build_batch("mpc", sc, layout, 5, [dict(MPC_EVERY_STEP)] * 6)
+    with pytest.raises(ValueError, match="all periodic or all event-triggered"):
+        build_batch("etm_mpc", sc, layout, 2, [{}, {"trig.every": 4}])
 
 
 @pytest.mark.parametrize("mode", ["moment", "heading"])
 def test_batched_mpc_without_a_preview(mode):
-    """A leader without a preview (its packet extrapolated) in either action mode (the moment mode's
-    yaw observer running), the estimator on in one episode and off in the other."""
+    """A leader without a preview plans on its packet extrapolated, in either action mode (the
+    moment mode's yaw observer running), the estimator on in one episode and off in the other
+    (each row as alone)."""
     from auv_marl.scenarios import ObservationConfig
 
     sc = single(LINE, duration=1.0, action_mode=mode, observation=ObservationConfig(preview_points=0))
     _lockstep(sc, "mpc", [MPC_EVERY_STEP, {**MPC_EVERY_STEP, "mpc.use_estimator": False}], steps=sc.steps)
+    # the reference over the horizon (reference filter off) is the packet extrapolated
+    layout = FormationEnv(sc).layout
+    rp, rv, ra = np.array([1.0, 2.0, 5.0]), np.array([0.25, 0.1, 0.0]), np.array([0.02, -0.03, 0.01])
+    obs = layout.pack(role=1.0, ref_valid=1.0, ref_pos=rp, ref_vel=rv, ref_acc=ra, pos=rp, vel_ned=rv)
+    F = Fields(layout, obs[None])
+    ctrl = MPCBatch(NominalModel(sc.vehicle), MPCConfig(filter_wn=0.0), sc, 1, None)
+    g = ctrl.groups[0]
+    pr, vr, ar = ctrl._reference(g, F, F.desired(), np.array([0]))
+    rp, rv, ra = (F[k][0] for k in ("ref_pos", "ref_vel", "ref_acc"))  # as packed (float32)
+    want = extrapolate_packet(rp, rv, ra, g.times)
+    for got, w in zip((pr[0], vr[0], ar[0]), want):
+        np.testing.assert_allclose(got, w, rtol=1e-12, atol=1e-12)
 
 
 def test_a_used_batched_mpc_pickles_and_computes_the_same_after():
     """The rows' DAQP models and Clarabel solvers are dropped on pickling (rebuilt at the next
-    solve), as the per-agent problem's are: a batch can be sent to a worker process mid-run."""
+    solve), as a problem's are: a batch can be sent to a worker process mid-run."""
     import pickle
 
     from auv_marl.core import FormationCore
-    from auv_marl.policies.registry import build_batch
 
     sc = _inside_obstacle_scenario()
     core = FormationCore([sc, sc], max_cycles=10)

@@ -1,6 +1,10 @@
-"""Tests of the scripted policies: composition (controller x trigger rule), the trigger rules, the
-fixed-time law, the RBFNN estimator, and every method's closed loop (single AUV, formation,
-disturbance bound, heading, etm_mpc vs mpc).
+"""Tests of the scripted policies: composition (controller x trigger rule, a user's per-agent ones
+and the batched ones), the trigger rules, the fixed-time law, the RBFNN estimator, and every
+method's closed loop (single AUV, formation, disturbance bound, heading, etm_mpc vs mpc).
+
+The batched classes are driven with one row (or a few) where one agent's object would do: the
+synthetic observations are packed through the layout into a one-row
+:class:`~auv_marl.policies.batch.Fields` (:func:`fields`).
 
 Closed-loop episodes are the expensive part (a 2,500-step paper_wc1 episode costs seconds to tens
 of seconds). Each one is computed once per test session and shared between tests (and with
@@ -22,19 +26,28 @@ from auv_marl.disturbances import CompositeForce, OceanCurrent
 from auv_marl.experiments.runner import load_run, rollout, save_run
 from auv_marl.formation import FormationEnv
 from auv_marl.policies.avoidance import APF
-from auv_marl.policies.backstepping import (
-    BacksteppingBatch,
-    BacksteppingController,
-    BacksteppingGains,
-    fixed_time_bound,
-)
+from auv_marl.policies.backstepping import BacksteppingBatch, BacksteppingGains, fixed_time_bound, sig_rows
 from auv_marl.policies.base import Controller, EventTriggered, Team, TriggerRule
-from auv_marl.policies.common import CommandFilter, NominalModel, sig
-from auv_marl.policies.mpc import MPCConfig, MPCController, terminal_weight
-from auv_marl.policies.pd import PDBatch, PDController
-from auv_marl.policies.rbfnn import RBFConfig, RBFNNEstimator
+from auv_marl.policies.batch import (
+    BatchController,
+    BatchPolicy,
+    BatchTeam,
+    Fields,
+    PerAgentController,
+    PerAgentRule,
+    stack_params,
+)
+from auv_marl.policies.common import CommandFilters, HeadingLaws, NominalModel, desired_motion
+from auv_marl.policies.mpc import SOLVER_STATUS, MPCBatch, MPCConfig, terminal_weight
+from auv_marl.policies.pd import PDBatch
+from auv_marl.policies.rbfnn import RBFConfig, RBFNNEstimators
 from auv_marl.policies.registry import METHODS, SPECS, build, load_tuned, make_team
-from auv_marl.policies.triggers import DynamicETM, Periodic, PeriodicBatch, PredictionErrorETM, StaticETM
+from auv_marl.policies.triggers import (
+    DynamicETMBatch,
+    PeriodicBatch,
+    PredictionErrorETMBatch,
+    StaticETMBatch,
+)
 from auv_marl.reference import Line
 from auv_marl.scenarios import Formation, Initial, Mismatch, Scenario, load_scenario
 from auv_marl.vehicles import Vehicle
@@ -50,7 +63,7 @@ ETM_YAW_HOLD = (
     "objective, now holds 2 deg)"
 )
 HEADING_ETM = (
-    "with the yaw disturbance observer in the shared heading law (auv_marl.policies.common.HeadingLaw) the "
+    "with the yaw disturbance observer in the shared heading law (auv_marl.policies.common.HeadingLaws) the "
     "periodic methods hold the reference heading within 2.5 deg on paper_wc1 after 10 s; the "
     "event-triggered ones hold the yaw moment between events, so the leader's heading wanders with "
     "its holds, and followers, which take the leader's heading and yaw rate from its packets, inherit "
@@ -125,11 +138,21 @@ def recorded_rollout(env, team, seed):
             if "iterations" in inf:
                 ex["iterations"][k - 1, i] = inf["iterations"]
             if "solver_status" in inf:
-                ex["status"][k - 1, i] = str(inf["solver_status"])[:64]
+                ex["status"][k - 1, i] = _status(team, i, inf["solver_status"])[:64]
 
     traj = rollout(env, team, seed, on_step=on_step)
     traj.extra.update(ex)
     return traj
+
+
+def _status(team, row: int, code) -> str:
+    """A batched MPC's solver status of ``row`` in words ("" where it did not compute): the code's
+    name, the controller's own text where the code is "error" or "other"."""
+    code = int(code)
+    if code < 0:
+        return ""
+    name = SOLVER_STATUS[code]
+    return str(team.policy.controller.status_text[row]) if name in ("error", "other") else name
 
 
 class RunCache:
@@ -200,9 +223,9 @@ def env1():
     return FormationEnv(single(SETPOINT, duration=10.0))
 
 
-def fields(layout, x, t=0.0, **extra):
-    """Observation fields of a leader whose error-system state (p - p_d, v - v_d) is x (6,):
-    reference at the origin, at rest; packed and unpacked through the layout (float32)."""
+def fields(layout, x, t=0.0, **extra) -> Fields:
+    """One row of observation fields of a leader whose error-system state (p - p_d, v - v_d) is x
+    (6,): reference at the origin, at rest; packed through the layout (float32)."""
     x = np.asarray(x, dtype=float)
     obs = layout.pack(
         pos=x[:3],
@@ -215,20 +238,29 @@ def fields(layout, x, t=0.0, **extra):
         time=t,
         **extra,
     )
-    return layout.unpack(obs)
+    return Fields(layout, obs[None])
+
+
+def stack(*rows: Fields) -> Fields:
+    """One step's fields of several rows (each a one-row :class:`Fields`) as one batch."""
+    return Fields(rows[0].layout, np.concatenate([f.x for f in rows]))
 
 
 def drive(rule, seq, dt, command=None):
-    """Feed a sequence of fields to a rule as EventTriggered does; the list of decisions."""
-    command = np.zeros(4) if command is None else command
-    rule.reset()
+    """Feed a sequence of fields (one :class:`Fields` per step) to a batched rule as
+    :class:`~auv_marl.policies.batch.BatchPolicy` does; the decisions, (T,) for one row, (T, M)
+    for more."""
+    rows = seq[0].rows
+    command = np.zeros((rows, 4)) if command is None else command
+    rule.reset(np.ones(rows, bool))
     out = []
-    for f in seq:
-        trig = bool(rule.should_trigger(f, dt, {}))
-        if trig:
-            rule.triggered(f, command, {})
-        out.append(trig)
-    return np.array(out)
+    for F in seq:
+        d = rule.decide(F, dt, {})
+        if d.trigger.any():
+            rule.triggered(F, command, {}, d.trigger)
+        out.append(d.trigger.copy())
+    out = np.array(out)
+    return out[:, 0] if rows == 1 else out
 
 
 def random_walk(layout, n, step, seed=0, rho=1.0):
@@ -241,10 +273,22 @@ def random_walk(layout, n, step, seed=0, rho=1.0):
     return [fields(layout, x, t=k * 0.02) for k, x in enumerate(xs)]
 
 
+def error_state(f) -> np.ndarray:
+    """One agent's error state (p - p_d, v - v_d, psi - psi_d (wrapped), r - r_d) from its fields,
+    through the user-facing :func:`~auv_marl.policies.common.desired_motion` (independent of the
+    rules' :func:`~auv_marl.policies.triggers.error_states`)."""
+    d = desired_motion(f)
+    e_psi = (float(f["euler"][2]) - d.psi + math.pi) % (2 * math.pi) - math.pi
+    return np.r_[
+        np.asarray(f["pos"], float) - d.p, np.asarray(f["vel_ned"], float) - d.v, e_psi, f["nu"][5] - d.r
+    ]
+
+
 class QuadraticStaticETM(TriggerRule):
-    """Reference implementation for the tests (independent of auv_marl.policies.triggers): the static rule
-    with an eps^2 floor, ||e||^2 >= sigma ||z||^2 + eps^2, with a first-step trigger and
-    min / max inter-event times, on the same error state (p - p_d, v - v_d)."""
+    """Reference implementation for the tests (independent of auv_marl.policies.triggers), a user's
+    per-agent rule (run in a batch by :class:`~auv_marl.policies.batch.PerAgentRule`): the static
+    rule with an eps^2 floor, ||e||^2 >= sigma ||z||^2 + eps^2, with a first-step trigger and
+    min / max inter-event times, on the same error state (:func:`error_state`)."""
 
     def __init__(self, sigma, eps, min_interval=0.0, max_interval=math.inf):
         self.sigma, self.eps, self.min_interval, self.max_interval = sigma, eps, min_interval, max_interval
@@ -260,15 +304,11 @@ class QuadraticStaticETM(TriggerRule):
             return False
         if self._since + 1e-9 >= self.max_interval:
             return True
-        from auv_marl.policies.triggers import error_state  # the same error state as the rules under test
-
         x = error_state(f)
         e = self._xk - x
         return bool(e @ e >= self.sigma * (x @ x) + self.eps**2)
 
     def triggered(self, f, command, info):
-        from auv_marl.policies.triggers import error_state
-
         self._since, self._xk = 0.0, error_state(f)
 
 
@@ -314,14 +354,32 @@ class ScheduleRule(TriggerRule):
         self.after.append((np.array(command, copy=True), dict(info)))
 
 
-def test_event_triggered_computes_only_on_trigger_steps_and_holds_otherwise(env1):
+class Always(TriggerRule):
+    """Triggers every step (a user's per-agent rule)."""
+
+    cause = "periodic"
+
+    def should_trigger(self, f, dt, info):
+        return True
+
+
+@pytest.mark.parametrize("face", ["per-agent", "batched"])
+def test_event_triggered_computes_only_on_trigger_steps_and_holds_otherwise(env1, face):
+    """A user's per-agent controller and rule composed by EventTriggered, and the same objects run
+    in a batch (PerAgentController, PerAgentRule in a BatchPolicy of one row): the same calls, the
+    same held commands."""
     L = env1.layout
     schedule = [True, False, False, True, True, False, False, False, True, False]
     ctrl, rule = SpyController(), ScheduleRule(schedule)
-    pol = EventTriggered(ctrl, rule, L, 0.02)
-    pol.reset(np.random.default_rng(0))
     obs = L.pack(role=1.0, ref_valid=1.0)
-    actions = [pol.act(obs) for _ in schedule]
+    if face == "per-agent":
+        pol = EventTriggered(ctrl, rule, L, 0.02)
+        pol.reset(np.random.default_rng(0))
+        actions = [pol.act(obs) for _ in schedule]
+    else:
+        pol = BatchPolicy(PerAgentController([ctrl]), PerAgentRule([rule]), L, 0.02, 1)
+        pol.reset()
+        actions = [pol.act(obs[None])[0] for _ in schedule]
     trig_steps = [k for k, s in enumerate(schedule) if s]
     assert ctrl.computes == trig_steps, "compute must be called exactly on the trigger steps"
     assert ctrl.observes == len(schedule), "observe runs every step"
@@ -338,7 +396,7 @@ def test_event_triggered_computes_only_on_trigger_steps_and_holds_otherwise(env1
     # the rule saw the controller's per-step diagnostics; after a trigger also the compute info
     assert all("estimate" in i for i in rule.seen_info)
     assert [inf["n"] for _, inf in rule.after] == list(range(len(trig_steps)))
-    assert pol.info["triggered"] is False and "n" not in pol.info
+    assert not np.any(pol.info["triggered"]) and "n" not in pol.info
 
 
 @pytest.mark.parametrize("bad", [np.zeros(3), np.array([0.0, np.nan, 0.0, 0.0])], ids=["shape", "nan"])
@@ -347,15 +405,19 @@ def test_event_triggered_rejects_a_bad_command(env1, bad):
         def compute(self, f):
             return bad, {}
 
-    pol = EventTriggered(Bad(), Periodic(1), env1.layout, 0.02)
+    pol = EventTriggered(Bad(), Always(), env1.layout, 0.02)
     pol.reset(np.random.default_rng(0))
     with pytest.raises(ValueError, match="Bad.compute"):
         pol.act(env1.layout.pack(role=1.0))
+    batch = BatchPolicy(PerAgentController([Bad()]), PerAgentRule([Always()]), env1.layout, 0.02, 1)
+    batch.reset()
+    with pytest.raises(ValueError):  # a command of another shape cannot be a row, a NaN is named
+        batch.act(env1.layout.pack(role=1.0)[None])
 
 
 def test_team_act_raises_keyerror_naming_the_unknown_agent(env1):
     L = env1.layout
-    team = Team({"auv_0": EventTriggered(SpyController(), Periodic(1), L, 0.02)})
+    team = Team({"auv_0": EventTriggered(SpyController(), Always(), L, 0.02)})
     team.reset(0)
     obs = L.pack(role=1.0)
     with pytest.raises(KeyError, match="auv_7"):
@@ -364,52 +426,56 @@ def test_team_act_raises_keyerror_naming_the_unknown_agent(env1):
     assert set(out) == {"auv_0"} and set(team.infos) == {"auv_0"}
 
 
-class Counting(Controller):
-    """Delegates to a controller and counts its computes."""
+class Counting(BatchController):
+    """Delegates to a batched controller and counts its computes per row."""
 
     def __init__(self, inner):
-        self.inner, self.n = inner, 0
+        self.inner, self.rows = inner, inner.rows
+        self.n = np.zeros(self.rows, np.int64)
 
-    def reset(self, rng):
-        self.n = 0
-        self.inner.reset(rng)
+    def reset(self, rows):
+        self.n[rows] = 0
+        self.inner.reset(rows)
 
-    def observe(self, f, dt):
-        return self.inner.observe(f, dt)
+    def observe(self, F, dt):
+        return self.inner.observe(F, dt)
 
-    def compute(self, f):
-        self.n += 1
-        return self.inner.compute(f)
+    def compute(self, F, rows):
+        self.n[rows] += 1
+        return self.inner.compute(F, rows)
 
-    def commit(self, f, command, triggered):
-        self.inner.commit(f, command, triggered)
+    def commit(self, F, command, triggered):
+        self.inner.commit(F, command, triggered)
 
 
-def _controller(name, sc, model):
-    apf = APF(vehicle_radius=sc.vehicle.radius)
+def _stacked(config, rows):
+    """One config for every row, stacked as the registry stacks them."""
+    return stack_params([config] * rows)
+
+
+def _controller(name, sc, model, rows):
+    apf = _stacked(APF(vehicle_radius=sc.vehicle.radius), rows)
     if name == "pd":
-        return PDController(model)
+        return PDBatch(model, rows)
     if name == "backstepping":
-        return BacksteppingController(model, BacksteppingGains(filter="first_order", alpha1=0.0), None, apf)
+        gains = _stacked(BacksteppingGains(filter="first_order", alpha1=0.0), rows)
+        return BacksteppingBatch(model, rows, gains, None, apf)
     if name == "rbfnn":
-        return BacksteppingController(model, BacksteppingGains(), RBFConfig(), apf)
-    if name == "mpc":
-        return MPCController(
-            model,
-            MPCConfig(),
-            sc,
-            RBFConfig(),
-            fallback=BacksteppingController(model, BacksteppingGains(), None, apf),
+        return BacksteppingBatch(
+            model, rows, _stacked(BacksteppingGains(), rows), _stacked(RBFConfig(), rows), apf
         )
+    if name == "mpc":
+        fallback = BacksteppingBatch(model, rows, _stacked(BacksteppingGains(), rows), None, apf)
+        return MPCBatch(model, MPCConfig(), sc, rows, _stacked(RBFConfig(), rows), fallback=fallback)
     raise KeyError(name)
 
 
-def _rule(name, model):
+def _rule(name, model, rows):
     return {
-        "periodic3": lambda: Periodic(3),
-        "static": lambda: StaticETM(sigma=0.1, eps=0.02, min_interval=0.04, max_interval=0.5),
-        "dynamic": lambda: DynamicETM(min_interval=0.04),
-        "prediction": lambda: PredictionErrorETM(model, delta=0.02, horizon=1.0),
+        "periodic3": lambda: PeriodicBatch(rows, 3),
+        "static": lambda: StaticETMBatch(rows, sigma=0.1, eps=0.02, min_interval=0.04, max_interval=0.5),
+        "dynamic": lambda: DynamicETMBatch(rows, min_interval=0.04),
+        "prediction": lambda: PredictionErrorETMBatch(rows, model, delta=0.02, horizon=1.0),
     }[name]()
 
 
@@ -428,14 +494,10 @@ def _rule(name, model):
 def test_any_controller_works_with_any_rule(ctrl_name, rule_name):
     sc = load_scenario("paper_wc1").replace(duration=1.0)
     env = FormationEnv(sc)
-    model = NominalModel(sc.vehicle)
-    pols = {
-        a: EventTriggered(
-            Counting(_controller(ctrl_name, sc, model)), _rule(rule_name, model), env.layout, sc.dt
-        )
-        for a in env.possible_agents
-    }
-    team = Team(pols)
+    model = NominalModel(sc.vehicle, heading_setpoint=sc.action_mode == "heading")
+    n = len(env.possible_agents)
+    ctrl = Counting(_controller(ctrl_name, sc, model, n))
+    team = BatchTeam(BatchPolicy(ctrl, _rule(rule_name, model, n), env.layout, sc.dt, n), env.possible_agents)
     obs, _ = env.reset(seed=SEED)
     team.reset(SEED)
     env_trig = np.zeros(len(env.possible_agents), int)
@@ -450,7 +512,7 @@ def test_any_controller_works_with_any_rule(ctrl_name, rule_name):
             # the env holds what the policy says it holds (new on a trigger, the old one otherwise)
             np.testing.assert_allclose(env.layout.unpack(obs[a])["held_tau"], actions[a][:4], atol=1e-6)
         assert not infos["auv_0"]["diverged"]
-    assert list(env_trig) == [p.controller.n for p in pols.values()], "one compute per trigger"
+    assert list(env_trig) == list(ctrl.n), "one compute per trigger"
     assert env_trig.min() >= 1
     if rule_name == "periodic3":
         assert list(env_trig) == [17] * 5  # steps 0, 3, ..., 48 of 50
@@ -460,26 +522,36 @@ def test_any_controller_works_with_any_rule(ctrl_name, rule_name):
 @pytest.mark.parametrize("k", [1, 2, 5])
 def test_periodic_triggers_every_k_steps(env1, k):
     seq = [fields(env1.layout, np.zeros(6))] * 23
-    rule = Periodic(k)
+    rule = PeriodicBatch(1, k)
     for _ in range(2):  # and again after a reset
         trig = drive(rule, seq, 0.02)
         assert list(np.flatnonzero(trig)) == list(range(0, 23, k))
+
+
+def test_periodic_rows_keep_their_own_periods(env1):
+    f = fields(env1.layout, np.zeros(6))
+    trig = drive(PeriodicBatch(3, [1, 2, 5]), [stack(f, f, f)] * 23, 0.02)
+    for i, k in enumerate((1, 2, 5)):
+        assert list(np.flatnonzero(trig[:, i])) == list(range(0, 23, k))
 
 
 def _timed_rules(model, min_interval, max_interval, calm):
     """Every event rule, with thresholds that fire whenever allowed (calm=False) or never (True)."""
     big = 1e3 if calm else None
     return {
-        "static": StaticETM(sigma=0.1, eps=big or 1e-3, min_interval=min_interval, max_interval=max_interval),
-        "dynamic": DynamicETM(
+        "static": StaticETMBatch(
+            1, sigma=0.1, eps=big or 1e-3, min_interval=min_interval, max_interval=max_interval
+        ),
+        "dynamic": DynamicETMBatch(
+            1,
             sigma=0.1,
             eps=0.0 if not calm else 1e3,
             eta0=0.0,
             min_interval=min_interval,
             max_interval=max_interval,
         ),
-        "prediction": PredictionErrorETM(
-            model, delta=big or 1e-3, horizon=100.0, min_interval=min_interval, max_interval=max_interval
+        "prediction": PredictionErrorETMBatch(
+            1, model, delta=big or 1e-3, horizon=100.0, min_interval=min_interval, max_interval=max_interval
         ),
     }
 
@@ -506,10 +578,10 @@ def test_every_rule_triggers_first_and_respects_min_and_max_interval(env1, rule_
     # the rule in between: never two closer than the minimum, never a gap beyond the maximum
     mid_seq = random_walk(L, 600, step=0.004, seed=3)
     rules = {
-        "static": StaticETM(sigma=0.05, eps=0.01, min_interval=0.06, max_interval=0.4),
-        "dynamic": DynamicETM(sigma=0.05, eps=0.01, min_interval=0.06, max_interval=0.4),
-        "prediction": PredictionErrorETM(
-            model, delta=0.02, horizon=100.0, min_interval=0.06, max_interval=0.4
+        "static": StaticETMBatch(1, sigma=0.05, eps=0.01, min_interval=0.06, max_interval=0.4),
+        "dynamic": DynamicETMBatch(1, sigma=0.05, eps=0.01, min_interval=0.06, max_interval=0.4),
+        "prediction": PredictionErrorETMBatch(
+            1, model, delta=0.02, horizon=100.0, min_interval=0.06, max_interval=0.4
         ),
     }
     mid = np.flatnonzero(drive(rules[rule_name], mid_seq, dt))
@@ -520,13 +592,13 @@ def test_every_rule_triggers_first_and_respects_min_and_max_interval(env1, rule_
 
 def test_prediction_rule_heartbeat_is_the_horizon(env1):
     seq = random_walk(env1.layout, 100, step=1e-5)
-    rule = PredictionErrorETM(NominalModel(Vehicle()), delta=1e3, horizon=0.3)
+    rule = PredictionErrorETMBatch(1, NominalModel(Vehicle()), delta=1e3, horizon=0.3)
     assert list(np.flatnonzero(drive(rule, seq, 0.02))) == list(range(0, 100, 15))
 
 
 def _static_case(L, x_now, x_k, sigma, eps):
-    """Decision of a fresh StaticETM at the second step: last trigger at x_k, now at x_now."""
-    rule = StaticETM(sigma=sigma, eps=eps, max_interval=math.inf)
+    """Decision of a fresh static rule at the second step: last trigger at x_k, now at x_now."""
+    rule = StaticETMBatch(1, sigma=sigma, eps=eps, max_interval=math.inf)
     return drive(rule, [fields(L, x_k), fields(L, x_now, t=0.02)], 0.02)[1]
 
 
@@ -566,39 +638,43 @@ def test_dynamic_etm_with_large_theta_is_the_static_rule_with_eps2_floor(env1):
     seq = random_walk(env1.layout, 1500, step=0.01, seed=7, rho=0.97)
     sigma, eps = 0.05, 0.02
     dyn = drive(
-        DynamicETM(sigma=sigma, eps=eps, theta=1e9, lam=1.0, eta0=0.01, max_interval=math.inf), seq, 0.02
+        DynamicETMBatch(1, sigma=sigma, eps=eps, theta=1e9, lam=1.0, eta0=0.01, max_interval=math.inf),
+        seq,
+        0.02,
     )
-    ref = drive(QuadraticStaticETM(sigma, eps), seq, 0.02)
+    ref = drive(PerAgentRule([QuadraticStaticETM(sigma, eps)]), seq, 0.02)
     assert 0.05 < ref.mean() < 0.8, "the sequence exercises both decisions"
     np.testing.assert_array_equal(dyn, ref)
     # with a finite theta the internal variable lets the rule wait longer on the same sequence
     slack = drive(
-        DynamicETM(sigma=sigma, eps=eps, theta=1.0, lam=1.0, eta0=0.01, max_interval=math.inf), seq, 0.02
+        DynamicETMBatch(1, sigma=sigma, eps=eps, theta=1.0, lam=1.0, eta0=0.01, max_interval=math.inf),
+        seq,
+        0.02,
     )
     assert slack.sum() < ref.sum()
 
 
 def test_dynamic_etm_internal_variable_stays_nonnegative(env1):
-    rule = DynamicETM(sigma=0.05, eps=0.01, theta=0.5, lam=2.0, eta0=0.05, min_interval=0.04)
-    rule.reset()
-    for f in random_walk(env1.layout, 800, step=0.01, seed=2):
-        if rule.should_trigger(f, 0.02, {}):
-            rule.triggered(f, np.zeros(4), {})
-        assert rule.eta >= 0.0
+    rule = DynamicETMBatch(1, sigma=0.05, eps=0.01, theta=0.5, lam=2.0, eta0=0.05, min_interval=0.04)
+    rule.reset(np.ones(1, bool))
+    waited = 0
+    for F in random_walk(env1.layout, 800, step=0.01, seed=2):
+        d = rule.decide(F, 0.02, {})
+        if d.trigger.any():
+            rule.triggered(F, np.zeros((1, 4)), {}, d.trigger)
+        waited += not d.trigger[0]
+        assert rule.eta[0] >= 0.0
+    assert waited > 100  # eta moved on the steps it waited
 
 
 def _closed_loop_triggers(sc, make_rule):
+    """The backstepping law (default gains) on every agent under the rule ``make_rule(rows)``."""
     env = FormationEnv(sc)
-    model = NominalModel(sc.vehicle)
-    apf = APF(vehicle_radius=sc.vehicle.radius)
-    team = Team(
-        {
-            a: EventTriggered(
-                BacksteppingController(model, BacksteppingGains(), None, apf), make_rule(), env.layout, sc.dt
-            )
-            for a in env.possible_agents
-        }
-    )
+    model = NominalModel(sc.vehicle, heading_setpoint=sc.action_mode == "heading")
+    n = len(env.possible_agents)
+    apf = _stacked(APF(vehicle_radius=sc.vehicle.radius), n)
+    ctrl = BacksteppingBatch(model, n, _stacked(BacksteppingGains(), n), None, apf)
+    team = BatchTeam(BatchPolicy(ctrl, make_rule(n), env.layout, sc.dt, n), env.possible_agents)
     traj = rollout(env, team, SEED)
     return int(traj.trig.sum()), float(z1_norm(traj)[-1].max())
 
@@ -608,9 +684,11 @@ def etm_closed_loop():
     sc = load_scenario("paper_wc1").replace(duration=15.0)
     sigma, eps, lo, hi = 0.05, 0.02, 0.0, 1.0
     dyn = _closed_loop_triggers(
-        sc, lambda: DynamicETM(sigma=sigma, eps=eps, theta=1.0, min_interval=lo, max_interval=hi)
+        sc, lambda n: DynamicETMBatch(n, sigma=sigma, eps=eps, theta=1.0, min_interval=lo, max_interval=hi)
     )
-    static = _closed_loop_triggers(sc, lambda: QuadraticStaticETM(sigma, eps, lo, hi))
+    static = _closed_loop_triggers(
+        sc, lambda n: PerAgentRule([QuadraticStaticETM(sigma, eps, lo, hi) for _ in range(n)])
+    )
     return dyn, static
 
 
@@ -621,21 +699,21 @@ def test_dynamic_etm_triggers_no_more_often_than_static_in_closed_loop(etm_close
 
 
 def held_pd_episode(sc: Scenario, **rule_kwargs) -> tuple[np.ndarray, np.ndarray]:
-    """One AUV: PD commands, held by a PredictionErrorETM(**rule_kwargs); per step whether it
-    triggered and the rule's (filtered) residual after the decision. heading_weight defaults to 0:
-    no heading plan to leave (the held PD yaw moment turns a coupled vehicle by a fraction of a
+    """One AUV: PD commands, held by the prediction-error rule (``rule_kwargs``); per step whether
+    it triggered and the rule's (filtered) residual after the decision. heading_weight defaults to
+    0: no heading plan to leave (the held PD yaw moment turns a coupled vehicle by a fraction of a
     degree, which the heading plan deviation rightly re-solves on)."""
     env = FormationEnv(sc)
-    model = NominalModel(sc.vehicle)
-    rule = PredictionErrorETM(model, **{"heading_weight": 0.0, **rule_kwargs})
-    pol = EventTriggered(PDController(model), rule, env.layout, sc.dt)
+    model = NominalModel(sc.vehicle, heading_setpoint=sc.action_mode == "heading")
+    rule = PredictionErrorETMBatch(1, model, **{"heading_weight": 0.0, "dt": sc.dt, **rule_kwargs})
+    pol = BatchPolicy(PDBatch(model, 1), rule, env.layout, sc.dt, 1)
     obs, _ = env.reset(seed=SEED)
-    pol.reset(np.random.default_rng(0))
+    pol.reset()
     trig, err = [], []
     while env.agents:
-        a = pol.act(obs["auv_0"])
+        a = pol.act(obs["auv_0"][None])[0]
         trig.append(bool(a[4] > 0))
-        err.append(rule.prediction_error())
+        err.append(float(rule.prediction_error()[0]))
         obs, *_ = env.step({"auv_0": a})
     return np.array(trig), np.array(err)
 
@@ -664,24 +742,29 @@ def test_prediction_rule_is_silent_on_the_nominal_plant_and_fires_under_disturba
 def test_bad_parameters_raise_valueerror():
     model = NominalModel(Vehicle())
     bad = [
-        lambda: Periodic(0),
-        lambda: Periodic(1.5),
-        lambda: Periodic(-2),
-        lambda: StaticETM(sigma=-0.1),
-        lambda: StaticETM(eps=-1),
-        lambda: StaticETM(sigma=0.0, eps=0.0),
-        lambda: StaticETM(min_interval=-0.1),
-        lambda: StaticETM(min_interval=2.0, max_interval=1.0),
-        lambda: StaticETM(max_interval=0.0),
-        lambda: DynamicETM(sigma=0.0),
-        lambda: DynamicETM(lam=0.0),
-        lambda: DynamicETM(theta=0.0),
-        lambda: DynamicETM(eta0=-1.0),
-        lambda: DynamicETM(eps=-0.1),
-        lambda: DynamicETM(min_interval=3.0, max_interval=1.0),
-        lambda: PredictionErrorETM(model, delta=0.0),
-        lambda: PredictionErrorETM(model, horizon=0.0),
-        lambda: PredictionErrorETM(model, min_interval=5.0, horizon=4.0),
+        lambda: PeriodicBatch(1, 0),
+        lambda: PeriodicBatch(1, 1.5),
+        lambda: PeriodicBatch(1, -2),
+        lambda: PeriodicBatch(3, [1, 2, 0]),  # any row
+        lambda: StaticETMBatch(1, sigma=-0.1),
+        lambda: StaticETMBatch(1, eps=-1),
+        lambda: StaticETMBatch(1, sigma=0.0, eps=0.0),
+        lambda: StaticETMBatch(1, min_interval=-0.1),
+        lambda: StaticETMBatch(1, min_interval=2.0, max_interval=1.0),
+        lambda: StaticETMBatch(1, max_interval=0.0),
+        lambda: StaticETMBatch(3, sigma=[0.1, 0.0, 0.1], eps=[0.02, 0.0, 0.02]),  # any row
+        lambda: StaticETMBatch(1, heading_weight=-1.0),
+        lambda: StaticETMBatch(1, noise_position=-0.01),
+        lambda: StaticETMBatch(1, false_alarm=1.0),
+        lambda: DynamicETMBatch(1, sigma=0.0),
+        lambda: DynamicETMBatch(1, lam=0.0),
+        lambda: DynamicETMBatch(1, theta=0.0),
+        lambda: DynamicETMBatch(1, eta0=-1.0),
+        lambda: DynamicETMBatch(1, eps=-0.1),
+        lambda: DynamicETMBatch(1, min_interval=3.0, max_interval=1.0),
+        lambda: PredictionErrorETMBatch(1, model, delta=0.0),
+        lambda: PredictionErrorETMBatch(1, model, horizon=0.0),
+        lambda: PredictionErrorETMBatch(1, model, min_interval=5.0, horizon=4.0),
         lambda: fixed_time_bound(0.1, 0.05, 1.0, 1.5),
         lambda: fixed_time_bound(0.1, 0.05, 0.5, 1.0),
         lambda: fixed_time_bound(0.0, 0.05, 0.5, 1.5),
@@ -692,7 +775,9 @@ def test_bad_parameters_raise_valueerror():
         lambda: RBFConfig(width=0.0),
         lambda: RBFConfig(leakage=-1.0),
         lambda: RBFConfig(centres_per_axis=0),
-        lambda: CommandFilter(0.0),
+        lambda: CommandFilters(1, 0.0),
+        lambda: CommandFilters(2, [6.0, 6.0], [0.9, 0.0]),
+        lambda: HeadingLaws(model, 1, 0.0),
         lambda: MPCConfig(horizon=0),
         lambda: MPCConfig(r_acc=0.0),
         lambda: MPCConfig(force_fraction=1.5),
@@ -722,7 +807,7 @@ def _settling_times(z0, k1, a1, b1, p, q, dt, t_end, eps):
     the first time each ||z|| drops below eps (nan if never before t_end)."""
 
     def f(z):
-        return -k1 * z - a1 * sig(z, p) - b1 * sig(z, q)
+        return -k1 * z - a1 * sig_rows(z, p) - b1 * sig_rows(z, q)
 
     z = np.array(z0, dtype=float)
     out = np.full(len(z), np.nan)
@@ -775,18 +860,18 @@ def _unknown(Z):
 def _identify(est, T=120.0, dt=0.02):
     """A double integrator v_dot = a_nom + f(v) whose velocity wanders slowly (Lissajous, +-0.45 m/s,
     inside the centre grid [-0.5, 0.5]^3) under a_nom from a tracking law that knows nothing of f;
-    the estimator gets only v and a_nom. Returns (estimates, true terms) per step."""
+    the estimator (one row) gets only v and a_nom. Returns (estimates, true terms) per step."""
     v = np.zeros(3)
     w = 2 * np.pi * np.array([0.05, 0.037, 0.029])
     ph = np.array([0.0, 1.0, 2.0])
-    est.reset()
+    est.reset(np.ones(1, bool))
     F, H = [], []
     for k in range(int(T / dt)):
         t = k * dt
         vd, vdd = 0.45 * np.sin(w * t + ph), 0.45 * w * np.cos(w * t + ph)
-        est.correct(v, dt)
+        est.correct(v[None], dt)
         a_nom = vdd + 2.0 * (vd - v)
-        H.append(est.predict(v, a_nom, v, dt).copy())
+        H.append(est.predict(v[None], a_nom[None], v[None], dt)[0].copy())
         F.append(_unknown(v))
 
         def g(x, a_nom=a_nom):
@@ -801,7 +886,7 @@ def _identify(est, T=120.0, dt=0.02):
 
 
 def test_rbfnn_estimator_learns_a_smooth_unknown_term():
-    H, F = _identify(RBFNNEstimator(RBFConfig()))
+    H, F = _identify(RBFNNEstimators(_stacked(RBFConfig(), 1), 1))
     k = int(20.0 / 0.02)  # learning period: 20 s
 
     def rms(a):
@@ -868,17 +953,14 @@ def test_etm_mpc_resolves_before_the_horizon_without_a_heartbeat(ref):
     sc = single(ref, duration=30.0)
     env = FormationEnv(sc)
     team = build("etm_mpc_prediction", sc, env.layout, params)
-    rule = team.policies["auv_0"].rule
-    assert isinstance(rule, PredictionErrorETM) and rule.max_interval == rule.horizon
+    rule = team.policy.rule
+    assert isinstance(rule, PredictionErrorETMBatch) and rule.max_interval[0] == rule.horizon[0]
+    horizon, delta = float(rule.horizon[0]), float(rule.delta[0])
     traj = rollout(env, team, SEED)
     gaps = np.diff(np.flatnonzero(traj.trig[:, 0])) * sc.dt
-    assert gaps.max() < 0.75 * rule.horizon, (
-        f"longest hold {gaps.max():.2f} s of a {rule.horizon:.1f} s horizon"
-    )
+    assert gaps.max() < 0.75 * horizon, f"longest hold {gaps.max():.2f} s of a {horizon:.1f} s horizon"
     last = z1_norm(traj)[step_index(traj, traj.t[-1] - 5.0) :, 0]
-    assert last.max() < 3 * rule.delta, (
-        f"|z1| over the last 5 s up to {last.max():.3f} m (delta {rule.delta:.3f} m)"
-    )
+    assert last.max() < 3 * delta, f"|z1| over the last 5 s up to {last.max():.3f} m (delta {delta:.3f} m)"
 
 
 @pytest.mark.parametrize("case", ["single_setpoint", "single_line"])
@@ -929,23 +1011,14 @@ def closed_loop_stiffness(method: str, sc: Scenario, layout) -> float:
     - mpc family: unconstrained, the MPC with the DARE terminal weight is the LQR u = -K x of one
       axis of the discretised double integrator  ->  K = K_pos
     """
-    team = make_team(method, sc, layout)
-    if hasattr(team, "policy"):  # the batched stack: the gains are per row (the leader's, row 0)
-        ctrl = team.policy.controller
-        if isinstance(ctrl, PDBatch):
-            return float(ctrl.wn[0] ** 2)
-        if isinstance(ctrl, BacksteppingBatch):
-            return float(
-                np.broadcast_to(ctrl.g.k1, (ctrl.rows,))[0] * np.broadcast_to(ctrl.g.k2, (ctrl.rows,))[0]
-                + 1.0
-            )
-    ctrl = team.policies["auv_0"].controller
-    if isinstance(ctrl, PDController):
-        return ctrl.wn**2
-    if isinstance(ctrl, BacksteppingController):
-        return ctrl.g.k1 * ctrl.g.k2 + 1.0
-    if isinstance(ctrl, MPCController):
-        c = ctrl.cfg
+    ctrl = make_team(method, sc, layout).policy.controller  # the gains are per row: the leader's, row 0
+    if isinstance(ctrl, PDBatch):
+        return float(ctrl.wn[0] ** 2)
+    if isinstance(ctrl, BacksteppingBatch):
+        k1, k2 = (float(np.broadcast_to(k, (ctrl.rows,))[0]) for k in (ctrl.g.k1, ctrl.g.k2))
+        return k1 * k2 + 1.0
+    if isinstance(ctrl, MPCBatch):
+        c = ctrl.cfgs[0]
         h = c.step
         A, B = np.array([[1.0, h], [0.0, 1.0]]), np.array([[h * h / 2], [h]])
         P = terminal_weight(h, c.q_pos, c.q_vel, c.r_acc)
@@ -1029,7 +1102,7 @@ def test_registry_lists_the_six_methods():
     layout = FormationEnv(sc).layout
     for m in SCRIPTED:
         team = build(m, sc, layout)
-        assert list(getattr(team, "agents", None) or team.policies) == ["auv_0"]
+        assert team.agents == ["auv_0"] and team.policy.rows == 1
 
 
 @pytest.mark.parametrize("method", SCRIPTED)
@@ -1069,13 +1142,13 @@ def test_noise_gate_keeps_an_error_state_rule_from_firing_on_nominal_noise(env1)
         fields(layout, np.r_[rng.normal(scale=sp, size=3), rng.normal(scale=sv, size=3)], t=k * 0.02)
         for k in range(2000)
     ]  # at rest at the reference: only measurement noise moves the error state
-    blind = drive(StaticETM(sigma=0.0, eps=0.01, max_interval=1e9), seq, 0.02)
-    gated = drive(StaticETM(sigma=0.0, eps=0.01, max_interval=1e9, **NOMINAL_SENSOR), seq, 0.02)
+    blind = drive(StaticETMBatch(1, sigma=0.0, eps=0.01, max_interval=1e9), seq, 0.02)
+    gated = drive(StaticETMBatch(1, sigma=0.0, eps=0.01, max_interval=1e9, **NOMINAL_SENSOR), seq, 0.02)
     assert blind[1:].mean() > 0.5  # a threshold below the noise floor chatters
     assert gated[1:].mean() < 0.01  # consistent with the nominal noise: no event
     # a real change still fires at once through the gate
     jump = seq[:100] + [fields(layout, np.r_[0.5, 0, 0, 0, 0, 0], t=2.0 + 0.02 * k) for k in range(5)]
-    assert drive(StaticETM(sigma=0.0, eps=0.01, max_interval=1e9, **NOMINAL_SENSOR), jump, 0.02)[100]
+    assert drive(StaticETMBatch(1, sigma=0.0, eps=0.01, max_interval=1e9, **NOMINAL_SENSOR), jump, 0.02)[100]
 
 
 #: the prediction-error rule's gains the plan-anchor fix was measured with (moment mode, the
@@ -1124,17 +1197,15 @@ def test_any_method_sampled_periodically_and_the_mpc_blocks_its_first_move_over_
     sc = load_scenario("paper_wc1")
     layout = FormationEnv(sc).layout
     for method in ("mpc", "backstepping", "etm_mpc", "rbfnn"):
-        team = build(method, sc, layout, {"trig.every": 16})
-        if hasattr(team, "policy"):  # the batched stack: one periodic rule over the rows
-            assert isinstance(team.policy.rule, PeriodicBatch) and set(team.policy.rule.every) == {16}, method
-            continue
-        rules = [p.rule for p in team.policies.values()]
-        assert all(isinstance(r, Periodic) and r.every == 16 for r in rules), method
-    mpc = build("mpc", sc, layout, {"trig.every": 16}).policies["auv_1"].controller
-    assert mpc.cfg.step == pytest.approx(16 * sc.dt)  # the first move lasts the hold (0.32 s)
-    assert mpc.cfg.horizon * mpc.cfg.step == pytest.approx(4.0, abs=0.2)  # the same 4 s span
-    short = build("mpc", sc, layout, {"trig.every": 4}).policies["auv_1"].controller
-    assert short.cfg.step == pytest.approx(0.2)  # a hold within one planning step needs no blocking
+        rule = build(method, sc, layout, {"trig.every": 16}).policy.rule  # one periodic rule, every row
+        assert isinstance(rule, PeriodicBatch) and set(rule.every) == {16}, method
+    mpc = build("mpc", sc, layout, {"trig.every": 16}).policy.controller
+    cfg = mpc.cfgs[1]  # auv_1's
+    assert cfg.step == pytest.approx(16 * sc.dt)  # the first move lasts the hold (0.32 s)
+    assert cfg.horizon * cfg.step == pytest.approx(4.0, abs=0.2)  # the same 4 s span
+    assert len(mpc.groups) == 1 and mpc.groups[0].cfg == cfg  # one problem for every row
+    short = build("mpc", sc, layout, {"trig.every": 4}).policy.controller
+    assert short.cfgs[1].step == pytest.approx(0.2)  # a hold within one planning step needs no blocking
     for bad in (0, 1.5, True, -3):
         with pytest.raises(ValueError, match="trig.every"):
             build("mpc", sc, layout, {"trig.every": bad})
