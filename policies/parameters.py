@@ -1,7 +1,8 @@
 """Every method parameter's key, type and range, and the check that every way in (the CLI's ``-p``,
 ``make_team``/``build``, a tuned file, a sweep's job) goes through.
 
-A method's keys are read off the classes it builds (``pd.`` the PD controller's keywords, ``bs.``
+A method's keys are read off the classes it builds (``pd.`` the PD controller's keywords
+(:class:`~auv_marl.policies.pd.PDBatch`), ``bs.``
 :class:`~auv_marl.policies.backstepping.BacksteppingGains`' fields, ``apf.``
 :class:`~auv_marl.policies.avoidance.APF`'s, ``nn.``
 :class:`~auv_marl.policies.rbfnn.RBFConfig`'s, ``mpc.``
@@ -151,7 +152,8 @@ RANGES: dict[str, Range] = {
 """Every scripted method parameter's type and range (the units are the classes' docstrings')."""
 
 #: keywords a class takes that the registry sets from the scenario or the method's other settings
-_FIXED = {"model", "dt", "horizon"}
+#: (and the batched classes' row count)
+_FIXED = {"model", "dt", "horizon", "rows"}
 
 
 def _keywords(cls) -> dict[str, Any]:
@@ -179,20 +181,21 @@ def method_keys(spec) -> dict[str, Any]:
     from .avoidance import APF
     from .backstepping import BacksteppingGains
     from .mpc import MPCConfig
-    from .pd import PDController
+    from .pd import PDBatch
     from .rbfnn import RBFConfig
-    from .triggers import DynamicETM, PredictionErrorETM, StaticETM
+    from .triggers import DynamicETMBatch, PredictionErrorETMBatch, StaticETMBatch
 
     classes: dict[str, Any] = {}
     if spec.family == "pd":
-        classes["pd."] = PDController
+        classes["pd."] = PDBatch
     else:
         classes.update({"bs.": BacksteppingGains, "apf.": APF})
         if spec.family == "mpc":
             classes.update({"mpc.": MPCConfig, "nn.": RBFConfig})
         elif spec.estimator:
             classes["nn."] = RBFConfig
-    rule = {"static": StaticETM, "dynamic": DynamicETM, "prediction": PredictionErrorETM}.get(spec.rule)
+    rules = {"static": StaticETMBatch, "dynamic": DynamicETMBatch, "prediction": PredictionErrorETMBatch}
+    rule = rules.get(spec.rule)
     if rule is not None:
         classes["etm."] = rule
     keys = {f"{prefix}{k}": v for prefix, cls in classes.items() for k, v in _keywords(cls).items()}

@@ -53,7 +53,6 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -63,7 +62,6 @@ import numpy as np
 from auv_marl.layout import ObsLayout
 from auv_marl.scenarios import Scenario
 
-from .base import EventTriggered, Team
 from .parameters import check_params, method_keys
 
 __all__ = [
@@ -114,7 +112,7 @@ NOMINAL_SENSOR = {
 rad, m/s, rad/s), as the controllers are given the nominal vehicle model: a USBL/DVL/AHRS-class
 set for a BlueROV2-size vehicle, chosen by us and never read from a scenario. The rules count an
 event only when what they watch is inconsistent with this noise (a chi-square test,
-:class:`~auv_marl.policies.triggers.PredictionErrorETM`); the scenarios' true noise differs
+:class:`~auv_marl.policies.triggers.NoiseGates`); the scenarios' true noise differs
 (``paper_wc2``: 0.02 m, 0.002 rad, 0.01 m/s, 0.002 rad/s; ``paper_wc1``: none)."""
 
 SAFETY_RATE = 1.0
@@ -152,15 +150,6 @@ def load_tuned(name: str, mode: str = "moment") -> dict[str, Any]:
     """The tuned parameters of a method in an action mode (:func:`tuned_source`; empty when none
     are stored)."""
     return dict(_tuned_doc(name, mode).get("params", {}))
-
-
-def _team(scenario: Scenario, layout: ObsLayout, make: Callable[[], tuple]) -> Team:
-    names = [f"auv_{i}" for i in range(scenario.n_agents)]
-    policies = {}
-    for a in names:
-        controller, rule = make()
-        policies[a] = EventTriggered(controller, rule, layout, scenario.dt)
-    return Team(policies)
 
 
 # ---------------------------------------------------------------------- the search spaces
@@ -431,17 +420,13 @@ def trained_digest(name: str, params: dict | None = None) -> str | None:
 METHODS: dict[str, str] = {name: spec.description for name, spec in SPECS.items() if is_available(name)}
 
 
-def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, Any] | None = None) -> Team:
+def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, Any] | None = None):
     """A team of method ``name`` (:data:`SPECS`) with parameters ``params`` (a flat dict, over the
-    spec's defaults). ``"trig.every": P`` replaces any method's rule by periodic sampling every P
-    control steps (the MPC then blocks its first move over the hold)."""
-    from .avoidance import APF
-    from .backstepping import BacksteppingController, BacksteppingGains
-    from .common import NominalModel
-    from .pd import PDController
-    from .rbfnn import RBFConfig
-    from .triggers import DynamicETM, Periodic, PredictionErrorETM, StaticETM
-
+    spec's defaults): a scripted method's is the one-episode face
+    (:class:`~auv_marl.policies.batch.BatchTeam`) of :func:`build_batch` over the scenario's agents,
+    a learned method's its stored policy's team. ``"trig.every": P`` replaces any scripted method's
+    rule by periodic sampling every P control steps (the MPC then blocks its first move over the
+    hold)."""
     spec = SPECS.get(name)
     if spec is None:
         raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
@@ -451,60 +436,10 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
         from .rl import load_team
 
         return load_team(trained_dir(name, price), scenario, layout)
-    if True:  # the batched stack, its B = 1 face
-        from .batch import BatchTeam
+    from .batch import BatchTeam
 
-        names = [f"auv_{i}" for i in range(scenario.n_agents)]
-        return BatchTeam(build_batch(name, scenario, layout, len(names), params), names)
-    P = {**spec.defaults, **check_params(spec, params)}
-    every = P.pop("trig.every", None)
-    if every is None and spec.rule == "periodic":
-        every = 1
-    setpoint = scenario.action_mode == "heading"
-    # heading set-point mode: the vehicle's autopilot holds the commanded heading at the physics
-    # rate, the controllers send the desired heading, and the rules watch translation only (the
-    # heading stays a measured quantity of the evaluation)
-    model = NominalModel(scenario.vehicle, heading_setpoint=setpoint)
-    apf = APF(**{"vehicle_radius": scenario.vehicle.radius, **_prefixed(P, "apf.")})
-
-    def take(prefix, cls, **defaults):
-        return cls(**{**defaults, **_prefixed(P, prefix)})
-
-    # every event-triggered rule also fires on the obstacle barrier condition (triggers._Timed)
-    safety = {"safety_rate": SAFETY_RATE, "radius": scenario.vehicle.radius, **NOMINAL_SENSOR}
-    if setpoint:
-        safety["heading_weight"] = 0.0
-
-    cfg = None
-    if spec.family == "mpc":
-        from .mpc import MPCConfig, MPCController
-
-        cfg = _blocked(take("mpc.", MPCConfig), every, scenario.dt)
-
-    def rule():
-        if every is not None:
-            return Periodic(int(every))
-        if spec.rule == "static":
-            return take("etm.", StaticETM, **safety)
-        if spec.rule == "dynamic":
-            return take("etm.", DynamicETM, **safety)
-        horizon = cfg.horizon * cfg.step
-        extra = {"horizon": horizon, "heading_wn": cfg.heading_wn, "dt": scenario.dt, **safety}
-        return PredictionErrorETM(model, **{**extra, **_prefixed(P, "etm.")})
-
-    if spec.family == "pd":
-        return _team(scenario, layout, lambda: (take("pd.", PDController, model=model), rule()))
-    if spec.family == "backstepping":
-        gains = take("bs.", BacksteppingGains)
-        est = take("nn.", RBFConfig) if spec.estimator else None
-        return _team(scenario, layout, lambda: (BacksteppingController(model, gains, est, apf), rule()))
-    est, fb = take("nn.", RBFConfig), take("bs.", BacksteppingGains)
-
-    def make():
-        fallback = BacksteppingController(model, fb, None, apf)
-        return MPCController(model, cfg, scenario, est, fallback=fallback), rule()
-
-    return _team(scenario, layout, make)
+    names = [f"auv_{i}" for i in range(scenario.n_agents)]
+    return BatchTeam(build_batch(name, scenario, layout, len(names), params), names)
 
 
 def _blocked(cfg, every: int | None, dt: float):
@@ -527,9 +462,10 @@ def rule_defaults(name: str) -> dict[str, Any]:
     class's own keyword defaults; a periodic method has none)."""
     import inspect
 
-    from .triggers import DynamicETM, PredictionErrorETM, StaticETM
+    from .triggers import DynamicETMBatch, PredictionErrorETMBatch, StaticETMBatch
 
-    cls = {"static": StaticETM, "dynamic": DynamicETM, "prediction": PredictionErrorETM}.get(SPECS[name].rule)
+    rules = {"static": StaticETMBatch, "dynamic": DynamicETMBatch, "prediction": PredictionErrorETMBatch}
+    cls = rules.get(SPECS[name].rule)
     if cls is None:
         return {}
     return {
@@ -575,9 +511,10 @@ def _check_available(name: str, params: dict | None = None) -> None:
         )
 
 
-def make_team(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, Any] | None = None) -> Team:
+def make_team(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, Any] | None = None):
     """The named method with its stored tuned parameters for the scenario's action mode,
-    overridden by ``params`` (each checked: :func:`~auv_marl.policies.parameters.check_params`)."""
+    overridden by ``params`` (each checked: :func:`~auv_marl.policies.parameters.check_params`);
+    a team as :func:`build` makes it."""
     return build(name, scenario, layout, method_params(name, params, scenario.action_mode))
 
 
@@ -592,11 +529,10 @@ def build_batch(
 ):
     """Method ``name`` over ``rows`` agent rows (B episodes x N agents, row = b N + i) as one
     :class:`~auv_marl.policies.batch.BatchPolicy`, with ``params`` for every row or one dict per
-    row (each checked as :func:`build` checks them, over the spec's defaults). ``controller``: a
+    row (each checked, over the spec's defaults). ``controller``: a
     :class:`~auv_marl.policies.batch.BatchController` over the rows to run instead of the method's
-    own, under the method's batched rule (e.g. a
-    :class:`~auv_marl.policies.batch.PerAgentController` of the per-agent controllers of a family
-    not batched yet)."""
+    own, under the method's rule (e.g. a :class:`~auv_marl.policies.batch.PerAgentController` of a
+    user's own per-agent controllers)."""
     from .avoidance import APF
     from .backstepping import BacksteppingBatch, BacksteppingGains
     from .batch import BatchPolicy, stack_params
@@ -618,6 +554,9 @@ def build_batch(
         raise ValueError(
             f"{name}: a batch is all periodic or all event-triggered (trig.every in some rows only)"
         )
+    # heading set-point mode: the vehicle's autopilot holds the commanded heading at the physics
+    # rate, the controllers send the desired heading, and the rules watch translation only (the
+    # heading stays a measured quantity of the evaluation)
     model = NominalModel(scenario.vehicle, heading_setpoint=scenario.action_mode == "heading")
     defaults = method_keys(spec)
 
@@ -626,6 +565,7 @@ def build_batch(
         return np.array([p.get(key, defaults[key]) for p in P], dtype=float)
 
     setpoint = scenario.action_mode == "heading"
+    # every event-triggered rule also fires on the obstacle barrier condition (triggers.TimedBatch)
     safety = {"safety_rate": SAFETY_RATE, "radius": scenario.vehicle.radius, **NOMINAL_SENSOR}
     if setpoint:
         safety["heading_weight"] = 0.0
@@ -635,7 +575,7 @@ def build_batch(
             return PeriodicBatch(rows, np.array(every, dtype=np.int64))
         args: tuple = ()
         kw = [{**safety, **_prefixed(p, "etm.")} for p in P]
-        if spec.rule == "prediction":  # as build: the MPC's span is the horizon, its heading law's wn
+        if spec.rule == "prediction":  # the MPC's span is the horizon, its heading law's wn
             from .mpc import MPCConfig
 
             cfgs = [MPCConfig(**_prefixed(p, "mpc.")) for p in P]
@@ -645,9 +585,7 @@ def build_batch(
             ]
             cls, args = PredictionErrorETMBatch, (model,)
         else:
-            cls = {"static": StaticETMBatch, "dynamic": DynamicETMBatch}.get(spec.rule)
-            if cls is None:
-                raise NotImplementedError(f"build_batch: the {spec.rule} rule is not batched yet")
+            cls = {"static": StaticETMBatch, "dynamic": DynamicETMBatch}[spec.rule]
         keys = set().union(*kw)
         cols = {k: [d[k] if k in d else defaults[f"etm.{k}"] for d in kw] for k in keys}
         return cls(rows, *args, **{k: np.array(v, dtype=float) for k, v in cols.items()})
@@ -685,7 +623,7 @@ def build_batch(
         fallback = BacksteppingBatch(model, rows, stacked("bs.", BacksteppingGains), None, apf)
         ctrl = MPCBatch(model, cfgs, scenario, rows, stacked("nn.", RBFConfig), fallback=fallback)
         return BatchPolicy(ctrl, rule(), layout, scenario.dt, rows)
-    raise NotImplementedError(f"build_batch: {name} is not batched yet")
+    raise ValueError(f"build_batch: {name}'s controller family {spec.family!r} is unknown")
 
 
 def _one_value(name: str, key: str, values: list) -> None:
