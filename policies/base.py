@@ -1,10 +1,17 @@
-"""Composition of scripted policies: a controller computes, a trigger rule decides when.
+"""A user's own per-agent controller and trigger rule: a controller computes, a trigger rule
+decides when.
 
 On every step a policy sees only its own observation (through the scenario's
 :class:`~auv_marl.layout.ObsLayout`). The trigger rule runs first, on what the agent observes
 now; only on a trigger step is the controller asked for a new command, which the env latches and
 holds (zero-order hold) until the next trigger, and the agent broadcasts. Controllers may update
 cheap internal estimates every step (:meth:`Controller.observe`), e.g. an adaptive law.
+
+The built-in methods compose the same way over many agents and episodes at once
+(:mod:`auv_marl.policies.batch`); a per-agent :class:`Controller` or :class:`TriggerRule` runs
+there too, row by row (:class:`~auv_marl.policies.batch.PerAgentController`,
+:class:`~auv_marl.policies.batch.PerAgentRule`), e.g. under a built-in method's rule
+(``build_batch(..., controller=PerAgentController(...))``).
 """
 
 from __future__ import annotations
@@ -42,7 +49,7 @@ class Controller:
 class TriggerRule:
     """Decides whether an agent triggers (recomputes, updates the actuator, broadcasts) now.
 
-    A rule names why it fired in ``cause`` (one of :data:`auv_marl.policies.triggers.CAUSES`, or
+    A rule names why it fired in ``cause`` (one of :data:`auv_marl.policies.batch.CAUSES`, or
     any short string of a user's rule), set by ``should_trigger`` whenever it returns True; a rule
     that does not say is logged as "unspecified"."""
 

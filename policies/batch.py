@@ -32,6 +32,7 @@ from auv_marl.layout import ObsLayout
 __all__ = [
     "Fields",
     "Desired",
+    "desired_rows",
     "BatchController",
     "BatchRule",
     "Decision",
@@ -40,12 +41,13 @@ __all__ = [
     "PerAgentController",
     "PerAgentRule",
     "wrap",
+    "CAUSES",
     "CAUSE_CODES",
 ]
 
 
 def wrap(a):
-    """Angles wrapped to [-pi, pi), as every per-agent law wraps them: ``(a + pi) % 2pi - pi``."""
+    """Angles wrapped to [-pi, pi), as every law wraps them: ``(a + pi) % 2pi - pi``."""
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
@@ -87,25 +89,27 @@ class Fields:
         return self.layout.unpack(self.x[i])
 
     def desired(self) -> Desired:
-        """The reference (leader) or the leader's last packet extrapolated over its age plus the
-        formation offset (follower); hold position without any (the per-agent
-        :func:`~auv_marl.policies.common.desired_motion`, row-wise)."""
+        """What each row should do now: the reference (leader) or the leader's last packet
+        extrapolated over its age plus the formation offset (follower); hold position without any
+        (:func:`~auv_marl.policies.common.desired_motion` is its face for one agent's fields)."""
         if self._desired is None:
-            self._desired = _desired(self)
+            self._desired = desired_rows(self)
         return self._desired
 
 
-_R_MAX = 0.5  # bound on the desired heading rate, rad/s (common._R_MAX)
+_R_MAX = 0.5  # bound on the desired heading rate, rad/s
 _V_MIN = 0.1  # horizontal speed below which a path's heading rate is regularised, m/s
 
 
-def _desired(F: Fields) -> Desired:
+def desired_rows(F) -> Desired:
+    """What each row should do now (:meth:`Fields.desired`), from any mapping of named arrays with
+    a leading row axis (``pos``, ``euler``, ``role``, the ``ref_*`` fields, ``offset``)."""
     pos, euler = F["pos"], F["euler"]
     valid = F["ref_valid"] >= 0.5
     leader = F["role"] > 0.5
     rp, rv, ra = F["ref_pos"], F["ref_vel"], F["ref_acc"]
-    # a follower: the packet extrapolated over its age (common.extrapolate_packet, its acceleration
-    # decaying with tau_a = 1 s), plus the offset
+    # a follower: the packet extrapolated over its age (common.extrapolate_packet's arithmetic, its
+    # acceleration decaying with tau_a = 1 s), plus the offset
     age = F["ref_age"]
     e = np.exp(-age / 1.0)[:, None]
     fv = rv + ra * 1.0 * (1 - e)
@@ -115,7 +119,14 @@ def _desired(F: Fields) -> Desired:
     p = np.where(lead, rp, fp)
     v = np.where(lead, rv, fv)
     a = np.where(lead, ra, fa)
-    # the leader: its path's heading rate; a follower: the packet's heading advanced at its rate
+    # the leader: its path's heading rate (v_x a_y - v_y a_x) / |v_h|^2, regularised below the
+    # horizontal speed _V_MIN and clipped to +-_R_MAX (at rest the heading rate of a path is
+    # undefined, and noisy packets of a slow leader would otherwise ask for wild yaw rates); a
+    # follower: the leader's heading and yaw rate as it measured and sent them, the heading advanced
+    # over the packet's age (a rate taken from the packet's acceleration, the leader's
+    # instantaneous one and jerky under held commands, swung by +-0.5 rad/s and cost followers
+    # 20 deg; the course of the leader's velocity strays from the path heading whenever the leader
+    # corrects a position error)
     h2 = np.maximum(rv[:, 0] * rv[:, 0] + rv[:, 1] * rv[:, 1], _V_MIN * _V_MIN)
     r_lead = np.clip((rv[:, 0] * ra[:, 1] - rv[:, 1] * ra[:, 0]) / h2, -_R_MAX, _R_MAX)
     r_fol = np.clip(F["ref_r"], -_R_MAX, _R_MAX)
@@ -135,18 +146,30 @@ class Decision(NamedTuple):
     trigger: np.ndarray
     """(M,) bool."""
     cause: np.ndarray
-    """(M,) int8: the index into :data:`~auv_marl.policies.triggers.CAUSES`, -1 without a trigger."""
+    """(M,) int8: the index into :data:`CAUSES`, -1 without a trigger."""
     margin: np.ndarray
     """(M,) the smallest distance of any state-dependent test from its threshold (inf: none)."""
 
 
-def _causes() -> dict[str, int]:
-    from .triggers import CAUSES
+CAUSES = (
+    "first",  # the first step of an episode
+    "heartbeat",  # max_interval passed (or the prediction's horizon used up)
+    "safety",  # the barrier condition on an obstacle
+    "periodic",  # a time-triggered rule's schedule
+    "prediction_error",  # measured state left the held-command prediction
+    "plan_position",  # the prediction left the plan, by its position part
+    "plan_heading",  # ... by its heading part
+    "error_translation",  # an error-state event, the change in (p, v) the larger part of ||e||^2
+    "error_heading",  # ... the change in (psi, r) the larger part
+    "unspecified",  # a rule that does not say
+    "learned",  # a learned trigger policy's decision (auv_marl.policies.rl)
+)
+"""Why a rule fired (:attr:`Decision.cause` indexes it; a per-agent ``TriggerRule.cause`` names
+one, or any short string of a user's rule, logged as "unspecified"), as the runner records it per
+trigger. (Also importable from :mod:`auv_marl.policies.triggers`.)"""
 
-    return {c: i for i, c in enumerate(CAUSES)}
-
-
-CAUSE_CODES = _causes()
+CAUSE_CODES = {c: i for i, c in enumerate(CAUSES)}
+"""Cause name -> its code in :data:`CAUSES`."""
 
 
 class BatchController:
@@ -365,8 +388,6 @@ class BatchTeam:
     def act(self, observations: Mapping[str, np.ndarray], agents=None) -> dict[str, np.ndarray]:
         """Actions for the observed agents, or only for ``agents`` among them (the env's live ones);
         an agent without an observation this step keeps its last one and does not act."""
-        from .triggers import CAUSES
-
         unknown = set(observations) - set(self._index)
         if unknown:
             raise KeyError(f"no policy for agent(s) {sorted(unknown)}; team has {self.agents}")

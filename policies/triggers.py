@@ -1,538 +1,58 @@
-"""Trigger rules: when an agent recomputes its command, updates its actuator and broadcasts.
+"""Trigger rules over M rows (episodes x agents): when each agent recomputes its command, updates its
+actuator and broadcasts (the :class:`~auv_marl.policies.batch.BatchRule` interface).
 
-Every rule triggers on the first step of an episode, never sooner than ``min_interval`` after its
-last trigger (no Zeno behaviour: the inter-event time is bounded below by construction) and always
-once ``max_interval`` has passed (a heartbeat, so neighbours keep hearing from it).
+Every event-triggered rule triggers on the first step of an episode, never sooner than
+``min_interval`` after its last trigger (no Zeno behaviour: the inter-event time is bounded below
+by construction) and always once ``max_interval`` has passed (a heartbeat, so neighbours keep
+hearing from it).
 
-The event-triggered rules watch the agent's *error-system state* x~ = (p - p_d, v - v_d, psi - psi_d,
-r - r_d), the state the controllers drive to the origin (:func:`auv_marl.policies.common.desired_motion`),
-with e = x~(t_k) - x~(t) the change since the last trigger t_k and z = x~(t).
+The error-state rules watch the agent's *error-system state* x~ = (p - p_d, v - v_d, psi - psi_d,
+r - r_d), the state the controllers drive to the origin (:func:`error_states`, from
+:meth:`~auv_marl.policies.batch.Fields.desired`), with e = x~(t_k) - x~(t) the change since the
+last trigger t_k and z = x~(t).
 
-Every event-triggered rule also carries a safety event (:class:`_Timed`): it fires when the held
-command lets the vehicle close on an obstacle faster than the barrier condition allows, since a
-rule that watches tracking errors alone cannot see an obstacle coming.
+Every event-triggered rule also carries a safety event (:class:`TimedBatch`): it fires when the
+held command lets the vehicle close on an obstacle faster than the barrier condition allows, since
+a rule that watches tracking errors alone cannot see an obstacle coming.
+
+Every parameter is per row (one value, or one per row). A user's own per-agent
+:class:`~auv_marl.policies.base.TriggerRule` runs in a batch through
+:class:`~auv_marl.policies.batch.PerAgentRule`.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 
 import numpy as np
 
 from auv_marl import dynamics
 
-from .avoidance import obstacle_barriers
-from .base import TriggerRule
-from .common import NominalModel, desired_motion, rotation, rotations, setpoint_inputs, tau6_rows
+from .avoidance import obstacle_barrier_rows
+from .batch import CAUSE_CODES, CAUSES, Decision, wrap
+from .common import NominalModel, rotations, setpoint_inputs, tau6_rows
 
 __all__ = [
-    "Periodic",
-    "StaticETM",
-    "DynamicETM",
-    "PredictionErrorETM",
-    "error_state",
-    "barrier_violated",
-    "barrier_test",
+    "PeriodicBatch",
+    "StaticETMBatch",
+    "DynamicETMBatch",
+    "PredictionErrorETMBatch",
+    "TimedBatch",
+    "ErrorStateBatch",
+    "NoiseGates",
+    "error_states",
     "CAUSES",
 ]
+# CAUSES lives in auv_marl.policies.batch; it is also imported from here (experiments/runner.py)
 
-CAUSES = (
-    "first",  # the first step of an episode
-    "heartbeat",  # max_interval passed (or the prediction's horizon used up)
-    "safety",  # the barrier condition on an obstacle
-    "periodic",  # a time-triggered rule's schedule
-    "prediction_error",  # measured state left the held-command prediction
-    "plan_position",  # the prediction left the plan, by its position part
-    "plan_heading",  # ... by its heading part
-    "error_translation",  # an error-state event, the change in (p, v) the larger part of ||e||^2
-    "error_heading",  # ... the change in (psi, r) the larger part
-    "unspecified",  # a rule that does not say
-    "learned",  # a learned trigger policy's decision (auv_marl.policies.rl)
-)
-"""Why a rule fired (``TriggerRule.cause``), as the runner records it per trigger."""
 
-
-def error_state(f: Mapping[str, np.ndarray]) -> np.ndarray:
-    """(p - p_d, v - v_d, psi - psi_d (wrapped), r - r_d): the error state of translation and heading
-    (m, m/s, rad, rad/s weighted alike)."""
-    d = desired_motion(f)
-    e_psi = (float(f["euler"][2]) - d.psi + math.pi) % (2 * math.pi) - math.pi
-    return np.concatenate(
-        [
-            np.asarray(f["pos"], float) - d.p,
-            np.asarray(f["vel_ned"], float) - d.v,
-            [e_psi, float(f["nu"][5]) - d.r],
-        ]
-    )
-
-
-class _NoiseGate:
-    """The noise-aware part of a rule: given the *nominal* sensor specification the controller is
-    given (standard deviations of position, attitude, linear and angular velocity: like its nominal
-    vehicle model, never the scenario's true noise, which a vehicle does not know), an event only
-    counts when the watched vector is statistically inconsistent with that noise: r^T S^-1 r above
-    the chi-square quantile at ``false_alarm`` (Gertler 1998, ch. 2: residual evaluation by a chi^2
-    test). With a zero specification the gate is open and the rule's own threshold is the floor."""
-
-    def __init__(self, sigmas: np.ndarray, false_alarm: float):
-        from scipy.stats import chi2
-
-        if not 0 < false_alarm < 1:
-            raise ValueError(f"false_alarm: must be in (0, 1), got {false_alarm!r}")
-        if np.any(np.asarray(sigmas) < 0):
-            raise ValueError(f"nominal sensor standard deviations must be >= 0, got {sigmas}")
-        sig = np.asarray(sigmas, float)
-        self.active = bool(np.all(sig > 0))
-        self.inv_var = 1.0 / np.where(sig > 0, sig, 1.0) ** 2
-        self.quantile = float(chi2.ppf(1.0 - false_alarm, sig.size))
-        self.margin = math.inf
-        """The last test's |statistic - quantile| (inf when the gate is open)."""
-
-    def inconsistent(self, r: np.ndarray) -> bool:
-        if not self.active:
-            self.margin = math.inf
-            return True
-        stat = float(r * r @ self.inv_var)
-        self.margin = abs(stat - self.quantile)
-        return stat > self.quantile
-
-
-def _weights(heading_weight: float) -> np.ndarray:
-    """Weights of the error state's components: (p, v) 1, (psi, r) ``heading_weight`` (0 in heading
-    set-point mode, where the vehicle's autopilot holds the heading onboard)."""
-    if not (math.isfinite(heading_weight) and heading_weight >= 0):
-        raise ValueError(f"heading_weight: must be a finite number >= 0, got {heading_weight!r}")
-    return np.r_[np.ones(6), heading_weight, heading_weight]
-
-
-def _error_gate(position, attitude, velocity, rate, false_alarm) -> _NoiseGate:
-    """The gate of an error-state rule: e = x~(t_k) - x~(t) holds two measurements' noise."""
-    sig = np.array([position] * 3 + [velocity] * 3 + [attitude, rate], float) * math.sqrt(2.0)
-    return _NoiseGate(sig, false_alarm)
-
-
-def _error_cause(e: np.ndarray) -> tuple[str, float]:
-    """An error-state event's cause: which part of ||e||^2 is the larger, (p, v) or (psi, r); and
-    that comparison's margin."""
-    heading, translation = float(e[6:] @ e[6:]), float(e[:6] @ e[:6])
-    return ("error_heading" if heading > translation else "error_translation"), abs(heading - translation)
-
-
-def barrier_violated(f: Mapping[str, np.ndarray], radius: float, rate: float, margin: float) -> bool:
-    """Whether the agent closes on an obstacle in its observation faster than the first-order
-    barrier condition allows: h_dot < -rate h, with h the surface clearance minus ``margin`` and
-    h_dot the measured velocity along the obstacle's outward normal."""
-    return barrier_test(f, radius, rate, margin)[0]
-
-
-def barrier_test(
-    f: Mapping[str, np.ndarray], radius: float, rate: float, margin: float
-) -> tuple[bool, float]:
-    """:func:`barrier_violated` and its margin: the smallest |h_dot + rate h| over the obstacles."""
-    n, h = obstacle_barriers(f, radius, margin)
-    h_dot, floor = n @ np.asarray(f["vel_ned"], float), -rate * h  # violated where h_dot < floor
-    return bool(np.any(h_dot < floor)), (float(np.min(np.abs(h_dot - floor))) if h.size else math.inf)
-
-
-class _Timed(TriggerRule):
-    """Shared bookkeeping: first-step trigger, minimum and maximum inter-event times, and the
-    safety event.
-
-    The safety event (``safety_rate > 0``) fires whenever the held command lets the vehicle close on
-    an obstacle faster than the barrier condition h_dot >= -safety_rate h allows
-    (:func:`barrier_violated`): a rule that watches the tracking error alone holds a command while
-    the vehicle drifts into an obstacle (measured: detm on ``obstacles`` held one for 1.2 s up to the
-    collision). Every rule of the registry's methods has it, with the same rate and margin."""
-
-    def __init__(
-        self,
-        min_interval: float = 0.0,
-        max_interval: float = math.inf,
-        safety_rate: float = 0.0,
-        safety_margin: float = 0.2,
-        radius: float = 0.4,
-    ):
-        if not (min_interval >= 0 and max_interval > 0 and max_interval >= min_interval):
-            raise ValueError(
-                f"{type(self).__name__}: need 0 <= min_interval <= max_interval, "
-                f"got {min_interval}, {max_interval}"
-            )
-        if safety_rate < 0 or safety_margin < 0 or radius < 0:
-            raise ValueError(f"{type(self).__name__}: need safety_rate, safety_margin, radius >= 0")
-        self.min_interval, self.max_interval = float(min_interval), float(max_interval)
-        self.safety_rate, self.safety_margin, self.radius = (
-            float(safety_rate),
-            float(safety_margin),
-            float(radius),
-        )
-
-    def reset(self) -> None:
-        self._since = math.inf
-
-    def should_trigger(self, f, dt, info) -> bool:
-        first = math.isinf(self._since)
-        self._since = 0.0 if first else self._since + dt
-        self.cause = None
-        self.margin = math.inf
-        if first:
-            self.cause = "first"
-            return True
-        if self._since + 1e-9 < self.min_interval:
-            self._tick(f, dt, info)
-            return False
-        if self._since + 1e-9 >= self.max_interval:
-            self._tick(f, dt, info)  # the prediction (and eta) must reach this step before a restart
-            self.cause = "heartbeat"
-            return True
-        if self.safety_rate > 0:
-            violated, self.margin = barrier_test(f, self.radius, self.safety_rate, self.safety_margin)
-            if violated:
-                self._tick(f, dt, info)
-                self.cause = "safety"
-                return True
-        return self._event(f, dt, info)
-
-    def _near(self, a: float, b: float) -> None:
-        """Record a state-dependent comparison of ``a`` with threshold ``b`` in :attr:`margin`."""
-        self.margin = min(self.margin, abs(a - b))
-
-    def triggered(self, f, command, info) -> None:
-        self._since = 0.0
-        self._on_trigger(f, command, info)
-
-    def _tick(self, f, dt, info) -> None:
-        """Keep internal variables running while the minimum interval blocks triggers."""
-
-    def _event(self, f, dt, info) -> bool:
-        raise NotImplementedError
-
-    def _on_trigger(self, f, command, info) -> None:
-        pass
-
-
-class Periodic(TriggerRule):
-    """Trigger every ``every`` control steps (``every=1``: time-triggered control)."""
-
-    def __init__(self, every: int = 1):
-        if int(every) != every or every < 1:
-            raise ValueError(f"Periodic.every: must be a positive integer, got {every!r}")
-        self.every = int(every)
-
-    def reset(self) -> None:
-        self._k = 0
-
-    def should_trigger(self, f, dt, info) -> bool:
-        trig = self._k % self.every == 0
-        self.cause = ("first" if self._k == 0 else "periodic") if trig else None
-        self._k += 1
-        return trig
-
-
-class _ErrorStateRule(_Timed):
-    """What the error-state rules share: the weighted error state x~ (:func:`_weights`), its value
-    at the last trigger, and the noise gate on e = x~(t_k) - x~(t) (:func:`_error_gate`)."""
-
-    def __init__(
-        self,
-        min_interval: float,
-        max_interval: float,
-        noise_position: float = 0.0,
-        noise_attitude: float = 0.0,
-        noise_velocity: float = 0.0,
-        noise_rate: float = 0.0,
-        false_alarm: float = 1e-3,
-        heading_weight: float = 1.0,
-        **safety,
-    ):
-        super().__init__(min_interval, max_interval, **safety)
-        self.gate = _error_gate(noise_position, noise_attitude, noise_velocity, noise_rate, false_alarm)
-        self._w = _weights(heading_weight)
-
-    def reset(self) -> None:
-        super().reset()
-        self._x_k = None
-
-    def _state(self, f) -> tuple[np.ndarray, np.ndarray]:
-        """(x~(t), e = x~(t_k) - x~(t)), weighted."""
-        x = error_state(f) * self._w
-        return x, self._x_k - x
-
-    def _on_trigger(self, f, command, info) -> None:
-        self._x_k = error_state(f) * self._w
-
-
-class StaticETM(_ErrorStateRule):
-    """Relative-threshold static rule: trigger when ||e|| >= sigma ||z|| + eps (sigma = 0: a
-    fixed-threshold rule). Distributed: each agent decides from its own observation only. The
-    noise and heading keywords: :class:`_ErrorStateRule`."""
-
-    def __init__(
-        self,
-        sigma: float = 0.1,
-        eps: float = 0.02,
-        min_interval: float = 0.0,
-        max_interval: float = 1.0,
-        **kw,
-    ):
-        super().__init__(min_interval, max_interval, **kw)
-        if sigma < 0 or eps < 0 or (sigma == 0 and eps == 0):
-            raise ValueError(f"StaticETM: need sigma, eps >= 0, not both 0; got {sigma}, {eps}")
-        self.sigma, self.eps = float(sigma), float(eps)
-
-    def _event(self, f, dt, info) -> bool:
-        x, e = self._state(f)
-        lhs, rhs = math.sqrt(float(e @ e)), self.sigma * math.sqrt(float(x @ x)) + self.eps
-        self._near(lhs, rhs)
-        fire = bool(lhs >= rhs)
-        if fire:
-            fire = self.gate.inconsistent(e)
-            self._near(self.gate.margin, 0.0)
-        if fire:
-            self.cause, m = _error_cause(e)
-            self._near(m, 0.0)
-        return fire
-
-
-class DynamicETM(_ErrorStateRule):
-    """Girard (2015), "Dynamic triggering mechanisms for event-triggered control", IEEE TAC 60(7):
-    an internal variable eta_dot = -lam eta + sigma ||z||^2 - ||e||^2 (integrated with the control
-    period), trigger when eta + theta (sigma ||z||^2 - ||e||^2) <= 0. theta -> inf recovers the
-    static rule ||e||^2 >= sigma ||z||^2; eta lets the agent wait longer while it has slack. A small
-    absolute floor eps^2 keeps the rule from firing on measurement noise at the origin. The noise and
-    heading keywords: :class:`_ErrorStateRule`."""
-
-    def __init__(
-        self,
-        sigma: float = 0.1,
-        lam: float = 1.0,
-        theta: float = 1.0,
-        eta0: float = 0.01,
-        eps: float = 0.01,
-        min_interval: float = 0.0,
-        max_interval: float = 1.0,
-        **kw,
-    ):
-        super().__init__(min_interval, max_interval, **kw)
-        if sigma <= 0 or lam <= 0 or theta <= 0 or eta0 < 0 or eps < 0:
-            raise ValueError(
-                f"DynamicETM: need sigma, lam, theta > 0 and eta0, eps >= 0; got {sigma}, {lam}, "
-                f"{theta}, {eta0}, {eps}"
-            )
-        self.sigma, self.lam, self.theta, self.eta0, self.eps = map(float, (sigma, lam, theta, eta0, eps))
-
-    def reset(self) -> None:
-        super().reset()
-        self.eta = self.eta0
-
-    def _margin(self, x, e) -> float:
-        return self.sigma * float(x @ x) + self.eps**2 - float(e @ e)
-
-    def _tick(self, f, dt, info) -> None:
-        if self._x_k is not None:
-            self.eta = max(self.eta + dt * (-self.lam * self.eta + self._margin(*self._state(f))), 0.0)
-
-    def _event(self, f, dt, info) -> bool:
-        x, e = self._state(f)  # once per step
-        m = self._margin(x, e)
-        test = self.eta + self.theta * m
-        self._near(test, 0.0)
-        fire = test <= 0.0
-        if fire:
-            fire = self.gate.inconsistent(e)
-            self._near(self.gate.margin, 0.0)
-        if not fire:
-            self.eta = max(self.eta + dt * (-self.lam * self.eta + m), 0.0)
-        else:
-            self.cause, cm = _error_cause(e)
-            self._near(cm, 0.0)
-        return bool(fire)
-
-
-class PredictionErrorETM(_Timed):
-    """For MPC: trigger when the measured state leaves the one predicted by the nominal model
-    under the held command since the last trigger by more than ``delta`` (a disturbance or model
-    error acts), when that prediction leaves the MPC's own plan by more than ``delta`` (the plan no
-    longer wants the held command: the MPC does not model the hold, so this is what re-solves on
-    schedule; the plan's heading is the desired heading at the trigger advanced at the desired
-    rate, so a held yaw moment that turns the vehicle away re-solves), or when the plan's horizon is
-    used up. The prediction runs the nominal 6-DOF model (the controller's estimate of the unknown
-    translational term added as a body-frame force; not the heading law's yaw estimate, which is
-    taken against the yaw axis alone and holds the 6-DOF coupling this model already has) with the
-    same RK4 kernel as the env. Distances: ``sqrt(‖dp‖^2 + w_v ‖dv‖^2 + w_psi dpsi^2)``."""
-
-    def __init__(
-        self,
-        model: NominalModel,
-        delta: float = 0.05,
-        horizon: float = 4.0,
-        min_interval: float = 0.0,
-        max_interval: float = math.inf,
-        velocity_weight: float = 0.5,
-        heading_weight: float = 1.0,
-        heading_wn: float = 4.0,
-        residual_filter: float = 0.1,
-        noise_position: float = 0.0,
-        noise_attitude: float = 0.0,
-        noise_velocity: float = 0.0,
-        noise_rate: float = 0.0,
-        false_alarm: float = 1e-3,
-        dt: float = 0.02,
-        **safety,
-    ):
-        super().__init__(min_interval, min(max_interval, horizon), **safety)
-        # the filtered residual's noise: an EWMA with weight a = dt / tau passes a / (2 - a) of a
-        # white noise's variance; (dp, dv, dpsi) against (position, velocity, attitude) noise
-        a = 1.0 if residual_filter <= 0 else min(1.0, dt / residual_filter)
-        shrink = math.sqrt(a / (2.0 - a))
-        sig = np.array([noise_position] * 3 + [noise_velocity] * 3 + [noise_attitude], float) * shrink
-        self.gate = _NoiseGate(sig, false_alarm)
-        del noise_rate  # the residual holds no rate component
-        if delta <= 0 or horizon <= 0 or residual_filter < 0:
-            raise ValueError(
-                f"PredictionErrorETM: need delta > 0, horizon > 0, residual_filter >= 0; "
-                f"got {delta}, {horizon}, {residual_filter}"
-            )
-        self.model, self.delta, self.horizon = model, float(delta), float(horizon)
-        self.residual_filter = float(residual_filter)
-        self.vw, self.hw, self.heading_wn = float(velocity_weight), float(heading_weight), float(heading_wn)
-
-    def reset(self) -> None:
-        super().reset()
-        self._x_pred = None
-        self._res = np.zeros(7)
-        self._tau = np.zeros(6)
-        self._td = np.zeros(6)
-        self._plan = None
-        self._hs0 = None
-
-    def _advance(self, dt) -> None:
-        if self._x_pred is not None:
-            hs = None
-            if self._hs0 is not None:  # set-point mode: the autopilot's set-point advances at its rate
-                sp0, r_ff = self._hs0
-                sp = sp0 + r_ff * max(self._since - dt, 0.0)
-                hs = ((sp + math.pi) % (2 * math.pi) - math.pi, r_ff)
-            self._x_pred = self.model.propagate(self._x_pred, self._tau, dt, self._td, hs)
-
-    def _tick(self, f, dt, info) -> None:
-        self._advance(dt)
-        if self._x_pred is not None:
-            self._filter(f, dt)
-
-    def _residual(self, f) -> np.ndarray:
-        """Measured minus predicted (dp, dv, dpsi), (7,)."""
-        xp = self._x_pred
-        dp = np.asarray(f["pos"], float) - xp[:3]
-        dv = np.asarray(f["vel_ned"], float) - rotation(xp[3], xp[4], xp[5]) @ xp[6:9]
-        dpsi = (float(f["euler"][2]) - xp[5] + math.pi) % (2 * math.pi) - math.pi
-        return np.concatenate([dp, dv, [dpsi]])
-
-    def _norm(self, res) -> float:
-        dp, dv, dpsi = res[:3], res[3:6], res[6]
-        return math.sqrt(float(dp @ dp) + self.vw * float(dv @ dv) + self.hw * dpsi * dpsi)
-
-    def _filter(self, f, dt) -> None:
-        """Exponentially weighted residual (time constant ``residual_filter``): white sensor noise
-        is averaged over ~2 tau / dt samples (tau = 0.1 s, dt = 0.02 s: its std falls 3x) while a
-        drift passes with a lag tau, so the rule fires on disturbances and model error rather than
-        on measurement noise (residual evaluation as in fault detection: Gertler 1998, "Fault
-        Detection and Diagnosis in Engineering Systems", ch. 2)."""
-        res = self._residual(f)
-        if self.residual_filter <= 0:
-            self._res = res
-        else:
-            a = min(1.0, dt / self.residual_filter)
-            self._res = self._res + a * (res - self._res)
-
-    def prediction_error(self, f=None) -> float:
-        """Measured state against the held-command prediction (the filtered residual)."""
-        return self._norm(self._res)
-
-    def plan_deviation(self) -> float:
-        """Held-command prediction against the plan: the MPC's planned positions (when it made
-        one) and the heading the heading law plans, psi_d(t_k) + r_d (t - t_k) plus the heading
-        error decaying as the law's critically damped response at ``heading_wn``."""
-        d2_heading, d2_position = self._plan_parts()
-        return math.sqrt(d2_heading + d2_position)
-
-    def _plan_parts(self) -> tuple[float, float]:
-        """(weighted squared heading part, squared position part) of the plan deviation."""
-        if self._x_pred is None:
-            return 0.0, 0.0
-        tau = self._since
-        e0, ed0, wn = self._e_psi0, self._ed_psi0, self.heading_wn
-        e_plan = (e0 + (ed0 + wn * e0) * tau) * math.exp(-wn * tau)  # the heading law's own response
-        psi_plan = self._psi_plan + self._r_plan * tau + e_plan
-        dpsi = (self._x_pred[5] - psi_plan + math.pi) % (2 * math.pi) - math.pi
-        d2_heading, d2_position = self.hw * dpsi * dpsi, 0.0
-        if self._plan is not None:
-            times, pos = self._plan
-            p = np.array([np.interp(self._since, times, pos[:, i]) for i in range(3)])
-            d = self._x_pred[:3] - p
-            d2_position = float(d @ d)
-        return d2_heading, d2_position
-
-    def _event(self, f, dt, info) -> bool:
-        self._advance(dt)
-        self._filter(f, dt)
-        pe = self.prediction_error()
-        self._near(pe, self.delta)
-        if pe > self.delta:
-            consistent = not self.gate.inconsistent(self._res)
-            self._near(self.gate.margin, 0.0)
-            if not consistent:
-                self.cause = "prediction_error"
-                return True
-        d2_heading, d2_position = self._plan_parts()
-        plan = math.sqrt(d2_heading + d2_position)
-        self._near(plan, self.delta)
-        if plan > self.delta:
-            self._near(d2_heading, d2_position)
-            self.cause = "plan_heading" if d2_heading > d2_position else "plan_position"
-            return True
-        return False
-
-    def _on_trigger(self, f, command, info) -> None:
-        x = NominalModel.state(f)
-        if self._x_pred is not None and self.residual_filter > 0:
-            # restart the prediction from the old one moved by the filtered residual, not from the
-            # raw measurement: a noisy start would stay in every later residual as an offset
-            xp, res = self._x_pred, self._res
-            x[:3] = xp[:3] + res[:3]
-            x[5] = xp[5] + res[6]
-            v_ned = rotation(xp[3], xp[4], xp[5]) @ xp[6:9] + res[3:6]
-            x[6:9] = rotation(x[3], x[4], x[5]).T @ v_ned
-        self._x_pred = x
-        self._res = np.zeros(7)
-        self._tau = self.model.tau6(command)
-        self._hs0 = self.model.setpoint_input(command, f)
-        est = info.get("estimate")
-        self._td = np.zeros(6)
-        if est is not None:
-            R = rotation(*[float(a) for a in f["euler"]])
-            self._td[:3] = self.model.m * (R.T @ np.asarray(est, float))
-        d = desired_motion(f)
-        self._psi_plan, self._r_plan = d.psi, d.r
-        self._e_psi0 = (float(f["euler"][2]) - d.psi + math.pi) % (2 * math.pi) - math.pi
-        self._ed_psi0 = float(f["nu"][5]) - d.r
-        plan = info.get("plan_pos")
-        if plan is not None:
-            times = np.linspace(0.0, self.horizon, np.shape(plan)[0])
-            # The MPC planned from the raw measurement; the prediction restarts from the filtered
-            # anchor x. Compared as they are, the two differ by the sensor noise from the first
-            # step on and the rule re-fires at once (94.9 % one-sample intervals on paper_wc2).
-            # Moved to the anchor: under the MPC's own model (a double integrator per axis under
-            # the same inputs) a start offset (dp, dv) shifts the plan by exactly dp + dv t.
-            dp = x[:3] - np.asarray(f["pos"], float)
-            dv = rotation(x[3], x[4], x[5]) @ x[6:9] - np.asarray(f["vel_ned"], float)
-            self._plan = (times, np.asarray(plan, float) + dp + times[:, None] * dv)
-        else:
-            self._plan = None
+def _rowcol(v, rows: int) -> np.ndarray:
+    return np.broadcast_to(np.asarray(v, float), (rows,)).copy()
 
 
 class PeriodicBatch:
-    """:class:`Periodic` for M rows (the period per row)."""
+    """Time-triggered: trigger every ``every`` control steps (``every = 1``: every step), the
+    period per row; the first step of an episode is cause "first", the others "periodic"."""
 
     def __init__(self, rows: int, every=1):
         every = np.broadcast_to(np.asarray(every), (rows,))
@@ -545,8 +65,6 @@ class PeriodicBatch:
         self.k[rows] = 0
 
     def decide(self, F, dt, info):
-        from .batch import CAUSE_CODES, Decision
-
         trig = self.k % self.every == 0
         cause = np.where(self.k == 0, CAUSE_CODES["first"], CAUSE_CODES["periodic"]).astype(np.int8)
         self.k += 1
@@ -556,14 +74,14 @@ class PeriodicBatch:
         pass
 
 
-# ====================================================================== batched (M rows at once)
-def _rowcol(v, rows: int) -> np.ndarray:
-    return np.broadcast_to(np.asarray(v, float), (rows,)).copy()
-
-
 class NoiseGates:
-    """:class:`_NoiseGate` for M rows: the chi-square test of a watched vector (M, k) against each
-    row's nominal sensor specification (sigmas (M, k))."""
+    """The noise-aware part of a rule, for M rows: given the *nominal* sensor specification the
+    controller is given (standard deviations ``sigmas`` (M, k) of the watched vector's components:
+    like its nominal vehicle model, never the scenario's true noise, which a vehicle does not know),
+    an event only counts when the watched vector r (M, k) is statistically inconsistent with that
+    noise: r^T S^-1 r above the chi-square quantile at ``false_alarm`` (Gertler 1998, "Fault
+    Detection and Diagnosis in Engineering Systems", ch. 2: residual evaluation by a chi^2 test). A
+    row with a zero specification has its gate open and the rule's own threshold is the floor."""
 
     def __init__(self, sigmas: np.ndarray, false_alarm):
         from scipy.stats import chi2
@@ -579,7 +97,7 @@ class NoiseGates:
         self.quantile = chi2.ppf(1.0 - fa, sig.shape[1])
 
     def test(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(inconsistent (M,), margin |statistic - quantile| (M,), inf where the gate is open)."""
+        """(inconsistent (M,), margin ``|statistic - quantile|`` (M,), inf where the gate is open)."""
         stat = np.einsum("mi,mi->m", r * r, self.inv_var)
         return ~self.active | (stat > self.quantile), np.where(
             self.active, np.abs(stat - self.quantile), math.inf
@@ -587,7 +105,9 @@ class NoiseGates:
 
 
 def error_states(F) -> np.ndarray:
-    """:func:`error_state` for every row (M, 8)."""
+    """(p - p_d, v - v_d, psi - psi_d (wrapped), r - r_d) of every row (M, 8): the error state of
+    translation and heading (m, m/s, rad, rad/s weighted alike), against
+    :meth:`~auv_marl.policies.batch.Fields.desired`."""
     d = F.desired()
     e_psi = (F["euler"][:, 2] - d.psi + math.pi) % (2 * math.pi) - math.pi
     return np.concatenate(
@@ -596,10 +116,18 @@ def error_states(F) -> np.ndarray:
 
 
 class TimedBatch:
-    """:class:`_Timed` for M rows: the first-step trigger, the minimum and maximum inter-event
-    times and the safety event, per row; a subclass decides the event (:meth:`_event`) for the
-    rows these leave open, and keeps its internal variables running (:meth:`_tick`) where they
-    block or fire."""
+    """What the event-triggered rules share, per row: the first-step trigger, the minimum and
+    maximum inter-event times (``min_interval``, ``max_interval``, s), and the safety event; a
+    subclass decides the event (:meth:`_event`) for the rows these leave open, and keeps its
+    internal variables running (:meth:`_tick`) where they block or fire.
+
+    The safety event (``safety_rate > 0``) fires whenever the held command lets the vehicle close
+    on an obstacle faster than the first-order barrier condition h_dot >= -safety_rate h allows,
+    with h the surface clearance minus ``radius`` (the vehicle's) and ``safety_margin``, and h_dot
+    the measured velocity along the obstacle's outward normal: a rule that watches the tracking
+    error alone holds a command while the vehicle drifts into an obstacle (measured: detm on
+    ``obstacles`` held one for 1.2 s up to the collision). Every rule of the registry's methods has
+    it, with the same rate and margin."""
 
     def __init__(
         self,
@@ -628,9 +156,6 @@ class TimedBatch:
         self.since[rows] = math.inf
 
     def decide(self, F, dt, info):
-        from .avoidance import obstacle_barrier_rows
-        from .batch import CAUSE_CODES, Decision
-
         first = np.isinf(self.since)
         self.since = np.where(first, 0.0, self.since + dt)
         margin = np.full(self.rows, math.inf)
@@ -679,7 +204,13 @@ class TimedBatch:
 
 
 class ErrorStateBatch(TimedBatch):
-    """:class:`_ErrorStateRule` for M rows: the weighted error state and its noise gate."""
+    """What the error-state rules share: the weighted error state x~ (:func:`error_states`; (p, v)
+    weighted 1, (psi, r) ``heading_weight``, 0 in heading set-point mode, where the vehicle's
+    autopilot holds the heading onboard), its value at the last trigger, and the noise gate
+    (:class:`NoiseGates`) on e = x~(t_k) - x~(t), which holds two measurements' noise (the nominal
+    standard deviations ``noise_position``, ``noise_attitude``, ``noise_velocity``, ``noise_rate``
+    times sqrt 2). An event's cause is "error_heading" when the (psi, r) part of ||e||^2 is the
+    larger, else "error_translation"."""
 
     def __init__(
         self,
@@ -718,8 +249,6 @@ class ErrorStateBatch(TimedBatch):
 
     @staticmethod
     def _cause(e) -> tuple[np.ndarray, np.ndarray]:
-        from .batch import CAUSE_CODES
-
         heading = np.einsum("mi,mi->m", e[:, 6:], e[:, 6:])
         translation = np.einsum("mi,mi->m", e[:, :6], e[:, :6])
         code = np.where(heading > translation, CAUSE_CODES["error_heading"], CAUSE_CODES["error_translation"])
@@ -732,7 +261,9 @@ class ErrorStateBatch(TimedBatch):
 
 
 class StaticETMBatch(ErrorStateBatch):
-    """:class:`StaticETM` for M rows (sigma and eps per row)."""
+    """Relative-threshold static rule: trigger when ||e|| >= sigma ||z|| + eps (sigma = 0: a
+    fixed-threshold rule), sigma and eps per row. Distributed: each agent decides from its own
+    observation only. The noise and heading keywords: :class:`ErrorStateBatch`."""
 
     def __init__(self, rows: int, sigma=0.1, eps=0.02, min_interval=0.0, max_interval=1.0, **kw):
         super().__init__(rows, min_interval, max_interval, **kw)
@@ -755,7 +286,13 @@ class StaticETMBatch(ErrorStateBatch):
 
 
 class DynamicETMBatch(ErrorStateBatch):
-    """:class:`DynamicETM` for M rows (Girard 2015; sigma, lam, theta, eta0, eps per row)."""
+    """Girard (2015), "Dynamic triggering mechanisms for event-triggered control", IEEE TAC 60(7):
+    an internal variable eta_dot = -lam eta + sigma ||z||^2 - ||e||^2 (integrated with the control
+    period, from eta0), trigger when eta + theta (sigma ||z||^2 - ||e||^2) <= 0. theta -> inf
+    recovers the static rule ||e||^2 >= sigma ||z||^2; eta lets the agent wait longer while it has
+    slack. A small absolute floor eps^2 keeps the rule from firing on measurement noise at the
+    origin. sigma, lam, theta, eta0, eps per row; the noise and heading keywords:
+    :class:`ErrorStateBatch`."""
 
     def __init__(
         self,
@@ -812,12 +349,6 @@ class DynamicETMBatch(ErrorStateBatch):
         return fire, code, margin
 
 
-def _wrap(a):
-    """Angles wrapped to [-pi, pi) as every per-agent law wraps them (:func:`auv_marl.policies.batch.wrap`,
-    which imports this module)."""
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
 def _require(rule: str, name: str, values: np.ndarray, ok: np.ndarray, need: str) -> None:
     """A ValueError naming the parameter, what it must be, and the rows (and values) where not."""
     bad = np.flatnonzero(~np.asarray(ok, bool))
@@ -830,12 +361,32 @@ def _require(rule: str, name: str, values: np.ndarray, ok: np.ndarray, need: str
 
 
 class PredictionErrorETMBatch(TimedBatch):
-    """:class:`PredictionErrorETM` for M rows: the nominal 6-DOF prediction under each row's held
-    command (one :func:`~auv_marl.dynamics.rk4_batch` call per step for every row that has one),
-    the filtered residual and its noise gate, the deviation of the prediction from the MPC's plan
-    (moved to the filtered anchor) and from the heading law's planned response; ``delta``,
-    ``horizon`` (which caps ``max_interval``), ``velocity_weight``, ``heading_weight``,
-    ``heading_wn``, ``residual_filter`` and the noise keywords per row.
+    """For MPC: trigger when the measured state leaves the one predicted by the nominal model
+    under the held command since the last trigger by more than ``delta`` (a disturbance or model
+    error acts: cause "prediction_error"), when that prediction leaves the MPC's own plan by more
+    than ``delta`` (the plan no longer wants the held command: the MPC does not model the hold, so
+    this is what re-solves on schedule; the plan's heading is the desired heading at the trigger
+    advanced at the desired rate plus the heading law's critically damped response at
+    ``heading_wn``, so a held yaw moment that turns the vehicle away re-solves: "plan_position" or
+    "plan_heading", whichever part is the larger), or when the plan's horizon is used up
+    (``horizon`` caps ``max_interval``). Distances: ``sqrt(|dp|^2 + w_v |dv|^2 + w_psi dpsi^2)``
+    (``velocity_weight``, ``heading_weight``). Every parameter per row.
+
+    The prediction runs the nominal 6-DOF model (one :func:`~auv_marl.dynamics.rk4_batch` call per
+    step for every row that has one, the env's kernel; the controller's estimate of the unknown
+    translational term added as a body-frame force; not the heading law's yaw estimate, which is
+    taken against the yaw axis alone and holds the 6-DOF coupling this model already has). The
+    residual, measured minus predicted (dp, dv, dpsi), is exponentially weighted with time constant
+    ``residual_filter`` (0: raw): white sensor noise is averaged over ~2 tau / dt samples (tau =
+    0.1 s, dt = 0.02 s: its std falls 3x) while a drift passes with a lag tau, so the rule fires on
+    disturbances and model error rather than on measurement noise (residual evaluation as in fault
+    detection: Gertler 1998, ch. 2); its noise gate (:class:`NoiseGates`) takes the filter's
+    shrinking of the noise into account. At a trigger the prediction restarts from the old one
+    moved by the filtered residual (the anchor), not from the raw measurement: a noisy start would
+    stay in every later residual as an offset. The MPC planned from the raw measurement, so its
+    plan is moved to the anchor as its double integrator moves under a start offset (dp, dv): by
+    dp + dv t (compared as they were, the two differed by the sensor noise from the first step on
+    and the rule re-fired at once: 94.9 % one-sample intervals on paper_wc2).
 
     The controller's diagnostics it reads (``info``) are per row, NaN where a row has none (a
     :class:`~auv_marl.policies.batch.PerAgentController`'s stacking): ``estimate`` (M, 3), the
@@ -913,7 +464,7 @@ class PredictionErrorETMBatch(TimedBatch):
         self.model = model
         self.delta, self.horizon, self.rf = col["delta"], col["horizon"], col["residual_filter"]
         self.vw, self.hw, self.heading_wn = col["velocity_weight"], col["heading_weight"], col["heading_wn"]
-        # the filtered residual's noise (PredictionErrorETM): an EWMA of weight a passes a / (2 - a)
+        # the filtered residual's noise: an EWMA of weight a = dt / tau passes a / (2 - a)
         # of a white noise's variance; (dp, dv, dpsi) against (position, velocity, attitude)
         a = np.where(self.rf > 0, np.minimum(1.0, col["dt"] / np.where(self.rf > 0, self.rf, 1.0)), 1.0)
         shrink = np.sqrt(a / (2.0 - a))
@@ -944,7 +495,7 @@ class PredictionErrorETMBatch(TimedBatch):
     def decide(self, F, dt, info):
         # Every row with a prediction is past its first step, so TimedBatch gives it either _tick
         # (blocked, heartbeat, safety) or _event, and both begin by advancing the prediction and
-        # filtering the residual (PredictionErrorETM): done here for all of them at once, with the
+        # filtering the residual: done here for all of them at once, with the
         # time since the trigger that TimedBatch.decide is about to set.
         idx = np.flatnonzero(self.has_pred)
         if idx.size:
@@ -959,7 +510,7 @@ class PredictionErrorETMBatch(TimedBatch):
         hs = np.zeros((n, 2))
         if self.model.heading_setpoint:  # the autopilot's set-point advances at its rate
             sp0, r_ff = self.hs0[idx, 0], self.hs0[idx, 1]
-            hs[:, 0], hs[:, 1] = _wrap(sp0 + r_ff * np.maximum(since - dt, 0.0)), r_ff
+            hs[:, 0], hs[:, 1] = wrap(sp0 + r_ff * np.maximum(since - dt, 0.0)), r_ff
         out = np.empty((n, 12))
         p = self._p if n == self.rows else self._p[:n]  # every row holds the same nominal params
         dynamics.rk4_batch(self.x_pred[idx], self.tau[idx], hs, self.td[idx], np.zeros((n, 3)), p, dt, 1, out)
@@ -967,14 +518,14 @@ class PredictionErrorETMBatch(TimedBatch):
 
     def _filter(self, F, idx, dt) -> None:
         """The exponentially weighted residual, measured minus predicted (dp, dv, dpsi), of rows
-        ``idx`` (:meth:`PredictionErrorETM._filter`)."""
+        ``idx`` (the class docstring)."""
         xp = self.x_pred[idx]
         v_pred = np.einsum("mij,mj->mi", rotations(xp[:, 3:6]), xp[:, 6:9])
         raw = np.concatenate(
             [
                 F["pos"][idx] - xp[:, :3],
                 F["vel_ned"][idx] - v_pred,
-                _wrap(F["euler"][idx, 2] - xp[:, 5])[:, None],
+                wrap(F["euler"][idx, 2] - xp[:, 5])[:, None],
             ],
             axis=1,
         )
@@ -998,7 +549,7 @@ class PredictionErrorETMBatch(TimedBatch):
         e0, ed0, wn = self.e_psi0, self.ed_psi0, self.heading_wn
         e_plan = (e0 + (ed0 + wn * e0) * tau) * np.exp(-wn * tau)  # the heading law's own response
         psi_plan = self.psi_plan + self.r_plan * tau + e_plan
-        dpsi = _wrap(self.x_pred[:, 5] - psi_plan)
+        dpsi = wrap(self.x_pred[:, 5] - psi_plan)
         d2_heading = np.where(self.has_pred, self.hw * dpsi * dpsi, 0.0)
         d2_position = np.zeros(self.rows)
         use = self.has_pred & self.has_plan
@@ -1009,8 +560,6 @@ class PredictionErrorETMBatch(TimedBatch):
         return d2_heading, d2_position
 
     def _event(self, F, dt, info, rows):
-        from .batch import CAUSE_CODES
-
         pe = self.prediction_error()
         margin = np.abs(pe - self.delta)
         over = pe > self.delta
@@ -1036,7 +585,7 @@ class PredictionErrorETMBatch(TimedBatch):
             return
         x = np.concatenate([F["pos"], F["euler"], F["nu"]], axis=1)[idx]
         # restart the prediction from the old one moved by the filtered residual, not from the raw
-        # measurement (PredictionErrorETM._on_trigger)
+        # measurement (the anchor: the class docstring)
         anchor = self.has_pred[idx] & (self.rf[idx] > 0)
         if anchor.any():
             j = idx[anchor]
@@ -1064,7 +613,7 @@ class PredictionErrorETMBatch(TimedBatch):
                 self.td[idx[has], :3] = self.model.m * np.einsum("mji,mj->mi", R, est[has])
         d = F.desired()
         self.psi_plan[idx], self.r_plan[idx] = d.psi[idx], d.r[idx]
-        self.e_psi0[idx] = _wrap(F["euler"][idx, 2] - d.psi[idx])
+        self.e_psi0[idx] = wrap(F["euler"][idx, 2] - d.psi[idx])
         self.ed_psi0[idx] = F["nu"][idx, 5] - d.r[idx]
         self.has_plan[idx] = False
         plan = info.get("plan_pos")

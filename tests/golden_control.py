@@ -62,8 +62,8 @@ def _obs_digest(o: np.ndarray) -> np.ndarray:
 def record(method: str, scenario: str, seed: int, steps: int = STEPS) -> Trajectory:
     """One episode of ``method``'s team as the goldens hold it (they were recorded from the
     per-agent code the batched stack replaced; recording again records the batched stack)."""
+    from auv_marl.policies.batch import CAUSES
     from auv_marl.policies.registry import make_team
-    from auv_marl.policies.triggers import CAUSES
 
     code = {c: i for i, c in enumerate(CAUSES)}
     env = auv_marl.parallel_env(scenario, max_cycles=steps)
