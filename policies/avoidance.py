@@ -1,4 +1,6 @@
-"""Artificial potential field for obstacles and neighbours, from an agent's own observation.
+"""Artificial potential field for obstacles and neighbours, from each agent's own observation (M
+rows at once: each function takes a :class:`~auv_marl.policies.batch.Fields` and an :class:`APF`
+whose numeric fields are one value or one per row, :func:`~auv_marl.policies.batch.stack_params`).
 
 Each obstacle (or neighbour) at surface distance d < d0 contributes the negative gradient of
 U = k/2 (1/d - 1/d0)^2 (Khatib 1986), a velocity-like push along the outward normal of magnitude
@@ -23,12 +25,17 @@ margin.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["APF", "apf_velocity", "obstacle_barriers", "safety_filter", "safety_filter_acceleration"]
+__all__ = [
+    "APF",
+    "apf_velocities",
+    "obstacle_barrier_rows",
+    "safety_filters",
+    "safety_filters_acceleration",
+]
 
 
 @dataclass(frozen=True)
@@ -49,95 +56,6 @@ class APF:
     """Surface clearance the filter keeps, m."""
 
 
-def _push(d, n, cfg: APF):
-    d = np.maximum(d, 0.05)
-    mag = np.where(d < cfg.influence, cfg.gain * (1.0 / d - 1.0 / cfg.influence) / d**2, 0.0)
-    return (mag[:, None] * n).sum(0)
-
-
-def apf_velocity(f: Mapping[str, np.ndarray], cfg: APF) -> np.ndarray:
-    """The total push (NED, m/s) from the obstacles and neighbours in the observation."""
-    v = np.zeros(3)
-    valid = (f["obs_valid"] > 0.5) & (f["obs_distance"] - cfg.vehicle_radius < cfg.influence)
-    if valid.any():
-        rel = f["obs_rel"][valid]  # centre - own (cylinders: horizontal)
-        dist = np.linalg.norm(rel, axis=-1)
-        n = -rel / np.maximum(dist, 1e-9)[:, None]
-        d = f["obs_distance"][valid] - cfg.vehicle_radius
-        v += _push(d, n, cfg)
-    if cfg.neighbours:
-        nv = f["nb_valid"] > 0.5
-        if nv.any():
-            p = f["nb_pos"][nv] + f["nb_vel"][nv] * f["nb_age"][nv][:, None]
-            rel = np.asarray(f["pos"], float) - p
-            dist = np.linalg.norm(rel, axis=-1)
-            n = rel / np.maximum(dist, 1e-9)[:, None]
-            v += _push(dist - 2 * cfg.vehicle_radius, n, cfg)
-    norm = math.sqrt(float(v @ v))
-    return v if norm <= cfg.v_max else v * (cfg.v_max / norm)
-
-
-def safety_filter(mu: np.ndarray, f: Mapping[str, np.ndarray], cfg: APF) -> np.ndarray:
-    """The virtual velocity ``mu`` (NED) changed least so that it closes on no obstacle or
-    neighbour faster than alpha times the remaining clearance."""
-    if cfg.barrier_rate <= 0:
-        return mu
-    mu = np.array(mu, dtype=float)
-    rows = _barrier_rows(f, cfg)
-    for n, h, v_other in rows:
-        short = -cfg.barrier_rate * h - float(n @ (mu - v_other))
-        if short > 0:
-            mu = mu + short * n
-    return mu
-
-
-def obstacle_barriers(
-    f: Mapping[str, np.ndarray], radius: float, margin: float, influence: float = math.inf
-) -> tuple[np.ndarray, np.ndarray]:
-    """Outward unit normals (k, 3) and barriers h = surface clearance - radius - margin (k,) of the
-    valid obstacles in the observation whose clearance is below ``influence`` (an obstacle whose
-    centre coincides with the vehicle's has no normal and is left out)."""
-    valid = (f["obs_valid"] > 0.5) & (f["obs_distance"] - radius < influence)
-    rel = np.asarray(f["obs_rel"], float)[valid]  # centre - own (cylinders: horizontal)
-    dist = np.linalg.norm(rel, axis=-1)
-    keep = dist > 1e-9
-    n = -rel[keep] / dist[keep, None]
-    h = np.asarray(f["obs_distance"], float)[valid][keep] - radius - margin
-    return n, h
-
-
-def _barrier_rows(f, cfg: APF):
-    """(outward normal, h, velocity of the other body) for the obstacles and neighbours in range."""
-    normals, hs = obstacle_barriers(f, cfg.vehicle_radius, cfg.barrier_margin, cfg.influence)
-    rows = [(n, float(h), np.zeros(3)) for n, h in zip(normals, hs)]
-    if cfg.neighbours:
-        for j in np.flatnonzero(f["nb_valid"] > 0.5):
-            vj = np.asarray(f["nb_vel"][j], float)
-            rel = np.asarray(f["pos"], float) - (f["nb_pos"][j] + vj * f["nb_age"][j])
-            dist = float(np.linalg.norm(rel))
-            h = dist - 2 * cfg.vehicle_radius - cfg.barrier_margin
-            if dist > 1e-9 and h < cfg.influence:
-                rows.append((rel / dist, h, vj))
-    return rows
-
-
-def safety_filter_acceleration(u: np.ndarray, f: Mapping[str, np.ndarray], cfg: APF) -> np.ndarray:
-    """The NED acceleration ``u`` changed least so that n' u >= -2 alpha h_dot - alpha^2 h for each
-    obstacle and neighbour in range (h_dot from the measured velocity relative to the other body)."""
-    if cfg.barrier_rate <= 0:
-        return u
-    a = cfg.barrier_rate
-    u = np.array(u, dtype=float)
-    v = np.asarray(f["vel_ned"], float)
-    for n, h, v_other in _barrier_rows(f, cfg):
-        h_dot = float(n @ (v - v_other))
-        short = -2 * a * h_dot - a * a * h - float(n @ u)
-        if short > 0:
-            u = u + short * n
-    return u
-
-
-# ====================================================================== batched (M rows at once)
 def _slot(v) -> np.ndarray | float:
     """A config value against (M, K) slot arrays: a per-row array as (M, 1), a scalar as it is."""
     v = np.asarray(v, float)
@@ -145,12 +63,13 @@ def _slot(v) -> np.ndarray | float:
 
 
 def _push_rows(d: np.ndarray, n: np.ndarray, mask: np.ndarray, cfg) -> np.ndarray:
-    """:func:`_push` for every row: d (M, K), n (M, K, 3), mask (M, K) of the slots that count."""
+    """The push of the slots of every row, summed: magnitude k (1/d - 1/d0) / d^2 within the
+    influence d0 along the normal; d (M, K), n (M, K, 3), mask (M, K) of the slots that count."""
     d = np.maximum(d, 0.05)
     inf, gain = _slot(cfg.influence), _slot(cfg.gain)
     mag = np.where(mask & (d < inf), gain * (1.0 / d - 1.0 / inf) / d**2, 0.0)
     out = np.zeros((d.shape[0], 3))
-    for k in range(d.shape[1]):  # slot by slot, as the per-agent sum over the valid ones
+    for k in range(d.shape[1]):  # slot by slot, over the valid ones
         out = out + np.where(mask[:, k, None], mag[:, k, None] * n[:, k], 0.0)
     return out
 
@@ -166,8 +85,8 @@ def _neighbour_rows(F, cfg):
 
 
 def apf_velocities(F, cfg) -> np.ndarray:
-    """:func:`apf_velocity` for every row (M, 3); ``cfg`` an :class:`APF` (per-row arrays where
-    stacked)."""
+    """The total push (NED, m/s) (M, 3) from the obstacles and neighbours in each row's
+    observation, capped at ``v_max``."""
     R = _slot(cfg.vehicle_radius)
     valid = (F["obs_valid"] > 0.5) & (F["obs_distance"] - R < _slot(cfg.influence))
     rel = F["obs_rel"]
@@ -184,8 +103,10 @@ def apf_velocities(F, cfg) -> np.ndarray:
 
 
 def _barrier_slots(F, cfg):
-    """Each slot's (outward normal (M, 3), h (M,), other body's velocity (M, 3), active (M,)) in
-    :func:`_barrier_rows`'s order: the obstacles, then the neighbours."""
+    """Each slot's (outward normal (M, 3), barrier h (M,) = clearance - margin, other body's
+    velocity (M, 3), active (M,)) of the obstacles and neighbours in range (clearance below the
+    influence), the obstacles first, then the neighbours (their last packets extrapolated over
+    their age)."""
     R, margin, inf = _slot(cfg.vehicle_radius), _slot(cfg.barrier_margin), _slot(cfg.influence)
     valid = (F["obs_valid"] > 0.5) & (F["obs_distance"] - R < inf)
     rel = F["obs_rel"]
@@ -211,7 +132,9 @@ def _dot(a, b):
 
 
 def safety_filters(mu: np.ndarray, F, cfg) -> np.ndarray:
-    """:func:`safety_filter` for every row: ``mu`` (M, 3) changed least, slot by slot."""
+    """The virtual velocities ``mu`` (NED, (M, 3)) changed least, slot by slot, so that none closes
+    on an obstacle or neighbour faster than alpha (``barrier_rate``) times the remaining
+    clearance: n' (mu - v_other) >= -alpha h."""
     rate = np.asarray(cfg.barrier_rate, float)
     on = rate > 0
     if not np.any(on):
@@ -225,7 +148,9 @@ def safety_filters(mu: np.ndarray, F, cfg) -> np.ndarray:
 
 
 def safety_filters_acceleration(u: np.ndarray, F, cfg) -> np.ndarray:
-    """:func:`safety_filter_acceleration` for every row: ``u`` (M, 3) changed least, slot by slot."""
+    """The NED accelerations ``u`` (M, 3) changed least, slot by slot, so that n' u >= -2 alpha
+    h_dot - alpha^2 h for each obstacle and neighbour in range (h_dot from the measured velocity
+    relative to the other body)."""
     a = np.asarray(cfg.barrier_rate, float)
     on = a > 0
     if not np.any(on):
@@ -241,8 +166,9 @@ def safety_filters_acceleration(u: np.ndarray, F, cfg) -> np.ndarray:
 
 
 def obstacle_barrier_rows(F, radius, margin, influence=math.inf):
-    """:func:`obstacle_barriers` for every row: outward normals (M, Ko, 3), barriers (M, Ko) and
-    which slots count (M, Ko)."""
+    """Outward unit normals (M, Ko, 3) and barriers h = surface clearance - radius - margin (M, Ko)
+    of the obstacle slots, and which count (M, Ko): valid, clearance below ``influence``, and a
+    centre apart from the vehicle's (one that coincides has no normal)."""
     valid = (F["obs_valid"] > 0.5) & (F["obs_distance"] - radius < influence)
     rel = F["obs_rel"]
     dist = np.linalg.norm(rel, axis=-1)

@@ -38,12 +38,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .avoidance import APF, apf_velocity, safety_filter, safety_filter_acceleration
-from .base import Controller
-from .common import CommandFilter, HeadingLaw, NominalModel, desired_motion, sig
-from .rbfnn import RBFConfig, RBFNNEstimator
+from .avoidance import apf_velocities, safety_filters, safety_filters_acceleration
+from .common import (
+    CommandFilters,
+    HeadingLaws,
+    NominalModel,
+    body_forces,
+    commands,
+    ned_accelerations,
+    saturate_rows,
+    setpoint_inputs,
+    tau6_rows,
+)
+from .rbfnn import RBFNNEstimators
 
-__all__ = ["BacksteppingGains", "BacksteppingController", "fixed_time_bound"]
+__all__ = ["BacksteppingGains", "BacksteppingBatch", "fixed_time_bound", "sig_rows"]
 
 
 def fixed_time_bound(alpha1: float, beta1: float, p: float, q: float) -> dict[str, float]:
@@ -105,132 +114,23 @@ class BacksteppingGains:
             raise ValueError(f"BacksteppingGains: need 0 < p < 1 < q, got p={self.p}, q={self.q}")
 
 
-class BacksteppingController(Controller):
-    """Per-agent backstepping on the NED double integrator; see the module docstring."""
-
-    def __init__(
-        self,
-        model: NominalModel,
-        gains: BacksteppingGains = BacksteppingGains(),
-        estimator: RBFConfig | None = None,
-        avoidance: APF | None = APF(),
-    ):
-        self.model, self.g, self.avoidance = model, gains, avoidance
-        self.estimator = RBFNNEstimator(estimator) if estimator is not None else None
-        self.filter = (
-            CommandFilter(gains.filter_wn, gains.filter_zeta) if gains.filter == "second_order" else None
-        )
-        self.heading = self._own_heading = HeadingLaw(model, gains.heading_wn, 1.0, gains.heading_observer_wn)
-
-    def reset(self, rng) -> None:
-        if self.heading is self._own_heading:  # an MPC that uses this law as its fallback shares its own
-            self.heading.reset()
-        self._started = False
-        self.xi = np.zeros(3)
-        self.x_c = np.zeros(3)
-        self.x_c_dot = np.zeros(3)
-        if self.estimator is not None:
-            self.estimator.reset()
-
-    # -------------------------------------------------------------- per-step internals
-    def _z1(self, f, d) -> np.ndarray:
-        z1 = np.asarray(f["pos"], float) - d.p
-        c = self.g.consensus
-        if c > 0 and f["role"] < 0.5:
-            nv = f["nb_valid"] > 0.5
-            if nv.any():
-                pj = f["nb_pos"][nv] + f["nb_vel"][nv] * f["nb_age"][nv][:, None]
-                cons = np.mean(np.asarray(f["pos"], float) - pj - (f["offset"] - f["nb_offset"][nv]), axis=0)
-                z1 = (1 - c) * z1 + c * cons
-        return z1
-
-    def _mu1(self, z1, d, f) -> np.ndarray:
-        g = self.g
-        mu = -g.k1 * z1 + d.v
-        if g.alpha1 > 0:
-            mu = mu - g.alpha1 * sig(z1, g.p) - g.beta1 * sig(z1, g.q)
-        if self.avoidance is not None:
-            mu = safety_filter(mu + apf_velocity(f, self.avoidance), f, self.avoidance)
-        return mu
-
-    def observe(self, f, dt):
-        d = desired_motion(f)
-        z1 = self._z1(f, d)
-        mu1 = self._mu1(z1, d, f)
-        g = self.g
-        if not self._started:
-            self._started = True
-            self.x_c = mu1.copy()
-            self.x_c_dot = np.zeros(3)
-            if self.filter is not None:
-                self.filter.reset(mu1)
-        elif self.filter is not None:
-            self.x_c, self.x_c_dot = self.filter.step(mu1, dt)
-        else:
-            self.x_c_dot = g.filter_wn * (mu1 - self.x_c)
-            self.x_c = self.x_c + dt * self.x_c_dot
-        if self.filter is not None:
-            filt_err = self.x_c - mu1
-            dz2 = g.deadzone * g.deadzone
-            if float(self.xi @ self.xi) > dz2 or float(filt_err @ filt_err) > dz2:
-                xi_dot = -g.k1 * self.xi + filt_err
-                if g.alpha2 > 0:
-                    xi_dot -= g.alpha2 * sig(self.xi, g.p) + g.beta2 * sig(self.xi, g.q)
-                self.xi = self.xi + dt * xi_dot
-            else:
-                self.xi = np.zeros(3)
-        self._dt = dt
-        self._d, self._z1v, self._mu1v = d, z1, mu1
-        info = {"V": 0.5 * float(z1 @ z1), "yaw_estimate": self.heading.observe(f, dt)}
-        if self.estimator is not None:
-            info["estimate"] = self.estimator.correct(f["vel_ned"], dt).copy()
-        return info
-
-    def law(self, f) -> tuple[np.ndarray, dict]:
-        """The command (4,) from the current internal state (also the MPC's fallback)."""
-        g = self.g
-        z1 = self._z1v
-        z2 = np.asarray(f["vel_ned"], float) - self.x_c
-        v1 = z1 - self.xi if self.filter is not None else z1
-        u = -g.k2 * z2 - v1 + self.x_c_dot
-        if g.alpha1 > 0:
-            u = u - g.alpha1 * sig(z2, g.p) - g.beta1 * sig(z2, g.q)
-        if self.avoidance is not None:
-            u = safety_filter_acceleration(u, f, self.avoidance)
-        f_hat = self.estimator.estimate if self.estimator is not None else None
-        tau = self.model.body_force(f, u, f_hat)
-        n_yaw = self.heading.command(float(f["euler"][2]), float(f["nu"][5]), self._d.psi, self._d.r)
-        raw = self.model.command(tau, n_yaw)
-        cmd = self.model.saturate(raw)  # smooth saturation: tau_max tanh(tau / tau_max)
-        return cmd, {
-            "V": 0.5 * float(z1 @ z1 + z2 @ z2),
-            "saturated": bool(np.any(np.abs(raw) > 1)),
-            "z2_internal": z2,
-        }
-
-    def compute(self, f):
-        return self.law(f)
-
-    def commit(self, f, command, triggered) -> None:
-        self.heading.commit(command)
-        if self.estimator is not None:
-            self.model.track_estimate(self.estimator, f, command, self._dt)
-
-
 def sig_rows(z: np.ndarray, p) -> np.ndarray:
-    """``sig^p(z)`` with the exponent per row (z (M, 3), p (M,) or scalar)."""
+    """``sig^p(z) = |z|^p sign(z)`` elementwise (the paper's z^p in Eq. 14), the exponent per row
+    (z (M, 3), p (M,)) or one for all (a scalar)."""
     p = np.asarray(p, float)
     return np.abs(z) ** (p[:, None] if p.ndim else p) * np.sign(z)
 
 
 class BacksteppingBatch:
-    """:class:`BacksteppingController` for M rows, its gains per row (a stacked
-    :class:`BacksteppingGains`; ``filter`` one kind for the batch), the APF per row."""
+    """Backstepping on the NED double integrator (the module docstring) for M rows: its gains per
+    row (``gains``, a stacked :class:`BacksteppingGains`, :func:`~auv_marl.policies.batch.stack_params`;
+    ``filter`` one kind for the batch), the RBFNN estimator (a stacked
+    :class:`~auv_marl.policies.rbfnn.RBFConfig`, or None: the nominal design) and the potential
+    field with its safety filters (a stacked :class:`~auv_marl.policies.avoidance.APF`, or None)
+    per row. :meth:`law` is the command from the current internal state (also the MPC's
+    fallback)."""
 
-    def __init__(self, model, rows: int, gains, estimator=None, avoidance=None):
-        from .common import CommandFilters, HeadingLaws
-        from .rbfnn import RBFNNEstimators
-
+    def __init__(self, model: NominalModel, rows: int, gains, estimator=None, avoidance=None):
         self.model, self.rows, self.g, self.avoidance = model, rows, gains, avoidance
         self.estimator = RBFNNEstimators(estimator, rows) if estimator is not None else None
         self.second_order = gains.filter == "second_order"
@@ -276,8 +176,6 @@ class BacksteppingBatch:
         return z1
 
     def _mu1(self, z1, d, F) -> np.ndarray:
-        from .avoidance import apf_velocities, safety_filters
-
         g, col = self.g, self._col
         mu = -col(g.k1) * z1 + d.v
         ft = col(g.alpha1)[:, 0] > 0
@@ -327,9 +225,6 @@ class BacksteppingBatch:
         return info
 
     def law(self, F) -> tuple[np.ndarray, dict]:
-        from .avoidance import safety_filters_acceleration
-        from .common import body_forces, commands, saturate_rows
-
         g, col = self.g, self._col
         z1 = self._z1v
         z2 = F["vel_ned"] - self.x_c
@@ -354,8 +249,6 @@ class BacksteppingBatch:
         return self.law(F)
 
     def commit(self, F, command, triggered) -> None:
-        from .common import ned_accelerations, setpoint_inputs, tau6_rows
-
         self.heading.commit(command)
         if self.estimator is not None:
             a_nom = ned_accelerations(

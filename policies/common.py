@@ -1,11 +1,14 @@
-"""What every scripted controller shares: the nominal model's force map, the desired motion an
-agent can form from its own observation, the heading law, and the command filter.
+"""What every scripted controller shares, over M rows (episodes x agents): the nominal model and
+its force map, the heading law, the command filter; and :func:`desired_motion`, the desired motion
+of one agent's observation for a user's own per-agent controller or rule.
 
 Translation is handled as the paper's Eq. (6): through the nominal inverse dynamics each vehicle's
 NED translation is a double integrator p_ddot = u (+ the lumped unknown term, which an estimator may
-supply as f_hat). :meth:`NominalModel.force_map` gives the affine map tau_xyz = A u + b that
-realises a NED acceleration u at the current state, so a constraint on the body-frame force limits
-is linear in u.
+supply as f_hat). :func:`force_maps` gives the affine map tau_xyz = A u + b that realises a NED
+acceleration u at the current state, so a constraint on the body-frame force limits is linear in u.
+
+The row functions take a :class:`~auv_marl.policies.batch.Fields` (or any mapping of named arrays
+with a leading row axis) and arrays with a leading row axis.
 """
 
 from __future__ import annotations
@@ -19,45 +22,26 @@ import numpy as np
 from auv_marl import dynamics
 from auv_marl.vehicles import Vehicle
 
+from .batch import desired_rows
+
 __all__ = [
     "NominalModel",
     "DesiredMotion",
     "desired_motion",
-    "leader_preview",
     "extrapolate_packet",
-    "heading_command",
-    "HeadingLaw",
-    "CommandFilter",
-    "sig",
+    "rotations",
+    "cross_rows",
+    "force_maps",
+    "body_forces",
+    "commands",
+    "saturate_rows",
+    "tau6_rows",
+    "setpoint_inputs",
+    "ned_accelerations",
+    "HeadingLaws",
+    "CommandFilters",
+    "filter_discretisation",
 ]
-
-
-def rotation(phi: float, theta: float, psi: float) -> np.ndarray:
-    """Rzyx for scalars (the same matrix as :func:`auv_marl.dynamics.Rzyx`, without its
-    broadcasting overhead)."""
-    cphi, sphi = math.cos(phi), math.sin(phi)
-    cth, sth = math.cos(theta), math.sin(theta)
-    cpsi, spsi = math.cos(psi), math.sin(psi)
-    return np.array(
-        [
-            [cpsi * cth, -spsi * cphi + cpsi * sth * sphi, spsi * sphi + cpsi * cphi * sth],
-            [spsi * cth, cpsi * cphi + sphi * sth * spsi, -cpsi * sphi + sth * spsi * cphi],
-            [-sth, cth * sphi, cth * cphi],
-        ]
-    )
-
-
-def _cross(a, b) -> np.ndarray:
-    """a x b for 3-vectors (np.cross costs ~10x more on tiny arrays)."""
-    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
-    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
-
-
-def sig(z, p):
-    """``sig^p(z) = |z|^p sign(z)``, elementwise (the paper's z^p in Eq. 14)."""
-    z = np.asarray(z, dtype=float)
-    return np.abs(z) ** p * np.sign(z)
 
 
 class NominalModel:
@@ -77,132 +61,59 @@ class NominalModel:
         self.cmd_scale = self.tau_max[[0, 1, 2, 5]]
         self.dl = np.asarray(vehicle.linear_damping, dtype=float)
         self.dq = np.asarray(vehicle.quadratic_damping, dtype=float)
-        self._x = np.zeros((1, 12))
-        self._tau = np.zeros((1, 6))
-        self._z6, self._z3, self._z2 = np.zeros((1, 6)), np.zeros((1, 3)), np.zeros((1, 2))
-        self._out = np.zeros((1, 12))
-        self._p = self.params[None, :].copy()
         self.W_minus_B = vehicle.weight - vehicle.buoyancy
         self.jz = float(vehicle.M[5, 5])
         if any(vehicle.r_g) or np.count_nonzero(vehicle.M - np.diag(np.diag(vehicle.M))):
             raise ValueError(
-                "NominalModel.force_map assumes r_g = 0 and a diagonal M (the BlueROV2's); "
+                "NominalModel: the force map assumes r_g = 0 and a diagonal M (the BlueROV2's); "
                 f"got r_g={vehicle.r_g}"
             )
-
-    @staticmethod
-    def state(f: Mapping[str, np.ndarray]) -> np.ndarray:
-        """The 12-state (eta, nu) from an agent's observation fields."""
-        return np.concatenate([f["pos"], f["euler"], f["nu"]]).astype(float)
-
-    def force_map(self, f: Mapping[str, np.ndarray], f_hat=None) -> tuple[np.ndarray, np.ndarray]:
-        """(A, b) with tau_xyz = A u + b giving NED acceleration u under the nominal model plus the
-        estimate f_hat of the unknown term (translational inertia, Coriolis, damping, restoring:
-        the translational rows of Fossen's model with M, D diagonal and r_g = 0, as the BlueROV2's)."""
-        phi, theta, psi = (float(a) for a in f["euler"])
-        nu = f["nu"]
-        v = np.array(nu[:3], dtype=float)
-        w = np.array(nu[3:6], dtype=float)
-        R = rotation(phi, theta, psi)
-        A = self.m[:, None] * R.T
-        m = self.m
-        acc_b = _cross(w, v) if f_hat is None else R.T @ np.asarray(f_hat, dtype=float) + _cross(w, v)
-        wb = self.W_minus_B
-        cth = math.cos(theta)
-        g = np.array([wb * math.sin(theta), -wb * cth * math.sin(phi), -wb * cth * math.cos(phi)])
-        b = -m * acc_b + _cross(w, m * v) + self.dl[:3] * v + self.dq[:3] * np.abs(v) * v + g
-        return A, b
-
-    def body_force(self, f, u, f_hat=None) -> np.ndarray:
-        A, b = self.force_map(f, f_hat)
-        return A @ np.asarray(u, dtype=float) + b
-
-    def _hs(self, hs) -> np.ndarray:
-        return self._z2 if hs is None else np.asarray(hs, dtype=float).reshape(1, 2)
-
-    def ned_acceleration(self, x12: np.ndarray, tau6: np.ndarray, hs=None) -> np.ndarray:
-        """Nominal NED acceleration at state x12 under the body command tau6 (no disturbance);
-        ``hs`` (set-point, rate) for the heading autopilot in set-point mode."""
-        self._x[0] = x12
-        self._tau[0] = tau6
-        acc, lumped = np.empty((1, 3)), np.empty((1, 3))
-        dynamics.diagnostics_batch(
-            self._x, self._tau, self._hs(hs), self._z6, self._z3, self._p, self._p, acc, lumped
-        )
-        return acc[0]
-
-    def propagate(self, x12: np.ndarray, tau6: np.ndarray, dt: float, tau_d6=None, hs=None) -> np.ndarray:
-        """One nominal RK4 step of the 12-state under a held body command (and a body-frame force
-        tau_d6 standing for an estimated disturbance; ``hs`` (set-point, rate) for the heading
-        autopilot in set-point mode)."""
-        self._x[0] = x12
-        self._tau[0] = tau6
-        td = self._z6 if tau_d6 is None else np.asarray(tau_d6, dtype=float)[None, :]
-        dynamics.rk4_batch(self._x, self._tau, self._hs(hs), td, self._z3, self._p, float(dt), 1, self._out)
-        return self._out[0].copy()
-
-    def tau6(self, command) -> np.ndarray:
-        """The body command (X, Y, Z, 0, 0, N) the actuator holds for a normalised command (4,);
-        K and M come from the vehicle's stabiliser (and N from its autopilot in set-point mode)."""
-        s = self.cmd_scale
-        n = 0.0 if self.heading_setpoint else command[3] * s[3]
-        return np.array([command[0] * s[0], command[1] * s[1], command[2] * s[2], 0.0, 0.0, n])
-
-    def saturate(self, raw) -> np.ndarray:
-        """Smooth saturation tanh of a raw normalised command (tau_max tanh(tau / tau_max)); a
-        heading set-point is an angle, not a force, and passes as it is."""
-        out = np.tanh(np.asarray(raw, dtype=float))
-        if self.heading_setpoint:
-            out[3] = raw[3]
-        return out
-
-    def setpoint_input(self, command, f, since: float = 0.0):
-        """The autopilot's input (set-point, rate) for a held command latched ``since`` s ago with
-        the rate feed-forward the env takes from the agent's observed ``ref_r`` (None in moment
-        mode)."""
-        if not self.heading_setpoint:
-            return None
-        r_ff = float(f["ref_r"][0]) if np.ndim(f["ref_r"]) else float(f["ref_r"])
-        sp = math.pi * float(command[3]) + r_ff * since
-        return ((sp + math.pi) % (2 * math.pi) - math.pi, r_ff)
-
-    def track_estimate(self, estimator, f, command, dt) -> None:
-        """Propagate an RBFNN identifier over the coming step under the held command."""
-        a_nom = self.ned_acceleration(self.state(f), self.tau6(command), self.setpoint_input(command, f))
-        estimator.predict(f["vel_ned"], a_nom, f["vel_ned"], dt)
-
-    def command(self, tau_xyz, n_yaw) -> np.ndarray:
-        """Normalised (X, Y, Z, N) command, not yet clipped; in set-point mode ``n_yaw`` is already
-        the normalised set-point (:meth:`HeadingLaw.command`)."""
-        out = np.array([tau_xyz[0], tau_xyz[1], tau_xyz[2], n_yaw]) / self.cmd_scale
-        if self.heading_setpoint:
-            out[3] = n_yaw
-        return out
 
 
 @dataclass
 class DesiredMotion:
+    """One agent's desired motion now (:func:`desired_motion`)."""
+
     p: np.ndarray
+    """Desired NED position (3,), m."""
     v: np.ndarray
+    """Desired NED velocity (3,), m/s."""
     a: np.ndarray
+    """Desired NED acceleration (3,), m/s^2."""
     psi: float
+    """Desired heading, rad."""
     valid: bool
+    """A reference (the leader's own, or a packet from it) exists."""
     r: float = 0.0
     """Desired yaw rate, rad/s (the heading rate of the reference path)."""
 
 
-_R_MAX = 0.5
-"""Bound on the desired heading rate, rad/s."""
+class _OneRow:
+    """One agent's observation fields (a mapping of arrays, ``layout.unpack`` of one observation)
+    as one row of :class:`~auv_marl.policies.batch.Fields`."""
+
+    def __init__(self, f: Mapping[str, np.ndarray]):
+        self.f = f
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return np.asarray(self.f[name], dtype=float)[None]
 
 
-def _heading_rate(v, a, v_min: float = 0.1, r_max: float = _R_MAX) -> float:
-    """psi_dot of a path with NED velocity v and acceleration a, (v_x a_y - v_y a_x) / |v_h|^2,
-    regularised below the horizontal speed v_min (m/s) and clipped to +-r_max (rad/s): at rest the
-    heading rate of a path is undefined, and noisy packets of a slow leader would otherwise ask for
-    wild yaw rates."""
-    h2 = max(float(v[0] * v[0] + v[1] * v[1]), v_min * v_min)
-    r = float(v[0] * a[1] - v[1] * a[0]) / h2
-    return max(-r_max, min(r_max, r))
+def desired_motion(f: Mapping[str, np.ndarray]) -> DesiredMotion:
+    """What the agent should do now, from its own observation fields ``f`` (``layout.unpack`` of
+    one observation): the reference (leader) or the leader's last packet extrapolated over its age
+    plus the formation offset (follower); hold position without any. The one-agent face of
+    :func:`~auv_marl.policies.batch.desired_rows` (the same computation, on one row), for a
+    user's own per-agent controller or rule; memoised in ``f`` (a fresh dict every step), since
+    controller and trigger rule both ask."""
+    cached = f.get("_desired") if isinstance(f, dict) else None
+    if cached is not None:
+        return cached
+    d = desired_rows(_OneRow(f))
+    out = DesiredMotion(d.p[0], d.v[0], d.a[0], float(d.psi[0]), bool(d.valid[0]), float(d.r[0]))
+    if isinstance(f, dict):
+        f["_desired"] = out
+    return out
 
 
 def extrapolate_packet(pos, vel, acc, tau, tau_a: float = 1.0):
@@ -221,206 +132,9 @@ def extrapolate_packet(pos, vel, acc, tau, tau_a: float = 1.0):
     return p, v, a
 
 
-def desired_motion(f: Mapping[str, np.ndarray]) -> DesiredMotion:
-    """What the agent should do now: the reference (leader) or the leader's last packet
-    extrapolated over its age plus the formation offset (follower); hold position without any.
-    Memoised in ``f`` (a fresh dict every step), since controller and trigger rule both ask."""
-    cached = f.get("_desired") if isinstance(f, dict) else None
-    if cached is not None:
-        return cached
-    d = _desired_motion(f)
-    if isinstance(f, dict):
-        f["_desired"] = d
-    return d
-
-
-def _desired_motion(f) -> DesiredMotion:
-    if f["ref_valid"] < 0.5:
-        return DesiredMotion(
-            np.asarray(f["pos"], float), np.zeros(3), np.zeros(3), float(f["euler"][2]), False
-        )
-    if f["role"] > 0.5:
-        v, a = np.asarray(f["ref_vel"], float), np.asarray(f["ref_acc"], float)
-        return DesiredMotion(
-            np.asarray(f["ref_pos"], float), v, a, float(f["ref_psi"]), True, _heading_rate(v, a)
-        )
-    p, v, a = extrapolate_packet(f["ref_pos"], f["ref_vel"], f["ref_acc"], float(f["ref_age"]))
-    psi, r = _follower_heading(f, v)
-    return DesiredMotion(p + f["offset"], v, a, psi, True, r)
-
-
-def _follower_heading(f, v) -> tuple[float, float]:
-    """A follower's desired heading and rate: the leader's heading and yaw rate as it measured and
-    sent them, the heading advanced over the packet's age. (A rate taken from the packet's
-    acceleration, the leader's instantaneous one and jerky under held commands, swung by +-0.5
-    rad/s and cost followers 20 deg; the course of the leader's velocity strays from the path
-    heading whenever the leader corrects a position error.)"""
-    r = max(-_R_MAX, min(_R_MAX, float(f["ref_r"])))
-    return float(f["ref_psi"]) + r * float(f["ref_age"]), r
-
-
-def leader_preview(
-    f: Mapping[str, np.ndarray], times: np.ndarray, preview_dt: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Desired (p, v, a) at ``times`` seconds ahead (shape (H,)): the leader's reference preview
-    (interpolated, acceleration by finite differences; ``preview_dt`` is the scenario's preview
-    spacing), or the extrapolated leader packet plus the offset for a follower."""
-    times = np.asarray(times, dtype=float)
-    if f["ref_valid"] < 0.5:
-        p = np.repeat(np.asarray(f["pos"], float)[None], len(times), 0)
-        return p, np.zeros_like(p), np.zeros_like(p)
-    if f["role"] > 0.5:
-        P = f["preview_pos"].shape[0]
-        if P == 0:
-            return extrapolate_packet(f["ref_pos"], f["ref_vel"], f["ref_acc"], times)
-        tk = preview_dt * np.arange(0, P + 1)
-        pp = np.vstack([f["ref_pos"], f["preview_pos"]])
-        pv = np.vstack([f["ref_vel"], f["preview_vel"]])
-        p = np.stack([np.interp(times, tk, pp[:, i]) for i in range(3)], -1)
-        v = np.stack([np.interp(times, tk, pv[:, i]) for i in range(3)], -1)
-        acc = np.gradient(pv, tk, axis=0)
-        acc[0] = f["ref_acc"]
-        a = np.stack([np.interp(times, tk, acc[:, i]) for i in range(3)], -1)
-        return p, v, a
-    p, v, a = extrapolate_packet(f["ref_pos"], f["ref_vel"], f["ref_acc"], float(f["ref_age"]) + times)
-    return p + f["offset"], v, a
-
-
-def heading_command(
-    model: NominalModel,
-    psi: float,
-    r: float,
-    psi_d: float,
-    r_d: float = 0.0,
-    wn: float = 4.0,
-    zeta: float = 1.0,
-) -> float:
-    """Yaw moment N of the heading law every method shares: inertia-scaled PD on the wrapped
-    heading error and on the yaw-rate error against the path's heading rate r_d, with yaw-damping
-    compensation (computed-torque on the nominal yaw axis, closed-loop poles at wn, zeta)."""
-    e = (psi_d - psi + math.pi) % (2 * math.pi) - math.pi
-    return model.jz * (wn * wn * e + 2 * zeta * wn * (r_d - r)) + model.dq[5] * abs(r) * r + model.dl[5] * r
-
-
-class HeadingLaw:
-    """The heading law every method shares, with a yaw disturbance observer.
-
-    The nominal yaw axis is ``J_z r_dot = N - d_l r - d_q |r| r + J_z delta``, with delta the unknown yaw
-    acceleration (external moment, model mismatch, coupling). A nonlinear disturbance observer
-    (Chen 2000, "A nonlinear disturbance observer for robotic manipulators", IEEE TIE 47(4)):
-    ``delta_hat = z + L r, z_dot = -L z - L (L r + (N - d_l r - d_q |r| r) / J_z)``, so that
-    delta_hat_dot = L (delta - delta_hat) without differentiating the measured rate. The moment is
-    :func:`heading_command` minus J_z delta_hat. N is the moment actually held over the last step
-    (:meth:`commit`), so event-triggered holds are accounted for. ``observer_wn = 0`` disables the
-    observer (the PD law alone). Updating twice at the same time stamp is a no-op, so a controller
-    and its fallback may share one law."""
-
-    def __init__(self, model: NominalModel, wn: float = 4.0, zeta: float = 1.0, observer_wn: float = 3.0):
-        if wn <= 0 or zeta <= 0 or observer_wn < 0:
-            raise ValueError(
-                f"HeadingLaw: need wn, zeta > 0 and observer_wn >= 0, got {wn}, {zeta}, {observer_wn}"
-            )
-        self.model, self.wn, self.zeta, self.L = model, float(wn), float(zeta), float(observer_wn)
-        self.reset()
-
-    def reset(self) -> None:
-        self._z = None
-        self._t = None
-        self._n = 0.0
-        self.estimate = 0.0
-        """delta_hat, rad/s^2."""
-
-    def _known(self, r: float, n: float) -> float:
-        m = self.model
-        return (n - m.dq[5] * abs(r) * r - m.dl[5] * r) / m.jz
-
-    def observe(self, f: Mapping[str, np.ndarray], dt: float) -> float:
-        """Update the estimate with the measured yaw rate now (the moment of the last step acted).
-        In set-point mode the vehicle's autopilot holds the heading and nothing is estimated."""
-        if self.model.heading_setpoint:
-            return 0.0
-        t = float(f["time"])
-        if self._t is not None and t == self._t:
-            return self.estimate
-        r = float(f["nu"][5])
-        if self.L > 0:
-            if self._z is None or self._t is None:
-                self._z = -self.L * r  # delta_hat = 0 at the start
-            else:
-                L = self.L
-                self._z += dt * (-L * self._z - L * (L * self._r + self._known(self._r, self._n)))
-            self.estimate = self._z + self.L * r
-        self._t, self._r = t, r
-        return self.estimate
-
-    def command(self, psi: float, r: float, psi_d: float, r_d: float = 0.0) -> float:
-        """Yaw moment N for the current estimate; in set-point mode the normalised heading
-        set-point psi_d / pi (wrapped) that the vehicle's autopilot is to hold (the env latches
-        the rate feed-forward from the agent's observed ref_r)."""
-        if self.model.heading_setpoint:
-            return ((float(psi_d) + math.pi) % (2 * math.pi) - math.pi) / math.pi
-        return (
-            heading_command(self.model, psi, r, psi_d, r_d, self.wn, self.zeta)
-            - self.model.jz * self.estimate
-        )
-
-    def commit(self, command) -> None:
-        """The normalised command the actuator holds over the coming step."""
-        if self.model.heading_setpoint:
-            return
-        self._n = max(-1.0, min(1.0, float(command[3]))) * float(self.model.cmd_scale[3])
-
-
-class CommandFilter:
-    """Second-order command filter (Farrell et al. 2009, "Command filtered backstepping", IEEE TAC
-    54(6)), the paper's Eq. (8) read with t -> omega_n and kappa -> zeta:
-    phi1_dot = wn phi2, phi2_dot = -2 zeta wn phi2 - wn (phi1 - mu); x_c = phi1, x_c_dot = wn phi2.
-    Vector-valued; integrated exactly for a mu held over the step (matrix exponential)."""
-
-    def __init__(self, wn: float, zeta: float = 1.0, dim: int = 3):
-        if wn <= 0 or zeta <= 0:
-            raise ValueError(f"CommandFilter: wn and zeta must be > 0, got {wn}, {zeta}")
-        from scipy.linalg import expm
-
-        self.wn, self.zeta, self.dim = float(wn), float(zeta), dim
-        A = np.array([[0.0, wn], [-wn, -2 * zeta * wn]])
-        self._A = A
-        self._expm = expm
-        self._cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
-        self.reset(np.zeros(dim))
-
-    def reset(self, x0, xdot0=None) -> None:
-        self.phi1 = np.array(x0, dtype=float)
-        self.phi2 = np.zeros(self.dim) if xdot0 is None else np.asarray(xdot0, float) / self.wn
-
-    def _discrete(self, dt):
-        if dt not in self._cache:
-            Ad = self._expm(self._A * dt)
-            # input response to a held mu: integral of e^{A s} ds * [0, wn]^T
-            M = np.zeros((3, 3))
-            M[:2, :2] = self._A * dt
-            M[:2, 2] = np.array([0.0, self.wn]) * dt
-            Bd = self._expm(M)[:2, 2]
-            self._cache[dt] = (Ad, Bd)
-        return self._cache[dt]
-
-    def step(self, mu, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """Advance by dt with input mu held; returns (x_c, x_c_dot)."""
-        Ad, Bd = self._discrete(float(dt))
-        mu = np.asarray(mu, dtype=float)
-        p1 = Ad[0, 0] * self.phi1 + Ad[0, 1] * self.phi2 + Bd[0] * mu
-        p2 = Ad[1, 0] * self.phi1 + Ad[1, 1] * self.phi2 + Bd[1] * mu
-        self.phi1, self.phi2 = p1, p2
-        return self.phi1.copy(), self.wn * self.phi2
-
-    @property
-    def output(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.phi1.copy(), self.wn * self.phi2
-
-
-# ====================================================================== batched (M rows at once)
 def rotations(euler: np.ndarray) -> np.ndarray:
-    """Rzyx for every row of ``euler`` (M, 3) -> (M, 3, 3) (:func:`rotation`, row-wise)."""
+    """Rzyx for every row of ``euler`` (M, 3) -> (M, 3, 3) (the matrix of
+    :func:`auv_marl.dynamics.Rzyx`)."""
     phi, theta, psi = euler[:, 0], euler[:, 1], euler[:, 2]
     cphi, sphi = np.cos(phi), np.sin(phi)
     cth, sth = np.cos(theta), np.sin(theta)
@@ -439,7 +153,7 @@ def rotations(euler: np.ndarray) -> np.ndarray:
 
 
 def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b for every row (M, 3) (:func:`_cross`, row-wise)."""
+    """a x b for every row (M, 3) (np.cross costs several times more on small arrays)."""
     out = np.empty_like(a, dtype=float)
     out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
     out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
@@ -448,7 +162,10 @@ def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def force_maps(model: NominalModel, F, f_hat: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(A (M, 3, 3), b (M, 3)) with tau_xyz = A u + b for every row (:meth:`NominalModel.force_map`)."""
+    """(A (M, 3, 3), b (M, 3)) with tau_xyz = A u + b giving NED acceleration u under the nominal
+    model plus the estimate ``f_hat`` (M, 3) of the unknown term, for every row (translational
+    inertia, Coriolis, damping, restoring: the translational rows of Fossen's model with M, D
+    diagonal and r_g = 0, as the BlueROV2's). ``F`` needs ``euler`` and ``nu``."""
     euler, nu = F["euler"], F["nu"]
     v, w = nu[:, :3], nu[:, 3:6]
     R = rotations(euler)
@@ -465,13 +182,14 @@ def force_maps(model: NominalModel, F, f_hat: np.ndarray | None = None) -> tuple
 
 
 def body_forces(model: NominalModel, F, u: np.ndarray, f_hat: np.ndarray | None = None) -> np.ndarray:
-    """The body force (M, 3) realising NED acceleration ``u`` (M, 3) (:meth:`NominalModel.body_force`)."""
+    """The body force (M, 3) realising NED acceleration ``u`` (M, 3) (:func:`force_maps`)."""
     A, b = force_maps(model, F, f_hat)
     return np.einsum("mij,mj->mi", A, u) + b
 
 
 def commands(model: NominalModel, tau_xyz: np.ndarray, n_yaw: np.ndarray) -> np.ndarray:
-    """Normalised (X, Y, Z, N) commands (M, 4), not yet clipped (:meth:`NominalModel.command`)."""
+    """Normalised (X, Y, Z, N) commands (M, 4), not yet clipped; in set-point mode ``n_yaw`` is
+    already the normalised set-point (:meth:`HeadingLaws.command`)."""
     out = np.concatenate([tau_xyz, n_yaw[:, None]], axis=1) / model.cmd_scale
     if model.heading_setpoint:
         out[:, 3] = n_yaw
@@ -479,9 +197,22 @@ def commands(model: NominalModel, tau_xyz: np.ndarray, n_yaw: np.ndarray) -> np.
 
 
 class HeadingLaws:
-    """:class:`HeadingLaw` for M rows, its gains per row: the shared heading law with its yaw
-    disturbance observer, state in arrays. Updating twice at one time stamp is a no-op for that
-    row (a controller and its fallback share one)."""
+    """The heading law every method shares, with a yaw disturbance observer, for M rows (``wn``,
+    ``zeta`` and ``observer_wn`` per row).
+
+    The nominal yaw axis is ``J_z r_dot = N - d_l r - d_q |r| r + J_z delta``, with delta the
+    unknown yaw acceleration (external moment, model mismatch, coupling). The moment is
+    computed-torque PD on the nominal yaw axis: inertia-scaled PD on the wrapped heading error and
+    on the yaw-rate error against the path's heading rate r_d, with yaw-damping compensation
+    (closed-loop poles at wn, zeta), minus J_z delta_hat. A nonlinear disturbance observer (Chen
+    2000, "A nonlinear disturbance observer for robotic manipulators", IEEE TIE 47(4)):
+    ``delta_hat = z + L r, z_dot = -L z - L (L r + (N - d_l r - d_q |r| r) / J_z)``, so that
+    delta_hat_dot = L (delta - delta_hat) without differentiating the measured rate. N is the
+    moment actually held over the last step (:meth:`commit`), so event-triggered holds are
+    accounted for. ``observer_wn = 0`` disables the observer (the PD law alone). Updating twice at
+    the same time stamp is a no-op for that row, so a controller and its fallback may share one
+    law. In set-point mode the vehicle's autopilot holds the heading: nothing is estimated and the
+    command is the normalised set-point."""
 
     def __init__(self, model: NominalModel, rows: int, wn, zeta=1.0, observer_wn=3.0):
         self.model, self.rows = model, rows
@@ -504,6 +235,8 @@ class HeadingLaws:
         self.estimate[rows] = 0.0
 
     def observe(self, F, dt: float) -> np.ndarray:
+        """Update every row's estimate (M,) with its measured yaw rate now (the moment of the last
+        step acted); delta_hat, rad/s^2."""
         if self.model.heading_setpoint:
             return np.zeros(self.rows)
         t, r = F["time"], F["nu"][:, 5]
@@ -524,6 +257,9 @@ class HeadingLaws:
         return self.estimate.copy()
 
     def command(self, psi, r, psi_d, r_d) -> np.ndarray:
+        """Yaw moments N (M,) for the current estimates; in set-point mode the normalised heading
+        set-points psi_d / pi (wrapped) that the vehicles' autopilots are to hold (the env latches
+        the rate feed-forward from each agent's observed ref_r)."""
         m = self.model
         if m.heading_setpoint:
             return ((psi_d + math.pi) % (2 * math.pi) - math.pi) / math.pi
@@ -533,14 +269,18 @@ class HeadingLaws:
         return n - m.jz * self.estimate
 
     def commit(self, command: np.ndarray) -> None:
+        """The normalised commands (M, 4) the actuators hold over the coming step."""
         if self.model.heading_setpoint:
             return
         self.n = np.clip(command[:, 3], -1.0, 1.0) * float(self.model.cmd_scale[3])
 
 
 class CommandFilters:
-    """:class:`CommandFilter` for M rows (3-vectors each), ``wn`` and ``zeta`` per row; the exact
-    discretisation per distinct (wn, zeta, dt)."""
+    """Second-order command filters (Farrell et al. 2009, "Command filtered backstepping", IEEE
+    TAC 54(6)), the paper's Eq. (8) read with t -> omega_n and kappa -> zeta, for M rows of
+    3-vectors (``wn`` and ``zeta`` per row): phi1_dot = wn phi2, phi2_dot = -2 zeta wn phi2 - wn
+    (phi1 - mu); x_c = phi1, x_c_dot = wn phi2. Integrated exactly for a mu held over the step
+    (:func:`filter_discretisation`, once per distinct (wn, zeta, dt))."""
 
     def __init__(self, rows: int, wn, zeta=1.0):
         self.rows = rows
@@ -562,8 +302,7 @@ class CommandFilters:
         self._Ad = np.empty((self.rows, 2, 2))
         self._Bd = np.empty((self.rows, 2))
         for wn, zeta in set(zip(self.wn.tolist(), self.zeta.tolist())):
-            one = CommandFilter(wn, zeta)
-            Ad, Bd = one._discrete(dt)
+            Ad, Bd = filter_discretisation(wn, zeta, dt)
             rows = (self.wn == wn) & (self.zeta == zeta)
             self._Ad[rows], self._Bd[rows] = Ad, Bd
         self._dt = dt
@@ -579,8 +318,23 @@ class CommandFilters:
         return self.phi1.copy(), self.wn[:, None] * self.phi2
 
 
+def filter_discretisation(wn: float, zeta: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The exact discretisation of the command filter (:class:`CommandFilters`) over a step dt
+    with its input mu held: (Ad (2, 2), Bd (2,)), (phi1, phi2)+ = Ad (phi1, phi2) + Bd mu."""
+    from scipy.linalg import expm
+
+    A = np.array([[0.0, wn], [-wn, -2 * zeta * wn]])
+    Ad = expm(A * dt)
+    # input response to a held mu: integral of e^{A s} ds * [0, wn]^T
+    M = np.zeros((3, 3))
+    M[:2, :2] = A * dt
+    M[:2, 2] = np.array([0.0, wn]) * dt
+    return Ad, expm(M)[:2, 2]
+
+
 def saturate_rows(model: NominalModel, raw: np.ndarray) -> np.ndarray:
-    """:meth:`NominalModel.saturate` for every row (M, 4)."""
+    """Smooth saturation tanh of raw normalised commands (M, 4) (tau_max tanh(tau / tau_max)); a
+    heading set-point is an angle, not a force, and passes as it is."""
     out = np.tanh(raw)
     if model.heading_setpoint:
         out[:, 3] = raw[:, 3]
@@ -588,7 +342,9 @@ def saturate_rows(model: NominalModel, raw: np.ndarray) -> np.ndarray:
 
 
 def tau6_rows(model: NominalModel, command: np.ndarray) -> np.ndarray:
-    """:meth:`NominalModel.tau6` for every row: (M, 4) normalised -> (M, 6) body command."""
+    """The body commands (X, Y, Z, 0, 0, N) (M, 6) the actuators hold for normalised commands
+    (M, 4); K and M come from the vehicle's stabiliser (and N from its autopilot in set-point
+    mode)."""
     s = model.cmd_scale
     out = np.zeros((command.shape[0], 6))
     out[:, 0], out[:, 1], out[:, 2] = command[:, 0] * s[0], command[:, 1] * s[1], command[:, 2] * s[2]
@@ -598,7 +354,8 @@ def tau6_rows(model: NominalModel, command: np.ndarray) -> np.ndarray:
 
 
 def setpoint_inputs(model: NominalModel, command: np.ndarray, F, since=0.0) -> np.ndarray | None:
-    """:meth:`NominalModel.setpoint_input` for every row: (M, 2) (set-point, rate), or None in the
+    """The autopilot's input (set-point, rate) (M, 2) for held commands latched ``since`` s ago
+    with the rate feed-forward the env takes from each agent's observed ``ref_r``; None in the
     moment mode."""
     if not model.heading_setpoint:
         return None
@@ -608,7 +365,9 @@ def setpoint_inputs(model: NominalModel, command: np.ndarray, F, since=0.0) -> n
 
 
 def ned_accelerations(model: NominalModel, F, tau6: np.ndarray, hs: np.ndarray | None) -> np.ndarray:
-    """:meth:`NominalModel.ned_acceleration` at every row's measured state (M, 3)."""
+    """The nominal NED acceleration (M, 3) at every row's measured state under the body commands
+    ``tau6`` (M, 6), no disturbance; ``hs`` (M, 2) (set-point, rate) for the heading autopilot in
+    set-point mode."""
     M = tau6.shape[0]
     x = np.concatenate([F["pos"], F["euler"], F["nu"]], axis=1)
     p = np.broadcast_to(model.params, (M, model.params.size)).copy()

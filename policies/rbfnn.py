@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RBFConfig", "RBFNetwork", "RBFNNEstimator"]
+__all__ = ["RBFConfig", "RBFNetwork", "RBFNNEstimators"]
 
 
 @dataclass(frozen=True)
@@ -56,73 +56,36 @@ class RBFConfig:
 
 
 class RBFNetwork:
-    """Gaussian RBF layer with a constant node: S(Z) of shape (nodes,), f_hat = W^T S(Z)."""
+    """A Gaussian RBF layer with a constant node, its centres on a grid: the features S(Z) of many
+    inputs at once, Z (M, dim) -> (M, nodes); the estimate of a row is W^T S(Z) with its own
+    weights W (nodes, outputs) (:class:`RBFNNEstimators`)."""
 
-    def __init__(self, centres: np.ndarray, width: float, outputs: int = 3):
+    def __init__(self, centres: np.ndarray, width: float):
         self.centres = np.asarray(centres, dtype=float)
         self.width = float(width)
         self.n_nodes = self.centres.shape[0] + 1
-        self.W = np.zeros((self.n_nodes, outputs))
 
     @classmethod
-    def grid(cls, dim: int, per_axis: int, span: float, width: float, outputs: int = 3) -> RBFNetwork:
+    def grid(cls, dim: int, per_axis: int, span: float, width: float) -> RBFNetwork:
+        """``per_axis`` centres per input axis on [-span, span] (one at 0 when ``per_axis = 1``)."""
         axis = np.linspace(-span, span, per_axis) if per_axis > 1 else np.zeros(1)
         centres = np.stack(np.meshgrid(*([axis] * dim), indexing="ij"), -1).reshape(-1, dim)
-        return cls(centres, width, outputs)
+        return cls(centres, width)
 
-    def features(self, Z) -> np.ndarray:
-        d2 = np.sum(np.square(np.asarray(Z, dtype=float) - self.centres), axis=-1)
-        return np.concatenate([np.exp(-d2 / (2 * self.width**2)), [1.0]])
-
-    def __call__(self, Z) -> np.ndarray:
-        return self.features(Z) @ self.W
-
-
-class RBFNNEstimator:
-    """Online estimate of the lumped unknown NED acceleration of one agent."""
-
-    def __init__(self, config: RBFConfig = RBFConfig(), dim: int = 3):
-        self.config = config
-        self.net = RBFNetwork.grid(dim, config.centres_per_axis, config.span, config.width)
-        self.reset()
-
-    def reset(self) -> None:
-        self.net.W[:] = 0.0
-        self.v_hat = None
-        self._S = None
-        self.estimate = np.zeros(3)
-        self.error = np.zeros(3)
-
-    def correct(self, v_meas, dt: float) -> np.ndarray:
-        """Adapt with the identifier error of the prediction made last step; returns f_hat."""
-        if self.v_hat is None:
-            return self.estimate
-        c = self.config
-        self.error = np.asarray(v_meas, dtype=float) - self.v_hat
-        W = self.net.W
-        W += dt * c.gain * (np.outer(self._S, self.error) - c.leakage * W)
-        norms = np.sqrt(np.einsum("ij,ij->j", W, W))
-        over = norms > c.w_max
-        if over.any():
-            W[:, over] *= c.w_max / norms[over]
-        return self.estimate
-
-    def predict(self, v_meas, a_nom, Z, dt: float) -> np.ndarray:
-        """Form f_hat(Z) and propagate the identifier over the coming step under the nominal
-        acceleration a_nom of the command that will be held; returns f_hat."""
-        v = np.asarray(v_meas, dtype=float)
-        self._S = self.net.features(Z)
-        self.estimate = self._S @ self.net.W
-        v_hat = v if self.v_hat is None else self.v_hat
-        self.v_hat = v_hat + dt * (
-            np.asarray(a_nom, dtype=float) + self.estimate + self.config.observer_gain * (v - v_hat)
-        )
-        return self.estimate
+    def features(self, Z: np.ndarray) -> np.ndarray:
+        """S(Z) (M, nodes) of the inputs Z (M, dim): the Gaussians, then the constant node."""
+        c, w = self.centres, self.width
+        d2 = np.sum(np.square(Z[:, None, :] - c[None]), axis=-1)
+        return np.concatenate([np.exp(-d2 / (2 * w**2)), np.ones((Z.shape[0], 1))], axis=1)
 
 
 class RBFNNEstimators:
-    """:class:`RBFNNEstimator` for M rows: the same grid of centres, weights (M, nodes, 3), the
-    gains per row (a stacked :class:`RBFConfig`)."""
+    """Online estimates of the lumped unknown NED acceleration of M rows (the module docstring):
+    one grid of centres for the batch (:class:`RBFNetwork`), weights per row (M, nodes, 3), the
+    gains per row (a stacked :class:`RBFConfig`). Each step :meth:`correct` adapts with the
+    identifier error of the prediction made last step, and :meth:`predict` forms f_hat(Z) and
+    propagates the identifier over the coming step under the nominal acceleration of the command
+    that will be held."""
 
     def __init__(self, config, rows: int, dim: int = 3):
         per_axis = np.unique(np.asarray(config.centres_per_axis))
@@ -146,11 +109,6 @@ class RBFNNEstimators:
         self.S[rows] = 0.0
         self.estimate[rows] = 0.0
 
-    def _features(self, Z: np.ndarray) -> np.ndarray:
-        c, w = self.net.centres, self.net.width
-        d2 = np.sum(np.square(Z[:, None, :] - c[None]), axis=-1)
-        return np.concatenate([np.exp(-d2 / (2 * w**2)), np.ones((Z.shape[0], 1))], axis=1)
-
     def correct(self, v_meas: np.ndarray, dt: float) -> np.ndarray:
         """Adapt with the identifier error of last step's prediction (rows that made one)."""
         on = self.has_v_hat
@@ -168,7 +126,8 @@ class RBFNNEstimators:
         return self.estimate
 
     def predict(self, v_meas: np.ndarray, a_nom: np.ndarray, Z: np.ndarray, dt: float) -> np.ndarray:
-        self.S = self._features(Z)
+        """f_hat (M, 3) at the inputs Z (M, 3), and the identifier propagated over dt under a_nom."""
+        self.S = self.net.features(Z)
         self.estimate = np.einsum("mi,mij->mj", self.S, self.W)
         v_hat = np.where(self.has_v_hat[:, None], self.v_hat, v_meas)
         ko = np.broadcast_to(np.asarray(self.config.observer_gain, float), (self.rows,))[:, None]

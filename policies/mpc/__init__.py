@@ -23,8 +23,7 @@ beyond N).
 The package: :mod:`.config` (:class:`MPCConfig`, the DARE terminal weight), :mod:`.index` (the
 variable index both formulations share and the named data of a solve), :mod:`.sparse` (Clarabel),
 :mod:`.condensed` (DAQP), :mod:`.problem` (:class:`MPCProblem`, the three statements of one QP),
-:mod:`.controller` (:class:`MPCController`) and :mod:`.batched` (:class:`MPCBatch`, the controller
-over M rows at once).
+:mod:`.batched` (:class:`MPCBatch`, the controller over M rows at once).
 
 Three statements of the one problem: :meth:`MPCProblem.cvxpy_problem` is the readable one, with
 cvxpy ``Parameter`` s (DPP, checked in the tests); :meth:`MPCProblem.solve` gives Clarabel the sparse
@@ -50,19 +49,16 @@ never raises.
 
 from .batched import SOLVER_STATUS, MPCBatch
 from .config import MPCConfig, terminal_weight
-from .controller import MPCController, Plan
 from .index import QPData, Solution, VariableIndex
 from .problem import MPCProblem
 
 __all__ = [
     "MPCConfig",
     "MPCProblem",
-    "MPCController",
     "MPCBatch",
     "SOLVER_STATUS",
     "terminal_weight",
     "QPData",
     "Solution",
-    "Plan",
     "VariableIndex",
 ]

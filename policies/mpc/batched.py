@@ -1,5 +1,6 @@
-"""The MPC over M rows (episodes x agents) at once: :class:`MPCBatch`, the per-agent
-:class:`~.controller.MPCController` row-wise.
+"""The MPC over M rows (episodes x agents) at once: :class:`MPCBatch`, each vehicle's MPC (the
+package docstring) on the nominal double integrator with the RBFNN estimate and a reference
+command filter, and its backstepping fallback.
 
 Rows are grouped by their :class:`~.config.MPCConfig` (one :class:`~.problem.MPCProblem` per
 distinct config: tuning trials or periods of different blocking can share a batch). For the rows
@@ -8,7 +9,7 @@ packet extrapolated, plus the critically damped reference filter), the avoidance
 (about the previous plan shifted) and the exact unconstrained minimiser are computed for all of
 them at once (one Cholesky factor of the condensed Hessian, 3R right-hand sides), feasibility is
 checked for all of them, and only the rows whose constraints bind go to a QP: DAQP with each
-row's own warm-started model (as the per-agent controller keeps one per agent), Clarabel as the
+row's own warm-started model (each row keeps its own across solves), Clarabel as the
 retry with each row's own solver. A failed row falls back to the backstepping law (a
 :class:`~auv_marl.policies.backstepping.BacksteppingBatch` sharing the MPC's heading laws),
 cold-started at its first failure and run only while that row's MPC is failing.
@@ -104,7 +105,7 @@ class _Group:
 
 
 class MPCBatch(BatchController):
-    """:class:`~.controller.MPCController` for M rows (see the module docstring).
+    """The MPC for M rows (see the module docstring).
 
     ``cfg``: one :class:`MPCConfig` for every row or one per row. ``estimator``: a stacked
     :class:`~auv_marl.policies.rbfnn.RBFConfig` (rows whose config has ``use_estimator`` off
@@ -182,7 +183,8 @@ class MPCBatch(BatchController):
         self.solver_retries = np.zeros(rows, np.int64)
         self.qp_solves = np.zeros(rows, np.int64)
         self.status_text = np.full(rows, "", dtype=object)
-        """The last solve's status of every row, as the per-agent controller words it."""
+        """The last solve's status of every row, in words (DAQP's or Clarabel's, the shortcut's,
+        or ``"error: <exception>"``)."""
 
     # ------------------------------------------------------------------ the step
     def reset(self, rows) -> None:
@@ -198,7 +200,7 @@ class MPCBatch(BatchController):
         for c in (self.fallbacks, self.shortcuts, self.solver_retries, self.qp_solves):
             c[rows] = 0
         self.status_text[rows] = ""
-        # the solvers' workspaces stay (the per-agent controller keeps its problem across episodes)
+        # the solvers' workspaces stay (a row keeps its problem's warm start across episodes)
 
     def observe(self, F, dt):
         self._dt = dt
@@ -208,7 +210,9 @@ class MPCBatch(BatchController):
         on = wn > 0
         if on.any():
             # the critically damped filter x_c of the desired point, exact over the step for the
-            # ramp the last observation predicted (MPCController.observe)
+            # ramp the last observation predicted: the filter error e = x_c - r then obeys
+            # e_ddot = -2 wn e_dot - wn^2 e; a jump of r (a new leader packet) is absorbed by e
+            # instead of passing through
             step = on & self.has_xc
             if step.any():
                 w = wn[:, None]
@@ -321,7 +325,9 @@ class MPCBatch(BatchController):
             setattr(obj, n, cur)
 
     def _reference(self, g: _Group, F, d, gi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Desired (p, v, a) (R, N, 3) over the horizon (common.leader_preview), through the
+        """Desired (p, v, a) (R, N, 3) over the horizon: the leader's reference preview
+        (interpolated, acceleration by finite differences; its packet extrapolated without a
+        preview), or the extrapolated leader packet plus the offset for a follower, through the
         reference filter's decaying error."""
         R, N, times = gi.size, g.N, g.times
         valid = ~(F["ref_valid"][gi] < 0.5)
@@ -368,7 +374,7 @@ class MPCBatch(BatchController):
 
     def _avoidance(self, g: _Group, F, gi, pr) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Normals, centres (R, ns, N, 3) and distances (R, ns) of the linearised half-spaces
-        (MPCController._avoidance): the first ``n_obstacles`` valid obstacle slots, then the first
+        (the package docstring): the first ``n_obstacles`` valid obstacle slots, then the first
         ``n_neighbours`` valid neighbours, about the previous plan shifted by the elapsed time."""
         cfg, R, N, ns = g.cfg, gi.size, g.N, g.ns
         normals, centres = np.zeros((R, ns, N, 3)), np.zeros((R, ns, N, 3))
@@ -492,7 +498,7 @@ class MPCBatch(BatchController):
                 plan_p[i, : N + 1], plan_v[i, : N + 1] = pp, pv
 
     def _solve(self, g: _Group, i: int, qp: QPData, prepared, build: float):
-        """One row's QP as MPCController.plan solves it: DAQP on the row's ``prepared`` condensed
+        """One row's QP: DAQP on the row's ``prepared`` condensed
         data with its own warm-started model (``build``: its share of the batched data's time),
         Clarabel (the row's own solver) when DAQP fails. Returns (u, p_0..p_N, v_0..v_N, status,
         iterations, seconds, slacks)."""

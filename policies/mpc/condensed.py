@@ -57,39 +57,44 @@ class CondensedQP:
         self._daqp = None
         self._kh = h * np.arange(1, N + 1)
 
-    def free(self, p0, v0):
-        """Positions and velocities with u = 0 (N, 3)."""
-        return p0 + np.outer(self._kh, v0), np.broadcast_to(v0, (self.ix.N, 3))
-
-    def gradient(self, ep, ev, ar):
-        """g (N, 3) of the condensed cost u' H u + 2 g' u (per axis), from the errors with u = 0."""
-        g = self.Sp.T @ (self._Qp[:, None] * ep) + self.Sv.T @ (self._Qv[:, None] * ev) - self.cfg.r_acc * ar
-        tN = self.Pf @ np.stack([ep[-1], ev[-1]])  # (2, 3): terminal weight times the terminal error
-        g += np.outer(self.Sp[-1], tN[0]) + np.outer(self.Sv[-1], tN[1])
-        return g
-
+    # ------------------------------------------------------------------ one problem
     def unconstrained(self, p0, v0, pr, vr, ar):
-        """The minimiser without inequality constraints: u (N,3), p (N,3), v (N,3)."""
-        p_free, v_free = self.free(p0, v0)
-        g = self.gradient(p_free - pr, v_free - vr, ar)
-        u = -scipy.linalg.cho_solve(self._H_cho, g)
-        return u, p_free + self.Sp @ u, v_free + self.Sv @ u
+        """The minimiser without inequality constraints of one problem: u (N,3), p (N,3), v (N,3)
+        (:meth:`unconstrained_rows` of one row)."""
+        u, p, v, _, _ = self.unconstrained_rows(*(np.asarray(a, float)[None] for a in (p0, v0, pr, vr, ar)))
+        return u[0], p[0], v[0]
 
-    @staticmethod
-    def feasible(u, p, qp: QPData, tol=1e-9) -> bool:
-        """Whether (u, p, s = 0) satisfies every inequality."""
-        force = u @ qp.A_f.T + qp.b_f
-        if np.any(np.abs(force) > qp.tau_hi + tol):
-            return False
-        lhs = np.einsum("jki,ki->jk", qp.normals, p) - np.einsum("jki,jki->jk", qp.normals, qp.centres)
-        return bool(np.all(lhs >= qp.dists[:, None] - tol))
+    @classmethod
+    def feasible(cls, u, p, qp: QPData, tol=1e-9) -> bool:
+        """Whether (u, p, s = 0) satisfies every inequality of one problem (:meth:`feasible_rows`
+        of one row)."""
+        one = (u, p, qp.A_f, qp.b_f)
+        rows = [np.asarray(a, float)[None] for a in (*one, qp.normals, qp.centres, qp.dists)]
+        return bool(cls.feasible_rows(*rows[:4], np.asarray(qp.tau_hi, float), *rows[4:], tol=tol)[0])
+
+    def solve(self, qp: QPData) -> Solution:
+        """One problem by DAQP (warm started from the last working set): :meth:`qp_rows` and
+        :meth:`solve_prepared` of one row; the time covers building the condensed data and the
+        solve."""
+        t0 = time.perf_counter()
+        p0, v0 = (np.asarray(a, float)[None] for a in (qp.p0, qp.v0))
+        _, _, _, _, g = self.unconstrained_rows(
+            p0, v0, *(np.asarray(a, float)[None] for a in (qp.pr, qp.vr, qp.ar))
+        )
+        rows = [np.asarray(a, float)[None] for a in (qp.A_f, qp.b_f)]
+        slots = [np.asarray(a, float)[None] for a in (qp.normals, qp.centres, qp.dists)]
+        data = self.qp_rows(g, p0, v0, *rows, np.asarray(qp.tau_hi, float), *slots)
+        build = time.perf_counter() - t0
+        sol = self.solve_prepared(*(a[0] for a in data))
+        return sol._replace(seconds=sol.seconds + build)
 
     # ------------------------------------------------------------------ many rows at once
     def unconstrained_rows(self, p0, v0, pr, vr, ar):
-        """:meth:`unconstrained` for R rows of this config at once (p0, v0 (R, 3); pr, vr, ar
-        (R, N, 3)): one Cholesky factor, the 3R right-hand sides solved together. Returns u, p, v
-        (R, N, 3), which rows' data were finite (a non-finite row's result is NaN; the per-row
-        solve raises on it) and the gradients g (R, N, 3) (:meth:`qp_rows` takes them)."""
+        """The minimisers without inequality constraints of R rows of this config at once (p0, v0
+        (R, 3); pr, vr, ar (R, N, 3)): one Cholesky factor, the 3R right-hand sides solved together.
+        Returns u, p, v (R, N, 3), which rows' data were finite (a non-finite row's result is NaN)
+        and the gradients g (R, N, 3) of the condensed cost u' H u + 2 g' u per axis
+        (:meth:`qp_rows` takes them)."""
         N, R = self.ix.N, p0.shape[0]
         kh = self._kh[None, :, None]
         p_free = p0[:, None, :] + kh * v0[:, None, :]
@@ -114,7 +119,7 @@ class CondensedQP:
         return u, p_free + _left(self.Sp, u), v_free + _left(self.Sv, u), finite, g
 
     def qp_rows(self, g, p0, v0, A_f, b_f, tau_hi, normals, centres, dists):
-        """The condensed QP data of R rows at once, as :meth:`solve` builds one row's: (f (R, n),
+        """The condensed QP data of R rows at once: (f (R, n),
         A (R, mA, n), bupper, blower (R, m), p_free, v_free (R, N, 3)), from the rows' gradients
         (:meth:`unconstrained_rows`) and their force maps and half-spaces."""
         N, ns, nu, R = self.ix.N, self.ix.ns, self.ix.nu, p0.shape[0]
@@ -137,8 +142,9 @@ class CondensedQP:
         return f, A, bu, bl, p_free, v_free
 
     def solve_prepared(self, f, A, bu, bl, p_free, v_free) -> Solution:
-        """:meth:`solve` on one row's prepared data (:meth:`qp_rows`), the DAQP model of
-        :attr:`workspace` warm-started; the time covers the solve only."""
+        """One row's QP by DAQP from its prepared data (:meth:`qp_rows`), the DAQP model of
+        :attr:`workspace` warm-started (a failed solve drops it: the next one starts from an empty
+        working set); the time covers the solve only."""
         import daqp
 
         t0 = time.perf_counter()
@@ -163,8 +169,9 @@ class CondensedQP:
 
     @staticmethod
     def feasible_rows(u, p, A_f, b_f, tau_hi, normals, centres, dists, tol=1e-9) -> np.ndarray:
-        """:meth:`feasible` for R rows: u, p (R, N, 3), A_f (R, 3, 3), b_f (R, 3), normals and
-        centres (R, ns, N, 3), dists (R, ns); (R,) bool."""
+        """Whether (u, p, s = 0) satisfies every inequality, for R rows: u, p (R, N, 3), A_f
+        (R, 3, 3), b_f (R, 3), tau_hi (3,), normals and centres (R, ns, N, 3), dists (R, ns); (R,)
+        bool."""
         force = np.einsum("rkj,rij->rki", u, A_f) + b_f[:, None, :]
         ok = ~np.any(np.abs(force) > tau_hi + tol, axis=(1, 2))
         if normals.shape[1]:
@@ -174,56 +181,13 @@ class CondensedQP:
 
     @property
     def workspace(self):
-        """The DAQP model warm-starting the next :meth:`solve` (None: the next one sets up afresh);
-        a batch of rows swaps in each row's own."""
+        """The DAQP model warm-starting the next solve (None: the next one sets up afresh); a
+        batch of rows swaps in each row's own."""
         return self._daqp
 
     @workspace.setter
     def workspace(self, model) -> None:
         self._daqp = model
-
-    def solve(self, qp: QPData) -> Solution:
-        """The condensed QP by DAQP (warm started from the last working set); the time covers
-        building the condensed data and the solve."""
-        import daqp
-
-        t0 = time.perf_counter()
-        N, ns, nu = self.ix.N, self.ix.ns, self.ix.nu
-        p0, v0 = np.asarray(qp.p0, float), np.asarray(qp.v0, float)
-        p_free, v_free = self.free(p0, v0)
-        g = self.gradient(p_free - qp.pr, v_free - qp.vr, qp.ar)
-        f = np.empty(ns + nu)
-        f[:ns] = self.rho
-        f[ns:] = 2 * g.reshape(-1)
-        A = self._Ac
-        for k in range(N):
-            A[3 * k : 3 * k + 3, ns + 3 * k : ns + 3 * k + 3] = qp.A_f
-        if ns:
-            # n_jk' p_k = n_jk' p_free_k + sum_l Sp[k, l] n_jk' u_l
-            A[nu:, ns:] = np.einsum("jki,kl->jkli", qp.normals, self.Sp).reshape(ns * N, nu)
-            lo = qp.dists[:, None] + np.einsum("jki,jki->jk", qp.normals, qp.centres - p_free)
-        bu, bl = self._bu, self._bl
-        bu[ns : ns + nu] = np.tile(qp.tau_hi - qp.b_f, N)
-        bl[ns : ns + nu] = np.tile(-qp.tau_hi - qp.b_f, N)
-        if ns:
-            bl[ns + nu :] = lo.reshape(-1)
-        if self._daqp is None:
-            self._daqp = daqp.Model()
-            flag, _ = self._daqp.setup(self._Hc, f, A, bu, bl)
-            if flag < 0:
-                raise RuntimeError(f"DAQP setup failed (exit flag {flag})")
-        else:
-            self._daqp.update(f=f, A=A, bupper=bu, blower=bl)
-        x, _, flag, info = self._daqp.solve()
-        secs = time.perf_counter() - t0
-        x = np.asarray(x)
-        u = x[ns:].reshape(N, 3)
-        status = DAQP_STATUS.get(int(flag), f"DAQP exit flag {int(flag)}")
-        if flag < 1:
-            self._daqp = None  # start the next solve from an empty working set
-        return Solution(
-            u, p_free + self.Sp @ u, v_free + self.Sv @ u, x[:ns], status, int(info["iterations"]), secs
-        )
 
     def __getstate__(self):
         state = self.__dict__.copy()

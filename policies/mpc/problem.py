@@ -16,9 +16,11 @@ __all__ = ["MPCProblem"]
 
 
 class MPCProblem:
-    """One vehicle's QP: cost weights, the DARE terminal weight and the slack penalty shared by
-    both formulations; :meth:`solve_daqp` (the default solver), :meth:`data` + :meth:`solve`
-    (Clarabel) and :meth:`unconstrained` / :meth:`feasible` (the shortcut)."""
+    """One config's QP: cost weights, the DARE terminal weight and the slack penalty shared by
+    both formulations; :meth:`solve_daqp_prepared` (the default solver, on a row's data the
+    condensed QP prepares for many rows at once), :meth:`data` + :meth:`solve` (Clarabel) and the
+    condensed QP's ``unconstrained_rows`` / ``feasible_rows`` (the shortcut). :meth:`solve_daqp`,
+    :meth:`unconstrained` and :meth:`feasible` are the same for one problem's :class:`QPData`."""
 
     def __init__(self, cfg: MPCConfig):
         self.cfg = cfg
