@@ -1,4 +1,8 @@
-"""Benchmarks (``auv-marl bench {env,mpc,vec,control,all}``).
+"""Benchmarks (``auv-marl bench {env,mpc,vec,control,train,all}``).
+
+``train``: each learned method's PPO training (the training's own env, features and model) at
+B = 8 and 64 episodes: agent-steps/s and the shares of wall time in the env and in the features
+(``rl_trigger``'s base controller included), timed apart in the same run (:func:`bench_train`).
 
 ``control``: µs per agent-step of each scripted method's batched control at M = 5, 80 and 1,280
 agent rows, beside the env step in the same loop (:func:`bench_control`).
@@ -29,7 +33,9 @@ __all__ = [
     "bench_env",
     "bench_vec",
     "bench_control",
+    "bench_train",
     "CONTROL_ROWS",
+    "TRAIN_BATCHES",
     "scaled_scenario",
     "load_peer",
     "PeerMissing",
@@ -510,11 +516,64 @@ def _print_control(r: dict) -> None:
             print(f"  {m:<20} {cells}")
 
 
+#: training throughput is measured at these numbers of episodes in the vector env
+TRAIN_BATCHES = (8, 64)
+
+
+def _train_rate(kind: str, batch: int, timesteps: int) -> dict:
+    """One learned method's PPO training at ``batch`` episodes: agent-steps/s over ``timesteps``
+    agent-steps after a warm-up rollout (numba and torch set-up), the env's and the features'
+    shares of that wall time. The rollout holds as many agent-steps at every B (``n_steps`` scaled),
+    so each B buys the same learning per update."""
+    import torch
+
+    from auv_marl.experiments import train as T
+
+    torch.set_num_threads(1)
+    h = {**T.HYPER, **T.KIND_HYPER[kind], "n_episodes": batch}
+    h["n_steps"] = max(16, T.HYPER["n_steps"] * T.HYPER["n_episodes"] // batch)
+    model = T.make_model(T.make_env(kind, 0, batch), 0, None, h)
+    per_rollout = h["n_steps"] * model.get_env().num_envs
+    model.learn(total_timesteps=per_rollout)
+    venv = model.get_env().venv
+    venv.seconds = {"env": 0.0, "features": 0.0}
+    n0, t0 = model.num_timesteps, time.perf_counter()
+    model.learn(total_timesteps=max(timesteps, per_rollout), reset_num_timesteps=False)
+    wall = time.perf_counter() - t0
+    done = model.num_timesteps - n0
+    return {
+        "agent_steps": int(done),
+        "agent_steps_per_s": done / wall,
+        "env_share": venv.seconds["env"] / wall,
+        "features_share": venv.seconds["features"] / wall,
+    }
+
+
+def bench_train(quick: bool = False, kinds=None, batches=TRAIN_BATCHES) -> dict:
+    """Each learned method's training throughput at B = 8 and 64 episodes (:func:`_train_rate`)."""
+    from auv_marl.policies.registry import SPECS
+
+    kinds = [m for m, s in SPECS.items() if s.learned] if kinds is None else list(kinds)
+    steps = 10_240 if quick else 40_960
+    return {k: {b: _train_rate(k, b, steps) for b in batches} for k in kinds}
+
+
+def _print_train(r: dict) -> None:
+    print("PPO training (the training's env, features and model), agent-steps/s and shares of wall time:")
+    print(f"{'method':<14}{'B':>5}{'agent-steps/s':>15}{'env':>8}{'features':>10}")
+    for kind, per in r.items():
+        for b, v in per.items():
+            print(
+                f"{kind:<14}{b:>5}{v['agent_steps_per_s']:>15.0f}{v['env_share']:>8.0%}"
+                f"{v['features_share']:>10.0%}"
+            )
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m auv_marl.experiments.bench", description=__doc__.splitlines()[0]
     )
-    ap.add_argument("which", choices=["env", "mpc", "vec", "control", "all"], help="which benchmark")
+    ap.add_argument("which", choices=["env", "mpc", "vec", "control", "train", "all"], help="which benchmark")
     ap.add_argument("--quick", action="store_true", help="fewer steps")
     ap.add_argument("--json", action="store_true", help="print JSON")
     ap.add_argument("--no-peer", action="store_true", help="run the env benchmark without its mpe2 peer")
@@ -532,6 +591,8 @@ def main(argv=None) -> int:
         results["vec"] = bench_vec(args.quick)
     if args.which in ("control", "all"):
         results["control"] = bench_control(args.quick)
+    if args.which in ("train", "all"):
+        results["train"] = bench_train(args.quick)
     if args.json:
         print(json.dumps(results, indent=1))
         return 0
@@ -543,6 +604,8 @@ def main(argv=None) -> int:
         _print_vec(results["vec"])
     if "control" in results:
         _print_control(results["control"])
+    if "train" in results:
+        _print_train(results["train"])
     return 0
 
 

@@ -640,7 +640,7 @@ def render(scenario, method, seed, out, every, steps, quiet):
 
 
 @main.command()
-@click.argument("which", type=click.Choice(["env", "mpc", "vec", "control", "all"]))
+@click.argument("which", type=click.Choice(["env", "mpc", "vec", "control", "train", "all"]))
 @click.option("--quick", is_flag=True, help="Fewer steps.")
 @click.option("--json", "as_json", is_flag=True)
 @click.option(
@@ -649,7 +649,8 @@ def render(scenario, method, seed, out, every, steps, quiet):
     help="Run the env benchmark without its mpe2 peer (else a missing peer is an error).",
 )
 def bench(which, quick, as_json, no_peer):
-    """Benchmarks: env steps/s against mpe2, MPC solve latency, episode wall time per method."""
+    """Benchmarks: env steps/s against mpe2, MPC solve latency, the batched control beside the env
+    step, the vector env, the learned methods' training throughput."""
     from auv_marl.experiments import bench as b
 
     args = (

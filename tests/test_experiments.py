@@ -194,7 +194,7 @@ def test_every_subcommand_has_help(sub):
     assert "Usage" in r.stdout and "--help" in r.stdout
     expected = {
         "": SUBCOMMANDS,
-        "bench": ("--quick", "env", "mpc", "vec", "all"),
+        "bench": ("--quick", "env", "mpc", "vec", "control", "train", "all"),
         "tune": ("--budget", "--method", "--jobs"),
         "compare": ("--seeds", "--duration", "--jobs"),
         "render": ("--every", ".gif"),
@@ -1247,6 +1247,21 @@ def test_bench_without_peer_fails_loudly(monkeypatch, capsys):
     assert bench.main(["env", "--quick"]) == 2
     err = capsys.readouterr().err
     assert "mpe2.no_such_env_v9" in err and "--no-peer" in err
+
+
+def test_bench_control_and_train_time_their_parts_apart():
+    """bench control times a method's batched control and the env's step in one loop (a ratio of
+    the two), bench train the training's env and features as shares of its wall time."""
+    from auv_marl.experiments import bench
+
+    r = bench.bench_control(quick=True, methods=["pd"], rows=(5,))
+    cell = r["paper_wc1"]["pd"][5]
+    assert cell["control_us"] > 0 and cell["env_us"] > 0
+    assert cell["ratio"] == pytest.approx(cell["control_us"] / cell["env_us"])
+    t = bench._train_rate("rl_trigger", 2, 100)
+    assert t["agent_steps"] >= 100 and t["agent_steps_per_s"] > 0
+    assert 0 < t["env_share"] < 1 and 0 < t["features_share"] < 1
+    assert t["env_share"] + t["features_share"] < 1  # PPO's own update takes the rest
 
 
 def test_damaged_or_mismatched_results_are_recomputed(tmp_path):
