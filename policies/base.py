@@ -72,77 +72,72 @@ class TriggerRule:
 
 
 class EventTriggered:
-    """A policy: ``rule`` decides, ``controller`` computes on trigger steps."""
+    """A policy: ``rule`` decides, ``controller`` computes on trigger steps; the one-agent face of
+    a :class:`~auv_marl.policies.batch.BatchPolicy` of one row over the user's objects (the step's
+    order, the held command and its checks live there once)."""
 
     def __init__(self, controller: Controller, rule: TriggerRule, layout: ObsLayout, dt: float):
+        from .batch import BatchPolicy, PerAgentController, PerAgentRule
+
         self.controller, self.rule, self.layout, self.dt = controller, rule, layout, float(dt)
+        self._policy = BatchPolicy(PerAgentController([controller]), PerAgentRule([rule]), layout, dt, 1)
         self.info: dict[str, Any] = {}
 
     def reset(self, rng: np.random.Generator) -> None:
-        self.controller.reset(rng)
-        self.rule.reset()
-        self._command = np.zeros(4)
+        self._policy.controller.rngs = [rng]
+        self._policy.reset()
+        self.info = {}
 
     @property
     def command(self) -> np.ndarray:
         """The normalised command (4,) the actuator holds, in float64 (the action carries it as
         float32)."""
-        return self._command.copy()
+        return self._policy.command[0].copy()
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        f = self.layout.unpack(np.asarray(obs, dtype=np.float64))
-        info = dict(self.controller.observe(f, self.dt))
-        trig = bool(self.rule.should_trigger(f, self.dt, info))
-        if trig:
-            cmd, cinfo = self.controller.compute(f)
-            cmd = np.asarray(cmd, dtype=float)
-            if cmd.shape != (4,) or not np.all(np.isfinite(cmd)):
-                raise ValueError(
-                    f"{type(self.controller).__name__}.compute returned {cmd!r}; expected 4 finite numbers"
-                )
-            self._command = np.clip(cmd, -1.0, 1.0)
-            info.update(cinfo)
-            self.rule.triggered(f, self._command, info)
-        self.controller.commit(f, self._command, trig)
-        info["triggered"] = trig
-        info["cause"] = (getattr(self.rule, "cause", None) or "unspecified") if trig else None
-        info["margin"] = float(getattr(self.rule, "margin", math.inf))
-        self.info = info
-        return np.concatenate([self._command, [1.0 if trig else -1.0]]).astype(np.float32)
+        from .batch import row_info
+
+        action = self._policy.act(np.asarray(obs, dtype=np.float64)[None])[0]
+        self.info = row_info(self._policy.info, 0, 1)
+        return action
 
 
 class Team:
-    """Agent name -> policy; what a runner calls."""
+    """Agent name -> policy; what a runner calls: the agents' controllers and rules run as one
+    :class:`~auv_marl.policies.batch.BatchTeam` (a row per agent), their generators spawned from
+    the episode's seed."""
 
     def __init__(self, policies: Mapping[str, EventTriggered]):
+        from .batch import BatchPolicy, BatchTeam, PerAgentController, PerAgentRule
+
         self.policies = dict(policies)
+        pols = list(self.policies.values())
+        if not pols:
+            raise ValueError("Team: no policies")
+        first = pols[0]
+        for a, p in self.policies.items():
+            if (p.layout is not first.layout and p.layout != first.layout) or p.dt != first.dt:
+                raise ValueError(f"Team: {a}'s layout or dt differs from the first agent's (one env's team)")
+        ctrl = PerAgentController([p.controller for p in pols])
+        policy = BatchPolicy(ctrl, PerAgentRule([p.rule for p in pols]), first.layout, first.dt, len(pols))
+        self._team = BatchTeam(policy, list(self.policies))
         self.infos: dict[str, dict[str, Any]] = {}
 
     def reset(self, seed: int | None = None) -> None:
-        root = np.random.default_rng(seed)
-        for policy, child in zip(self.policies.values(), root.spawn(len(self.policies))):
-            policy.reset(child)
+        self._team.policy.controller.rngs = list(np.random.default_rng(seed).spawn(len(self.policies)))
+        self._team.reset(seed)
         self.infos = {}
 
     def act(self, observations: Mapping[str, np.ndarray], agents=None) -> dict[str, np.ndarray]:
         """Actions for the observed agents, or only for ``agents`` among them (pass the env's
         ``agents``, the live ones: PettingZoo's ``step`` returns a last observation for agents that
         just ended, and an action for them is an error at the next step)."""
-        unknown = set(observations) - set(self.policies)
-        if unknown:
-            raise KeyError(f"no policy for agent(s) {sorted(unknown)}; team has {sorted(self.policies)}")
-        if agents is not None:
-            live = set(agents)
-            observations = {a: o for a, o in observations.items() if a in live}
-        actions = {a: self.policies[a].act(o) for a, o in observations.items()}
-        self.infos = {a: self.policies[a].info for a in observations}
+        actions = self._team.act(observations, agents)
+        self.infos = self._team.infos
         return actions
 
     def counts(self) -> dict[str, list[int] | None]:
-        """Per agent: the QP solves its controller made (``qp_solves``) and, where a policy counts
-        them itself (a learned policy's network runs every step), its command computations
-        (``computations``, None: one per trigger)."""
-        pols = list(self.policies.values())
-        qp = [int(getattr(getattr(p, "controller", None), "qp_solves", 0)) for p in pols]
-        comp = [getattr(p, "computations", None) for p in pols]
-        return {"qp_solves": qp, "computations": None if all(c is None for c in comp) else comp}
+        """Per agent: the QP solves its controller made (``qp_solves``, a controller's own count)
+        and its command computations (None: one per trigger)."""
+        qp = [int(getattr(p.controller, "qp_solves", 0)) for p in self.policies.values()]
+        return {"qp_solves": qp, "computations": None}

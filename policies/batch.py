@@ -40,6 +40,7 @@ __all__ = [
     "stack_params",
     "PerAgentController",
     "PerAgentRule",
+    "row_info",
     "wrap",
     "CAUSES",
     "CAUSE_CODES",
@@ -311,8 +312,15 @@ class PerAgentController(BatchController):
         out = np.zeros((self.rows, 4))
         infos: list[dict] = [{} for _ in range(self.rows)]
         for i in np.flatnonzero(rows):
-            cmd, infos[i] = self.controllers[i].compute(self._f[i])
-            out[i] = np.asarray(cmd, dtype=float)
+            c = self.controllers[i]
+            cmd, infos[i] = c.compute(self._f[i])
+            cmd = np.asarray(cmd, dtype=float)
+            if cmd.shape != (4,) or not np.all(np.isfinite(cmd)):
+                raise ValueError(
+                    f"{type(c).__name__}.compute returned {cmd.tolist()!r} for row {i}; expected 4 "
+                    "finite numbers"
+                )
+            out[i] = cmd
         return out, _stack_infos(infos, self.rows)
 
     def commit(self, F, command, triggered):
@@ -367,6 +375,21 @@ def _stack_infos(infos: Sequence[Mapping[str, Any]], rows: int) -> dict[str, np.
     return out
 
 
+def row_info(info: Mapping[str, Any], i: int, rows: int) -> dict[str, Any]:
+    """Row ``i`` of a :class:`BatchPolicy`'s ``info`` as one agent's: its per-row diagnostics
+    (scalars as Python numbers), ``triggered``, ``cause`` (a name, None without a trigger) and
+    ``margin``."""
+    out = {
+        k: (v[i].item() if v[i].ndim == 0 else v[i])
+        for k, v in info.items()
+        if isinstance(v, np.ndarray) and v.shape[:1] == (rows,)
+    }
+    out["triggered"] = bool(info["triggered"][i])
+    out["cause"] = CAUSES[int(info["cause"][i])] if out["triggered"] else None
+    out["margin"] = float(info["margin"][i])
+    return out
+
+
 class BatchTeam:
     """One episode's team of a batched method: the B = 1 face of a :class:`BatchPolicy` over its N
     agents (what :func:`~auv_marl.policies.registry.make_team` returns), with the per-agent
@@ -400,18 +423,7 @@ class BatchTeam:
         for a in acting:
             live[self._index[a]] = True
         act = self.policy.act(self._obs, live)
-        info = self.policy.info
-        keys = [
-            k for k, v in info.items() if isinstance(v, np.ndarray) and v.shape[:1] == (self.policy.rows,)
-        ]
-        self.infos = {}
-        for a in acting:
-            i = self._index[a]
-            row = {k: (info[k][i].item() if info[k][i].ndim == 0 else info[k][i]) for k in keys}
-            row["triggered"] = bool(info["triggered"][i])
-            row["cause"] = CAUSES[int(info["cause"][i])] if row["triggered"] else None
-            row["margin"] = float(info["margin"][i])
-            self.infos[a] = row
+        self.infos = {a: row_info(self.policy.info, self._index[a], self.policy.rows) for a in acting}
         return {a: act[self._index[a]] for a in acting}
 
     def counts(self) -> dict[str, list[int] | None]:
