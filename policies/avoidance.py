@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from auv_marl.jit import kernel
+
 __all__ = [
     "APF",
     "apf_velocities",
@@ -56,50 +58,111 @@ class APF:
     """Surface clearance the filter keeps, m."""
 
 
-def _slot(v) -> np.ndarray | float:
-    """A config value against (M, K) slot arrays: a per-row array as (M, 1), a scalar as it is."""
-    v = np.asarray(v, float)
-    return v[:, None] if v.ndim else float(v)
+def _rows(v, rows: int) -> np.ndarray:
+    """A config value as (M,) float64 (one value for every row, or each row's)."""
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(v, float), (rows,)))
 
 
-def _push_rows(d: np.ndarray, n: np.ndarray, mask: np.ndarray, cfg) -> np.ndarray:
-    """The push of the slots of every row, summed: magnitude k (1/d - 1/d0) / d^2 within the
-    influence d0 along the normal; d (M, K), n (M, K, 3), mask (M, K) of the slots that count."""
-    d = np.maximum(d, 0.05)
-    inf, gain = _slot(cfg.influence), _slot(cfg.gain)
-    mag = np.where(mask & (d < inf), gain * (1.0 / d - 1.0 / inf) / d**2, 0.0)
-    out = np.zeros((d.shape[0], 3))
-    for k in range(d.shape[1]):  # slot by slot, over the valid ones
-        out = out + np.where(mask[:, k, None], mag[:, k, None] * n[:, k], 0.0)
+@kernel
+def _apf_kernel(obs_rel, obs_dist, obs_valid, nb_pos, nb_vel, nb_age, nb_valid, pos, R, inf, gain, vmax, nb):
+    """:func:`apf_velocities` row by row, each slot's arithmetic as the array form wrote it."""
+    M, Ko = obs_dist.shape
+    K = nb_age.shape[1]
+    out = np.empty((M, 3))
+    for m in range(M):
+        v0 = v1 = v2 = 0.0
+        for k in range(Ko):
+            d = obs_dist[m, k] - R[m]
+            if not (obs_valid[m, k] > 0.5 and d < inf[m]):
+                continue
+            r0, r1, r2 = obs_rel[m, k, 0], obs_rel[m, k, 1], obs_rel[m, k, 2]
+            dist = max(math.sqrt(r0 * r0 + r1 * r1 + r2 * r2), 1e-9)
+            d = max(d, 0.05)
+            if d < inf[m]:
+                mag = gain[m] * (1.0 / d - 1.0 / inf[m]) / (d * d)
+                v0 += mag * (-r0 / dist)
+                v1 += mag * (-r1 / dist)
+                v2 += mag * (-r2 / dist)
+        if nb:
+            for k in range(K):
+                if not nb_valid[m, k] > 0.5:
+                    continue
+                a = nb_age[m, k]
+                r0 = pos[m, 0] - (nb_pos[m, k, 0] + nb_vel[m, k, 0] * a)
+                r1 = pos[m, 1] - (nb_pos[m, k, 1] + nb_vel[m, k, 1] * a)
+                r2 = pos[m, 2] - (nb_pos[m, k, 2] + nb_vel[m, k, 2] * a)
+                dist = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+                d = max(dist - 2 * R[m], 0.05)
+                if d < inf[m]:
+                    den = max(dist, 1e-9)
+                    mag = gain[m] * (1.0 / d - 1.0 / inf[m]) / (d * d)
+                    v0 += mag * (r0 / den)
+                    v1 += mag * (r1 / den)
+                    v2 += mag * (r2 / den)
+        norm = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        if norm > vmax[m]:
+            scale = vmax[m] / max(norm, 1e-300)
+            v0, v1, v2 = v0 * scale, v1 * scale, v2 * scale
+        out[m, 0], out[m, 1], out[m, 2] = v0, v1, v2
     return out
-
-
-def _neighbour_rows(F, cfg):
-    """(outward unit normal (M, K, 3), distance (M, K), velocity (M, K, 3), valid (M, K)) of the
-    neighbours' extrapolated packets."""
-    vj = F["nb_vel"]
-    rel = F["pos"][:, None, :] - (F["nb_pos"] + vj * F["nb_age"][..., None])
-    dist = np.linalg.norm(rel, axis=-1)
-    n = rel / np.maximum(dist, 1e-9)[..., None]
-    return n, dist, vj, F["nb_valid"] > 0.5
 
 
 def apf_velocities(F, cfg) -> np.ndarray:
     """The total push (NED, m/s) (M, 3) from the obstacles and neighbours in each row's
-    observation, capped at ``v_max``."""
-    R = _slot(cfg.vehicle_radius)
-    valid = (F["obs_valid"] > 0.5) & (F["obs_distance"] - R < _slot(cfg.influence))
-    rel = F["obs_rel"]
-    dist = np.linalg.norm(rel, axis=-1)
-    n = -rel / np.maximum(dist, 1e-9)[..., None]
-    v = np.zeros((F.rows, 3)) + _push_rows(F["obs_distance"] - R, n, valid, cfg)
-    if cfg.neighbours:
-        nn, nd, _, nv = _neighbour_rows(F, cfg)
-        v = v + _push_rows(nd - 2 * R, nn, nv, cfg)
-    norm = np.sqrt(np.einsum("mi,mi->m", v, v))
-    v_max = np.asarray(cfg.v_max, float)
-    scale = np.where(norm <= v_max, 1.0, v_max / np.maximum(norm, 1e-300))
-    return np.where((norm <= v_max)[:, None], v, v * scale[:, None])
+    observation, capped at ``v_max``: each slot within the influence pushes k (1/d - 1/d0) / d^2
+    along its outward normal (d the surface distance, at least 5 cm; a neighbour's from its last
+    packet extrapolated over its age, its surface two radii from its centre)."""
+    M = F.rows
+    return _apf_kernel(
+        F["obs_rel"],
+        F["obs_distance"],
+        F["obs_valid"],
+        F["nb_pos"],
+        F["nb_vel"],
+        F["nb_age"],
+        F["nb_valid"],
+        F["pos"],
+        _rows(cfg.vehicle_radius, M),
+        _rows(cfg.influence, M),
+        _rows(cfg.gain, M),
+        _rows(cfg.v_max, M),
+        bool(cfg.neighbours),
+    )
+
+
+@kernel
+def _slots_kernel(obs_rel, obs_dist, obs_valid, nb_pos, nb_vel, nb_age, nb_valid, pos, R, margin, inf, nb):
+    """:func:`_barrier_slots` row by row."""
+    M, Ko = obs_dist.shape
+    K = nb_age.shape[1] if nb else 0
+    S = Ko + K
+    n, h = np.zeros((M, S, 3)), np.zeros((M, S))
+    vo, act = np.zeros((M, S, 3)), np.zeros((M, S), np.bool_)
+    for m in range(M):
+        for k in range(Ko):
+            r0, r1, r2 = obs_rel[m, k, 0], obs_rel[m, k, 1], obs_rel[m, k, 2]
+            dist = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+            keep = obs_valid[m, k] > 0.5 and obs_dist[m, k] - R[m] < inf[m] and dist > 1e-9
+            den = dist if keep else 1.0
+            n[m, k, 0], n[m, k, 1], n[m, k, 2] = -r0 / den, -r1 / den, -r2 / den
+            h[m, k] = obs_dist[m, k] - R[m] - margin[m]
+            act[m, k] = keep
+        for k in range(K):
+            a = nb_age[m, k]
+            v0, v1, v2 = nb_vel[m, k, 0], nb_vel[m, k, 1], nb_vel[m, k, 2]
+            r0 = pos[m, 0] - (nb_pos[m, k, 0] + v0 * a)
+            r1 = pos[m, 1] - (nb_pos[m, k, 1] + v1 * a)
+            r2 = pos[m, 2] - (nb_pos[m, k, 2] + v2 * a)
+            dist = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+            hj = dist - 2 * R[m] - margin[m]
+            on = nb_valid[m, k] > 0.5 and dist > 1e-9 and hj < inf[m]
+            den = dist if on else 1.0
+            s = Ko + k
+            n[m, s, 0], n[m, s, 1], n[m, s, 2] = r0 / den, r1 / den, r2 / den
+            vo[m, s, 0], vo[m, s, 1], vo[m, s, 2] = v0, v1, v2
+            h[m, s] = hj
+            act[m, s] = on
+    return n, h, vo, act
 
 
 def _barrier_slots(F, cfg):
@@ -108,76 +171,74 @@ def _barrier_slots(F, cfg):
     neighbours (S = Ko + K; the neighbours' last packets extrapolated over their age); computed
     once per step for a config (memoised in ``F.cache``)."""
     key = ("barrier_slots", id(cfg))
-    if key in F.cache:
-        return F.cache[key]
-    R, margin, inf = _slot(cfg.vehicle_radius), _slot(cfg.barrier_margin), _slot(cfg.influence)
-    valid = (F["obs_valid"] > 0.5) & (F["obs_distance"] - R < inf)
-    rel = F["obs_rel"]
-    dist = np.linalg.norm(rel, axis=-1)
-    keep = valid & (dist > 1e-9)
-    n = -rel / np.where(keep, dist, 1.0)[..., None]
-    h = F["obs_distance"] - R - margin
-    parts = [(n, h, np.zeros_like(n), keep)]
-    if cfg.neighbours:
-        vj = F["nb_vel"]
-        relj = F["pos"][:, None, :] - (F["nb_pos"] + vj * F["nb_age"][..., None])
-        dj = np.linalg.norm(relj, axis=-1)
-        hj = dj - 2 * R - margin
-        act = (F["nb_valid"] > 0.5) & (dj > 1e-9) & (hj < inf)
-        nj = relj / np.where(act, dj, 1.0)[..., None]
-        parts.append((nj, hj, vj, act))
-    out = tuple(np.concatenate([p[i] for p in parts], axis=1) for i in range(4))
-    F.cache[key] = out
+    if key not in F.cache:
+        M = F.rows
+        F.cache[key] = _slots_kernel(
+            F["obs_rel"],
+            F["obs_distance"],
+            F["obs_valid"],
+            F["nb_pos"],
+            F["nb_vel"],
+            F["nb_age"],
+            F["nb_valid"],
+            F["pos"],
+            _rows(cfg.vehicle_radius, M),
+            _rows(cfg.barrier_margin, M),
+            _rows(cfg.influence, M),
+            bool(cfg.neighbours),
+        )
+    return F.cache[key]
+
+
+@kernel
+def _project_kernel(x, n, h, vo, act, rate, vel, second_order):
+    """``x`` (M, 3) moved slot by slot onto each active slot's half-space (a sequential
+    projection): first order n' (x - v_other) >= -alpha h, or second order (x an acceleration)
+    n' x >= -2 alpha n' (v - v_other) - alpha^2 h."""
+    M, S = h.shape
+    out = x.copy()
+    for m in range(M):
+        a = rate[m]
+        if not a > 0:
+            continue
+        x0, x1, x2 = out[m, 0], out[m, 1], out[m, 2]
+        for k in range(S):
+            if not act[m, k]:
+                continue
+            n0, n1, n2 = n[m, k, 0], n[m, k, 1], n[m, k, 2]
+            if second_order:
+                hd = (
+                    n0 * (vel[m, 0] - vo[m, k, 0])
+                    + n1 * (vel[m, 1] - vo[m, k, 1])
+                    + n2 * (vel[m, 2] - vo[m, k, 2])
+                )
+                short = -2 * a * hd - a * a * h[m, k] - (n0 * x0 + n1 * x1 + n2 * x2)
+            else:
+                short = -a * h[m, k] - (
+                    n0 * (x0 - vo[m, k, 0]) + n1 * (x1 - vo[m, k, 1]) + n2 * (x2 - vo[m, k, 2])
+                )
+            if short > 0:
+                x0, x1, x2 = x0 + short * n0, x1 + short * n1, x2 + short * n2
+        out[m, 0], out[m, 1], out[m, 2] = x0, x1, x2
     return out
-
-
-def _dot(a, b):
-    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
-
-
-def _project(x: np.ndarray, F, cfg, short_of) -> np.ndarray:
-    """``x`` (M, 3) moved slot by slot onto each active slot's half-space, ``short_of(rows, n, h,
-    v_other, x)`` the shortfall of rows ``rows`` (a sequential projection);
-    only the rows with an active slot are worked on."""
-    rate = np.broadcast_to(np.asarray(cfg.barrier_rate, float), (F.rows,))
-    n, h, v_other, act = _barrier_slots(F, cfg)
-    rows = np.flatnonzero(act.any(axis=1) & (rate > 0))
-    x = np.array(x, dtype=float)
-    if rows.size == 0:
-        return x
-    xs, ns, hs, vs, acts = x[rows], n[rows], h[rows], v_other[rows], act[rows]
-    for k in range(ns.shape[1]):
-        short = short_of(rows, ns[:, k], hs[:, k], vs[:, k], xs)
-        fix = acts[:, k] & (short > 0)
-        xs = np.where(fix[:, None], xs + short[:, None] * ns[:, k], xs)
-    x[rows] = xs
-    return x
 
 
 def safety_filters(mu: np.ndarray, F, cfg) -> np.ndarray:
     """The virtual velocities ``mu`` (NED, (M, 3)) changed least, slot by slot, so that none closes
     on an obstacle or neighbour faster than alpha (``barrier_rate``) times the remaining
     clearance: n' (mu - v_other) >= -alpha h."""
-    rate = np.broadcast_to(np.asarray(cfg.barrier_rate, float), (F.rows,))
-
-    def short(rows, n, h, v_other, mu):
-        return -rate[rows] * h - _dot(n, mu - v_other)
-
-    return _project(mu, F, cfg, short)
+    n, h, vo, act = _barrier_slots(F, cfg)
+    x = np.ascontiguousarray(mu, dtype=float)
+    return _project_kernel(x, n, h, vo, act, _rows(cfg.barrier_rate, F.rows), x, False)
 
 
 def safety_filters_acceleration(u: np.ndarray, F, cfg) -> np.ndarray:
     """The NED accelerations ``u`` (M, 3) changed least, slot by slot, so that n' u >= -2 alpha
     h_dot - alpha^2 h for each obstacle and neighbour in range (h_dot from the measured velocity
     relative to the other body)."""
-    a = np.broadcast_to(np.asarray(cfg.barrier_rate, float), (F.rows,))
-    v = F["vel_ned"]
-
-    def short(rows, n, h, v_other, u):
-        ar = a[rows]
-        return -2 * ar * _dot(n, v[rows] - v_other) - ar * ar * h - _dot(n, u)
-
-    return _project(u, F, cfg, short)
+    n, h, vo, act = _barrier_slots(F, cfg)
+    x = np.ascontiguousarray(u, dtype=float)
+    return _project_kernel(x, n, h, vo, act, _rows(cfg.barrier_rate, F.rows), F["vel_ned"], True)
 
 
 def obstacle_barrier_rows(F, radius, margin, influence=math.inf):

@@ -216,7 +216,17 @@ class BatchPolicy:
     observations and which rows are live, and returns (M, 5) actions and per-row diagnostics; a
     row that is not live neither triggers nor changes its held command."""
 
-    def __init__(self, controller: BatchController, rule: BatchRule, layout: ObsLayout, dt: float, rows: int):
+    def __init__(
+        self,
+        controller: BatchController,
+        rule: BatchRule,
+        layout: ObsLayout,
+        dt: float,
+        rows: int,
+        *,
+        name: str | None = None,
+        n_agents: int | None = None,
+    ):
         self.controller, self.rule, self.layout, self.dt, self.rows = (
             controller,
             rule,
@@ -224,8 +234,45 @@ class BatchPolicy:
             float(dt),
             rows,
         )
+        self.name = name or type(controller).__name__
+        """What the errors name: the method (``build_batch`` sets it), else the controller's class."""
+        self.n_agents = n_agents or rows
+        """N: rows b N .. b N + N - 1 are episode b's agents (what the errors name)."""
         self.command = np.zeros((rows, 4))
         self.info: dict[str, np.ndarray] = {}
+
+    def where(self, rows) -> str:
+        """Rows as the errors name them: ``episode b auv_i``, the first few."""
+        idx = np.flatnonzero(rows) if np.asarray(rows).dtype == bool else np.asarray(rows, int)
+        named = [f"episode {i // self.n_agents} auv_{i % self.n_agents}" for i in idx[:4]]
+        return ", ".join(named) + (f" and {idx.size - 4} more" if idx.size > 4 else "")
+
+    def _checked(self, obs, live) -> tuple[Fields, np.ndarray]:
+        """The step's fields and live rows, or a ValueError naming the method, the rows and the
+        fields, before any state changes."""
+        x = np.asarray(obs)
+        if x.ndim != 2 or x.shape != (self.rows, self.layout.size):
+            raise ValueError(
+                f"{self.name}: observations of shape {x.shape}; this policy takes ({self.rows}, "
+                f"{self.layout.size}): {self.rows // self.n_agents} episode(s) x {self.n_agents} agents, "
+                "one row per agent"
+            )
+        if live is None:
+            live = np.ones(self.rows, bool)
+        else:
+            live = np.asarray(live)
+            if live.shape != (self.rows,):
+                raise ValueError(f"{self.name}: live of shape {live.shape}; this policy takes ({self.rows},)")
+            live = live.astype(bool)
+        F = Fields(self.layout, x)
+        bad = live & ~np.isfinite(F.x).all(axis=1)
+        if bad.any():
+            cols = ~np.isfinite(F.x[bad]).all(axis=0)  # the columns with a non-finite value
+            names = [n for n in self.layout.names if cols[self.layout.slice(n)].any()]
+            raise ValueError(
+                f"{self.name}: non-finite observations of {self.where(bad)} (fields {', '.join(names)})"
+            )
+        return F, live
 
     def reset(self, rows: np.ndarray | None = None) -> None:
         rows = np.ones(self.rows, bool) if rows is None else np.asarray(rows, bool)
@@ -234,8 +281,10 @@ class BatchPolicy:
         self.command[rows] = 0.0
 
     def act(self, obs, live: np.ndarray | None = None) -> np.ndarray:
-        F = Fields(self.layout, obs)
-        live = np.ones(self.rows, bool) if live is None else np.asarray(live, bool)
+        """(M, 5) actions for (M, D) observations; a batch of another shape, or a live row's
+        non-finite observation, is a ValueError before any state changes, and a non-finite command
+        is refused before it is latched (the rows' estimates have advanced: reset them)."""
+        F, live = self._checked(obs, live)
         info = dict(self.controller.observe(F, self.dt))
         d = self.rule.decide(F, self.dt, info)
         trig = d.trigger & live
@@ -245,8 +294,8 @@ class BatchPolicy:
             if new.shape[1:] != (4,) or not np.all(np.isfinite(new)):
                 bad = np.flatnonzero(trig)[~np.all(np.isfinite(new), axis=1)]
                 raise ValueError(
-                    f"{type(self.controller).__name__}.compute returned a non-finite command for rows "
-                    f"{bad.tolist()}: {new[~np.all(np.isfinite(new), axis=1)][:3].tolist()}"
+                    f"{self.name}: {type(self.controller).__name__}.compute returned a non-finite "
+                    f"command for {self.where(bad)}: {new[~np.all(np.isfinite(new), axis=1)][:3].tolist()}"
                 )
             self.command[trig] = np.clip(new, -1.0, 1.0)
             info.update(cinfo)

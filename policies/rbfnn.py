@@ -24,9 +24,12 @@ Our choices (documented, tuned on the `tuning` scenario only):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from auv_marl.jit import kernel
 
 __all__ = ["RBFConfig", "RBFNetwork", "RBFNNEstimators"]
 
@@ -74,9 +77,58 @@ class RBFNetwork:
 
     def features(self, Z: np.ndarray) -> np.ndarray:
         """S(Z) (M, nodes) of the inputs Z (M, dim): the Gaussians, then the constant node."""
-        c, w = self.centres, self.width
-        d2 = np.sum(np.square(Z[:, None, :] - c[None]), axis=-1)
-        return np.concatenate([np.exp(-d2 / (2 * w**2)), np.ones((Z.shape[0], 1))], axis=1)
+        return _features_kernel(np.asarray(Z, dtype=float), self.centres, 2 * self.width**2)
+
+
+@kernel
+def _features_kernel(Z, c, den):
+    M, dim = Z.shape
+    R = c.shape[0]
+    S = np.empty((M, R + 1))
+    for m in range(M):
+        for r in range(R):
+            d2 = 0.0
+            for k in range(dim):
+                e = Z[m, k] - c[r, k]
+                d2 += e * e
+            S[m, r] = math.exp(-d2 / den)
+        S[m, R] = 1.0
+    return S
+
+
+@kernel
+def _correct_kernel(W, S, error, on, step_gain, leak, w_max):
+    """W += dt gain (S e' - leakage W) for the rows ``on``, then each output's weight vector
+    projected into the ball of radius w_max; in place."""
+    M, nodes, out = W.shape
+    for m in range(M):
+        if not on[m]:
+            continue
+        for i in range(nodes):
+            for j in range(out):
+                st = S[m, i] * error[m, j] - leak[m] * W[m, i, j]
+                W[m, i, j] += st * step_gain[m]
+        for j in range(out):
+            n2 = 0.0
+            for i in range(nodes):
+                n2 += W[m, i, j] * W[m, i, j]
+            norm = math.sqrt(n2)
+            if norm > w_max[m]:
+                f = w_max[m] / norm
+                for i in range(nodes):
+                    W[m, i, j] *= f
+
+
+@kernel
+def _estimate_kernel(S, W):
+    M, nodes, out = W.shape
+    f = np.zeros((M, out))
+    for m in range(M):
+        for i in range(nodes):
+            s = S[m, i]
+            for j in range(out):
+                f[m, j] += s * W[m, i, j]
+    return f
 
 
 class RBFNNEstimators:
@@ -111,31 +163,23 @@ class RBFNNEstimators:
 
     def correct(self, v_meas: np.ndarray, dt: float) -> np.ndarray:
         """Adapt with the identifier error of last step's prediction (rows that made one)."""
-        on = self.has_v_hat
-        if on.any():
-            c = self.config
-            gain = np.broadcast_to(np.asarray(c.gain, float), (self.rows,))[:, None, None]
-            leak = np.broadcast_to(np.asarray(c.leakage, float), (self.rows,))[:, None, None]
-            w_max = np.broadcast_to(np.asarray(c.w_max, float), (self.rows,))[:, None]
-            error = v_meas - self.v_hat
-            rows = slice(None) if on.all() else np.flatnonzero(on)
-            W = self.W[rows]
-            # W += dt gain (S e' - leakage W), in the per-agent order, with few temporaries
-            step = np.multiply(self.S[rows][:, :, None], error[rows][:, None, :])
-            step -= leak[rows] * W
-            step *= dt * gain[rows]
-            W += step
-            norms = np.sqrt(np.einsum("mij,mij->mj", W, W))
-            over = norms > w_max[rows]
-            if over.any():
-                W *= np.where(over, w_max[rows] / np.where(over, norms, 1.0), 1.0)[:, None, :]
-            self.W[rows] = W
+        if self.has_v_hat.any():
+            c, M = self.config, self.rows
+            _correct_kernel(
+                self.W,
+                self.S,
+                np.asarray(v_meas, dtype=float) - self.v_hat,
+                self.has_v_hat,
+                dt * np.broadcast_to(np.asarray(c.gain, float), (M,)),
+                np.ascontiguousarray(np.broadcast_to(np.asarray(c.leakage, float), (M,))),
+                np.ascontiguousarray(np.broadcast_to(np.asarray(c.w_max, float), (M,))),
+            )
         return self.estimate
 
     def predict(self, v_meas: np.ndarray, a_nom: np.ndarray, Z: np.ndarray, dt: float) -> np.ndarray:
         """f_hat (M, 3) at the inputs Z (M, 3), and the identifier propagated over dt under a_nom."""
         self.S = self.net.features(Z)
-        self.estimate = np.einsum("mi,mij->mj", self.S, self.W)
+        self.estimate = _estimate_kernel(self.S, self.W)
         v_hat = np.where(self.has_v_hat[:, None], self.v_hat, v_meas)
         ko = np.broadcast_to(np.asarray(self.config.observer_gain, float), (self.rows,))[:, None]
         self.v_hat = v_hat + dt * (a_nom + self.estimate + ko * (v_meas - v_hat))

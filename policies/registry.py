@@ -548,7 +548,17 @@ def build_batch(
     per_row = params if isinstance(params, list) else [params] * rows
     if len(per_row) != rows:
         raise ValueError(f"{name}: {len(per_row)} parameter sets for {rows} rows")
-    P = [{**spec.defaults, **check_params(spec, p)} for p in per_row]
+    named = {"name": name, "n_agents": scenario.n_agents}  # what the policy's errors name
+    if isinstance(params, list):  # one set per row: an error names the row's episode and agent
+        n = scenario.n_agents
+        P = []
+        for k, p in enumerate(per_row):
+            try:
+                P.append({**spec.defaults, **check_params(spec, p)})
+            except ValueError as e:
+                raise ValueError(f"{e} (the parameters of episode {k // n} auv_{k % n}, row {k})") from None
+    else:
+        P = [{**spec.defaults, **check_params(spec, params)}] * rows
     every = [p.get("trig.every", 1 if spec.rule == "periodic" else None) for p in P]
     if len({e is None for e in every}) > 1:
         raise ValueError(
@@ -596,18 +606,18 @@ def build_batch(
     if controller is not None:
         if getattr(controller, "rows", rows) != rows:
             raise ValueError(f"{name}: the controller has {controller.rows} rows, the batch {rows}")
-        return BatchPolicy(controller, rule(), layout, scenario.dt, rows)
+        return BatchPolicy(controller, rule(), layout, scenario.dt, rows, **named)
     if spec.family == "pd":
         ctrl = PDBatch(
             model, rows, col("pd.wn"), col("pd.zeta"), col("pd.heading_wn"), col("pd.heading_observer_wn")
         )
-        return BatchPolicy(ctrl, rule(), layout, scenario.dt, rows)
+        return BatchPolicy(ctrl, rule(), layout, scenario.dt, rows, **named)
     if spec.family == "backstepping":
         gains = stacked("bs.", BacksteppingGains)
         est = stacked("nn.", RBFConfig) if spec.estimator else None
         apf = stacked("apf.", APF, vehicle_radius=scenario.vehicle.radius)
         ctrl = BacksteppingBatch(model, rows, gains, est, apf)
-        return BatchPolicy(ctrl, rule(), layout, scenario.dt, rows)
+        return BatchPolicy(ctrl, rule(), layout, scenario.dt, rows, **named)
     if spec.family == "mpc":
         from .mpc import MPCBatch, MPCConfig
 
@@ -622,7 +632,7 @@ def build_batch(
         apf = stacked("apf.", APF, vehicle_radius=scenario.vehicle.radius)
         fallback = BacksteppingBatch(model, rows, stacked("bs.", BacksteppingGains), None, apf)
         ctrl = MPCBatch(model, cfgs, scenario, rows, stacked("nn.", RBFConfig), fallback=fallback)
-        return BatchPolicy(ctrl, rule(), layout, scenario.dt, rows)
+        return BatchPolicy(ctrl, rule(), layout, scenario.dt, rows, **named)
     raise ValueError(f"build_batch: {name}'s controller family {spec.family!r} is unknown")
 
 
