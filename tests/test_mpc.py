@@ -730,3 +730,49 @@ def test_a_used_batched_mpc_pickles_and_computes_the_same_after():
     pol.act(obs), copy.act(obs)
     np.testing.assert_allclose(copy.command, pol.command, atol=1e-6)
     np.testing.assert_array_equal(copy.controller.qp_solves, pol.controller.qp_solves)
+
+
+def test_the_force_coordinate_screened_solve_is_the_full_qp():
+    """The batched MPC's DAQP solve (force coordinates, a row's model warm started, the avoidance
+    half-spaces screened) returns the full condensed QP's optimum: each solve of a run towards an
+    obstacle, where its half-spaces bind, against DAQP on the whole QP in u set up afresh."""
+    import daqp
+
+    from auv_marl.policies.mpc import condensed as C
+
+    seen = []
+    solve = C.CondensedQP.solve_prepared
+
+    def spy(self, f, A, bu, bl, p_free, v_free):
+        sol = solve(self, f, A, bu, bl, p_free, v_free)
+        if len(seen) < 250:
+            seen.append((self, (f, A, bu, bl), sol))
+        return sol
+
+    # a slow line straight through a sphere: the avoidance rows bind as the AUV nears it
+    sc = single(
+        Line(start=(0.0, 0.0, 5.0), velocity=(0.4, 0.0, 0.0)),
+        duration=6.0,
+        obstacles=(Sphere(center=(2.5, 0.0, 5.0), radius=1.0),),
+    )
+    env = FormationEnv(sc)
+    team = build("mpc", sc, env.layout, MPC_EVERY_STEP)
+    obs, _ = env.reset(seed=SEED)
+    team.reset(SEED)
+    C.CondensedQP.solve_prepared = spy
+    try:
+        for _ in range(250):
+            obs, *_ = env.step(team.act(obs, env.agents))
+    finally:
+        C.CondensedQP.solve_prepared = solve
+    assert len(seen) >= 50
+    bound = 0
+    for cq, (f, A, bu, bl), sol in seen:
+        x, _, flag, _ = daqp.solve(cq._Hc, f, A, bu, bl)
+        assert flag == 1
+        ns = cq.ix.ns
+        np.testing.assert_allclose(sol.u.reshape(-1), x[ns:], rtol=1e-8, atol=1e-9)
+        np.testing.assert_allclose(sol.s, x[:ns], atol=1e-8)
+        short = (A[3 * cq.ix.N :, ns:] @ x[ns:] - bl[ns + 3 * cq.ix.N :]).min()
+        bound += short < 1e-9  # an avoidance half-space is active at the optimum
+    assert bound >= 5, "the run must exercise binding avoidance rows"

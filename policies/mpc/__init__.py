@@ -31,8 +31,12 @@ matrices once and updates only what changes (q, b, and the values of A under a f
 pattern, which Clarabel allows with presolve off); :meth:`MPCProblem.solve_daqp` eliminates the states
 (p = p_free + S_p u, the condensed QP in u and s alone, whose Hessian never changes) and solves it with
 DAQP's dual active-set method (Arnstrom, Bemporad & Axehill 2022, "A dual active-set solver for
-embedded quadratic programming using recursive LDL' updates", IEEE TAC 67(8)), warm started from the
-previous solve's working set. Tests hold all three solutions equal. DAQP is the default: on this
+embedded quadratic programming using recursive LDL' updates", IEEE TAC 67(8)) in the force coordinates
+w_k = A_f u_k, where the force limits are simple bounds and the Hessian 2 H (x) diag(1/m^2) is the same
+for every row and step (A_f = diag(m) R'): a row's DAQP model is set up once and warm started from its
+last working set, and the avoidance half-spaces are screened (added only for the slots the solution
+violates; the optimum of a convex QP is unchanged by constraints it satisfies, so the result is the
+full QP's). Tests hold all three solutions equal. DAQP is the default: on this
 problem (5 avoidance slots, 20 steps) it needs a few active-set changes a solve where Clarabel needs
 ~10 interior-point iterations on a 530-row KKT system (``auv-marl bench mpc``); Clarabel stays the
 reference and the retry when DAQP fails. A small quadratic weight on the slacks keeps the condensed

@@ -97,6 +97,8 @@ class _Group:
     def __init__(self, cfg: MPCConfig, rows: np.ndarray, model):
         self.cfg, self.rows = cfg, rows
         self.problem = MPCProblem(cfg)
+        # the force maps' A_f = diag(m) R': the force-coordinate QP's metric diag(1/m^2)
+        self.problem.condensed.force_metric = 1.0 / np.asarray(model.m, float) ** 2
         self.N, self.ns = cfg.horizon, cfg.n_obstacles + cfg.n_neighbours
         self.times = cfg.step * np.arange(1, cfg.horizon + 1)
         self.tk = np.concatenate([[0.0], self.times])
@@ -498,8 +500,9 @@ class MPCBatch(BatchController):
                 plan_p[i, : N + 1], plan_v[i, : N + 1] = pp, pv
 
     def _solve(self, g: _Group, i: int, qp: QPData, prepared, build: float):
-        """One row's QP: DAQP on the row's ``prepared`` condensed
-        data with its own warm-started model (``build``: its share of the batched data's time),
+        """One row's QP: DAQP on the row's ``prepared`` condensed data with its own warm-started
+        model (in the force coordinates, the avoidance half-spaces screened; ``build``: its share
+        of the batched data's time),
         Clarabel (the row's own solver) when DAQP fails. Returns (u, p_0..p_N, v_0..v_N, status,
         iterations, seconds, slacks)."""
         prob, N = g.problem, g.N

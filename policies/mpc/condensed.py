@@ -3,7 +3,8 @@
 The states are eliminated (p = p_free + S_p u, v = v_free + S_v u per axis), so the variables are
 the slacks and the inputs alone and the Hessian never changes; DAQP (Arnstrom, Bemporad & Axehill
 2022, "A dual active-set solver for embedded quadratic programming using recursive LDL'
-updates", IEEE TAC 67(8)) is warm started from the previous solve's working set. The same
+updates", IEEE TAC 67(8)) solves it in the force coordinates with the avoidance rows screened
+(:meth:`CondensedQP._solve_forces`), warm started from the row's previous solve. The same
 condensed matrices give the exact unconstrained minimiser (one Cholesky factor for the three
 axes), which is the QP's optimum whenever it satisfies every inequality."""
 
@@ -44,6 +45,7 @@ class CondensedQP:
         )
         self._Qp, self._Qv = Qp, Qv
         self._H_cho = scipy.linalg.cho_factor(H)
+        self._H2 = 2 * H
         Hc = np.zeros((ns + nu, ns + nu))
         Hc[ns:, ns:] = 2 * np.kron(H, np.eye(3))
         Hc[:ns, :ns] = rho_q * np.eye(ns)
@@ -55,6 +57,10 @@ class CondensedQP:
         self._bl = np.full(ns + nu + ns * N, -1e30)
         self._bl[:ns] = 0.0  # simple bounds s >= 0
         self._daqp = None
+        self.force_metric: np.ndarray | None = None
+        """diag(1/m^2) of the vehicle the rows' force maps A_f = diag(m) R' come from (the
+        force-coordinate Hessian's, set by the batched MPC from its nominal model); None: each
+        solve uses its own row's A_f^-T A_f^-1 and sets up afresh."""
         self._kh = h * np.arange(1, N + 1)
 
     # ------------------------------------------------------------------ one problem
@@ -73,7 +79,7 @@ class CondensedQP:
         return bool(cls.feasible_rows(*rows[:4], np.asarray(qp.tau_hi, float), *rows[4:], tol=tol)[0])
 
     def solve(self, qp: QPData) -> Solution:
-        """One problem by DAQP (warm started from the last working set): :meth:`qp_rows` and
+        """One problem by DAQP (warm started from the last solve): :meth:`qp_rows` and
         :meth:`solve_prepared` of one row; the time covers building the condensed data and the
         solve."""
         t0 = time.perf_counter()
@@ -142,30 +148,114 @@ class CondensedQP:
         return f, A, bu, bl, p_free, v_free
 
     def solve_prepared(self, f, A, bu, bl, p_free, v_free) -> Solution:
-        """One row's QP by DAQP from its prepared data (:meth:`qp_rows`), the DAQP model of
-        :attr:`workspace` warm-started (a failed solve drops it: the next one starts from an empty
-        working set); the time covers the solve only."""
-        import daqp
-
+        """One row's QP by DAQP from its prepared data (:meth:`qp_rows`), exactly, in the force
+        coordinates with the avoidance half-spaces screened (:meth:`_solve_forces`); the time covers
+        the solves and their set-up."""
         t0 = time.perf_counter()
         N, ns = self.ix.N, self.ix.ns
-        if self._daqp is None:
-            self._daqp = daqp.Model()
-            flag, _ = self._daqp.setup(self._Hc, f, A, bu, bl)
-            if flag < 0:
-                raise RuntimeError(f"DAQP setup failed (exit flag {flag})")
-        else:
-            self._daqp.update(f=f, A=A, bupper=bu, blower=bl)
-        x, _, flag, info = self._daqp.solve()
+        x, flag, iters = self._solve_forces(f, A, bu, bl)
         secs = time.perf_counter() - t0
-        x = np.asarray(x)
         u = x[ns:].reshape(N, 3)
         status = DAQP_STATUS.get(int(flag), f"DAQP exit flag {int(flag)}")
-        if flag < 1:
-            self._daqp = None  # start the next solve from an empty working set
-        return Solution(
-            u, p_free + self.Sp @ u, v_free + self.Sv @ u, x[:ns], status, int(info["iterations"]), secs
-        )
+        return Solution(u, p_free + self.Sp @ u, v_free + self.Sv @ u, x[:ns], status, iters, secs)
+
+    def _solve_forces(self, f, A, bu, bl):
+        """(x = [s (ns), u (3N)], DAQP's exit flag, iterations summed over the solves) of one row.
+
+        In the force coordinates w_k = A_f u_k the force limits are simple bounds on w and the
+        Hessian 2 H (x) I3 becomes 2 H (x) A_f^-T A_f^-1 = 2 H (x) diag(1/m^2) (A_f = diag(m) R',
+        :func:`~auv_marl.policies.common.force_maps`): the same for every row and step, so a row's
+        DAQP model (:attr:`workspace`) is set up once and each solve only updates its linear term
+        and bounds (warm started from the row's last working set). The avoidance half-spaces are
+        screened: the QP is solved with the slots that bound at the row's last solve (none: that
+        model), and every other slot whose half-space the solution violates (its N rows and its
+        slack) is added and the QP solved again (set up afresh) until none is; a convex QP's
+        optimum is unchanged by constraints it satisfies, so the result is the full QP's."""
+        import daqp
+
+        N, ns = self.ix.N, self.ix.ns
+        nu = 3 * N
+        A_f = A[:3, ns : ns + 3]
+        Ti = np.linalg.inv(A_f)  # u_k = Ti w_k
+        metric = self.force_metric
+        G = Ti.T @ Ti
+        if metric is not None and np.abs(G - np.diag(metric)).max() > 1e-9 * metric.max():
+            metric, self._daqp = None, None  # another vehicle's rows: this row's own metric, set up afresh
+        Gm = np.diag(metric) if metric is not None else G
+        fw = (f[ns:].reshape(N, 3) @ Ti).reshape(-1)
+        lo_w, hi_w = bl[ns : ns + nu], bu[ns : ns + nu]
+        x = np.zeros(ns + nu)
+        warm = self._daqp if self._daqp is not None else _Warm()
+        self._daqp = None  # set again below when the row's model and slots may warm the next solve
+        G_u = A[nu:, ns:]  # slot j's N avoidance rows at j N .. j N + N - 1, over u
+        g_lo = bl[ns + nu :]
+        keep = [j for j in warm.keep if j < ns]
+        iters = 0
+        if not keep:  # no slot bound last time: the QP without the avoidance rows first
+            if warm.model is None:
+                warm.model = daqp.Model()
+                flag, _ = warm.model.setup(np.kron(self._H2, Gm), fw, np.zeros((0, nu)), hi_w, lo_w)
+                if flag < 0:
+                    raise RuntimeError(f"DAQP setup failed (exit flag {flag})")
+            else:
+                warm.model.update(f=fw, bupper=hi_w, blower=lo_w)
+            w, _, flag, info = warm.model.solve()
+            iters = int(info["iterations"])
+            u = (np.asarray(w).reshape(N, 3) @ Ti.T).reshape(-1)
+            if flag < 1:
+                x[ns:] = u
+                return x, flag, iters  # a failed solve starts the next one cold
+        while True:
+            if keep:
+                k = len(keep)
+                rows = np.concatenate([np.arange(j * N, (j + 1) * N) for j in keep])
+                H = np.zeros((k + nu, k + nu))
+                H[:k, :k] = self._Hc[0, 0] * np.eye(k)
+                H[k:, k:] = np.kron(self._H2, Gm)
+                Ar = np.zeros((rows.size, k + nu))
+                for a in range(k):
+                    Ar[a * N : (a + 1) * N, a] = 1.0
+                Ar[:, k:] = (G_u[rows].reshape(rows.size, N, 3) @ Ti).reshape(rows.size, nu)
+                hi = np.concatenate([np.full(k, 1e30), hi_w, np.full(rows.size, 1e30)])
+                lo = np.concatenate([np.zeros(k), lo_w, g_lo[rows]])
+                general = daqp.Model()
+                flag, _ = general.setup(H, np.concatenate([f[keep], fw]), Ar, hi, lo)
+                if flag < 0:
+                    raise RuntimeError(f"DAQP setup failed (exit flag {flag})")
+                xr, _, flag, info = general.solve()
+                iters += int(info["iterations"])
+                xr = np.asarray(xr)
+                x[:] = 0.0
+                x[keep] = xr[:k]
+                u = (xr[k:].reshape(N, 3) @ Ti.T).reshape(-1)
+                if flag < 1:
+                    x[ns:] = u
+                    return x, flag, iters
+            short = (G_u @ u - g_lo).reshape(ns, N).min(axis=1) if ns else np.zeros(0)
+            add = [j for j in range(ns) if j not in keep and short[j] < 0]  # violated at s = 0
+            if not add:
+                x[ns:] = u
+                if metric is not None:
+                    warm.keep = keep
+                    self._daqp = warm
+                return x, flag, iters
+            keep = sorted(keep + add)
+
+    @property
+    def workspace(self):
+        """What warms the row's next solve (:class:`_Warm`: its DAQP model of the QP without the
+        avoidance rows, and the slots that bound last time, with which the next solve starts;
+        None: the next one starts cold); a batch of rows swaps in each row's own."""
+        return self._daqp
+
+    @workspace.setter
+    def workspace(self, model) -> None:
+        self._daqp = model
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_daqp"] = None  # the solver's workspace is rebuilt on the next solve
+        return state
 
     @staticmethod
     def feasible_rows(u, p, A_f, b_f, tau_hi, normals, centres, dists, tol=1e-9) -> np.ndarray:
@@ -179,20 +269,13 @@ class CondensedQP:
             ok &= np.all(lhs >= dists[:, :, None] - tol, axis=(1, 2))
         return ok
 
-    @property
-    def workspace(self):
-        """The DAQP model warm-starting the next solve (None: the next one sets up afresh); a
-        batch of rows swaps in each row's own."""
-        return self._daqp
 
-    @workspace.setter
-    def workspace(self, model) -> None:
-        self._daqp = model
+class _Warm:
+    """One row's warm start of :meth:`CondensedQP._solve_forces`."""
 
-    def __getstate__(self):
-        state = self.__dict__.copy()
-        state["_daqp"] = None  # the solver's workspace is rebuilt on the next solve
-        return state
+    def __init__(self):
+        self.model = None
+        self.keep: list[int] = []
 
 
 def _left(S: np.ndarray, X: np.ndarray) -> np.ndarray:
