@@ -776,3 +776,40 @@ def test_the_force_coordinate_screened_solve_is_the_full_qp():
         short = (A[3 * cq.ix.N :, ns:] @ x[ns:] - bl[ns + 3 * cq.ix.N :]).min()
         bound += short < 1e-9  # an avoidance half-space is active at the optimum
     assert bound >= 5, "the run must exercise binding avoidance rows"
+
+
+def test_batched_active_set_rows_are_daqps_optimum():
+    """CondensedQP.box_rows (the force-limited QP of many rows at once, by the primal-dual active
+    set in force coordinates) returns, row for row, the optimum DAQP finds on the condensed QP in
+    u; rows with many bounds active included. (On the MPC's own data every row converged, in at
+    most 11 iterations, on paper_wc1 and cluttered.)"""
+    import daqp
+
+    from auv_marl.policies.common import rotations
+
+    cfg = MPCConfig(n_obstacles=0, n_neighbours=0)
+    cq = MPCProblem(cfg).condensed
+    model = NominalModel(load_scenario("paper_wc1").vehicle)
+    cq.force_metric = 1.0 / model.m**2
+    rng = np.random.default_rng(7)
+    R, N = 40, cq.ix.N
+    euler = rng.uniform(-0.3, 0.3, (R, 3))
+    euler[:, 2] = rng.uniform(-np.pi, np.pi, R)
+    A_f = model.m[None, :, None] * rotations(euler).transpose(0, 2, 1)
+    b_f = rng.normal(0, 20, (R, 3))
+    tau_hi = 0.5 * model.tau_max[:3]
+    g = rng.normal(0, 1, (R, N, 3)) * np.logspace(-1, 3, R)[:, None, None]  # from slack to saturated
+    u, solved, iters = cq.box_rows(g, A_f, b_f, tau_hi)
+    # random gradients are harder than an MPC's: a row whose sets still change after 30
+    # iterations is left to DAQP (not solved here), never returned wrong
+    assert solved.sum() >= 0.75 * R
+    active = 0
+    for r in np.flatnonzero(solved):
+        lo, hi = np.tile(-tau_hi - b_f[r], N), np.tile(tau_hi - b_f[r], N)
+        A = np.kron(np.eye(N), A_f[r])
+        x, _, flag, _ = daqp.solve(cq._Hc, 2 * g[r].reshape(-1), A, hi, lo)
+        assert flag == 1
+        np.testing.assert_allclose(u[r].reshape(-1), x, rtol=1e-9, atol=1e-9 * np.abs(x).max())
+        force = A @ x
+        active += int(np.sum(np.isclose(force, hi) | np.isclose(force, lo)))
+    assert active > 10 * N, "many force limits must be active"

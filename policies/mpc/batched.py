@@ -36,9 +36,12 @@ from .config import MPCConfig
 from .index import QPData, Solution
 from .problem import MPCProblem
 
-__all__ = ["MPCBatch", "SOLVER_STATUS", "SHORTCUT_STATUS"]
+__all__ = ["MPCBatch", "SOLVER_STATUS", "SHORTCUT_STATUS", "ACTIVE_SET_STATUS"]
 
 SHORTCUT_STATUS = "Solved (unconstrained optimum feasible)"
+ACTIVE_SET_STATUS = "Solved (batched active set)"
+"""A row solved with its group's rows at once (:meth:`~auv_marl.policies.mpc.condensed.CondensedQP.box_rows`):
+no avoidance half-space binds at its optimum."""
 
 #: What ``info["solver_status"]`` codes index (-1: the row did not compute). DAQP's and
 #: Clarabel's statuses by name; "error" a solver exception (its message in
@@ -62,6 +65,7 @@ SOLVER_STATUS: tuple[str, ...] = (
     "Unsolved",
     "error",
     "other",
+    ACTIVE_SET_STATUS,
 )
 _CODE = {s: i for i, s in enumerate(SOLVER_STATUS)}
 
@@ -469,6 +473,29 @@ class MPCBatch(BatchController):
                 plan_v[fi, 0], plan_v[fi, 1 : N + 1] = v0[feas], v[feas]
                 todo &= ~feas
         qi = np.flatnonzero(todo)  # the rows whose constraints bind: a QP each
+        if qi.size and g.cfg.qp_solver == "daqp":  # first all at once, without the avoidance rows
+            tb = time.perf_counter()
+            qg = gi[qi]
+            ub, solved, it = cq.box_rows(grad[qi], A_f[qg], b_f[qg], g.tau_hi)
+            pb, vb = cq.predict_rows(p0[qi], v0[qi], ub)
+            solved &= np.isfinite(ub).all(axis=(1, 2))
+            # the optimum without the avoidance rows is the QP's where it satisfies them (at s = 0;
+            # within the shortcut's 1e-9)
+            solved &= cq.feasible_rows(
+                ub, pb, A_f[qg], b_f[qg], g.tau_hi, normals[qi], centres[qi], dists[qi]
+            )
+            if solved.any():
+                si, rows = gi[qi[solved]], qi[solved]
+                self.qp_solves[si] += 1
+                self.status_text[si] = ACTIVE_SET_STATUS
+                status[si] = _CODE[ACTIVE_SET_STATUS]
+                secs[si] = (time.perf_counter() - tb) / qi.size
+                iters[si] = it[solved]
+                ok[si] = True
+                u0[si] = ub[solved, 0]
+                plan_p[si, 0], plan_p[si, 1 : N + 1] = p0[rows], pb[solved]
+                plan_v[si, 0], plan_v[si, 1 : N + 1] = v0[rows], vb[solved]
+                qi = qi[~solved]
         if not qi.size:
             return
         prepared, build = None, 0.0

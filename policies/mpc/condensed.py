@@ -124,6 +124,71 @@ class CondensedQP:
             u = np.where(finite[:, None, None], u, np.nan)
         return u, p_free + _left(self.Sp, u), v_free + _left(self.Sv, u), finite, g
 
+    def predict_rows(self, p0, v0, u):
+        """The positions and velocities p, v (R, N, 3) of R rows under the input sequences u
+        (R, N, 3) from p0, v0 (R, 3)."""
+        p_free = p0[:, None, :] + self._kh[None, :, None] * v0[:, None, :]
+        return p_free + _left(self.Sp, u), v0[:, None, :] + _left(self.Sv, u)
+
+    def box_rows(self, g, A_f, b_f, tau_hi, max_iter: int = 30):
+        """The QP of R rows without the avoidance half-spaces, all at once: (u (R, N, 3), solved
+        (R,), iterations (R,)). In the force coordinates w_k = A_f u_k (:meth:`_solve_forces`) the
+        force limits are bounds on w and, with A_f = diag(m) R', the cost separates by body axis:
+        3R box-constrained QPs of N variables whose Hessians are (1/m_i^2) 2H, solved together by
+        the primal-dual active-set method (Hintermüller, Ito & Kunisch 2002, "The primal-dual
+        active set strategy as a semismooth Newton method", SIAM J. Optim. 13(3)): from the
+        unconstrained minimiser's violated bounds, each iteration solves every problem's equations
+        with its active variables at their bounds and moves a bound in or out by the signs of the
+        solution and its multipliers, until no set changes (the KKT conditions hold: the QP's
+        optimum). A row is not solved where its A_f is not of that form (within 1e-9) or the sets
+        still change after ``max_iter`` iterations."""
+        N, R = self.ix.N, g.shape[0]
+        metric = self.force_metric
+        Ti = np.linalg.inv(A_f)  # (R, 3, 3), u_k = Ti w_k
+        solved = np.ones(R, bool)
+        if metric is None:
+            return np.full((R, N, 3), np.nan), ~solved, np.zeros(R, np.int64)
+        G = np.einsum("rji,rjk->rik", Ti, Ti)
+        solved &= np.abs(G - np.diag(metric)).max(axis=(1, 2)) <= 1e-9 * metric.max()
+        fw = np.einsum("rkj,rji->rki", 2 * g, Ti)  # (R, N, 3): the linear term in w
+        lo = -tau_hi - b_f  # (R, 3): the same bounds at every step
+        hi = tau_hi - b_f
+        # 3R problems over N variables: problem (r, i) has Hessian c_i H2, c_i = metric_i
+        P = 3 * R
+        c = np.tile(metric, R)
+        f = fw.transpose(0, 2, 1).reshape(P, N)
+        lo_p = np.repeat(lo.reshape(P, 1), N, axis=1)
+        hi_p = np.repeat(hi.reshape(P, 1), N, axis=1)
+        H2 = self._H2
+        x = -(scipy.linalg.cho_solve(self._H_cho, f.T, check_finite=False).T) / (2 * c[:, None])
+        at_lo, at_hi = x < lo_p, x > hi_p
+        iters = np.zeros(P, np.int64)
+        done = ~(at_lo | at_hi).any(axis=1)  # the unconstrained minimiser within its bounds
+        eye = np.eye(N, dtype=bool)
+        todo = np.flatnonzero(~done)
+        for _ in range(max_iter):
+            if not todo.size:
+                break
+            lo_t, hi_t, f_t, c_t = lo_p[todo], hi_p[todo], f[todo], c[todo]
+            a_lo, a_hi = at_lo[todo], at_hi[todo]
+            act = a_lo | a_hi
+            M = np.where(act[:, :, None], eye[None], c_t[:, None, None] * H2[None])
+            rhs = np.where(a_lo, lo_t, np.where(a_hi, hi_t, -f_t))
+            xt = np.linalg.solve(M, rhs[..., None])[..., 0]
+            grad = c_t[:, None] * (xt @ H2) + f_t  # H2 is symmetric; the multipliers on the bounds
+            new_lo = (~act & (xt < lo_t)) | (a_lo & (grad > 0))
+            new_hi = (~act & (xt > hi_t)) | (a_hi & (grad < 0))
+            x[todo] = xt
+            iters[todo] += 1
+            same = (new_lo == a_lo).all(axis=1) & (new_hi == a_hi).all(axis=1)
+            done[todo[same]] = True
+            at_lo[todo], at_hi[todo] = new_lo, new_hi
+            todo = todo[~same]
+        solved &= done.reshape(R, 3).all(axis=1)
+        w = x.reshape(R, 3, N).transpose(0, 2, 1)
+        u = np.einsum("rki,rji->rkj", w, Ti)  # u_k = Ti w_k
+        return u, solved, iters.reshape(R, 3).max(axis=1)
+
     def qp_rows(self, g, p0, v0, A_f, b_f, tau_hi, normals, centres, dists):
         """The condensed QP data of R rows at once: (f (R, n),
         A (R, mA, n), bupper, blower (R, m), p_free, v_free (R, N, 3)), from the rows' gradients
