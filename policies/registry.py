@@ -92,7 +92,7 @@ __all__ = [
 
 TUNED_DIR = Path(__file__).with_name("tuned")
 
-POLICIES_VERSION = 4
+POLICIES_VERSION = 5
 """Version of what the scripted methods compute: bumped by every change to a controller or rule
 that alters an episode for the same scenario, seed and parameters (their defaults included), so
 that stored results of the old behaviour are recomputed. 2: noise-aware rules (the nominal sensor
@@ -100,7 +100,9 @@ specification below), the plan anchored at the rule's prediction, trigger causes
 mode (moment mode is bit for bit version 2's without it). 3: the paper's label on its own rule
 (etm_mpc is MPC + the dynamic error-state ETM; the prediction-error rule is etm_mpc_prediction).
 4: the batched control stack (the same laws over rows; its commands agree with version 3's within
-1e-15 open loop, so closed loops drift apart at that level: the controller goldens)."""
+1e-15 open loop, so closed loops drift apart at that level: the controller goldens). 5: compiled
+kernels for the potential field, the barrier filters and the RBFNN, the MPC's QPs in force
+coordinates (batched active set, screened DAQP): the same optima, rounded otherwise (1e-13)."""
 
 NOMINAL_SENSOR = {
     "noise_position": 0.025,
