@@ -706,6 +706,27 @@ class FormationCore:
         z = np.broadcast_to(o[..., 2], np.broadcast_shapes(c.shape, o.shape[:-1]))
         return np.stack([c * o[..., 0] - s * o[..., 1], s * o[..., 0] + c * o[..., 1], z], -1)
 
+    # ------------------------------------------------------------------ checkpoints (auv_marl.state)
+    def _state_extra(self) -> dict:
+        """The episodes' scenarios (a distribution's draws) as plain data, for a checkpoint."""
+        from .scenarios import scenario_to_dict
+
+        return {"scenarios": [scenario_to_dict(s) for s in self.scenarios]}
+
+    def _state_prepare(self, extra) -> None:
+        """Make the checkpoint's scenarios the episodes' again (:meth:`set_episode`: the
+        parameters, obstacles and channel they imply rebuilt by the code that built them), before
+        the arrays are restored."""
+        from .scenarios import scenario_from_dict
+
+        saved = extra.get("scenarios") if isinstance(extra, dict) else None
+        if not isinstance(saved, list):
+            raise ScenarioError("the checkpoint holds no list of the episodes' scenarios")
+        if len(saved) != self.batch:
+            raise ScenarioError(f"{len(saved)} episodes' scenarios for the batch's {self.batch} episodes")
+        for b, data in enumerate(saved):
+            self.set_episode(b, scenario_from_dict(data))
+
     # ------------------------------------------------------------------ state
     def state(self) -> np.ndarray:
         """(B, S) float64 global state for centralised critics: every agent's true (eta, nu),

@@ -84,6 +84,13 @@ class Fields:
         self.cache: dict = {}
         """What the step's parts compute once and share (e.g. the barrier slots of a config)."""
 
+    _state_skip = ("_f", "cache")
+    """Not in a checkpoint (:mod:`auv_marl.state`): views of ``x`` and a memo of this step."""
+
+    def _state_restored(self) -> None:
+        self._f = self.layout.unpack(self.x)
+        self.cache = {}
+
     def __getitem__(self, name: str) -> np.ndarray:
         return self._f[name]
 
