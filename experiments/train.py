@@ -8,14 +8,18 @@ on draws of the ``train`` distribution, on the env's own reward (trigger cost in
   by SB3's ``VecNormalize`` (observation and reward normalisation, saved with the model).
 - Seeded: the same seed and command give the same weights (torch on one thread).
 - Checkpoints (:func:`save_checkpoint`, one zip file written atomically) at rollout boundaries,
-  every ``checkpoint_s`` seconds and at the end: the policy's and optimiser's weights (a torch
-  state dict, read back with ``weights_only=True``), PPO's counters, last observation and the
-  logger's pending values (JSON and npz), the torch, numpy and Python random states (arrays and
-  JSON), and the wrapped vector env with its normaliser (its episodes, random streams and every
-  agent's features and base controller). The env is the one pickled member: it is read by an
-  allow-list unpickler (:data:`CHECKPOINT_GLOBALS`) that refuses every global it does not name, so
-  a planted checkpoint cannot run code. ``resume=True`` continues from the last one, bit for bit as
-  the uninterrupted run would have gone on, its CSV log kept up to the checkpoint.
+  every ``checkpoint_s`` seconds and at the end, none of it unpickled when read: the policy's and
+  optimiser's weights (a torch state dict, read back with ``weights_only=True``), PPO's counters,
+  last observation and the logger's pending values (JSON and npz), the torch, numpy and Python
+  random states (arrays and JSON), and the wrapped vector env's state with its normaliser's (its
+  episodes and their drawn scenarios, random streams, every agent's features and base controller:
+  :func:`auv_marl.state.capture`, arrays by path in the npz, the rest JSON). ``resume=True``
+  rebuilds the env from the run's settings as a new run builds it, restores that state into it
+  (:func:`auv_marl.state.restore`: a checkpoint of another configuration or version is refused,
+  naming where it differs) and continues from the last checkpoint, bit for bit as the
+  uninterrupted run would have gone on, its CSV log kept up to the checkpoint. An earlier
+  version's checkpoint (format 1, its env pickled in ``env.pkl``; or ``checkpoint.pkl``) is
+  refused unread: that run starts again.
 - Output (:data:`~auv_marl.policies.rl.POLICY_FILES`): the policy's weights, its architecture as
   JSON and the normaliser's statistics as arrays, none unpickled when loaded; ``model.zip`` too,
   SB3's own format for a user's ``PPO.load`` (which unpickles: auv-marl never reads it).
@@ -29,7 +33,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import pickle
 import random
 import time
 import zipfile
@@ -51,7 +54,7 @@ __all__ = [
     "SHIPPED",
     "save_checkpoint",
     "load_checkpoint",
-    "CHECKPOINT_GLOBALS",
+    "CHECKPOINT_FORMAT",
     "CheckpointError",
     "HYPER",
     "KIND_HYPER",
@@ -114,17 +117,6 @@ class LearnedVecEnv(VecEnvWrapper):
 
     def _clock(self, key: str, t0: float) -> None:
         self.seconds[key] += time.perf_counter() - t0
-
-    def __getstate__(self):
-        state = self.__dict__.copy()
-        state.pop("class_attributes", None)  # VecEnvWrapper's member table: not picklable, rebuilt
-        return state
-
-    def __setstate__(self, state):
-        import inspect
-
-        self.__dict__.update(state)
-        self.class_attributes = dict(inspect.getmembers(self.__class__))
 
     def reset(self):
         obs = self.venv.reset()
@@ -233,70 +225,28 @@ def _csv_log(path: Path, keep_rows: int | None):
 
 _PPO_STATE = ("num_timesteps", "_n_updates", "_episode_num")
 _PPO_ARRAYS = ("_last_obs", "_last_episode_starts")
+CHECKPOINT_FORMAT = 2
+"""The checkpoint's format: 2, the env's state as arrays and JSON (:mod:`auv_marl.state`). Format 1
+(an earlier version's, with the env pickled in ``env.pkl``) is refused: its run starts again."""
+_ENV_SKIP = ("class_attributes",)
+"""Attributes of the env's objects not in a checkpoint: SB3's wrappers' table of their class's
+members (code, rebuilt by the wrapper)."""
 
 
-CHECKPOINT_GLOBALS = frozenset(
-    [
-        *(("auv_marl.channel", n) for n in ("BatchChannel", "ChannelConfig")),
-        *(("auv_marl.core", n) for n in ("EpisodeStreams", "FormationCore")),
-        ("auv_marl.distributions", "ScenarioDistribution"),
-        *(("auv_marl.disturbances", n) for n in ("CompositeForce", "OceanCurrent", "SensorNoise")),
-        ("auv_marl.experiments.train", "LearnedVecEnv"),
-        ("auv_marl.layout", "ObsLayout"),
-        *(("auv_marl.obstacles", n) for n in ("Cylinder", "ObstacleSet", "PaddedObstacles", "Sphere")),
-        ("auv_marl.policies.avoidance", "APF"),
-        *(("auv_marl.policies.backstepping", n) for n in ("BacksteppingBatch", "BacksteppingGains")),
-        *(("auv_marl.policies.batch", n) for n in ("Desired", "Fields", "_Stacked")),
-        *(("auv_marl.policies.common", n) for n in ("CommandFilters", "HeadingLaws", "NominalModel")),
-        ("auv_marl.policies.rl", "Features"),
-        *(("auv_marl.reference", n) for n in ("Helix", "Line", "Sinusoid", "Waypoints")),
-        *(
-            ("auv_marl.scenarios", n)
-            for n in (
-                "Formation",
-                "Initial",
-                "Mismatch",
-                "ObservationConfig",
-                "ObstacleField",
-                "RewardWeights",
-                "Scenario",
-            )
-        ),
-        ("auv_marl.vector", "FormationVecEnv"),
-        ("auv_marl.vehicles", "Vehicle"),
-        ("builtins", "slice"),
-        ("collections", "OrderedDict"),
-        ("gymnasium.spaces.box", "Box"),
-        *((m, n) for m in ("numpy", "numpy.core", "numpy._core") for n in ("dtype", "ndarray")),
-        *(
-            (m, n)
-            for m in ("numpy.core.multiarray", "numpy._core.multiarray")
-            for n in ("_reconstruct", "scalar")
-        ),
-        ("numpy.random._pcg64", "PCG64"),
-        ("numpy.random._pickle", "__bit_generator_ctor"),
-        ("numpy.random._pickle", "__generator_ctor"),
-        ("numpy.random.bit_generator", "SeedSequence"),
-        ("numpy.random.bit_generator", "__pyx_unpickle_SeedSequence"),
-        ("stable_baselines3.common.running_mean_std", "RunningMeanStd"),
-        ("stable_baselines3.common.vec_env.vec_normalize", "VecNormalize"),
-    ]
-)
-"""Every global the training checkpoint's pickled env may name (the vector env, its episodes and
-random streams, the learned method's features and base controller, the normaliser): the
-allow-list unpickler refuses any other, so a planted checkpoint cannot reach ``os.system`` or
-any other callable. A stopgap until the controllers' state lives in arrays (the batched control
-stack), when the checkpoint becomes pickle-free."""
+def _new_env(meta: dict):
+    """The training env of a run (``meta``: its kind, seed, hyper-parameters and trigger price), as
+    a new run builds it and a resumed one rebuilds it before restoring its state."""
+    return make_env(
+        meta["kind"], meta["seed"], meta["hyper"]["n_episodes"], trigger_price=meta.get("trigger_price")
+    )
 
 
-class _AllowListUnpickler(pickle.Unpickler):
-    def find_class(self, module, name):
-        if (module, name) not in CHECKPOINT_GLOBALS:
-            raise CheckpointError(
-                f"the checkpoint names the global {module}.{name}, which a training checkpoint never "
-                "holds: refused without running it (see auv_marl.experiments.train.CHECKPOINT_GLOBALS)"
-            )
-        return super().find_class(module, name)
+def _running(env) -> None:
+    """Reset ``env`` and step it once (no trigger, zero commands), so that every buffer exists as
+    in a running env (SB3's normaliser allocates its last rewards at the first step): the state
+    restored into it then has the same structure."""
+    env.reset()
+    env.step(np.zeros((env.num_envs, *env.action_space.shape), env.action_space.dtype))
 
 
 def _typed(value):
@@ -337,11 +287,14 @@ def save_checkpoint(model, path: Path, meta: dict) -> None:
     rename): see the module docstring."""
     import torch
 
+    from auv_marl.state import capture
+
     env = model.get_env()
     logger = model.logger
     legacy = np.random.get_state()
+    env_arrays, env_tree = capture(env, skip=_ENV_SKIP)  # the normaliser, the features, the vector env
     state = {
-        "format": 1,
+        "format": CHECKPOINT_FORMAT,
         "meta": meta,
         "ppo": {k: int(getattr(model, k)) for k in _PPO_STATE},
         "ep_info_buffer": [{k: _typed(v) for k, v in e.items()} for e in (model.ep_info_buffer or [])],
@@ -360,89 +313,123 @@ def save_checkpoint(model, path: Path, meta: dict) -> None:
                 "cached_gaussian": float(legacy[4]),
             },
         },
+        "env": env_tree,
     }
     arrays = {
         **{k: np.asarray(getattr(model, k)) for k in _PPO_ARRAYS},
-        "returns": np.array(env.returns, copy=True),  # the discounted returns its reward scaling tracks
         "numpy_key": np.asarray(legacy[1]),
         "torch_rng": torch.get_rng_state().numpy(),
     }
+    clash = set(arrays) & set(env_arrays)
+    assert not clash, clash  # the env's are named by their path, from "env."
     params = io.BytesIO()
     torch.save(model.get_parameters(), params)
     npz = io.BytesIO()
-    np.savez(npz, **arrays)
-    # VecNormalize pickles without its venv (and returns, stored above); the allow-list reads both
-    envs = pickle.dumps({"normaliser": env, "venv": env.venv})
+    np.savez_compressed(npz, **arrays, **env_arrays)  # mostly zeros and repeats: a third of the size
     from .faults import fault_point
 
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
     with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as z:
-        z.writestr("state.json", json.dumps(state, allow_nan=False))
-        z.writestr("arrays.npz", npz.getvalue())
+        z.writestr("state.json", json.dumps(state, allow_nan=False), zipfile.ZIP_DEFLATED)
         z.writestr("parameters.pt", params.getvalue())
         fault_point("train_ckpt")
-        z.writestr("env.pkl", envs)
+        z.writestr("arrays.npz", npz.getvalue())
     os.replace(tmp, path)
 
 
-def _read_checkpoint(path: Path) -> tuple[dict, dict, dict, dict]:
-    """(state, arrays, parameters, envs) from a checkpoint, or a :class:`CheckpointError` saying
-    what is wrong with it; nothing outside :data:`CHECKPOINT_GLOBALS` is unpickled."""
+def _earlier(path: Path) -> CheckpointError:
+    return CheckpointError(
+        f"{path}: a checkpoint of an earlier auv-marl (format 1, its env pickled), which this version "
+        "never loads; delete it and start the run again (without --resume)"
+    )
+
+
+def _read_checkpoint(path: Path) -> tuple[dict, dict, dict]:
+    """(state, arrays, parameters) from a checkpoint, or a :class:`CheckpointError` saying what is
+    wrong with it; nothing in it is unpickled (the weights are read ``weights_only``, the arrays
+    without ``allow_pickle``)."""
     import torch
 
     from auv_marl.validation import json_loads
 
     try:
         with zipfile.ZipFile(path) as z:
+            if "env.pkl" in z.namelist():
+                raise _earlier(path)
             state = json_loads(z.read("state.json"), f"{path}: state.json")
+            if isinstance(state, dict) and state.get("format") == 1:
+                raise _earlier(path)
+            if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+                raise CheckpointError(f"{path}: not a training checkpoint of format {CHECKPOINT_FORMAT}")
             with np.load(io.BytesIO(z.read("arrays.npz")), allow_pickle=False) as a:
                 arrays = {k: a[k] for k in a.files}
             params = torch.load(io.BytesIO(z.read("parameters.pt")), map_location="cpu", weights_only=True)
-            envs = _AllowListUnpickler(io.BytesIO(z.read("env.pkl"))).load()
-    except CheckpointError as e:
-        raise CheckpointError(f"{path}: {e}") from None
+    except CheckpointError:
+        raise
     except Exception as e:  # truncated, not a zip, a member missing or damaged, a weights file refused
         raise CheckpointError(
-            f"{path}: damaged or not a training checkpoint ({type(e).__name__}: {e}); delete it to "
-            "start the run again"
+            f"{path}: damaged or not a training checkpoint ({type(e).__name__}: {_line(e)}); delete it "
+            "to start the run again"
         ) from None
-    if not isinstance(state, dict) or state.get("format") != 1 or not isinstance(envs, dict):
-        raise CheckpointError(f"{path}: not a training checkpoint of format 1")
-    return state, arrays, params, envs
+    return state, arrays, params
+
+
+def _line(e: Exception, limit: int = 300) -> str:
+    """An exception's message on one line (torch's run over several), cut to ``limit``."""
+    text = " ".join(str(e).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def load_checkpoint(path: Path, log_dir: Path | None = None):
     """(model, meta) from a checkpoint: the run continues where it was saved (its CSV log kept up
-    to the checkpoint's rows)."""
+    to the checkpoint's rows). The env is built afresh from the run's settings (as a new run
+    builds it) and its state restored into it (:func:`auv_marl.state.restore`): a checkpoint of
+    another configuration or version is a :class:`CheckpointError` naming where it differs."""
     from collections import deque
 
     import torch
 
-    state, arrays, params, envs = _read_checkpoint(Path(path))
-    env, venv = envs["normaliser"], envs["venv"]
-    env.set_venv(venv)
-    env.returns = arrays["returns"]
-    meta = state["meta"]
-    lg = state["logger"]
-    model = make_model(env, meta["seed"], log_dir, meta.get("hyper"), csv_rows=lg["csv_rows"])
-    model.set_parameters(params, exact_match=True)
-    for k, v in state["ppo"].items():
-        setattr(model, k, v)
-    for k in _PPO_ARRAYS:
-        setattr(model, k, arrays[k])
-    model.ep_info_buffer = deque(
-        ({k: _untyped(v) for k, v in e.items()} for e in state["ep_info_buffer"]), maxlen=100
-    )
-    model.ep_success_buffer = deque((_untyped(v) for v in state["ep_success_buffer"]), maxlen=100)
-    model.logger.name_to_value.update({k: _untyped(v) for k, v in lg["values"].items()})
-    model.logger.name_to_count.update(lg["counts"])
-    model.logger.name_to_excluded.update({k: tuple(v) for k, v in lg["excluded"].items()})
-    torch.set_rng_state(torch.from_numpy(np.array(arrays["torch_rng"], dtype=np.uint8)))
-    r = state["rng"]["numpy"]
-    np.random.set_state(("MT19937", arrays["numpy_key"], r["pos"], r["has_gauss"], r["cached_gaussian"]))
-    version, internal, gauss = state["rng"]["python"]
-    random.setstate((version, tuple(internal), gauss))
+    from auv_marl.state import StateError, restore
+
+    path = Path(path)
+    state, arrays, params = _read_checkpoint(path)
+    try:
+        meta = state["meta"]
+        lg = state["logger"]
+        env = _new_env(meta)
+        _running(env)
+        model = make_model(env, meta["seed"], log_dir, meta.get("hyper"), csv_rows=lg["csv_rows"])
+        # after the model (which seeds the env and its spaces): every bit as it was saved
+        restore(env, {k: v for k, v in arrays.items() if k.startswith("env.")}, state["env"], skip=_ENV_SKIP)
+        model.set_parameters(params, exact_match=True)
+        for k, v in state["ppo"].items():
+            if k not in _PPO_STATE:
+                raise CheckpointError(f"{path}: an unknown PPO counter {k!r}")
+            setattr(model, k, int(v))
+        for k in _PPO_ARRAYS:
+            setattr(model, k, arrays[k])
+        model.ep_info_buffer = deque(
+            ({k: _untyped(v) for k, v in e.items()} for e in state["ep_info_buffer"]), maxlen=100
+        )
+        model.ep_success_buffer = deque((_untyped(v) for v in state["ep_success_buffer"]), maxlen=100)
+        model.logger.name_to_value.update({k: _untyped(v) for k, v in lg["values"].items()})
+        model.logger.name_to_count.update(lg["counts"])
+        model.logger.name_to_excluded.update({k: tuple(v) for k, v in lg["excluded"].items()})
+        torch.set_rng_state(torch.from_numpy(np.array(arrays["torch_rng"], dtype=np.uint8)))
+        r = state["rng"]["numpy"]
+        np.random.set_state(("MT19937", arrays["numpy_key"], r["pos"], r["has_gauss"], r["cached_gaussian"]))
+        version, internal, gauss = state["rng"]["python"]
+        random.setstate((version, tuple(internal), gauss))
+    except CheckpointError:
+        raise
+    except StateError as e:
+        raise CheckpointError(f"{path}: {e}") from None
+    except (KeyError, TypeError, ValueError, IndexError) as e:  # a member not as this version writes it
+        raise CheckpointError(
+            f"{path}: not a checkpoint this version can resume ({type(e).__name__}: {_line(e)}); delete "
+            "it to start the run again"
+        ) from None
     return model, meta
 
 
@@ -527,8 +514,6 @@ def train(
                 f"asks for {kind}, seed {seed}, {timesteps}, trigger price {trigger_price}"
             )
     else:
-        env = make_env(kind, seed, h["n_episodes"], trigger_price=trigger_price)
-        model = make_model(env, seed, out / "logs", h)
         meta = {
             "kind": kind,
             "seed": seed,
@@ -537,6 +522,7 @@ def train(
             "hyper": h,
             "wall_s": 0.0,
         }
+        model = make_model(_new_env(meta), seed, out / "logs", h)
     done_before = int(model.num_timesteps)
     wall_before = float(meta.get("wall_s", 0.0))
 

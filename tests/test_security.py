@@ -5,8 +5,9 @@ written where it was not told.
   symlink) is refused, naming the allowed characters.
 - A planted file at every load site (a trained policy's weights, architecture and normaliser, the
   SB3 ``model.zip`` and pickled normaliser auv-marl no longer reads, a training checkpoint and each
-  of its members, an old pickled checkpoint) runs nothing: each payload below would create a marker
-  file if unpickled (the negative control shows it does), and the marker never appears.
+  of its members, an earlier version's checkpoint with its pickled env, an old pickled checkpoint)
+  runs nothing: each payload below would create a marker file if unpickled (the negative control
+  shows it does), and the marker never appears. Statically, no module unpickles where it reads.
 - A stored result's JSON is proven by its npz: an edited metric or a NaN token is recomputed.
 - Tuning and training write to their output directory; shipping into an installed package is
   refused, naming where it would write.
@@ -191,7 +192,23 @@ def _rewrite(zip_path: Path, member: str, data: bytes) -> None:
             z.writestr(n, b)
 
 
-@pytest.mark.parametrize("member", ["env.pkl", "parameters.pt", "arrays.npz", "truncated", "old pickle"])
+def _state(zip_path: Path) -> dict:
+    with zipfile.ZipFile(zip_path) as z:
+        return json.loads(z.read("state.json"))
+
+
+CHECKPOINT_PLANTS = [
+    "env.pkl",  # an earlier version's pickled env, planted beside the rest
+    "format 1",  # an earlier version's state
+    "parameters.pt",
+    "arrays.npz",  # an object array (a pickle inside the npz)
+    "env tree",  # the env's state tree naming a callable where its type goes
+    "truncated",
+    "old pickle",
+]
+
+
+@pytest.mark.parametrize("member", CHECKPOINT_PLANTS)
 def test_a_planted_or_damaged_checkpoint_is_refused_and_runs_nothing(tmp_path, trained, member):
     from auv_marl.experiments import train as tr
 
@@ -200,12 +217,18 @@ def test_a_planted_or_damaged_checkpoint_is_refused_and_runs_nothing(tmp_path, t
     ckpt = d / "checkpoint.zip"
     if member == "env.pkl":
         _rewrite(ckpt, "env.pkl", _evil(marker))
+    elif member == "format 1":
+        _rewrite(ckpt, "state.json", json.dumps({**_state(ckpt), "format": 1}).encode())
     elif member == "parameters.pt":
         _rewrite(ckpt, "parameters.pt", _evil(marker))
     elif member == "arrays.npz":
         buf = io.BytesIO()
-        np.savez(buf, returns=np.array([_Payload(marker)], dtype=object))
+        np.savez(buf, **{"env.returns": np.array([_Payload(marker)], dtype=object)})
         _rewrite(ckpt, "arrays.npz", buf.getvalue())
+    elif member == "env tree":
+        state = _state(ckpt)
+        state["env"]["node"]["type"] = "posix.system"
+        _rewrite(ckpt, "state.json", json.dumps(state).encode())
     elif member == "truncated":
         ckpt.write_bytes(ckpt.read_bytes()[:5000])
     else:  # an earlier version's pickled checkpoint, alone in the folder
@@ -215,30 +238,131 @@ def test_a_planted_or_damaged_checkpoint_is_refused_and_runs_nothing(tmp_path, t
     with pytest.raises(tr.CheckpointError) as err:
         tr.train("rl_trigger", 320, seed=0, out_dir=d, hyper=hyper, resume=True)
     assert not marker.exists()
-    assert "checkpoint" in str(err.value)
-    if member == "env.pkl":
-        assert "posix.system" in str(err.value) or "os.system" in str(err.value)
+    msg = str(err.value)
+    assert "checkpoint" in msg and "\n" not in msg
+    if member in ("env.pkl", "format 1"):
+        assert "earlier auv-marl" in msg and "start the run again" in msg
+    if member == "arrays.npz":
+        assert "allow_pickle" in msg
+    if member == "env tree":
+        assert "env is posix.system but this run builds" in msg
     r = _cli("train", "-m", "rl_trigger", "--timesteps", 320, "-o", d, "--resume", "-q")
     assert r.exit_code != 0 and "Traceback" not in r.output and "checkpoint" in r.output
     assert not marker.exists()
 
 
-def test_the_checkpoint_allow_list_names_no_callable_that_runs_code():
-    from auv_marl.experiments.train import CHECKPOINT_GLOBALS
+def test_a_checkpoint_of_another_configuration_is_refused_naming_where_it_differs(tmp_path, trained):
+    """The env is rebuilt from the run's settings: a checkpoint whose state does not fit it (here
+    its settings edited to 3 episodes, the state saved for 2) is refused, naming the path."""
+    from auv_marl.experiments import train as tr
 
-    modules = {m.split(".")[0] for m, _ in CHECKPOINT_GLOBALS}
-    assert modules <= {"auv_marl", "numpy", "builtins", "collections", "gymnasium", "stable_baselines3"}
-    names = {n for _, n in CHECKPOINT_GLOBALS}
-    assert not names & {
-        "system",
-        "eval",
-        "exec",
-        "getattr",
-        "__import__",
-        "Popen",
-        "_load_from_bytes",
-        "load",
-    }
+    d = _copy(trained, tmp_path / "p")
+    ckpt = d / "checkpoint.zip"
+    state = _state(ckpt)
+    state["meta"]["hyper"]["n_episodes"] = 3
+    _rewrite(ckpt, "state.json", json.dumps(state).encode())
+    with pytest.raises(
+        tr.CheckpointError, match=r"checkpoint's env\.\S+ is \(10,.* but this run builds \(15,"
+    ):
+        tr.train("rl_trigger", 320, seed=0, out_dir=d, resume=True)
+
+
+#: the pickle family: a module whose loader runs what a file names
+PICKLERS = {
+    "pickle",
+    "_pickle",
+    "cPickle",
+    "cloudpickle",
+    "dill",
+    "joblib",
+    "shelve",
+    "marshal",
+    "pickletools",
+}
+#: what of them writes, or names an error: never a load
+WRITERS = {"dumps", "dump", "PicklingError", "HIGHEST_PROTOCOL", "DEFAULT_PROTOCOL"}
+#: stable-baselines3's loaders (they unpickle)
+SB3_LOADERS = {"PPO", "A2C", "SAC", "TD3", "DQN", "BaseAlgorithm", "VecNormalize"}
+
+
+def _dotted(node) -> str:
+    import ast
+
+    if isinstance(node, ast.Name):
+        return node.id
+    if isinstance(node, ast.Attribute):
+        return f"{_dotted(node.value)}.{node.attr}"
+    return ""
+
+
+def _unpickling_sites(source: str) -> list[str]:
+    """Where ``source`` could unpickle: a pickle-family loader imported or used, ``torch.load``
+    without ``weights_only=True``, ``np.load`` without ``allow_pickle=False``, an SB3 ``load``,
+    ``read_pickle``; lazy imports inside functions count."""
+    import ast
+
+    tree = ast.parse(source)
+    names: dict[str, str] = {}  # local name -> the pickle-family module it is
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.split(".")[0] in PICKLERS:
+                    names[a.asname or a.name.split(".")[0]] = a.name
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] in PICKLERS:
+            out += [f"line {node.lineno}: from {node.module} import {a.name}" for a in node.names]
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute):
+            base = _dotted(node.value)
+            if base in names and node.attr not in WRITERS:
+                out.append(f"line {node.lineno}: {base}.{node.attr}")
+            if node.attr in ("read_pickle", "Unpickler", "load_from_zip_file"):
+                out.append(f"line {node.lineno}: .{node.attr}")
+        if isinstance(node, ast.Call):
+            func = _dotted(node.func)
+            kw = {k.arg: k.value for k in node.keywords}
+
+            def const(name, value, kw=kw):
+                return isinstance(kw.get(name), ast.Constant) and kw[name].value is value
+
+            if func == "torch.load" and not const("weights_only", True):
+                out.append(f"line {node.lineno}: torch.load without weights_only=True")
+            if func in ("np.load", "numpy.load") and not const("allow_pickle", False):
+                out.append(f"line {node.lineno}: np.load without allow_pickle=False")
+            if func.endswith(".load") and func.split(".")[0] in SB3_LOADERS:
+                out.append(f"line {node.lineno}: {func}")
+    return out
+
+
+def test_the_load_site_checker_finds_what_would_unpickle():
+    bad = (
+        "import pickle as p\nimport numpy as np\nimport torch\n"
+        "def f(x):\n    from cloudpickle import loads\n    p.loads(x)\n    np.load(x)\n"
+        "    torch.load(x)\n    PPO.load(x)\n    np.load(x, allow_pickle=False)\n    p.dumps(x)\n"
+    )
+    found = _unpickling_sites(bad)
+    assert len(found) == 5, found
+    assert not _unpickling_sites("import pickle\npickle.dumps(1)\n")
+
+
+def test_no_module_unpickles_at_a_load_site():
+    """Over every module of the three packages: nothing that reads a file can unpickle it. The
+    training checkpoint's module and the state module import no pickle-family module at all
+    (``experiments/sweep.py`` uses ``pickle.dumps`` to check that an error crosses processes)."""
+    root = Path(__file__).resolve().parents[1]
+    found = {}
+    for folder in ("auv_marl", "policies", "experiments"):
+        for path in sorted((root / folder).rglob("*.py")):
+            text = path.read_text()
+            sites = _unpickling_sites(text)
+            if sites:
+                found[str(path.relative_to(root))] = sites
+    assert not found, found
+    for rel in ("experiments/train.py", "auv_marl/state.py", "policies/rl.py"):
+        from .test_architecture import imported_modules
+
+        mods = {m.split(".")[0] for m in imported_modules(root / rel)}
+        assert not mods & PICKLERS, (rel, mods & PICKLERS)
 
 
 # ------------------------------------------------------------------------ proven result records

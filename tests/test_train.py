@@ -213,3 +213,33 @@ def test_each_shipped_policy_reproduces_its_recorded_evaluation(directory):
     assert got.keys() == want.keys()
     for k, v in want.items():
         assert got[k] == (pytest.approx(v, rel=1e-3, abs=1e-9) if isinstance(v, float) else v), k
+
+
+def test_the_env_state_restores_only_into_an_env_of_its_configuration():
+    """The checkpoint's env state (:mod:`auv_marl.state`) fits only an env built as its run built
+    it: another episode count, trigger price or method is refused, naming the first path that
+    differs; another seed only seeds what the state then replaces."""
+    import json
+
+    from auv_marl.state import StateError, capture, restore
+
+    env = tr.make_env("rl_trigger", 0, 2)
+    tr._running(env)
+    arrays, tree = capture(env, skip=tr._ENV_SKIP)
+    tree = json.loads(json.dumps(tree, allow_nan=False))  # as the checkpoint holds it
+    for other, words in (
+        (("rl_trigger", 0, 3), r"env\.venv\.feats\.\S+ is \(10,\) float64 but this run builds \(15,\) "),
+        (("rl_trigger", 0, 2, "train", 0.2), r"env\.venv\.venv\.core does not fit this run's .*reward"),
+        (("rl_ppo", 0, 2), r"env\.venv\.feats\.base is \S+BacksteppingBatch but this run builds \S+NoneType"),
+    ):
+        fresh = tr.make_env(*other)
+        tr._running(fresh)
+        with pytest.raises(StateError, match=words + ".*another configuration or version"):
+            restore(fresh, arrays, tree, skip=tr._ENV_SKIP)
+    fresh = tr.make_env("rl_trigger", 5, 2)
+    tr._running(fresh)
+    restore(fresh, arrays, tree, skip=tr._ENV_SKIP)
+    again, _ = capture(fresh, skip=tr._ENV_SKIP)
+    assert again.keys() == arrays.keys()
+    for k, v in arrays.items():
+        np.testing.assert_array_equal(again[k], v, err_msg=k)
