@@ -346,9 +346,10 @@ _MUTABLE = ("array", "generator", "list", "tuple", "dict", "object")
 
 
 class _Restore:
-    def __init__(self, arrays, skip: Collection[str]):
+    def __init__(self, arrays, skip: Collection[str], buffers: Collection[str] = ()):
         self.arrays = arrays
         self.skip = skip
+        self.buffers = set(buffers)
         self.done: dict[str, object] = {}  # path -> the object now holding that path's state
         self.fresh_seen: dict[int, str] = {}
         self.keep: list = []
@@ -410,6 +411,8 @@ class _Restore:
         if not isinstance(fresh, np.ndarray):
             raise self.differs(path, f"an array {_shape(saved)}", _type_name(type(fresh)))
         if fresh.shape != saved.shape or fresh.dtype != saved.dtype:
+            if path in self.buffers:  # allocated as the code runs: its shape is state
+                return np.array(saved, copy=True)
             raise self.differs(path, _shape(saved), _shape(fresh))
         if shared or not fresh.flags.writeable:
             if not fresh.flags.writeable and not node.get("writeable", True):
@@ -553,15 +556,23 @@ def _members(path: str, what: str, saved: set, fresh: set) -> StateError:
     )
 
 
-def restore(obj, arrays: dict[str, np.ndarray], tree: dict, skip: Collection[str] = ()) -> None:
+def restore(
+    obj,
+    arrays: dict[str, np.ndarray],
+    tree: dict,
+    skip: Collection[str] = (),
+    buffers: Collection[str] = (),
+) -> None:
     """Write the state :func:`capture` returned (``arrays``, ``tree``) into ``obj``, an object built
-    afresh by the same code and configuration (module docstring), in place. A
-    :class:`StateError` names the first path where the saved state does not fit ``obj`` (some
-    of its state may then be restored: discard it)."""
+    afresh by the same code and configuration (module docstring), in place. ``skip`` as for
+    :func:`capture`; ``buffers``: the paths of arrays that the code allocates as it runs, whose
+    shape and dtype are state rather than configuration (e.g. an empty array until a first step):
+    bound as saved where they differ. A :class:`StateError` names the first path where the saved
+    state does not fit ``obj`` (some of its state may then be restored: discard it)."""
     if type(tree) is not dict or tree.get("format") != FORMAT or type(tree.get("root")) is not str:
         raise StateError(f"not a state tree of format {FORMAT}")
     root = tree["root"]
-    r = _Restore(arrays, skip)
+    r = _Restore(arrays, skip, buffers)
     node = tree.get("node")
     if type(node) is not dict or node.get("k") != "object":
         raise StateError(f"the checkpoint's {root}: damaged state tree")

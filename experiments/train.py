@@ -231,6 +231,9 @@ CHECKPOINT_FORMAT = 2
 _ENV_SKIP = ("class_attributes",)
 """Attributes of the env's objects not in a checkpoint: SB3's wrappers' table of their class's
 members (code, rebuilt by the wrapper)."""
+_ENV_BUFFERS = ("env.old_reward",)
+"""The env's arrays whose shape is state: SB3's normaliser holds its last rewards in an empty array
+until its first step (a checkpoint at 0 steps has it so, the rebuilt env has stepped)."""
 
 
 def _new_env(meta: dict):
@@ -401,7 +404,8 @@ def load_checkpoint(path: Path, log_dir: Path | None = None):
         _running(env)
         model = make_model(env, meta["seed"], log_dir, meta.get("hyper"), csv_rows=lg["csv_rows"])
         # after the model (which seeds the env and its spaces): every bit as it was saved
-        restore(env, {k: v for k, v in arrays.items() if k.startswith("env.")}, state["env"], skip=_ENV_SKIP)
+        env_arrays = {k: v for k, v in arrays.items() if k.startswith("env.")}
+        restore(env, env_arrays, state["env"], skip=_ENV_SKIP, buffers=_ENV_BUFFERS)
         model.set_parameters(params, exact_match=True)
         for k, v in state["ppo"].items():
             if k not in _PPO_STATE:

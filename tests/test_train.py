@@ -33,14 +33,18 @@ class _Kill(Exception):
     pass
 
 
-@pytest.mark.parametrize("kind", ["rl_ppo", "rl_trigger"])
-def test_resume_after_an_interruption_gives_the_uninterrupted_weights(tmp_path, kind):
+@pytest.mark.parametrize(
+    ("kind", "kill"), [("rl_ppo", 160 + 50), ("rl_trigger", 160 + 50), ("rl_trigger", 50)]
+)
+def test_resume_after_an_interruption_gives_the_uninterrupted_weights(tmp_path, kind, kill):
+    """Killed in the second rollout (resumed from the checkpoint at its start) or in the first (from
+    the one at 0 steps, before the env's first step)."""
     total = 3 * 160
     a = tr.train(kind, total, seed=3, out_dir=tmp_path / "a", checkpoint_s=0.0, hyper=TINY)
     assert a["done"] == total
 
     def kill_mid_second_rollout(n):
-        if n >= 160 + 50:
+        if n >= kill:
             raise _Kill
 
     with pytest.raises(_Kill):
@@ -236,6 +240,17 @@ def test_the_env_state_restores_only_into_an_env_of_its_configuration():
         tr._running(fresh)
         with pytest.raises(StateError, match=words + ".*another configuration or version"):
             restore(fresh, arrays, tree, skip=tr._ENV_SKIP)
+    zero = tr.make_env("rl_trigger", 0, 2)
+    zero.reset()  # a checkpoint at 0 steps: SB3's normaliser has no last rewards yet
+    zero_state = capture(zero, skip=tr._ENV_SKIP)
+    fresh = tr.make_env("rl_trigger", 0, 2)
+    tr._running(fresh)
+    with pytest.raises(
+        StateError, match=r"env\.old_reward is \(0,\) float64 but this run builds \(10,\) float32"
+    ):
+        restore(fresh, *zero_state, skip=tr._ENV_SKIP)
+    restore(fresh, *zero_state, skip=tr._ENV_SKIP, buffers=tr._ENV_BUFFERS)
+    assert fresh.old_reward.shape == (0,)
     fresh = tr.make_env("rl_trigger", 5, 2)
     tr._running(fresh)
     restore(fresh, arrays, tree, skip=tr._ENV_SKIP)
