@@ -3,7 +3,7 @@ of the same configuration: what the training checkpoint stores in place of a pic
 
 :func:`capture` walks an object (e.g. a training run's normalised vector env with its episodes,
 random streams and controllers) and returns ``(arrays, tree)``: every numpy array by its path
-(``env.venv.core.x``) and a JSON-able tree of the rest. :func:`restore` walks an object built
+(``env.venv.venv.core.x``) and a JSON-able tree of the rest. :func:`restore` walks an object built
 afresh by the same code (same configuration) beside that tree and writes the state into it. The
 tree names no class or function to call: a restore only writes numbers into objects the running
 code built, so a planted checkpoint can change numbers but never run code.
@@ -33,7 +33,7 @@ the same object twice        An alias of its first path: restored shared as it w
 Anything else (a function, a file, a lock, an object array) is a :class:`StateError` at capture,
 naming its path: new kinds of state fail loudly, never silently drop out of a checkpoint. Any
 difference between the saved structure and the fresh one is a :class:`StateError` naming the
-first path that differs (``the checkpoint's env.venv.core.x is (3,) float64 but this run builds
+first path that differs (``the checkpoint's env.venv.venv.core.x is (3,) float64 but this run builds
 (5,) float64``).
 
 Classes take part through three optional names, looked up on the object (nothing here imports
