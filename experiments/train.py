@@ -54,6 +54,9 @@ __all__ = [
     "SHIPPED",
     "save_checkpoint",
     "load_checkpoint",
+    "build_env",
+    "env_state",
+    "restore_env_state",
     "CHECKPOINT_FORMAT",
     "CheckpointError",
     "HYPER",
@@ -236,20 +239,37 @@ _ENV_BUFFERS = ("env.old_reward",)
 until its first step (a checkpoint at 0 steps has it so, the rebuilt env has stepped)."""
 
 
-def _new_env(meta: dict):
-    """The training env of a run (``meta``: its kind, seed, hyper-parameters and trigger price), as
-    a new run builds it and a resumed one rebuilds it before restoring its state."""
-    return make_env(
+def build_env(meta: dict, running: bool = False):
+    """The training env of a run (``meta``: its ``kind``, ``seed``, ``hyper["n_episodes"]`` and
+    ``trigger_price``), as a new run builds it; ``running``: then reset and stepped once (no
+    trigger, zero commands), so that every buffer exists as in a running env (SB3's normaliser
+    allocates its last rewards at its first step), as a resumed run rebuilds it before restoring
+    its state into it (:func:`restore_env_state`)."""
+    env = make_env(
         meta["kind"], meta["seed"], meta["hyper"]["n_episodes"], trigger_price=meta.get("trigger_price")
     )
+    if running:
+        env.reset()
+        env.step(np.zeros((env.num_envs, *env.action_space.shape), env.action_space.dtype))
+    return env
 
 
-def _running(env) -> None:
-    """Reset ``env`` and step it once (no trigger, zero commands), so that every buffer exists as
-    in a running env (SB3's normaliser allocates its last rewards at the first step): the state
-    restored into it then has the same structure."""
-    env.reset()
-    env.step(np.zeros((env.num_envs, *env.action_space.shape), env.action_space.dtype))
+def env_state(env) -> tuple[dict, dict]:
+    """The training env's state, ``(arrays, tree)``: the normaliser, the method's features and base
+    controller, the vector env's episodes, drawn scenarios and random streams
+    (:func:`auv_marl.state.capture`, arrays named by their path from ``env``)."""
+    from auv_marl.state import capture
+
+    return capture(env, skip=_ENV_SKIP, root="env")
+
+
+def restore_env_state(env, arrays: dict, tree: dict) -> None:
+    """Restore :func:`env_state`'s ``(arrays, tree)`` into ``env``, built by :func:`build_env`
+    (``running``) from the same run's settings; an :class:`~auv_marl.state.StateError` names the
+    first path where they do not fit (:func:`auv_marl.state.restore`)."""
+    from auv_marl.state import restore
+
+    restore(env, arrays, tree, skip=_ENV_SKIP, buffers=_ENV_BUFFERS)
 
 
 def _typed(value):
@@ -290,12 +310,10 @@ def save_checkpoint(model, path: Path, meta: dict) -> None:
     rename): see the module docstring."""
     import torch
 
-    from auv_marl.state import capture
-
     env = model.get_env()
     logger = model.logger
     legacy = np.random.get_state()
-    env_arrays, env_tree = capture(env, skip=_ENV_SKIP)  # the normaliser, the features, the vector env
+    env_arrays, env_tree = env_state(env)
     state = {
         "format": CHECKPOINT_FORMAT,
         "meta": meta,
@@ -393,19 +411,17 @@ def load_checkpoint(path: Path, log_dir: Path | None = None):
 
     import torch
 
-    from auv_marl.state import StateError, restore
+    from auv_marl.state import StateError
 
     path = Path(path)
     state, arrays, params = _read_checkpoint(path)
     try:
         meta = state["meta"]
         lg = state["logger"]
-        env = _new_env(meta)
-        _running(env)
+        env = build_env(meta, running=True)
         model = make_model(env, meta["seed"], log_dir, meta.get("hyper"), csv_rows=lg["csv_rows"])
         # after the model (which seeds the env and its spaces): every bit as it was saved
-        env_arrays = {k: v for k, v in arrays.items() if k.startswith("env.")}
-        restore(env, env_arrays, state["env"], skip=_ENV_SKIP, buffers=_ENV_BUFFERS)
+        restore_env_state(env, {k: v for k, v in arrays.items() if k.startswith("env.")}, state["env"])
         model.set_parameters(params, exact_match=True)
         for k, v in state["ppo"].items():
             if k not in _PPO_STATE:
@@ -526,7 +542,7 @@ def train(
             "hyper": h,
             "wall_s": 0.0,
         }
-        model = make_model(_new_env(meta), seed, out / "logs", h)
+        model = make_model(build_env(meta), seed, out / "logs", h)
     done_before = int(model.num_timesteps)
     wall_before = float(meta.get("wall_s", 0.0))
 

@@ -219,42 +219,40 @@ def test_each_shipped_policy_reproduces_its_recorded_evaluation(directory):
         assert got[k] == (pytest.approx(v, rel=1e-3, abs=1e-9) if isinstance(v, float) else v), k
 
 
+def _meta(kind="rl_trigger", seed=0, n_episodes=2, price=None) -> dict:
+    return {"kind": kind, "seed": seed, "hyper": {"n_episodes": n_episodes}, "trigger_price": price}
+
+
 def test_the_env_state_restores_only_into_an_env_of_its_configuration():
     """The checkpoint's env state (:mod:`auv_marl.state`) fits only an env built as its run built
     it: another episode count, trigger price or method is refused, naming the first path that
     differs; another seed only seeds what the state then replaces."""
     import json
 
-    from auv_marl.state import StateError, capture, restore
+    from auv_marl.state import StateError, restore
 
-    env = tr.make_env("rl_trigger", 0, 2)
-    tr._running(env)
-    arrays, tree = capture(env, skip=tr._ENV_SKIP)
+    arrays, tree = tr.env_state(tr.build_env(_meta(), running=True))
     tree = json.loads(json.dumps(tree, allow_nan=False))  # as the checkpoint holds it
     for other, words in (
-        (("rl_trigger", 0, 3), r"env\.venv\.feats\.\S+ is \(10,\) float64 but this run builds \(15,\) "),
-        (("rl_trigger", 0, 2, "train", 0.2), r"env\.venv\.venv\.core does not fit this run's .*reward"),
-        (("rl_ppo", 0, 2), r"env\.venv\.feats\.base is \S+BacksteppingBatch but this run builds \S+NoneType"),
+        (_meta(n_episodes=3), r"env\.venv\.feats\.\S+ is \(10,\) float64 but this run builds \(15,\) "),
+        (_meta(price=0.2), r"env\.venv\.venv\.core does not fit this run's .*reward"),
+        (_meta("rl_ppo"), r"env\.venv\.feats\.base is \S+BacksteppingBatch but this run builds \S+NoneType"),
     ):
-        fresh = tr.make_env(*other)
-        tr._running(fresh)
         with pytest.raises(StateError, match=words + ".*another configuration or version"):
-            restore(fresh, arrays, tree, skip=tr._ENV_SKIP)
-    zero = tr.make_env("rl_trigger", 0, 2)
+            tr.restore_env_state(tr.build_env(other, running=True), arrays, tree)
+    zero = tr.build_env(_meta())
     zero.reset()  # a checkpoint at 0 steps: SB3's normaliser has no last rewards yet
-    zero_state = capture(zero, skip=tr._ENV_SKIP)
-    fresh = tr.make_env("rl_trigger", 0, 2)
-    tr._running(fresh)
+    zero_state = tr.env_state(zero)
+    fresh = tr.build_env(_meta(), running=True)
     with pytest.raises(
         StateError, match=r"env\.old_reward is \(0,\) float64 but this run builds \(10,\) float32"
     ):
-        restore(fresh, *zero_state, skip=tr._ENV_SKIP)
-    restore(fresh, *zero_state, skip=tr._ENV_SKIP, buffers=tr._ENV_BUFFERS)
+        restore(fresh, *zero_state, skip=["class_attributes"])  # were it not a buffer
+    tr.restore_env_state(fresh, *zero_state)
     assert fresh.old_reward.shape == (0,)
-    fresh = tr.make_env("rl_trigger", 5, 2)
-    tr._running(fresh)
-    restore(fresh, arrays, tree, skip=tr._ENV_SKIP)
-    again, _ = capture(fresh, skip=tr._ENV_SKIP)
+    fresh = tr.build_env(_meta(seed=5), running=True)
+    tr.restore_env_state(fresh, arrays, tree)
+    again, _ = tr.env_state(fresh)
     assert again.keys() == arrays.keys()
     for k, v in arrays.items():
         np.testing.assert_array_equal(again[k], v, err_msg=k)
