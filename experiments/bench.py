@@ -34,6 +34,7 @@ __all__ = [
     "bench_vec",
     "bench_control",
     "bench_train",
+    "train_rate",
     "CONTROL_ROWS",
     "TRAIN_BATCHES",
     "scaled_scenario",
@@ -520,7 +521,7 @@ def _print_control(r: dict) -> None:
 TRAIN_BATCHES = (8, 64)
 
 
-def _train_rate(kind: str, batch: int, timesteps: int) -> dict:
+def train_rate(kind: str, batch: int, timesteps: int) -> dict:
     """One learned method's PPO training at ``batch`` episodes: agent-steps/s over ``timesteps``
     agent-steps after a warm-up rollout (numba and torch set-up), the env's and the features'
     shares of that wall time. The rollout holds as many agent-steps at every B (``n_steps`` scaled),
@@ -550,12 +551,12 @@ def _train_rate(kind: str, batch: int, timesteps: int) -> dict:
 
 
 def bench_train(quick: bool = False, kinds=None, batches=TRAIN_BATCHES) -> dict:
-    """Each learned method's training throughput at B = 8 and 64 episodes (:func:`_train_rate`)."""
+    """Each learned method's training throughput at B = 8 and 64 episodes (:func:`train_rate`)."""
     from auv_marl.policies.registry import SPECS
 
     kinds = [m for m, s in SPECS.items() if s.learned] if kinds is None else list(kinds)
     steps = 10_240 if quick else 40_960
-    return {k: {b: _train_rate(k, b, steps) for b in batches} for k in kinds}
+    return {k: {b: train_rate(k, b, steps) for b in batches} for k in kinds}
 
 
 def _print_train(r: dict) -> None:

@@ -1258,7 +1258,7 @@ def test_bench_control_and_train_time_their_parts_apart():
     cell = r["paper_wc1"]["pd"][5]
     assert cell["control_us"] > 0 and cell["env_us"] > 0
     assert cell["ratio"] == pytest.approx(cell["control_us"] / cell["env_us"])
-    t = bench._train_rate("rl_trigger", 2, 100)
+    t = bench.train_rate("rl_trigger", 2, 100)
     assert t["agent_steps"] >= 100 and t["agent_steps_per_s"] > 0
     assert 0 < t["env_share"] < 1 and 0 < t["features_share"] < 1
     assert t["env_share"] + t["features_share"] < 1  # PPO's own update takes the rest
