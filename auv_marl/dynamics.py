@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .jit import kernel
+from .jit import jitable, kernel
 
 __all__ = [
     "Smtrx",
@@ -207,8 +207,12 @@ def gvect(W, B, theta, phi, r_bg, r_bb):
     )
 
 
+@jitable
 def wrap_angle(a):
-    """Wrap angles to [-pi, pi)."""
+    """Angles wrapped to [-pi, pi): ``(a + pi) % 2pi - pi``, elementwise, in ``a``'s own dtype (an
+    array-like is taken as an array; a float32 array stays float32). The one place the wrap is
+    written: every law, rule, metric and the compiled kernels (it is :func:`~auv_marl.jit.jitable`)
+    call it, so they all wrap alike, bit for bit."""
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
@@ -232,7 +236,7 @@ def _actuator(x, tau, p, heading=None):
     if heading is not None:
         kp_h, kd_h, on = (p[..., P_HEAD][..., i] for i in range(3))
         hs = np.broadcast_to(heading, x.shape[:-1] + (2,))
-        err = (hs[..., 0] - x[..., 5] + np.pi) % (2 * np.pi) - np.pi
+        err = wrap_angle(hs[..., 0] - x[..., 5])
         tau[..., 5] = np.where(on > 0.5, kp_h * err + kd_h * (hs[..., 1] - x[..., 11]), tau[..., 5])
     tmax = p[..., P_TMAX]
     return np.clip(tau, -tmax, tmax)
@@ -305,7 +309,7 @@ def _rhs_one(x, tau, hs, taud, vc, p, out):  # pragma: no cover - compiled
     f[3] += -p[O_STAB] * phi - p[O_STAB + 1] * pp
     f[4] += -p[O_STAB + 2] * theta - p[O_STAB + 3] * q
     if p[O_HEAD + 2] > 0.5:  # heading autopilot: PD on the wrapped error, rate feed-forward
-        err = (hs[0] - psi + np.pi) % (2.0 * np.pi) - np.pi
+        err = wrap_angle(hs[0] - psi)
         f[5] = p[O_HEAD] * err + p[O_HEAD + 1] * (hs[1] - r)
     for i in range(6):
         tm = p[O_TMAX + i]

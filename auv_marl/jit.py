@@ -12,6 +12,11 @@ uses numba itself keeps its own configuration):
 3. else ``$XDG_CACHE_HOME/auv_marl/numba``, or ``~/.cache/auv_marl/numba``.
 
 numba names each cache file by the source file's full path, so two installs never share entries.
+
+:func:`jitable` marks a plain Python function callable from the kernels too (numba's
+``register_jitable``): it stays an ordinary function when called from Python. numba's cache does
+not follow a kernel's calls into other files, so a jitable helper a cached kernel calls lives in the
+kernel's own source file (a change to it then invalidates the kernel's cache entries).
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["kernel", "cache_dir"]
+__all__ = ["kernel", "jitable", "cache_dir"]
 
 
 def cache_dir() -> Path:
@@ -47,3 +52,13 @@ def kernel(func):
         return numba.njit(cache=True)(func)
     finally:
         numba.config.CACHE_DIR = saved
+
+
+def jitable(func):
+    """``func``, made callable from :func:`kernel` code as well (``numba.extending.register_jitable``:
+    numba compiles it into each kernel that calls it); called from Python it is ``func`` itself."""
+    try:
+        from numba.extending import register_jitable
+    except ImportError:  # pragma: no cover
+        return func
+    return register_jitable(func)

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .dynamics import wrap_angle
+
 __all__ = [
     "mse_components",
     "table2_row",
@@ -93,8 +95,9 @@ def inter_event_times(t, trig) -> dict[str, np.ndarray]:
 
 
 def wrap(a) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (np.asarray(a, dtype=float) + np.pi) % (2 * np.pi) - np.pi
+    """Angles wrapped to [-pi, pi), as float64: :func:`auv_marl.dynamics.wrap_angle` of ``a`` cast
+    to float."""
+    return wrap_angle(np.asarray(a, dtype=float))
 
 
 def transient_ise(t, z, dt: float, end: float = TRANSIENT_END) -> np.ndarray:

@@ -23,6 +23,7 @@ import numpy as np
 
 import auv_marl
 from auv_marl import metrics
+from auv_marl.dynamics import wrap_angle
 from auv_marl.formation import FormationEnv
 from auv_marl.scenarios import Scenario, load_scenario, scenario_to_dict
 
@@ -265,7 +266,7 @@ def rollout_batch(
 def episode_metrics(traj: Trajectory, scenario: Scenario, tol: float = 0.2) -> dict:
     """The episode's measures (:func:`auv_marl.metrics.summary`); the heading error is each agent's
     heading against the reference path's (the formation keeps the leader's course)."""
-    heading_error = metrics.wrap(traj.eta[..., 5] - np.asarray(scenario.reference.heading(traj.t))[:, None])
+    heading_error = wrap_angle(traj.eta[..., 5] - np.asarray(scenario.reference.heading(traj.t))[:, None])
     out = metrics.summary(
         traj.t,
         traj.z1,

@@ -105,11 +105,12 @@ def tuning_scenarios(seeds=TUNING_SEEDS, mode: str = "moment", duration: float =
 def _values(traj, scenario) -> tuple[float, ...] | None:
     """One episode's objective values, or None when it diverged or collided."""
     from auv_marl import metrics
+    from auv_marl.dynamics import wrap_angle
 
     if bool(traj.extra.get("diverged", False)) or bool(np.any(traj.collided[1:])):
         return None
     t, z1 = traj.t, traj.z1
-    he = metrics.wrap(traj.eta[..., 5] - np.asarray(scenario.reference.heading(t))[:, None])
+    he = wrap_angle(traj.eta[..., 5] - np.asarray(scenario.reference.heading(t))[:, None])
     return (
         float(np.mean(metrics.steady_rms(t, np.linalg.norm(z1, axis=-1)))),
         float(np.mean(np.sum(metrics.transient_ise(t, z1, scenario.dt), axis=1))),

@@ -27,6 +27,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from auv_marl.dynamics import wrap_angle
 from auv_marl.layout import ObsLayout
 
 __all__ = [
@@ -47,9 +48,8 @@ __all__ = [
 ]
 
 
-def wrap(a):
-    """Angles wrapped to [-pi, pi), as every law wraps them: ``(a + pi) % 2pi - pi``."""
-    return (a + math.pi) % (2 * math.pi) - math.pi
+wrap = wrap_angle
+"""Angles wrapped to [-pi, pi): :func:`auv_marl.dynamics.wrap_angle` under its older name here."""
 
 
 class Desired(NamedTuple):

@@ -262,8 +262,8 @@ class HeadingLaws:
         the rate feed-forward from each agent's observed ref_r)."""
         m = self.model
         if m.heading_setpoint:
-            return ((psi_d + math.pi) % (2 * math.pi) - math.pi) / math.pi
-        e = (psi_d - psi + math.pi) % (2 * math.pi) - math.pi
+            return dynamics.wrap_angle(psi_d) / math.pi
+        e = dynamics.wrap_angle(psi_d - psi)
         wn, zeta = self.wn, self.zeta
         n = m.jz * (wn * wn * e + 2 * zeta * wn * (r_d - r)) + m.dq[5] * np.abs(r) * r + m.dl[5] * r
         return n - m.jz * self.estimate
@@ -361,7 +361,7 @@ def setpoint_inputs(model: NominalModel, command: np.ndarray, F, since=0.0) -> n
         return None
     r_ff = F["ref_r"]
     sp = math.pi * command[:, 3] + r_ff * since
-    return np.stack([(sp + math.pi) % (2 * math.pi) - math.pi, r_ff], axis=1)
+    return np.stack([dynamics.wrap_angle(sp), r_ff], axis=1)
 
 
 def ned_accelerations(model: NominalModel, F, tau6: np.ndarray, hs: np.ndarray | None) -> np.ndarray:

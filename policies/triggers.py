@@ -29,7 +29,7 @@ import numpy as np
 from auv_marl import dynamics
 
 from .avoidance import obstacle_barrier_rows
-from .batch import CAUSE_CODES, CAUSES, Decision, wrap
+from .batch import CAUSE_CODES, CAUSES, Decision
 from .common import NominalModel, rotations, setpoint_inputs, tau6_rows
 
 __all__ = [
@@ -109,7 +109,7 @@ def error_states(F) -> np.ndarray:
     translation and heading (m, m/s, rad, rad/s weighted alike), against
     :meth:`~auv_marl.policies.batch.Fields.desired`."""
     d = F.desired()
-    e_psi = (F["euler"][:, 2] - d.psi + math.pi) % (2 * math.pi) - math.pi
+    e_psi = dynamics.wrap_angle(F["euler"][:, 2] - d.psi)
     return np.concatenate(
         [F["pos"] - d.p, F["vel_ned"] - d.v, e_psi[:, None], (F["nu"][:, 5] - d.r)[:, None]], axis=1
     )
@@ -510,7 +510,7 @@ class PredictionErrorETMBatch(TimedBatch):
         hs = np.zeros((n, 2))
         if self.model.heading_setpoint:  # the autopilot's set-point advances at its rate
             sp0, r_ff = self.hs0[idx, 0], self.hs0[idx, 1]
-            hs[:, 0], hs[:, 1] = wrap(sp0 + r_ff * np.maximum(since - dt, 0.0)), r_ff
+            hs[:, 0], hs[:, 1] = dynamics.wrap_angle(sp0 + r_ff * np.maximum(since - dt, 0.0)), r_ff
         out = np.empty((n, 12))
         p = self._p if n == self.rows else self._p[:n]  # every row holds the same nominal params
         dynamics.rk4_batch(self.x_pred[idx], self.tau[idx], hs, self.td[idx], np.zeros((n, 3)), p, dt, 1, out)
@@ -525,7 +525,7 @@ class PredictionErrorETMBatch(TimedBatch):
             [
                 F["pos"][idx] - xp[:, :3],
                 F["vel_ned"][idx] - v_pred,
-                wrap(F["euler"][idx, 2] - xp[:, 5])[:, None],
+                dynamics.wrap_angle(F["euler"][idx, 2] - xp[:, 5])[:, None],
             ],
             axis=1,
         )
@@ -549,7 +549,7 @@ class PredictionErrorETMBatch(TimedBatch):
         e0, ed0, wn = self.e_psi0, self.ed_psi0, self.heading_wn
         e_plan = (e0 + (ed0 + wn * e0) * tau) * np.exp(-wn * tau)  # the heading law's own response
         psi_plan = self.psi_plan + self.r_plan * tau + e_plan
-        dpsi = wrap(self.x_pred[:, 5] - psi_plan)
+        dpsi = dynamics.wrap_angle(self.x_pred[:, 5] - psi_plan)
         d2_heading = np.where(self.has_pred, self.hw * dpsi * dpsi, 0.0)
         d2_position = np.zeros(self.rows)
         use = self.has_pred & self.has_plan
@@ -613,7 +613,7 @@ class PredictionErrorETMBatch(TimedBatch):
                 self.td[idx[has], :3] = self.model.m * np.einsum("mji,mj->mi", R, est[has])
         d = F.desired()
         self.psi_plan[idx], self.r_plan[idx] = d.psi[idx], d.r[idx]
-        self.e_psi0[idx] = wrap(F["euler"][idx, 2] - d.psi[idx])
+        self.e_psi0[idx] = dynamics.wrap_angle(F["euler"][idx, 2] - d.psi[idx])
         self.ed_psi0[idx] = F["nu"][idx, 5] - d.r[idx]
         self.has_plan[idx] = False
         plan = info.get("plan_pos")

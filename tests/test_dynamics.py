@@ -290,6 +290,32 @@ def test_gvect_is_gradient_of_potential_energy():
         np.testing.assert_allclose(J.T @ grad, g, atol=1e-6)
 
 
+def test_wrap_angle_is_one_arithmetic_in_python_and_in_kernels():
+    """The kernels call the same :func:`~auv_marl.dynamics.wrap_angle` (numba's register_jitable),
+    and every other spelling of the wrap is it: bit for bit, in float64 and in float32."""
+    import numba
+
+    from auv_marl import metrics
+    from auv_marl.policies import batch
+
+    @numba.njit
+    def compiled(a, out):
+        for i in range(a.size):
+            out[i] = d.wrap_angle(a[i])
+
+    rng = _rng(5)
+    a = np.r_[rng.normal(scale=20.0, size=2000), [-np.pi, np.pi, 0.0, -0.0, 3 * np.pi, -7 * np.pi, 1e6]]
+    want = (a + np.pi) % (2 * np.pi) - np.pi  # the arithmetic the goldens were recorded with
+    out = np.empty_like(a)
+    compiled(a, out)
+    for got in (d.wrap_angle(a), out, metrics.wrap(a), batch.wrap(a), np.array([d.wrap_angle(x) for x in a])):
+        np.testing.assert_array_equal(got, want)
+    a32 = a.astype(np.float32)
+    assert d.wrap_angle(a32).dtype == np.float32
+    np.testing.assert_array_equal(d.wrap_angle(a32), (a32 + np.pi) % (2 * np.pi) - np.pi)
+    assert metrics.wrap(a32).dtype == np.float64  # the metrics' float64 face
+
+
 def test_wrap_angle_and_rotation_batch():
     a = np.array([-10.0, -np.pi, -1.0, 0.0, 3.0, np.pi, 7.5, 100.0])
     w = d.wrap_angle(a)

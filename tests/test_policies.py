@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from auv_marl.disturbances import CompositeForce, OceanCurrent
+from auv_marl.dynamics import wrap_angle
 from auv_marl.experiments.runner import load_run, rollout, save_run
 from auv_marl.formation import FormationEnv
 from auv_marl.policies.avoidance import APF
@@ -204,7 +205,7 @@ def z1_norm(traj) -> np.ndarray:
 def heading_error_deg(traj, reference) -> np.ndarray:
     """|wrap(psi - psi_ref(t))| in degrees, (T+1, N), psi_ref the scenario reference's heading."""
     ref = np.asarray(reference.heading(traj.t))[:, None]
-    return np.degrees(np.abs((traj.eta[:, :, 5] - ref + np.pi) % (2 * np.pi) - np.pi))
+    return np.degrees(np.abs(wrap_angle(traj.eta[:, :, 5] - ref)))
 
 
 def formation_mse(traj) -> float:
