@@ -22,7 +22,8 @@ period; the triggered agents' packets (their *measured* state at t_k, stored by 
 step) enter the channel; the plant integrates with RK4 substeps; the channel delivers what
 arrives at k+1; errors, reward and observations are formed at t_{k+1}.
 
-Randomness: each episode has its own streams, one per purpose (:class:`EpisodeStreams`, spawned
+Randomness: each episode has its own streams, one per purpose
+(:class:`~auv_marl.streams.EpisodeStreams`, also importable from here, spawned
 from the seed given to ``reset(seeds=...)``), each drawing a fixed-shape block per step whatever
 the agents did, so that methods on the same seed see the same disturbance, noise and channel,
 and episode b of a batch is bit for bit the same seed run alone.
@@ -37,10 +38,12 @@ import numpy as np
 
 from . import dynamics
 from .channel import PACKET_SIZE, PKT_PSI, PKT_R, BatchChannel, make_packets
+from .distributions import load_distribution
 from .layout import OBS_VERSION, SPEED_BOUND, TIME_BOUND, ObsInputs, ObsLayout, build_observation
 from .obstacles import nearest_from_distances, padded_obstacles
 from .reward import formation_errors, reward_terms
 from .scenarios import Scenario, ScenarioError, load_scenario
+from .streams import EpisodeStreams
 from .validation import check_allocation, integer, show
 
 __all__ = ["FormationCore", "StepResult", "EpisodeStreams", "V_BOUND", "SEMANTICS_VERSION", "ENV_SEMANTICS"]
@@ -96,28 +99,6 @@ class StepResult(NamedTuple):
     """(B, N) agents that terminated at this step (collision, where the scenario ends on it)."""
     truncated: np.ndarray
     """(B,) episodes truncated at this step (time limit or divergence), every live agent with them."""
-
-
-class EpisodeStreams(NamedTuple):
-    """An episode's random streams, one per purpose, spawned from its seed
-    (``np.random.SeedSequence(seed).spawn``), so that what one purpose draws never shifts
-    another's draws: two methods on the same seed see the same disturbance, sensor noise and
-    channel, however differently they trigger (each stream draws a fixed-shape block per step)."""
-
-    disturbance: np.random.Generator
-    """The external force (its sinusoids at reset, its noise every step) and the current."""
-    noise: np.random.Generator
-    """Sensor noise."""
-    channel: np.random.Generator
-    """Packet loss and delay jitter."""
-    scenario: np.random.Generator
-    """Scenario randomisation (a scenario distribution's draw for this episode)."""
-    np_random: np.random.Generator
-    """Left to wrappers and users (``env.np_random``); the simulation never draws from it."""
-
-    @classmethod
-    def spawn(cls, seed) -> EpisodeStreams:
-        return cls(*(np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(cls._fields))))
 
 
 class FormationCore:
@@ -275,8 +256,6 @@ class FormationCore:
         """``batch`` episodes of a :class:`~auv_marl.distributions.ScenarioDistribution` (or its
         registered name): every reset draws the episode's scenario anew from its ``scenario``
         stream, so the seed of a reset fixes its draw."""
-        from .distributions import load_distribution
-
         dist = load_distribution(distribution) if isinstance(distribution, str) else distribution
         template = dist.template()
         batch = cls.check_batch(template, batch)

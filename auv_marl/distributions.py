@@ -8,7 +8,7 @@ episode, what a batch may hold per episode (:mod:`auv_marl.core`): the start lay
 formation offsets (jittered within limits), the size, mix and phases of the external force, the
 current (speed, direction, variation), the model mismatch, the sensor noise, obstacles placed
 near the followers' lanes, and the channel's loss and delay. Draws come from the episode's own
-``scenario`` stream (:class:`~auv_marl.core.EpisodeStreams`), so an episode seed fixes its draw.
+``scenario`` stream (:class:`~auv_marl.streams.EpisodeStreams`), so an episode seed fixes its draw.
 
 :func:`randomised_layout` is the evaluation's lighter counterpart: a fixed scenario with only its
 start layout and its reference's phase drawn per seed (the evaluation's second set of results, so
@@ -30,6 +30,7 @@ import numpy as np
 from .disturbances import OceanCurrent, SensorNoise
 from .obstacles import Cylinder, Sphere
 from .scenarios import Formation, Initial, Mismatch, Scenario, ScenarioError, load_scenario
+from .streams import EpisodeStreams
 
 __all__ = [
     "ScenarioDistribution",
@@ -233,8 +234,6 @@ def randomised_layout(scenario: Scenario, seed: int) -> Scenario:
     helix reference uniform in [0, 2 pi) (the reference still starts where it did: its start point
     is the path's value at t = 0). Formation, disturbance, noise, channel and obstacles stay; the
     draw comes from the episode's ``scenario`` stream, which a fixed scenario never draws from."""
-    from .core import EpisodeStreams
-
     rng = EpisodeStreams.spawn(seed).scenario
     n = scenario.n_agents
     starts = np.asarray(scenario.initial.positions, float)

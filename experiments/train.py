@@ -100,7 +100,8 @@ class LearnedVecEnv(VecEnvWrapper):
     def __init__(self, venv, kind: str):
         import gymnasium
 
-        from auv_marl.policies.rl import Features, extra_size, make_base_controller
+        from auv_marl.policies.registry import make_base_controller
+        from auv_marl.policies.rl import Features, extra_size
 
         sc = venv.core.scenarios[0]
         layout = venv.layout
@@ -633,7 +634,7 @@ def evaluate(
     trigger rate, collisions, env return."""
     from auv_marl.experiments.runner import episode_metrics, rollout
     from auv_marl.formation import FormationEnv
-    from auv_marl.policies.rl import load_team
+    from auv_marl.policies.registry import load_team
     from auv_marl.scenarios import load_scenario
 
     scenario = EVALUATION["scenario"] if scenario is None else scenario

@@ -24,6 +24,8 @@ from typing import Any
 
 from auv_marl.validation import boolean, choice, integer, number
 
+from .specs import SPECS
+
 __all__ = ["Range", "RANGES", "method_keys", "check_params"]
 
 
@@ -176,7 +178,7 @@ def _keywords(cls) -> dict[str, Any]:
 
 
 def method_keys(spec) -> dict[str, Any]:
-    """The keys a scripted method (a :class:`~auv_marl.policies.registry.MethodSpec`) takes, with
+    """The keys a scripted method (a :class:`~auv_marl.policies.specs.MethodSpec`) takes, with
     the classes' defaults."""
     from .avoidance import APF
     from .backstepping import BacksteppingGains
@@ -235,6 +237,4 @@ def check_params(spec, params: dict | None) -> dict[str, Any]:
 
 
 def _takers(key: str) -> list[str]:
-    from .registry import SPECS
-
     return [name for name, s in SPECS.items() if not s.learned and key in method_keys(s)]

@@ -40,9 +40,13 @@
      - PD with nominal feedforward
      - periodic, every step
 
-Every method is declared once, as a :class:`MethodSpec` in :data:`SPECS` (description, the
-paper's label, colour, controller family, rule, tuning search space, defaults); the method list,
-the tuning's spaces, the figures' colours and the tables' paper names are read from there.
+Every method is declared once, as a :class:`~auv_marl.policies.specs.MethodSpec` in
+:data:`~auv_marl.policies.specs.SPECS` (description, the paper's label, colour, controller family,
+rule, tuning search space, defaults; re-exported here); the method list, the tuning's spaces, the
+figures' colours and the tables' paper names are read from there. This module is the top of the
+policies' layering: it builds the scripted methods' batches and, from
+:mod:`~auv_marl.policies.rl`'s pieces, the learned methods' teams (:func:`load_team`, with
+``rl_trigger``'s base controller, :func:`make_base_controller`).
 
 Gains and thresholds come from ``policies/tuned/<name>[.heading].toml`` when present (written by
 the tuning procedure, ``auv-marl tune``, per action mode; a mode without its own file runs the
@@ -53,7 +57,6 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +66,8 @@ from auv_marl.layout import ObsLayout
 from auv_marl.scenarios import Scenario
 
 from .parameters import check_params, method_keys
+from .rl import BASE_METHOD, POLICY_FILES, RL_METHODS, LearnedTeam, check_signature, load_policy, signature
+from .specs import SPECS, MethodSpec
 
 __all__ = [
     "make_team",
@@ -88,6 +93,8 @@ __all__ = [
     "PRICE_KEY",
     "trained_digest",
     "is_available",
+    "load_team",
+    "make_base_controller",
 ]
 
 TUNED_DIR = Path(__file__).with_name("tuned")
@@ -154,212 +161,6 @@ def load_tuned(name: str, mode: str = "moment") -> dict[str, Any]:
     return dict(_tuned_doc(name, mode).get("params", {}))
 
 
-# ---------------------------------------------------------------------- the search spaces
-#: parameter -> (scale, low, high); "log" draws log-uniformly, "lin" uniformly, "pow2" one of the
-#: powers of two from low to high (a categorical dimension).
-_BS = {
-    "bs.k1": ("log", 0.2, 2.0),
-    "bs.k2": ("log", 0.5, 5.0),
-    "bs.filter_wn": ("log", 2.0, 20.0),
-    "apf.gain": ("log", 0.1, 3.0),
-    "apf.influence": ("lin", 1.0, 4.0),
-    "apf.v_max": ("lin", 0.3, 1.0),
-}
-_FT = {"bs.alpha1": ("log", 0.02, 0.5), "bs.beta1": ("log", 0.01, 0.3)}
-_NN = {"nn.gain": ("log", 5.0, 100.0), "nn.observer_gain": ("log", 2.0, 30.0)}
-_MPC = {"mpc.q_pos": ("log", 0.5, 20.0), "mpc.q_vel": ("log", 0.2, 5.0), "mpc.filter_wn": ("log", 0.5, 5.0)}
-_HEADING = ("log", 2.0, 6.0)  # the shared heading law's natural frequency, rad/s, tuned per method
-_STATIC = {"etm.sigma": ("log", 0.01, 0.5), "etm.eps": ("log", 0.005, 0.2)}
-#: the sampling period of a periodic baseline, in control steps: one of 1, 2, 4, ..., 64 ("pow2")
-_PERIOD = ("pow2", 1, 64)
-
-
-@dataclass(frozen=True)
-class MethodSpec:
-    """One method, declared once: what :func:`build`, the tuning, the tables and the figures need."""
-
-    name: str
-    description: str
-    """One line for ``auv-marl list`` and the report."""
-    label: str
-    """The paper's name for it ("This paper", "Method 1", ...), or "(variant)", "(ablation)"."""
-    colour: str
-    """Its colour in every figure."""
-    family: str
-    """The controller: "pd", "backstepping" (also rbfnn / detm) or "mpc"."""
-    rule: str
-    """Its trigger rule: "periodic", "static", "dynamic" or "prediction"."""
-    space: dict = field(default_factory=dict)
-    """Its tuning search space (``auv-marl tune``)."""
-    defaults: dict = field(default_factory=dict)
-    """Parameters it differs in from the shared dataclass defaults (below the tuned ones)."""
-    estimator: bool = False
-    """A backstepping family member with the RBFNN estimator."""
-    thresholds: tuple[str, ...] = ()
-    """The rule's threshold parameters, scaled together by one factor in a threshold sweep (the
-    report's fronts); empty for a periodic method, whose front is its period."""
-    learned: bool = False
-    """A learned method: its policy is the checkpoint in ``policies/trained/<name>/`` (written by
-    ``auv-marl train``), not parameters."""
-
-    @property
-    def periodic(self) -> bool:
-        """Time-triggered with the sampling period a tuning dimension (``trig.every``)."""
-        return self.rule == "periodic" and "trig.every" in self.space
-
-    @property
-    def every_step(self) -> bool:
-        """Time-triggered at every step (the tuning's choice rule takes every front point)."""
-        return self.rule == "periodic" and not self.periodic
-
-    @property
-    def paper(self) -> bool:
-        """One of the paper's compared methods (Tables 2 and 3)."""
-        return not self.label.startswith("(")
-
-
-SPECS: dict[str, MethodSpec] = {
-    s.name: s
-    for s in (
-        MethodSpec(
-            "etm_mpc",
-            "This paper: MPC (QP stated in cvxpy, solved by DAQP/Clarabel) + RBFNN estimate + command "
-            "filter, distributed error-state ETM with a dynamic variable (the paper's 'dynamic variables'; "
-            "Girard 2015's rule)",
-            "This paper",
-            "#d62728",
-            "mpc",
-            "dynamic",
-            {
-                **_MPC,
-                **_NN,
-                "mpc.heading_wn": _HEADING,
-                "etm.sigma": ("log", 0.01, 0.5),
-                "etm.lam": ("log", 0.1, 10.0),
-                "etm.theta": ("log", 0.1, 10.0),
-                "etm.eps": ("log", 0.005, 0.2),
-            },
-            thresholds=("etm.sigma", "etm.eps"),
-        ),
-        MethodSpec(
-            "etm_mpc_prediction",
-            "(variant) the same controller with the prediction-error ETM of the event-triggered MPC "
-            "literature (held-command prediction against the measurement and the plan)",
-            "(variant)",
-            "#ff9896",
-            "mpc",
-            "prediction",
-            {
-                **_MPC,
-                **_NN,
-                "mpc.heading_wn": _HEADING,
-                "etm.delta": ("log", 0.01, 0.2),
-                "etm.max_interval": ("log", 0.5, 4.0),
-                "etm.residual_filter": ("log", 0.02, 0.3),
-            },
-            thresholds=("etm.delta",),
-        ),
-        MethodSpec(
-            "rbfnn",
-            "Method 1: adaptive RBFNN command-filtered fixed-time backstepping, static ETM",
-            "Method 1",
-            "#1f77b4",
-            "backstepping",
-            "static",
-            {**_BS, **_FT, **_NN, "bs.heading_wn": _HEADING, **_STATIC},
-            estimator=True,
-            thresholds=("etm.sigma", "etm.eps"),
-        ),
-        MethodSpec(
-            "detm",
-            "Method 2: command-filtered fixed-time backstepping, distributed static ETM",
-            "Method 2",
-            "#2ca02c",
-            "backstepping",
-            "static",
-            {
-                **_BS,
-                **_FT,
-                "bs.heading_wn": _HEADING,
-                "bs.consensus": ("lin", 0.0, 0.6),
-                "etm.sigma": ("log", 0.01, 0.5),
-                "etm.eps": ("log", 0.005, 0.2),
-            },
-            {"bs.consensus": 0.3},
-            thresholds=("etm.sigma", "etm.eps"),
-        ),
-        MethodSpec(
-            "backstepping",
-            "Backstepping: dynamic-surface backstepping on the nominal model, fixed-threshold ETM",
-            "Backstepping",
-            "#9467bd",
-            "backstepping",
-            "static",
-            {**_BS, "bs.heading_wn": _HEADING, "etm.eps": ("log", 0.01, 0.3)},
-            {
-                "bs.filter": "first_order",
-                "bs.filter_wn": 10.0,
-                "bs.alpha1": 0.0,
-                "etm.sigma": 0.0,
-                "etm.eps": 0.05,
-            },
-            thresholds=("etm.eps",),
-        ),
-        MethodSpec(
-            "backstepping_periodic",
-            "(periodic baseline) the same dynamic-surface backstepping, sampled periodically; the period "
-            "(1-64 steps) a tuning dimension, each period with its own gains",
-            "(periodic)",
-            "#8c564b",
-            "backstepping",
-            "periodic",
-            {**_BS, "bs.heading_wn": _HEADING, "trig.every": _PERIOD},
-            {"bs.filter": "first_order", "bs.filter_wn": 10.0, "bs.alpha1": 0.0},
-        ),
-        MethodSpec(
-            "mpc",
-            "(periodic baseline) the same MPC as etm_mpc, sampled periodically and knowing its command is "
-            "held; the period (1-64 steps) a tuning dimension, each period with its own gains",
-            "(periodic)",
-            "#ff7f0e",
-            "mpc",
-            "periodic",
-            {**_MPC, **_NN, "mpc.heading_wn": _HEADING, "trig.every": _PERIOD},
-        ),
-        MethodSpec(
-            "rl_ppo",
-            "(learned) end-to-end PPO choosing the normalised command and the trigger, one policy "
-            "shared by every agent, trained on the env's reward (auv-marl train)",
-            "(learned)",
-            "#17becf",
-            "learned",
-            "learned",
-            learned=True,
-        ),
-        MethodSpec(
-            "rl_trigger",
-            "(learned) learned event triggering (Baumann et al. 2018): PPO decides when the "
-            "backstepping base controller's command is sent, trained on the env's reward",
-            "(learned)",
-            "#bcbd22",
-            "learned",
-            "learned",
-            learned=True,
-        ),
-        MethodSpec(
-            "pd",
-            "(reference) PD with nominal-model feedforward, triggered every step",
-            "(reference)",
-            "#7f7f7f",
-            "pd",
-            "periodic",
-            {"pd.wn": ("log", 0.3, 4.0), "pd.heading_wn": _HEADING},
-        ),
-    )
-}
-"""Every method, registered once; :data:`METHODS`, the tuning's spaces, the figures' colours and
-the tables' paper names are read from here."""
-
 TRAINED_DIR = Path(__file__).with_name("trained")
 """Where the shipped learned policies live, one folder per method (``auv-marl train``'s output)."""
 
@@ -407,8 +208,6 @@ def trained_digest(name: str, params: dict | None = None) -> str | None:
     a stored result's provenance, so that a retrained policy's results are recomputed."""
     import hashlib
 
-    from .rl import POLICY_FILES
-
     if not SPECS[name].learned:
         return None
     h = hashlib.sha256()
@@ -435,8 +234,6 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
     if spec.learned:
         price = _price(name, params)
         _check_available(name, params)
-        from .rl import load_team
-
         return load_team(trained_dir(name, price), scenario, layout)
     from .batch import BatchTeam
 
@@ -648,3 +445,38 @@ def _one_value(name: str, key: str, values: list) -> None:
             f"{name}: {key} must be one value for every row of a batch; row 0 has {values[0]!r}, rows "
             f"{differ[:10]}{more} have {sorted({repr(values[i]) for i in differ})}"
         )
+
+
+# ---------------------------------------------------------------------- the learned methods' teams
+def make_base_controller(scenario: Scenario, layout: ObsLayout, rows: int):
+    """:data:`~auv_marl.policies.rl.BASE_METHOD`'s batched controller over ``rows`` agent rows, with
+    its tuned parameters (``rows`` = episodes x agents, row = b N + i): ``rl_trigger``'s base
+    controller, in training and in evaluation."""
+    params = method_params(BASE_METHOD, None, scenario.action_mode)
+    return build_batch(BASE_METHOD, scenario, layout, rows, params).controller
+
+
+def load_team(directory, scenario: Scenario, layout: ObsLayout) -> LearnedTeam:
+    """A team of the learned policy stored in ``directory`` (:data:`~auv_marl.policies.rl.POLICY_FILES`
+    and ``run.json``, as ``auv-marl train`` writes them), checked against the env's signature, with
+    its base controller when it has one. Imports torch and stable-baselines3 (the ``[sb3]`` extra)
+    only here; nothing is unpickled."""
+    from auv_marl.validation import json_load
+
+    d = Path(directory)
+    if not (d / "run.json").is_file():
+        raise ValueError(f"{d}: no run.json (not a trained policy's folder)")
+    run = json_load(d / "run.json")
+    kind = run.get("kind") if isinstance(run, dict) else None
+    if kind not in RL_METHODS:
+        raise ValueError(f"{d / 'run.json'}: kind must be one of {RL_METHODS}, got {kind!r}")
+    check_signature(run.get("signature", {}), signature(layout, kind))
+    try:
+        stored = load_policy(d)
+    except ImportError as e:
+        raise ImportError(
+            f"{kind} needs stable-baselines3 and torch: pip install torch==2.13.0 'auv-marl[sb3]' ({e})"
+        ) from e
+    names = [f"auv_{i}" for i in range(scenario.n_agents)]
+    base = make_base_controller(scenario, layout, len(names)) if kind == "rl_trigger" else None
+    return LearnedTeam(kind, stored, layout, scenario.dt, names, base)

@@ -19,7 +19,9 @@ pairs, :mod:`auv_marl.vector`):
 
 :class:`Features` is that computation over agent rows, shared by training (:class:`LearnedVecEnv`,
 an SB3 ``VecEnvWrapper``, all sub-envs at once) and evaluation (:class:`LearnedTeam`), so the two
-cannot differ; ``rl_trigger``'s base controller is the batched one.
+cannot differ; ``rl_trigger``'s base controller is the batched one, given to them by the registry,
+which assembles a stored policy's team (:func:`~auv_marl.policies.registry.load_team`,
+:func:`~auv_marl.policies.registry.make_base_controller`): this module never imports it.
 """
 
 from __future__ import annotations
@@ -37,7 +39,6 @@ __all__ = [
     "Features",
     "LearnedTeam",
     "TRIGGER_INDEX",
-    "load_team",
     "load_policy",
     "save_policy",
     "StoredPolicy",
@@ -45,7 +46,6 @@ __all__ = [
     "signature",
     "check_signature",
     "extra_size",
-    "make_base_controller",
 ]
 
 RL_METHODS = ("rl_ppo", "rl_trigger")
@@ -62,15 +62,6 @@ INTEGRAL_TIME = 10.0
 def extra_size(kind: str) -> int:
     """How many numbers :class:`AgentFeatures` appends to the observation."""
     return {"rl_ppo": 6 + 3, "rl_trigger": 6 + 4}[kind]
-
-
-def make_base_controller(scenario, layout: ObsLayout, rows: int):
-    """:data:`BASE_METHOD`'s batched controller over ``rows`` agent rows, with its tuned
-    parameters (``rows`` = episodes x agents, row = b N + i)."""
-    from .registry import build_batch, method_params
-
-    params = method_params(BASE_METHOD, None, scenario.action_mode)
-    return build_batch(BASE_METHOD, scenario, layout, rows, params).controller
 
 
 class Features:
@@ -411,30 +402,3 @@ def check_signature(stored: dict, wanted: dict) -> None:
             diffs.append(f"{key}: trained {a!r}, env {b!r}")
     if diffs:
         raise ValueError("the trained policy does not fit this env: " + "; ".join(diffs))
-
-
-def load_team(directory, scenario, layout: ObsLayout) -> LearnedTeam:
-    """A team of the learned policy stored in ``directory`` (:data:`POLICY_FILES` and
-    ``run.json``, as ``auv-marl train`` writes them), checked against the env's signature. Imports
-    torch and stable-baselines3 (the ``[sb3]`` extra) only here; nothing is unpickled."""
-    from pathlib import Path
-
-    from auv_marl.validation import json_load
-
-    d = Path(directory)
-    if not (d / "run.json").is_file():
-        raise ValueError(f"{d}: no run.json (not a trained policy's folder)")
-    run = json_load(d / "run.json")
-    kind = run.get("kind") if isinstance(run, dict) else None
-    if kind not in RL_METHODS:
-        raise ValueError(f"{d / 'run.json'}: kind must be one of {RL_METHODS}, got {kind!r}")
-    check_signature(run.get("signature", {}), signature(layout, kind))
-    try:
-        stored = load_policy(d)
-    except ImportError as e:
-        raise ImportError(
-            f"{kind} needs stable-baselines3 and torch: pip install torch==2.13.0 'auv-marl[sb3]' ({e})"
-        ) from e
-    names = [f"auv_{i}" for i in range(scenario.n_agents)]
-    base = make_base_controller(scenario, layout, len(names)) if kind == "rl_trigger" else None
-    return LearnedTeam(kind, stored, layout, scenario.dt, names, base)

@@ -7,7 +7,9 @@ The repository's folders ``auv_marl/``, ``policies/`` and ``experiments/`` insta
 - the env (``auv_marl`` outside its two subpackages) never imports ``auv_marl.policies`` or
   ``auv_marl.experiments``; ``auv_marl.policies`` never imports ``auv_marl.experiments``;
 - nothing imports the bare names ``policies`` or ``experiments``: they are not what the project
-  installs, and in a user's project they are the user's own packages.
+  installs, and in a user's project they are the user's own packages;
+- within the env, and within ``auv_marl.policies``, imports go one way: no import cycle (a lazy
+  import that only dodges a cycle at import time is still one).
 """
 
 from __future__ import annotations
@@ -217,3 +219,117 @@ def test_private_checker(tmp_path, line, caught):
     f = tmp_path / "probe.py"
     f.write_text(line + "\n")
     assert bool(private_uses(f, "auv_marl.experiments.probe")) == caught
+
+
+# ------------------------------------------------------------------ no import cycles
+def module_edges(path: Path, name: str, modules: set[str]) -> set[str]:
+    """The modules of ``modules`` that ``path`` (dotted name ``name``) imports, a function-local
+    import included: ``import a.b`` is an edge to ``a.b``; ``from a import b`` to the submodule
+    ``a.b`` when it is one, else to ``a`` (a name defined in ``a``). A package's ``__init__`` counts
+    only when a name defined there is imported, since Python runs every parent package first
+    anyway (that is no cycle)."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name in modules}
+        elif isinstance(node, ast.ImportFrom):
+            mod = from_module(node, package)
+            for a in node.names:
+                sub = f"{mod}.{a.name}"
+                if sub in modules:
+                    out.add(sub)
+                elif mod in modules:
+                    out.add(mod)
+    out.discard(name)
+    return out
+
+
+def import_graph(folders=tuple(PACKAGES)) -> dict[str, set[str]]:
+    """module -> the modules of ours it imports (:func:`module_edges`), over every .py file of
+    ``folders``."""
+    files = {module_name(f): f for folder in folders for f in sources(folder)}
+    return {m: module_edges(f, m, set(files)) for m, f in files.items()}
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The import cycles of ``graph``: each strongly connected component of more than one module
+    (Tarjan's algorithm, iterative), sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found = []
+    for root in graph:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            v, children = work[-1]
+            w = next(children, None)
+            if w is not None:
+                if w not in index:
+                    index[w] = low[w] = len(index)
+                    stack.append(w)
+                    on_stack.add(w)
+                    work.append((w, iter(sorted(graph.get(w, ())))))
+                elif w in on_stack:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on_stack.discard(w)
+                    comp.append(w)
+                    if w == v:
+                        break
+                if len(comp) > 1:
+                    found.append(sorted(comp))
+    return sorted(found)
+
+
+def _layer(mod: str) -> str:
+    """Which layer a module of ours is in: "policies", "experiments" or the env ("auv_marl")."""
+    for sub in ("auv_marl.policies", "auv_marl.experiments"):
+        if _within(mod, sub):
+            return sub
+    return "auv_marl"
+
+
+@pytest.mark.parametrize("layer", ["auv_marl", "auv_marl.policies"])
+def test_no_import_cycles(layer):
+    """Within the env, and within the policies, every import goes one way: no module imports
+    (however indirectly, a function-local import counted) a module that imports it."""
+    graph = {
+        m: {d for d in deps if _layer(d) == layer} for m, deps in import_graph().items() if _layer(m) == layer
+    }
+    assert len(graph) > 5, sorted(graph)
+    assert not cycles(graph), f"import cycles in {layer}: {cycles(graph)}"
+
+
+def test_the_cycle_finder_finds_cycles(tmp_path):
+    """:func:`cycles` and :func:`module_edges` are not vacuous: a two-module cycle through a
+    function-local import is found, a package importing its submodule is not a cycle, and nor is
+    a submodule importing a sibling through the package (``from . import sibling``)."""
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert cycles({"a": {"b"}, "b": set()}) == []
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("from .a import A\n")
+    (pkg / "a.py").write_text("from . import b\nA = 1\n")
+    (pkg / "b.py").write_text("def f():\n    from .a import A\n    return A\n")
+    (pkg / "c.py").write_text("from pkg import A\n")
+    mods = {"pkg", "pkg.a", "pkg.b", "pkg.c"}
+    graph = {
+        m: module_edges(pkg / (f"{m.split('.')[-1]}.py" if "." in m else "__init__.py"), m, mods)
+        for m in mods
+    }
+    assert graph == {"pkg": {"pkg.a"}, "pkg.a": {"pkg.b"}, "pkg.b": {"pkg.a"}, "pkg.c": {"pkg"}}
+    assert cycles(graph) == [["pkg.a", "pkg.b"]]

@@ -118,7 +118,7 @@ def _copy(src: Path, dst: Path) -> Path:
 
 def _load(d: Path):
     from auv_marl.formation import FormationEnv
-    from auv_marl.policies.rl import load_team
+    from auv_marl.policies.registry import load_team
 
     sc = load_scenario("paper_wc1").replace(duration=0.2)
     return load_team(d, sc, FormationEnv(sc).layout)

@@ -83,7 +83,7 @@ def test_bad_arguments_fail_before_training(tmp_path):
 def test_a_trained_policy_acts_deterministically_and_refuses_a_mismatched_env(tmp_path):
     from auv_marl.experiments.runner import rollout
     from auv_marl.formation import FormationEnv
-    from auv_marl.policies.rl import load_team
+    from auv_marl.policies.registry import load_team
     from auv_marl.scenarios import load_scenario
 
     run = tr.train("rl_trigger", 160, seed=1, out_dir=tmp_path, hyper=TINY)
