@@ -477,11 +477,11 @@ def bench_control(quick: bool = False, methods=None, rows=CONTROL_ROWS) -> dict:
     on paper_wc1 (its tuned parameters), beside the env's step in the same loop (the ratio is the
     measure: both vary with the machine); the QP methods also on cluttered at 5 % and 50 % of
     steps (periodic sampling every 20 and 2 steps, which fixes their rate)."""
-    from auv_marl.policies.registry import SPECS
+    from auv_marl.policies.specs import SPECS, scripted_methods
     from auv_marl.scenarios import load_scenario
 
     steps = 40 if quick else 150
-    methods = [m for m, s in SPECS.items() if not s.learned] if methods is None else list(methods)
+    methods = list(scripted_methods()) if methods is None else list(methods)
     wc1 = load_scenario("paper_wc1")
     out: dict = {"rows": list(rows), "steps": steps, "paper_wc1": {}, "cluttered": {}}
     for m in methods:
@@ -552,9 +552,9 @@ def train_rate(kind: str, batch: int, timesteps: int) -> dict:
 
 def bench_train(quick: bool = False, kinds=None, batches=TRAIN_BATCHES) -> dict:
     """Each learned method's training throughput at B = 8 and 64 episodes (:func:`train_rate`)."""
-    from auv_marl.policies.registry import SPECS
+    from auv_marl.policies.specs import learned_methods
 
-    kinds = [m for m, s in SPECS.items() if s.learned] if kinds is None else list(kinds)
+    kinds = list(learned_methods()) if kinds is None else list(kinds)
     steps = 10_240 if quick else 40_960
     return {k: {b: train_rate(k, b, steps) for b in batches} for k in kinds}
 

@@ -20,6 +20,12 @@ def _scenario_names():
     return PRESETS
 
 
+def _learned_names() -> list[str]:
+    from auv_marl.policies.specs import learned_methods
+
+    return list(learned_methods())
+
+
 def _check_scenario(ctx, param, value):
     from auv_marl.scenarios import ScenarioError, load_scenario
 
@@ -751,7 +757,7 @@ def tune(methods, budget, seed, mode, jobs, out, ship, quiet):
     "--method",
     "method",
     required=True,
-    type=click.Choice(["rl_ppo", "rl_trigger"]),
+    type=click.Choice(_learned_names()),
     help="Learned method.",
 )
 @click.option(

@@ -20,12 +20,14 @@ from pathlib import Path
 
 import numpy as np
 
+from auv_marl.policies.rl import BASE_METHOD
+
 from . import fronts, tables
 
 __all__ = ["training_records", "rl_trigger_target", "rl_ppo_target", "section"]
 
-BASE = "backstepping"
-"""The learned trigger's base controller (:data:`auv_marl.policies.rl.BASE_METHOD`)."""
+BASE = BASE_METHOD
+"""The learned trigger's base controller (:data:`auv_marl.policies.rl.BASE_METHOD`, its spec's)."""
 HAND_RULES = ("backstepping", "backstepping_periodic")
 BASE_EVERY_STEP = {"trig.every": 1}
 """The base controller sending every step: ``backstepping`` with its own tuned gains, its rule

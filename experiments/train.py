@@ -41,6 +41,8 @@ from pathlib import Path
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
+from auv_marl.policies.specs import SPECS, learned_methods
+
 from .errors import CheckpointError
 from .runner import dumps
 
@@ -74,12 +76,9 @@ HYPER = {
     "learning_rate": 3e-4,
     "net_arch": [128, 128],
 }
-KIND_HYPER = {"rl_trigger": {"log_std_init": -1.5}, "rl_ppo": {"log_std_init": -1.0}}
-"""Each method's initial action spread (log of the Gaussian's std; SB3's default is 0, std 1).
-Measured: at std ~1 the trigger policy learned to trigger at random (58 % of steps, 9.6 cm on
-paper_wc1 when sampled) with a mean just below the threshold, so the deterministic policy that is
-evaluated almost never triggered (3.1 %, 9.4 m). A small spread keeps what is trained close to
-what is evaluated."""
+KIND_HYPER = {name: dict(SPECS[name].policy.hyper) for name in learned_methods()}
+"""Each learned method's own settings over :data:`HYPER`: its spec's ``policy.hyper``
+(:mod:`auv_marl.policies.specs`, where the initial action spreads are explained)."""
 CHECKPOINT = "checkpoint.zip"
 OLD_CHECKPOINT = "checkpoint.pkl"
 """The pickled checkpoint of earlier versions: refused (unpickling it could run code)."""
@@ -107,12 +106,15 @@ class LearnedVecEnv(VecEnvWrapper):
         layout = venv.layout
         self.kind = kind
         rows = venv.num_envs  # sub-env j = episode b, agent i: row b N + i, as the batched stack's
-        base = make_base_controller(sc, layout, rows) if kind == "rl_trigger" else None
+        base_method = SPECS[kind].policy.base
+        base = None if base_method is None else make_base_controller(sc, layout, rows, base_method)
         self.feats = Features(kind, layout, sc.dt, rows, base)
         size = venv.observation_space.shape[0] + extra_size(kind)
         obs_space = gymnasium.spaces.Box(-np.inf, np.inf, (size,), np.float32)
         act_space = (
-            venv.action_space if kind == "rl_ppo" else gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
+            venv.action_space
+            if base_method is None
+            else gymnasium.spaces.Box(-1.0, 1.0, (SPECS[kind].policy.action_size,), np.float32)
         )
         super().__init__(venv, observation_space=obs_space, action_space=act_space)
         self.seconds = {"env": 0.0, "features": 0.0}

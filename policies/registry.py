@@ -66,8 +66,16 @@ from auv_marl.layout import ObsLayout
 from auv_marl.scenarios import Scenario
 
 from .parameters import check_params, method_keys
-from .rl import BASE_METHOD, POLICY_FILES, RL_METHODS, LearnedTeam, check_signature, load_policy, signature
-from .specs import SPECS, MethodSpec
+from .rl import (
+    BASE_METHOD,
+    POLICY_FILES,
+    LearnedTeam,
+    check_signature,
+    learned_policy,
+    load_policy,
+    signature,
+)
+from .specs import SPECS, MethodSpec, learned_methods, scripted_methods
 
 __all__ = [
     "make_team",
@@ -95,6 +103,8 @@ __all__ = [
     "is_available",
     "load_team",
     "make_base_controller",
+    "learned_methods",
+    "scripted_methods",
 ]
 
 TUNED_DIR = Path(__file__).with_name("tuned")
@@ -342,7 +352,7 @@ def build_batch(
 
     spec = SPECS.get(name)
     if spec is None or spec.learned:
-        scripted = ", ".join(n for n, s in SPECS.items() if not s.learned)
+        scripted = ", ".join(scripted_methods())
         raise ValueError(f"build_batch: a scripted method, one of {scripted}; got {name!r}")
     per_row = params if isinstance(params, list) else [params] * rows
     if len(per_row) != rows:
@@ -448,12 +458,13 @@ def _one_value(name: str, key: str, values: list) -> None:
 
 
 # ---------------------------------------------------------------------- the learned methods' teams
-def make_base_controller(scenario: Scenario, layout: ObsLayout, rows: int):
-    """:data:`~auv_marl.policies.rl.BASE_METHOD`'s batched controller over ``rows`` agent rows, with
-    its tuned parameters (``rows`` = episodes x agents, row = b N + i): ``rl_trigger``'s base
-    controller, in training and in evaluation."""
-    params = method_params(BASE_METHOD, None, scenario.action_mode)
-    return build_batch(BASE_METHOD, scenario, layout, rows, params).controller
+def make_base_controller(scenario: Scenario, layout: ObsLayout, rows: int, method: str = BASE_METHOD):
+    """Scripted ``method``'s batched controller over ``rows`` agent rows, with its tuned parameters
+    (``rows`` = episodes x agents, row = b N + i): a learned method's base controller (its spec's
+    ``policy.base``; by default ``rl_trigger``'s, :data:`~auv_marl.policies.rl.BASE_METHOD`), in
+    training and in evaluation."""
+    params = method_params(method, None, scenario.action_mode)
+    return build_batch(method, scenario, layout, rows, params).controller
 
 
 def load_team(directory, scenario: Scenario, layout: ObsLayout) -> LearnedTeam:
@@ -468,8 +479,8 @@ def load_team(directory, scenario: Scenario, layout: ObsLayout) -> LearnedTeam:
         raise ValueError(f"{d}: no run.json (not a trained policy's folder)")
     run = json_load(d / "run.json")
     kind = run.get("kind") if isinstance(run, dict) else None
-    if kind not in RL_METHODS:
-        raise ValueError(f"{d / 'run.json'}: kind must be one of {RL_METHODS}, got {kind!r}")
+    if kind not in learned_methods():
+        raise ValueError(f"{d / 'run.json'}: kind must be one of {learned_methods()}, got {kind!r}")
     check_signature(run.get("signature", {}), signature(layout, kind))
     try:
         stored = load_policy(d)
@@ -478,5 +489,6 @@ def load_team(directory, scenario: Scenario, layout: ObsLayout) -> LearnedTeam:
             f"{kind} needs stable-baselines3 and torch: pip install torch==2.13.0 'auv-marl[sb3]' ({e})"
         ) from e
     names = [f"auv_{i}" for i in range(scenario.n_agents)]
-    base = make_base_controller(scenario, layout, len(names)) if kind == "rl_trigger" else None
+    base_method = learned_policy(kind).base
+    base = None if base_method is None else make_base_controller(scenario, layout, len(names), base_method)
     return LearnedTeam(kind, stored, layout, scenario.dt, names, base)

@@ -1,7 +1,9 @@
 """The learned methods: what a learned policy sees and how its action becomes the env's.
 
 Two methods, one policy shared by every agent (the vector env's sub-envs are (episode, agent)
-pairs, :mod:`auv_marl.vector`):
+pairs, :mod:`auv_marl.vector`), each declared in :data:`~auv_marl.policies.specs.SPECS` with its
+:class:`~auv_marl.policies.specs.LearnedPolicy` (extra inputs, action, base controller, training
+hyperparameters); this module implements the two kinds of policy it describes:
 
 - ``rl_ppo``: end-to-end. The policy's action is the env's own ``[X, Y, Z, N, trigger]`` (a
   Gaussian action whose fifth component the env thresholds at 0: SB3 has no hybrid action
@@ -32,6 +34,8 @@ import numpy as np
 
 from auv_marl.layout import ObsLayout
 
+from .specs import SPECS, LearnedPolicy, learned_methods
+
 __all__ = [
     "RL_METHODS",
     "BASE_METHOD",
@@ -46,22 +50,36 @@ __all__ = [
     "signature",
     "check_signature",
     "extra_size",
+    "learned_policy",
 ]
 
-RL_METHODS = ("rl_ppo", "rl_trigger")
-BASE_METHOD = "backstepping"
-"""The base controller of ``rl_trigger``: the dynamic-surface backstepping law with its tuned
-gains. Chosen because it is the cheapest of our controllers per step (no QP: it runs every step for
-every agent of every episode in training) and because two hand-designed rules already sit on it
-(its own fixed-threshold ETM, and periodic sampling: ``backstepping_periodic``), so the learned
-rule is compared with hand-designed rules on the same controller's front."""
+RL_METHODS = learned_methods()
+"""The learned methods (:func:`~auv_marl.policies.specs.learned_methods`: the specs with a
+:class:`~auv_marl.policies.specs.LearnedPolicy`)."""
+BASE_METHOD = SPECS["rl_trigger"].policy.base
+"""The base controller of ``rl_trigger`` (its spec's ``policy.base``): the dynamic-surface
+backstepping law with its tuned gains. Chosen because it is the cheapest of our controllers per
+step (no QP: it runs every step for every agent of every episode in training) and because two
+hand-designed rules already sit on it (its own fixed-threshold ETM, and periodic sampling:
+``backstepping_periodic``), so the learned rule is compared with hand-designed rules on the same
+controller's front."""
 INTEGRAL_TIME = 10.0
 """Time constant of ``rl_ppo``'s leaky integral of its formation-error estimate, s."""
 
 
+def learned_policy(kind: str) -> LearnedPolicy:
+    """Learned method ``kind``'s policy interface (its spec's ``policy``); a ValueError naming the
+    learned methods for any other name."""
+    spec = SPECS.get(kind)
+    if spec is None or spec.policy is None:
+        raise ValueError(f"kind: one of {RL_METHODS}, got {kind!r}")
+    return spec.policy
+
+
 def extra_size(kind: str) -> int:
-    """How many numbers :class:`AgentFeatures` appends to the observation."""
-    return {"rl_ppo": 6 + 3, "rl_trigger": 6 + 4}[kind]
+    """How many numbers :class:`Features` appends to the observation (the spec's
+    ``policy.extra_inputs``)."""
+    return learned_policy(kind).extra_inputs
 
 
 class Features:
@@ -75,10 +93,9 @@ class Features:
     without advancing anything (terminal observations, which SB3 bootstraps from)."""
 
     def __init__(self, kind: str, layout: ObsLayout, dt: float, rows: int, base=None):
-        if kind not in RL_METHODS:
-            raise ValueError(f"kind: one of {RL_METHODS}, got {kind!r}")
-        if kind == "rl_trigger" and base is None:
-            raise ValueError("rl_trigger needs its base controller")
+        policy = learned_policy(kind)
+        if policy.base is not None and base is None:
+            raise ValueError(f"{kind} needs its base controller ({policy.base}'s)")
         self.kind, self.layout, self.dt, self.rows, self.base = kind, layout, float(dt), rows, base
         self.integral = np.zeros((rows, 3))
         self.held = np.zeros((rows, 4))
@@ -89,6 +106,17 @@ class Features:
         self._F = None
         self.reset(np.ones(rows, bool))
 
+    @property
+    def policy(self) -> LearnedPolicy:
+        """The method's policy interface (read from its spec, not held: a training checkpoint
+        pickles this object)."""
+        return learned_policy(self.kind)
+
+    @property
+    def end_to_end(self) -> bool:
+        """The policy's action is the env's own (no base controller)."""
+        return self.policy.base is None
+
     def reset(self, rows: np.ndarray) -> None:
         rows = np.asarray(rows, bool)
         for a in (self.integral, self.held, self.now, self.err, self.err_k):
@@ -98,7 +126,7 @@ class Features:
             self.base.reset(rows)
 
     def _extra(self, rows=slice(None)) -> np.ndarray:
-        if self.kind == "rl_ppo":
+        if self.end_to_end:
             return np.concatenate([self.err[rows], self.integral[rows] / INTEGRAL_TIME], axis=1)
         return np.concatenate([self.err[rows] - self.err_k[rows], self.now[rows] - self.held[rows]], axis=1)
 
@@ -109,7 +137,7 @@ class Features:
         self._F = F
         d = F.desired()
         err = np.concatenate([F["pos"] - d.p, F["vel_ned"] - d.v], axis=1)
-        if self.kind == "rl_ppo":
+        if self.end_to_end:
             self.integral = math.exp(-self.dt / INTEGRAL_TIME) * self.integral + self.dt * err[:, :3]
             self.err = err
         else:
@@ -128,7 +156,7 @@ class Features:
 
     def action(self, a) -> np.ndarray:
         a = np.asarray(a, dtype=np.float64).reshape(self.rows, -1)
-        if self.kind == "rl_ppo":
+        if self.end_to_end:
             return a.astype(np.float32)
         trig = (a[:, 0] > 0.0) | self.fresh  # the first step always triggers, as every rule's
         self.fresh[:] = False
@@ -139,7 +167,7 @@ class Features:
         return np.concatenate([self.held, np.where(trig, 1.0, -1.0)[:, None]], axis=1).astype(np.float32)
 
 
-TRIGGER_INDEX = {"rl_ppo": 4, "rl_trigger": 0}
+TRIGGER_INDEX = {name: SPECS[name].policy.trigger_index for name in RL_METHODS}
 """Which component of each method's action is its trigger (thresholded at 0)."""
 
 
@@ -186,7 +214,7 @@ class LearnedTeam:
         acting = [a for a in observations if agents is None or a in set(agents)]
         x = self.features.features(self._obs)
         k = TRIGGER_INDEX[self.kind]
-        n_act = 5 if self.kind == "rl_ppo" else 1
+        n_act = self.features.policy.action_size
         a_all = np.zeros((len(self.agents), n_act))
         p = np.full(len(self.agents), math.nan)
         for a in acting:
@@ -380,7 +408,7 @@ def signature(layout: ObsLayout, kind: str) -> dict:
         "method": kind,
         "layout": dict(layout.signature),
         "observation_size": int(layout.size) + extra_size(kind),
-        "action_size": 5 if kind == "rl_ppo" else 1,
+        "action_size": learned_policy(kind).action_size,
     }
 
 

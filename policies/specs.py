@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-__all__ = ["MethodSpec", "SPECS"]
+__all__ = ["MethodSpec", "LearnedPolicy", "SPECS", "learned_methods", "scripted_methods", "ENV_ACTION_SIZE"]
 
 # ---------------------------------------------------------------------- the search spaces
 #: parameter -> (scale, low, high); "log" draws log-uniformly, "lin" uniformly, "pow2" one of the
@@ -34,10 +34,51 @@ _STATIC = {"etm.sigma": ("log", 0.01, 0.5), "etm.eps": ("log", 0.005, 0.2)}
 #: the sampling period of a periodic baseline, in control steps: one of 1, 2, 4, ..., 64 ("pow2")
 _PERIOD = ("pow2", 1, 64)
 
+# ---------------------------------------------------------------------- the learned methods' training
+#: their initial action spread (log of PPO's Gaussian's std; SB3's default is 0, std 1). Measured:
+#: at std ~1 the trigger policy learned to trigger at random (58 % of steps, 9.6 cm on paper_wc1
+#: when sampled) with a mean just below the threshold, so the deterministic policy that is evaluated
+#: almost never triggered (3.1 %, 9.4 m). A small spread keeps what is trained close to what is
+#: evaluated.
+_SPREAD_TRIGGER, _SPREAD_PPO = -1.5, -1.0
+
+
+ENV_ACTION_SIZE = 5
+"""The env's action per agent, ``[X, Y, Z, N, trigger]`` (:class:`~auv_marl.layout.ObsLayout`'s
+``action_shape``)."""
+
+
+@dataclass(frozen=True)
+class LearnedPolicy:
+    """How a learned method's policy meets the env: what :mod:`~auv_marl.policies.rl` computes for
+    it, and how ``auv-marl train`` trains it."""
+
+    extra_inputs: int
+    """How many numbers :class:`~auv_marl.policies.rl.Features` appends to the observation (the
+    policy network's input is the observation and these)."""
+    base: str | None = None
+    """The scripted method whose controller computes the command on a trigger, every step (its
+    tuned parameters): the policy then chooses only *whether* to trigger, one action component.
+    None: end to end, the policy's action is the env's own ``[X, Y, Z, N, trigger]``."""
+    hyper: dict = field(default_factory=dict)
+    """Its PPO hyperparameters over the training's shared ones
+    (:data:`auv_marl.experiments.train.HYPER`)."""
+
+    @property
+    def action_size(self) -> int:
+        """Components of the policy's action."""
+        return ENV_ACTION_SIZE if self.base is None else 1
+
+    @property
+    def trigger_index(self) -> int:
+        """Which component of the policy's action is the trigger (thresholded at 0)."""
+        return ENV_ACTION_SIZE - 1 if self.base is None else 0
+
 
 @dataclass(frozen=True)
 class MethodSpec:
-    """One method, declared once: what :func:`build`, the tuning, the tables and the figures need."""
+    """One method, declared once: what :func:`~auv_marl.policies.registry.build`, the tuning, the
+    tables and the figures need."""
 
     name: str
     description: str
@@ -59,9 +100,14 @@ class MethodSpec:
     thresholds: tuple[str, ...] = ()
     """The rule's threshold parameters, scaled together by one factor in a threshold sweep (the
     report's fronts); empty for a periodic method, whose front is its period."""
-    learned: bool = False
-    """A learned method: its policy is the checkpoint in ``policies/trained/<name>/`` (written by
-    ``auv-marl train``), not parameters."""
+    policy: LearnedPolicy | None = None
+    """A learned method's policy interface (None: a scripted method). Its policy is the checkpoint
+    in ``policies/trained/<name>/`` (written by ``auv-marl train``), not parameters."""
+
+    @property
+    def learned(self) -> bool:
+        """A learned method (:attr:`policy` given)."""
+        return self.policy is not None
 
     @property
     def periodic(self) -> bool:
@@ -195,7 +241,8 @@ SPECS: dict[str, MethodSpec] = {
             "#17becf",
             "learned",
             "learned",
-            learned=True,
+            # its formation-error estimate (position, velocity) and the leaky integral of its position part
+            policy=LearnedPolicy(extra_inputs=6 + 3, hyper={"log_std_init": _SPREAD_PPO}),
         ),
         MethodSpec(
             "rl_trigger",
@@ -205,7 +252,10 @@ SPECS: dict[str, MethodSpec] = {
             "#bcbd22",
             "learned",
             "learned",
-            learned=True,
+            # the change of the error state since the last trigger, and the command now less the one held
+            policy=LearnedPolicy(
+                extra_inputs=6 + 4, base="backstepping", hyper={"log_std_init": _SPREAD_TRIGGER}
+            ),
         ),
         MethodSpec(
             "pd",
@@ -220,3 +270,14 @@ SPECS: dict[str, MethodSpec] = {
 }
 """Every method, registered once; :data:`~auv_marl.policies.registry.METHODS`, the tuning's
 spaces, the figures' colours and the tables' paper names are read from here."""
+
+
+def learned_methods() -> tuple[str, ...]:
+    """The learned methods' names (a :attr:`MethodSpec.policy`), in :data:`SPECS`' order: what
+    ``auv-marl train -m`` accepts."""
+    return tuple(name for name, s in SPECS.items() if s.learned)
+
+
+def scripted_methods() -> tuple[str, ...]:
+    """The scripted methods' names, in :data:`SPECS`' order."""
+    return tuple(name for name, s in SPECS.items() if not s.learned)

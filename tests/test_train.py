@@ -256,3 +256,38 @@ def test_the_env_state_restores_only_into_an_env_of_its_configuration():
     assert again.keys() == arrays.keys()
     for k, v in arrays.items():
         np.testing.assert_array_equal(again[k], v, err_msg=k)
+
+
+def test_the_learned_methods_are_listed_once_in_the_specs():
+    """Every list of the learned methods (the CLI's choice, rl's, the training's hyperparameters)
+    is the specs with a LearnedPolicy, and each policy interface is what rl.Features computes: its
+    extra inputs, its action, its base controller."""
+    from auv_marl.experiments import cli
+    from auv_marl.formation import FormationEnv
+    from auv_marl.policies import registry, rl, specs
+    from auv_marl.scenarios import load_scenario
+
+    names = specs.learned_methods()
+    assert names == tuple(n for n, s in specs.SPECS.items() if s.policy is not None) and len(names) >= 2
+    assert rl.RL_METHODS == names and tuple(tr.KIND_HYPER) == names == tuple(rl.TRIGGER_INDEX)
+    (method,) = [p for p in cli.train.params if p.name == "method"]
+    assert tuple(method.type.choices) == names
+    assert set(specs.scripted_methods()) == set(specs.SPECS) - set(names)
+    with pytest.raises(ValueError, match="one of"):
+        rl.extra_size("pd")
+    sc = load_scenario("paper_wc1")
+    env = FormationEnv(sc)
+    assert tuple(env.layout.signature["action_shape"]) == (specs.ENV_ACTION_SIZE,)
+    obs, _ = env.reset(seed=0)
+    x = np.stack([obs[a] for a in env.agents])
+    n = len(env.agents)
+    for name in names:
+        policy = specs.SPECS[name].policy
+        base = None if policy.base is None else registry.make_base_controller(sc, env.layout, n, policy.base)
+        feats = rl.Features(name, env.layout, sc.dt, n, base)
+        assert feats.features(x).shape == (n, env.layout.size + rl.extra_size(name))
+        a = np.zeros((n, policy.action_size))
+        a[:, policy.trigger_index] = 1.0
+        act = feats.action(a)
+        assert act.shape == (n, specs.ENV_ACTION_SIZE) and np.all(act[:, 4] > 0)
+        assert rl.signature(env.layout, name)["action_size"] == policy.action_size
