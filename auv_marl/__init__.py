@@ -11,6 +11,7 @@ from __future__ import annotations
 from .core import ENV_SEMANTICS
 from .formation import INFO_KEYS, FormationEnv
 from .layout import ObsLayout
+from .price import TriggerPrice
 from .scenarios import Scenario, ScenarioError, list_scenarios, load_scenario
 from .vehicles import Vehicle, bluerov2_heavy
 
@@ -30,6 +31,7 @@ __all__ = [
     "ENV_SEMANTICS",
     "Vehicle",
     "bluerov2_heavy",
+    "TriggerPrice",
     "__version__",
 ]
 

@@ -29,6 +29,7 @@ import numpy as np
 
 from .disturbances import OceanCurrent, SensorNoise
 from .obstacles import Cylinder, Sphere
+from .price import TriggerPrice
 from .scenarios import Formation, Initial, Mismatch, Scenario, ScenarioError, load_scenario
 from .streams import EpisodeStreams
 
@@ -86,8 +87,9 @@ class ScenarioDistribution:
     delay_steps: tuple[int, int] = (0, 10)
     """Extra delivery delay, control steps (uniform integer, inclusive)."""
     trigger_price: float | None = None
-    """The reward's price per trigger in every draw (None: the base preset's ``reward.trigger``);
-    what a learned trigger rule trained at another price changes."""
+    """The reward's price per trigger in every draw (a :class:`~auv_marl.price.TriggerPrice`, held
+    as a float; None: the base preset's ``reward.trigger_price``); what a learned trigger rule
+    trained at another price changes."""
 
     def __post_init__(self):
         for f in ("force_scale", "current_speed", "current_std", "mismatch", "noise_scale", "loss_prob"):
@@ -100,12 +102,11 @@ class ScenarioDistribution:
                 raise ScenarioError(
                     f"distribution.{f}: need integers 0 <= low <= high, got {getattr(self, f)!r}"
                 )
-        if self.trigger_price is not None and not (
-            math.isfinite(self.trigger_price) and self.trigger_price >= 0
-        ):
-            raise ScenarioError(
-                f"distribution.trigger_price: must be a finite number >= 0, got {self.trigger_price!r}"
-            )
+        if self.trigger_price is not None:
+            try:
+                object.__setattr__(self, "trigger_price", float(TriggerPrice(self.trigger_price)))
+            except ValueError as e:
+                raise ScenarioError(f"distribution.{e}") from None
         for f in ("position_jitter", "offset_jitter", "heading_range"):
             v = getattr(self, f)
             if not (math.isfinite(v) and v >= 0):
@@ -116,7 +117,7 @@ class ScenarioDistribution:
         base = load_scenario(self.base)
         if self.trigger_price is None:
             return base
-        return base.replace(reward=dataclasses.replace(base.reward, trigger=float(self.trigger_price)))
+        return base.replace(reward=dataclasses.replace(base.reward, trigger_price=self.trigger_price))
 
     def template(self) -> Scenario:
         """The base scenario with the channel at its largest delay: what a batch is built for."""

@@ -60,7 +60,7 @@ def reward_terms(
         "r_z2": -w.z2 * np.sum(np.square(z2), axis=-1),
         "r_heading": -w.heading * np.square(he),
         "r_effort": -w.effort * np.mean(np.square(tau_norm), axis=-1),
-        "r_trigger": -w.trigger * np.asarray(triggered, dtype=float),
+        "r_trigger": -w.trigger_price * np.asarray(triggered, dtype=float),
         "r_collision": -w.collision * np.asarray(collided, dtype=float),
         "r_barrier": -w.barrier * barrier,
     }

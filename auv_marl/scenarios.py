@@ -149,7 +149,7 @@ class Mismatch:
 @dataclass(frozen=True)
 class RewardWeights:
     """Weights of the per-agent reward ``r = -(w_z1 ‖z1‖^2 + w_z2 ‖z2‖^2 + w_heading e_psi^2
-    + w_effort ‖tau/tau_max‖^2 / 4 + w_trigger [triggered] + w_collision [collided]
+    + w_effort ‖tau/tau_max‖^2 / 4 + w_trigger_price [triggered] + w_collision [collided]
     + w_barrier b(clearance))``: every quantity the evaluation scores is priced."""
 
     z1: float = 1.0
@@ -161,8 +161,9 @@ class RewardWeights:
     heading measure; 5 deg of error costs as much as 8.7 cm of formation error)."""
     effort: float = 0.01
     """Per unit mean squared normalised command (X, Y, Z, N)."""
-    trigger: float = 0.01
-    """Per trigger (control update + broadcast)."""
+    trigger_price: float = 0.01
+    """Per trigger (control update + broadcast): the trigger price (:class:`~auv_marl.price.TriggerPrice`;
+    the TOML key ``trigger_price``, or its older spelling ``trigger``)."""
     collision: float = 10.0
     """Per step spent in collision."""
     barrier: float = 1.0
@@ -651,9 +652,19 @@ def _check_fields(obj, path: str) -> None:
             _check(getattr(obj, f.name), hints[f.name], f"{path}.{f.name}")
 
 
+#: class -> {older key: its key now}: keys a scenario file may still spell the older way (read, never
+#: written; giving both spellings is an error)
+OLD_KEYS: dict[type, dict[str, str]] = {RewardWeights: {"trigger": "trigger_price"}}
+
+
 def _build(cls, data: dict, path: str):
     hints = _hints(cls)
     known = {f.name for f in fields(cls) if f.init}
+    for old, new in OLD_KEYS.get(cls, {}).items():
+        if old in data:
+            if new in data:
+                raise ScenarioError(f"{path}.{old}: the older spelling of {path}.{new}; give one of them")
+            data = {(new if k == old else k): v for k, v in data.items()}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ScenarioError(f"{path}.{unknown[0]}: unknown key; valid keys: {', '.join(sorted(known))}")
@@ -726,6 +737,8 @@ def _plain(value):
         return value.tolist()
     if isinstance(value, np.generic):
         return value.item()
+    if isinstance(value, float):
+        return float(value)  # a float subclass (a TriggerPrice) as the float it is
     return value
 
 

@@ -26,6 +26,23 @@ def _learned_names() -> list[str]:
     return list(learned_methods())
 
 
+class _TriggerPriceType(click.ParamType):
+    """A :class:`~auv_marl.price.TriggerPrice` from its text (``0.003`` or ``@trigger0.003``)."""
+
+    name = "P"
+
+    def convert(self, value, param, ctx):
+        from auv_marl.price import TriggerPrice
+
+        try:
+            return TriggerPrice.parse(value)
+        except ValueError as e:
+            self.fail(str(e), param, ctx)
+
+
+_TRIGGER_PRICE = _TriggerPriceType()
+
+
 def _check_scenario(ctx, param, value):
     from auv_marl.scenarios import ScenarioError, load_scenario
 
@@ -778,10 +795,10 @@ def tune(methods, budget, seed, mode, jobs, out, ship, quiet):
 )
 @click.option(
     "--trigger-price",
-    type=click.FloatRange(min=0),
+    type=_TRIGGER_PRICE,
     default=None,
-    help="Train at this reward price per trigger instead of the scenario's (a point of the learned "
-    "rule's own front; shipped to policies/trained/METHOD@triggerP/).",
+    help="Train at this reward price per trigger instead of the scenario's (a number >= 0, or its label "
+    "@triggerP; a point of the learned rule's own front; shipped to policies/trained/METHOD@triggerP/).",
 )
 @click.option("-q", "--quiet", is_flag=True)
 def train(method, timesteps, seed, out, resume, checkpoint_every, ship, trigger_price, quiet):

@@ -66,7 +66,7 @@ def front_points(method: str, mode: str, factors=FACTORS, periods=PERIODS) -> li
 
     spec = SPECS[method]
     if spec.learned:  # the headline policy, and one point per other trigger price it was trained at
-        return [("trained", {})] + [(f"price {p:g}", {PRICE_KEY: p}) for p in trained_prices(method)]
+        return [("trained", {})] + [(f"price {p}", {PRICE_KEY: float(p)}) for p in trained_prices(method)]
     base = method_params(method, mode=mode)
     if spec.periodic:
         out = []

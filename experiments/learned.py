@@ -21,10 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from auv_marl.policies.rl import BASE_METHOD
+from auv_marl.price import TriggerPrice
 
 from . import fronts, tables
 
-__all__ = ["training_records", "rl_trigger_target", "rl_ppo_target", "section"]
+__all__ = ["run_trigger_price", "training_records", "rl_trigger_target", "rl_ppo_target", "section"]
 
 BASE = BASE_METHOD
 """The learned trigger's base controller (:data:`auv_marl.policies.rl.BASE_METHOD`, its spec's)."""
@@ -32,6 +33,14 @@ HAND_RULES = ("backstepping", "backstepping_periodic")
 BASE_EVERY_STEP = {"trig.every": 1}
 """The base controller sending every step: ``backstepping`` with its own tuned gains, its rule
 replaced by sampling every step (the reference error of the ``rl_trigger`` target)."""
+
+
+def run_trigger_price(run: dict) -> TriggerPrice | None:
+    """The trigger price a training run's record (its ``run.json``) trained at: its
+    ``reward.trigger_price``; in a record of an earlier version its ``trained_price``, or else its
+    override ``trigger_price`` (None: the distribution's, unrecorded)."""
+    price = (run.get("reward") or {}).get("trigger_price", run.get("trained_price", run.get("trigger_price")))
+    return TriggerPrice.optional(price)
 
 
 def training_records(names) -> list[dict]:
@@ -174,7 +183,7 @@ def section(records, trig: dict, ppo: dict | None, figure: Path | None, out: Pat
     ]
     for r in records:
         run = r["run"]
-        price = run.get("trained_price", run.get("trigger_price"))
+        price = run_trigger_price(run)
         L.append(
             f"| {r['name']} | {price if price is not None else 'scenario'} | {int(run['done']):,} | "
             f"{run['wall_s'] / 60:.1f} min | {run['agent_steps_per_s']:.0f} | `{run['command']}` |"

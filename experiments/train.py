@@ -42,6 +42,7 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from auv_marl.policies.specs import SPECS, learned_methods
+from auv_marl.price import TriggerPrice
 
 from .errors import CheckpointError
 from .runner import dumps
@@ -492,10 +493,11 @@ def train(
     checkpoint_s: float = 180.0,
     progress=None,
     hyper: dict | None = None,
-    trigger_price: float | None = None,
+    trigger_price: float | str | None = None,
 ) -> dict:
     """Train (or resume) ``kind`` for ``timesteps`` agent-steps in all, at the ``train``
-    distribution's trigger price or at ``trigger_price``; returns the run's summary (also written
+    distribution's trigger price or at ``trigger_price`` (a :class:`~auv_marl.price.TriggerPrice`
+    or its text); returns the run's summary (also written
     to ``DIR/run.json``); the policy goes to ``DIR`` (:data:`~auv_marl.policies.rl.POLICY_FILES`,
     and SB3's ``model.zip``)."""
     from auv_marl.policies.rl import RL_METHODS
@@ -504,10 +506,8 @@ def train(
         raise ValueError(f"unknown learned method {kind!r}; valid: {', '.join(RL_METHODS)}")
     if isinstance(timesteps, bool) or int(timesteps) != timesteps or timesteps < 1:
         raise ValueError(f"timesteps: a positive integer, got {timesteps!r}")
-    if trigger_price is not None:
-        trigger_price = float(trigger_price)
-        if not (np.isfinite(trigger_price) and trigger_price >= 0):
-            raise ValueError(f"trigger_price: a finite number >= 0, got {trigger_price!r}")
+    price = TriggerPrice.optional(trigger_price)
+    trigger_price = None if price is None else float(price)  # as the checkpoint and run.json hold it
     out = Path(out_dir)
     try:  # an unwritable directory fails here, before any training
         out.mkdir(parents=True, exist_ok=True)
@@ -565,7 +565,7 @@ def train(
     model.save(out / "model.zip")  # SB3's format, for a user's PPO.load; auv-marl never reads it
 
     venv = model.get_env().venv.venv  # the FormationVecEnv under the features and the normaliser
-    flag = "" if trigger_price is None else f" --trigger-price {trigger_price:g}"
+    flag = "" if price is None else f" --trigger-price {price}"
     wall = max(time.perf_counter() - t0, 1e-9)
     clock = getattr(model.get_env().venv, "seconds", {"env": 0.0, "features": 0.0})
     summary = {
@@ -575,7 +575,8 @@ def train(
         "env_share": clock["env"] / wall,
         "features_share": clock["features"] / wall,
         "signature": signature(venv.layout, kind),
-        "trained_price": float(venv.core.scenarios[0].reward.trigger),
+        # the price it trained at (trigger_price above is the override, None: the distribution's own)
+        "reward": {"trigger_price": float(venv.core.scenarios[0].reward.trigger_price)},
         "command": f"auv-marl train -m {kind}{flag} --timesteps {int(timesteps)} --seed {seed} -o {out}",
     }
     (out / "run.json").write_text(dumps(summary, indent=1, default=str))

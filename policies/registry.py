@@ -63,6 +63,7 @@ from typing import Any
 import numpy as np
 
 from auv_marl.layout import ObsLayout
+from auv_marl.price import TriggerPrice
 from auv_marl.scenarios import Scenario
 
 from .parameters import check_params, method_keys
@@ -176,22 +177,24 @@ TRAINED_DIR = Path(__file__).with_name("trained")
 
 
 PRICE_KEY = "trained.trigger_price"
-"""A learned method's one parameter: the trigger price its policy was trained at (absent: the
-scenario's own price, the headline policy). Each price is its own shipped policy."""
+"""A learned method's one parameter: the trigger price its policy was trained at (a
+:class:`~auv_marl.price.TriggerPrice`; absent: the scenario's own price, the headline policy).
+Each price is its own shipped policy."""
 
 
-def trained_dir(name: str, price: float | None = None) -> Path:
+def trained_dir(name: str, price: float | str | None = None) -> Path:
     """The folder of ``name``'s shipped policy, trained at the scenario's trigger price or at
-    ``price``."""
-    return TRAINED_DIR / (name if price is None else f"{name}@trigger{float(price):g}")
+    ``price`` (``<name>`` and the price's :attr:`~auv_marl.price.TriggerPrice.label`:
+    ``rl_trigger@trigger0.003``)."""
+    return TRAINED_DIR / (name if price is None else name + TriggerPrice.parse(price).label)
 
 
-def trained_prices(name: str) -> list[float]:
+def trained_prices(name: str) -> list[TriggerPrice]:
     """The other trigger prices ``name`` has a shipped policy for, ascending."""
     out = []
-    for d in TRAINED_DIR.glob(f"{name}@trigger*"):
+    for d in TRAINED_DIR.glob(f"{name}{TriggerPrice.LABEL}*"):
         try:
-            price = float(d.name.split("@trigger", 1)[1])
+            price = TriggerPrice.parse(d.name[len(name) :])
         except ValueError:  # not one of ours
             continue
         if (d / "policy.pt").is_file():
@@ -199,12 +202,15 @@ def trained_prices(name: str) -> list[float]:
     return sorted(out)
 
 
-def _price(name: str, params: dict | None) -> float | None:
+def _price(name: str, params: dict | None) -> TriggerPrice | None:
     params = dict(params or {})
     price = params.pop(PRICE_KEY, None)
     if params:
         raise ValueError(f"{name}: a learned method takes only {PRICE_KEY!r}, got {sorted(params)}")
-    return None if price is None else float(price)
+    try:
+        return TriggerPrice.optional(price)
+    except ValueError as e:
+        raise ValueError(f"{name}: {PRICE_KEY}: {e}") from None
 
 
 def is_available(name: str, params: dict | None = None) -> bool:
@@ -313,7 +319,7 @@ def method_params(name: str, overrides: dict[str, Any] | None = None, mode: str 
 def _check_available(name: str, params: dict | None = None) -> None:
     if not is_available(name, params):
         price = _price(name, params)
-        flag = "" if price is None else f" --trigger-price {price:g}"
+        flag = "" if price is None else f" --trigger-price {price}"
         raise ValueError(
             f"{name}: no trained policy in {trained_dir(name, price)}; train one with "
             f"`auv-marl train -m {name}{flag} --timesteps N -o DIR --ship`"

@@ -413,7 +413,7 @@ def test_trigger_counts_and_trigger_cost_match_the_actions():
     sc = short("paper_wc2", 3.0)
     env = auv_marl.parallel_env(sc)
     w = sc.reward
-    assert w.trigger > 0
+    assert w.trigger_price > 0
     rng = np.random.default_rng(5)
     obs, infos = env.reset(seed=5)
     for a in env.agents:
@@ -431,7 +431,7 @@ def test_trigger_counts_and_trigger_cost_match_the_actions():
             assert infos[a]["triggered"] is fired
             assert infos[a]["triggers"] == counts[i]
             if fired:
-                assert infos[a]["r_trigger"] == -w.trigger
+                assert infos[a]["r_trigger"] == -w.trigger_price
                 n_trig_steps += 1
             else:
                 assert infos[a]["r_trigger"] == 0.0

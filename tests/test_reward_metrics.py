@@ -100,7 +100,9 @@ def test_formation_errors_do_not_modify_inputs():
 
 
 # ---------------------------------------------------------------------------------------- reward terms
-W = RewardWeights(z1=2.0, z2=0.5, effort=0.1, trigger=0.03, collision=7.0, barrier=3.0, safe_distance=2.0)
+W = RewardWeights(
+    z1=2.0, z2=0.5, effort=0.1, trigger_price=0.03, collision=7.0, barrier=3.0, safe_distance=2.0
+)
 
 
 def test_reward_terms_by_hand():

@@ -166,7 +166,7 @@ def custom_scenario(reference) -> Scenario:
             delay_steps=1, delay_jitter_steps=2, loss_prob=0.2, max_range=40.0, graph="all"
         ),
         reward=RewardWeights(
-            z1=2.0, z2=0.1, effort=0.0, trigger=0.05, collision=5.0, barrier=0.5, safe_distance=2.0
+            z1=2.0, z2=0.1, effort=0.0, trigger_price=0.05, collision=5.0, barrier=0.5, safe_distance=2.0
         ),
         observation=ObservationConfig(
             preview_points=5, preview_dt=0.5, neighbours=2, obstacles=3, sensor_range=10.0
@@ -302,7 +302,7 @@ def test_wrong_types_name_the_key(path, value, fragment, tmp_path):
         (lambda d: d["channel"].update(loss_prob=1.0), ("scenario.channel", "loss_prob")),
         (lambda d: d["channel"].update(loss_prob=1.5), ("scenario.channel", "loss_prob")),
         (lambda d: d["channel"].update(graph="mesh"), ("scenario.channel", "graph")),
-        (lambda d: d["reward"].update(trigger=-0.01), ("scenario.reward.trigger",)),
+        (lambda d: d["reward"].update(trigger_price=-0.01), ("scenario.reward.trigger_price",)),
         (lambda d: d["reward"].update(safe_distance=0.0), ("scenario.reward.safe_distance",)),
         (lambda d: d["mismatch"].update(mass=-1.0), ("scenario.mismatch.mass",)),
         (lambda d: d["current"].update(speed_std=-0.1), ("scenario.current", "speed_std")),
@@ -431,3 +431,41 @@ def test_impossible_obstacle_field_is_a_scenario_error(change, tmp_path):
     else:
         of["path_margin"] = -1.0
     raises_naming(tmp_path, data, "scenario.obstacle_field")
+
+
+def test_the_trigger_price_is_one_type():
+    """:class:`~auv_marl.TriggerPrice` checks itself, prints its short form and its folder label,
+    and reads both back; the stored forms (a scenario's reward, a distribution) hold a plain float."""
+    import pickle
+
+    from auv_marl import TriggerPrice
+    from auv_marl.distributions import ScenarioDistribution
+
+    p = TriggerPrice(0.003)
+    assert isinstance(p, float) and p == 0.003 and str(p) == "0.003" and f"{p}" == "0.003"
+    assert p.label == "@trigger0.003" and repr(p) == "TriggerPrice(0.003)"
+    for text in ("0.003", " 0.003 ", "@trigger0.003", "rl_trigger@trigger0.003", 0.003, p):
+        assert TriggerPrice.parse(text) == p
+    assert str(TriggerPrice(1.0)) == "1" and TriggerPrice(1.0).label == "@trigger1"  # as :g named them
+    assert str(TriggerPrice(0.0123456789)) == "0.0123456789"  # exact where :g would round
+    assert str(TriggerPrice(-0.0)) == "0" and TriggerPrice.optional(None) is None
+    assert pickle.loads(pickle.dumps(p)) == p and type(pickle.loads(pickle.dumps(p))) is TriggerPrice
+    for bad in (-0.01, math.inf, math.nan, True, None, "x", "@trigger", "-1", [0.1]):
+        with pytest.raises(ValueError, match="trigger_price"):
+            TriggerPrice.parse(bad)
+    d = ScenarioDistribution(name="x", description="", base="paper_wc1", trigger_price=p)
+    assert type(d.trigger_price) is float and d.template().reward.trigger_price == 0.003
+    with pytest.raises(ScenarioError, match=r"distribution\.trigger_price: a finite number >= 0"):
+        ScenarioDistribution(name="x", description="", base="paper_wc1", trigger_price=-1.0)
+
+
+def test_the_reward_s_trigger_price_reads_its_older_key_too():
+    """``[reward] trigger_price`` is the key; ``trigger``, its older spelling, is still read (never
+    written), and a table giving both is refused."""
+    data = scenario_to_dict(load_scenario("paper_wc1"))
+    assert "trigger_price" in data["reward"] and "trigger" not in data["reward"]
+    data["reward"]["trigger"] = data["reward"].pop("trigger_price") + 0.02
+    assert scenario_from_dict(copy.deepcopy(data)).reward.trigger_price == 0.03
+    data["reward"]["trigger_price"] = 0.03
+    with pytest.raises(ScenarioError, match=r"scenario\.reward\.trigger: the older spelling"):
+        scenario_from_dict(data)

@@ -177,11 +177,12 @@ def test_a_policy_trained_at_another_trigger_price_is_a_point_of_its_own_front(t
 
     monkeypatch.setattr(registry, "TRAINED_DIR", tmp_path / "trained")
     env = tr.make_env("rl_trigger", 0, 2, trigger_price=0.2)
-    assert {s.reward.trigger for s in env.venv.venv.core.scenarios} == {0.2}  # every draw priced anew
+    assert {s.reward.trigger_price for s in env.venv.venv.core.scenarios} == {0.2}  # every draw priced anew
     with pytest.raises(ValueError, match="trigger_price"):
         tr.train("rl_trigger", 160, 0, tmp_path / "x", trigger_price=-1.0)
     run = tr.train("rl_trigger", 160, seed=0, out_dir=tmp_path / "run", hyper=TINY, trigger_price=0.2)
-    assert run["trained_price"] == 0.2 and "--trigger-price 0.2" in run["command"]
+    assert run["reward"]["trigger_price"] == 0.2 and run["trigger_price"] == 0.2
+    assert "--trigger-price 0.2" in run["command"]
     with pytest.raises(ValueError, match="trigger price"):  # a resume must not change the price
         tr.train("rl_trigger", 160, seed=0, out_dir=tmp_path / "run", hyper=TINY, resume=True)
     assert tr.ship(tmp_path / "run") == tmp_path / "trained" / "rl_trigger@trigger0.2"
