@@ -323,8 +323,8 @@ def test_the_clis_ray_allow_network_reaches_the_sweep_and_is_only_for_the_local_
             assert r.exit_code == 2 and "--ray-allow-network" in r.output and len(calls) == n, r.output
 
 
-def test_an_address_where_no_ray_answers_fails_fast_with_a_clear_message(tmp_path, monkeypatch):
-    """A port on 127.0.0.1 nobody listens on (bound, then closed), as a GCS address and as a Ray
+def test_an_address_where_no_ray_answers_fails_fast_with_a_clear_message(tmp_path, monkeypatch, request):
+    """A port on 127.0.0.1 nobody listens on (bound, never listening), as a GCS address and as a Ray
     Client address: the command ends with a message naming the address and what to check, no
     traceback, well within a minute (Ray alone retried for many minutes)."""
     import socket
@@ -332,9 +332,12 @@ def test_an_address_where_no_ray_answers_fails_fast_with_a_clear_message(tmp_pat
 
     from .test_experiments import cli
 
-    with socket.socket() as s:
-        s.bind(("", 0))
-        port = s.getsockname()[1]
+    # the port stays bound (never listening) for the whole test: a connection to it is refused, and
+    # no other process (another test's Ray, whose workers bind ephemeral ports) can take it meanwhile
+    held = socket.socket()
+    held.bind(("127.0.0.1", 0))
+    port = held.getsockname()[1]
+    request.addfinalizer(held.close)
     args = ("compare", "-s", "paper_wc1", "-m", "pd", "--seeds", 1, "--duration", 0.5, "-o", tmp_path)
     for address in (f"127.0.0.1:{port}", f"ray://127.0.0.1:{port}"):
         t0 = time.monotonic()
