@@ -10,6 +10,7 @@ to an address are tested in child processes, each with its own Ray."""
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -341,7 +342,8 @@ def test_an_address_where_no_ray_answers_fails_fast_with_a_clear_message(tmp_pat
     args = ("compare", "-s", "paper_wc1", "-m", "pd", "--seeds", 1, "--duration", 0.5, "-o", tmp_path)
     for address in (f"127.0.0.1:{port}", f"ray://127.0.0.1:{port}"):
         t0 = time.monotonic()
-        r = cli(*args, "--backend", "ray", "--address", address, timeout=120)
+        # a process of its own: in this one another test's module may have Ray initialised already
+        r = cli(*args, "--backend", "ray", "--address", address, env=dict(os.environ), timeout=120)
         assert time.monotonic() - t0 < 60
         assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr[-3000:]
         assert f"no Ray cluster answers at {address!r}" in r.stderr and "ray status" in r.stderr
