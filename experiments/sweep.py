@@ -519,6 +519,11 @@ def _ray_run(
     from .runner import save_run
 
     started = not ray.is_initialized()
+    if not started and address:
+        raise RayUnreachable(
+            f"Ray is already initialised in this process, so the sweep would run on that cluster, "
+            f"not at {address!r}: call ray.shutdown() first, or pass no address to run on it"
+        )
     main = threading.current_thread() is threading.main_thread()
     handler = signal.getsignal(signal.SIGTERM) if main else None
     if started:

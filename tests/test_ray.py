@@ -71,6 +71,16 @@ def test_a_worker_killed_mid_task_is_retried_and_nothing_is_lost(
         assert r["metrics"] == local[(r["method"], r["job"]["seed"])]["metrics"]
 
 
+def test_an_address_is_refused_where_ray_already_runs_in_the_process(ray_cluster, tmp_path):
+    """With Ray initialised here, an address would be ignored (the sweep runs on the connection
+    there is): refused, naming it, before any episode runs."""
+    from auv_marl.experiments.sweep import RayUnreachable
+
+    with pytest.raises(RayUnreachable, match="already initialised.*'127.0.0.1:1'"):
+        sweep(JOBS, tmp_path, backend="ray", address="127.0.0.1:1")
+    assert not (tmp_path / RUN_LOG).exists() and not list(tmp_path.glob("*.npz"))
+
+
 def test_bad_backend_arguments_are_refused(tmp_path):
     with pytest.raises(ValueError, match="backend"):
         sweep(JOBS, tmp_path, backend="dask")
