@@ -603,3 +603,44 @@ def test_every_fuzz_outcome_kind_is_reachable_from_the_generator():
     for kind in ("random_bytes", "bytes_inserted", "truncated"):
         assert kind in logs
     assert generate(0, 7) == generate(0, 7)  # deterministic
+
+
+# ---------------------------------------------------------------- method parameters (item 8)
+def test_method_parameters_are_checked_by_key_type_and_range_through_the_api():
+    """Through build/make_team: a misspelt key gets "did you mean", another method's key is named
+    as such, a value of the wrong type, out of range or not finite is refused before anything is
+    built, each naming the method and the key."""
+    from auv_marl.formation import FormationEnv
+    from auv_marl.policies.registry import build, make_team
+
+    sc = load_scenario("paper_wc1")
+    layout = FormationEnv(sc).layout
+    cases = [
+        ("pd", {"pd.wnn": 1.0}, r"pd: unknown parameter 'pd\.wnn'.*did you mean 'pd\.wn'"),
+        (
+            "pd",
+            {"etm.delta": 0.02},
+            r"pd: unknown parameter 'etm\.delta' \(it is a parameter of other methods",
+        ),
+        ("pd", {"pd.wn": -5.0}, r"pd\.wn must be a finite number > 0"),
+        ("pd", {"pd.wn": True}, r"pd: pd\.wn must be a number"),
+        ("detm", {"apf.v_max": -1.0}, r"detm: apf\.v_max"),
+        ("detm", {"etm.sigma": float("inf")}, r"detm: etm\.sigma"),
+        ("detm", {"etm.sigma": float("nan")}, r"detm: etm\.sigma"),
+    ]
+    for method, params, words in cases:
+        for make in (build, make_team):
+            with pytest.raises(ValueError, match=words):
+                make(method, sc, layout, params)
+
+
+def test_the_cli_refuses_a_parameter_given_twice_and_one_its_method_does_not_take(tmp_path):
+    """Before any episode runs, in one line: a key given twice, a misspelt key (with "did you mean")."""
+    from .test_experiments import cli
+
+    base = ("compare", "-s", "paper_wc1", "-m", "pd", "--seeds", 1, "--duration", 0.5, "-o", tmp_path)
+    r = cli(*base, "-p", "pd.wn=1", "-p", "pd.wn=2")
+    assert r.returncode == 2 and "'pd.wn' is given twice" in r.stderr and "Traceback" not in r.stderr
+    r = cli(*base, "-p", "pd.wnn=1")
+    assert r.returncode == 2 and "did you mean 'pd.wn'" in r.stderr and "Traceback" not in r.stderr
+    assert not list(tmp_path.rglob("*.npz"))
