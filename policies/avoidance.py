@@ -63,6 +63,14 @@ def _rows(v, rows: int) -> np.ndarray:
     return np.ascontiguousarray(np.broadcast_to(np.asarray(v, float), (rows,)))
 
 
+def _slot_fields(F) -> tuple:
+    """The observation fields the slot kernels read, in their argument order: the obstacle slots
+    (relative centre, surface distance, valid), the neighbours' packets (position, velocity, age,
+    valid) and the own position."""
+    names = ("obs_rel", "obs_distance", "obs_valid", "nb_pos", "nb_vel", "nb_age", "nb_valid", "pos")
+    return tuple(F[n] for n in names)
+
+
 @kernel
 def _apf_kernel(obs_rel, obs_dist, obs_valid, nb_pos, nb_vel, nb_age, nb_valid, pos, R, inf, gain, vmax, nb):
     """:func:`apf_velocities` row by row, each slot's arithmetic as the array form wrote it."""
@@ -114,14 +122,7 @@ def apf_velocities(F, cfg) -> np.ndarray:
     packet extrapolated over its age, its surface two radii from its centre)."""
     M = F.rows
     return _apf_kernel(
-        F["obs_rel"],
-        F["obs_distance"],
-        F["obs_valid"],
-        F["nb_pos"],
-        F["nb_vel"],
-        F["nb_age"],
-        F["nb_valid"],
-        F["pos"],
+        *_slot_fields(F),
         _rows(cfg.vehicle_radius, M),
         _rows(cfg.influence, M),
         _rows(cfg.gain, M),
@@ -174,14 +175,7 @@ def _barrier_slots(F, cfg):
     if key not in F.cache:
         M = F.rows
         F.cache[key] = _slots_kernel(
-            F["obs_rel"],
-            F["obs_distance"],
-            F["obs_valid"],
-            F["nb_pos"],
-            F["nb_vel"],
-            F["nb_age"],
-            F["nb_valid"],
-            F["pos"],
+            *_slot_fields(F),
             _rows(cfg.vehicle_radius, M),
             _rows(cfg.barrier_margin, M),
             _rows(cfg.influence, M),

@@ -76,6 +76,18 @@ def _status_code(status: str) -> int:
     return _CODE.get(status, _CODE["other"])
 
 
+def _nth_valid(valid: np.ndarray, count: int):
+    """For s = 0 .. count - 1: (s, the rows that have an s-th valid slot (R,), that slot's index in
+    each row (R,)) of the slots ``valid`` (R, K), in slot order; stops at the first s no row has."""
+    rank = np.cumsum(valid, axis=1) - 1
+    for s in range(min(count, valid.shape[1])):
+        sel = valid & (rank == s)
+        has = sel.any(axis=1)
+        if not has.any():
+            return
+        yield s, has, sel.argmax(axis=1)
+
+
 def _interp(xq: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
     """``np.interp`` of every row's 3 columns, numpy's arithmetic: xp (K,) increasing, fp (R, K, 3),
     xq (Q,) for every row or (R, Q) per row; returns (R, Q, 3)."""
@@ -401,14 +413,7 @@ class MPCBatch(BatchController):
             lin = pr.copy()
             lin[hp] = shifted
         pos = F["pos"][gi]
-        valid = F["obs_valid"][gi] > 0.5
-        rank = np.cumsum(valid, axis=1) - 1
-        for s in range(min(cfg.n_obstacles, valid.shape[1])):
-            sel = valid & (rank == s)
-            has = sel.any(axis=1)
-            if not has.any():
-                break
-            j = sel.argmax(axis=1)
+        for s, has, j in _nth_valid(F["obs_valid"][gi] > 0.5, cfg.n_obstacles):
             c = pos + F["obs_rel"][gi, j]
             cyl = F["obs_kind"][gi, j] > 0.5
             diff = lin - c[:, None]
@@ -420,14 +425,7 @@ class MPCBatch(BatchController):
             n = np.where(nrm > 1e-6, diff / np.maximum(nrm, 1e-9), away[:, None])
             normals[has, s], centres[has, s] = n[has], c[has][:, None]
             dists[has, s] = F["obs_radius"][gi, j][has] + self.radius + cfg.obstacle_margin
-        valid = F["nb_valid"][gi] > 0.5
-        rank = np.cumsum(valid, axis=1) - 1
-        for s in range(min(cfg.n_neighbours, valid.shape[1])):
-            sel = valid & (rank == s)
-            has = sel.any(axis=1)
-            if not has.any():
-                break
-            j = sel.argmax(axis=1)
+        for s, has, j in _nth_valid(F["nb_valid"][gi] > 0.5, cfg.n_neighbours):
             age = F["nb_age"][gi, j]
             cj = (
                 F["nb_pos"][gi, j][:, None]
