@@ -183,17 +183,24 @@ class FormationCore:
             )
         return cycles
 
+    @staticmethod
+    def structure(s: Scenario) -> dict:
+        """What every episode of one batch shares (the module docstring), by field: scenarios with
+        equal structures can run as episodes of one batch."""
+        return {
+            **{name: getattr(s, name) for name in _SHARED},
+            "n_agents": s.n_agents,
+            "formation.rotate_with_leader": s.formation.rotate_with_leader,
+            "force.components": s.force.components,
+        }
+
     def _check_structure(self, s: Scenario, where: str) -> None:
-        first = self.scenario
-        for name in _SHARED:
-            if getattr(s, name) != getattr(first, name):
+        first = self.structure(self.scenario)
+        for name, value in self.structure(s).items():
+            if value != first[name]:
+                if name == "n_agents":
+                    raise ScenarioError(f"{where}: {value} agents, the batch has {first[name]}")
                 raise ScenarioError(f"{where}.{name}: every episode of a batch shares it")
-        if s.n_agents != first.n_agents:
-            raise ScenarioError(f"{where}: {s.n_agents} agents, the batch has {first.n_agents}")
-        if s.formation.rotate_with_leader != first.formation.rotate_with_leader:
-            raise ScenarioError(f"{where}.formation.rotate_with_leader: shared by the batch")
-        if s.force.components != first.force.components:
-            raise ScenarioError(f"{where}.force.components: shared by the batch")
 
     def set_episode(self, b: int, scenario: Scenario, _obstacles=None) -> None:
         """Make ``scenario`` episode b's from its next reset on: its plant and nominal model,

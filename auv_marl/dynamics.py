@@ -523,6 +523,26 @@ def rotation_batch(x, R):  # pragma: no cover - compiled
 
 
 @kernel
+def nominal_acceleration_batch(x, tau, hs, params, acc):  # pragma: no cover - compiled
+    """Per row: the NED acceleration R(v_dot + omega x v) of one model ``params`` (P,) at the
+    row's state and command, no disturbance and no current (:func:`diagnostics_batch`'s
+    ``acc_true`` with those, in the same arithmetic)."""
+    xd = np.empty(12)
+    zero6 = np.zeros(6)
+    zero3 = np.zeros(3)
+    R = np.empty((1, 3, 3))
+    for k in range(x.shape[0]):
+        _rhs_one(x[k], tau[k], hs[k], zero6, zero3, params, xd)
+        rotation_batch(x[k : k + 1], R)
+        u, v, w, p, q, r = x[k, 6], x[k, 7], x[k, 8], x[k, 9], x[k, 10], x[k, 11]
+        ab0 = xd[6] + q * w - r * v
+        ab1 = xd[7] + r * u - p * w
+        ab2 = xd[8] + p * v - q * u
+        for i in range(3):
+            acc[k, i] = R[0, i, 0] * ab0 + R[0, i, 1] * ab1 + R[0, i, 2] * ab2
+
+
+@kernel
 def diagnostics_batch(x, tau, hs, taud, vc, p_true, p_nom, acc_true, lumped):  # pragma: no cover - compiled
     """Per row: the true NED acceleration R(v_dot + omega x v) and the lumped unknown term, the
     true minus the nominal model's NED acceleration (no disturbance, no current) at the same state

@@ -186,7 +186,7 @@ def rollout_batch(
     n = core.n
     if policy.rows != B * n:
         raise ValueError(f"rollout_batch: a policy of {policy.rows} rows for {B} episodes of {n} agents")
-    policy.reset()
+    policy.reset(seeds=[int(s) for s in seeds])
     longest = int(core.max_cycles.max())  # episodes of one duration end together (others: see ends)
     steps = longest if max_steps is None else min(max_steps, longest)
     T1 = steps + 1
@@ -211,15 +211,24 @@ def rollout_batch(
     ends = np.full(B, steps)  # steps each episode ran
     done = np.zeros(B, bool)
 
+    def put(key, k, idx, value, rows=None):
+        """rec[key][idx, k] = value, only where ``rows`` (the live agents) when given."""
+        if rows is not None:
+            value = np.where(
+                rows.reshape(rows.shape + (1,) * (value.ndim - rows.ndim)), value, rec[key][idx, k]
+            )
+        rec[key][idx, k] = value
+
     def record_state(k, out, rows):
-        x = core.x
-        for b in np.flatnonzero(~done):
-            rec["t"][b, k] = core.t[b]
-            rec["eta"][b, k], rec["nu"][b, k] = x[b, :, :6], x[b, :, 6:]
-            rec["ref_pos"][b, k] = sc.reference.evaluate(float(core.t[b]))[0]
-            r = rows[b]
-            rec["z1"][b, k][r], rec["z2"][b, k][r] = out.z1[b][r], out.z2[b][r]
-            rec["clearance"][b, k][r], rec["collided"][b, k][r] = out.clearance[b][r], out.collided[b][r]
+        x, idx = core.x, np.flatnonzero(~done)
+        put("t", k, idx, core.t[idx])
+        put("eta", k, idx, x[idx, :, :6])
+        put("nu", k, idx, x[idx, :, 6:])
+        for t in np.unique(core.t[idx]):  # the episodes' clocks agree unless one restarted
+            rec["ref_pos"][idx[core.t[idx] == t], k] = sc.reference.evaluate(float(t))[0]
+        r = rows[idx]
+        for key in ("z1", "z2", "clearance", "collided"):
+            put(key, k, idx, np.asarray(getattr(out, key))[idx], r)
 
     record_state(0, out, np.ones((B, n), bool))
     diverged = np.zeros(B, bool)
@@ -233,11 +242,11 @@ def rollout_batch(
         if est is not None and np.shape(est)[-1:] == (3,):
             rec["estimate"][:, k] = np.where(live[..., None], np.asarray(est).reshape(B, n, 3), np.nan)
         out = core.step(acts)
-        for b in np.flatnonzero(~done):
-            r = live[b]
-            rec["tau"][b, k][r], rec["trig"][b, k][r] = out.tau[b][r], out.triggered[b][r]
-            rec["tau_d"][b, k][r], rec["lumped"][b, k][r] = out.tau_d[b][r], out.lumped[b][r]
-            rec["reward"][b, k][r] = out.reward[b][r]
+        idx = np.flatnonzero(~done)
+        for key, got in (("tau", out.tau), ("trig", out.triggered), ("tau_d", out.tau_d)):
+            put(key, k, idx, np.asarray(got)[idx], live[idx])
+        put("lumped", k, idx, np.asarray(out.lumped)[idx], live[idx])
+        put("reward", k, idx, np.asarray(out.reward)[idx], live[idx])
         record_state(k + 1, out, live)
         if on_step is not None:
             on_step(k + 1)
@@ -251,6 +260,9 @@ def rollout_batch(
             core.reset(episodes=np.flatnonzero(over), seeds=[int(seeds[b]) for b in np.flatnonzero(over)])
     counts = policy.controller
     qp = np.asarray(getattr(counts, "qp_solves", np.zeros(B * n)), dtype=int).reshape(B, n)
+    # a policy that computes on steps that do not trigger counts its computations (a learned one)
+    comp = getattr(policy, "computations", None)
+    comp = None if comp is None else np.asarray(comp, dtype=np.int64).reshape(B, n).copy()
     trajs = []
     for b in range(B):
         K = int(ends[b])
@@ -259,6 +271,8 @@ def rollout_batch(
             v = v[b]
             arr[key] = v[: K + 1] if v.shape[0] == T1 else v[:K]
         extra = {"diverged": np.array(bool(diverged[b])), "cause": causes[b, :K], "qp_solves": qp[b]}
+        if comp is not None:
+            extra["computations"] = comp[b]
         trajs.append(Trajectory(**arr, extra=extra))
     return trajs
 
@@ -343,11 +357,11 @@ def derived_fields(traj: Trajectory, sc: Scenario) -> dict:
 
 
 def is_batched(method: str) -> bool:
-    """Whether a registry method runs on the batched control stack (:func:`rollout_batch`)."""
+    """Whether a method runs on the batched control stack (:func:`rollout_batch`): every registry
+    method, scripted and learned (a user's ``team_factory`` runs per agent, :func:`rollout`)."""
     from auv_marl.policies.registry import SPECS
 
-    spec = SPECS.get(method)
-    return spec is not None and not spec.learned
+    return method in SPECS
 
 
 def make_record(traj: Trajectory, sc: Scenario, method: str, seed: int, wall: float) -> dict:

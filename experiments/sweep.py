@@ -222,10 +222,12 @@ def provenance(job: Job) -> dict:
     """Digests of what produces the job's result: the scenario's full config (after the duration
     override), the method's parameters (tuned, then the job's overrides), the env semantics version
     (:data:`auv_marl.ENV_SEMANTICS`) and the scripted methods' version
-    (:data:`~auv_marl.policies.registry.POLICIES_VERSION`). A stored result with other ones is not
-    current."""
+    (:data:`~auv_marl.policies.registry.POLICIES_VERSION`); a learned method's also its stored
+    policy's digest and how it acts (:data:`~auv_marl.policies.rl.ACTING_VERSION`). A stored result
+    with other ones is not current."""
     from auv_marl import ENV_SEMANTICS
     from auv_marl.policies.registry import POLICIES_VERSION, method_params, trained_digest
+    from auv_marl.policies.rl import ACTING_VERSION
     from auv_marl.scenarios import scenario_to_dict
 
     sc = job_scenario(job)
@@ -234,7 +236,11 @@ def provenance(job: Job) -> dict:
         "method_params_sha256": _digest(method_params(job.method, dict(job.params), sc.action_mode)),
         "env_semantics": ENV_SEMANTICS,
         "policies_version": POLICIES_VERSION,
-        **({"trained_sha256": d} if (d := trained_digest(job.method, dict(job.params))) else {}),
+        **(
+            {"trained_sha256": d, "acting_version": ACTING_VERSION}
+            if (d := trained_digest(job.method, dict(job.params)))
+            else {}
+        ),
     }
 
 
@@ -260,27 +266,37 @@ MAX_BATCH = 32
 
 
 def batch_key(job: Job) -> tuple | None:
-    """Jobs with one key run as one batch on the batched core and control stack: the same
-    scenario, changes, duration and method, and the same parameter names (values may differ: a
-    threshold sweep); None for a job that runs alone (a method not on the batched stack, a
-    randomised layout, whose reference differs per seed)."""
+    """Jobs with one key run as one batch on the batched core and control stack: one method with
+    the same parameter names (values may differ: a threshold sweep; a learned method's one trained
+    policy: the same values), one duration, and scenarios of one structure
+    (:meth:`~auv_marl.core.FormationCore.structure`) and one vehicle (what the policies' nominal
+    model is built from), so the episodes of both paper working conditions, their channel and
+    noise variants, can share a batch; None for a job that runs alone (a method not on the
+    batched stack)."""
+    from auv_marl.core import FormationCore
     from auv_marl.experiments.runner import is_batched
+    from auv_marl.policies.registry import SPECS
 
-    if not is_batched(job.method) or dict(job.env).get("randomise"):
+    if not is_batched(job.method):
         return None
-    return (job.scenario, job.env, job.duration, job.method, tuple(k for k, _ in job.params))
+    sc = job_scenario(job)
+    shape = repr((FormationCore.structure(sc), sc.vehicle))
+    params = job.params if SPECS[job.method].learned else tuple(k for k, _ in job.params)
+    return (hashlib.sha256(shape.encode()).hexdigest(), job.duration, job.method, params)
 
 
 def batches(jobs: list[Job], workers: int = 1) -> list[list[Job]]:
     """``jobs`` grouped into batches (:func:`batch_key`), in order of their first job, each at most
-    :data:`MAX_BATCH` and split so that ``workers`` have work each."""
+    :data:`MAX_BATCH`; groups are split only as far as ``workers`` need work each (fewer groups
+    than workers), since a larger batch costs less per episode."""
     groups: dict = {}
     for i, j in enumerate(jobs):
         k = batch_key(j)
         groups.setdefault(("alone", i) if k is None else k, []).append(j)
+    parts = max(1, math.ceil(max(1, workers) / max(1, len(groups))))  # pieces per group
     out = []
     for group in groups.values():
-        size = max(1, min(MAX_BATCH, math.ceil(len(group) / max(1, workers))))
+        size = max(1, min(MAX_BATCH, math.ceil(len(group) / parts)))
         out += [group[i : i + size] for i in range(0, len(group), size)]
     return out
 

@@ -272,7 +272,10 @@ class BatchPolicy:
                 raise ValueError(f"{self.name}: live of shape {live.shape}; this policy takes ({self.rows},)")
             live = live.astype(bool)
         F = Fields(self.layout, x)
-        bad = live & ~np.isfinite(F.x).all(axis=1)
+        # a row sum is finite when every entry is (or overflows: the exact test then decides)
+        bad = live & ~np.isfinite(F.x.sum(axis=1))
+        if bad.any():
+            bad &= ~np.isfinite(F.x).all(axis=1)
         if bad.any():
             cols = ~np.isfinite(F.x[bad]).all(axis=0)  # the columns with a non-finite value
             names = [n for n in self.layout.names if cols[self.layout.slice(n)].any()]
@@ -281,7 +284,10 @@ class BatchPolicy:
             )
         return F, live
 
-    def reset(self, rows: np.ndarray | None = None) -> None:
+    def reset(self, rows: np.ndarray | None = None, seeds: Sequence[int | None] | None = None) -> None:
+        """Start the episodes of ``rows`` (every row when None). ``seeds``: one per episode of the
+        batch (a stochastic policy's draws, e.g. a learned trigger's, come from it; a scripted
+        method is deterministic given its observations and ignores it)."""
         rows = np.ones(self.rows, bool) if rows is None else np.asarray(rows, bool)
         self.controller.reset(rows)
         self.rule.reset(rows)
@@ -462,7 +468,7 @@ class BatchTeam:
         self.infos: dict[str, dict[str, Any]] = {}
 
     def reset(self, seed: int | None = None) -> None:
-        self.policy.reset()
+        self.policy.reset(seeds=[seed])
         self._obs[:] = 0.0
         self.infos = {}
 
@@ -486,9 +492,10 @@ class BatchTeam:
         """Per agent: the QP solves its controller made (``qp_solves``) and the command computations
         when they differ from its triggers (``computations``, None: one per trigger)."""
         qp = getattr(self.policy.controller, "qp_solves", None)
+        comp = getattr(self.policy, "computations", None)
         return {
             "qp_solves": [0] * self.policy.rows if qp is None else [int(q) for q in np.asarray(qp)],
-            "computations": None,
+            "computations": None if comp is None else [int(c) for c in np.asarray(comp)],
         }
 
     @property

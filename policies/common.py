@@ -370,9 +370,8 @@ def ned_accelerations(model: NominalModel, F, tau6: np.ndarray, hs: np.ndarray |
     set-point mode."""
     M = tau6.shape[0]
     x = np.concatenate([F["pos"], F["euler"], F["nu"]], axis=1)
-    p = np.broadcast_to(model.params, (M, model.params.size)).copy()
-    acc, lumped = np.empty((M, 3)), np.empty((M, 3))
-    z6, z3 = np.zeros((M, 6)), np.zeros((M, 3))
+    acc = np.empty((M, 3))
     hs = np.zeros((M, 2)) if hs is None else np.ascontiguousarray(hs, dtype=float)
-    dynamics.diagnostics_batch(x, np.ascontiguousarray(tau6), hs, z6, z3, p, p, acc, lumped)
+    params = np.ascontiguousarray(model.params, dtype=float)
+    dynamics.nominal_acceleration_batch(x, np.ascontiguousarray(tau6, dtype=float), hs, params, acc)
     return acc

@@ -70,7 +70,7 @@ from .parameters import check_params, method_keys
 from .rl import (
     BASE_METHOD,
     POLICY_FILES,
-    LearnedTeam,
+    LearnedBatch,
     check_signature,
     learned_policy,
     load_policy,
@@ -357,12 +357,21 @@ def build_batch(
     from .triggers import DynamicETMBatch, PeriodicBatch, PredictionErrorETMBatch, StaticETMBatch
 
     spec = SPECS.get(name)
-    if spec is None or spec.learned:
-        scripted = ", ".join(scripted_methods())
-        raise ValueError(f"build_batch: a scripted method, one of {scripted}; got {name!r}")
+    if spec is None:
+        raise ValueError(f"build_batch: unknown method {name!r}; valid methods: {', '.join(METHODS)}")
     per_row = params if isinstance(params, list) else [params] * rows
     if len(per_row) != rows:
         raise ValueError(f"{name}: {len(per_row)} parameter sets for {rows} rows")
+    if spec.learned:  # one stored policy (one trigger price) drives every row
+        if controller is not None:
+            raise ValueError(f"build_batch: {name} is a learned method; it takes no controller")
+        prices = {_price(name, p) for p in per_row}
+        if len(prices) > 1:
+            raise ValueError(
+                f"{name}: a batch runs one trained policy; rows ask for prices {sorted(map(str, prices))}"
+            )
+        _check_available(name, per_row[0])
+        return load_batch(trained_dir(name, prices.pop()), scenario, layout, rows)
     named = {"name": name, "n_agents": scenario.n_agents}  # what the policy's errors name
     if isinstance(params, list):  # one set per row: an error names the row's episode and agent
         n = scenario.n_agents
@@ -473,11 +482,21 @@ def make_base_controller(scenario: Scenario, layout: ObsLayout, rows: int, metho
     return build_batch(method, scenario, layout, rows, params).controller
 
 
-def load_team(directory, scenario: Scenario, layout: ObsLayout) -> LearnedTeam:
+def load_team(directory, scenario: Scenario, layout: ObsLayout):
     """A team of the learned policy stored in ``directory`` (:data:`~auv_marl.policies.rl.POLICY_FILES`
-    and ``run.json``, as ``auv-marl train`` writes them), checked against the env's signature, with
-    its base controller when it has one. Imports torch and stable-baselines3 (the ``[sb3]`` extra)
-    only here; nothing is unpickled."""
+    and ``run.json``, as ``auv-marl train`` writes them): the one-episode
+    :class:`~auv_marl.policies.batch.BatchTeam` of :func:`load_batch` over the scenario's agents."""
+    from .batch import BatchTeam
+
+    names = [f"auv_{i}" for i in range(scenario.n_agents)]
+    return BatchTeam(load_batch(directory, scenario, layout, len(names)), names)
+
+
+def load_batch(directory, scenario: Scenario, layout: ObsLayout, rows: int) -> LearnedBatch:
+    """The learned policy stored in ``directory`` over ``rows`` agent rows (B episodes x N agents,
+    row = b N + i), checked against the env's signature, with its batched base controller when it
+    has one. Imports torch and stable-baselines3 (the ``[sb3]`` extra) only here; nothing is
+    unpickled."""
     from auv_marl.validation import json_load
 
     d = Path(directory)
@@ -494,7 +513,8 @@ def load_team(directory, scenario: Scenario, layout: ObsLayout) -> LearnedTeam:
         raise ImportError(
             f"{kind} needs stable-baselines3 and torch: pip install torch==2.13.0 'auv-marl[sb3]' ({e})"
         ) from e
-    names = [f"auv_{i}" for i in range(scenario.n_agents)]
+    if rows % scenario.n_agents:
+        raise ValueError(f"{kind}: {rows} rows is not whole episodes of {scenario.n_agents} agents")
     base_method = learned_policy(kind).base
-    base = None if base_method is None else make_base_controller(scenario, layout, len(names), base_method)
-    return LearnedTeam(kind, stored, layout, scenario.dt, names, base)
+    base = None if base_method is None else make_base_controller(scenario, layout, rows, base_method)
+    return LearnedBatch(kind, stored, layout, scenario.dt, rows, n_agents=scenario.n_agents, base=base)

@@ -20,7 +20,7 @@ hyperparameters); this module implements the two kinds of policy it describes:
   controller would send now and the one held.
 
 :class:`Features` is that computation over agent rows, shared by training (:class:`LearnedVecEnv`,
-an SB3 ``VecEnvWrapper``, all sub-envs at once) and evaluation (:class:`LearnedTeam`), so the two
+an SB3 ``VecEnvWrapper``, all sub-envs at once) and evaluation (:class:`LearnedBatch`), so the two
 cannot differ; ``rl_trigger``'s base controller is the batched one, given to them by the registry,
 which assembles a stored policy's team (:func:`~auv_marl.policies.registry.load_team`,
 :func:`~auv_marl.policies.registry.make_base_controller`): this module never imports it.
@@ -29,11 +29,14 @@ which assembles a stored policy's team (:func:`~auv_marl.policies.registry.load_
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
+from auv_marl.jit import kernel
 from auv_marl.layout import ObsLayout
 
+from .batch import CAUSE_CODES, BatchController, BatchPolicy, BatchRule
 from .specs import SPECS, LearnedPolicy, learned_methods
 
 __all__ = [
@@ -41,11 +44,12 @@ __all__ = [
     "BASE_METHOD",
     "INTEGRAL_TIME",
     "Features",
-    "LearnedTeam",
+    "LearnedBatch",
     "TRIGGER_INDEX",
     "load_policy",
     "save_policy",
     "StoredPolicy",
+    "ACTING_VERSION",
     "POLICY_FILES",
     "signature",
     "check_signature",
@@ -133,7 +137,7 @@ class Features:
     def features(self, obs) -> np.ndarray:
         from .batch import Fields
 
-        F = Fields(self.layout, np.asarray(obs, dtype=np.float64))
+        F = obs if isinstance(obs, Fields) else Fields(self.layout, np.asarray(obs, dtype=np.float64))
         self._F = F
         d = F.desired()
         err = np.concatenate([F["pos"] - d.p, F["vel_ned"] - d.v], axis=1)
@@ -171,74 +175,104 @@ TRIGGER_INDEX = {name: SPECS[name].policy.trigger_index for name in RL_METHODS}
 """Which component of each method's action is its trigger (thresholded at 0)."""
 
 
-class LearnedTeam:
-    """One episode's team of a learned method, in the scripted teams' interface (``reset(seed)``,
-    ``act(observations, agents)``, ``infos``, ``counts``): the :class:`Features` of its N agents,
-    the observation normaliser saved with the policy, and the policy network's action for each
-    agent (a :class:`StoredPolicy`, evaluated agent by agent as it was when its evaluation was
-    recorded).
+class LearnedBatch(BatchPolicy):
+    """A learned method over M = B x N agent rows (row b N + i: episode b's ``auv_i``), in the
+    scripted methods' batched interface (:class:`~auv_marl.policies.batch.BatchPolicy`:
+    ``reset(rows, seeds)``, ``act(obs, live)``, ``info``): the :class:`Features` of every row, the
+    observation normaliser saved with the policy, and the policy network evaluated on every live
+    row in one call. Its one-episode face is a :class:`~auv_marl.policies.batch.BatchTeam`
+    (:func:`~auv_marl.policies.registry.load_team`).
 
     The command components are the policy's mean (SB3's deterministic action). The trigger is
     drawn as it was trained: PPO's Gaussian thresholded at 0 triggers with probability
     p(s) = Phi(mu(s) / sigma), and the trained policies keep mu near the threshold, so the mean
     alone is another policy (measured on ``paper_wc1``: the trigger policy, its mean thresholded,
-    triggered on 3 % of steps and drifted 9 m away; sampled, 54 % and 9.6 cm). The draws use each
-    agent's episode generator (``reset(seed)`` spawns them as the scripted teams do), so a seed
-    fixes every decision."""
+    triggered on 3 % of steps and drifted 9 m away; sampled, 54 % and 9.6 cm). Each row draws from
+    its own generator, spawned from its episode's seed as the scripted teams' are
+    (``default_rng(seed).spawn(N)``), one uniform per live step, so a seed fixes every decision and
+    an episode draws the same in any batch. ``info["margin"]`` is |u - p|, how far the draw was
+    from flipping the decision."""
 
-    def __init__(self, kind: str, stored: StoredPolicy, layout: ObsLayout, dt: float, agents, base=None):
-        self.kind, self.stored, self.agents = kind, stored, list(agents)
-        self._index = {a: i for i, a in enumerate(self.agents)}
-        n = len(self.agents)
-        self.features = Features(kind, layout, dt, n, base)
-        self._obs = np.zeros((n, layout.size), np.float32)
-        self.rngs = [np.random.default_rng(0) for _ in range(n)]
-        self.computations = np.zeros(n, np.int64)
-        """Command computations this episode per agent: every step (the network, and
+    _DRAWS = 256  # uniforms drawn per generator at a time (the same stream as one at a time)
+
+    def __init__(
+        self,
+        kind: str,
+        stored: StoredPolicy,
+        layout: ObsLayout,
+        dt: float,
+        rows: int,
+        *,
+        n_agents: int,
+        base=None,
+    ):
+        super().__init__(
+            BatchController() if base is None else base,
+            BatchRule(),
+            layout,
+            dt,
+            rows,
+            name=kind,
+            n_agents=n_agents,
+        )
+        self.kind, self.stored = kind, stored
+        self.features = Features(kind, layout, dt, rows, base)
+        self.trigger_index = TRIGGER_INDEX[kind]
+        self.computations = np.zeros(rows, np.int64)
+        """Command computations this episode per row: every live step (the network, and
         ``rl_trigger``'s base controller, run whether or not the step triggers); Table 3 counts them."""
-        self.infos: dict[str, dict] = {}
+        self._rngs = [np.random.default_rng(0) for _ in range(rows)]
+        self._u = np.zeros((rows, self._DRAWS))
+        self._next = np.full(rows, self._DRAWS)  # the next unused draw of each row (full: refill)
 
-    def reset(self, seed: int | None = None) -> None:
-        self.rngs = list(np.random.default_rng(seed).spawn(len(self.agents)))
-        self.features.reset(np.ones(len(self.agents), bool))
-        self.computations[:] = 0
-        self._obs[:] = 0.0
-        self.infos = {}
+    def reset(self, rows: np.ndarray | None = None, seeds: Sequence[int | None] | None = None) -> None:
+        rows = np.ones(self.rows, bool) if rows is None else np.asarray(rows, bool)
+        n = self.n_agents
+        if seeds is not None:
+            episodes = np.flatnonzero(rows.reshape(-1, n).any(axis=1))
+            if len(seeds) not in (len(episodes), self.rows // n):
+                raise ValueError(f"{self.name}: {len(seeds)} seeds for {len(episodes)} episode(s) to reset")
+            by_episode = seeds if len(seeds) == len(episodes) else [seeds[b] for b in episodes]
+            for b, seed in zip(episodes, by_episode):
+                self._rngs[b * n : (b + 1) * n] = np.random.default_rng(seed).spawn(n)
+                self._next[b * n : (b + 1) * n] = self._DRAWS
+        self.features.reset(rows)
+        self.computations[rows] = 0
+        self.command[rows] = 0.0
 
-    def act(self, observations, agents=None) -> dict[str, np.ndarray]:
-        unknown = set(observations) - set(self._index)
-        if unknown:
-            raise KeyError(f"no policy for agent(s) {sorted(unknown)}; team has {self.agents}")
-        for a, o in observations.items():
-            self._obs[self._index[a]] = o
-        acting = [a for a in observations if agents is None or a in set(agents)]
-        x = self.features.features(self._obs)
-        k = TRIGGER_INDEX[self.kind]
-        n_act = self.features.policy.action_size
-        a_all = np.zeros((len(self.agents), n_act))
-        p = np.full(len(self.agents), math.nan)
-        for a in acting:
-            i = self._index[a]
-            mu, sigma = self.stored.distribution(x[i])
-            p[i] = 0.5 * math.erfc(-mu[k] / (sigma[k] * math.sqrt(2.0)))  # Phi(mu / sigma)
-            a_all[i] = np.clip(mu, -1.0, 1.0)
-            a_all[i, k] = 1.0 if self.rngs[i].random() < p[i] else -1.0
-            self.computations[i] += 1
-        env_actions = self.features.action(a_all)
-        out, self.infos = {}, {}
-        for a in acting:
-            i = self._index[a]
-            trig = bool(env_actions[i, 4] > 0)
-            out[a] = env_actions[i]
-            self.infos[a] = {
-                "triggered": trig,
-                "cause": "learned" if trig else None,
-                "p_trigger": float(p[i]),
-            }
-        return out
+    def _draws(self, rows: np.ndarray) -> np.ndarray:
+        """One uniform per row of ``rows`` (indices) from its own generator's stream."""
+        for i in rows[self._next[rows] >= self._DRAWS]:
+            self._u[i] = self._rngs[i].random(self._DRAWS)
+            self._next[i] = 0
+        u = self._u[rows, self._next[rows]]
+        self._next[rows] += 1
+        return u
 
-    def counts(self) -> dict:
-        return {"qp_solves": [0] * len(self.agents), "computations": [int(c) for c in self.computations]}
+    def act(self, obs, live: np.ndarray | None = None) -> np.ndarray:
+        """(M, 5) actions for (M, D) observations (a batch of another shape, or a live row's
+        non-finite observation, is a ValueError before any state changes)."""
+        F, live = self._checked(obs, live)
+        x = self.features.features(F)
+        k = self.trigger_index
+        a_all = np.zeros((self.rows, self.features.policy.action_size))
+        p = np.full(self.rows, math.nan)
+        u = np.full(self.rows, math.nan)
+        idx = np.flatnonzero(live)
+        if idx.size:
+            mu, sigma = self.stored.distribution(x[idx])
+            z = -mu[:, k] / (sigma[:, k] * math.sqrt(2.0))
+            p[idx] = [0.5 * math.erfc(v) for v in z]  # Phi(mu / sigma)
+            a_all[idx] = np.clip(mu, -1.0, 1.0)
+            u[idx] = self._draws(idx)
+            a_all[idx, k] = np.where(u[idx] < p[idx], 1.0, -1.0)
+            self.computations[idx] += 1
+        env = self.features.action(a_all)
+        trig = live & (env[:, 4] > 0)
+        self.command[live] = env[live, :4]
+        cause = np.where(trig, CAUSE_CODES["learned"], -1).astype(np.int8)
+        self.info = {"p_trigger": p, "triggered": trig, "cause": cause, "margin": np.abs(u - p)}
+        return env
 
 
 # --------------------------------------------------------------- the stored policy, pickle-free
@@ -254,14 +288,34 @@ _ACTIVATIONS = ("Tanh", "ReLU")
 _NORMALISER_KEYS = ("obs_mean", "obs_var", "obs_count", "clip_obs", "epsilon", "norm_obs")
 
 
+ACTING_VERSION = 2
+"""How a stored policy acts, part of a learned method's stored results' provenance: 2, its
+network evaluated in float64 with one summation order for every row (:func:`_dense`), so an
+episode acts the same alone and in any batch (1: torch's float32 network agent by agent)."""
+
+
 class StoredPolicy:
     """A trained policy network with its observation normaliser, as :func:`load_policy` rebuilds
-    it: ``distribution(x)`` is the Gaussian's (mean, std) at the raw (unnormalised) input ``x``."""
+    it: ``distribution(x)`` is the Gaussian's (mean, std) at the raw (unnormalised) input ``x``,
+    the actor's layers evaluated by :func:`_dense` (the torch network, rebuilt from the stored
+    weights, is kept as ``network``)."""
 
     def __init__(self, network, obs_mean, obs_var, clip_obs: float, epsilon: float, norm_obs: bool):
+        import torch
+
         self.network = network
         self.obs_mean, self.obs_var = np.asarray(obs_mean, float), np.asarray(obs_var, float)
         self.clip_obs, self.epsilon, self.norm_obs = float(clip_obs), float(epsilon), bool(norm_obs)
+        layers, act = [], None
+        for m in [*network.mlp_extractor.policy_net, network.action_net]:
+            if isinstance(m, torch.nn.Linear):
+                w = m.weight.detach().numpy().astype(np.float64)
+                layers.append([np.ascontiguousarray(w.T), m.bias.detach().numpy().astype(np.float64), 0])
+            else:  # the activation after the layer before
+                act = _ACTIVATIONS.index(type(m).__name__) + 1
+                layers[-1][2] = act
+        self._layers = [tuple(layer) for layer in layers]
+        self._std = np.exp(network.log_std.detach().numpy().astype(np.float64))
 
     def normalise(self, x) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
@@ -272,12 +326,40 @@ class StoredPolicy:
         )
 
     def distribution(self, x) -> tuple[np.ndarray, np.ndarray]:
-        import torch
+        """The Gaussian's (mean, std) at ``x``: (k, D) rows, or one (D,) row; each row's numbers
+        are the same whatever rows it is evaluated with."""
+        x = np.asarray(x, dtype=np.float64)
+        one = x.ndim == 1
+        h = np.ascontiguousarray(self.normalise(np.atleast_2d(x)))
+        for wt, b, act in self._layers:
+            h = _dense(h, wt, b, act)
+        std = np.broadcast_to(self._std, h.shape).copy()
+        return (h[0], std[0]) if one else (h, std)
 
-        with torch.no_grad():
-            t, _ = self.network.obs_to_tensor(self.normalise(x).astype(np.float32)[None])
-            dist = self.network.get_distribution(t).distribution
-            return dist.mean.numpy()[0].astype(np.float64), dist.stddev.numpy()[0].astype(np.float64)
+
+@kernel
+def _dense(x, wt, b, act):
+    """act(x W^T + b) for rows x (M, D), ``wt`` = W^T (D, H); act 0: none, 1: tanh, 2: ReLU
+    (:data:`_ACTIVATIONS`). Each output sums over D in one order, whatever M is (a BLAS product's
+    order depends on the number of rows)."""
+    M, D = x.shape
+    H = wt.shape[1]
+    out = np.empty((M, H))
+    for i in range(M):
+        for k in range(H):
+            out[i, k] = 0.0
+        for j in range(D):
+            xij = x[i, j]
+            for k in range(H):
+                out[i, k] += xij * wt[j, k]
+        for k in range(H):
+            v = out[i, k] + b[k]
+            if act == 1:
+                v = np.tanh(v)
+            elif act == 2:
+                v = max(v, 0.0)
+            out[i, k] = v
+    return out
 
 
 def _network(observation_size: int, action_size: int, net_arch, log_std_init: float, activation: str):

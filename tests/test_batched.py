@@ -34,6 +34,32 @@ def test_a_batch_of_seeds_is_each_seed_run_alone_and_what_the_team_records(metho
         _equal(got, rollout(env, make_team(method, sc, env.layout), seed))
 
 
+@pytest.mark.parametrize("method", ["backstepping", "rbfnn", "etm_mpc", "mpc", "rl_trigger"])
+def test_a_batch_of_both_working_conditions_and_their_variants_is_each_run_alone(method):
+    """The sweep batches episodes of one structure (:func:`~auv_marl.experiments.sweep.batch_key`):
+    paper_wc1, paper_wc2 and a lossy, delayed channel in one batch, each the same as run alone."""
+    from auv_marl.experiments.sweep import Job, batch_key, job_scenario
+
+    jobs = [
+        Job("paper_wc1", method, 0, 1.0),
+        Job("paper_wc2", method, 1, 1.0),
+        Job("paper_wc1", method, 2, 1.0, env={"loss": 0.3, "delay": 0.5}),
+        Job("paper_wc2", method, 0, 1.0, env={"noise_free": True}),
+    ]
+    assert len({batch_key(j) for j in jobs}) == 1
+    assert batch_key(Job("cluttered", method, 0, 1.0)) != batch_key(jobs[0])
+    scs = [job_scenario(j) for j in jobs]
+    layout = FormationEnv(scs[0]).layout
+    params = method_params(method, None, scs[0].action_mode)
+    n = scs[0].n_agents
+    batch = rollout_batch(
+        scs, build_batch(method, scs[0], layout, len(scs) * n, params), [j.seed for j in jobs]
+    )
+    for j, sc, got in zip(jobs, scs, batch):
+        (alone,) = rollout_batch([sc], build_batch(method, sc, layout, n, params), [j.seed])
+        _equal(got, alone)
+
+
 def _obs(sc, B, steps):
     """Observations of B episodes at steps 0 .. steps - 1 (held zero commands), (M, D) each."""
     from auv_marl.core import FormationCore
@@ -47,7 +73,7 @@ def _obs(sc, B, steps):
     return seq
 
 
-@pytest.mark.parametrize("method", ["pd", "detm", "rbfnn", "etm_mpc"])
+@pytest.mark.parametrize("method", ["pd", "detm", "rbfnn", "etm_mpc", "rl_trigger", "rl_ppo"])
 def test_a_bad_batch_is_refused_naming_the_method_rows_and_fields_and_changes_nothing(method):
     """A batch of the wrong shape, a live row's NaN observation: a ValueError naming the method,
     the episode and agent and the field, raised before any state changes, so the next good step

@@ -130,7 +130,7 @@ def test_the_loader_reads_no_model_zip_nor_pickled_normaliser(tmp_path, trained)
     (d / "model.zip").write_bytes(_evil(marker))  # a planted SB3 archive ...
     (d / "normaliser.pkl").write_bytes(_evil(marker))  # ... and a pickled normaliser
     team = _load(d)  # loads from the weights, the JSON config and the npz alone
-    assert team.agents and team.stored is not None and not marker.exists()
+    assert team.agents and team.policy.stored is not None and not marker.exists()
 
 
 @pytest.mark.parametrize("member", ["policy.pt", "policy.pt (zip)", "normaliser.npz"])
