@@ -14,6 +14,7 @@ import gymnasium
 import numpy as np
 
 from .formation import FormationEnv
+from .layout import ACTION_SIZE
 from .validation import show
 
 __all__ = ["CentralFormationEnv", "ENV_ID"]
@@ -67,7 +68,7 @@ class CentralFormationEnv(gymnasium.Env):
         a = np.asarray(raw, dtype=np.float32)
         if a.shape != self.action_space.shape:
             raise ValueError(f"action: expected shape {self.action_space.shape}, got {a.shape}")
-        per = a.reshape(len(self.agents), 5)
+        per = a.reshape(len(self.agents), ACTION_SIZE)
         live = set(self.par.agents)
         obs, rewards, terms, truncs, infos = self.par.step(
             {name: per[i] for i, name in enumerate(self.agents) if name in live}

@@ -29,7 +29,6 @@ mixing arrival steps.
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -207,9 +206,7 @@ def listening_graph(n_agents: int, graph: str) -> np.ndarray:
 
     "leader": E = N - 1; "leader+neighbours": E = (N - 1)^2; "all": E = N(N - 1).
     """
-    if isinstance(n_agents, bool) or not isinstance(n_agents, numbers.Integral) or n_agents < 1:
-        raise ValueError(f"n_agents must be a positive integer, got {n_agents!r}")
-    n = int(n_agents)
+    n = integer("n_agents", n_agents, 1)
     if graph == "leader":
         listeners = np.arange(1, n, dtype=np.int64)
         return np.stack([listeners, np.zeros_like(listeners)], axis=1)
@@ -464,12 +461,7 @@ class BatchChannel:
         """Last packet every listener received from ``sender``: ``packets (B, N, PACKET_SIZE)``
         (zeros where none) and ``has (B, N)`` bool (False where nothing was received or there
         is no edge from ``sender`` to that listener)."""
-        if (
-            isinstance(sender, bool)
-            or not isinstance(sender, numbers.Integral)
-            or not (0 <= sender < self.n_agents)
-        ):
-            raise ValueError(f"latest_from: sender must be in [0, {self.n_agents}), got {sender!r}")
+        sender = integer("latest_from: sender", sender, 0, self.n_agents - 1)
         e = self._by_sender[self._sender_ptr[sender] : self._sender_ptr[sender + 1]]
         out = np.zeros((self.batch, self.n_agents, PACKET_SIZE), dtype=np.float64)
         has = np.zeros((self.batch, self.n_agents), dtype=bool)
@@ -486,8 +478,7 @@ class BatchChannel:
         Returns ``senders (B, N, k)`` int (-1 padding), ``packets (B, N, k, PACKET_SIZE)`` (zero
         padding) and ``valid (B, N, k)`` bool.
         """
-        if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0:
-            raise ValueError(f"neighbour_table: k must be a non-negative integer, got {k!r}")
+        k = integer("neighbour_table: k", k, 0)
         b, n = self.batch, self.n_agents
         own_pos = np.asarray(own_pos, dtype=np.float64)
         if own_pos.shape != (b, n, 3):

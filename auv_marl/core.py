@@ -39,7 +39,7 @@ import numpy as np
 from . import dynamics
 from .channel import PACKET_SIZE, PKT_PSI, PKT_R, BatchChannel, make_packets
 from .distributions import load_distribution
-from .layout import OBS_VERSION, SPEED_BOUND, TIME_BOUND, ObsInputs, ObsLayout, build_observation
+from .layout import ACTION_SIZE, OBS_VERSION, SPEED_BOUND, TIME_BOUND, ObsInputs, ObsLayout, build_observation
 from .obstacles import nearest_from_distances, padded_obstacles
 from .reward import formation_errors, reward_terms
 from .scenarios import Scenario, ScenarioError, load_scenario
@@ -405,8 +405,8 @@ class FormationCore:
         again (stepping an episode with no live agent is an error)."""
         A = np.asarray(actions, dtype=float)
         B, n, sc = self.batch, self.n, self.scenario
-        if A.shape != (B, n, 5):
-            raise ValueError(f"actions: expected shape ({B}, {n}, 5), got {A.shape}")
+        if A.shape != (B, n, ACTION_SIZE):
+            raise ValueError(f"actions: expected shape ({B}, {n}, {ACTION_SIZE}), got {A.shape}")
         if not self.alive.any(axis=1).all():
             raise RuntimeError("step(): an episode without live agents must be reset first")
         trig = (A[..., 4] > 0.0) & self.alive

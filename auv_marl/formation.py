@@ -6,15 +6,18 @@ vehicles), :mod:`~auv_marl.disturbances`, :mod:`~auv_marl.obstacles`, :mod:`~auv
 
 ==================  ==============================================================================
 Agents              ``auv_0`` (the leader) ... ``auv_{N-1}``
-Action              ``Box(-1, 1, (5,), float32)``: X, Y, Z, N normalised by the force limits, and a
-                    trigger value. Trigger > 0: the actuator takes the new command (clipped to the
-                    limits) and the agent broadcasts its state; otherwise the actuator holds its
-                    last command (zero-order hold) and nothing is sent. Roll and pitch are held by
-                    the vehicle's own stabiliser.
+Action              ``Box(-1, 1, (5,), float32)`` (:data:`~auv_marl.layout.ACTION_SIZE`): X, Y,
+                    Z, N normalised by the force limits, and a trigger value. Trigger > 0: the
+                    actuator takes the new command (clipped to the limits) and the agent
+                    broadcasts its state; otherwise the actuator holds its last command
+                    (zero-order hold) and nothing is sent. Roll and pitch are held by the
+                    vehicle's own stabiliser.
 Observation         flat float32 ``Box`` with finite bounds; named fields in
                     :class:`~auv_marl.layout.ObsLayout` (``env.layout.unpack(obs)``)
-Reward              ``-(w_z1|z1|^2 + w_z2|z2|^2 + w_effort|tau|^2/4 + w_trigger[trig]
-                    + w_collision[coll] + w_barrier b(clearance))`` (:mod:`~auv_marl.reward`)
+Reward              ``-(w_z1|z1|^2 + w_z2|z2|^2 + w_heading e_psi^2 + w_effort|tau|^2/4
+                    + w_trigger[trig] + w_collision[coll] + w_barrier b(clearance))``, the sum
+                    of :data:`~auv_marl.reward.REWARD_TERMS` (e_psi: heading against the
+                    reference path's, wrapped; :mod:`~auv_marl.reward`)
 Termination         an agent that collides, when the scenario says so
 Truncation          the scenario's duration (or ``max_cycles``); a non-finite or out-of-arena
                     state truncates everyone with ``info["diverged"] = True``
@@ -43,10 +46,10 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.wrappers import BaseWrapper
 
 from .core import FormationCore, StepResult
-from .layout import POSITION_BOUND, TIME_BOUND
+from .layout import ACTION_SIZE, POSITION_BOUND, TIME_BOUND, agent_names
 from .reward import REWARD_TERMS
 from .scenarios import Scenario, load_scenario
-from .validation import show
+from .validation import integer, show
 
 __all__ = ["FormationEnv", "INFO_KEYS", "DEAD_ACTIONS", "ValidatedAEC"]
 
@@ -103,21 +106,15 @@ class FormationEnv(ParallelEnv):
             raise TypeError(f"scenario: expected a Scenario or a preset name, got {type(scenario).__name__}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: {render_mode!r} is not one of {self.metadata['render_modes']}")
-        if max_cycles is not None and (
-            isinstance(max_cycles, bool)
-            or not isinstance(max_cycles, (int, np.integer, float))
-            or not np.isfinite(max_cycles)
-            or int(max_cycles) != max_cycles
-            or max_cycles < 1
-        ):
-            raise ValueError(f"max_cycles: must be a positive integer, got {max_cycles!r}")
+        if max_cycles is not None:
+            max_cycles = integer("max_cycles", max_cycles, 1)
         self.scenario = scenario
         self.render_mode = render_mode
         self.core = FormationCore(scenario, max_cycles=max_cycles)
         self.max_cycles = int(self.core.max_cycles[0])
         n = scenario.n_agents
         self.n = n
-        self.possible_agents = [f"auv_{i}" for i in range(n)]
+        self.possible_agents = agent_names(n)
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
 
@@ -127,7 +124,7 @@ class FormationEnv(ParallelEnv):
         self.channel = self.core.channel
         self.layout = self.core.layout
         self._obs_space = gymnasium.spaces.Box(self.layout.low, self.layout.high, dtype=np.float32)
-        self._act_space = gymnasium.spaces.Box(-1.0, 1.0, (5,), dtype=np.float32)
+        self._act_space = gymnasium.spaces.Box(-1.0, 1.0, (ACTION_SIZE,), dtype=np.float32)
         a, V = POSITION_BOUND, 10.0
         s_lo = np.concatenate(
             [np.tile(np.r_[[-a] * 3, [-np.pi] * 3, [-V] * 6, [-1] * 4], n), [0.0], [-a] * 3, [-V] * 3]
@@ -164,10 +161,8 @@ class FormationEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ reset
     def reset(self, seed: int | None = None, options: dict | None = None):
-        if seed is not None and (
-            isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0
-        ):
-            raise ValueError(f"seed: must be None or a non-negative integer, got {seed!r}")
+        if seed is not None:
+            seed = integer("seed", seed, 0)
         if options is not None and not isinstance(
             options, dict
         ):  # its keys are unused (PettingZoo's tests pass some)
@@ -189,7 +184,7 @@ class FormationEnv(ParallelEnv):
             )
         if not isinstance(actions, dict):
             raise TypeError(f"actions: expected a dict agent -> action, got {type(actions).__name__}")
-        A = np.zeros((self.n, 5))
+        A = np.zeros((self.n, ACTION_SIZE))
         for agent, act in actions.items():
             arr = self.check_action(agent, act)
             if arr is not None:
@@ -222,9 +217,9 @@ class FormationEnv(ParallelEnv):
                 f"actions[{agent!r}]: expected real numbers, got {raw.dtype} values {show(action)}"
             )
         arr = raw.astype(float)
-        if arr.shape != (5,):
+        if arr.shape != (ACTION_SIZE,):
             raise ValueError(
-                f"actions[{agent!r}]: expected shape (5,) [X, Y, Z, N, trigger], got {arr.shape}"
+                f"actions[{agent!r}]: expected shape ({ACTION_SIZE},) [X, Y, Z, N, trigger], got {arr.shape}"
             )
         if not np.isfinite(arr).all():
             raise ValueError(f"actions[{agent!r}]: non-finite values {arr.tolist()}")

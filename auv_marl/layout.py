@@ -28,10 +28,21 @@ __all__ = [
     "POSITION_BOUND",
     "TIME_BOUND",
     "SPEED_BOUND",
+    "ACTION_SIZE",
+    "agent_names",
 ]
 
 OBS_VERSION = 1
 """Version of the observation layout (see the module docstring's history)."""
+ACTION_SIZE = 5
+"""Width of one agent's action: X, Y, Z, N (normalised) and the trigger (> 0 triggers)."""
+
+
+def agent_names(n: int) -> list[str]:
+    """The env's names of ``n`` AUVs (``FormationEnv.possible_agents``): ``auv_0`` is the leader."""
+    return [f"auv_{i}" for i in range(n)]
+
+
 ACTION_MODES = ("moment", "heading")
 """What the action's fourth component commands: the yaw moment N, or a heading set-point held by
 the vehicle's autopilot."""
@@ -193,7 +204,7 @@ class ObsLayout:
             "neighbours": self.neighbours,
             "obstacles": self.obstacles,
             "size": self.size,
-            "action_shape": (5,),
+            "action_shape": (ACTION_SIZE,),
         }
 
     @property

@@ -10,7 +10,9 @@ from collections import deque
 
 import numpy as np
 
-__all__ = ["TopViewRenderer", "AGENT_COLOURS", "DEPTH_LABEL", "agent_name", "agent_label"]
+from .layout import agent_names
+
+__all__ = ["TopViewRenderer", "AGENT_COLOURS", "DEPTH_LABEL", "agent_name", "agent_label", "draw_obstacles"]
 
 #: One colour per AUV, shared with the experiment figures.
 AGENT_COLOURS = ("#d62728", "#1f77b4", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f")
@@ -20,7 +22,30 @@ DEPTH_LABEL = "marker fill: depth z [m] (down positive)"
 
 def agent_name(i: int) -> str:
     """The env's name of AUV ``i`` (``FormationEnv.possible_agents``): ``auv_0`` is the leader."""
-    return f"auv_{i}"
+    return agent_names(i + 1)[i]
+
+
+def draw_obstacles(ax, obstacles) -> None:
+    """The obstacles' top view on matplotlib axes ``ax`` (east right, north up), as every frame
+    and figure draws them: a cylinder dark grey and hatched, a sphere light grey, each its
+    horizontal cross-section at its centre; nothing for None."""
+    from matplotlib.patches import Circle
+
+    if obstacles is None:
+        return
+    for k in range(len(obstacles)):
+        c = obstacles.center[k]
+        cyl = obstacles.kind[k] == 1
+        ax.add_patch(
+            Circle(
+                (c[1], c[0]),
+                obstacles.radius[k],
+                facecolor="0.55" if cyl else "0.75",
+                edgecolor="0.3",
+                hatch="//" if cyl else None,
+                zorder=1,
+            )
+        )
 
 
 def agent_label(i: int, role: bool = True) -> str:
@@ -74,8 +99,6 @@ class TopViewRenderer:
         self.trails.append(env.true_states[:, :3].copy())
 
     def draw(self, env) -> np.ndarray:
-        from matplotlib.patches import Circle
-
         ax = self.ax
         ax.clear()
         ax.set_xlim(*self.xlim)
@@ -84,20 +107,7 @@ class TopViewRenderer:
         ax.set_xlabel("east y [m]")
         ax.set_ylabel("north x [m]")
         ax.set_title(f"{env.scenario.name}  t = {env.time:5.2f} s")
-        ob = env.obstacles
-        for k in range(len(ob)):
-            c = ob.center[k]
-            cyl = ob.kind[k] == 1
-            ax.add_patch(
-                Circle(
-                    (c[1], c[0]),
-                    ob.radius[k],
-                    facecolor="0.55" if cyl else "0.75",
-                    edgecolor="0.3",
-                    hatch="//" if cyl else None,
-                    zorder=1,
-                )
-            )
+        draw_obstacles(ax, env.obstacles)
         ax.plot(self.ref_path[:, 1], self.ref_path[:, 0], "k--", lw=0.8, label="leader reference", zorder=2)
         x = env.true_states
         if self.trails:

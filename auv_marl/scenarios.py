@@ -27,7 +27,7 @@ from .channel import ChannelConfig
 from .disturbances import CompositeForce, OceanCurrent, SensorNoise
 from .layout import ACTION_MODES, POSITION_BOUND, SPEED_BOUND, TIME_BOUND, ObsLayout
 from .obstacles import Cylinder, ObstacleSet, Sphere, random_field
-from .reference import Helix, Line, Sinusoid, Waypoints
+from .reference import REFERENCE_KINDS, Helix, Line, Sinusoid, Waypoints
 from .validation import MAX_INT, check_allocation, integer, number, path_component, show, vector
 from .vehicles import Vehicle
 
@@ -99,7 +99,7 @@ Reference = Union[Line, Sinusoid, Helix, Waypoints]
 Obstacle = Union[Sphere, Cylinder]
 #: Tagged unions: the TOML table carries ``kind = "..."``.
 _KINDS: dict[Any, dict[str, type]] = {
-    Reference: {"line": Line, "sinusoid": Sinusoid, "helix": Helix, "waypoints": Waypoints},
+    Reference: REFERENCE_KINDS,
     Obstacle: {"sphere": Sphere, "cylinder": Cylinder},
 }
 
@@ -522,28 +522,47 @@ def _as_float(value, path: str) -> float:
         raise ScenarioError(f"{path}: {show(value)} is beyond the float range (|x| < 1.8e308)") from None
 
 
-def _convert(value, tp, path: str):
+def _walk(value, tp, path: str, build: bool):
+    """The scenario's type rules, one walk for both entry points: with ``build``, TOML data
+    (tables, arrays, scalars) converted to the config classes (tables become dataclasses, a
+    tagged union's table its ``kind``'s class, arrays tuples, numbers floats); without, an
+    already built value (the Python API: a ``Scenario(...)``, ``replace`` or override) checked
+    by the same rules and returned as it is. Either way a string is not a bool, a bool not an
+    integer, a nested config the right class; a ScenarioError names the path."""
     origin = get_origin(tp)
     if tp is Any:
         return value
     if tp in _KINDS:
-        if not isinstance(value, dict):
-            raise ScenarioError(f"{path}: expected a table with a 'kind' key, got {show(value)}")
         kinds = _KINDS[tp]
-        kind = value.get("kind")
-        if not isinstance(kind, str) or kind not in kinds:
-            raise ScenarioError(f"{path}.kind: unknown kind {show(kind)}; valid kinds: {', '.join(kinds)}")
-        body = {k: v for k, v in value.items() if k != "kind"}
-        return _build(kinds[kind], body, path)
+        if build:
+            if not isinstance(value, dict):
+                raise ScenarioError(f"{path}: expected a table with a 'kind' key, got {show(value)}")
+            kind = value.get("kind")
+            if not isinstance(kind, str) or kind not in kinds:
+                raise ScenarioError(
+                    f"{path}.kind: unknown kind {show(kind)}; valid kinds: {', '.join(kinds)}"
+                )
+            return _build(kinds[kind], {k: v for k, v in value.items() if k != "kind"}, path)
+        classes = tuple(kinds.values())
+        if not isinstance(value, classes):
+            names = ", ".join(c.__name__ for c in classes)
+            raise ScenarioError(f"{path}: expected one of {names}, got {type(value).__name__} {show(value)}")
+        _check_fields(value, path)
+        return value
     if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise ScenarioError(f"{path}: expected a table, got {type(value).__name__} {show(value)}")
-        return _build(tp, value, path)
+        if build:
+            if not isinstance(value, dict):
+                raise ScenarioError(f"{path}: expected a table, got {type(value).__name__} {show(value)}")
+            return _build(tp, value, path)
+        if not isinstance(value, tp):
+            raise ScenarioError(f"{path}: expected a {tp.__name__}, got {type(value).__name__} {show(value)}")
+        _check_fields(value, path)
+        return value
     if origin in (Union, types.UnionType):
         errors = []
         for arg in get_args(tp):
             try:
-                return _convert(value, arg, path)
+                return _walk(value, arg, path, build)
             except ScenarioError as e:
                 errors.append(str(e))
         raise ScenarioError(errors[0] if errors else f"{path}: no matching type")
@@ -556,20 +575,22 @@ def _convert(value, tp, path: str):
         if not isinstance(value, (list, tuple)):
             raise ScenarioError(f"{path}: expected an array, got {type(value).__name__} {show(value)}")
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(v, args[0], f"{path}[{i}]") for i, v in enumerate(value))
-        if len(value) != len(args):
+            args = (args[0],) * len(value)
+        elif len(value) != len(args):
             raise ScenarioError(f"{path}: expected {len(args)} values, got {len(value)}: {show(value)}")
-        return tuple(_convert(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+        out = tuple(_walk(v, a, f"{path}[{i}]", build) for i, (v, a) in enumerate(zip(value, args)))
+        return out if build else value
     if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
             raise ScenarioError(f"{path}: expected a number, got {type(value).__name__} {show(value)}")
-        return _as_float(value, path)
+        f = _as_float(value, path)
+        return f if build else value
     if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
             raise ScenarioError(f"{path}: expected an integer, got {type(value).__name__} {show(value)}")
         return value
     if tp is bool:
-        if not isinstance(value, bool):
+        if not isinstance(value, (bool, np.bool_)):
             raise ScenarioError(f"{path}: expected true or false, got {type(value).__name__} {show(value)}")
         return value
     if tp is str:
@@ -577,6 +598,11 @@ def _convert(value, tp, path: str):
             raise ScenarioError(f"{path}: expected a string, got {type(value).__name__} {show(value)}")
         return value
     raise ScenarioError(f"{path}: unsupported type {_type_name(tp)}")  # pragma: no cover
+
+
+def _convert(value, tp, path: str):
+    """TOML data at ``path`` as type ``tp`` (:func:`_walk` building)."""
+    return _walk(value, tp, path, True)
 
 
 def _hints(cls) -> dict:
@@ -584,65 +610,8 @@ def _hints(cls) -> dict:
 
 
 def _check(value, tp, path: str) -> None:
-    """The TOML path's type rules applied to an already built value (the Python API: a
-    ``Scenario(...)``, ``replace`` or override), so that every entry point gets the same checks:
-    a string is not a bool, a bool not an integer, a nested config the right class."""
-    origin = get_origin(tp)
-    if tp is Any:
-        return
-    if tp in _KINDS:
-        classes = tuple(_KINDS[tp].values())
-        if not isinstance(value, classes):
-            names = ", ".join(c.__name__ for c in classes)
-            raise ScenarioError(f"{path}: expected one of {names}, got {type(value).__name__} {show(value)}")
-        return _check_fields(value, path)
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, tp):
-            raise ScenarioError(f"{path}: expected a {tp.__name__}, got {type(value).__name__} {show(value)}")
-        return _check_fields(value, path)
-    if origin in (Union, types.UnionType):
-        errors = []
-        for arg in get_args(tp):
-            try:
-                return _check(value, arg, path)
-            except ScenarioError as e:
-                errors.append(str(e))
-        raise ScenarioError(errors[0] if errors else f"{path}: no matching type")
-    if origin is Literal:
-        if value not in get_args(tp):
-            raise ScenarioError(f"{path}: must be one of {list(get_args(tp))}, got {show(value)}")
-        return
-    if origin is tuple:
-        args = get_args(tp)
-        if not isinstance(value, (list, tuple)):
-            raise ScenarioError(f"{path}: expected an array, got {type(value).__name__} {show(value)}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            for i, v in enumerate(value):
-                _check(v, args[0], f"{path}[{i}]")
-            return
-        if len(value) != len(args):
-            raise ScenarioError(f"{path}: expected {len(args)} values, got {len(value)}: {show(value)}")
-        for i, (v, a) in enumerate(zip(value, args)):
-            _check(v, a, f"{path}[{i}]")
-        return
-    if tp is float:
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-            raise ScenarioError(f"{path}: expected a number, got {type(value).__name__} {show(value)}")
-        _as_float(value, path)
-        return
-    if tp is int:
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
-            raise ScenarioError(f"{path}: expected an integer, got {type(value).__name__} {show(value)}")
-        return
-    if tp is bool:
-        if not isinstance(value, (bool, np.bool_)):
-            raise ScenarioError(f"{path}: expected true or false, got {type(value).__name__} {show(value)}")
-        return
-    if tp is str:
-        if not isinstance(value, str):
-            raise ScenarioError(f"{path}: expected a string, got {type(value).__name__} {show(value)}")
-        return
-    raise ScenarioError(f"{path}: unsupported type {_type_name(tp)}")  # pragma: no cover
+    """A built value at ``path`` checked as type ``tp`` (:func:`_walk` checking)."""
+    _walk(value, tp, path, False)
 
 
 def _check_fields(obj, path: str) -> None:

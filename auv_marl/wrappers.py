@@ -61,6 +61,8 @@ from functools import cache
 
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
+from .validation import integer
+
 __all__ = ["sb3_vec_env", "rllib_env", "torchrl_env", "ResetInfoKey", "RESET_INFO"]
 
 RESET_INFO = "reset_info"
@@ -129,8 +131,7 @@ def sb3_vec_env(scenario="paper_wc1", n_envs: int = 1, max_cycles: int | None = 
     """``n_envs`` formations of ``scenario`` as one SB3 vector env of ``n_envs x N`` sub-envs (one
     per agent), through SuperSuit, with the faults above fixed. Needs ``supersuit`` and
     ``stable-baselines3``."""
-    if isinstance(n_envs, bool) or int(n_envs) != n_envs or n_envs < 1:
-        raise ValueError(f"n_envs: a positive integer, got {n_envs!r}")
+    n_envs = integer("n_envs", n_envs, 1)
     try:
         import supersuit as ss
     except ImportError as e:

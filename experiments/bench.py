@@ -19,15 +19,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import sys
 import time
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+from auv_marl.threads import pin_threads
+
+pin_threads()
 
 import numpy as np  # noqa: E402
+
+from auv_marl.layout import ACTION_SIZE  # noqa: E402
 
 __all__ = [
     "bench_env",
@@ -279,7 +281,7 @@ def _vec_rate(scenario: str, batch: int, seconds: float) -> float:
     venv = FormationVecEnv(scenario, n_episodes=batch, seed=0)
     venv.reset()
     rng = np.random.default_rng(0)
-    acts = rng.uniform(-1, 1, (8, venv.num_envs, 5)).astype(np.float32)
+    acts = rng.uniform(-1, 1, (8, venv.num_envs, ACTION_SIZE)).astype(np.float32)
     venv.step(acts[0])
     steps, t0 = 0, time.perf_counter()
     while True:
@@ -299,7 +301,7 @@ def _loop_rate(scenario: str, batch: int, seconds: float) -> float:
         e.reset(seed=b)
     n = envs[0].n
     rng = np.random.default_rng(0)
-    acts = rng.uniform(-1, 1, (8, n, 5)).astype(np.float32)
+    acts = rng.uniform(-1, 1, (8, n, ACTION_SIZE)).astype(np.float32)
     names = envs[0].possible_agents
     steps, t0 = 0, time.perf_counter()
     while True:
@@ -318,13 +320,12 @@ def _ppo_env_share(batch: int, timesteps: int, n_epochs: int = 2, batch_size: in
     """A short SB3 PPO run over the vector env: wall time, and the share of it spent in the env's
     ``step_wait`` (timed by a wrapper in the same run). The share depends on how much learning a
     rollout buys: ``n_epochs`` passes of ``batch_size`` minibatches (SB3's default is 10 epochs)."""
-    import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
     from auv_marl.vector import FormationVecEnv
 
-    torch.set_num_threads(1)
+    pin_threads(torch=True)
 
     class Timed(VecEnvWrapper):
         seconds = 0.0
@@ -463,7 +464,7 @@ def _control_us(
         t0 = time.perf_counter()
         acts = policy.act(np.asarray(out.obs).reshape(B * n, -1), core.alive.reshape(-1))
         t1 = time.perf_counter()
-        out = core.step(acts.reshape(B, n, 5))
+        out = core.step(acts.reshape(B, n, ACTION_SIZE))
         t2 = time.perf_counter()
         if k:  # the first step (numba and solver set-up) is not timed
             t_ctrl += t1 - t0
@@ -526,11 +527,10 @@ def train_rate(kind: str, batch: int, timesteps: int) -> dict:
     agent-steps after a warm-up rollout (numba and torch set-up), the env's and the features'
     shares of that wall time. The rollout holds as many agent-steps at every B (``n_steps`` scaled),
     so each B buys the same learning per update."""
-    import torch
 
     from auv_marl.experiments import train as T
 
-    torch.set_num_threads(1)
+    pin_threads(torch=True)
     h = {**T.HYPER, **T.KIND_HYPER[kind], "n_episodes": batch}
     h["n_steps"] = max(16, T.HYPER["n_steps"] * T.HYPER["n_episodes"] // batch)
     model = T.make_model(T.make_env(kind, 0, batch), 0, None, h)

@@ -20,10 +20,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.patches import Circle  # noqa: E402
 
 from auv_marl.policies.registry import SPECS  # noqa: E402
-from auv_marl.render import AGENT_COLOURS, agent_label  # noqa: E402
+from auv_marl.render import AGENT_COLOURS, agent_label, draw_obstacles  # noqa: E402
 
 __all__ = [
     "top_view",
@@ -59,24 +58,6 @@ def _save(fig, path):
     return fig
 
 
-def _draw_obstacles(ax, obstacles):
-    if obstacles is None:
-        return
-    for k in range(len(obstacles)):
-        c = obstacles.center[k]
-        cyl = obstacles.kind[k] == 1
-        ax.add_patch(
-            Circle(
-                (c[1], c[0]),
-                obstacles.radius[k],
-                facecolor="0.6" if cyl else "0.8",
-                edgecolor="0.3",
-                hatch="//" if cyl else None,
-                zorder=1,
-            )
-        )
-
-
 def top_view(traj, scenario, path=None, obstacles=None, title: str | None = None, ax=None):
     """Paths of every AUV in the horizontal plane (east right, north up): solid the actual paths
     (AUVkA in the paper), dashed the leader's reference, dotted each follower's desired path
@@ -86,7 +67,7 @@ def top_view(traj, scenario, path=None, obstacles=None, title: str | None = None
         fig, ax = plt.subplots(figsize=(6.5, 6.0))
     else:
         fig = ax.figure
-    _draw_obstacles(ax, obstacles)
+    draw_obstacles(ax, obstacles)
     ax.plot(traj.ref_pos[:, 1], traj.ref_pos[:, 0], "k--", lw=1.0, label="leader reference", zorder=2)
     offsets = np.vstack(
         [np.zeros((1, 3)), np.asarray(scenario.formation.offsets, dtype=float).reshape(-1, 3)]

@@ -122,8 +122,6 @@ QUICK = Plan(
     robustness=((0.0, 0.0), (0.3, 0.5)),
     randomised=False,
 )
-#: ``--quick``'s obstacle episodes, s
-QUICK_DURATION = QUICK.path_duration
 
 
 def plan_jobs(methods, scenarios=EVAL_SCENARIOS, seeds=10, duration=None, env=None) -> list[Job]:

@@ -44,6 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
+from auv_marl.threads import pin_threads
+
 from .errors import ReportedError, SweepLocked
 from .faults import fault_point, set_sweep_parent
 
@@ -246,8 +248,7 @@ def provenance(job: Job) -> dict:
 
 def _episode(job: Job) -> tuple:
     """Run one job's episode: (trajectory, record naming the job and its provenance)."""
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
+    pin_threads()
     from auv_marl.experiments.runner import run_episode
 
     traj, record = run_episode(job_scenario(job), job.method, job.seed, params=dict(job.params))
@@ -306,8 +307,7 @@ def _episodes(jobs: list[Job]) -> list[tuple]:
     run alone (the batched core's episodes and the batched stack's rows are independent)."""
     if len(jobs) == 1:
         return [_episode(jobs[0])]
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
+    pin_threads()
     import time as _time
 
     from auv_marl.formation import FormationEnv

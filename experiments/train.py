@@ -43,6 +43,8 @@ from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from auv_marl.policies.specs import SPECS, learned_methods
 from auv_marl.price import TriggerPrice
+from auv_marl.threads import pin_threads
+from auv_marl.validation import integer
 
 from .errors import CheckpointError
 from .runner import dumps
@@ -86,11 +88,7 @@ OLD_CHECKPOINT = "checkpoint.pkl"
 
 
 def _one_thread():
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    import torch
-
-    torch.set_num_threads(1)
+    pin_threads(torch=True)
 
 
 class LearnedVecEnv(VecEnvWrapper):
@@ -504,8 +502,7 @@ def train(
 
     if kind not in RL_METHODS:
         raise ValueError(f"unknown learned method {kind!r}; valid: {', '.join(RL_METHODS)}")
-    if isinstance(timesteps, bool) or int(timesteps) != timesteps or timesteps < 1:
-        raise ValueError(f"timesteps: a positive integer, got {timesteps!r}")
+    timesteps = integer("timesteps", timesteps, 1)
     price = TriggerPrice.optional(trigger_price)
     trigger_price = None if price is None else float(price)  # as the checkpoint and run.json hold it
     out = Path(out_dir)

@@ -46,6 +46,8 @@ from pathlib import Path
 import numpy as np
 import tomli_w
 
+from auv_marl.threads import pin_threads
+
 from .errors import JournalError
 
 __all__ = [
@@ -129,7 +131,7 @@ def evaluate_batch(
     from auv_marl.formation import FormationEnv
     from auv_marl.policies.registry import build_batch
 
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    pin_threads()
     draws = tuning_scenarios(seeds, mode, duration)
     if not trials:
         return []

@@ -39,6 +39,17 @@
      - (reference)
      - PD with nominal feedforward
      - periodic, every step
+   * - ``rl_trigger``
+     - (learned)
+     - the dynamic-surface backstepping of ``backstepping``
+     - a learned trigger policy (PPO)
+   * - ``rl_ppo``
+     - (learned)
+     - a learned policy end to end (PPO)
+     - its own action's trigger component
+
+(``auv-marl list`` prints the same from :data:`~auv_marl.policies.specs.SPECS`, with the extras
+a method needs.)
 
 Every method is declared once, as a :class:`~auv_marl.policies.specs.MethodSpec` in
 :data:`~auv_marl.policies.specs.SPECS` (description, the paper's label, colour, controller family,
@@ -62,7 +73,7 @@ from typing import Any
 
 import numpy as np
 
-from auv_marl.layout import ObsLayout
+from auv_marl.layout import ObsLayout, agent_names
 from auv_marl.price import TriggerPrice
 from auv_marl.scenarios import Scenario
 
@@ -253,7 +264,7 @@ def build(name: str, scenario: Scenario, layout: ObsLayout, params: dict[str, An
         return load_team(trained_dir(name, price), scenario, layout)
     from .batch import BatchTeam
 
-    names = [f"auv_{i}" for i in range(scenario.n_agents)]
+    names = agent_names(scenario.n_agents)
     return BatchTeam(build_batch(name, scenario, layout, len(names), params), names)
 
 
@@ -488,7 +499,7 @@ def load_team(directory, scenario: Scenario, layout: ObsLayout):
     :class:`~auv_marl.policies.batch.BatchTeam` of :func:`load_batch` over the scenario's agents."""
     from .batch import BatchTeam
 
-    names = [f"auv_{i}" for i in range(scenario.n_agents)]
+    names = agent_names(scenario.n_agents)
     return BatchTeam(load_batch(directory, scenario, layout, len(names)), names)
 
 

@@ -190,7 +190,7 @@ class LearnedBatch(BatchPolicy):
     triggered on 3 % of steps and drifted 9 m away; sampled, 54 % and 9.6 cm). Each row draws from
     its own generator, spawned from its episode's seed as the scripted teams' are
     (``default_rng(seed).spawn(N)``), one uniform per live step, so a seed fixes every decision and
-    an episode draws the same in any batch. ``info["margin"]`` is |u - p|, how far the draw was
+    an episode draws the same in any batch. ``info["margin"]`` is ``abs(u - p)``, how far the draw was
     from flipping the decision."""
 
     _DRAWS = 256  # uniforms drawn per generator at a time (the same stream as one at a time)

@@ -15,6 +15,7 @@ The repository's folders ``auv_marl/``, ``policies/`` and ``experiments/`` insta
 from __future__ import annotations
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -333,3 +334,48 @@ def test_the_cycle_finder_finds_cycles(tmp_path):
     }
     assert graph == {"pkg": {"pkg.a"}, "pkg.a": {"pkg.b"}, "pkg.b": {"pkg.a"}, "pkg.c": {"pkg"}}
     assert cycles(graph) == [["pkg.a", "pkg.b"]]
+
+
+#: facts with one home: (what, a regular expression for a second home, the one file allowed)
+ONE_HOME = [
+    ("agent names", r"""f["']auv_\{i\}""", "auv_marl/layout.py"),
+    (
+        "thread pins",
+        r"""["'](OMP|OPENBLAS|MKL|NUMBA)_NUM_THREADS["']""",
+        "auv_marl/threads.py",
+    ),
+    (
+        "action width",
+        r"""\((self\.n|B, n|n|self\.num_envs|self\.n_episodes, self\.n_agents|8, n), 5\)""",
+        None,
+    ),
+]
+
+
+def second_homes(pattern: str, home: str | None, paths, root: Path = ROOT) -> list[str]:
+    """The files (relative to ``root``) other than ``home`` whose text matches ``pattern``."""
+    rx = re.compile(pattern)
+    rels = [p.relative_to(root).as_posix() for p in paths]
+    return [r for p, r in zip(paths, rels) if r != home and rx.search(p.read_text())]
+
+
+@pytest.mark.parametrize("what, pattern, home", ONE_HOME, ids=[w for w, *_ in ONE_HOME])
+def test_a_fact_is_written_in_one_place(what, pattern, home):
+    """The agent names (``layout.agent_names``), the thread pins (``threads.pin_threads``) and the
+    action width (``layout.ACTION_SIZE``) are each written once in the package's code."""
+    paths = [p for folder in PACKAGES for p in sources(folder)]
+    assert not second_homes(pattern, home, paths), f"{what}: written outside its home"
+
+
+@pytest.mark.parametrize(
+    "what, line",
+    [
+        ("agent names", 'names = [f"auv_{i}" for i in range(3)]'),
+        ("thread pins", 'for v in ("OMP_NUM_THREADS",):\n    os.environ.setdefault(v, "1")'),
+        ("action width", "a = np.zeros((self.n, 5))"),
+    ],
+)
+def test_the_one_home_check_finds_a_second_home(tmp_path, what, line):
+    (tmp_path / "x.py").write_text(line + "\n")
+    _, pattern, home = next(h for h in ONE_HOME if h[0] == what)
+    assert second_homes(pattern, home, [tmp_path / "x.py"], tmp_path) == ["x.py"]

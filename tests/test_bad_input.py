@@ -418,7 +418,7 @@ def test_bad_max_cycles_of_the_core_name_it(max_cycles):
 
 def test_huge_max_cycles_of_the_env_name_it():
     with pytest.raises(ScenarioError, match=r"max_cycles: .*time bound"):
-        auv_marl.parallel_env("paper_wc1", max_cycles=1e30)
+        auv_marl.parallel_env("paper_wc1", max_cycles=10**30)
 
 
 # ------------------------------------------------------------------ item 12: the vector env
