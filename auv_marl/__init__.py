@@ -74,7 +74,11 @@ def _register() -> None:
     from .central import ENV_ID
 
     if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="auv_marl.central:CentralFormationEnv")
+        gymnasium.register(
+            id=ENV_ID,
+            entry_point="auv_marl.central:CentralFormationEnv",
+            vector_entry_point="auv_marl.central:CentralFormationVectorEnv",
+        )
 
 
 _register()
