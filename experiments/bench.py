@@ -115,20 +115,30 @@ def scaled_scenario(n_agents: int, graph: str = "leader"):
 
 
 def _physics_cost_us(n_agents: int, repeats: int = 200) -> float:
-    """Microseconds per RK4 control step for n vehicles, the compiled kernel alone."""
+    """Microseconds per control step for n vehicles of what the env's step runs for the physics:
+    the compiled RK4 over the scenario's substeps (paper_wc1's dt and substeps) and the diagnostics
+    kernel (true acceleration and lumped term), the kernels alone."""
     from auv_marl import dynamics
+    from auv_marl.scenarios import load_scenario
     from auv_marl.vehicles import bluerov2_heavy
 
+    sc = load_scenario("paper_wc1")
     p = np.ascontiguousarray(np.broadcast_to(bluerov2_heavy().params(), (n_agents, dynamics.N_PARAMS)))
     rng = np.random.default_rng(0)
     x = rng.normal(size=(n_agents, 12)) * 0.1
     tau = rng.normal(size=(n_agents, 6)) * 10
     zero6, zero3, out = np.zeros((n_agents, 6)), np.zeros((n_agents, 3)), np.empty((n_agents, 12))
     zero2 = np.zeros((n_agents, 2))
-    dynamics.rk4_batch(x, tau, zero2, zero6, zero3, p, 0.02, 1, out)
+    acc, lumped = np.empty((n_agents, 3)), np.empty((n_agents, 3))
+
+    def physics():
+        dynamics.diagnostics_batch(x, tau, zero2, zero6, zero3, p, p, acc, lumped)
+        dynamics.rk4_batch(x, tau, zero2, zero6, zero3, p, sc.dt / sc.substeps, sc.substeps, out)
+
+    physics()
     t0 = time.perf_counter()
     for _ in range(repeats):
-        dynamics.rk4_batch(x, tau, zero2, zero6, zero3, p, 0.02, 1, out)
+        physics()
     return (time.perf_counter() - t0) / repeats * 1e6
 
 
@@ -389,15 +399,49 @@ def _physics_per_vehicle_step_us(scenario: str, batch: int, repeats: int = 20) -
     return statistics.median(times) / M * 1e6
 
 
-def bench_vec(quick: bool = False) -> dict:
+def _vmas_rate(batch: int, seconds: float, n_agents: int = 5) -> float | None:
+    """Agent-steps/s of VMAS's ``navigation`` scenario with ``n_agents`` agents and ``batch``
+    environments on CPU torch, one thread (random actions drawn up front): the peer of
+    :func:`_vec_rate` in the same run; None when VMAS is not installed (the ``[bench]`` extra)."""
+    try:
+        import torch
+        import vmas
+    except ImportError:
+        return None
+    pin_threads(torch=True)
+    env = vmas.make_env(
+        "navigation", num_envs=batch, device="cpu", continuous_actions=True, seed=0, n_agents=n_agents
+    )
+    env.reset()
+    acts = [[env.get_random_action(a) for a in env.agents] for _ in range(8)]
+    with torch.no_grad():
+        env.step(acts[0])
+        steps, t0 = 0, time.perf_counter()
+        while True:
+            env.step(acts[steps % 8])
+            steps += 1
+            elapsed = time.perf_counter() - t0
+            if elapsed > seconds and steps >= 3:
+                return steps * batch * n_agents / elapsed
+
+
+def bench_vec(quick: bool = False, repeats: int | None = None) -> dict:
     """Agent-steps/s of the vector env at B = 1, 16, 256, 1024 on paper_wc1 and cluttered beside
-    the same number of FormationEnvs stepped in a loop (same run), and a short PPO run's env share."""
-    seconds = 0.5 if quick else 2.0
-    out: dict = {"agent_steps_per_s": {}}
+    the same number of FormationEnvs stepped in a loop and, when installed, VMAS's ``navigation``
+    with 5 agents at the same B (each the median of ``repeats`` interleaved runs, 5 by default, 1
+    with ``quick``); the physics floor as the core calls it; a short PPO run's env share."""
+    seconds = 0.3 if quick else 0.6
+    repeats = (1 if quick else 5) if repeats is None else repeats
+    out: dict = {"agent_steps_per_s": {}, "repeats": repeats}
     for scenario in ("paper_wc1", "cluttered"):
         rows = {}
         for batch in (1, 16, 256, 1024):
-            vec = _vec_rate(scenario, batch, seconds)
+            vecs, peers = [], []
+            for _ in range(repeats):  # interleaved, so a slow spell of the machine hits both
+                vecs.append(_vec_rate(scenario, batch, seconds))
+                peers.append(_vmas_rate(batch, seconds))
+            vec = statistics.median(vecs)
+            vmas_rate = None if peers[0] is None else statistics.median(peers)
             loop = _loop_rate(scenario, batch, seconds)
             physics = _physics_per_vehicle_step_us(scenario, batch)
             rows[batch] = {
@@ -405,10 +449,17 @@ def bench_vec(quick: bool = False) -> dict:
                 "loop": loop,
                 "ratio": vec / loop,
                 "us_per_agent_step": 1e6 / vec,
+                "vmas": vmas_rate,
+                "us_over_vmas": None if vmas_rate is None else vmas_rate / vec,
                 "physics_us_per_vehicle_step": physics,
                 "step_over_physics": 1e6 / vec / physics,
             }
         out["agent_steps_per_s"][scenario] = rows
+    for batch in (1, 16, 256, 1024):
+        a = out["agent_steps_per_s"]["paper_wc1"][batch]["vec"]
+        out["agent_steps_per_s"]["cluttered"][batch]["over_paper_wc1"] = (
+            a / out["agent_steps_per_s"]["cluttered"][batch]["vec"]
+        )
     steps = 64 * 5 * 64 * (1 if quick else 3)
     out["ppo"] = _ppo_env_share(64, steps)  # a lean update: the env's share at its largest
     out["ppo_sb3_epochs"] = _ppo_env_share(64, steps, n_epochs=10, batch_size=2048)
@@ -416,18 +467,28 @@ def bench_vec(quick: bool = False) -> dict:
 
 
 def _print_vec(r: dict) -> None:
-    print("vector env (SB3 FormationVecEnv) vs the same number of FormationEnvs in a loop, agent-steps/s:")
+    print(
+        "vector env (SB3 FormationVecEnv) vs the same number of FormationEnvs in a loop and VMAS "
+        f"navigation (5 agents, CPU torch), agent-steps/s, median of {r['repeats']} interleaved runs:"
+    )
     print(
         f"{'scenario':<11}{'B':>6}{'vec':>12}{'loop':>12}{'vec/loop':>10}{'us/agent-step':>15}"
-        f"{'physics us':>12}{'step/physics':>14}"
+        f"{'vmas':>12}{'us/vmas us':>12}{'physics us':>12}{'step/physics':>14}"
     )
     for scenario, rows in r["agent_steps_per_s"].items():
         for b, v in rows.items():
+            vm = "n/a" if v["vmas"] is None else f"{v['vmas']:.0f}"
+            rel = "n/a" if v["us_over_vmas"] is None else f"{v['us_over_vmas']:.2f}"
             print(
                 f"{scenario:<11}{b:>6}{v['vec']:>12.0f}{v['loop']:>12.0f}{v['ratio']:>10.1f}"
-                f"{v['us_per_agent_step']:>15.2f}{v['physics_us_per_vehicle_step']:>12.2f}"
+                f"{v['us_per_agent_step']:>15.2f}{vm:>12}{rel:>12}{v['physics_us_per_vehicle_step']:>12.2f}"
                 f"{v['step_over_physics']:>14.2f}"
             )
+    clut = r["agent_steps_per_s"]["cluttered"]
+    print(
+        "cluttered over paper_wc1 (us per agent-step): "
+        + ", ".join(f"B = {b}: {v['over_paper_wc1']:.2f}" for b, v in clut.items())
+    )
     for key in ("ppo", "ppo_sb3_epochs"):
         p = r[key]
         print(
