@@ -394,14 +394,18 @@ class BatchChannel:
         keep = sent[:, self._snd]  # (B, E) edges whose sender sent
         extra = None
         if self._random:
-            for i in np.flatnonzero(self._n_draws):
+            # each episode's block from its own generator; the tests on them over the batch at once
+            drawing = np.flatnonzero(self._n_draws)
+            first, last = np.zeros((b, self.n_edges)), np.zeros((b, self.n_edges))
+            for i in drawing.tolist():
                 u = rngs[i].random((int(self._n_draws[i]), self.n_edges))
-                if self._loss[i] > 0.0:
-                    keep[i] &= u[0] >= self._loss[i]
-                if self._jitter[i]:
-                    if extra is None:
-                        extra = np.zeros((b, self.n_edges), dtype=np.int64)
-                    extra[i] = (u[-1] * (self._jitter[i] + 1)).astype(np.int64)
+                first[i], last[i] = u[0], u[-1]
+            lossy = self._loss > 0.0
+            keep &= ~lossy[:, None] | (first >= self._loss[:, None])
+            if self._jitter[drawing].any():
+                extra = np.where(
+                    (self._jitter > 0)[:, None], (last * (self._jitter + 1)[:, None]).astype(np.int64), 0
+                )
         if self._ranged:
             d2 = _dist2(positions[:, self._lst], positions[:, self._snd])
             keep &= ~np.isfinite(self._range2)[:, None] | (d2 <= self._range2[:, None])

@@ -31,6 +31,7 @@ and episode b of a batch is bit for bit the same seed run alone.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -144,6 +145,7 @@ class FormationCore:
         self.noise_std = np.zeros((B, 12))
         self._noisy = [False] * B
         self._current_varies = np.zeros(B, dtype=bool)
+        self._current_constants = np.zeros((B, 7))  # per episode, see _advance_currents
         self._force_noisy = np.zeros(B, dtype=bool)
         sets = [s.obstacle_set() for s in scenarios]
         capacity = max([len(o) for o in sets] + [0 if distribution is None else distribution.max_obstacles])
@@ -227,6 +229,18 @@ class FormationCore:
         self.noise_std[b] = s.noise.std
         self._noisy[b] = s.noise.active
         self._current_varies[b] = s.current.varying
+        c = s.current
+        a = math.exp(-s.dt / c.time_constant)
+        vn, ve, vd = c.velocity
+        self._current_constants[b] = (
+            a,
+            math.sqrt(1 - a * a),
+            c.speed_std,
+            c.direction_std,
+            math.hypot(vn, ve),
+            math.atan2(ve, vn),
+            vd,
+        )
         obstacles = s.obstacle_set() if _obstacles is None else _obstacles
         self.obstacle_sets[b] = obstacles
         self.obstacles.write(b, obstacles)
@@ -465,10 +479,7 @@ class FormationCore:
         self.k += 1
         self.t = self.k * sc.dt
         self.tick += 1
-        for b in np.flatnonzero(self._current_varies).tolist():  # a constant current stays as it was
-            self.current_state[b], self.v_current[b] = self.scenarios[b].current.sample(
-                self.current_state[b], sc.dt, self.streams[b].disturbance
-            )
+        self._advance_currents()
         received = self.channel.deliver(self.tick)
         out = self._observe(triggered=trig, tau_d=tau_d, lumped=lumped, sent=sent, received=received)
         if sc.terminate_on_collision:
@@ -496,9 +507,9 @@ class FormationCore:
             xb[:, 6:] = np.clip(xb[:, 6:], -V_BOUND, V_BOUND)
             x[b] = xb
         meas = x.copy() if any(self._noisy) else x
-        for b in range(B):
+        for b in range(B):  # SensorNoise.sample's draw and arithmetic, its std held per episode
             if self._noisy[b] and (episodes is None or b in episodes):
-                meas[b] = x[b] + self.scenarios[b].noise.sample(self.streams[b].noise, n)
+                meas[b] = x[b] + self.streams[b].noise.normal(size=(n, 12)) * self.noise_std[b]
         # (episodes not in `episodes` are restored by reset(): their measurement is not redrawn)
         self.meas = meas
         R_meas = np.empty((B, n, 3, 3))
@@ -630,6 +641,21 @@ class FormationCore:
             terminated=zero,
             truncated=np.zeros(B, bool),
         )
+
+    def _advance_currents(self) -> None:
+        """Each varying current over one control period: :meth:`OceanCurrent.sample
+        <auv_marl.disturbances.OceanCurrent.sample>`'s draw and arithmetic, in scalars, with its
+        constants (the exact discretisation's factors, the stationary deviations, the mean's speed
+        and direction) set per episode (:meth:`set_episode`); a constant current stays as it was."""
+        for b in np.flatnonzero(self._current_varies).tolist():
+            a, g, sd_speed, sd_dir, h, beta0, vd = self._current_constants[b].tolist()
+            z = self.streams[b].disturbance.normal(size=2)
+            st = self.current_state[b]
+            s0 = a * float(st[0]) + g * float(z[0]) * sd_speed
+            s1 = a * float(st[1]) + g * float(z[1]) * sd_dir
+            st[0], st[1] = s0, s1
+            speed, beta = max(h + s0, 0.0), beta0 + s1
+            self.v_current[b] = (speed * math.cos(beta), speed * math.sin(beta), vd)
 
     def _heading_input(self) -> np.ndarray:
         """(B, N, 2) the heading autopilot's input over the coming step: the latched set-point
