@@ -42,7 +42,7 @@ from .channel import PACKET_SIZE, PKT_PSI, PKT_R, BatchChannel, make_packets
 from .distributions import load_distribution
 from .layout import ACTION_SIZE, OBS_VERSION, SPEED_BOUND, TIME_BOUND, ObsInputs, ObsLayout, build_observation
 from .obstacles import nearest_from_distances, padded_obstacles
-from .reward import formation_errors, reward_terms
+from .reward import REWARD_TERMS, formation_errors, reward_terms
 from .scenarios import Scenario, ScenarioError, load_scenario
 from .streams import EpisodeStreams
 from .validation import check_allocation, integer, show
@@ -416,13 +416,42 @@ class FormationCore:
         """Advance every episode by one control period. ``actions`` (B, N, 5): [X, Y, Z, N
         normalised, trigger]; rows of agents no longer live are ignored. The caller validates
         (the faces do: finite values, shapes) and resets finished episodes before stepping them
-        again (stepping an episode with no live agent is an error)."""
+        again (stepping an episode with no live agent is an error). The stages, in order: latch
+        the triggered commands, the external force over the step, the diagnostics, broadcast,
+        integrate, advance the clocks and the currents, deliver, observe, end."""
         A = np.asarray(actions, dtype=float)
         B, n, sc = self.batch, self.n, self.scenario
         if A.shape != (B, n, ACTION_SIZE):
             raise ValueError(f"actions: expected shape ({B}, {n}, {ACTION_SIZE}), got {A.shape}")
         if not self.alive.any(axis=1).all():
             raise RuntimeError("step(): an episode without live agents must be reset first")
+        trig = self._latch(A)
+        hs = self._heading_input()
+        tau_d = self._external_force()
+        v_c = np.repeat(self.v_current[:, None], n, axis=1)
+        acc_ned, lumped = np.empty((B, n, 3)), np.empty((B, n, 3))
+        # the kernels run over the B * N vehicles as rows: the inputs held over the step, as views
+        inputs = [a.reshape(B * n, -1) for a in (self.x, self.held, hs, tau_d, v_c, self.p_true)]
+        dynamics.diagnostics_batch(
+            *inputs, self.p_nom.reshape(B * n, -1), acc_ned.reshape(B * n, 3), lumped.reshape(B * n, 3)
+        )
+        sent = self._broadcast(trig, hs, acc_ned)
+        x_new = np.empty_like(self.x)
+        dynamics.rk4_batch(*inputs, sc.dt / sc.substeps, sc.substeps, x_new.reshape(B * n, 12))
+        self.x = x_new
+        self.k += 1
+        self.t = self.k * sc.dt
+        self.tick += 1
+        self._advance_currents()
+        received = self.channel.deliver(self.tick)
+        out = self._observe(triggered=trig, tau_d=tau_d, lumped=lumped, sent=sent, received=received)
+        return self._ends(out)
+
+    def _latch(self, A: np.ndarray) -> np.ndarray:
+        """The live agents whose trigger is > 0 take their new commands (clipped; in heading mode
+        the fourth is a set-point for the autopilot, with the rate feed-forward the agent knows);
+        returns who triggered (B, N)."""
+        B, n = self.batch, self.n
         trig = (A[..., 4] > 0.0) & self.alive
         if trig.any():
             cmd = np.clip(A[..., :4][trig], -1.0, 1.0)
@@ -439,26 +468,26 @@ class FormationCore:
             self.held[trig] = held
             self.last_trigger_t[trig] = t_now
             self.triggers[trig] += 1
-        hs = self._heading_input()
+        return trig
 
+    def _external_force(self) -> np.ndarray:
+        """tau_d (B, N, 6) held over the coming step: the sinusoids at t_k, plus each noisy
+        episode's white noise from its disturbance stream."""
         tau_d = np.einsum(
             "...k,...k->...",
             self.force_amp,
             np.sin(self.force_omega * self.t[:, None, None, None] + self.force_phase),
         )
         for b in np.flatnonzero(self._force_noisy).tolist():
-            tau_d[b] = tau_d[b] + self.streams[b].disturbance.normal(size=(n, 6)) * self.force_noise[b]
-        v_c = np.repeat(self.v_current[:, None], n, axis=1)
-        acc_ned, lumped = np.empty((B, n, 3)), np.empty((B, n, 3))
+            tau_d[b] = tau_d[b] + self.streams[b].disturbance.normal(size=(self.n, 6)) * self.force_noise[b]
+        return tau_d
 
-        # the kernels run over the B * N vehicles as rows: the inputs held over the step, as views
-        inputs = [a.reshape(B * n, -1) for a in (self.x, self.held, hs, tau_d, v_c, self.p_true)]
-        dynamics.diagnostics_batch(
-            *inputs, self.p_nom.reshape(B * n, -1), acc_ned.reshape(B * n, 3), lumped.reshape(B * n, 3)
-        )
-
-        sent = np.zeros((B, n), np.int64)
-        if trig.any() or self.channel.draws:  # a random channel draws its block every step
+    def _broadcast(self, trig: np.ndarray, hs: np.ndarray, acc_ned: np.ndarray) -> np.ndarray:
+        """The triggered agents' packets (their measured state at t_k, with the acceleration the
+        channel's option names) into the channel; a random channel draws its block every step
+        whoever sends. Returns the packets sent (B, N) int."""
+        sent = np.zeros((self.batch, self.n), np.int64)
+        if trig.any() or self.channel.draws:
             if trig.any():
                 m = self.meas
                 if self.scenario.channel.packet_acceleration == "nominal":
@@ -472,20 +501,15 @@ class FormationCore:
                 self.tick, trig, packets, self.x[..., :3], [s.channel for s in self.streams]
             )
             sent[trig] = 1
+        return sent
 
-        x_new = np.empty_like(self.x)
-        dynamics.rk4_batch(*inputs, sc.dt / sc.substeps, sc.substeps, x_new.reshape(B * n, 12))
-        self.x = x_new
-        self.k += 1
-        self.t = self.k * sc.dt
-        self.tick += 1
-        self._advance_currents()
-        received = self.channel.deliver(self.tick)
-        out = self._observe(triggered=trig, tau_d=tau_d, lumped=lumped, sent=sent, received=received)
-        if sc.terminate_on_collision:
+    def _ends(self, out: StepResult) -> StepResult:
+        """Who ends now: an agent that collided where the scenario ends on it (terminated), every
+        agent of an episode at its time limit or diverged (truncated); they stop being live."""
+        if self.scenario.terminate_on_collision:
             terminated = out.collided & self.alive
         else:
-            terminated = np.zeros((B, n), bool)
+            terminated = np.zeros((self.batch, self.n), bool)
         truncated = (self.k >= self.max_cycles) | self.diverged
         done = (terminated | truncated[:, None]) & self.alive
         self.alive &= ~done
@@ -549,8 +573,9 @@ class FormationCore:
             ref_psi[b] = sc.reference.heading(t[b])
         heading_error = dynamics.wrap_angle(x[..., 5] - ref_psi[:, None])  # true, as the evaluation
         terms = reward_terms(z1, z2, effort, triggered, collided, clear, sc.reward, heading_error)
-        total = terms["r_z1"] + terms["r_z2"] + terms["r_heading"] + terms["r_effort"]
-        total = total + terms["r_trigger"] + terms["r_collision"] + terms["r_barrier"]
+        total = terms[REWARD_TERMS[0]]
+        for name in REWARD_TERMS[1:]:  # the reward is the sum of its terms, in their order
+            total = total + terms[name]
 
         # what each agent knows
         lead_pkt, has_lead = self.channel.latest_from(0)

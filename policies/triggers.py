@@ -169,7 +169,7 @@ class TimedBatch:
         open_ = ~first & ~blocked & ~beat
         safe = open_ & (self.safety_rate > 0)
         safety = np.zeros(self.rows, bool)
-        if safe.any():
+        if safe.any() and (F["obs_valid"] > 0.5).any():  # (no obstacle in view: no safety event)
             # one radius and margin per batch row (the registry gives every row the same)
             n, h, keep = obstacle_barrier_rows(F, self.radius[:, None], self.safety_margin[:, None])
             h_dot = np.einsum("mki,mi->mk", n, F["vel_ned"])
