@@ -361,19 +361,7 @@ class FormationCore:
                 if s is not None:
                     self.streams[b] = EpisodeStreams.spawn(s)
         for b in idx.tolist():
-            if self.distribution is not None:
-                self.set_episode(b, self.distribution.sample(self.streams[b].scenario))
-            sc, rng = self.scenarios[b], self.streams[b].disturbance
-            self.current_state[b] = sc.current.reset(rng)
-            self.v_current[b] = sc.current.velocity_of(self.current_state[b])
-            amp, omega, phase, noise = sc.force.reset(rng, self.tau_max[b])
-            self.force_amp[b], self.force_omega[b], self.force_phase[b], self.force_noise[b] = (
-                amp,
-                omega,
-                phase,
-                noise,
-            )
-            self._force_noisy[b] = bool(noise.any())
+            self._draw_episode(b)
         self.x[idx] = self.x0[idx]
         self.held[idx] = 0.0
         self.held_norm[idx] = 0.0
@@ -410,6 +398,23 @@ class FormationCore:
             self.meas = self.meas.copy()
             self.meas[keep], self.meas_vel_ned[keep], self.obs[keep] = saved
         return out
+
+    def _draw_episode(self, b: int) -> None:
+        """Episode b's draws at its reset: its scenario (a distribution's), then from its
+        disturbance stream the current's initial state and the force's sinusoids."""
+        if self.distribution is not None:
+            self.set_episode(b, self.distribution.sample(self.streams[b].scenario))
+        sc, rng = self.scenarios[b], self.streams[b].disturbance
+        self.current_state[b] = sc.current.reset(rng)
+        self.v_current[b] = sc.current.velocity_of(self.current_state[b])
+        amp, omega, phase, noise = sc.force.reset(rng, self.tau_max[b])
+        self.force_amp[b], self.force_omega[b], self.force_phase[b], self.force_noise[b] = (
+            amp,
+            omega,
+            phase,
+            noise,
+        )
+        self._force_noisy[b] = bool(noise.any())
 
     # ------------------------------------------------------------------ step
     def step(self, actions: np.ndarray) -> StepResult:
@@ -518,134 +523,44 @@ class FormationCore:
 
     # ------------------------------------------------------------------ observation
     def _observe(self, triggered, tau_d, lumped, sent, received, episodes=None) -> StepResult:
-        """Divergence, measurement, errors, clearance, reward and observations at the episodes'
-        current time; stores the measured state the next step's packets carry."""
+        """At the episodes' current time, the stages: divergence, measurement (stored: the next
+        step's packets carry it), the reference, the true errors, clearance and reward, what each
+        agent knows (the leader's packet, its neighbours', the obstacles in view), the
+        observation."""
         sc, B, n = self.scenario, self.batch, self.n
-        t = self.t
-        x = self.x
-        insane = ~np.isfinite(x).all(axis=(1, 2)) | (np.abs(x[..., :3]) > sc.arena).any(axis=(1, 2))
-        insane |= (np.abs(x[..., 6:]) > V_BOUND).any(axis=(1, 2))
-        for b in np.flatnonzero(insane).tolist():
-            self.diverged[b] = True
-            xb = np.clip(np.nan_to_num(x[b], nan=0.0, posinf=sc.arena, neginf=-sc.arena), -sc.arena, sc.arena)
-            xb[:, 6:] = np.clip(xb[:, 6:], -V_BOUND, V_BOUND)
-            x[b] = xb
-        meas = x.copy() if any(self._noisy) else x
-        for b in range(B):  # SensorNoise.sample's draw and arithmetic, its std held per episode
-            if self._noisy[b] and (episodes is None or b in episodes):
-                meas[b] = x[b] + self.streams[b].noise.normal(size=(n, 12)) * self.noise_std[b]
-        # (episodes not in `episodes` are restored by reset(): their measurement is not redrawn)
-        self.meas = meas
-        R_meas = np.empty((B, n, 3, 3))
-        dynamics.rotation_batch(meas.reshape(B * n, 12), R_meas.reshape(B * n, 3, 3))
-        self.meas_vel_ned = np.einsum("...ij,...j->...i", R_meas, meas[..., 6:9])
-
-        # true errors, clearance, reward
-        if any(self._noisy):
-            R = np.empty((B, n, 3, 3))
-            dynamics.rotation_batch(x.reshape(B * n, 12), R.reshape(B * n, 3, 3))
-            vel_ned = np.einsum("...ij,...j->...i", R, x[..., 6:9])
-        else:
-            R, vel_ned = R_meas, self.meas_vel_ned
-        P1 = self.ref_times.size
-        # the episodes share the reference: evaluate it once per distinct time (episodes in lockstep)
-        if (t == t[0]).all():
-            tu, at = t[:1], self._episode_index * 0
-        else:
-            tu, at = np.unique(t, return_inverse=True)
-        ref_pv = sc.reference.evaluate((tu[:, None] + self.ref_times).reshape(-1))
-        ref_pos, ref_vel, ref_acc = (np.asarray(a).reshape(tu.size, P1, 3)[at.reshape(-1)] for a in ref_pv)
-        ref_p, ref_v, ref_a = ref_pos[:, 0], ref_vel[:, 0], ref_acc[:, 0]
-        offsets = self.offsets_ned(x[:, 0, 5])
-        z1, z2 = formation_errors(x[..., :3], vel_ned, x[..., 3:6], ref_p, ref_v, offsets, R=R)
-        sd_true = self.obstacles.signed_distance(x[..., :3])
-        clear = sd_true.min(axis=-1, initial=np.inf) - self.radius[:, None]
-        if n > 1:
-            clear = np.minimum(clear, self._min_separation(x[..., :3]))
-        collided = clear < 0.0
-        effort = (
-            self.held_norm[..., :3] if self.heading_mode else self.held_norm
-        )  # a set-point costs no effort
-        # the reference's course and turn rate (its heading where it stands still)
-        vn, ve = ref_v[:, 0], ref_v[:, 1]
-        ref_psi = np.arctan2(ve, vn)
-        for b in np.flatnonzero(np.hypot(vn, ve) <= 1e-6).tolist():
-            ref_psi[b] = sc.reference.heading(t[b])
-        heading_error = dynamics.wrap_angle(x[..., 5] - ref_psi[:, None])  # true, as the evaluation
-        terms = reward_terms(z1, z2, effort, triggered, collided, clear, sc.reward, heading_error)
-        total = terms[REWARD_TERMS[0]]
-        for name in REWARD_TERMS[1:]:  # the reward is the sum of its terms, in their order
-            total = total + terms[name]
-
-        # what each agent knows
-        lead_pkt, has_lead = self.channel.latest_from(0)
-        psi_known = np.where(has_lead, lead_pkt[..., PKT_PSI], 0.0)
-        psi_known[:, 0] = meas[:, 0, 5]
-        rotate = sc.formation.rotate_with_leader
-        own_offsets = self.offsets_ned(psi_known) if rotate else offsets
-        vh2 = vn * vn + ve * ve
-        moving = vh2 > 1e-12
-        ref_r = np.where(moving, (vn * ref_a[:, 1] - ve * ref_a[:, 0]) / np.where(moving, vh2, 1.0), 0.0)
-        self.known_r = np.where(has_lead, lead_pkt[..., PKT_R], 0.0)
-        self.known_r[:, 0] = ref_r
-        K = self.layout.neighbours
-        if K:
-            senders, nb_pkt, nb_valid = self.channel.neighbour_table(K, meas[..., :3])
-            s = np.where(nb_valid, senders, 0)
-            bi = self._episode_index[:, None, None]
-            if rotate:  # each listener rotates the offsets by the heading it knows
-                table = self.offsets_ned(psi_known[..., None])  # (B, N listener, N agent, 3)
-                nb_off = table[bi, self._agent_index[None, :, None], s]
-            else:
-                nb_off = offsets[bi, s]
-        else:
-            s = np.zeros((B, n, 0), np.int64)
-            nb_pkt, nb_valid, nb_off = (
-                np.zeros((B, n, 0, 13)),
-                np.zeros((B, n, 0), bool),
-                np.zeros((B, n, 0, 3)),
-            )
-        Ko = self.layout.obstacles
-        sd_meas = self.obstacles.signed_distance(meas[..., :3])
-        ob_idx, ob_valid, ob_dist = nearest_from_distances(sd_meas, Ko, sc.observation.sensor_range)
-        ob = self.obstacles
-        if ob.size:
-            bi = self._episode_index[:, None, None]
-            kind = ob.kind[bi, ob_idx]  # the slots' values (B, N, Ko)
-            center = ob.center[bi, ob_idx]
-            rel = center - meas[..., None, :3]
-            rel[..., 2] = np.where(kind == 1, 0.0, rel[..., 2])
-            radius = ob.radius[bi, ob_idx]
-        else:
-            kind = np.zeros((B, n, Ko))
-            rel = np.zeros((B, n, Ko, 3))
-            radius = np.zeros((B, n, Ko))
+        self._sanitise()
+        R, vel_ned = self._measure(episodes)
+        ref = self._reference_now()
+        offsets = self.offsets_ned(self.x[:, 0, 5])
+        z1, z2, clear, collided, terms, total = self._judge(R, vel_ned, ref, offsets, triggered)
+        lead_pkt, has_lead, own_offsets, nb = self._known(offsets, ref)
+        ob = self._obstacle_slots()
         inputs = ObsInputs(
-            meas=meas,
+            meas=self.meas,
             vel_ned=self.meas_vel_ned,
-            t=t,
+            t=self.t,
             offset=own_offsets,
-            ref_pos=ref_p,
-            ref_vel=ref_v,
-            ref_acc=ref_a,
-            ref_psi=ref_psi,
-            ref_r=ref_r,
-            preview_pos=ref_pos[:, 1:],
-            preview_vel=ref_vel[:, 1:],
+            ref_pos=ref["p"],
+            ref_vel=ref["v"],
+            ref_acc=ref["a"],
+            ref_psi=ref["psi"],
+            ref_r=ref["r"],
+            preview_pos=ref["pos"][:, 1:],
+            preview_vel=ref["vel"][:, 1:],
             lead_packet=lead_pkt,
             lead_valid=has_lead,
-            nb_id=s,
-            nb_packet=nb_pkt,
-            nb_valid=nb_valid,
-            nb_offset=nb_off,
-            obs_kind=kind,
-            obs_rel=rel,
-            obs_radius=radius,
-            obs_valid=ob_valid,
-            obs_distance=ob_dist,
+            nb_id=nb[0],
+            nb_packet=nb[1],
+            nb_valid=nb[2],
+            nb_offset=nb[3],
+            obs_kind=ob[0],
+            obs_rel=ob[1],
+            obs_radius=ob[2],
+            obs_valid=ob[3],
+            obs_distance=ob[4],
             sensor_range=sc.observation.sensor_range,
             held_tau=self.held_norm,
-            since_trigger=t[:, None] - self.last_trigger_t,
+            since_trigger=self.t[:, None] - self.last_trigger_t,
         )
         build_observation(self.layout, inputs, out=self.obs)
         zero = np.zeros((B, n), bool)
@@ -666,6 +581,132 @@ class FormationCore:
             terminated=zero,
             truncated=np.zeros(B, bool),
         )
+
+    def _sanitise(self) -> None:
+        """An episode whose state is not finite, leaves the arena or moves faster than
+        :data:`V_BOUND` is marked diverged, its state clipped back into the bounds."""
+        sc, x = self.scenario, self.x
+        insane = ~np.isfinite(x).all(axis=(1, 2)) | (np.abs(x[..., :3]) > sc.arena).any(axis=(1, 2))
+        insane |= (np.abs(x[..., 6:]) > V_BOUND).any(axis=(1, 2))
+        for b in np.flatnonzero(insane).tolist():
+            self.diverged[b] = True
+            xb = np.clip(np.nan_to_num(x[b], nan=0.0, posinf=sc.arena, neginf=-sc.arena), -sc.arena, sc.arena)
+            xb[:, 6:] = np.clip(xb[:, 6:], -V_BOUND, V_BOUND)
+            x[b] = xb
+
+    def _measure(self, episodes=None) -> tuple[np.ndarray, np.ndarray]:
+        """Each agent's measurement of its own state (the true one plus its sensor noise, drawn
+        for ``episodes``: others are restored by reset()) and its NED velocity, stored; returns the
+        true rotations and NED velocities (B, N, 3, 3), (B, N, 3)."""
+        B, n, x = self.batch, self.n, self.x
+        meas = x.copy() if any(self._noisy) else x
+        for b in range(B):  # SensorNoise.sample's draw and arithmetic, its std held per episode
+            if self._noisy[b] and (episodes is None or b in episodes):
+                meas[b] = x[b] + self.streams[b].noise.normal(size=(n, 12)) * self.noise_std[b]
+        self.meas = meas
+        R_meas = np.empty((B, n, 3, 3))
+        dynamics.rotation_batch(meas.reshape(B * n, 12), R_meas.reshape(B * n, 3, 3))
+        self.meas_vel_ned = np.einsum("...ij,...j->...i", R_meas, meas[..., 6:9])
+        if not any(self._noisy):
+            return R_meas, self.meas_vel_ned
+        R = np.empty((B, n, 3, 3))
+        dynamics.rotation_batch(x.reshape(B * n, 12), R.reshape(B * n, 3, 3))
+        return R, np.einsum("...ij,...j->...i", R, x[..., 6:9])
+
+    def _reference_now(self) -> dict[str, np.ndarray]:
+        """The leader's reference now and over the preview (``pos``, ``vel``, ``acc`` (B, P + 1,
+        3); ``p``, ``v``, ``a`` their first rows), its course ``psi`` (its heading where it stands
+        still) and turn rate ``r`` (B,); evaluated once per distinct time (episodes in lockstep
+        share one)."""
+        sc, t = self.scenario, self.t
+        P1 = self.ref_times.size
+        if (t == t[0]).all():
+            tu, at = t[:1], self._episode_index * 0
+        else:
+            tu, at = np.unique(t, return_inverse=True)
+        ref_pv = sc.reference.evaluate((tu[:, None] + self.ref_times).reshape(-1))
+        pos, vel, acc = (np.asarray(a).reshape(tu.size, P1, 3)[at.reshape(-1)] for a in ref_pv)
+        p, v, a = pos[:, 0], vel[:, 0], acc[:, 0]
+        vn, ve = v[:, 0], v[:, 1]
+        psi = np.arctan2(ve, vn)
+        for b in np.flatnonzero(np.hypot(vn, ve) <= 1e-6).tolist():
+            psi[b] = sc.reference.heading(t[b])
+        vh2 = vn * vn + ve * ve
+        moving = vh2 > 1e-12
+        r = np.where(moving, (vn * a[:, 1] - ve * a[:, 0]) / np.where(moving, vh2, 1.0), 0.0)
+        return {"pos": pos, "vel": vel, "acc": acc, "p": p, "v": v, "a": a, "psi": psi, "r": r}
+
+    def _judge(self, R, vel_ned, ref, offsets, triggered):
+        """The true formation errors z1, z2 (B, N, 3), clearance (obstacles and other vehicles)
+        and collisions (B, N), the reward's terms and their sum (:data:`REWARD_TERMS`)."""
+        sc, x, n = self.scenario, self.x, self.n
+        z1, z2 = formation_errors(x[..., :3], vel_ned, x[..., 3:6], ref["p"], ref["v"], offsets, R=R)
+        sd_true = self.obstacles.signed_distance(x[..., :3])
+        clear = sd_true.min(axis=-1, initial=np.inf) - self.radius[:, None]
+        if n > 1:
+            clear = np.minimum(clear, self._min_separation(x[..., :3]))
+        collided = clear < 0.0
+        effort = self.held_norm[..., :3] if self.heading_mode else self.held_norm  # a set-point costs none
+        heading_error = dynamics.wrap_angle(x[..., 5] - ref["psi"][:, None])  # true, as the evaluation
+        terms = reward_terms(z1, z2, effort, triggered, collided, clear, sc.reward, heading_error)
+        total = terms[REWARD_TERMS[0]]
+        for name in REWARD_TERMS[1:]:  # the reward is the sum of its terms, in their order
+            total = total + terms[name]
+        return z1, z2, clear, collided, terms, total
+
+    def _known(self, offsets, ref):
+        """What each agent knows of the others: the leader's last packet and whether it has one,
+        its own formation offset (rotated by the leader heading it knows, where the formation
+        rotates), the yaw rate it feeds forward (stored, ``known_r``), and its neighbour slots
+        (sender ids, packets, validity, their offsets)."""
+        sc, B, n, meas = self.scenario, self.batch, self.n, self.meas
+        lead_pkt, has_lead = self.channel.latest_from(0)
+        psi_known = np.where(has_lead, lead_pkt[..., PKT_PSI], 0.0)
+        psi_known[:, 0] = meas[:, 0, 5]
+        rotate = sc.formation.rotate_with_leader
+        own_offsets = self.offsets_ned(psi_known) if rotate else offsets
+        self.known_r = np.where(has_lead, lead_pkt[..., PKT_R], 0.0)
+        self.known_r[:, 0] = ref["r"]
+        K = self.layout.neighbours
+        if K:
+            senders, nb_pkt, nb_valid = self.channel.neighbour_table(K, meas[..., :3])
+            s = np.where(nb_valid, senders, 0)
+            bi = self._episode_index[:, None, None]
+            if rotate:  # each listener rotates the offsets by the heading it knows
+                table = self.offsets_ned(psi_known[..., None])  # (B, N listener, N agent, 3)
+                nb_off = table[bi, self._agent_index[None, :, None], s]
+            else:
+                nb_off = offsets[bi, s]
+        else:
+            s = np.zeros((B, n, 0), np.int64)
+            nb_pkt, nb_valid, nb_off = (
+                np.zeros((B, n, 0, 13)),
+                np.zeros((B, n, 0), bool),
+                np.zeros((B, n, 0, 3)),
+            )
+        return lead_pkt, has_lead, own_offsets, (s, nb_pkt, nb_valid, nb_off)
+
+    def _obstacle_slots(self):
+        """The nearest obstacles each agent senses from its measured position, within the sensor
+        range: (kind, centre relative to it (a cylinder's vertical part 0), radius, valid,
+        surface distance) per slot."""
+        sc, B, n, meas = self.scenario, self.batch, self.n, self.meas
+        Ko = self.layout.obstacles
+        sd_meas = self.obstacles.signed_distance(meas[..., :3])
+        ob_idx, ob_valid, ob_dist = nearest_from_distances(sd_meas, Ko, sc.observation.sensor_range)
+        ob = self.obstacles
+        if ob.size:
+            bi = self._episode_index[:, None, None]
+            kind = ob.kind[bi, ob_idx]  # the slots' values (B, N, Ko)
+            center = ob.center[bi, ob_idx]
+            rel = center - meas[..., None, :3]
+            rel[..., 2] = np.where(kind == 1, 0.0, rel[..., 2])
+            radius = ob.radius[bi, ob_idx]
+        else:
+            kind = np.zeros((B, n, Ko))
+            rel = np.zeros((B, n, Ko, 3))
+            radius = np.zeros((B, n, Ko))
+        return kind, rel, radius, ob_valid, ob_dist
 
     def _advance_currents(self) -> None:
         """Each varying current over one control period: :meth:`OceanCurrent.sample
