@@ -396,10 +396,12 @@ class BatchChannel:
         if self._random:
             # each episode's block from its own generator; the tests on them over the batch at once
             drawing = np.flatnonzero(self._n_draws)
-            first, last = np.zeros((b, self.n_edges)), np.zeros((b, self.n_edges))
+            block = np.zeros((b, 2, self.n_edges))
             for i in drawing.tolist():
-                u = rngs[i].random((int(self._n_draws[i]), self.n_edges))
-                first[i], last[i] = u[0], u[-1]
+                k = int(self._n_draws[i])
+                block[i, :k] = rngs[i].random((k, self.n_edges))
+            first = block[:, 0]
+            last = block[np.arange(b), np.maximum(self._n_draws, 1) - 1]
             lossy = self._loss > 0.0
             keep &= ~lossy[:, None] | (first >= self._loss[:, None])
             if self._jitter[drawing].any():

@@ -40,6 +40,7 @@ import numpy as np
 from . import dynamics
 from .channel import PACKET_SIZE, PKT_PSI, PKT_R, BatchChannel, make_packets
 from .distributions import load_distribution
+from .jit import kernel
 from .layout import ACTION_SIZE, OBS_VERSION, SPEED_BOUND, TIME_BOUND, ObsInputs, ObsLayout, build_observation
 from .obstacles import nearest_from_distances, padded_obstacles
 from .reward import REWARD_TERMS, formation_errors, reward_terms
@@ -100,6 +101,25 @@ class StepResult(NamedTuple):
     """(B, N) agents that terminated at this step (collision, where the scenario ends on it)."""
     truncated: np.ndarray
     """(B,) episodes truncated at this step (time limit or divergence), every live agent with them."""
+
+
+@kernel
+def _currents_kernel(episodes, z, constants, state, v_current):  # pragma: no cover - compiled
+    """For each episode in ``episodes`` with its draw z[j] (2,): the Gauss-Markov speed and
+    direction deviations advanced by one step, and the NED current velocity they give, in place
+    (``constants`` per episode: a, sqrt(1 - a^2), the two deviations, the mean's horizontal speed
+    and direction, its vertical part)."""
+    for j in range(episodes.size):
+        b = episodes[j]
+        a, g, sd_speed, sd_dir = constants[b, 0], constants[b, 1], constants[b, 2], constants[b, 3]
+        h, beta0, vd = constants[b, 4], constants[b, 5], constants[b, 6]
+        s0 = a * state[b, 0] + g * z[j, 0] * sd_speed
+        s1 = a * state[b, 1] + g * z[j, 1] * sd_dir
+        state[b, 0], state[b, 1] = s0, s1
+        speed, beta = max(h + s0, 0.0), beta0 + s1
+        v_current[b, 0] = speed * math.cos(beta)
+        v_current[b, 1] = speed * math.sin(beta)
+        v_current[b, 2] = vd
 
 
 class FormationCore:
@@ -483,8 +503,12 @@ class FormationCore:
             self.force_amp,
             np.sin(self.force_omega * self.t[:, None, None, None] + self.force_phase),
         )
-        for b in np.flatnonzero(self._force_noisy).tolist():
-            tau_d[b] = tau_d[b] + self.streams[b].disturbance.normal(size=(self.n, 6)) * self.force_noise[b]
+        noisy = np.flatnonzero(self._force_noisy)
+        if noisy.size:  # each episode's draw from its own stream, the arithmetic over them at once
+            z = np.empty((noisy.size, self.n, 6))
+            for j, b in enumerate(noisy.tolist()):
+                self.streams[b].disturbance.standard_normal(out=z[j])
+            tau_d[noisy] = tau_d[noisy] + z * self.force_noise[noisy]
         return tau_d
 
     def _broadcast(self, trig: np.ndarray, hs: np.ndarray, acc_ned: np.ndarray) -> np.ndarray:
@@ -600,9 +624,12 @@ class FormationCore:
         true rotations and NED velocities (B, N, 3, 3), (B, N, 3)."""
         B, n, x = self.batch, self.n, self.x
         meas = x.copy() if any(self._noisy) else x
-        for b in range(B):  # SensorNoise.sample's draw and arithmetic, its std held per episode
-            if self._noisy[b] and (episodes is None or b in episodes):
-                meas[b] = x[b] + self.streams[b].noise.normal(size=(n, 12)) * self.noise_std[b]
+        drawn = [b for b in range(B) if self._noisy[b] and (episodes is None or b in episodes)]
+        if drawn:  # SensorNoise.sample's draw per episode and its arithmetic, over them at once
+            z = np.empty((len(drawn), n, 12))
+            for j, b in enumerate(drawn):
+                self.streams[b].noise.standard_normal(out=z[j])
+            meas[drawn] = x[drawn] + z * self.noise_std[drawn][:, None, :]
         self.meas = meas
         R_meas = np.empty((B, n, 3, 3))
         dynamics.rotation_batch(meas.reshape(B * n, 12), R_meas.reshape(B * n, 3, 3))
@@ -710,18 +737,16 @@ class FormationCore:
 
     def _advance_currents(self) -> None:
         """Each varying current over one control period: :meth:`OceanCurrent.sample
-        <auv_marl.disturbances.OceanCurrent.sample>`'s draw and arithmetic, in scalars, with its
-        constants (the exact discretisation's factors, the stationary deviations, the mean's speed
-        and direction) set per episode (:meth:`set_episode`); a constant current stays as it was."""
-        for b in np.flatnonzero(self._current_varies).tolist():
-            a, g, sd_speed, sd_dir, h, beta0, vd = self._current_constants[b].tolist()
-            z = self.streams[b].disturbance.normal(size=2)
-            st = self.current_state[b]
-            s0 = a * float(st[0]) + g * float(z[0]) * sd_speed
-            s1 = a * float(st[1]) + g * float(z[1]) * sd_dir
-            st[0], st[1] = s0, s1
-            speed, beta = max(h + s0, 0.0), beta0 + s1
-            self.v_current[b] = (speed * math.cos(beta), speed * math.sin(beta), vd)
+        <auv_marl.disturbances.OceanCurrent.sample>`'s draw (from each episode's disturbance
+        stream) and arithmetic (:func:`_currents_kernel`, libm's cos and sin as the scalar code's),
+        with its constants set per episode (:meth:`set_episode`); a constant current stays."""
+        varies = np.flatnonzero(self._current_varies)
+        if not varies.size:
+            return
+        z = np.empty((varies.size, 2))
+        for j, b in enumerate(varies.tolist()):
+            self.streams[b].disturbance.standard_normal(out=z[j])
+        _currents_kernel(varies, z, self._current_constants, self.current_state, self.v_current)
 
     def _heading_input(self) -> np.ndarray:
         """(B, N, 2) the heading autopilot's input over the coming step: the latched set-point
