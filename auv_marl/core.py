@@ -761,19 +761,13 @@ class FormationCore:
         """(B, N, 3) NED acceleration of each vehicle's nominal model under the command it holds
         at its measured state, without disturbance or current: what a sender can know."""
         B, n = self.batch, self.n
-        acc, unused = np.empty((B, n, 3)), np.empty((B * n, 3))
-        zero6, zero3 = np.zeros((B * n, 6)), np.zeros((B * n, 3))
-        p = self.p_nom.reshape(B * n, -1)
-        dynamics.diagnostics_batch(
+        acc = np.empty((B, n, 3))
+        dynamics.nominal_acceleration_rows(
             np.ascontiguousarray(meas.reshape(B * n, 12)),
             self.held.reshape(B * n, 6),
             hs.reshape(B * n, 2),
-            zero6,
-            zero3,
-            p,
-            p,
+            self.p_nom.reshape(B * n, -1),
             acc.reshape(B * n, 3),
-            unused,
         )
         return acc
 

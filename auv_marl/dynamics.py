@@ -532,14 +532,30 @@ def nominal_acceleration_batch(x, tau, hs, params, acc):  # pragma: no cover - c
     zero3 = np.zeros(3)
     R = np.empty((1, 3, 3))
     for k in range(x.shape[0]):
-        _rhs_one(x[k], tau[k], hs[k], zero6, zero3, params, xd)
-        rotation_batch(x[k : k + 1], R)
-        u, v, w, p, q, r = x[k, 6], x[k, 7], x[k, 8], x[k, 9], x[k, 10], x[k, 11]
-        ab0 = xd[6] + q * w - r * v
-        ab1 = xd[7] + r * u - p * w
-        ab2 = xd[8] + p * v - q * u
-        for i in range(3):
-            acc[k, i] = R[0, i, 0] * ab0 + R[0, i, 1] * ab1 + R[0, i, 2] * ab2
+        _nominal_acceleration_one(x, tau, hs, params, zero6, zero3, xd, R, acc, k)
+
+
+@kernel
+def nominal_acceleration_rows(x, tau, hs, params, acc):  # pragma: no cover - compiled
+    """:func:`nominal_acceleration_batch` with a model per row, ``params`` (M, P)."""
+    xd = np.empty(12)
+    zero6 = np.zeros(6)
+    zero3 = np.zeros(3)
+    R = np.empty((1, 3, 3))
+    for k in range(x.shape[0]):
+        _nominal_acceleration_one(x, tau, hs, params[k], zero6, zero3, xd, R, acc, k)
+
+
+@kernel
+def _nominal_acceleration_one(x, tau, hs, p, zero6, zero3, xd, R, acc, k):  # pragma: no cover - compiled
+    _rhs_one(x[k], tau[k], hs[k], zero6, zero3, p, xd)
+    rotation_batch(x[k : k + 1], R)
+    u, v, w, pp, q, r = x[k, 6], x[k, 7], x[k, 8], x[k, 9], x[k, 10], x[k, 11]
+    ab0 = xd[6] + q * w - r * v
+    ab1 = xd[7] + r * u - pp * w
+    ab2 = xd[8] + pp * v - q * u
+    for i in range(3):
+        acc[k, i] = R[0, i, 0] * ab0 + R[0, i, 1] * ab1 + R[0, i, 2] * ab2
 
 
 @kernel
