@@ -41,7 +41,7 @@ from . import dynamics
 from .channel import PACKET_SIZE, PKT_PSI, PKT_R, BatchChannel, make_packets
 from .distributions import load_distribution
 from .jit import kernel
-from .layout import ACTION_SIZE, OBS_VERSION, SPEED_BOUND, TIME_BOUND, ObsInputs, ObsLayout, build_observation
+from .layout import ACTION_SIZE, OBS_VERSION, SPEED_BOUND, TIME_BOUND, ObsInputs, ObsLayout, fill_observation
 from .obstacles import nearest_from_distances, padded_obstacles
 from .reward import REWARD_TERMS, formation_errors, reward_terms
 from .scenarios import Scenario, ScenarioError, load_scenario
@@ -586,7 +586,7 @@ class FormationCore:
             held_tau=self.held_norm,
             since_trigger=self.t[:, None] - self.last_trigger_t,
         )
-        build_observation(self.layout, inputs, out=self.obs)
+        fill_observation(self.layout, inputs, self.obs)
         zero = np.zeros((B, n), bool)
         return StepResult(
             obs=self.obs,

@@ -18,11 +18,14 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .jit import kernel
+
 __all__ = [
     "ObsLayout",
     "FIELD_DOCS",
     "ObsInputs",
     "build_observation",
+    "fill_observation",
     "OBS_VERSION",
     "ACTION_MODES",
     "POSITION_BOUND",
@@ -361,3 +364,139 @@ def build_observation(layout: ObsLayout, x: ObsInputs, out: np.ndarray | None = 
     out[..., L["since_trigger"]] = np.asarray(x.since_trigger)[..., None]
     np.clip(out, layout.low, layout.high, out=out)
     return out
+
+
+#: the fields :func:`fill_observation`'s kernel writes, in the order of its offsets array
+_FUSED_FIELDS = (
+    "pos", "euler", "nu", "vel_ned", "role", "index", "offset", "time", "ref_pos", "ref_vel",
+    "ref_acc", "ref_psi", "ref_r", "ref_age", "ref_valid", "preview_pos", "preview_vel",
+    "nb_valid", "nb_id", "nb_offset", "nb_pos", "nb_vel", "nb_age", "obs_valid", "obs_kind",
+    "obs_rel", "obs_radius", "obs_distance", "held_tau", "since_trigger",
+)  # fmt: skip
+
+
+def fill_observation(layout: ObsLayout, x: ObsInputs, out: np.ndarray) -> np.ndarray:
+    """:func:`build_observation` into ``out`` (B, N, layout.size) float32 in one compiled pass
+    over the agents (what the env's step calls): the same numbers, bit for bit (a test holds it to
+    the pure function on hand-built and simulated inputs)."""
+    from .channel import PKT_ACC, PKT_POS, PKT_PSI, PKT_R, PKT_STAMP, PKT_VEL
+
+    missing = [f for f in layout.slices if f not in _FUSED_FIELDS]
+    if missing:  # a layout with a field the kernel does not know: the pure function
+        return build_observation(layout, x, out=out)
+    starts = np.array(
+        [layout.slices[f].start if f in layout.slices else -1 for f in _FUSED_FIELDS], dtype=np.int64
+    )
+    pk = np.array([PKT_POS.start, PKT_VEL.start, PKT_ACC.start, PKT_PSI, PKT_R, PKT_STAMP], dtype=np.int64)
+    f64 = np.float64
+    _observation_kernel(
+        np.ascontiguousarray(x.meas, f64),
+        np.ascontiguousarray(x.vel_ned, f64),
+        np.ascontiguousarray(x.t, f64),
+        np.ascontiguousarray(np.broadcast_to(x.offset, x.meas.shape[:2] + (3,)), f64),
+        np.ascontiguousarray(x.ref_pos, f64),
+        np.ascontiguousarray(x.ref_vel, f64),
+        np.ascontiguousarray(x.ref_acc, f64),
+        np.ascontiguousarray(x.ref_psi, f64),
+        np.ascontiguousarray(x.ref_r, f64),
+        np.ascontiguousarray(x.preview_pos, f64),
+        np.ascontiguousarray(x.preview_vel, f64),
+        np.ascontiguousarray(x.lead_packet, f64),
+        np.ascontiguousarray(x.lead_valid, np.bool_),
+        np.ascontiguousarray(x.nb_id, f64),
+        np.ascontiguousarray(x.nb_packet, f64),
+        np.ascontiguousarray(x.nb_valid, np.bool_),
+        np.ascontiguousarray(x.nb_offset, f64),
+        np.ascontiguousarray(x.obs_kind, f64),
+        np.ascontiguousarray(x.obs_rel, f64),
+        np.ascontiguousarray(x.obs_radius, f64),
+        np.ascontiguousarray(x.obs_valid, np.bool_),
+        np.ascontiguousarray(x.obs_distance, f64),
+        float(x.sensor_range),
+        np.ascontiguousarray(x.held_tau, f64),
+        np.ascontiguousarray(np.broadcast_to(x.since_trigger, x.meas.shape[:2]), f64),
+        float(layout.horizon),
+        int(layout.preview),
+        int(layout.neighbours),
+        int(layout.obstacles),
+        starts,
+        pk,
+        np.ascontiguousarray(layout.low, np.float32),
+        np.ascontiguousarray(layout.high, np.float32),
+        out,
+    )
+    return out
+
+
+@kernel
+def _observation_kernel(
+    meas, vel, t, offset, ref_pos, ref_vel, ref_acc, ref_psi, ref_r, pv_pos, pv_vel, pkt, has,
+    nb_id, nb_pkt, nb_valid, nb_off, ob_kind, ob_rel, ob_rad, ob_valid, ob_dist, sensor_range,
+    held, since, horizon, P, K, Ko, st, pk, low, high, out,
+):  # fmt: skip  # pragma: no cover - compiled
+    B, n = meas.shape[0], meas.shape[1]
+    D = out.shape[2]
+    row = np.empty(D)
+    for b in range(B):
+        for i in range(n):
+            for j in range(3):
+                row[st[0] + j] = meas[b, i, j]
+                row[st[1] + j] = (meas[b, i, 3 + j] + np.pi) % (2 * np.pi) - np.pi
+                row[st[3] + j] = vel[b, i, j]
+                row[st[6] + j] = offset[b, i, j]
+            for j in range(6):
+                row[st[2] + j] = meas[b, i, 6 + j]
+            row[st[4]] = 1.0 if i == 0 else 0.0
+            row[st[5]] = i / max(n - 1, 1)
+            row[st[7]] = t[b]
+            if i == 0:
+                for j in range(3):
+                    row[st[8] + j] = ref_pos[b, j]
+                    row[st[9] + j] = ref_vel[b, j]
+                    row[st[10] + j] = ref_acc[b, j]
+                row[st[11]] = ref_psi[b]
+                row[st[12]] = ref_r[b]
+                row[st[13]] = 0.0
+                row[st[14]] = 1.0
+            else:
+                for j in range(3):
+                    row[st[8] + j] = pkt[b, i, pk[0] + j]
+                    row[st[9] + j] = pkt[b, i, pk[1] + j]
+                    row[st[10] + j] = pkt[b, i, pk[2] + j]
+                row[st[11]] = pkt[b, i, pk[3]]
+                row[st[12]] = pkt[b, i, pk[4]]
+                row[st[13]] = t[b] - pkt[b, i, pk[5]] if has[b, i] else horizon
+                row[st[14]] = 1.0 if has[b, i] else 0.0
+            for k in range(P):
+                for j in range(3):
+                    row[st[15] + 3 * k + j] = pv_pos[b, k, j] if i == 0 else 0.0
+                    row[st[16] + 3 * k + j] = pv_vel[b, k, j] if i == 0 else 0.0
+            for k in range(K):
+                v = nb_valid[b, i, k]
+                fv = 1.0 if v else 0.0
+                row[st[17] + k] = fv
+                row[st[18] + k] = nb_id[b, i, k]
+                for j in range(3):
+                    row[st[19] + 3 * k + j] = nb_off[b, i, k, j] * fv
+                    row[st[20] + 3 * k + j] = nb_pkt[b, i, k, pk[0] + j] if v else 0.0
+                    row[st[21] + 3 * k + j] = nb_pkt[b, i, k, pk[1] + j] if v else 0.0
+                row[st[22] + k] = t[b] - nb_pkt[b, i, k, pk[5]] if v else 0.0
+            for k in range(Ko):
+                v = ob_valid[b, i, k]
+                fv = 1.0 if v else 0.0
+                row[st[23] + k] = fv
+                row[st[24] + k] = ob_kind[b, i, k] * fv
+                for j in range(3):
+                    row[st[25] + 3 * k + j] = ob_rel[b, i, k, j] * fv
+                row[st[26] + k] = ob_rad[b, i, k] * fv
+                row[st[27] + k] = ob_dist[b, i, k] if v else sensor_range
+            for j in range(4):
+                row[st[28] + j] = held[b, i, j]
+            row[st[29]] = since[b, i]
+            for d in range(D):  # float32, then clipped to the bounds in float32 (np.clip's)
+                v32 = np.float32(row[d])
+                if v32 < low[d]:
+                    v32 = low[d]
+                elif v32 > high[d]:
+                    v32 = high[d]
+                out[b, i, d] = v32
