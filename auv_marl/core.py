@@ -122,6 +122,10 @@ def _currents_kernel(episodes, z, constants, state, v_current):  # pragma: no co
         v_current[b, 2] = vd
 
 
+NOISE_BLOCK = 16
+"""Control steps of sensor noise each episode's noise stream draws in one call."""
+
+
 class FormationCore:
     """``B`` episodes of a scenario family, stepped together. See the module docstring."""
 
@@ -166,6 +170,8 @@ class FormationCore:
         self._noisy = [False] * B
         self._current_varies = np.zeros(B, dtype=bool)
         self._current_constants = np.zeros((B, 7))  # per episode, see _advance_currents
+        self._noise_block = np.zeros((B, NOISE_BLOCK, n, 12))  # see _noise_draws
+        self._noise_next = np.full(B, NOISE_BLOCK, np.int64)
         self._force_noisy = np.zeros(B, dtype=bool)
         sets = [s.obstacle_set() for s in scenarios]
         capacity = max([len(o) for o in sets] + [0 if distribution is None else distribution.max_obstacles])
@@ -380,6 +386,7 @@ class FormationCore:
             for b, s in zip(idx.tolist(), seeds):
                 if s is not None:
                     self.streams[b] = EpisodeStreams.spawn(s)
+                    self._noise_next[b] = NOISE_BLOCK  # the new stream's first block is drawn anew
         for b in idx.tolist():
             self._draw_episode(b)
         self.x[idx] = self.x0[idx]
@@ -452,7 +459,8 @@ class FormationCore:
             raise RuntimeError("step(): an episode without live agents must be reset first")
         trig = self._latch(A)
         hs = self._heading_input()
-        tau_d = self._external_force()
+        force_z, current_z = self._disturbance_draws()
+        tau_d = self._external_force(force_z)
         v_c = np.repeat(self.v_current[:, None], n, axis=1)
         acc_ned, lumped = np.empty((B, n, 3)), np.empty((B, n, 3))
         # the kernels run over the B * N vehicles as rows: the inputs held over the step, as views
@@ -467,7 +475,7 @@ class FormationCore:
         self.k += 1
         self.t = self.k * sc.dt
         self.tick += 1
-        self._advance_currents()
+        self._advance_currents(current_z)
         received = self.channel.deliver(self.tick)
         out = self._observe(triggered=trig, tau_d=tau_d, lumped=lumped, sent=sent, received=received)
         return self._ends(out)
@@ -495,20 +503,33 @@ class FormationCore:
             self.triggers[trig] += 1
         return trig
 
-    def _external_force(self) -> np.ndarray:
+    def _disturbance_draws(self) -> tuple[np.ndarray, np.ndarray]:
+        """The step's draws from each episode's disturbance stream, in one call per episode: the
+        force's white noise (N, 6) where it has one, then the current's two (where it varies), the
+        same numbers in the same order as drawn apart (``standard_normal`` fills in sequence).
+        Returns (force (B, N, 6), current (B, 2)), zeros where an episode draws none."""
+        B, n = self.batch, self.n
+        fn, cv = self._force_noisy, self._current_varies
+        force, current = np.zeros((B, n, 6)), np.zeros((B, 2))
+        for b in np.flatnonzero(fn | cv).tolist():
+            z = self.streams[b].disturbance.standard_normal(6 * n * fn[b] + 2 * cv[b])
+            if fn[b]:
+                force[b] = z[: 6 * n].reshape(n, 6)
+            if cv[b]:
+                current[b] = z[-2:]
+        return force, current
+
+    def _external_force(self, z: np.ndarray) -> np.ndarray:
         """tau_d (B, N, 6) held over the coming step: the sinusoids at t_k, plus each noisy
-        episode's white noise from its disturbance stream."""
+        episode's white noise (its standard normals ``z`` (B, N, 6) scaled)."""
         tau_d = np.einsum(
             "...k,...k->...",
             self.force_amp,
             np.sin(self.force_omega * self.t[:, None, None, None] + self.force_phase),
         )
         noisy = np.flatnonzero(self._force_noisy)
-        if noisy.size:  # each episode's draw from its own stream, the arithmetic over them at once
-            z = np.empty((noisy.size, self.n, 6))
-            for j, b in enumerate(noisy.tolist()):
-                self.streams[b].disturbance.standard_normal(out=z[j])
-            tau_d[noisy] = tau_d[noisy] + z * self.force_noise[noisy]
+        if noisy.size:
+            tau_d[noisy] = tau_d[noisy] + z[noisy] * self.force_noise[noisy]
         return tau_d
 
     def _broadcast(self, trig: np.ndarray, hs: np.ndarray, acc_ned: np.ndarray) -> np.ndarray:
@@ -625,11 +646,8 @@ class FormationCore:
         B, n, x = self.batch, self.n, self.x
         meas = x.copy() if any(self._noisy) else x
         drawn = [b for b in range(B) if self._noisy[b] and (episodes is None or b in episodes)]
-        if drawn:  # SensorNoise.sample's draw per episode and its arithmetic, over them at once
-            z = np.empty((len(drawn), n, 12))
-            for j, b in enumerate(drawn):
-                self.streams[b].noise.standard_normal(out=z[j])
-            meas[drawn] = x[drawn] + z * self.noise_std[drawn][:, None, :]
+        if drawn:  # SensorNoise.sample's draws and arithmetic, over the episodes at once
+            meas[drawn] = x[drawn] + self._noise_draws(drawn) * self.noise_std[drawn][:, None, :]
         self.meas = meas
         R_meas = np.empty((B, n, 3, 3))
         dynamics.rotation_batch(meas.reshape(B * n, 12), R_meas.reshape(B * n, 3, 3))
@@ -639,6 +657,19 @@ class FormationCore:
         R = np.empty((B, n, 3, 3))
         dynamics.rotation_batch(x.reshape(B * n, 12), R.reshape(B * n, 3, 3))
         return R, np.einsum("...ij,...j->...i", R, x[..., 6:9])
+
+    def _noise_draws(self, episodes: list[int]) -> np.ndarray:
+        """The next (N, 12) standard normals of each episode's noise stream, (len, N, 12): taken
+        from a block of :data:`NOISE_BLOCK` steps drawn in one call (the same numbers, in order, as
+        one call per step: nothing else draws from that stream; a re-seeded stream starts a new
+        block)."""
+        idx = np.asarray(episodes, dtype=np.int64)
+        for b in idx[self._noise_next[idx] >= NOISE_BLOCK].tolist():
+            self.streams[b].noise.standard_normal(out=self._noise_block[b])
+            self._noise_next[b] = 0
+        z = self._noise_block[idx, self._noise_next[idx]]
+        self._noise_next[idx] += 1
+        return z
 
     def _reference_now(self) -> dict[str, np.ndarray]:
         """The leader's reference now and over the preview (``pos``, ``vel``, ``acc`` (B, P + 1,
@@ -735,18 +766,14 @@ class FormationCore:
             radius = np.zeros((B, n, Ko))
         return kind, rel, radius, ob_valid, ob_dist
 
-    def _advance_currents(self) -> None:
-        """Each varying current over one control period: :meth:`OceanCurrent.sample
-        <auv_marl.disturbances.OceanCurrent.sample>`'s draw (from each episode's disturbance
-        stream) and arithmetic (:func:`_currents_kernel`, libm's cos and sin as the scalar code's),
-        with its constants set per episode (:meth:`set_episode`); a constant current stays."""
+    def _advance_currents(self, z: np.ndarray) -> None:
+        """Each varying current over one control period with its draws ``z`` (B, 2):
+        :meth:`OceanCurrent.sample <auv_marl.disturbances.OceanCurrent.sample>`'s arithmetic
+        (:func:`_currents_kernel`, libm's cos and sin as the scalar code's), with its constants set
+        per episode (:meth:`set_episode`); a constant current stays as it was."""
         varies = np.flatnonzero(self._current_varies)
-        if not varies.size:
-            return
-        z = np.empty((varies.size, 2))
-        for j, b in enumerate(varies.tolist()):
-            self.streams[b].disturbance.standard_normal(out=z[j])
-        _currents_kernel(varies, z, self._current_constants, self.current_state, self.v_current)
+        if varies.size:
+            _currents_kernel(varies, z[varies], self._current_constants, self.current_state, self.v_current)
 
     def _heading_input(self) -> np.ndarray:
         """(B, N, 2) the heading autopilot's input over the coming step: the latched set-point
