@@ -149,6 +149,7 @@ class CentralFormationVectorEnv(gymnasium.vector.VectorEnv):
         if seed is not None:
             self._np_random, self._np_random_seed = gymnasium.utils.seeding.np_random(seeds[0])
         out = self.core.reset(seeds=seeds)
+        self._alive = out.alive
         self._started = True
         return self._obs(out), {}
 
@@ -170,16 +171,16 @@ class CentralFormationVectorEnv(gymnasium.vector.VectorEnv):
             bad = np.flatnonzero(~np.isfinite(a).all(axis=1))
             raise ValueError(f"actions: non-finite values in sub-env(s) {bad.tolist()}")
         B, n = self.num_envs, self.n
-        live = self.core.alive.copy()
+        live = self._alive
         out = self.core.step(a.reshape(B, n, ACTION_SIZE))
         reward = np.where(live, np.asarray(out.reward, dtype=float), 0.0).sum(axis=1)
         terminated = (np.asarray(out.terminated) & live).any(axis=1)
-        truncated = ~terminated & (np.asarray(out.truncated) | ~self.core.alive.any(axis=1))
+        truncated = ~terminated & (np.asarray(out.truncated) | ~out.alive.any(axis=1))
         obs = self._obs(out)
         infos: dict = {
             "triggered": np.asarray(out.triggered).copy(),
             "collided": np.asarray(out.collided).copy(),
-            "t": np.asarray(self.core.t, dtype=float).copy(),
+            "t": out.t.copy(),
         }
         ended = terminated | truncated
         if ended.any():
@@ -188,7 +189,9 @@ class CentralFormationVectorEnv(gymnasium.vector.VectorEnv):
                 final[b] = obs[b].copy()
             again = self.core.reset(episodes=np.flatnonzero(ended))
             obs[ended] = self._obs(again)[ended]
+            out = again
             infos["final_obs"], infos["_final_obs"] = final, ended.copy()
+        self._alive = out.alive
         return obs, reward.astype(np.float64), terminated, truncated, infos
 
     def close_extras(self, **kwargs) -> None:

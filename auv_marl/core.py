@@ -101,6 +101,16 @@ class StepResult(NamedTuple):
     """(B, N) agents that terminated at this step (collision, where the scenario ends on it)."""
     truncated: np.ndarray
     """(B,) episodes truncated at this step (time limit or divergence), every live agent with them."""
+    t: np.ndarray
+    """(B,) each episode's time after the step, s."""
+    steps: np.ndarray
+    """(B,) control steps each episode has taken."""
+    alive: np.ndarray
+    """(B, N) the agents still live after the step (what the next step acts for)."""
+    triggers: np.ndarray
+    """(B, N) each agent's triggers this episode so far."""
+    diverged: np.ndarray
+    """(B,) episodes whose state diverged (and were truncated)."""
 
 
 @kernel
@@ -564,7 +574,7 @@ class FormationCore:
         done = (terminated | truncated[:, None]) & self.alive
         self.alive &= ~done
         self.held[done] = 0.0
-        return out._replace(terminated=terminated, truncated=truncated)
+        return out._replace(terminated=terminated, truncated=truncated, alive=self.alive.copy())
 
     # ------------------------------------------------------------------ observation
     def _observe(self, triggered, tau_d, lumped, sent, received, episodes=None) -> StepResult:
@@ -625,6 +635,11 @@ class FormationCore:
             tau=self.held.copy(),
             terminated=zero,
             truncated=np.zeros(B, bool),
+            t=self.t.copy(),
+            steps=self.k.copy(),
+            alive=self.alive.copy(),
+            triggers=self.triggers.copy(),
+            diverged=self.diverged.copy(),
         )
 
     def _sanitise(self) -> None:
@@ -809,6 +824,14 @@ class FormationCore:
         gap = np.sqrt(np.add.reduce(d * d, axis=-1)) - 2.0 * self.radius[:, None, None]
         gap[:, self._agent_index, self._agent_index] = np.inf
         return gap.min(axis=-1, initial=np.inf)
+
+    @property
+    def true_states(self) -> np.ndarray:
+        """(B, N, 12) every vehicle's true (eta, nu) now, read-only (the core's own array: copy
+        what you keep) -- for recording and plotting, never for policies."""
+        view = self.x.view()
+        view.flags.writeable = False
+        return view
 
     def offsets_ned(self, psi) -> np.ndarray:
         """Formation offsets in NED, row 0 (the leader) 0, for leader headings ``psi``:

@@ -139,6 +139,7 @@ class FormationEnv(ParallelEnv):
         self._renderer = None
         self._episode_over = True
         self._started = False
+        self._result: StepResult | None = None  # the core's last result: what the env reads
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent):
@@ -168,6 +169,7 @@ class FormationEnv(ParallelEnv):
         ):  # its keys are unused (PettingZoo's tests pass some)
             raise TypeError(f"options: must be None or a dict, got {type(options).__name__}")
         out = self.core.reset(seeds=None if seed is None else [int(seed)])
+        self._result = out
         self.agents = list(self.possible_agents)
         self._episode_over = False
         self._started = True
@@ -201,7 +203,7 @@ class FormationEnv(ParallelEnv):
         i = self._index.get(agent)
         if i is None:
             raise ValueError(f"actions: unknown agent {agent!r}; agents: {', '.join(self.possible_agents)}")
-        if not self.core.alive[0, i]:
+        if self._result is None or not self._result.alive[0, i]:
             if self.dead_actions == "ignore":
                 return None
             raise ValueError(
@@ -228,11 +230,12 @@ class FormationEnv(ParallelEnv):
     def step(self, actions: dict[str, Any]):
         A = self._parse_actions(actions)  # validates everything before any state changes
         out = self.core.step(A[None])
+        self._result = out
         live = list(self.agents)
         obs, rewards, infos = self._dicts(out, live)
         terminations = {a: bool(out.terminated[0, self._index[a]]) for a in live}
         truncations = {a: bool(out.truncated[0]) for a in live}
-        alive = self.core.alive[0]
+        alive = out.alive[0]
         self.agents = [a for a in live if alive[self._index[a]]]
         if not self.agents:
             self._episode_over = True
@@ -244,8 +247,7 @@ class FormationEnv(ParallelEnv):
 
     def _dicts(self, out: StepResult, agents):
         """Per-agent observation, reward and info dicts of episode 0 of the core's result."""
-        core = self.core
-        t, diverged = float(core.t[0]), bool(core.diverged[0])
+        t, diverged = float(out.t[0]), bool(out.diverged[0])
         obs, rewards, infos = {}, {}, {}
         for a in agents:
             i = self._index[a]
@@ -261,7 +263,7 @@ class FormationEnv(ParallelEnv):
                 "lumped": out.lumped[0, i],
                 "packets_sent": int(out.sent[0, i]),
                 "packets_received": int(out.received[0, i]),
-                "triggers": int(core.triggers[0, i]),
+                "triggers": int(out.triggers[0, i]),
                 "tau": out.tau[0, i].copy(),
                 "t": t,
                 "diverged": diverged,
@@ -283,7 +285,7 @@ class FormationEnv(ParallelEnv):
     @property
     def true_states(self) -> np.ndarray:
         """(N, 12) true (eta, nu) of every vehicle -- for recording and plotting, never for policies."""
-        return self.core.x[0].copy()
+        return self.core.true_states[0].copy()
 
     @property
     def current_velocity(self) -> np.ndarray:
@@ -303,11 +305,12 @@ class FormationEnv(ParallelEnv):
 
     @property
     def time(self) -> float:
-        return float(self.core.t[0])
+        return 0.0 if self._result is None else float(self._result.t[0])
 
     @property
     def trigger_counts(self) -> np.ndarray:
-        return self.core.triggers[0].copy()
+        n = len(self.possible_agents)
+        return np.zeros(n, np.int64) if self._result is None else self._result.triggers[0].copy()
 
     def render(self, mode: str | None = None):
         """A frame in the env's ``render_mode``. ``mode``, when given, must be that mode (RLlib's

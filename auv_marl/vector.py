@@ -82,6 +82,8 @@ class FormationVecEnv(VecEnv):
         self.n_episodes, self.n_agents = self.core.batch, self.core.n
         layout = self.core.layout
         self.layout = layout
+        self.scenario = self.core.scenarios[0]
+        """Episode 0's scenario (every episode shares its structure: the layout, dt, reward)."""
         self.render_mode = None
         super().__init__(
             self.n_episodes * self.n_agents,
@@ -155,7 +157,7 @@ class FormationVecEnv(VecEnv):
         if ended.any():
             idx = np.flatnonzero(ended)
             terminal = obs[idx].copy()
-            lengths, times = core.k[idx].copy(), core.t[idx].copy()
+            lengths, times = out.steps[idx].copy(), out.t[idx].copy()
             for n_b, b in enumerate(idx.tolist()):
                 for i in range(N):
                     infos[b * N + i] = {

@@ -385,7 +385,7 @@ def _physics_per_vehicle_step_us(scenario: str, batch: int, repeats: int = 20) -
     core = FormationCore([scenario] * batch)
     core.reset(seeds=list(range(batch)))
     sc, M = core.scenario, batch * core.n
-    x = core.x.reshape(M, 12)
+    x = np.array(core.true_states).reshape(M, 12)
     tau = np.random.default_rng(0).uniform(-1, 1, (M, 6)) * core.tau_max.reshape(M, 6) * 0.3
     hs, taud, vc = np.zeros((M, 2)), np.zeros((M, 6)), np.zeros((M, 3))
     p, pn = core.p_true.reshape(M, -1), core.p_nom.reshape(M, -1)
@@ -523,7 +523,7 @@ def _control_us(
     t_ctrl = t_env = 0.0
     for k in range(steps + 1):
         t0 = time.perf_counter()
-        acts = policy.act(np.asarray(out.obs).reshape(B * n, -1), core.alive.reshape(-1))
+        acts = policy.act(np.asarray(out.obs).reshape(B * n, -1), out.alive.reshape(-1))
         t1 = time.perf_counter()
         out = core.step(acts.reshape(B, n, ACTION_SIZE))
         t2 = time.perf_counter()

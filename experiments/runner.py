@@ -221,12 +221,12 @@ def rollout_batch(
         rec[key][idx, k] = value
 
     def record_state(k, out, rows):
-        x, idx = core.x, np.flatnonzero(~done)
-        put("t", k, idx, core.t[idx])
+        x, idx, t = core.true_states, np.flatnonzero(~done), out.t
+        put("t", k, idx, t[idx])
         put("eta", k, idx, x[idx, :, :6])
         put("nu", k, idx, x[idx, :, 6:])
-        for t in np.unique(core.t[idx]):  # the episodes' clocks agree unless one restarted
-            rec["ref_pos"][idx[core.t[idx] == t], k] = sc.reference.evaluate(float(t))[0]
+        for tu in np.unique(t[idx]):  # the episodes' clocks agree unless one restarted
+            rec["ref_pos"][idx[t[idx] == tu], k] = sc.reference.evaluate(float(tu))[0]
         r = rows[idx]
         for key in ("z1", "z2", "clearance", "collided"):
             put(key, k, idx, np.asarray(getattr(out, key))[idx], r)
@@ -234,7 +234,7 @@ def rollout_batch(
     record_state(0, out, np.ones((B, n), bool))
     diverged = np.zeros(B, bool)
     for k in range(steps):
-        live = core.alive & ~done[:, None]
+        live = out.alive & ~done[:, None]
         acts = policy.act(np.asarray(out.obs).reshape(B * n, -1), live.reshape(-1)).reshape(B, n, ACTION_SIZE)
         info = policy.info
         code = info["cause"].reshape(B, n)
@@ -251,9 +251,9 @@ def rollout_batch(
         record_state(k + 1, out, live)
         if on_step is not None:
             on_step(k + 1)
-        over = ~done & ~core.alive.any(axis=1)
+        over = ~done & ~out.alive.any(axis=1)
         if over.any():
-            diverged |= over & core.diverged
+            diverged |= over & out.diverged
             ends[over] = k + 1
             done |= over
             if done.all():

@@ -101,7 +101,7 @@ class LearnedVecEnv(VecEnvWrapper):
         from auv_marl.policies.registry import make_base_controller
         from auv_marl.policies.rl import Features, extra_size
 
-        sc = venv.core.scenarios[0]
+        sc = venv.scenario
         layout = venv.layout
         self.kind = kind
         rows = venv.num_envs  # sub-env j = episode b, agent i: row b N + i, as the batched stack's
@@ -573,7 +573,7 @@ def train(
         "features_share": clock["features"] / wall,
         "signature": signature(venv.layout, kind),
         # the price it trained at (trigger_price above is the override, None: the distribution's own)
-        "reward": {"trigger_price": float(venv.core.scenarios[0].reward.trigger_price)},
+        "reward": {"trigger_price": float(venv.scenario.reward.trigger_price)},
         "command": f"auv-marl train -m {kind}{flag} --timesteps {int(timesteps)} --seed {seed} -o {out}",
     }
     (out / "run.json").write_text(dumps(summary, indent=1, default=str))
