@@ -60,6 +60,8 @@ class APF:
 
 def _rows(v, rows: int) -> np.ndarray:
     """A config value as (M,) float64 (one value for every row, or each row's)."""
+    if isinstance(v, np.ndarray) and v.dtype == np.float64 and v.shape == (rows,) and v.flags.c_contiguous:
+        return v  # a stacked config's column already (the common case: no copy per call)
     return np.ascontiguousarray(np.broadcast_to(np.asarray(v, float), (rows,)))
 
 

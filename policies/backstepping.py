@@ -145,6 +145,8 @@ class BacksteppingBatch:
 
     def _col(self, v) -> np.ndarray:
         """A gain per row as a column (M, 1) (a method, not a lambda: the batch pickles)."""
+        if isinstance(v, np.ndarray) and v.dtype == np.float64 and v.shape == (self.rows,):
+            return v[:, None]  # a stacked gain's column already
         return np.broadcast_to(np.asarray(v, float), (self.rows,))[:, None]
 
     def reset(self, rows) -> None:
