@@ -959,12 +959,15 @@ def report_html(md: str, out: Path) -> str:
 
     import markdown
 
-    def embed(m):
-        alt, src = m.group(1), m.group(2)
-        data = base64.b64encode((out / src).read_bytes()).decode()
-        return f"![{alt}](data:image/png;base64,{data})"
+    # converted with the figures' paths, then each path replaced by its data URI (markdown's inline
+    # patterns scan megabytes of base64 slowly; the page is the same)
+    body = markdown.markdown(md, extensions=["tables"])
 
-    body = markdown.markdown(re.sub(r"!\[([^\]]*)\]\(([^)]+\.png)\)", embed, md), extensions=["tables"])
+    def embed(m):
+        data = base64.b64encode((out / m.group(1)).read_bytes()).decode()
+        return f'src="data:image/png;base64,{data}"'
+
+    body = re.sub(r'src="([^"]+\.png)"', embed, body)
     style = (
         "body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
         "table{border-collapse:collapse;font-size:12px}td,th{border:1px solid #ccc;padding:3px 6px}img{max-width:100%}"  # noqa: E501
