@@ -30,6 +30,21 @@ __all__ = ["CentralFormationEnv", "CentralFormationVectorEnv", "ENV_ID"]
 ENV_ID = "auv_marl/Formation-v0"
 
 
+def _real_array(name: str, value, shape: tuple) -> np.ndarray:
+    """``value`` as a float32 array of ``shape``, else a ValueError naming ``name``: ragged
+    nesting, non-real values (complex, boolean, string: as the PettingZoo face) or another shape."""
+    try:
+        raw = np.asarray(value)
+    except (TypeError, ValueError):  # ragged nesting
+        raise ValueError(f"{name}: expected {shape} real numbers, got {show(value)}") from None
+    if raw.dtype.kind not in "fiu":
+        raise ValueError(f"{name}: expected real numbers, got {raw.dtype} values: {show(value)}")
+    a = np.asarray(raw, dtype=np.float32)
+    if a.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
+    return a
+
+
 class CentralFormationEnv(gymnasium.Env):
     """See the module docstring; ``scenario`` as for :func:`auv_marl.parallel_env`."""
 
@@ -65,17 +80,7 @@ class CentralFormationEnv(gymnasium.Env):
         return self._joint(obs), {"agents": infos}
 
     def step(self, action):
-        try:
-            raw = np.asarray(action)
-        except (TypeError, ValueError):  # ragged nesting
-            raise ValueError(
-                f"action: expected {self.action_space.shape} real numbers, got {show(action)}"
-            ) from None
-        if raw.dtype.kind not in "fiu":  # as the PettingZoo face: no complex, boolean or string values
-            raise ValueError(f"action: expected real numbers, got {raw.dtype} values: {show(action)}")
-        a = np.asarray(raw, dtype=np.float32)
-        if a.shape != self.action_space.shape:
-            raise ValueError(f"action: expected shape {self.action_space.shape}, got {a.shape}")
+        a = _real_array("action", action, self.action_space.shape)
         per = a.reshape(len(self.agents), ACTION_SIZE)
         live = set(self.par.agents)
         obs, rewards, terms, truncs, infos = self.par.step(
@@ -156,17 +161,7 @@ class CentralFormationVectorEnv(gymnasium.vector.VectorEnv):
     def step(self, actions):
         if not self._started:
             raise RuntimeError("step() called before reset()")
-        try:
-            raw = np.asarray(actions)
-        except (TypeError, ValueError):  # ragged nesting
-            raise ValueError(
-                f"actions: expected {self.action_space.shape} real numbers, got {show(actions)}"
-            ) from None
-        if raw.dtype.kind not in "fiu":
-            raise ValueError(f"actions: expected real numbers, got {raw.dtype} values: {show(actions)}")
-        a = np.asarray(raw, dtype=np.float32)
-        if a.shape != self.action_space.shape:
-            raise ValueError(f"actions: expected shape {self.action_space.shape}, got {a.shape}")
+        a = _real_array("actions", actions, self.action_space.shape)
         if not np.isfinite(a).all():
             bad = np.flatnonzero(~np.isfinite(a).all(axis=1))
             raise ValueError(f"actions: non-finite values in sub-env(s) {bad.tolist()}")

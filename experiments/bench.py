@@ -292,14 +292,20 @@ def _vec_rate(scenario: str, batch: int, seconds: float) -> float:
     venv.reset()
     rng = np.random.default_rng(0)
     acts = rng.uniform(-1, 1, (8, venv.num_envs, ACTION_SIZE)).astype(np.float32)
-    venv.step(acts[0])
+    return _steps_per_s(venv.step, acts, seconds) * venv.num_envs
+
+
+def _steps_per_s(step, acts, seconds: float) -> float:
+    """Calls per second of ``step`` cycling through the pre-drawn actions ``acts`` for at least
+    ``seconds`` and 3 calls, after one untimed warm-up call."""
+    step(acts[0])
     steps, t0 = 0, time.perf_counter()
     while True:
-        venv.step(acts[steps % 8])
+        step(acts[steps % len(acts)])
         steps += 1
         elapsed = time.perf_counter() - t0
         if elapsed > seconds and steps >= 3:
-            return steps * venv.num_envs / elapsed
+            return steps / elapsed
 
 
 def _loop_rate(scenario: str, batch: int, seconds: float) -> float:
@@ -415,14 +421,7 @@ def _vmas_rate(batch: int, seconds: float, n_agents: int = 5) -> float | None:
     env.reset()
     acts = [[env.get_random_action(a) for a in env.agents] for _ in range(8)]
     with torch.no_grad():
-        env.step(acts[0])
-        steps, t0 = 0, time.perf_counter()
-        while True:
-            env.step(acts[steps % 8])
-            steps += 1
-            elapsed = time.perf_counter() - t0
-            if elapsed > seconds and steps >= 3:
-                return steps * batch * n_agents / elapsed
+        return _steps_per_s(env.step, acts, seconds) * batch * n_agents
 
 
 def bench_vec(quick: bool = False, repeats: int | None = None) -> dict:
