@@ -2,13 +2,13 @@
 central controller: the joint observation (every agent's own observation, stacked) and the joint
 action (every agent's ``[X, Y, Z, N, trigger]``, stacked), the sum of the agents' rewards.
 
-Registered as ``gymnasium.make("auv_marl/Formation-v0", scenario="paper_wc1")``. The episode
+Registered as ``gymnasium.make("auv_marl/Formation-v1", scenario="paper_wc1")``. The episode
 ends for the whole team: terminated when any agent terminates (a collision where the scenario ends
 on one), truncated at the time limit or when the state diverges. The info holds each agent's info
 under its name.
 
 Its vector form, :class:`CentralFormationVectorEnv`, is the id's ``vector_entry_point``:
-``gymnasium.make_vec("auv_marl/Formation-v0", num_envs=B)`` steps B formations as one
+``gymnasium.make_vec("auv_marl/Formation-v1", num_envs=B)`` steps B formations as one
 :class:`~auv_marl.core.FormationCore` batch instead of B envs in a loop; sub-env b is, step for step,
 the single env under Gymnasium's ``SyncVectorEnv`` with ``autoreset_mode=SAME_STEP`` (an episode
 that ends is reset in the step that ended it, its last observation in ``infos["final_obs"]``).
@@ -27,7 +27,9 @@ from .validation import integer, show
 
 __all__ = ["CentralFormationEnv", "CentralFormationVectorEnv", "ENV_ID"]
 
-ENV_ID = "auv_marl/Formation-v0"
+ENV_ID = "auv_marl/Formation-v1"
+"""The Gymnasium id; its version follows the env contract (v1: contract v3,
+:data:`auv_marl.core.SEMANTICS_VERSION`), so Gymnasium refuses ``Formation-v0`` as deprecated."""
 
 
 def _real_array(name: str, value, shape: tuple) -> np.ndarray:

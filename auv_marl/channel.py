@@ -33,6 +33,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .packets import (
+    DEFAULT_PACKET_ACCELERATION,
+    DEFAULT_PACKET_BYTES,
+    DEFAULT_PACKET_RATE,
+    PACKET_ACCELERATIONS,
+    PACKET_SIZE,
+    PKT_ACC,
+    PKT_POS,
+    PKT_PSI,
+    PKT_R,
+    PKT_SENDER,
+    PKT_STAMP,
+    PKT_VEL,
+    STATE_FRAME_BYTES,
+    make_packets,
+)
 from .validation import MAX_INT, choice, integer, number
 
 __all__ = [
@@ -53,84 +69,11 @@ __all__ = [
     "AcousticChannel",
 ]
 
-# --------------------------------------------------------------------------
-# Packet layout
-# --------------------------------------------------------------------------
-PACKET_SIZE: int = 13
-"""Length of one packet (float64 entries)."""
-PKT_SENDER: int = 0
-"""Index of the sender id (agent index, stored as a float)."""
-PKT_POS: slice = slice(1, 4)
-"""NED position of the sender (m)."""
-PKT_VEL: slice = slice(4, 7)
-"""NED velocity of the sender (m/s)."""
-PKT_ACC: slice = slice(7, 10)
-"""NED acceleration of the sender (m/s^2)."""
-PKT_PSI: int = 10
-"""Heading psi of the sender (rad)."""
-PKT_R: int = 11
-"""Yaw rate r of the sender (rad/s)."""
-PKT_STAMP: int = 12
-"""Send time stamp (s)."""
-
 GRAPHS: tuple[str, ...] = ("leader", "leader+neighbours", "all")
 """Accepted values of :attr:`ChannelConfig.graph`."""
 
-PACKET_ACCELERATIONS: tuple[str, ...] = ("true", "nominal")
-"""Accepted values of :attr:`ChannelConfig.packet_acceleration`."""
-
 LEADER: int = 0
 """Index of the leader agent."""
-
-
-def make_packets(
-    ids: np.ndarray,
-    pos: np.ndarray,
-    vel: np.ndarray,
-    acc: np.ndarray,
-    psi: np.ndarray,
-    stamp,
-    r: np.ndarray | None = None,
-) -> np.ndarray:
-    """Assemble ``(..., N, PACKET_SIZE)`` packets from per-agent state (leading axes, e.g. the
-    episodes of a batch, broadcast).
-
-    Parameters
-    ----------
-    ids : (N,) agent ids.
-    pos, vel, acc : (..., N, 3) NED position (m), velocity (m/s), acceleration (m/s^2).
-    psi : (..., N) heading (rad).
-    stamp : send time (s): a scalar, or one per leading index (...,).
-    r : (..., N) yaw rate (rad/s); zeros when omitted.
-    """
-    ids = np.asarray(ids, dtype=np.float64)
-    if ids.ndim != 1:
-        raise ValueError(f"make_packets: ids must have shape (N,), got {ids.shape}")
-    n = ids.shape[0]
-    pos = np.asarray(pos, dtype=np.float64)
-    lead = pos.shape[:-2]
-    out = np.empty(lead + (n, PACKET_SIZE), dtype=np.float64)
-    for name, arr, sl in (("pos", pos, PKT_POS), ("vel", vel, PKT_VEL), ("acc", acc, PKT_ACC)):
-        arr = np.asarray(arr, dtype=np.float64)
-        if arr.shape != lead + (n, 3):
-            raise ValueError(f"make_packets: {name} must have shape {lead + (n, 3)}, got {arr.shape}")
-        out[..., sl] = arr
-    psi = np.asarray(psi, dtype=np.float64)
-    if psi.shape != lead + (n,):
-        raise ValueError(f"make_packets: psi must have shape {lead + (n,)}, got {psi.shape}")
-    stamp = np.asarray(stamp, dtype=np.float64)
-    if stamp.shape not in ((), lead):
-        raise ValueError(
-            f"make_packets: stamp must be a scalar (s) or of shape {lead}, got shape {stamp.shape}"
-        )
-    r = np.zeros(lead + (n,)) if r is None else np.asarray(r, dtype=np.float64)
-    if r.shape != lead + (n,):
-        raise ValueError(f"make_packets: r must have shape {lead + (n,)}, got {r.shape}")
-    out[..., PKT_SENDER] = ids
-    out[..., PKT_PSI] = psi
-    out[..., PKT_R] = r
-    out[..., PKT_STAMP] = stamp[..., None]
-    return out
 
 
 # --------------------------------------------------------------------------
@@ -138,7 +81,9 @@ def make_packets(
 # --------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ChannelConfig:
-    """Parameters of the acoustic channel.  The default is an ideal channel."""
+    """Parameters of the acoustic channel. The default delivers every broadcast, at once, without
+    loss, at any range, under an acoustic modem's capacity (:data:`~auv_marl.packets.
+    DEFAULT_PACKET_RATE`: one frame per 2 s per vehicle)."""
 
     delay_steps: int = 0
     """Extra delivery delay in control steps (>= 0). 0: a packet sent at step
@@ -160,15 +105,30 @@ class ChannelConfig:
     the leader), "leader+neighbours" (followers listen to the leader and every
     other follower), "all" (everyone listens to everyone else)."""
 
-    packet_acceleration: str = "nominal"
-    """What a packet's acceleration is, one of :data:`PACKET_ACCELERATIONS`: "nominal" (the
-    default) -- what the sender can know, its nominal model's acceleration under the command it
-    holds at its measured state (no disturbance, no current); "true" -- the sender's true plant
-    acceleration over the step (privileged: no vehicle measures it; the default before the
-    evaluation issue, kept for comparison)."""
+    packet_acceleration: str = DEFAULT_PACKET_ACCELERATION
+    """What a packet's feed-forward acceleration is, one of
+    :data:`~auv_marl.packets.PACKET_ACCELERATIONS` (the options, what each knows and the sources:
+    :mod:`auv_marl.packets`). Default "reference": the acceleration of the reference the sender
+    tracks, as it knows it."""
+
+    packet_rate: float = DEFAULT_PACKET_RATE
+    """Broadcasts per second each vehicle's modem makes at most, > 0 (``inf``: every step may
+    broadcast, the paper's idealisation). A vehicle that triggers while its modem is busy updates
+    its actuator at once, and its broadcast waits for the modem
+    (:func:`~auv_marl.packets.modem_send`: sent at the first free step, with its state then)."""
+
+    packet_bytes: int = DEFAULT_PACKET_BYTES
+    """Bytes one broadcast frame carries, at least the state frame's
+    (:data:`~auv_marl.packets.STATE_FRAME_BYTES`)."""
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
+        set_(self, "packet_rate", number("ChannelConfig.packet_rate", self.packet_rate, 0.0, finite=False))
+        set_(
+            self,
+            "packet_bytes",
+            integer("ChannelConfig.packet_bytes", self.packet_bytes, STATE_FRAME_BYTES, MAX_INT),
+        )
         # at most MAX_INT (2**53) steps: past the allocation limit long before, but the bound keeps
         # the buffer's size arithmetic in floats that never overflow
         set_(self, "delay_steps", integer("ChannelConfig.delay_steps", self.delay_steps, 0, MAX_INT))
@@ -188,9 +148,11 @@ class ChannelConfig:
 
     @property
     def ideal(self) -> bool:
-        """True when there is no extra delay, no loss and unlimited range."""
+        """True when there is no extra delay, no loss, unlimited range and no modem limit (every
+        broadcast goes at once)."""
         return (
-            self.delay_steps == 0
+            math.isinf(self.packet_rate)
+            and self.delay_steps == 0
             and self.delay_jitter_steps == 0
             and self.loss_prob == 0.0
             and math.isinf(self.max_range)
@@ -244,10 +206,9 @@ class BatchChannel:
         for c in configs:
             if not isinstance(c, ChannelConfig):
                 raise ValueError(f"config must be a ChannelConfig, got {type(c).__name__}")
-        for key in ("graph", "packet_acceleration"):
-            values = {getattr(c, key) for c in configs}
-            if len(values) != 1:
-                raise ValueError(f"configs: one {key} per batch, got {sorted(values)}")
+        graphs = {c.graph for c in configs}
+        if len(graphs) != 1:
+            raise ValueError(f"configs: one graph per batch, got {sorted(graphs)}")
         self.configs = list(configs)
         self.batch = len(configs)
         self._edges = listening_graph(n_agents, configs[0].graph)
@@ -299,15 +260,10 @@ class BatchChannel:
         self._slot_step = np.full(self.n_slots, -1, dtype=np.int64)
 
     def configure(self, b: int, config: ChannelConfig) -> None:
-        """Make ``config`` episode b's channel (same graph and packet content as the batch; its
-        delay must fit the ring buffer). Takes effect for the packets sent from now on."""
-        if (
-            config.graph != self.configs[0].graph
-            or config.packet_acceleration != self.configs[0].packet_acceleration
-        ):
-            raise ValueError(
-                f"episode {b}: the channel's graph and packet_acceleration are shared by the batch"
-            )
+        """Make ``config`` episode b's channel (same graph as the batch; its delay must fit the
+        ring buffer). Takes effect for the packets sent from now on."""
+        if config.graph != self.configs[0].graph:
+            raise ValueError(f"episode {b}: the channel's graph is shared by the batch")
         if config.delay_steps + config.delay_jitter_steps >= self.n_slots:
             raise ValueError(
                 f"episode {b}: a delay of {config.delay_steps + config.delay_jitter_steps} steps does not "

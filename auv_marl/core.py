@@ -38,11 +38,22 @@ from typing import NamedTuple
 import numpy as np
 
 from . import dynamics
-from .channel import PACKET_SIZE, PKT_PSI, PKT_R, BatchChannel, make_packets
+from .channel import BatchChannel
 from .distributions import load_distribution
 from .jit import kernel
 from .layout import ACTION_SIZE, OBS_VERSION, SPEED_BOUND, TIME_BOUND, ObsInputs, ObsLayout, fill_observation
 from .obstacles import nearest_from_distances, padded_obstacles
+from .packets import (
+    IMU,
+    PACKET_SIZE,
+    PKT_ACC,
+    PKT_PSI,
+    PKT_R,
+    imu_update,
+    make_packets,
+    modem_gap_steps,
+    modem_send,
+)
 from .reward import REWARD_TERMS, formation_errors, reward_terms
 from .scenarios import Scenario, ScenarioError, load_scenario
 from .streams import EpisodeStreams
@@ -50,10 +61,14 @@ from .validation import check_allocation, integer, show
 
 __all__ = ["FormationCore", "StepResult", "EpisodeStreams", "V_BOUND", "SEMANTICS_VERSION", "ENV_SEMANTICS"]
 
-SEMANTICS_VERSION = 2
+SEMANTICS_VERSION = 3
 """Version of what the core computes: bumped by every change that alters a trajectory, a reward or
 an observation for the same scenario and seed (the change that regenerates the goldens on purpose).
-2: the reward prices the heading error (``r_heading``), which the evaluation scores."""
+2: the reward prices the heading error (``r_heading``), which the evaluation scores. 3 (the env
+contract of the referee's review; Gymnasium id ``Formation-v1``): a packet's feed-forward
+acceleration is by default the sender's reference acceleration (:mod:`auv_marl.packets`; it was its
+nominal model's, biased by the disturbance), and the rules read each scenario's declared sensor
+suite (``Scenario.sensors``)."""
 
 ENV_SEMANTICS = f"core-v{SEMANTICS_VERSION}/obs-v{OBS_VERSION}"
 """The env semantics a stored result was produced under (the core's and the observation layout's
@@ -111,6 +126,12 @@ class StepResult(NamedTuple):
     """(B, N) each agent's triggers this episode so far."""
     diverged: np.ndarray
     """(B,) episodes whose state diverged (and were truncated)."""
+    accel: np.ndarray
+    """(B, N, 3) each vehicle's true NED acceleration at the step's start (a diagnostic, never
+    observed; zeros at a reset)."""
+    packet_accel: np.ndarray
+    """(B, N, 3) the feed-forward acceleration of the packet each agent sent at the step's start
+    (``channel.packet_acceleration``), zeros where it sent none (``sent``)."""
 
 
 @kernel
@@ -131,6 +152,9 @@ def _currents_kernel(episodes, z, constants, state, v_current):  # pragma: no co
         v_current[b, 1] = speed * math.sin(beta)
         v_current[b, 2] = vd
 
+
+_NEVER = -(2**40)
+"""The step of a broadcast never made (so the modem is free at the first step)."""
 
 NOISE_BLOCK = 16
 """Control steps of sensor noise each episode's noise stream draws in one call."""
@@ -183,6 +207,8 @@ class FormationCore:
         self._noise_block = np.zeros((B, NOISE_BLOCK, n, 12))  # see _noise_draws
         self._noise_next = np.full(B, NOISE_BLOCK, np.int64)
         self._force_noisy = np.zeros(B, dtype=bool)
+        self._packet_option = [""] * B  # channel.packet_acceleration, per episode (set_episode)
+        self.modem_gap = np.ones(B, dtype=np.int64)  # steps between broadcasts (channel.packet_rate)
         sets = [s.obstacle_set() for s in scenarios]
         capacity = max([len(o) for o in sets] + [0 if distribution is None else distribution.max_obstacles])
         self.obstacle_sets = list(sets)
@@ -281,6 +307,8 @@ class FormationCore:
         self.obstacle_sets[b] = obstacles
         self.obstacles.write(b, obstacles)
         self.channel.configure(b, s.channel)
+        self._packet_option[b] = s.channel.packet_acceleration
+        self.modem_gap[b] = modem_gap_steps(s.channel.packet_rate, s.dt)
 
     def _allocate(self) -> None:
         B, n, K = self.batch, self.n, self.scenario.force.components
@@ -306,7 +334,14 @@ class FormationCore:
         self.heading_t = np.zeros((B, n))
         self.known_r = np.zeros((B, n))
         self._no_heading = np.zeros((B, n, 2))
+        self._no_accel = np.zeros((B, n, 3))  # replaced by step() and reset()
         self._no_packets = np.zeros((B, n, PACKET_SIZE))
+        self.known_acc = np.zeros((B, n, 3))  # the reference acceleration each agent knows (_known)
+        self.imu_bias = np.zeros((B, n, 3))  # the imu packet option's state (packets.IMUModel)
+        self.imu_filtered = np.zeros((B, n, 3))
+        self.imu_primed = np.zeros(B, dtype=bool)
+        self.pending = np.zeros((B, n), dtype=bool)  # broadcasts waiting for the modem (modem_send)
+        self.last_send_k = np.full((B, n), _NEVER, dtype=np.int64)
 
     @classmethod
     def from_distribution(cls, distribution, batch: int, max_cycles: int | None = None) -> FormationCore:
@@ -408,6 +443,9 @@ class FormationCore:
             self.heading_t[idx] = 0.0
             self.held_norm[idx, :, 3] = self.heading_sp[idx] / np.pi
         self.last_trigger_t[idx] = 0.0
+        self.imu_primed[idx] = False
+        self.pending[idx] = False
+        self.last_send_k[idx] = _NEVER
         self.triggers[idx] = 0
         self.alive[idx] = True
         self.k[idx] = 0
@@ -452,6 +490,8 @@ class FormationCore:
             noise,
         )
         self._force_noisy[b] = bool(noise.any())
+        if self._packet_option[b] == "imu":  # the accelerometer's turn-on bias, from its own stream
+            self.imu_bias[b] = IMU.bias_std * self.streams[b].imu.standard_normal((self.n, 3))
 
     # ------------------------------------------------------------------ step
     def step(self, actions: np.ndarray) -> StepResult:
@@ -478,7 +518,8 @@ class FormationCore:
         dynamics.diagnostics_batch(
             *inputs, self.p_nom.reshape(B * n, -1), acc_ned.reshape(B * n, 3), lumped.reshape(B * n, 3)
         )
-        sent = self._broadcast(trig, hs, acc_ned)
+        self._imu_sample(acc_ned)
+        sent, packet_acc = self._broadcast(trig, hs, acc_ned)
         x_new = np.empty_like(self.x)
         dynamics.rk4_batch(*inputs, sc.dt / sc.substeps, sc.substeps, x_new.reshape(B * n, 12))
         self.x = x_new
@@ -488,7 +529,7 @@ class FormationCore:
         self._advance_currents(current_z)
         received = self.channel.deliver(self.tick)
         out = self._observe(triggered=trig, tau_d=tau_d, lumped=lumped, sent=sent, received=received)
-        return self._ends(out)
+        return self._ends(out._replace(accel=acc_ned, packet_accel=packet_acc))
 
     def _latch(self, A: np.ndarray) -> np.ndarray:
         """The live agents whose trigger is > 0 take their new commands (clipped; in heading mode
@@ -542,26 +583,89 @@ class FormationCore:
             tau_d[noisy] = tau_d[noisy] + z[noisy] * self.force_noise[noisy]
         return tau_d
 
-    def _broadcast(self, trig: np.ndarray, hs: np.ndarray, acc_ned: np.ndarray) -> np.ndarray:
-        """The triggered agents' packets (their measured state at t_k, with the acceleration the
-        channel's option names) into the channel; a random channel draws its block every step
-        whoever sends. Returns the packets sent (B, N) int."""
+    def _broadcast(self, trig: np.ndarray, hs: np.ndarray, acc_ned: np.ndarray):
+        """The packet stage. Who broadcasts: the agents that trigger, or hold a broadcast, and
+        whose modem is free (:func:`~auv_marl.packets.modem_send`, ``channel.packet_rate``). Their
+        packets go into the channel: each one's measured position, NED velocity, heading and yaw
+        rate at t_k, stamped t_k, with the feed-forward acceleration its episode's
+        ``channel.packet_acceleration`` names (:meth:`_packet_acceleration`). A random channel
+        draws its block every step whoever sends. Returns the broadcasts (B, N) int and their
+        accelerations (B, N, 3), zeros where none was sent."""
         sent = np.zeros((self.batch, self.n), np.int64)
-        if trig.any() or self.channel.draws:
-            if trig.any():
+        packet_acc = np.zeros((self.batch, self.n, 3))
+        if trig.any() or self.pending.any():
+            since = self.k[:, None] - self.last_send_k
+            send, self.pending = modem_send(trig, self.pending, since, self.modem_gap[:, None])
+        else:
+            send = trig
+        if send.any() or self.channel.draws:
+            if send.any():
                 m = self.meas
-                if self.scenario.channel.packet_acceleration == "nominal":
-                    acc_ned = self._nominal_acceleration(m, hs)
+                acc = self._packet_acceleration(hs, acc_ned)
+                packet_acc[send] = acc[send]
                 packets = make_packets(
-                    self.agent_ids, m[..., :3], self.meas_vel_ned, acc_ned, m[..., 5], self.t, r=m[..., 11]
+                    self.agent_ids, m[..., :3], self.meas_vel_ned, acc, m[..., 5], self.t, r=m[..., 11]
                 )
+                self.last_send_k[send] = np.broadcast_to(self.k[:, None], send.shape)[send]
             else:  # nobody sends: the packets are never read
                 packets = self._no_packets
             self.channel.transmit(
-                self.tick, trig, packets, self.x[..., :3], [s.channel for s in self.streams]
+                self.tick, send, packets, self.x[..., :3], [s.channel for s in self.streams]
             )
-            sent[trig] = 1
-        return sent
+            sent[send] = 1
+        return sent, packet_acc
+
+    def _packet_acceleration(self, hs: np.ndarray, acc_ned: np.ndarray) -> np.ndarray:
+        """(B, N, 3) each episode's packet acceleration option (:mod:`auv_marl.packets`) at t_k:
+        ``reference`` what the agent knows of its reference's acceleration (:meth:`_known`),
+        ``zero``, ``imu`` its filtered inertial estimate (:meth:`_imu_sample`), ``nominal`` its
+        nominal model under the held command at its measured state, ``true`` the plant's."""
+        options = self._packet_option
+        if len(set(options)) == 1:  # one option for the batch: no copy
+            only = options[0]
+            if only == "reference":
+                return self.known_acc
+            if only == "true":
+                return acc_ned
+            if only == "imu":
+                return self.imu_filtered
+        acc = np.zeros((self.batch, self.n, 3))
+        for option in set(options):
+            rows = np.array([o == option for o in options])
+            if option == "reference":
+                acc[rows] = self.known_acc[rows]
+            elif option == "true":
+                acc[rows] = acc_ned[rows]
+            elif option == "imu":
+                acc[rows] = self.imu_filtered[rows]
+            elif option == "nominal":
+                acc[rows] = self._nominal_acceleration(self.meas, hs)[rows]
+        return acc
+
+    def _imu_sample(self, acc_ned: np.ndarray) -> None:
+        """The ``imu`` episodes' accelerometers sample the step's start (:func:`~auv_marl.packets.
+        imu_update`: the true specific force, their bias and white noise drawn from each episode's
+        ``imu`` stream, rotated by the measured attitude, filtered)."""
+        eps = [b for b, o in enumerate(self._packet_option) if o == "imu"]
+        if not eps:
+            return
+        n, m = self.n, len(eps)
+        R_true, R_meas = np.empty((m * n, 3, 3)), np.empty((m * n, 3, 3))
+        dynamics.rotation_batch(np.ascontiguousarray(self.x[eps].reshape(m * n, 12)), R_true)
+        dynamics.rotation_batch(np.ascontiguousarray(self.meas[eps].reshape(m * n, 12)), R_meas)
+        z = np.stack([self.streams[b].imu.standard_normal((n, 3)) for b in eps])
+        self.imu_filtered[eps] = imu_update(
+            self.imu_filtered[eps],
+            self.imu_primed[eps][:, None],
+            acc_ned[eps],
+            R_true.reshape(m, n, 3, 3),
+            R_meas.reshape(m, n, 3, 3),
+            self.imu_bias[eps],
+            z,
+            IMU,
+            self.scenario.dt,
+        )
+        self.imu_primed[eps] = True
 
     def _ends(self, out: StepResult) -> StepResult:
         """Who ends now: an agent that collided where the scenario ends on it (terminated), every
@@ -574,6 +678,7 @@ class FormationCore:
         done = (terminated | truncated[:, None]) & self.alive
         self.alive &= ~done
         self.held[done] = 0.0
+        self.pending &= self.alive  # an agent that ended sends nothing more
         return out._replace(terminated=terminated, truncated=truncated, alive=self.alive.copy())
 
     # ------------------------------------------------------------------ observation
@@ -640,6 +745,8 @@ class FormationCore:
             alive=self.alive.copy(),
             triggers=self.triggers.copy(),
             diverged=self.diverged.copy(),
+            accel=self._no_accel,
+            packet_accel=self._no_accel,
         )
 
     def _sanitise(self) -> None:
@@ -740,6 +847,8 @@ class FormationCore:
         own_offsets = self.offsets_ned(psi_known) if rotate else offsets
         self.known_r = np.where(has_lead, lead_pkt[..., PKT_R], 0.0)
         self.known_r[:, 0] = ref["r"]
+        self.known_acc = np.where(has_lead[..., None], lead_pkt[..., PKT_ACC], 0.0)
+        self.known_acc[:, 0] = ref["a"]
         K = self.layout.neighbours
         if K:
             senders, nb_pkt, nb_valid = self.channel.neighbour_table(K, meas[..., :3])

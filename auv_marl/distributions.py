@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .disturbances import OceanCurrent, SensorNoise
+from .disturbances import USBL_CLASS, OceanCurrent, SensorNoise, SensorSuite
 from .obstacles import Cylinder, Sphere
 from .price import TriggerPrice
 from .scenarios import Formation, Initial, Mismatch, Scenario, ScenarioError, load_scenario
@@ -78,6 +78,9 @@ class ScenarioDistribution:
         position=0.02, attitude=0.005, linear_velocity=0.01, angular_velocity=0.005
     )
     """Sensor noise at scale 1 (paper_wc2's order of magnitude)."""
+    sensors: SensorSuite = USBL_CLASS
+    """The sensor suite every draw declares (``Scenario.sensors``: what the rules' gates read),
+    whatever noise it simulates."""
     obstacles: tuple[int, int] = (0, 4)
     """How many obstacles (uniform integer, inclusive), each 4-10 m ahead of a random follower's
     start, across its lane; spheres or vertical cylinders of radius 0.5-1.5 m, kept 1.5 m clear of
@@ -125,6 +128,7 @@ class ScenarioDistribution:
         return base.replace(
             name=self.name,
             description=self.description,
+            sensors=self.sensors,
             channel=dataclasses.replace(base.channel, delay_steps=self.delay_steps[1]),
         )
 
@@ -180,6 +184,7 @@ class ScenarioDistribution:
             current=current,
             mismatch=mism,
             noise=noise,
+            sensors=self.sensors,
             obstacles=tuple(obstacles),
             channel=channel,
         )

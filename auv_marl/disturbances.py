@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
 from .layout import POSITION_BOUND, SPEED_BOUND
 from .validation import integer, number, vector
 
-__all__ = ["OceanCurrent", "CompositeForce", "SensorNoise", "MAX_FORCE_FRACTION"]
+__all__ = ["OceanCurrent", "CompositeForce", "SensorNoise", "SensorSuite", "USBL_CLASS", "MAX_FORCE_FRACTION"]
 
 
 @dataclass(frozen=True)
@@ -140,6 +141,8 @@ class CompositeForce:
 class SensorNoise:
     """Zero-mean Gaussian noise on each agent's measurement of its own state (standard deviations)."""
 
+    _prefix: ClassVar[str] = "noise"  # what its errors name (the scenario's table)
+
     position: float = 0.0
     """m."""
     attitude: float = 0.0
@@ -159,7 +162,7 @@ class SensorNoise:
             "angular_velocity": SPEED_BOUND,
         }
         for f, high in highs.items():
-            v = number(f"noise.{f}", getattr(self, f), 0.0, strict=False, high=high)
+            v = number(f"{self._prefix}.{f}", getattr(self, f), 0.0, strict=False, high=high)
             object.__setattr__(self, f, v)
 
     @property
@@ -176,3 +179,18 @@ class SensorNoise:
         if not self.active:
             return np.zeros((n_agents, 12))
         return rng.normal(size=(n_agents, 12)) * self.std
+
+
+@dataclass(frozen=True)
+class SensorSuite(SensorNoise):
+    """A sensor suite as declared (``Scenario.sensors``): the standard deviations per channel a
+    designer works from, which may differ from the noise simulated (:class:`SensorNoise`)."""
+
+    _prefix: ClassVar[str] = "sensors"
+
+
+USBL_CLASS = SensorSuite(position=0.025, attitude=0.003, linear_velocity=0.01, angular_velocity=0.003)
+"""A USBL/DVL/AHRS-class suite for a BlueROV2-size vehicle (standard deviations: m, rad, m/s,
+rad/s), chosen by us: what the noisy presets declare (``Scenario.sensors``) and what their rules'
+noise gates therefore read. It is the specification every rule was given before contract v3
+(``NOMINAL_SENSOR``); ``paper_wc2`` simulates 0.02 m, 0.002 rad, 0.01 m/s and 0.002 rad/s."""

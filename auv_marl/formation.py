@@ -23,7 +23,9 @@ Truncation          the scenario's duration (or ``max_cycles``); a non-finite or
                     state truncates everyone with ``info["diverged"] = True``
 Info (every agent,  ``z1`` (3,) ``z2`` (3,) ``triggered`` ``collided`` ``clearance`` (m) ``tau_d``
 reset and step)     (6,) body-frame external force over the step just taken, ``lumped`` (3,) true
-                    minus nominal-model NED acceleration over that step, the reward terms
+                    minus nominal-model NED acceleration over that step, ``accel`` (3,) the true
+                    NED acceleration at its start, ``packet_accel`` (3,) the acceleration field of
+                    the packet sent then (zeros if none; :mod:`~auv_marl.packets`), the reward terms
                     ``r_z1`` ... ``r_barrier``, ``packets_sent``, ``packets_received``,
                     ``triggers`` (count so far), ``tau`` (6,) the held generalised command, ``t``,
                     ``diverged``
@@ -67,6 +69,8 @@ INFO_KEYS = (
     "clearance",
     "tau_d",
     "lumped",
+    "accel",
+    "packet_accel",
     *REWARD_TERMS,
     "packets_sent",
     "packets_received",
@@ -84,7 +88,7 @@ class FormationEnv(ParallelEnv):
     validates actions, builds the per-agent dicts and renders; the core simulates."""
 
     metadata = {
-        "name": "auv_formation_v0",
+        "name": "auv_formation_v1",
         "render_modes": ["human", "rgb_array"],
         "render_fps": 25,
         "is_parallelizable": True,
@@ -261,6 +265,8 @@ class FormationEnv(ParallelEnv):
                 "clearance": float(out.clearance[0, i]),
                 "tau_d": out.tau_d[0, i],
                 "lumped": out.lumped[0, i],
+                "accel": out.accel[0, i].copy(),
+                "packet_accel": out.packet_accel[0, i].copy(),
                 "packets_sent": int(out.sent[0, i]),
                 "packets_received": int(out.received[0, i]),
                 "triggers": int(out.triggers[0, i]),

@@ -1,9 +1,19 @@
-"""PettingZoo's module convention: ``from auv_marl import formation_v0``, then
-``formation_v0.parallel_env(...)``, ``formation_v0.env(...)`` (AEC) or ``formation_v0.raw_env(...)``
-(``metadata["name"]`` is ``auv_formation_v0``)."""
+"""The PettingZoo module of the env contract before v3 (:data:`auv_marl.core.SEMANTICS_VERSION`):
+deprecated, as PettingZoo deprecates an env's old version. Its functions raise
+:class:`pettingzoo.utils.deprecated_module.DeprecatedEnv` naming :mod:`auv_marl.formation_v1`."""
 
 from __future__ import annotations
 
-from . import env, parallel_env, raw_env
+from pettingzoo.utils.deprecated_module import DeprecatedEnv
 
 __all__ = ["env", "parallel_env", "raw_env"]
+
+
+def _deprecated(*args, **kwargs):
+    raise DeprecatedEnv(
+        "formation_v0 is deprecated: the env contract changed (v3: packets carry the reference "
+        "acceleration, the rules read the declared sensors); use auv_marl.formation_v1"
+    )
+
+
+env = parallel_env = raw_env = _deprecated

@@ -82,16 +82,18 @@ def convergence_time(t, z1, tol: float) -> np.ndarray:
 
 
 def inter_event_times(t, trig) -> dict[str, np.ndarray]:
-    """Per agent, min and mean time between consecutive triggers (nan with fewer than 2)."""
+    """Per agent, the min, mean, median, 10th and 90th percentile of the time between consecutive
+    events (``trig`` (T, N) bool at the times ``t``; nan with fewer than 2 events)."""
     t = np.asarray(t, dtype=float)
     trig = np.asarray(trig, dtype=bool)
-    mins, means = np.full(trig.shape[1], np.nan), np.full(trig.shape[1], np.nan)
+    out = {k: np.full(trig.shape[1], np.nan) for k in ("min", "mean", "p10", "median", "p90")}
     for i in range(trig.shape[1]):
         ti = t[trig[:, i]]
         if ti.size >= 2:
             d = np.diff(ti)
-            mins[i], means[i] = d.min(), d.mean()
-    return {"min": mins, "mean": means}
+            out["min"][i], out["mean"][i] = d.min(), d.mean()
+            out["p10"][i], out["median"][i], out["p90"][i] = np.percentile(d, [10, 50, 90])
+    return out
 
 
 def wrap(a) -> np.ndarray:
@@ -171,6 +173,9 @@ def summary(
         "convergence_tol": tol,
         "inter_event_min": iet["min"].tolist(),
         "inter_event_mean": iet["mean"].tolist(),
+        "inter_event_p10": iet["p10"].tolist(),
+        "inter_event_median": iet["median"].tolist(),
+        "inter_event_p90": iet["p90"].tolist(),
         "control_energy": control_energy(tau, dt, tau_max).tolist(),
         "min_clearance": cs["min_clearance"].tolist(),
         "collision_steps": cs["collision_steps"].tolist(),

@@ -24,7 +24,7 @@ import numpy as np
 import tomli_w
 
 from .channel import ChannelConfig
-from .disturbances import CompositeForce, OceanCurrent, SensorNoise
+from .disturbances import CompositeForce, OceanCurrent, SensorNoise, SensorSuite
 from .layout import ACTION_MODES, POSITION_BOUND, SPEED_BOUND, TIME_BOUND, ObsLayout
 from .obstacles import Cylinder, ObstacleSet, Sphere, random_field
 from .reference import REFERENCE_KINDS, Helix, Line, Sinusoid, Waypoints
@@ -248,6 +248,13 @@ class Scenario:
     force: CompositeForce = field(default_factory=CompositeForce)
     """Unknown external force tau_d."""
     noise: SensorNoise = field(default_factory=SensorNoise)
+    """The sensor noise simulated: the truth, which no policy reads."""
+    sensors: SensorSuite = field(default_factory=SensorSuite)
+    """The sensor suite the vehicles are declared to carry (standard deviations per channel): the
+    specification a designer works from, and the only one the rules' noise gates read (the truth,
+    ``noise``, may differ: a scenario can declare a USBL-class suite and simulate worse). Default:
+    ideal sensors, so a rule's own threshold is its floor; the noisy presets declare
+    :data:`~auv_marl.disturbances.USBL_CLASS`."""
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     reward: RewardWeights = field(default_factory=RewardWeights)
     observation: ObservationConfig = field(default_factory=ObservationConfig)

@@ -30,6 +30,10 @@ class EpisodeStreams(NamedTuple):
     """Scenario randomisation (a scenario distribution's draw for this episode)."""
     np_random: np.random.Generator
     """Left to wrappers and users (``env.np_random``); the simulation never draws from it."""
+    imu: np.random.Generator
+    """The ``imu`` packet option's accelerometer (its bias at reset, its noise every step); last,
+    so the others are the streams they were before it (``SeedSequence.spawn``'s children are
+    fixed by their index)."""
 
     @classmethod
     def spawn(cls, seed) -> EpisodeStreams:

@@ -1,4 +1,8 @@
-"""Benchmarks (``auv-marl bench {env,mpc,vec,control,train,all}``).
+"""Benchmarks (``auv-marl bench {env,mpc,vec,control,train,packets,all}``).
+
+``packets``: per preset and packet acceleration option (:mod:`auv_marl.packets`), the RMS error
+of the leader's broadcast feed-forward acceleration against its true acceleration at each send,
+beside the true acceleration's RMS, under the same closed loop (:func:`bench_packets`).
 
 ``train``: each learned method's PPO training (the training's own env, features and model) at
 B = 8 and 64 episodes: agent-steps/s and the shares of wall time in the env and in the features
@@ -36,6 +40,7 @@ __all__ = [
     "bench_vec",
     "bench_control",
     "bench_train",
+    "bench_packets",
     "train_rate",
     "CONTROL_ROWS",
     "TRAIN_BATCHES",
@@ -630,11 +635,81 @@ def _print_train(r: dict) -> None:
             )
 
 
+def bench_packets(quick: bool = False, method: str = "pd", seeds=(0, 1, 2)) -> dict:
+    """For every preset and packet option: the leader's packets' acceleration error RMS (m/s^2)
+    against its true acceleration at each send, pooled over ``seeds`` (``duration`` s of
+    ``method``'s closed loop; the leader listens to no one, so its motion, and the true acceleration
+    compared, is the same under every option: one batch holds every option x seed), beside the
+    true acceleration's RMS and the packets counted."""
+    import dataclasses
+
+    from auv_marl.formation import FormationEnv
+    from auv_marl.metrics import TRANSIENT_END
+    from auv_marl.packets import PACKET_ACCELERATIONS
+    from auv_marl.policies.registry import build_batch, method_params
+    from auv_marl.scenarios import PRESETS, load_scenario
+
+    from .runner import rollout_batch
+
+    duration = TRANSIENT_END + (2.0 if quick else 10.0)  # a steady part after the transient
+    out = {"method": method, "duration_s": duration, "seeds": list(seeds), "presets": {}}
+    for name in PRESETS:
+        base = load_scenario(name).replace(duration=duration)
+        scs, sd = [], []
+        for option in PACKET_ACCELERATIONS:
+            sc = base.replace(channel=dataclasses.replace(base.channel, packet_acceleration=option))
+            scs += [sc] * len(seeds)
+            sd += list(seeds)
+        n = base.n_agents
+        params = method_params(method, None, base.action_mode)
+        policy = build_batch(method, base, FormationEnv(base).layout, len(scs) * n, params)
+        trajs = rollout_batch(scs, policy, sd)
+        row = {}
+        for k, option in enumerate(PACKET_ACCELERATIONS):
+            mine = trajs[k * len(seeds) : (k + 1) * len(seeds)]
+            cell = {}
+            # the leader's sends (agent 0): the whole episode, and from the transient's end on
+            for window, rows in (("all", slice(None)), ("steady", slice(1, 2))):
+                count = sum(int(t.extra["packets"][rows, 0].sum()) for t in mine)
+                sq = sum(float(t.extra["packet_sq_error"][rows, 0].sum()) for t in mine)
+                acc = sum(float(t.extra["packet_sq_accel"][rows, 0].sum()) for t in mine)
+                cell[window] = {
+                    "error_rms": float(np.sqrt(sq / count)) if count else None,
+                    "true_rms": float(np.sqrt(acc / count)) if count else None,
+                    "packets": count,
+                }
+            row[option] = cell
+        out["presets"][name] = row
+    return out
+
+
+def _print_packets(r: dict) -> None:
+    from auv_marl.packets import PACKET_ACCELERATIONS
+
+    print(
+        f"\npacket feed-forward: the leader's acceleration error RMS against its true one, m/s^2 "
+        f"({r['method']}, {r['duration_s']:g} s, seeds {r['seeds']})"
+    )
+    head = "".join(f"{o:>11}" for o in PACKET_ACCELERATIONS)
+    print(f"{'preset':<12}{'window':<8}{'true RMS':>10}{head}{'packets':>9}")
+
+    def fmt(v):
+        return f"{'-':>11}" if v is None else f"{v:>11.4f}"
+
+    for name, row in r["presets"].items():
+        for window in ("all", "steady"):
+            first = row[PACKET_ACCELERATIONS[0]][window]
+            cells = "".join(fmt(row[o][window]["error_rms"]) for o in PACKET_ACCELERATIONS)
+            print(f"{name:<12}{window:<8}{fmt(first['true_rms'])[1:]}{cells}{first['packets']:>9}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m auv_marl.experiments.bench", description=__doc__.splitlines()[0]
     )
-    ap.add_argument("which", choices=["env", "mpc", "vec", "control", "train", "all"], help="which benchmark")
+    ap.add_argument(
+        "which", choices=["env", "mpc", "vec", "control", "train", "packets", "all"], help="which benchmark"
+    )
     ap.add_argument("--quick", action="store_true", help="fewer steps")
     ap.add_argument("--json", action="store_true", help="print JSON")
     ap.add_argument("--no-peer", action="store_true", help="run the env benchmark without its mpe2 peer")
@@ -654,6 +729,8 @@ def main(argv=None) -> int:
         results["control"] = bench_control(args.quick)
     if args.which in ("train", "all"):
         results["train"] = bench_train(args.quick)
+    if args.which in ("packets", "all"):
+        results["packets"] = bench_packets(args.quick)
     if args.json:
         print(json.dumps(results, indent=1))
         return 0
@@ -667,6 +744,8 @@ def main(argv=None) -> int:
         _print_control(results["control"])
     if "train" in results:
         _print_train(results["train"])
+    if "packets" in results:
+        _print_packets(results["packets"])
     return 0
 
 

@@ -663,7 +663,7 @@ def render(scenario, method, seed, out, every, steps, quiet):
 
 
 @main.command()
-@click.argument("which", type=click.Choice(["env", "mpc", "vec", "control", "train", "all"]))
+@click.argument("which", type=click.Choice(["env", "mpc", "vec", "control", "train", "packets", "all"]))
 @click.option("--quick", is_flag=True, help="Fewer steps.")
 @click.option("--json", "as_json", is_flag=True)
 @click.option(
@@ -673,7 +673,8 @@ def render(scenario, method, seed, out, every, steps, quiet):
 )
 def bench(which, quick, as_json, no_peer):
     """Benchmarks: env steps/s against mpe2, MPC solve latency, the batched control beside the env
-    step, the vector env, the learned methods' training throughput."""
+    step, the vector env, the learned methods' training throughput, the packets' acceleration
+    error per option."""
     from auv_marl.experiments import bench as b
 
     args = (
@@ -875,14 +876,26 @@ def _evaluation_line(ev: dict) -> str:
     help="Episode length, s (default 20).",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the evaluation as JSON.")
-def evaluate(directory, scenario, seed, duration, as_json):
+@click.option(
+    "--record",
+    is_flag=True,
+    help="Write the fixed evaluation into the folder's run.json, with the env semantics it ran "
+    "under (after an env contract change; the training's own record is kept).",
+)
+def evaluate(directory, scenario, seed, duration, as_json, record):
     """Score a trained policy's folder (auv-marl train's output, or a shipped one) without shipping
     it: one episode with the scripted methods' metrics. Nothing in the folder is unpickled."""
     train_module = _training()
     if duration is not None and not math.isfinite(duration):
         raise click.BadParameter(f"{duration!r}: must be a finite number of seconds", param_hint="--duration")
+    if record and (scenario, seed, duration) != (None, None, None):
+        raise click.BadParameter("records the fixed evaluation only", param_hint="--record")
     try:
-        res = train_module.evaluate(directory, scenario, seed, duration)
+        res = (
+            train_module.record_evaluation(directory)
+            if record
+            else train_module.evaluate(directory, scenario, seed, duration)
+        )
     except ValueError as e:
         raise click.ClickException(str(e)) from e
     if as_json:

@@ -76,6 +76,13 @@ class Trajectory:
         return cls(**{k: np.asarray(arrays[k]) for k in names}, extra=extra)
 
 
+def _square_norm(v: np.ndarray) -> np.ndarray:
+    """|v|^2 over the last axis of 3, summed in one order whatever the leading axes (a batched
+    episode records what the same episode alone does, bit for bit)."""
+    v = np.asarray(v)
+    return v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1] + v[..., 2] * v[..., 2]
+
+
 def rollout(
     env: FormationEnv,
     team,
@@ -122,6 +129,9 @@ def rollout(
 
     cause_code = {c: i for i, c in enumerate(CAUSES)}
     causes = np.full((steps, n), -1, np.int8)  # -1: no trigger
+    # sums over each agent's sends before (row 0) and after (row 1) metrics.TRANSIENT_END
+    pkt_sq, acc_sq, pkt_count = np.zeros((2, n)), np.zeros((2, n)), np.zeros((2, n), np.int64)
+    sent = np.zeros((steps, n), bool)  # the broadcasts (a trigger's may wait for the modem)
     record_state(0, infos)
     k = 0
     while env.agents and k < steps:
@@ -134,6 +144,7 @@ def rollout(
             c = ainfo.get("cause")
             if c is not None:
                 causes[k, i] = cause_code.get(c, cause_code["unspecified"])
+        phase = int(env.time >= metrics.TRANSIENT_END - 1e-9)  # of the sends at the step's start
         obs, rewards, _, _, infos = env.step(actions)
         for i, a in enumerate(names):
             if a in infos:
@@ -143,6 +154,12 @@ def rollout(
                 rec["tau_d"][k, i] = inf["tau_d"]
                 rec["lumped"][k, i] = inf["lumped"]
                 rec["reward"][k, i] = rewards[a]
+                sent[k, i] = bool(inf["packets_sent"])
+                if inf["packets_sent"]:
+                    err = inf["packet_accel"] - inf["accel"]
+                    pkt_sq[phase, i] += _square_norm(err)
+                    acc_sq[phase, i] += _square_norm(inf["accel"])
+                    pkt_count[phase, i] += 1
         k += 1
         record_state(k, infos)
         if on_step is not None:
@@ -156,6 +173,10 @@ def rollout(
         "diverged": np.array(diverged),
         "cause": causes[: rec["trig"].shape[0]],
         "qp_solves": np.array(counts["qp_solves"]),
+        "packet_sq_error": pkt_sq,
+        "packet_sq_accel": acc_sq,
+        "packets": pkt_count,
+        "sent": sent[: rec["trig"].shape[0]],
     }
     # a policy that computes a command on steps that do not trigger counts them itself (a learned
     # trigger's base controller and the policy network run every step)
@@ -211,6 +232,9 @@ def rollout_batch(
     unspecified = CAUSES.index("unspecified")
     ends = np.full(B, steps)  # steps each episode ran
     done = np.zeros(B, bool)
+    # the packets' feed-forward acceleration against the sender's true one at the send time
+    pkt_sq, acc_sq, pkt_count = np.zeros((B, 2, n)), np.zeros((B, 2, n)), np.zeros((B, 2, n), np.int64)
+    sent_rec = np.zeros((B, steps, n), bool)  # the broadcasts (a trigger's may wait for the modem)
 
     def put(key, k, idx, value, rows=None):
         """rec[key][idx, k] = value, only where ``rows`` (the live agents) when given."""
@@ -242,12 +266,22 @@ def rollout_batch(
         est = info.get("estimate")
         if est is not None and np.shape(est)[-1:] == (3,):
             rec["estimate"][:, k] = np.where(live[..., None], np.asarray(est).reshape(B, n, 3), np.nan)
+        late = out.t >= metrics.TRANSIENT_END - 1e-9  # the sends at the step's start: their phase
         out = core.step(acts)
         idx = np.flatnonzero(~done)
         for key, got in (("tau", out.tau), ("trig", out.triggered), ("tau_d", out.tau_d)):
             put(key, k, idx, np.asarray(got)[idx], live[idx])
         put("lumped", k, idx, np.asarray(out.lumped)[idx], live[idx])
         put("reward", k, idx, np.asarray(out.reward)[idx], live[idx])
+        sent = (out.sent > 0) & live & ~done[:, None]
+        sent_rec[:, k] = sent
+        if sent.any():
+            err = out.packet_accel - out.accel
+            for phase, rows in ((0, sent & ~late[:, None]), (1, sent & late[:, None])):
+                at = (rows.nonzero()[0], phase, rows.nonzero()[1])
+                pkt_sq[at] += _square_norm(err[rows])
+                acc_sq[at] += _square_norm(out.accel[rows])
+                pkt_count[at] += 1
         record_state(k + 1, out, live)
         if on_step is not None:
             on_step(k + 1)
@@ -271,7 +305,15 @@ def rollout_batch(
         for key, v in rec.items():
             v = v[b]
             arr[key] = v[: K + 1] if v.shape[0] == T1 else v[:K]
-        extra = {"diverged": np.array(bool(diverged[b])), "cause": causes[b, :K], "qp_solves": qp[b]}
+        extra = {
+            "diverged": np.array(bool(diverged[b])),
+            "cause": causes[b, :K],
+            "qp_solves": qp[b],
+            "packet_sq_error": pkt_sq[b],
+            "packet_sq_accel": acc_sq[b],
+            "packets": pkt_count[b],
+            "sent": sent_rec[b, :K],
+        }
         if comp is not None:
             extra["computations"] = comp[b]
         trajs.append(Trajectory(**arr, extra=extra))
@@ -312,6 +354,32 @@ def episode_metrics(traj: Trajectory, scenario: Scenario, tol: float = 0.2) -> d
     out["qp_solves"] = (
         np.asarray(traj.extra.get("qp_solves", np.zeros(traj.trig.shape[1]))).astype(int).tolist()
     )
+    # the three events counted apart, per agent and per second: solves (the controller's
+    # computations), actuator updates (the env's triggers: what the reward's trigger price
+    # prices) and broadcasts (packets sent: a trigger's waits while the modem is busy)
+    duration = max(float(traj.t[-1] - traj.t[0]), scenario.dt)
+    out["updates_per_s"] = [c / duration for c in out["triggers"]]
+    out["solves_per_s"] = [c / duration for c in out["computations"]]
+    sent = traj.extra.get("sent")
+    if sent is not None:
+        sent = np.asarray(sent, bool)
+        out["broadcasts"] = sent.sum(axis=0).astype(int).tolist()
+        out["broadcasts_per_s"] = [c / duration for c in out["broadcasts"]]
+        ibt = metrics.inter_event_times(traj.t[: sent.shape[0]], sent)
+        out["inter_broadcast_min"] = ibt["min"].tolist()
+        out["inter_broadcast_median"] = ibt["median"].tolist()
+    # the packets' feed-forward acceleration against the true one at each send (auv_marl.packets),
+    # RMS over each agent's packets, m/s^2, beside the RMS of the true acceleration at those times:
+    # over the episode, and over the sends from metrics.TRANSIENT_END on (the steady state)
+    count = traj.extra.get("packets")
+    if count is not None:
+        count = np.asarray(count)
+        for name, key in (("packet_accel_error", "packet_sq_error"), ("packet_accel_rms", "packet_sq_accel")):
+            total = np.asarray(traj.extra[key])
+            windows = (("", total.sum(axis=0), count.sum(axis=0)), ("_steady", total[1], count[1]))
+            for suffix, sq, c in windows:
+                mean_sq = sq / np.maximum(c, 1)
+                out[name + suffix] = [float(np.sqrt(m)) if k > 0 else None for m, k in zip(mean_sq, c)]
     return out
 
 

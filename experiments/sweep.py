@@ -160,6 +160,7 @@ ENV_OVERRIDES = {
     "randomise": "true: the start layout and the reference's phase drawn per seed "
     "(auv_marl.distributions.randomised_layout)",
     "noise_free": "true: no sensor noise (the rules' noise-sensitivity check)",
+    "packet": "the packets' feed-forward acceleration, one of auv_marl.packets.PACKET_ACCELERATIONS",
 }
 """The scenario changes a job may carry (:attr:`Job.env`), with what each means."""
 
@@ -185,6 +186,10 @@ def _check_env(key: str, v) -> None:
         ok = v in ACTION_MODES
     elif key in ("randomise", "noise_free"):
         ok = isinstance(v, bool)
+    elif key == "packet":
+        from auv_marl.packets import PACKET_ACCELERATIONS
+
+        ok = v in PACKET_ACCELERATIONS
     else:
         ok = isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 and (key != "loss" or v <= 1)
     if not ok:
@@ -204,8 +209,10 @@ def job_scenario(job: Job):
     env = dict(job.env)
     if "action_mode" in env:
         sc = sc.replace(action_mode=env["action_mode"])
-    if "loss" in env or "delay" in env:
+    if "loss" in env or "delay" in env or "packet" in env:
         ch = sc.channel
+        if "packet" in env:
+            ch = dc.replace(ch, packet_acceleration=env["packet"])
         if "loss" in env:
             ch = dc.replace(ch, loss_prob=float(env["loss"]))
         if "delay" in env:
@@ -228,7 +235,7 @@ def provenance(job: Job) -> dict:
     policy's digest and how it acts (:data:`~auv_marl.policies.rl.ACTING_VERSION`). A stored result
     with other ones is not current."""
     from auv_marl import ENV_SEMANTICS
-    from auv_marl.policies.registry import POLICIES_VERSION, method_params, trained_digest
+    from auv_marl.policies.registry import POLICIES_VERSION, method_params, trained_digest, trained_semantics
     from auv_marl.policies.rl import ACTING_VERSION
     from auv_marl.scenarios import scenario_to_dict
 
@@ -239,7 +246,12 @@ def provenance(job: Job) -> dict:
         "env_semantics": ENV_SEMANTICS,
         "policies_version": POLICIES_VERSION,
         **(
-            {"trained_sha256": d, "acting_version": ACTING_VERSION}
+            {
+                "trained_sha256": d,
+                "acting_version": ACTING_VERSION,
+                # the contract it was trained under: a policy of an older one is labelled as such
+                "trained_env_semantics": trained_semantics(job.method, dict(job.params)),
+            }
             if (d := trained_digest(job.method, dict(job.params)))
             else {}
         ),
@@ -271,9 +283,9 @@ def batch_key(job: Job) -> tuple | None:
     the same parameter names (values may differ: a threshold sweep; a learned method's one trained
     policy: the same values), one duration, and scenarios of one structure
     (:meth:`~auv_marl.core.FormationCore.structure`) and one vehicle (what the policies' nominal
-    model is built from), so the episodes of both paper working conditions, their channel and
-    noise variants, can share a batch; None for a job that runs alone (a method not on the
-    batched stack)."""
+    model is built from; each row's rule reads its own episode's declared sensors), so the
+    episodes of both paper working conditions, their channel, packet and noise variants, can share
+    a batch; None for a job that runs alone (a method not on the batched stack)."""
     from auv_marl.core import FormationCore
     from auv_marl.experiments.runner import is_batched
     from auv_marl.policies.registry import SPECS
@@ -320,7 +332,14 @@ def _episodes(jobs: list[Job]) -> list[tuple]:
     n = sc.n_agents
     layout = FormationEnv(sc).layout
     params = [method_params(j.method, dict(j.params), sc.action_mode) for j in jobs]
-    policy = build_batch(jobs[0].method, sc, layout, len(jobs) * n, [p for p in params for _ in range(n)])
+    policy = build_batch(
+        jobs[0].method,
+        sc,
+        layout,
+        len(jobs) * n,
+        [p for p in params for _ in range(n)],
+        sensors=[s.sensors for s in scs for _ in range(n)],  # each episode's declared suite
+    )
     t0 = _time.perf_counter()
     trajs = rollout_batch(scs, policy, [j.seed for j in jobs])
     wall = (_time.perf_counter() - t0) / len(jobs)  # each episode's share of the batch's time

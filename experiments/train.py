@@ -55,6 +55,7 @@ __all__ = [
     "make_model",
     "train",
     "evaluate",
+    "record_evaluation",
     "ship",
     "SHIPPED",
     "save_checkpoint",
@@ -556,6 +557,7 @@ def train(
         # a resumed run continues its episodes and counters, even from a checkpoint at 0 steps
         model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=not resumed)
     save_checkpoint(model, ckpt, meta_of(model))
+    from auv_marl import ENV_SEMANTICS
     from auv_marl.policies.rl import save_policy, signature
 
     save_policy(out, model.policy, model.get_env())
@@ -572,12 +574,14 @@ def train(
         "env_share": clock["env"] / wall,
         "features_share": clock["features"] / wall,
         "signature": signature(venv.layout, kind),
+        "env_semantics": ENV_SEMANTICS,  # the contract it was trained under
         # the price it trained at (trigger_price above is the override, None: the distribution's own)
         "reward": {"trigger_price": float(venv.scenario.reward.trigger_price)},
         "command": f"auv-marl train -m {kind}{flag} --timesteps {int(timesteps)} --seed {seed} -o {out}",
     }
     (out / "run.json").write_text(dumps(summary, indent=1, default=str))
     summary["evaluation"] = evaluate(out)
+    summary["evaluation_env_semantics"] = ENV_SEMANTICS
     (out / "run.json").write_text(dumps(summary, indent=1, default=str))
     return summary
 
@@ -624,6 +628,25 @@ def ship(out_dir) -> Path:
 
 EVALUATION = {"scenario": "paper_wc1", "seed": 0, "duration": 20.0}
 """The short fixed evaluation every trained policy reports (and a shipped one reproduces)."""
+
+
+def record_evaluation(directory) -> dict:
+    """Run the fixed evaluation of the policy in ``directory`` and write it into its ``run.json``
+    (``evaluation``, with ``evaluation_env_semantics``: the contract it ran under), keeping the
+    rest of the training's record (its own ``env_semantics``, if any, is the contract it trained
+    under). Returns the evaluation."""
+    from auv_marl import ENV_SEMANTICS
+    from auv_marl.validation import json_load
+
+    path = Path(directory) / "run.json"
+    run = json_load(path)
+    if not isinstance(run, dict) or "kind" not in run:
+        raise ValueError(f"{path}: not a training run's record")
+    res = evaluate(directory)
+    run["evaluation"] = res
+    run["evaluation_env_semantics"] = ENV_SEMANTICS
+    path.write_text(dumps(run, indent=1, default=str))
+    return res
 
 
 def evaluate(

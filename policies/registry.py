@@ -103,7 +103,7 @@ __all__ = [
     "tuned_file",
     "tuned_source",
     "TUNED_MODE",
-    "NOMINAL_SENSOR",
+    "declared_sensor",
     "POLICIES_VERSION",
     "rule_defaults",
     "period_params",
@@ -112,6 +112,8 @@ __all__ = [
     "trained_prices",
     "PRICE_KEY",
     "trained_digest",
+    "trained_semantics",
+    "UNRECORDED_SEMANTICS",
     "is_available",
     "load_team",
     "make_base_controller",
@@ -121,7 +123,7 @@ __all__ = [
 
 TUNED_DIR = Path(__file__).with_name("tuned")
 
-POLICIES_VERSION = 5
+POLICIES_VERSION = 6
 """Version of what the scripted methods compute: bumped by every change to a controller or rule
 that alters an episode for the same scenario, seed and parameters (their defaults included), so
 that stored results of the old behaviour are recomputed. 2: noise-aware rules (the nominal sensor
@@ -131,20 +133,30 @@ mode (moment mode is bit for bit version 2's without it). 3: the paper's label o
 4: the batched control stack (the same laws over rows; its commands agree with version 3's within
 1e-15 open loop, so closed loops drift apart at that level: the controller goldens). 5: compiled
 kernels for the potential field, the barrier filters and the RBFNN, the MPC's QPs in force
-coordinates (batched active set, screened DAQP): the same optima, rounded otherwise (1e-13)."""
+coordinates (batched active set, screened DAQP): the same optima, rounded otherwise (1e-13). 6: the
+rules' noise gates read the scenario's declared sensor suite (:func:`declared_sensor`), not one
+fixed specification."""
 
-NOMINAL_SENSOR = {
-    "noise_position": 0.025,
-    "noise_attitude": 0.003,
-    "noise_velocity": 0.01,
-    "noise_rate": 0.003,
-}
-"""The nominal sensor specification every event-triggered rule is given (standard deviations: m,
-rad, m/s, rad/s), as the controllers are given the nominal vehicle model: a USBL/DVL/AHRS-class
-set for a BlueROV2-size vehicle, chosen by us and never read from a scenario. The rules count an
-event only when what they watch is inconsistent with this noise (a chi-square test,
-:class:`~auv_marl.policies.triggers.NoiseGates`); the scenarios' true noise differs
-(``paper_wc2``: 0.02 m, 0.002 rad, 0.01 m/s, 0.002 rad/s; ``paper_wc1``: none)."""
+
+def declared_sensor(scenario: Scenario) -> dict[str, float]:
+    """The sensor specification every event-triggered rule is given (standard deviations: m, rad,
+    m/s, rad/s, as the rules' ``noise_*`` keys): the suite the scenario *declares*
+    (``Scenario.sensors``), as the controllers are given the nominal vehicle model, never its
+    simulated noise (which a vehicle does not know). The rules count an event only when what they
+    watch is inconsistent with this noise (a chi-square test,
+    :class:`~auv_marl.policies.triggers.NoiseGates`); a declared ideal suite (``paper_wc1``) leaves
+    every gate open. Before contract v3 every scenario's rules read one fixed USBL-class
+    specification (:data:`~auv_marl.disturbances.USBL_CLASS`), which on the noise-free
+    ``paper_wc1`` blocked every event until the error state had moved 18 cm or 7.2 cm/s (the
+    contract review's figures)."""
+    d = scenario.sensors
+    return {
+        "noise_position": d.position,
+        "noise_attitude": d.attitude,
+        "noise_velocity": d.linear_velocity,
+        "noise_rate": d.angular_velocity,
+    }
+
 
 SAFETY_RATE = 1.0
 """Barrier rate (1/s) of the safety event every event-triggered rule carries, and of the
@@ -242,6 +254,29 @@ def trained_digest(name: str, params: dict | None = None) -> str | None:
         p = trained_dir(name, _price(name, params)) / f
         h.update(p.read_bytes() if p.is_file() else b"missing")
     return h.hexdigest()
+
+
+UNRECORDED_SEMANTICS = "core-v2/obs-v1"
+"""The env semantics of a trained policy whose ``run.json`` records none: trained before contract
+v3 (:data:`auv_marl.core.SEMANTICS_VERSION`), when training began recording it."""
+
+
+def trained_semantics(name: str, params: dict | None = None) -> str | None:
+    """The env semantics (:data:`auv_marl.ENV_SEMANTICS`) a learned method's stored policy was
+    trained under, as its ``run.json`` records it (:data:`UNRECORDED_SEMANTICS` if it does not);
+    None for a scripted method or a policy not stored here."""
+    if not SPECS[name].learned:
+        return None
+    d = trained_dir(name, _price(name, params))
+    return _semantics_of(d) if (d / "run.json").is_file() else None
+
+
+def _semantics_of(directory: Path) -> str:
+    from auv_marl.validation import json_load
+
+    run = json_load(directory / "run.json")
+    got = run.get("env_semantics") if isinstance(run, dict) else None
+    return got if isinstance(got, str) else UNRECORDED_SEMANTICS
 
 
 #: name -> one-line description, of the methods available here (learned ones with a checkpoint)
@@ -352,13 +387,16 @@ def build_batch(
     params: dict[str, Any] | list | None = None,
     *,
     controller=None,
+    sensors: list | None = None,
 ):
     """Method ``name`` over ``rows`` agent rows (B episodes x N agents, row = b N + i) as one
     :class:`~auv_marl.policies.batch.BatchPolicy`, with ``params`` for every row or one dict per
     row (each checked, over the spec's defaults). ``controller``: a
     :class:`~auv_marl.policies.batch.BatchController` over the rows to run instead of the method's
     own, under the method's rule (e.g. a :class:`~auv_marl.policies.batch.PerAgentController` of a
-    user's own per-agent controllers)."""
+    user's own per-agent controllers). ``sensors``: the declared sensor suite of each row's episode
+    (a :class:`~auv_marl.disturbances.SensorSuite` per row; default: ``scenario.sensors`` for
+    every row), which the rules' noise gates read (:func:`declared_sensor`)."""
     from .avoidance import APF
     from .backstepping import BacksteppingBatch, BacksteppingGains
     from .batch import BatchPolicy, stack_params
@@ -411,15 +449,21 @@ def build_batch(
 
     setpoint = scenario.action_mode == "heading"
     # every event-triggered rule also fires on the obstacle barrier condition (triggers.TimedBatch)
-    safety = {"safety_rate": SAFETY_RATE, "radius": scenario.vehicle.radius, **NOMINAL_SENSOR}
+    safety = {"safety_rate": SAFETY_RATE, "radius": scenario.vehicle.radius}
     if setpoint:
         safety["heading_weight"] = 0.0
+    if sensors is None:
+        gates = [declared_sensor(scenario)] * rows
+    elif len(sensors) != rows:
+        raise ValueError(f"{name}: {len(sensors)} declared sensor suites for {rows} rows")
+    else:
+        gates = [declared_sensor(scenario.replace(sensors=s)) for s in sensors]
 
     def rule():
         if every[0] is not None:
             return PeriodicBatch(rows, np.array(every, dtype=np.int64))
         args: tuple = ()
-        kw = [{**safety, **_prefixed(p, "etm.")} for p in P]
+        kw = [{**safety, **g, **_prefixed(p, "etm.")} for p, g in zip(P, gates)]
         if spec.rule == "prediction":  # the MPC's span is the horizon, its heading law's wn
             from .mpc import MPCConfig
 
@@ -518,6 +562,16 @@ def load_batch(directory, scenario: Scenario, layout: ObsLayout, rows: int) -> L
     if kind not in learned_methods():
         raise ValueError(f"{d / 'run.json'}: kind must be one of {learned_methods()}, got {kind!r}")
     check_signature(run.get("signature", {}), signature(layout, kind))
+    from auv_marl import ENV_SEMANTICS
+
+    if (trained := _semantics_of(d)) != ENV_SEMANTICS:  # it acts, but under another contract
+        import warnings
+
+        warnings.warn(
+            f"{d}: {kind} was trained under env semantics {trained}; it acts here under "
+            f"{ENV_SEMANTICS} (retrain it: auv-marl train -m {kind})",
+            stacklevel=2,
+        )
     try:
         stored = load_policy(d)
     except ImportError as e:

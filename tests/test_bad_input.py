@@ -527,7 +527,7 @@ def test_the_central_gymnasium_face_refuses_complex_actions():
     """It cast to float32 with a ComplexWarning and stepped."""
     import gymnasium
 
-    env = gymnasium.make("auv_marl/Formation-v0", scenario="paper_wc1", max_cycles=5).unwrapped
+    env = gymnasium.make("auv_marl/Formation-v1", scenario="paper_wc1", max_cycles=5).unwrapped
     env.reset(seed=0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")

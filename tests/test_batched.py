@@ -52,9 +52,9 @@ def test_a_batch_of_both_working_conditions_and_their_variants_is_each_run_alone
     layout = FormationEnv(scs[0]).layout
     params = method_params(method, None, scs[0].action_mode)
     n = scs[0].n_agents
-    batch = rollout_batch(
-        scs, build_batch(method, scs[0], layout, len(scs) * n, params), [j.seed for j in jobs]
-    )
+    sensors = [s.sensors for s in scs for _ in range(n)]  # each row's episode's declared suite
+    policy = build_batch(method, scs[0], layout, len(scs) * n, params, sensors=sensors)
+    batch = rollout_batch(scs, policy, [j.seed for j in jobs])
     for j, sc, got in zip(jobs, scs, batch):
         (alone,) = rollout_batch([sc], build_batch(method, sc, layout, n, params), [j.seed])
         _equal(got, alone)

@@ -145,12 +145,13 @@ def test_listening_graph_bad_arguments() -> None:
 
 
 # ------------------------------------------------------------------ config
-def test_default_config_is_ideal() -> None:
+def test_default_config_is_ideal_but_for_the_modems_capacity() -> None:
     c = ChannelConfig()
     assert c.delay_steps == 0 and c.delay_jitter_steps == 0
     assert c.loss_prob == 0.0 and math.isinf(c.max_range) and c.graph == "leader"
-    assert c.ideal
-    assert not ChannelConfig(loss_prob=0.1).ideal
+    assert c.packet_rate == 0.5 and not c.ideal
+    assert ChannelConfig(packet_rate=math.inf).ideal
+    assert not ChannelConfig(packet_rate=math.inf, loss_prob=0.1).ideal
 
 
 @pytest.mark.parametrize(

@@ -336,39 +336,3 @@ def test_observation_bounds_do_not_depend_on_the_scenario():
         ObsLayout(1, 1, 1, 3, action_mode="thrust")
     with pytest.raises(auv_marl.ScenarioError, match="arena"):
         load_scenario("paper_wc1").replace(arena=5000.0)
-
-
-@pytest.mark.parametrize("mode", ["true", "nominal"])
-def test_packets_carry_the_chosen_acceleration(mode):
-    """``channel.packet_acceleration``: "true" is the plant's acceleration over the step (the
-    env's diagnostics); "nominal" is what the sender can know, its nominal model under the held
-    command at its measured state (sensor noise on, so measured and true differ)."""
-    from auv_marl import dynamics
-
-    base = load_scenario("paper_wc2")
-    sc = base.replace(channel=dataclasses.replace(base.channel, packet_acceleration=mode))
-    core = FormationCore(sc)
-    core.reset(seeds=[3])
-    rng = np.random.default_rng(0)
-    for k in range(6):
-        act = np.concatenate([rng.uniform(-0.5, 0.5, (1, sc.n_agents, 4)), np.ones((1, sc.n_agents, 1))], -1)
-        meas, x, v_c = core.meas[0, 0].copy(), core.x[0, 0].copy(), core.v_current[0].copy()
-        out = core.step(act)
-        held = out.tau[0, 0]
-        pkt, has = core.channel.latest_from(0)
-        assert has[0, 1:].all()
-        got = pkt[0, 1, 7:10]  # the leader's packet, as follower 1 holds it
-        nominal = dynamics.ned_acceleration(meas, dynamics.rhs(meas, held, sc.vehicle.params()))
-        true = dynamics.ned_acceleration(x, dynamics.rhs(x, held, sc.plant.params(), out.tau_d[0, 0], v_c))
-        want, other = (nominal, true) if mode == "nominal" else (true, nominal)
-        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9, err_msg=f"step {k}")
-        assert np.abs(got - other).max() > 1e-6
-    with pytest.raises(ValueError, match="packet_acceleration"):
-        ChannelConfig(packet_acceleration="guess")
-
-
-def test_packets_carry_what_a_vehicle_can_know_by_default():
-    """The evaluation issue's switch: the default packet acceleration is the nominal model's."""
-    assert ChannelConfig().packet_acceleration == "nominal"
-    for name in ("paper_wc1", "paper_wc2", "obstacles", "cluttered", "tuning"):
-        assert load_scenario(name).channel.packet_acceleration == "nominal", name

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import auv_marl
-from auv_marl import formation_v0
+from auv_marl import formation_v1
 from auv_marl.central import ENV_ID, CentralFormationEnv
 
 
@@ -42,11 +42,11 @@ def test_central_env_is_the_parallel_env_stacked():
 
 
 def test_pettingzoo_module_convention_and_per_agent_spaces():
-    assert formation_v0.parallel_env("paper_wc1").metadata["name"] == "auv_formation_v0"
-    aec = formation_v0.env("paper_wc1")
+    assert formation_v1.parallel_env("paper_wc1").metadata["name"] == "auv_formation_v1"
+    aec = formation_v1.env("paper_wc1")
     aec.reset(seed=0)
     assert aec.agents == sorted(aec.agents, key=lambda a: int(a.split("_")[1]))  # a stable order
-    p = formation_v0.parallel_env("paper_wc1")
+    p = formation_v1.parallel_env("paper_wc1")
     s0, s1 = p.action_space("auv_0"), p.action_space("auv_1")
     assert s0 == s1 and s0 is not s1  # seeding one agent's space leaves the others alone
     s0.seed(1)

@@ -171,11 +171,11 @@ def test_both_faces_take_dead_actions_alike():
     in each factory."""
     import inspect
 
-    from auv_marl import formation_v0
+    from auv_marl import formation_v1
     from auv_marl.formation import DEAD_ACTIONS
 
     assert DEAD_ACTIONS == ("raise", "ignore")
-    for factory in (auv_marl.parallel_env, auv_marl.env, auv_marl.raw_env, formation_v0.env):
+    for factory in (auv_marl.parallel_env, auv_marl.env, auv_marl.raw_env, formation_v1.env):
         assert inspect.signature(factory).parameters["dead_actions"].default == "raise"
         assert "dead_actions" in factory.__doc__ and '"ignore"' in factory.__doc__, factory
         with pytest.raises(ValueError, match="dead_actions: 'drop' is not one of"):

@@ -23,7 +23,7 @@ def test_the_readme_says_how_to_install_torch_first_and_each_extra_quoted():
     for extra in ("sb3", "ray", "rllib", "torchrl", "bench"):
         assert f"| `{extra}` |" in install, f"what the {extra} extra enables"
     assert "CUDA" in install and "set_num_threads(1)" in install
-    assert "auv_marl:auv_marl/Formation-v0" in install
+    assert "auv_marl:auv_marl/Formation-v1" in install
     assert "None is shipped yet" not in README
 
 
@@ -31,14 +31,14 @@ def test_the_gymnasium_id_in_its_module_form_works_from_a_fresh_interpreter():
     code = (
         "import gymnasium, sys\n"
         "assert 'auv_marl' not in sys.modules\n"
-        "env = gymnasium.make('auv_marl:auv_marl/Formation-v0', scenario='paper_wc1', max_cycles=3)\n"
+        "env = gymnasium.make('auv_marl:auv_marl/Formation-v1', scenario='paper_wc1', max_cycles=3)\n"
         "obs, info = env.reset(seed=0)\n"
         "print(obs.shape)\n"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     without = subprocess.run(
-        [sys.executable, "-c", "import gymnasium; gymnasium.make('auv_marl/Formation-v0')"],
+        [sys.executable, "-c", "import gymnasium; gymnasium.make('auv_marl/Formation-v1')"],
         capture_output=True,
         text=True,
         timeout=300,

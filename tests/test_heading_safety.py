@@ -206,7 +206,7 @@ def test_packets_carry_the_leaders_measured_yaw_rate_and_the_leader_sees_the_pat
     followers' observation at k + 1 on: their ``ref_r`` is the leader's measured yaw rate nu[5] at
     its last trigger step, and its age that step's age. The leader's own ``ref_r`` is the reference
     path's heading rate (v_x a_y - v_y a_x) / |v_h|^2 now."""
-    sc = load_scenario("paper_wc2").replace(duration=4.0, channel=ChannelConfig())
+    sc = load_scenario("paper_wc2").replace(duration=4.0, channel=ChannelConfig(packet_rate=math.inf))
     assert sc.channel.ideal and sc.noise.angular_velocity > 0
     env = FormationEnv(sc)
     team = build("backstepping", sc, env.layout, load_tuned("backstepping"))

@@ -1134,8 +1134,9 @@ def test_a_team_pickled_mid_episode_continues_exactly(method):
 
 # ------------------------------------------------------------------ noise-aware rules, the plan anchor
 def test_noise_gate_keeps_an_error_state_rule_from_firing_on_nominal_noise(env1):
-    from auv_marl.policies.registry import NOMINAL_SENSOR
+    from auv_marl.policies.registry import declared_sensor
 
+    NOMINAL_SENSOR = declared_sensor(load_scenario("paper_wc2"))  # the USBL-class suite it declares
     layout = env1.layout
     rng = np.random.default_rng(0)
     sp, sv = NOMINAL_SENSOR["noise_position"], NOMINAL_SENSOR["noise_velocity"]

@@ -238,10 +238,13 @@ def test_inter_event_times():
     trig[[0, 1, 4, 9], 0] = True  # gaps 0.5, 1.5, 2.5
     trig[[3], 1] = True  # one trigger -> nan
     iet = metrics.inter_event_times(t, trig)
-    assert set(iet) == {"min", "mean"}
+    assert set(iet) == {"min", "mean", "p10", "median", "p90"}
     assert iet["min"][0] == pytest.approx(0.5) and iet["mean"][0] == pytest.approx(1.5)
-    assert np.isnan(iet["min"][1]) and np.isnan(iet["mean"][1])
-    assert np.isnan(iet["min"][2]) and np.isnan(iet["mean"][2])
+    # the distribution of the gaps 0.5, 1.5, 2.5 (numpy's linear percentiles)
+    assert iet["p10"][0] == pytest.approx(0.7) and iet["median"][0] == pytest.approx(1.5)
+    assert iet["p90"][0] == pytest.approx(2.3)
+    for k in iet:
+        assert np.isnan(iet[k][1]) and np.isnan(iet[k][2]), k
 
 
 def test_control_energy():
@@ -280,6 +283,9 @@ SUMMARY_KEYS = {
     "convergence_tol",
     "inter_event_min",
     "inter_event_mean",
+    "inter_event_p10",
+    "inter_event_median",
+    "inter_event_p90",
     "control_energy",
     "min_clearance",
     "collision_steps",
