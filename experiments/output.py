@@ -26,7 +26,7 @@ The documents:
     (``mse_max`` / ``mse_mean``: method -> component -> stat, MSE in m² for z1 and m²/s² for z2;
     ``seeds``: method -> count), ``table3`` (method -> ``seeds``, ``triggers`` and
     ``trigger_fraction`` per agent, ``triggers_total``, ``computations_total``,
-    ``qp_solves_total``, ``cause_share``: cause -> stat) and ``measures`` (method -> ``seeds``,
+    ``broadcasts_total``, ``qp_solves_total``, ``cause_share``: cause -> stat) and ``measures`` (method -> ``seeds``,
     ``failed``, ``collided``, and a stat per measure of :data:`~auv_marl.experiments.tables.MEASURES`).
 ``run``
     The run's record as stored (:func:`~auv_marl.experiments.runner.make_record`) without its
@@ -143,6 +143,7 @@ UNITS: dict[str, str | dict[str, str]] = {
     "packet_accel_error_steady": "m/s^2",
     "packet_accel_rms_steady": "m/s^2",
     "qp_solves_total": "count",
+    "broadcasts_total": "count",
     "collision_steps": "count",
     "trigger_fraction": "fraction",
     "inter_event_one_sample_share": "fraction",

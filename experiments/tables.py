@@ -165,7 +165,7 @@ def table2(records, scenario: str = "paper_wc1", methods=None) -> dict:
 
 def table3(records, scenario: str, methods=None) -> dict:
     """{method: {"seeds": n, "triggers" / "trigger_fraction": {agent: stat}, "triggers_total",
-    "computations_total", "qp_solves_total": stat (per episode, all AUVs), "cause_share":
+    "computations_total", "broadcasts_total", "qp_solves_total": stat (per episode, all AUVs), "cause_share":
     {cause: stat}}}: counts, and fractions of the episode's steps (0-1) or of its triggers."""
     g = _group(records, scenario)
     methods = methods or list(g)
@@ -187,9 +187,13 @@ def table3(records, scenario: str, methods=None) -> dict:
             "trigger_fraction": {
                 a: stat([r["metrics"]["trigger_fraction"][i] for r in rs]) for i, a in enumerate(names)
             },
-            # one trigger = one broadcast + one actuator update; the controller computes on each
+            # a trigger is an actuator update; the controller computes (solves) on each, and the
+            # agent broadcasts unless its modem is busy (then the broadcast waits): counted apart
             "triggers_total": stat([sum(r["metrics"]["triggers"]) for r in rs]),
             "computations_total": stat([sum(r["metrics"].get("computations", [])) for r in rs]),
+            "broadcasts_total": stat(
+                [sum(r["metrics"].get("broadcasts", r["metrics"]["triggers"])) for r in rs]
+            ),
             "qp_solves_total": stat([sum(r["metrics"].get("qp_solves", [])) for r in rs]),
             # a cause absent from a seed's run is a share of 0 there
             "cause_share": {c: stat(v + [0.0] * (len(rs) - len(v))) for c, v in sorted(causes.items())},
@@ -329,21 +333,22 @@ def measures_markdown(t: dict, scenario: str) -> str:
 
 
 def causes_table(t3: dict, scenario: str) -> TextTable:
-    """Triggers, controller computations and QP solves per episode (all AUVs), and what caused the
-    triggers (share of all triggers, mean over seeds)."""
+    """Triggers (actuator updates), controller computations (solves), broadcasts and QP solves per
+    episode (all AUVs), and what caused the triggers (share of all triggers, mean over seeds)."""
     names = sorted({c for row in t3.values() for c in row.get("cause_share", {})})
     rows = []
     for m, row in t3.items():
         cells = [m] + [
-            f"{row[k]['mean']:.0f}" for k in ("triggers_total", "computations_total", "qp_solves_total")
+            f"{row[k]['mean']:.0f}"
+            for k in ("triggers_total", "computations_total", "broadcasts_total", "qp_solves_total")
         ]
         share = row["cause_share"]
         cells += [f"{100 * share[c]['mean']:.1f} %" if c in share else "0.0 %" for c in names]
         rows.append(cells)
     return TextTable(
-        f"Triggers, computations, QP solves and trigger causes, {scenario}",
+        f"Triggers (actuator updates), computations, broadcasts, QP solves and trigger causes, {scenario}",
         "(per episode, all AUVs)",
-        ["method", "triggers", "computations", "QP solves"] + names,
+        ["method", "triggers", "computations", "broadcasts", "QP solves"] + names,
         rows,
     )
 
