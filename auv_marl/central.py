@@ -21,7 +21,6 @@ import numpy as np
 
 from .core import FormationCore
 from .formation import FormationEnv
-from .layout import ACTION_SIZE
 from .scenarios import Scenario, load_scenario
 from .validation import integer, show
 
@@ -59,7 +58,8 @@ class CentralFormationEnv(gymnasium.Env):
         n = len(self.agents)
         o = self.par.observation_space(self.agents[0])
         self.observation_space = gymnasium.spaces.Box(np.tile(o.low, n), np.tile(o.high, n), dtype=np.float32)
-        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (ACTION_SIZE * n,), dtype=np.float32)
+        width = self.par.layout.action_size
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (width * n,), dtype=np.float32)
         self._obs = None
 
     @property
@@ -83,7 +83,7 @@ class CentralFormationEnv(gymnasium.Env):
 
     def step(self, action):
         a = _real_array("action", action, self.action_space.shape)
-        per = a.reshape(len(self.agents), ACTION_SIZE)
+        per = a.reshape(len(self.agents), -1)
         live = set(self.par.agents)
         obs, rewards, terms, truncs, infos = self.par.step(
             {name: per[i] for i, name in enumerate(self.agents) if name in live}
@@ -169,7 +169,7 @@ class CentralFormationVectorEnv(gymnasium.vector.VectorEnv):
             raise ValueError(f"actions: non-finite values in sub-env(s) {bad.tolist()}")
         B, n = self.num_envs, self.n
         live = self._alive
-        out = self.core.step(a.reshape(B, n, ACTION_SIZE))
+        out = self.core.step(a.reshape(B, n, -1))
         reward = np.where(live, np.asarray(out.reward, dtype=float), 0.0).sum(axis=1)
         terminated = (np.asarray(out.terminated) & live).any(axis=1)
         truncated = ~terminated & (np.asarray(out.truncated) | ~out.alive.any(axis=1))

@@ -41,14 +41,16 @@ from . import dynamics
 from .channel import BatchChannel
 from .distributions import load_distribution
 from .jit import kernel
-from .layout import ACTION_SIZE, OBS_VERSION, SPEED_BOUND, TIME_BOUND, ObsInputs, ObsLayout, fill_observation
+from .layout import OBS_VERSION, SPEED_BOUND, TIME_BOUND, ObsInputs, ObsLayout, fill_observation
 from .obstacles import nearest_from_distances, padded_obstacles
 from .packets import (
     IMU,
+    INTENT_BOUND,
     PACKET_SIZE,
     PKT_ACC,
     PKT_PSI,
     PKT_R,
+    SENDER_SUPPLIED,
     imu_update,
     make_packets,
     modem_gap_steps,
@@ -87,6 +89,7 @@ _SHARED = (
     "arena",
     "terminate_on_collision",
     "action_mode",
+    "plan_moves",
 )
 
 
@@ -224,7 +227,16 @@ class FormationCore:
             raise ScenarioError(
                 f"max_cycles: {longest:g} s of episode exceed the observation's time bound {TIME_BOUND:g} s"
             )
-        self.layout = ObsLayout(o.preview_points, o.neighbours, o.obstacles, n, action_mode=first.action_mode)
+        self.plan_moves = first.plan_moves
+        self.layout = ObsLayout(
+            o.preview_points,
+            o.neighbours,
+            o.obstacles,
+            n,
+            action_mode=first.action_mode,
+            plan_moves=self.plan_moves,
+            intent=self._intent(first),
+        )
         self.ref_times = o.preview_dt * np.arange(0, o.preview_points + 1)  # now + the preview
         self.agent_ids = np.arange(n)
         self._episode_index, self._agent_index = np.arange(B), np.arange(n)
@@ -256,7 +268,13 @@ class FormationCore:
             "n_agents": s.n_agents,
             "formation.rotate_with_leader": s.formation.rotate_with_leader,
             "force.components": s.force.components,
+            "channel.packet_acceleration (sender-supplied or not)": FormationCore._intent(s),
         }
+
+    @staticmethod
+    def _intent(s: Scenario) -> bool:
+        """Whether the actions end with the sender-supplied acceleration its packets carry."""
+        return s.channel.packet_acceleration in SENDER_SUPPLIED
 
     def _check_structure(self, s: Scenario, where: str) -> None:
         first = self.structure(self.scenario)
@@ -337,10 +355,13 @@ class FormationCore:
         self._no_accel = np.zeros((B, n, 3))  # replaced by step() and reset()
         self._no_packets = np.zeros((B, n, PACKET_SIZE))
         self.known_acc = np.zeros((B, n, 3))  # the reference acceleration each agent knows (_known)
+        self.intent_acc = np.zeros((B, n, 3))  # the commanded option's, from the last actions
         self.imu_bias = np.zeros((B, n, 3))  # the imu packet option's state (packets.IMUModel)
         self.imu_filtered = np.zeros((B, n, 3))
         self.imu_primed = np.zeros(B, dtype=bool)
         self.pending = np.zeros((B, n), dtype=bool)  # broadcasts waiting for the modem (modem_send)
+        self.plan = np.zeros((B, n, self.scenario.plan_moves, 4))  # the plans the actuators play
+        self.plan_k = np.zeros((B, n), dtype=np.int64)  # the move each plays now
         self.last_send_k = np.full((B, n), _NEVER, dtype=np.int64)
 
     @classmethod
@@ -444,6 +465,9 @@ class FormationCore:
             self.held_norm[idx, :, 3] = self.heading_sp[idx] / np.pi
         self.last_trigger_t[idx] = 0.0
         self.imu_primed[idx] = False
+        self.intent_acc[idx] = 0.0
+        self.plan[idx] = 0.0
+        self.plan_k[idx] = self.plan_moves - 1  # nothing to play before the first trigger
         self.pending[idx] = False
         self.last_send_k[idx] = _NEVER
         self.triggers[idx] = 0
@@ -503,11 +527,14 @@ class FormationCore:
         integrate, advance the clocks and the currents, deliver, observe, end."""
         A = np.asarray(actions, dtype=float)
         B, n, sc = self.batch, self.n, self.scenario
-        if A.shape != (B, n, ACTION_SIZE):
-            raise ValueError(f"actions: expected shape ({B}, {n}, {ACTION_SIZE}), got {A.shape}")
+        width = self.layout.action_size
+        if A.shape != (B, n, width):
+            raise ValueError(f"actions: expected shape ({B}, {n}, {width}), got {A.shape}")
         if not self.alive.any(axis=1).all():
             raise RuntimeError("step(): an episode without live agents must be reset first")
         trig = self._latch(A)
+        if self.layout.intent:  # what each sender's controller intends, for its packets
+            self.intent_acc = np.clip(A[..., -3:], -INTENT_BOUND, INTENT_BOUND)
         hs = self._heading_input()
         force_z, current_z = self._disturbance_draws()
         tau_d = self._external_force(force_z)
@@ -532,27 +559,43 @@ class FormationCore:
         return self._ends(out._replace(accel=acc_ned, packet_accel=packet_acc))
 
     def _latch(self, A: np.ndarray) -> np.ndarray:
-        """The live agents whose trigger is > 0 take their new commands (clipped; in heading mode
-        the fourth is a set-point for the autopilot, with the rate feed-forward the agent knows);
-        returns who triggered (B, N)."""
-        B, n = self.batch, self.n
+        """The actuator stage. The live agents whose trigger is > 0 take their new commands
+        (clipped; in heading mode the fourth is a set-point for the autopilot, with the rate
+        feed-forward the agent knows); under a plan-playing actuator (``plan_moves`` P > 1) the
+        command is the plan's first move and the others play at the next steps, then the last is
+        held (one actuator update: a trigger). Returns who triggered (B, N)."""
+        B, n, P = self.batch, self.n, self.plan_moves
         trig = (A[..., 4] > 0.0) & self.alive
+        if P > 1:  # the playing plans advance a move, where they have one left
+            step = self.alive & ~trig & (self.plan_k < P - 1)
+            if step.any():
+                self.plan_k[step] += 1
+                self._apply(step, self.plan[step, self.plan_k[step]], new_rate=False)
         if trig.any():
-            cmd = np.clip(A[..., :4][trig], -1.0, 1.0)
-            self.held_norm[trig] = cmd
-            held = self.held[trig]
-            held[:] = 0.0
-            held[:, [0, 1, 2, 5]] = cmd * self.cmd_scale[trig]
-            t_now = np.broadcast_to(self.t[:, None], (B, n))[trig]
-            if self.heading_mode:  # N is a heading set-point for the autopilot, not a moment
-                held[:, 5] = 0.0
-                self.heading_sp[trig] = np.pi * cmd[:, 3]
-                self.heading_rff[trig] = self.known_r[trig]
-                self.heading_t[trig] = t_now
-            self.held[trig] = held
-            self.last_trigger_t[trig] = t_now
+            if P > 1:
+                moves = np.concatenate([A[..., None, :4], A[..., 5:].reshape(B, n, P - 1, 4)], axis=2)
+                self.plan[trig] = np.clip(moves[trig], -1.0, 1.0)
+                self.plan_k[trig] = 0
+            self._apply(trig, np.clip(A[..., :4][trig], -1.0, 1.0), new_rate=True)
+            self.last_trigger_t[trig] = np.broadcast_to(self.t[:, None], (B, n))[trig]
             self.triggers[trig] += 1
         return trig
+
+    def _apply(self, rows: np.ndarray, cmd: np.ndarray, new_rate: bool) -> None:
+        """The actuator of the agents ``rows`` (B, N) takes ``cmd`` (k, 4) normalised; in heading
+        mode the fourth is the set-point, advanced from now by the rate feed-forward (taken anew
+        from what the agent knows on a trigger, ``new_rate``; a plan's later move keeps it)."""
+        self.held_norm[rows] = cmd
+        held = self.held[rows]
+        held[:] = 0.0
+        held[:, [0, 1, 2, 5]] = cmd * self.cmd_scale[rows]
+        if self.heading_mode:  # N is a heading set-point for the autopilot, not a moment
+            held[:, 5] = 0.0
+            self.heading_sp[rows] = np.pi * cmd[:, 3]
+            if new_rate:
+                self.heading_rff[rows] = self.known_r[rows]
+            self.heading_t[rows] = np.broadcast_to(self.t[:, None], rows.shape)[rows]
+        self.held[rows] = held
 
     def _disturbance_draws(self) -> tuple[np.ndarray, np.ndarray]:
         """The step's draws from each episode's disturbance stream, in one call per episode: the
@@ -618,8 +661,9 @@ class FormationCore:
     def _packet_acceleration(self, hs: np.ndarray, acc_ned: np.ndarray) -> np.ndarray:
         """(B, N, 3) each episode's packet acceleration option (:mod:`auv_marl.packets`) at t_k:
         ``reference`` what the agent knows of its reference's acceleration (:meth:`_known`),
-        ``zero``, ``imu`` its filtered inertial estimate (:meth:`_imu_sample`), ``nominal`` its
-        nominal model under the held command at its measured state, ``true`` the plant's."""
+        ``zero``, ``commanded`` what its last action said its controller intends, ``imu`` its
+        filtered inertial estimate (:meth:`_imu_sample`), ``nominal`` its nominal model under the
+        held command at its measured state, ``true`` the plant's."""
         options = self._packet_option
         if len(set(options)) == 1:  # one option for the batch: no copy
             only = options[0]
@@ -629,6 +673,8 @@ class FormationCore:
                 return acc_ned
             if only == "imu":
                 return self.imu_filtered
+            if only == "commanded":
+                return self.intent_acc
         acc = np.zeros((self.batch, self.n, 3))
         for option in set(options):
             rows = np.array([o == option for o in options])
@@ -638,6 +684,8 @@ class FormationCore:
                 acc[rows] = acc_ned[rows]
             elif option == "imu":
                 acc[rows] = self.imu_filtered[rows]
+            elif option == "commanded":
+                acc[rows] = self.intent_acc[rows]
             elif option == "nominal":
                 acc[rows] = self._nominal_acceleration(self.meas, hs)[rows]
         return acc

@@ -128,7 +128,7 @@ class FormationEnv(ParallelEnv):
         self.channel = self.core.channel
         self.layout = self.core.layout
         self._obs_space = gymnasium.spaces.Box(self.layout.low, self.layout.high, dtype=np.float32)
-        self._act_space = gymnasium.spaces.Box(-1.0, 1.0, (ACTION_SIZE,), dtype=np.float32)
+        self._act_space = gymnasium.spaces.Box(-1.0, 1.0, (self.layout.action_size,), dtype=np.float32)
         a, V = POSITION_BOUND, 10.0
         s_lo = np.concatenate(
             [np.tile(np.r_[[-a] * 3, [-np.pi] * 3, [-V] * 6, [-1] * 4], n), [0.0], [-a] * 3, [-V] * 3]
@@ -190,7 +190,7 @@ class FormationEnv(ParallelEnv):
             )
         if not isinstance(actions, dict):
             raise TypeError(f"actions: expected a dict agent -> action, got {type(actions).__name__}")
-        A = np.zeros((self.n, ACTION_SIZE))
+        A = np.zeros((self.n, self.layout.action_size))
         for agent, act in actions.items():
             arr = self.check_action(agent, act)
             if arr is not None:
@@ -202,7 +202,8 @@ class FormationEnv(ParallelEnv):
 
     def check_action(self, agent, action) -> np.ndarray | None:
         """One agent's action, validated: the agent exists and is live, the action is 5 finite
-        numbers. Returns it as a float array, or None for an agent no longer live when the env
+        numbers (more under a plan-playing actuator: ``layout.action_size``). Returns it as a float
+        array, or None for an agent no longer live when the env
         was made with ``dead_actions="ignore"``; raises ``ValueError`` naming the agent otherwise."""
         i = self._index.get(agent)
         if i is None:
@@ -223,10 +224,10 @@ class FormationEnv(ParallelEnv):
                 f"actions[{agent!r}]: expected real numbers, got {raw.dtype} values {show(action)}"
             )
         arr = raw.astype(float)
-        if arr.shape != (ACTION_SIZE,):
-            raise ValueError(
-                f"actions[{agent!r}]: expected shape ({ACTION_SIZE},) [X, Y, Z, N, trigger], got {arr.shape}"
-            )
+        width = self.layout.action_size
+        if arr.shape != (width,):
+            what = "[X, Y, Z, N, trigger]" if width == ACTION_SIZE else "[move 0, trigger, moves 1 ...]"
+            raise ValueError(f"actions[{agent!r}]: expected shape ({width},) {what}, got {arr.shape}")
         if not np.isfinite(arr).all():
             raise ValueError(f"actions[{agent!r}]: non-finite values {arr.tolist()}")
         return arr

@@ -32,13 +32,35 @@ __all__ = [
     "TIME_BOUND",
     "SPEED_BOUND",
     "ACTION_SIZE",
+    "PLAN_MOVE_SIZE",
+    "INTENT_SIZE",
+    "MAX_PLAN_MOVES",
+    "action_size",
     "agent_names",
 ]
 
 OBS_VERSION = 1
 """Version of the observation layout (see the module docstring's history)."""
 ACTION_SIZE = 5
-"""Width of one agent's action: X, Y, Z, N (normalised) and the trigger (> 0 triggers)."""
+"""Width of one agent's action under the zero-order hold: X, Y, Z, N (normalised) and the trigger
+(> 0 triggers)."""
+PLAN_MOVE_SIZE = 4
+"""Width of one move of a plan: X, Y, Z, N (normalised)."""
+MAX_PLAN_MOVES = 64
+"""The longest plan an actuator plays (``Scenario.plan_moves``)."""
+
+
+INTENT_SIZE = 3
+"""Width of the intended NED acceleration an agent supplies for its packets when they carry the
+``commanded`` feed-forward (:mod:`auv_marl.packets`)."""
+
+
+def action_size(plan_moves: int = 1, intent: bool = False) -> int:
+    """Width of one agent's action when its actuator plays plans of ``plan_moves`` moves: the first
+    move and the trigger (:data:`ACTION_SIZE`), then the moves of the next steps, 4 each (one move
+    is the zero-order hold); then, where its packets carry the ``commanded`` feed-forward
+    (``intent``), the NED acceleration its controller intends (:data:`INTENT_SIZE`, m/s^2)."""
+    return ACTION_SIZE + PLAN_MOVE_SIZE * (plan_moves - 1) + (INTENT_SIZE if intent else 0)
 
 
 def agent_names(n: int) -> list[str]:
@@ -103,6 +125,10 @@ class ObsLayout:
     obstacles: int
     n_agents: int
     action_mode: str = "moment"
+    plan_moves: int = 1
+    """Moves per plan the actuator plays (1: the zero-order hold): the action's width."""
+    intent: bool = False
+    """The action ends with the intended acceleration (the ``commanded`` packet option)."""
 
     #: the value of an absent time (the age of a packet never received), s
     horizon = TIME_BOUND
@@ -207,8 +233,13 @@ class ObsLayout:
             "neighbours": self.neighbours,
             "obstacles": self.obstacles,
             "size": self.size,
-            "action_shape": (ACTION_SIZE,),
+            "action_shape": (self.action_size,),
         }
+
+    @property
+    def action_size(self) -> int:
+        """Width of one agent's action (:func:`action_size`)."""
+        return action_size(self.plan_moves, self.intent)
 
     @property
     def names(self) -> tuple[str, ...]:

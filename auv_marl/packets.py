@@ -17,6 +17,13 @@ the time stamp of its send step. Only its feed-forward field, the acceleration, 
     information: a test shows it.
 ``zero``
     Zero: the listener extrapolates at constant velocity.
+``commanded``
+    The acceleration the sender's controller intends, supplied by the sender: the action then
+    ends with three more values, that NED acceleration (m/s^2; :func:`~auv_marl.layout.action_size`),
+    which the env clips to +-50 m/s^2 and puts in the packet unchanged. The registry's methods
+    supply their own: the MPC family its plan's acceleration now, the others the nominal model's
+    under the new command plus their estimate of the unknown acceleration where they keep one
+    (:meth:`auv_marl.policies.batch.BatchPolicy.act`).
 ``imu``
     The sender's inertial estimate: its accelerometer's specific force (:class:`IMUModel`: a
     turn-on bias and white noise), rotated to NED by its *measured* attitude, plus gravity (so an
@@ -55,11 +62,15 @@ __all__ = [
     "PACKET_ACCELERATIONS",
     "DEFAULT_PACKET_ACCELERATION",
     "ORACLE_PACKET_ACCELERATIONS",
+    "SENDER_SUPPLIED",
+    "INTENT_BOUND",
     "GRAVITY",
     "STATE_FRAME_BYTES",
     "DEFAULT_PACKET_RATE",
     "DEFAULT_PACKET_BYTES",
     "modem_gap_steps",
+    "PLAN_MOVE_BYTES",
+    "frame_bytes",
     "modem_send",
     "IMUModel",
     "IMU",
@@ -87,18 +98,34 @@ PKT_R: int = 11
 PKT_STAMP: int = 12
 """Send time stamp (s)."""
 
-PACKET_ACCELERATIONS: tuple[str, ...] = ("reference", "zero", "imu", "nominal", "true")
+PACKET_ACCELERATIONS: tuple[str, ...] = ("reference", "zero", "commanded", "imu", "nominal", "true")
 """Accepted values of ``ChannelConfig.packet_acceleration`` (see the module docstring)."""
 DEFAULT_PACKET_ACCELERATION = "reference"
 """The default: what the sender knows exactly and a leader-follower design broadcasts."""
 ORACLE_PACKET_ACCELERATIONS: tuple[str, ...] = ("true",)
 """The options no vehicle can compute (upper bounds, never a default)."""
+SENDER_SUPPLIED: tuple[str, ...] = ("commanded",)
+"""The options whose acceleration the sender's action supplies (the action grows by 3)."""
+INTENT_BOUND = 50.0
+"""m/s^2: the bound a supplied intended acceleration is clipped to (the observation's bound of an
+acceleration field)."""
 
 STATE_FRAME_BYTES = 27
 """Bytes of a packet's state frame as a modem would carry it (not simulated: the env keeps float64):
 sender id 1, time stamp 4 (ms), position 3 x 2 (cm over +-327 m), velocity 3 x 2 (mm/s), the
 acceleration 3 x 2 (0.1 mm/s^2), heading 2 and yaw rate 2 (1e-4 rad, rad/s). A channel's
 ``packet_bytes`` must hold it."""
+
+PLAN_MOVE_BYTES = 8
+"""Bytes of one move of a plan in a frame: X, Y, Z, N normalised, 2 bytes each."""
+
+
+def frame_bytes(plan_moves: int = 1) -> int:
+    """Bytes of one broadcast frame: the state frame, and under a plan-playing actuator (more than
+    one move) the plan the agent's actuator plays, which the frame carries (so a listener could
+    know the sender's intended moves; the observation does not show them)."""
+    return STATE_FRAME_BYTES + (PLAN_MOVE_BYTES * plan_moves if plan_moves > 1 else 0)
+
 
 DEFAULT_PACKET_RATE = 0.5
 """Broadcasts per second a vehicle's acoustic modem makes at most, by default: one frame per 2 s,

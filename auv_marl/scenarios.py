@@ -25,8 +25,9 @@ import tomli_w
 
 from .channel import ChannelConfig
 from .disturbances import CompositeForce, OceanCurrent, SensorNoise, SensorSuite
-from .layout import ACTION_MODES, POSITION_BOUND, SPEED_BOUND, TIME_BOUND, ObsLayout
+from .layout import ACTION_MODES, MAX_PLAN_MOVES, POSITION_BOUND, SPEED_BOUND, TIME_BOUND, ObsLayout
 from .obstacles import Cylinder, ObstacleSet, Sphere, random_field
+from .packets import SENDER_SUPPLIED, frame_bytes
 from .reference import REFERENCE_KINDS, Helix, Line, Sinusoid, Waypoints
 from .validation import MAX_INT, check_allocation, integer, number, path_component, show, vector
 from .vehicles import Vehicle
@@ -272,6 +273,15 @@ class Scenario:
     ``ref_r`` (the leader: the path's heading rate; a follower: the yaw rate in the leader's last
     packet). The set-point advances by that rate until the next trigger. The effort term then
     counts X, Y, Z only."""
+    plan_moves: int = 1
+    """Moves per plan the vehicle's actuator plays, 1 to :data:`~auv_marl.layout.MAX_PLAN_MOVES`.
+    1 (the default): the zero-order hold, the action is [X, Y, Z, N, trigger]. P > 1: on a trigger
+    the agent sends a plan of P moves, [move 0, trigger, move 1, ..., move P - 1] (4 components
+    each, as the first), and the actuator plays move j at the j-th step after the trigger, then
+    holds the last, until the next trigger (a control-input generator at the actuator, as in Lunze
+    & Lehmann 2010, "A state-feedback approach to event-based control", Automatica 46(1)); the plan
+    is one actuator update, and its bytes ride in the broadcast frame
+    (:func:`~auv_marl.packets.frame_bytes`), which must fit ``channel.packet_bytes``."""
 
     def __post_init__(self):
         _check_fields(self, "scenario")
@@ -299,6 +309,14 @@ class Scenario:
             )
         substeps = _scenario_check(integer, "scenario.substeps", self.substeps, 1, MAX_SUBSTEPS)
         object.__setattr__(self, "substeps", substeps)
+        moves = _scenario_check(integer, "scenario.plan_moves", self.plan_moves, 1, MAX_PLAN_MOVES)
+        object.__setattr__(self, "plan_moves", moves)
+        if frame_bytes(moves) > self.channel.packet_bytes:
+            raise ScenarioError(
+                f"scenario.plan_moves: a plan of {moves} moves makes a frame of {frame_bytes(moves)} bytes; "
+                f"channel.packet_bytes is {self.channel.packet_bytes}: raise it (a PSK modem frame carries "
+                "64-256 bytes) or plan fewer moves"
+            )
         steps = self.duration / self.dt  # finite: dt >= MIN_DT, duration <= TIME_BOUND
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps) or round(steps) < 1:
             raise ScenarioError(
@@ -455,7 +473,15 @@ class Scenario:
         path_points = max(200, int(self.duration * 4))
         steps = self.duration / self.dt
         o = self.observation
-        size = ObsLayout(o.preview_points, o.neighbours, o.obstacles, n, action_mode=self.action_mode).size
+        size = ObsLayout(
+            o.preview_points,
+            o.neighbours,
+            o.obstacles,
+            n,
+            action_mode=self.action_mode,
+            plan_moves=self.plan_moves,
+            intent=self.channel.packet_acceleration in SENDER_SUPPLIED,
+        ).size
         return {
             "channel.delay_steps": 8.0 * slots * n * n * 16,
             "obstacle_field.count": 8.0 * shapes * (16 + 4 * n)

@@ -45,7 +45,6 @@ except ImportError as e:  # the one line a user needs, not a traceback into our 
     raise ImportError("auv_marl.vector needs stable-baselines3: pip install 'auv-marl[sb3]'") from e
 
 from .core import FormationCore
-from .layout import ACTION_SIZE
 from .scenarios import Scenario, load_scenario
 from .validation import integer, show
 
@@ -88,7 +87,7 @@ class FormationVecEnv(VecEnv):
         super().__init__(
             self.n_episodes * self.n_agents,
             gymnasium.spaces.Box(layout.low, layout.high, dtype=np.float32),
-            gymnasium.spaces.Box(-1.0, 1.0, (ACTION_SIZE,), dtype=np.float32),
+            gymnasium.spaces.Box(-1.0, 1.0, (layout.action_size,), dtype=np.float32),
         )
         self._episode_seeds: list[int] | None = None
         self._actions: np.ndarray | None = None
@@ -117,20 +116,21 @@ class FormationVecEnv(VecEnv):
     # ------------------------------------------------------------------ step
     def step_async(self, actions: np.ndarray) -> None:
         """Validated as the PettingZoo face validates one agent's action: real numbers (no
-        complex, boolean, string or object values), shape (num_envs, 5), finite; else ValueError."""
+        complex, boolean, string or object values), shape (num_envs, action width), finite; else
+        ValueError."""
+        width = self.layout.action_size
         try:
             raw = np.asarray(actions)
         except (TypeError, ValueError):  # ragged nesting
             raise ValueError(
-                f"actions: expected a ({self.num_envs}, {ACTION_SIZE}) array of real numbers, "
-                f"got {show(actions)}"
+                f"actions: expected a ({self.num_envs}, {width}) array of real numbers, got {show(actions)}"
             ) from None
         if raw.dtype.kind not in "fiu":  # no strings, booleans, complex numbers or objects
             raise ValueError(
                 f"actions: expected real numbers, got {raw.dtype} values (shape {raw.shape}): {show(actions)}"
             )
-        if raw.shape != (self.num_envs, ACTION_SIZE):
-            raise ValueError(f"actions: expected shape ({self.num_envs}, {ACTION_SIZE}), got {raw.shape}")
+        if raw.shape != (self.num_envs, width):
+            raise ValueError(f"actions: expected shape ({self.num_envs}, {width}), got {raw.shape}")
         a = np.asarray(raw, dtype=float)
         bad = ~np.isfinite(a).all(axis=1)
         if bad.any():
@@ -138,7 +138,7 @@ class FormationVecEnv(VecEnv):
             raise ValueError(
                 f"actions[{j}] (episode {j // self.n_agents}, agent {j % self.n_agents}): non-finite {a[j]}"
             )
-        self._actions = a.reshape(self.n_episodes, self.n_agents, ACTION_SIZE)
+        self._actions = a.reshape(self.n_episodes, self.n_agents, width)
 
     def step_wait(self):
         if not self._started:

@@ -639,13 +639,14 @@ def bench_packets(quick: bool = False, method: str = "pd", seeds=(0, 1, 2)) -> d
     """For every preset and packet option: the leader's packets' acceleration error RMS (m/s^2)
     against its true acceleration at each send, pooled over ``seeds`` (``duration`` s of
     ``method``'s closed loop; the leader listens to no one, so its motion, and the true acceleration
-    compared, is the same under every option: one batch holds every option x seed), beside the
-    true acceleration's RMS and the packets counted."""
+    compared, is the same under every option: one batch holds the options the env fills x seeds,
+    and ``commanded``, which the sender supplies, its own), beside the true acceleration's RMS and
+    the packets counted."""
     import dataclasses
 
     from auv_marl.formation import FormationEnv
     from auv_marl.metrics import TRANSIENT_END
-    from auv_marl.packets import PACKET_ACCELERATIONS
+    from auv_marl.packets import PACKET_ACCELERATIONS, SENDER_SUPPLIED
     from auv_marl.policies.registry import build_batch, method_params
     from auv_marl.scenarios import PRESETS, load_scenario
 
@@ -655,18 +656,25 @@ def bench_packets(quick: bool = False, method: str = "pd", seeds=(0, 1, 2)) -> d
     out = {"method": method, "duration_s": duration, "seeds": list(seeds), "presets": {}}
     for name in PRESETS:
         base = load_scenario(name).replace(duration=duration)
-        scs, sd = [], []
-        for option in PACKET_ACCELERATIONS:
-            sc = base.replace(channel=dataclasses.replace(base.channel, packet_acceleration=option))
-            scs += [sc] * len(seeds)
-            sd += list(seeds)
         n = base.n_agents
         params = method_params(method, None, base.action_mode)
-        policy = build_batch(method, base, FormationEnv(base).layout, len(scs) * n, params)
-        trajs = rollout_batch(scs, policy, sd)
+        trajs = []
+        # the options the env fills share a batch; a sender-supplied one widens the action: its own
+        for group in [[o for o in PACKET_ACCELERATIONS if o not in SENDER_SUPPLIED]] + [
+            [o] for o in SENDER_SUPPLIED
+        ]:
+            scs = [
+                base.replace(channel=dataclasses.replace(base.channel, packet_acceleration=o))
+                for o in group
+                for _ in seeds
+            ]
+            policy = build_batch(method, scs[0], FormationEnv(scs[0]).layout, len(scs) * n, params)
+            got = rollout_batch(scs, policy, [s for _ in group for s in seeds])
+            trajs += [(o, got[k * len(seeds) : (k + 1) * len(seeds)]) for k, o in enumerate(group)]
+        by_option = dict(trajs)
         row = {}
-        for k, option in enumerate(PACKET_ACCELERATIONS):
-            mine = trajs[k * len(seeds) : (k + 1) * len(seeds)]
+        for option in PACKET_ACCELERATIONS:
+            mine = by_option[option]
             cell = {}
             # the leader's sends (agent 0): the whole episode, and from the transient's end on
             for window, rows in (("all", slice(None)), ("steady", slice(1, 2))):

@@ -26,8 +26,9 @@ The documents:
     (``mse_max`` / ``mse_mean``: method -> component -> stat, MSE in m² for z1 and m²/s² for z2;
     ``seeds``: method -> count), ``table3`` (method -> ``seeds``, ``triggers`` and
     ``trigger_fraction`` per agent, ``triggers_total``, ``computations_total``,
-    ``broadcasts_total``, ``qp_solves_total``, ``cause_share``: cause -> stat) and ``measures`` (method -> ``seeds``,
-    ``failed``, ``collided``, and a stat per measure of :data:`~auv_marl.experiments.tables.MEASURES`).
+    ``broadcasts_total``, ``qp_solves_total``, ``cause_share``: cause -> stat) and ``measures``
+    (method -> ``seeds``, ``failed``, ``collided``, and a stat per measure of
+    :data:`~auv_marl.experiments.tables.MEASURES`).
 ``run``
     The run's record as stored (:func:`~auv_marl.experiments.runner.make_record`) without its
     config: ``scenario``, ``method``, ``seed``, ``steps``, ``wall_time_s``, ``failed``,
@@ -83,6 +84,7 @@ UNITS: dict[str, str | dict[str, str]] = {
     "moment_seeds": "count",
     "path_seeds": "count",
     "noise_seeds": "count",
+    "contract_seeds": "count",
     "robustness_seeds": "count",
     "randomised_seeds": "count",
     "failed": "count",

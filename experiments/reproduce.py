@@ -56,6 +56,17 @@ FRONT_SCENARIOS = ("paper_wc1", "paper_wc2")
 PATH_SCENARIOS = ("obstacles", "cluttered")
 MODES = ("heading", "moment")
 """Action modes: the heading set-point mode (the presets', and the tuning's) first."""
+#: the env contract's variants run beside the default on paper_wc1 (label, Job.env): what a
+#: packet's feed-forward carries (auv_marl.packets), a plan-playing actuator, an acoustic modem
+CONTRACT_VARIANTS = (
+    ("zero", {"packet": "zero"}),
+    ("commanded", {"packet": "commanded"}),
+    ("imu", {"packet": "imu"}),
+    ("nominal (v2)", {"packet": "nominal"}),
+    ("true (oracle)", {"packet": "true"}),
+    ("plan of 25 moves", {"plan": 25}),
+    ("modem 0.5/s", {"packet_rate": 0.5}),
+)
 #: (packet loss, delay in s) of the robustness grid on paper_wc1
 ROBUSTNESS = tuple((loss, delay) for loss in (0.0, 0.1, 0.3) for delay in (0.0, 0.1, 0.5))
 
@@ -82,6 +93,8 @@ class Plan:
     """Seeds of the obstacle scenarios (the paths, collisions and clearances); None: ``seeds``."""
     noise_seeds: int | None = None
     """Seeds of the noise-free check of paper_wc2; None: ``seeds``."""
+    contract_seeds: int = 3
+    """Seeds of the env contract's variants (:data:`CONTRACT_VARIANTS`) on paper_wc1."""
 
     @property
     def n_path(self) -> int:
@@ -103,6 +116,7 @@ class Plan:
             randomised_seeds=min(seeds, self.randomised_seeds),
             path_seeds=None if self.path_seeds is None else min(seeds, self.path_seeds),
             noise_seeds=None if self.noise_seeds is None else min(seeds, self.noise_seeds),
+            contract_seeds=min(seeds, self.contract_seeds),
         )
 
 
@@ -112,6 +126,7 @@ class Plan:
 FULL = Plan(moment_seeds=3, randomised_seeds=3, robustness_seeds=2, path_seeds=5, noise_seeds=5)
 QUICK = Plan(
     seeds=1,
+    contract_seeds=1,
     moment_seeds=1,
     moment_scenarios=("paper_wc1",),
     robustness_seeds=1,
@@ -156,6 +171,7 @@ def plan(methods, p: Plan = FULL) -> dict[str, list]:
         "randomised": [],
         "noise_free": [],
         "base": [],
+        "contract": [],
     }
     for mode in MODES:
         env = _mode_env(mode)
@@ -181,6 +197,11 @@ def plan(methods, p: Plan = FULL) -> dict[str, list]:
             methods, FRONT_SCENARIOS, p.randomised_seeds, p.duration, {"randomise": True}
         )
     out["noise_free"] = plan_jobs(methods, ("paper_wc2",), p.n_noise, p.duration, {"noise_free": True})
+    scripted = [m for m in methods if not SPECS[m].learned]
+    for label, env in (("default", {}),) + CONTRACT_VARIANTS:
+        for m in scripted:
+            jobs = [Job("paper_wc1", m, k, p.duration, env=env) for k in range(p.contract_seeds)]
+            out["contract"].append((label, m, jobs))
     if "rl_trigger" in methods:  # the learned rule's base controller sending every step (its target)
         out["base"] = [
             Job(s, learned.BASE, k, p.duration, params=learned.BASE_EVERY_STEP, env=_mode_env(MODES[0]))
@@ -195,7 +216,7 @@ def all_jobs(parts: dict) -> list[Job]:
     for *_, js in parts["fronts"]:
         jobs += js
     jobs += parts["paths"] + parts["noise_free"]
-    for *_, js in parts["robustness"]:
+    for *_, js in parts["robustness"] + parts.get("contract", []):
         jobs += js
     jobs += parts["randomised"] + parts.get("base", [])
     return list(dict.fromkeys(jobs))
@@ -555,6 +576,7 @@ def reproduce(
         "moment": tuned_records("moment", p.moment_scenarios),
         "randomised": [R[j] for j in parts["randomised"] if j in R],
         "noise_free": [R[j] for j in parts["noise_free"] if j in R],
+        "contract": [(label, m, [R[j] for j in js if j in R]) for label, m, js in parts["contract"]],
         "grid": grid,
         "conditions": labels,
         "learned": learned_md if learned_names else [],
@@ -778,6 +800,67 @@ def _robustness_md(grid, conditions) -> list[str]:
     return L + [""]
 
 
+def _contract_md(rows, seeds: int) -> list[str]:
+    """The env contract's sensitivity on paper_wc1: per method and variant, the steady-state
+    ||z1|| RMS (mean over agents, mean +- 95 % CI over seeds), actuator updates and broadcasts per
+    second per agent; and the leader's packet feed-forward error per option."""
+    if not rows:
+        return []
+    labels = list(dict.fromkeys(label for label, _, _ in rows))
+    by = {(label, m): rs for label, m, rs in rows}
+    methods = list(dict.fromkeys(m for _, m, _ in rows))
+    L = [
+        f"## The env contract: packets, actuator and modem (paper_wc1, {seeds} seeds)",
+        "",
+        "Each scripted method at its tuned point under the default contract (packets carry the "
+        "sender's reference acceleration, zero-order hold, the paper's unlimited channel) and one "
+        "change at a time: the packet's feed-forward (`zero`, the controller's `commanded` "
+        "acceleration, a modelled `imu`, the `nominal` model of contract v2, the `true` "
+        "acceleration as an oracle bound), a plan-playing actuator "
+        "(`plan_moves = 25`, 0.5 s), an acoustic modem of 0.5 broadcasts/s. Cells: steady ‖z1‖ RMS "
+        "[cm] (mean ± 95 % CI over seeds); actuator updates / broadcasts per second per AUV.",
+        "",
+        "| method | " + " | ".join(labels) + " |",
+        "|---|" + "---|" * len(labels),
+    ]
+    for m in methods:
+        cells = []
+        for label in labels:
+            rs = by.get((label, m), [])
+            if not rs:
+                cells.append("–")
+                continue
+            e = tables.mean_ci([100 * float(np.mean(r["metrics"]["steady_rms_z1_norm"])) for r in rs])
+            up = np.mean([np.mean(r["metrics"]["updates_per_s"]) for r in rs])
+            bc = np.mean(
+                [np.mean(r["metrics"].get("broadcasts_per_s", r["metrics"]["updates_per_s"])) for r in rs]
+            )
+            fail = sum(bool(r["metrics"].get("diverged")) for r in rs)
+            cells.append(f"{tables.pm(e, 1)}; {up:.1f} / {bc:.1f}" + (f", {fail} failed" if fail else ""))
+        L.append(f"| {m} | " + " | ".join(cells) + " |")
+    L += [
+        "",
+        "The leader's packet feed-forward against its true acceleration at each send from t = "
+        f"{metrics.TRANSIENT_END:g} s on (RMS, m/s², over every method's runs of that option):",
+        "",
+        "| option | error RMS | true acceleration RMS |",
+        "|---|---|---|",
+    ]
+    for label in ["default"] + [lab for lab, env in CONTRACT_VARIANTS if "packet" in env]:
+        sq = [
+            (r["metrics"]["packet_accel_error_steady"][0], r["metrics"]["packet_accel_rms_steady"][0])
+            for m in methods
+            for r in by.get((label, m), [])
+            if r["metrics"].get("packet_accel_error_steady", [None])[0] is not None
+        ]
+        if sq:
+            err = math.sqrt(np.mean([a * a for a, _ in sq]))
+            acc = math.sqrt(np.mean([b * b for _, b in sq]))
+            name = "reference (default)" if label == "default" else label
+            L.append(f"| {name} | {err:.4f} | {acc:.4f} |")
+    return L + [""]
+
+
 def _report_md(summary, methods, t2, t3, cl, figs, out, records, extra) -> str:
     from auv_marl.policies.registry import METHODS, SPECS
     from auv_marl.scenarios import list_scenarios
@@ -927,6 +1010,7 @@ def _report_md(summary, methods, t2, t3, cl, figs, out, records, extra) -> str:
     ]
     L += _robustness_md(extra["grid"], extra["conditions"])
     L += [f"![robustness]({Path(figs['robustness']).relative_to(out)})", ""]
+    L += _contract_md(extra.get("contract", []), summary["plan"]["contract_seeds"])
     L += ["## Figures", ""]
     captions = {
         "fig5_obstacles": "Fig. 5 analogue: paths among obstacles (`obstacles`), every method",

@@ -25,7 +25,6 @@ import auv_marl
 from auv_marl import metrics
 from auv_marl.dynamics import wrap_angle
 from auv_marl.formation import FormationEnv
-from auv_marl.layout import ACTION_SIZE
 from auv_marl.scenarios import Scenario, load_scenario, scenario_to_dict
 
 from .faults import fault_point
@@ -259,7 +258,7 @@ def rollout_batch(
     diverged = np.zeros(B, bool)
     for k in range(steps):
         live = out.alive & ~done[:, None]
-        acts = policy.act(np.asarray(out.obs).reshape(B * n, -1), live.reshape(-1)).reshape(B, n, ACTION_SIZE)
+        acts = policy.act(np.asarray(out.obs).reshape(B * n, -1), live.reshape(-1)).reshape(B, n, -1)
         info = policy.info
         code = info["cause"].reshape(B, n)
         causes[:, k] = np.where(code >= 0, code, np.where(info["triggered"].reshape(B, n), unspecified, -1))

@@ -161,6 +161,9 @@ ENV_OVERRIDES = {
     "(auv_marl.distributions.randomised_layout)",
     "noise_free": "true: no sensor noise (the rules' noise-sensitivity check)",
     "packet": "the packets' feed-forward acceleration, one of auv_marl.packets.PACKET_ACCELERATIONS",
+    "plan": "moves per plan of a plan-playing actuator (an integer >= 1; 1: the zero-order hold), "
+    "the frame grown to carry it (auv_marl.packets.frame_bytes)",
+    "packet_rate": "broadcasts per second of each vehicle's modem, a finite number > 0",
 }
 """The scenario changes a job may carry (:attr:`Job.env`), with what each means."""
 
@@ -190,8 +193,13 @@ def _check_env(key: str, v) -> None:
         from auv_marl.packets import PACKET_ACCELERATIONS
 
         ok = v in PACKET_ACCELERATIONS
+    elif key == "plan":
+        from auv_marl.layout import MAX_PLAN_MOVES
+
+        ok = isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= MAX_PLAN_MOVES
     else:
         ok = isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 and (key != "loss" or v <= 1)
+        ok = ok and (key != "packet_rate" or v > 0)
     if not ok:
         raise ValueError(f"Job.env[{key!r}]: expected {ENV_OVERRIDES[key]}; got {v!r}")
 
@@ -209,15 +217,21 @@ def job_scenario(job: Job):
     env = dict(job.env)
     if "action_mode" in env:
         sc = sc.replace(action_mode=env["action_mode"])
-    if "loss" in env or "delay" in env or "packet" in env:
+    if any(k in env for k in ("loss", "delay", "packet", "packet_rate", "plan")):
         ch = sc.channel
         if "packet" in env:
             ch = dc.replace(ch, packet_acceleration=env["packet"])
+        if "packet_rate" in env:
+            ch = dc.replace(ch, packet_rate=float(env["packet_rate"]))
+        if "plan" in env:
+            from auv_marl.packets import frame_bytes
+
+            ch = dc.replace(ch, packet_bytes=max(ch.packet_bytes, frame_bytes(env["plan"])))
         if "loss" in env:
             ch = dc.replace(ch, loss_prob=float(env["loss"]))
         if "delay" in env:
             ch = dc.replace(ch, delay_steps=round(float(env["delay"]) / sc.dt))
-        sc = sc.replace(channel=ch)
+        sc = sc.replace(channel=ch, plan_moves=env.get("plan", sc.plan_moves))
     if env.get("noise_free"):
         from auv_marl.disturbances import SensorNoise
 

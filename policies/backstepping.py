@@ -46,6 +46,7 @@ from .common import (
     body_forces,
     commands,
     ned_accelerations,
+    nominal_intent,
     saturate_rows,
     setpoint_inputs,
     tau6_rows,
@@ -249,6 +250,11 @@ class BacksteppingBatch:
 
     def compute(self, F, rows):
         return self.law(F)
+
+    def intent(self, F, command, info) -> np.ndarray:
+        """(M, 3) what the law intends (the ``commanded`` packet option): the nominal model's
+        acceleration under the held command, plus the RBFNN's estimate where it runs one."""
+        return nominal_intent(self.model, F, command, info.get("estimate"))
 
     def commit(self, F, command, triggered) -> None:
         self.heading.commit(command)

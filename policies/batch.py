@@ -246,6 +246,10 @@ class BatchPolicy:
         self.n_agents = n_agents or rows
         """N: rows b N .. b N + N - 1 are episode b's agents (what the errors name)."""
         self.command = np.zeros((rows, 4))
+        """The command each row's actuator holds (plays, under a plan-playing actuator) next."""
+        P = layout.plan_moves
+        self.moves = np.zeros((rows, P, 4))  # the plan each row's actuator plays (P = 1: the hold)
+        self.move_k = np.full(rows, P - 1, np.int64)
         self.info: dict[str, np.ndarray] = {}
 
     def where(self, rows) -> str:
@@ -292,12 +296,20 @@ class BatchPolicy:
         self.controller.reset(rows)
         self.rule.reset(rows)
         self.command[rows] = 0.0
+        self.moves[rows] = 0.0
+        self.move_k[rows] = self.layout.plan_moves - 1
 
     def act(self, obs, live: np.ndarray | None = None) -> np.ndarray:
-        """(M, 5) actions for (M, D) observations; a batch of another shape, or a live row's
+        """(M, A) actions for (M, D) observations (A = ``layout.action_size``: 5, or a plan's
+        under a plan-playing actuator, :meth:`_plans`); a batch of another shape, or a live row's
         non-finite observation, is a ValueError before any state changes, and a non-finite command
         is refused before it is latched (the rows' estimates have advanced: reset them)."""
         F, live = self._checked(obs, live)
+        P = self.layout.plan_moves
+        if P > 1:  # what each actuator plays now, as the env's does, for the laws that model it
+            step = live & (self.move_k < P - 1)
+            self.move_k[step] += 1
+            self.command[step] = self.moves[step, self.move_k[step]]
         info = dict(self.controller.observe(F, self.dt))
         d = self.rule.decide(F, self.dt, info)
         trig = d.trigger & live
@@ -316,7 +328,44 @@ class BatchPolicy:
         self.controller.commit(F, self.command, trig)
         cause = np.where(trig, d.cause, -1).astype(np.int8)
         self.info = {**info, "triggered": trig, "cause": cause, "margin": d.margin}
-        return np.concatenate([self.command, np.where(trig, 1.0, -1.0)[:, None]], axis=1).astype(np.float32)
+        out = [self.command, np.where(trig, 1.0, -1.0)[:, None]]
+        if P > 1:
+            if trig.any():
+                self.moves[trig] = self._plans(F, trig)[trig]
+                self.move_k[trig] = 0
+            out.append(self.moves[:, 1:].reshape(self.rows, -1))
+        if self.layout.intent:
+            out.append(self._intent(F, info))
+        return np.concatenate(out, axis=1).astype(np.float32)
+
+    def _intent(self, F: Fields, info: Mapping[str, np.ndarray]) -> np.ndarray:
+        """(M, 3) the NED acceleration each row's controller intends over the coming step, for the
+        ``commanded`` packet option: the controller's ``intent(F, command, info)`` (the MPC's plan;
+        the other registry methods' nominal model under the held command plus their estimate of
+        the unknown acceleration, :func:`~auv_marl.policies.common.nominal_intent`); zeros from a
+        controller that states none."""
+        own = getattr(self.controller, "intent", None)
+        if own is None:
+            return np.zeros((self.rows, 3))
+        return np.asarray(own(F, self.command, info), dtype=float)
+
+    def _plans(self, F: Fields, trig: np.ndarray) -> np.ndarray:
+        """(M, P, 4) the plans of the triggering rows ``trig``, their first move the command just
+        taken: the controller's own (``controller.plan(F, command, trig, P, dt)``, the MPC's
+        planned moves) where it has one, else the command held over the plan (in heading mode its
+        set-point advanced at the rate feed-forward the row knows, ``ref_r``, as the env advances
+        it under the hold: the zero-order hold as a plan)."""
+        P = self.layout.plan_moves
+        own = getattr(self.controller, "plan", None)
+        if own is not None:
+            plans = np.asarray(own(F, self.command, trig, P, self.dt), dtype=float)
+        else:
+            plans = np.repeat(self.command[:, None], P, axis=1)
+            if self.layout.action_mode == "heading":
+                ahead = np.arange(P) * self.dt * F["ref_r"][:, None]
+                plans[..., 3] = wrap_angle(np.pi * self.command[:, None, 3] + ahead) / np.pi
+        plans[:, 0] = self.command
+        return np.clip(plans, -1.0, 1.0)
 
 
 def stack_params(configs: Sequence[Any]) -> Any:

@@ -364,6 +364,16 @@ def setpoint_inputs(model: NominalModel, command: np.ndarray, F, since=0.0) -> n
     return np.stack([dynamics.wrap_angle(sp), r_ff], axis=1)
 
 
+def nominal_intent(model: NominalModel, F, command: np.ndarray, estimate=None) -> np.ndarray:
+    """(M, 3) the NED acceleration a controller without a plan intends (the ``commanded`` packet
+    option): its nominal model's under the commands (M, 4) its actuators hold, at the measured
+    state, plus its ``estimate`` (M, 3) of the unknown acceleration where it keeps one (finite)."""
+    acc = ned_accelerations(model, F, tau6_rows(model, command), setpoint_inputs(model, command, F))
+    if estimate is not None and np.shape(estimate) == acc.shape:
+        acc = acc + np.where(np.isfinite(estimate), estimate, 0.0)
+    return acc
+
+
 def ned_accelerations(model: NominalModel, F, tau6: np.ndarray, hs: np.ndarray | None) -> np.ndarray:
     """The nominal NED acceleration (M, 3) at every row's measured state under the body commands
     ``tau6`` (M, 6), no disturbance; ``hs`` (M, 2) (set-point, rate) for the heading autopilot in

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .common import HeadingLaws, NominalModel, body_forces, commands
+from .common import HeadingLaws, NominalModel, body_forces, commands, nominal_intent
 
 __all__ = ["PDBatch"]
 
@@ -44,6 +44,11 @@ class PDBatch:
         n_yaw = self.heading.command(F["euler"][:, 2], F["nu"][:, 5], d.psi, d.r)
         cmd = commands(self.model, tau, n_yaw)
         return cmd, {"valid_reference": d.valid, "saturated": np.any(np.abs(cmd) > 1, axis=1)}
+
+    def intent(self, F, command, info) -> np.ndarray:
+        """(M, 3) what the law intends (the ``commanded`` packet option): the nominal model's
+        acceleration under the held command."""
+        return nominal_intent(self.model, F, command)
 
     def commit(self, F, command, triggered) -> None:
         self.heading.commit(command)

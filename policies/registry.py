@@ -271,6 +271,9 @@ def trained_semantics(name: str, params: dict | None = None) -> str | None:
     return _semantics_of(d) if (d / "run.json").is_file() else None
 
 
+_WARNED: set[str] = set()  # the policies of an older contract this process has warned of
+
+
 def _semantics_of(directory: Path) -> str:
     from auv_marl.validation import json_load
 
@@ -564,9 +567,10 @@ def load_batch(directory, scenario: Scenario, layout: ObsLayout, rows: int) -> L
     check_signature(run.get("signature", {}), signature(layout, kind))
     from auv_marl import ENV_SEMANTICS
 
-    if (trained := _semantics_of(d)) != ENV_SEMANTICS:  # it acts, but under another contract
+    if (trained := _semantics_of(d)) != ENV_SEMANTICS and str(d) not in _WARNED:  # once per policy
         import warnings
 
+        _WARNED.add(str(d))
         warnings.warn(
             f"{d}: {kind} was trained under env semantics {trained}; it acts here under "
             f"{ENV_SEMANTICS} (retrain it: auv-marl train -m {kind})",

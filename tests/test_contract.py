@@ -98,7 +98,7 @@ def test_the_default_packet_estimates_the_leaders_acceleration_better_than_sendi
     assert err["reference"] < 0.6 * err["zero"]
 
 
-@pytest.mark.parametrize("option", PACKET_ACCELERATIONS)
+@pytest.mark.parametrize("option", [o for o in PACKET_ACCELERATIONS if o != "commanded"])
 def test_each_packet_option_carries_what_it_names(option):
     """``true``: the plant's acceleration at the send (the env's diagnostics); ``zero``: zeros;
     ``nominal``: the sender's nominal model under the held command at its measured state;
@@ -165,10 +165,12 @@ def test_the_imu_model_on_hand_built_cases():
 
 
 def test_a_batch_of_packet_options_is_each_option_run_alone():
-    """The option is an episode's: a batch holding every option gives each episode what it gives
-    alone."""
+    """The option is an episode's: a batch holding every option the env fills gives each episode
+    what it gives alone; a sender-supplied one (a wider action) cannot share a batch with them."""
     base = load_scenario("cluttered").replace(duration=1.0)
-    scs = [_with(base, packet_acceleration=o) for o in PACKET_ACCELERATIONS]
+    scs = [_with(base, packet_acceleration=o) for o in PACKET_ACCELERATIONS if o != "commanded"]
+    with pytest.raises(ScenarioError, match="sender-supplied or not"):
+        FormationCore(scs + [_with(base, packet_acceleration="commanded")])
     rng = np.random.default_rng(1)
     acts = rng.uniform(-0.5, 0.5, (30, len(scs), base.n_agents, 5))
     batch = FormationCore(scs)
@@ -319,3 +321,139 @@ def test_the_old_contract_is_recognised_as_such():
     for name in ("rl_ppo", "rl_trigger"):
         got = trained_semantics(name)
         assert got in (None, UNRECORDED_SEMANTICS, auv_marl.ENV_SEMANTICS), got
+
+
+# ------------------------------------------------------------------ the plan-playing actuator
+def _planning(name="paper_wc1", moves=4, **changes):
+    sc = load_scenario(name)
+    return sc.replace(plan_moves=moves, channel=dataclasses.replace(sc.channel, packet_bytes=128), **changes)
+
+
+@pytest.mark.parametrize("mode", ["moment", "heading"])
+def test_a_plan_played_by_the_actuator_reproduces_the_planned_moves_and_counts_once(mode):
+    """One trigger with a plan of 4 moves: the actuator plays move j at the j-th step after it,
+    then holds the last; one actuator update and one broadcast are counted. In heading mode each
+    move's fourth component is the autopilot's set-point then."""
+    sc = _planning(action_mode=mode)
+    core = FormationCore(sc)
+    core.reset(seeds=[0])
+    n, P = sc.n_agents, sc.plan_moves
+    assert core.layout.action_size == 5 + 4 * (P - 1)
+    rng = np.random.default_rng(2)
+    moves = rng.uniform(-0.8, 0.8, (P, 4))
+    act = np.zeros((1, n, core.layout.action_size))
+    act[0, :, :4], act[0, :, 4], act[0, :, 5:] = moves[0], 1.0, moves[1:].reshape(-1)
+    idle = np.zeros_like(act)
+    idle[0, :, 4] = -1.0
+    idle[0, :, 5:] = 0.9  # an idle step's plan is ignored
+    for k in range(7):
+        out = core.step(act if k == 0 else idle)
+        want = moves[min(k, P - 1)]
+        np.testing.assert_array_equal(core.held_norm[0, 0], want)
+        scale = core.cmd_scale[0, 0]
+        if mode == "moment":
+            np.testing.assert_array_equal(out.tau[0, 0, [0, 1, 2, 5]], want * scale)
+        else:
+            np.testing.assert_array_equal(out.tau[0, 0, :3], want[:3] * scale[:3])
+            assert core.heading_sp[0, 0] == pytest.approx(np.pi * want[3])
+        assert out.triggers[0, 0] == 1 and out.sent[0, 0] == (k == 0)
+    with pytest.raises(ValueError, match=r"expected shape \(1, 5, 17\)"):
+        core.step(np.zeros((1, n, 5)))
+
+
+def test_a_constant_plan_is_the_zero_order_hold():
+    """In moment mode a scripted method without its own plan sends its command held over the
+    plan: the episode is the zero-order hold's, bit for bit."""
+    from auv_marl.experiments.runner import rollout_batch
+    from auv_marl.policies.registry import build_batch, method_params
+
+    base = load_scenario("paper_wc1").replace(duration=3.0, action_mode="moment")
+    got = {}
+    for P in (1, 3):
+        sc = base if P == 1 else _planning(moves=P, duration=3.0, action_mode="moment")
+        layout = FormationEnv(sc).layout
+        pol = build_batch("detm", sc, layout, sc.n_agents, method_params("detm", None, "moment"))
+        (got[P],) = rollout_batch([sc], pol, [0])
+    for key in ("eta", "nu", "tau", "trig"):
+        np.testing.assert_array_equal(getattr(got[1], key), getattr(got[3], key), err_msg=key)
+
+
+def test_etm_mpc_plays_its_plan():
+    """With a plan-playing actuator the MPC sends its planned moves: the first is the command it
+    takes, the later ones follow its plan (they differ from the first), and the closed loop tracks."""
+    from auv_marl.experiments.runner import episode_metrics, rollout_batch
+    from auv_marl.policies.registry import build_batch, method_params
+
+    sc = _planning(moves=12, duration=12.0)
+    layout = FormationEnv(sc).layout
+    pol = build_batch("etm_mpc", sc, layout, sc.n_agents, method_params("etm_mpc", None, sc.action_mode))
+    core = FormationCore([sc])
+    out = core.reset(seeds=[0])
+    pol.reset(seeds=[0])
+    varied = 0
+    for _ in range(100):
+        a = pol.act(out.obs.reshape(sc.n_agents, -1), out.alive.reshape(-1))
+        trig = a[:, 4] > 0
+        plan = np.concatenate([a[:, None, :4], a[:, 5:].reshape(sc.n_agents, -1, 4)], axis=1)
+        varied += int(np.abs(plan[trig, 1:, :3] - plan[trig, :1, :3]).max(initial=0) > 1e-6)
+        out = core.step(a.reshape(1, sc.n_agents, -1))
+    assert varied > 0
+    pol = build_batch("etm_mpc", sc, layout, sc.n_agents, method_params("etm_mpc", None, sc.action_mode))
+    (traj,) = rollout_batch([sc], pol, [0])
+    m = episode_metrics(traj, sc)
+    assert max(m["steady_rms_z1_norm"]) < 0.5 and not traj.extra["diverged"]
+
+
+def test_a_plan_must_fit_the_frame():
+    with pytest.raises(ScenarioError, match=r"plan_moves: a plan of 4 moves makes a frame of 59 bytes"):
+        load_scenario("paper_wc1").replace(plan_moves=4)
+    assert _planning(moves=4).plan_moves == 4
+
+
+# ------------------------------------------------------------------ the sender-supplied feed-forward
+def test_the_commanded_packet_carries_what_the_senders_action_intends():
+    """``commanded``: the action ends with 3 more values, the intended NED acceleration, which the
+    packet carries (clipped to its bound); the registry's MPC supplies its plan's acceleration, a
+    backstepping law its nominal model's under the new command, the RBFNN adds its estimate."""
+    from auv_marl.packets import INTENT_BOUND
+    from auv_marl.policies.common import ned_accelerations, setpoint_inputs, tau6_rows
+    from auv_marl.policies.registry import build_batch, method_params
+
+    sc = _with(load_scenario("paper_wc1"), packet_acceleration="commanded")
+    core = FormationCore(sc)
+    core.reset(seeds=[0])
+    n = sc.n_agents
+    assert core.layout.action_size == 8
+    act = np.zeros((1, n, 8))
+    act[0, :, 4] = 1.0
+    act[0, :, 5:] = [[0.1, -0.2, 0.3]] * n
+    act[0, 1, 5:] = [100.0, 0.0, -100.0]  # beyond the bound: clipped
+    out = core.step(act)
+    np.testing.assert_array_equal(out.packet_accel[0, 0], [0.1, -0.2, 0.3])
+    np.testing.assert_array_equal(out.packet_accel[0, 1], [INTENT_BOUND, 0.0, -INTENT_BOUND])
+    layout = core.layout
+    for method in ("etm_mpc", "detm", "rbfnn"):
+        pol = build_batch(method, sc, layout, n, method_params(method, None, sc.action_mode))
+        pol.reset(seeds=[0])
+        c = FormationCore(sc)
+        o = c.reset(seeds=[0])
+        for _ in range(5):
+            a = pol.act(o.obs.reshape(n, -1), o.alive.reshape(-1))
+            o = c.step(a.reshape(1, n, -1))
+        from auv_marl.policies.batch import Fields
+
+        F = Fields(layout, np.asarray(res_obs := c.obs.reshape(n, -1)))
+        a = pol.act(res_obs, np.ones(n, bool))
+        intent = a[:, -3:].astype(float)
+        if method == "etm_mpc":
+            ctrl = pol.controller
+            assert ctrl.has_plan.all()
+            np.testing.assert_allclose(intent, ctrl.intent(F, pol.command, {}), rtol=1e-6, atol=1e-6)
+        else:
+            m = pol.controller.model
+            nominal = ned_accelerations(m, F, tau6_rows(m, pol.command), setpoint_inputs(m, pol.command, F))
+            est = pol.info.get("estimate")
+            want = nominal + (np.where(np.isfinite(est), est, 0.0) if method == "rbfnn" else 0.0)
+            np.testing.assert_allclose(intent, want, rtol=1e-5, atol=1e-6)
+            if method == "rbfnn":
+                assert np.abs(est).max() > 0

@@ -168,13 +168,16 @@ def test_reproduce_plan_runs_resumes_and_reports(tmp_path, monkeypatch):
         randomised_seeds=1,
         path_seeds=1,
         noise_seeds=1,
+        contract_seeds=1,
     )
     methods = ["etm_mpc", "detm"]
     parts = reproduce.plan(methods, p)
     jobs = reproduce.all_jobs(parts)
     # fronts: (2 + 2 points) x (2 seeds x 2 heading scenarios + 1 seed x 1 moment); paths 2 x 2 x 1;
-    # robustness: 1 new condition x 2; randomised 2 x 1 x 2; noise-free 2 x 1
-    assert len(jobs) == 4 * (2 * 2 + 1) + 4 + 2 + 4 + 2
+    # robustness: 1 new condition x 2; randomised 2 x 1 x 2; noise-free 2 x 1; the contract's 7
+    # variants x 2 methods x 1 seed (its default runs are the fronts' tuned points)
+    contract = len(reproduce.CONTRACT_VARIANTS)
+    assert len(jobs) == 4 * (2 * 2 + 1) + 4 + 2 + 4 + 2 + contract * 2
     res = reproduce.reproduce(tmp_path, methods=methods, plan_=p, workers=1, log=lambda *a: None)
     assert res["summary"]["episodes_run_now"] == len(jobs)
     md = (tmp_path / "REPORT.md").read_text()

@@ -22,6 +22,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from auv_marl import dynamics
+
 from ..batch import BatchController
 from ..common import (
     HeadingLaws,
@@ -29,6 +31,7 @@ from ..common import (
     extrapolate_packet,
     force_maps,
     ned_accelerations,
+    nominal_intent,
     setpoint_inputs,
     tau6_rows,
 )
@@ -195,6 +198,13 @@ class MPCBatch(BatchController):
         self.plan_p = np.full((rows, Np, 3), np.nan)
         self.plan_v = np.full((rows, Np, 3), np.nan)
         self.has_plan = np.zeros(rows, bool)
+        # the last plan's moves (accelerations per MPC step), the force map they were computed
+        # with, and the path's heading rate then: what a plan-playing actuator plays (plan())
+        self.u_plan = np.full((rows, self.horizon, 3), np.nan)
+        self.u_n = np.array([self.groups[k].N for k in self.group_of], dtype=np.int64)
+        self.u_step = col("step")
+        self.plan_Af, self.plan_bf = np.zeros((rows, 3, 3)), np.zeros((rows, 3))
+        self.plan_r = np.zeros(rows)
         self.fallback_active = np.zeros(rows, bool)
         self.fallbacks = np.zeros(rows, np.int64)
         self.shortcuts = np.zeros(rows, np.int64)
@@ -264,6 +274,7 @@ class MPCBatch(BatchController):
         iters = np.full(M, -1, np.int64)
         ok = np.zeros(M, bool)
         u0 = np.full((M, 3), np.nan)
+        u_seq = np.full((M, self.horizon, 3), np.nan)
         plan_p = np.full((M, Np, 3), np.nan)
         plan_v = np.full((M, Np, 3), np.nan)
         idx = np.flatnonzero(rows)
@@ -277,7 +288,7 @@ class MPCBatch(BatchController):
         for k, g in enumerate(self.groups):
             gi = idx[self.group_of[idx] == k]
             if gi.size:
-                self._plan(g, F, d, gi, A_f, b_f, status, secs, iters, ok, u0, plan_p, plan_v)
+                self._plan(g, F, d, gi, A_f, b_f, status, secs, iters, ok, u0, plan_p, plan_v, u_seq)
         pos, vel = F["pos"], F["vel_ned"]
         V = 0.5 * (np.sum((pos - d.p) ** 2, axis=1) + np.sum((vel - d.v) ** 2, axis=1))
         fail = rows & ~ok
@@ -303,6 +314,8 @@ class MPCBatch(BatchController):
             raw[good] = cmd
             self.plan_t[good] = self.t[good]
             self.plan_p[good], self.plan_v[good] = plan_p[good], plan_v[good]
+            self.u_plan[good], self.plan_Af[good], self.plan_bf[good] = u_seq[good], A_f[good], b_f[good]
+            self.plan_r[good] = d.r[good]
             self.has_plan[good] = True
         info = {
             "solver_status": status,
@@ -317,6 +330,43 @@ class MPCBatch(BatchController):
             "u0": np.where(good[:, None], u0, np.nan),
         }
         return out, info
+
+    def plan(self, F, command, trig, moves: int, dt: float) -> np.ndarray:
+        """(M, moves, 4) the plans a plan-playing actuator plays from this step (the rows ``trig``
+        that have just planned; the others hold ``command``): move j is the planned acceleration of
+        the MPC step that holds t + j dt, mapped to forces by the force map of the solve (the
+        trigger's state; the damping along the plan is not re-linearised), with the heading law's
+        set-point advanced at the path's heading rate (set-point mode) or its moment held."""
+        plans = np.repeat(np.asarray(command, float)[:, None], moves, axis=1)
+        rows = np.asarray(trig, bool) & self.has_plan & (self.plan_t == self.t)
+        if not rows.any():
+            return plans
+        idx = np.flatnonzero(rows)
+        for j in range(1, moves):
+            blk = np.minimum((j * dt / self.u_step[idx] + 1e-9).astype(np.int64), self.u_n[idx] - 1)
+            u = self.u_plan[idx, blk]
+            tau = np.einsum("mij,mj->mi", self.plan_Af[idx], u) + self.plan_bf[idx]
+            if self.model.heading_setpoint:
+                n_yaw = dynamics.wrap_angle(np.pi * plans[idx, 0, 3] + self.plan_r[idx] * j * dt) / np.pi
+            else:
+                n_yaw = plans[idx, 0, 3] * self.model.cmd_scale[3]
+            plans[idx, j] = commands(self.model, tau, n_yaw)
+        return plans
+
+    def intent(self, F, command, info=None) -> np.ndarray:
+        """(M, 3) the NED acceleration each row intends now: its plan's, in the MPC step that holds
+        the time since the plan (the plan's acceleration model includes the estimate of the unknown
+        term where the MPC uses one); without a plan (a fallback row), the nominal model's under the
+        held command."""
+        acc = nominal_intent(self.model, F, command)
+        rows = np.flatnonzero(self.has_plan & ~self.fallback_active)
+        if rows.size:
+            blk = np.minimum(
+                ((self.t[rows] - self.plan_t[rows]) / self.u_step[rows] + 1e-9).astype(np.int64),
+                self.u_n[rows] - 1,
+            )
+            acc[rows] = self.u_plan[rows, blk]
+        return acc
 
     def commit(self, F, command, triggered) -> None:
         self.heading.commit(command)
@@ -439,9 +489,11 @@ class MPCBatch(BatchController):
             dists[has, slot] = 2 * self.radius + cfg.separation_margin
         return normals, centres, dists
 
-    def _plan(self, g: _Group, F, d, gi, A_f, b_f, status, secs, iters, ok, u0, plan_p, plan_v) -> None:
+    def _plan(
+        self, g: _Group, F, d, gi, A_f, b_f, status, secs, iters, ok, u0, plan_p, plan_v, u_seq
+    ) -> None:
         """Plan the rows ``gi`` of group ``g``: the batched unconstrained minimiser where it is
-        feasible, a QP per row elsewhere; fills the per-row outputs."""
+        feasible, a QP per row elsewhere; fills the per-row outputs (``u_seq``: the planned moves)."""
         N, R = g.N, gi.size
         p0, v0 = F["pos"][gi], F["vel_ned"][gi]
         pr, vr, ar = self._reference(g, F, d, gi)
@@ -467,6 +519,7 @@ class MPCBatch(BatchController):
                 iters[fi] = 0
                 ok[fi] = True
                 u0[fi] = u[feas, 0]
+                u_seq[fi, :N] = u[feas]
                 plan_p[fi, 0], plan_p[fi, 1 : N + 1] = p0[feas], p[feas]
                 plan_v[fi, 0], plan_v[fi, 1 : N + 1] = v0[feas], v[feas]
                 todo &= ~feas
@@ -491,6 +544,7 @@ class MPCBatch(BatchController):
                 iters[si] = it[solved]
                 ok[si] = True
                 u0[si] = ub[solved, 0]
+                u_seq[si, :N] = ub[solved]
                 plan_p[si, 0], plan_p[si, 1 : N + 1] = p0[rows], pb[solved]
                 plan_v[si, 0], plan_v[si, 1 : N + 1] = v0[rows], vb[solved]
                 qi = qi[~solved]
@@ -522,6 +576,7 @@ class MPCBatch(BatchController):
             status[i], iters[i], secs[i], ok[i] = _status_code(st), it, sec, good
             if good:
                 u0[i] = uu[0]
+                u_seq[i, :N] = uu
                 plan_p[i, : N + 1], plan_v[i, : N + 1] = pp, pv
 
     def _solve(self, g: _Group, i: int, qp: QPData, prepared, build: float):
