@@ -95,6 +95,8 @@ class Plan:
     """Seeds of the noise-free check of paper_wc2; None: ``seeds``."""
     contract_seeds: int = 3
     """Seeds of the env contract's variants (:data:`CONTRACT_VARIANTS`) on paper_wc1."""
+    contract_methods: tuple[str, ...] | None = None
+    """The methods the contract's variants run (None: every scripted method of the run)."""
 
     @property
     def n_path(self) -> int:
@@ -127,6 +129,7 @@ FULL = Plan(moment_seeds=3, randomised_seeds=3, robustness_seeds=2, path_seeds=5
 QUICK = Plan(
     seeds=1,
     contract_seeds=1,
+    contract_methods=("etm_mpc", "mpc", "backstepping"),
     moment_seeds=1,
     moment_scenarios=("paper_wc1",),
     robustness_seeds=1,
@@ -197,7 +200,9 @@ def plan(methods, p: Plan = FULL) -> dict[str, list]:
             methods, FRONT_SCENARIOS, p.randomised_seeds, p.duration, {"randomise": True}
         )
     out["noise_free"] = plan_jobs(methods, ("paper_wc2",), p.n_noise, p.duration, {"noise_free": True})
-    scripted = [m for m in methods if not SPECS[m].learned]
+    scripted = [
+        m for m in methods if not SPECS[m].learned and (p.contract_methods is None or m in p.contract_methods)
+    ]
     for label, env in (("default", {}),) + CONTRACT_VARIANTS:
         for m in scripted:
             jobs = [Job("paper_wc1", m, k, p.duration, env=env) for k in range(p.contract_seeds)]
