@@ -37,12 +37,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import dynamics
+from . import dynamics, stages
 from .channel import BatchChannel
 from .distributions import load_distribution
 from .jit import kernel
 from .layout import OBS_VERSION, SPEED_BOUND, TIME_BOUND, ObsInputs, ObsLayout, fill_observation
-from .obstacles import nearest_from_distances, padded_obstacles
+from .obstacles import padded_obstacles
 from .packets import (
     IMU,
     INTENT_BOUND,
@@ -56,7 +56,6 @@ from .packets import (
     modem_gap_steps,
     modem_send,
 )
-from .reward import REWARD_TERMS, formation_errors, reward_terms
 from .scenarios import Scenario, ScenarioError, load_scenario
 from .streams import EpisodeStreams
 from .validation import check_allocation, integer, show
@@ -716,14 +715,16 @@ class FormationCore:
         self.imu_primed[eps] = True
 
     def _ends(self, out: StepResult) -> StepResult:
-        """Who ends now: an agent that collided where the scenario ends on it (terminated), every
-        agent of an episode at its time limit or diverged (truncated); they stop being live."""
-        if self.scenario.terminate_on_collision:
-            terminated = out.collided & self.alive
-        else:
-            terminated = np.zeros((self.batch, self.n), bool)
-        truncated = (self.k >= self.max_cycles) | self.diverged
-        done = (terminated | truncated[:, None]) & self.alive
+        """Who ends now (:func:`~auv_marl.stages.ends`); they stop being live, their actuators
+        zeroed and their waiting broadcasts dropped."""
+        terminated, truncated, done = stages.ends(
+            out.collided,
+            self.alive,
+            self.k,
+            self.max_cycles,
+            self.diverged,
+            self.scenario.terminate_on_collision,
+        )
         self.alive &= ~done
         self.held[done] = 0.0
         self.pending &= self.alive  # an agent that ended sends nothing more
@@ -799,15 +800,10 @@ class FormationCore:
 
     def _sanitise(self) -> None:
         """An episode whose state is not finite, leaves the arena or moves faster than
-        :data:`V_BOUND` is marked diverged, its state clipped back into the bounds."""
-        sc, x = self.scenario, self.x
-        insane = ~np.isfinite(x).all(axis=(1, 2)) | (np.abs(x[..., :3]) > sc.arena).any(axis=(1, 2))
-        insane |= (np.abs(x[..., 6:]) > V_BOUND).any(axis=(1, 2))
-        for b in np.flatnonzero(insane).tolist():
-            self.diverged[b] = True
-            xb = np.clip(np.nan_to_num(x[b], nan=0.0, posinf=sc.arena, neginf=-sc.arena), -sc.arena, sc.arena)
-            xb[:, 6:] = np.clip(xb[:, 6:], -V_BOUND, V_BOUND)
-            x[b] = xb
+        :data:`V_BOUND` is marked diverged, its state clipped back into the bounds
+        (:func:`~auv_marl.stages.sanitise`)."""
+        self.x, insane = stages.sanitise(self.x, self.scenario.arena, V_BOUND)
+        self.diverged |= insane
 
     def _measure(self, episodes=None) -> tuple[np.ndarray, np.ndarray]:
         """Each agent's measurement of its own state (the true one plus its sensor noise, drawn
@@ -842,45 +838,29 @@ class FormationCore:
         return z
 
     def _reference_now(self) -> dict[str, np.ndarray]:
-        """The leader's reference now and over the preview (``pos``, ``vel``, ``acc`` (B, P + 1,
-        3); ``p``, ``v``, ``a`` their first rows), its course ``psi`` (its heading where it stands
-        still) and turn rate ``r`` (B,); evaluated once per distinct time (episodes in lockstep
-        share one)."""
-        sc, t = self.scenario, self.t
-        P1 = self.ref_times.size
-        if (t == t[0]).all():
-            tu, at = t[:1], self._episode_index * 0
-        else:
-            tu, at = np.unique(t, return_inverse=True)
-        ref_pv = sc.reference.evaluate((tu[:, None] + self.ref_times).reshape(-1))
-        pos, vel, acc = (np.asarray(a).reshape(tu.size, P1, 3)[at.reshape(-1)] for a in ref_pv)
-        p, v, a = pos[:, 0], vel[:, 0], acc[:, 0]
-        vn, ve = v[:, 0], v[:, 1]
-        psi = np.arctan2(ve, vn)
-        for b in np.flatnonzero(np.hypot(vn, ve) <= 1e-6).tolist():
-            psi[b] = sc.reference.heading(t[b])
-        vh2 = vn * vn + ve * ve
-        moving = vh2 > 1e-12
-        r = np.where(moving, (vn * a[:, 1] - ve * a[:, 0]) / np.where(moving, vh2, 1.0), 0.0)
-        return {"pos": pos, "vel": vel, "acc": acc, "p": p, "v": v, "a": a, "psi": psi, "r": r}
+        """The leader's reference now and over the preview (:func:`~auv_marl.stages.reference_now`)."""
+        return stages.reference_now(self.scenario.reference, self.t, self.ref_times)
 
     def _judge(self, R, vel_ned, ref, offsets, triggered):
-        """The true formation errors z1, z2 (B, N, 3), clearance (obstacles and other vehicles)
-        and collisions (B, N), the reward's terms and their sum (:data:`REWARD_TERMS`)."""
-        sc, x, n = self.scenario, self.x, self.n
-        z1, z2 = formation_errors(x[..., :3], vel_ned, x[..., 3:6], ref["p"], ref["v"], offsets, R=R)
-        sd_true = self.obstacles.signed_distance(x[..., :3])
-        clear = sd_true.min(axis=-1, initial=np.inf) - self.radius[:, None]
-        if n > 1:
-            clear = np.minimum(clear, self._min_separation(x[..., :3]))
-        collided = clear < 0.0
-        effort = self.held_norm[..., :3] if self.heading_mode else self.held_norm  # a set-point costs none
-        heading_error = dynamics.wrap_angle(x[..., 5] - ref["psi"][:, None])  # true, as the evaluation
-        terms = reward_terms(z1, z2, effort, triggered, collided, clear, sc.reward, heading_error)
-        total = terms[REWARD_TERMS[0]]
-        for name in REWARD_TERMS[1:]:  # the reward is the sum of its terms, in their order
-            total = total + terms[name]
-        return z1, z2, clear, collided, terms, total
+        """The true errors, clearance, collisions and reward (:func:`~auv_marl.stages.judge`) of
+        the true states, against the obstacles and the other vehicles; a heading set-point costs no
+        effort."""
+        x = self.x
+        separation = self._min_separation(x[..., :3]) if self.n > 1 else None
+        effort = self.held_norm[..., :3] if self.heading_mode else self.held_norm
+        return stages.judge(
+            x,
+            R,
+            vel_ned,
+            ref,
+            offsets,
+            self.obstacles.signed_distance(x[..., :3]),
+            self.radius,
+            separation,
+            effort,
+            triggered,
+            self.scenario.reward,
+        )
 
     def _known(self, offsets, ref):
         """What each agent knows of the others: the leader's last packet and whether it has one,
@@ -917,26 +897,12 @@ class FormationCore:
         return lead_pkt, has_lead, own_offsets, (s, nb_pkt, nb_valid, nb_off)
 
     def _obstacle_slots(self):
-        """The nearest obstacles each agent senses from its measured position, within the sensor
-        range: (kind, centre relative to it (a cylinder's vertical part 0), radius, valid,
-        surface distance) per slot."""
-        sc, B, n, meas = self.scenario, self.batch, self.n, self.meas
-        Ko = self.layout.obstacles
-        sd_meas = self.obstacles.signed_distance(meas[..., :3])
-        ob_idx, ob_valid, ob_dist = nearest_from_distances(sd_meas, Ko, sc.observation.sensor_range)
-        ob = self.obstacles
-        if ob.size:
-            bi = self._episode_index[:, None, None]
-            kind = ob.kind[bi, ob_idx]  # the slots' values (B, N, Ko)
-            center = ob.center[bi, ob_idx]
-            rel = center - meas[..., None, :3]
-            rel[..., 2] = np.where(kind == 1, 0.0, rel[..., 2])
-            radius = ob.radius[bi, ob_idx]
-        else:
-            kind = np.zeros((B, n, Ko))
-            rel = np.zeros((B, n, Ko, 3))
-            radius = np.zeros((B, n, Ko))
-        return kind, rel, radius, ob_valid, ob_dist
+        """The nearest obstacles each agent senses from its measured position
+        (:func:`~auv_marl.stages.obstacle_slots`)."""
+        o = self.scenario.observation
+        return stages.obstacle_slots(
+            self.obstacles, self.meas[..., :3], self.layout.obstacles, o.sensor_range
+        )
 
     def _advance_currents(self, z: np.ndarray) -> None:
         """Each varying current over one control period with its draws ``z`` (B, 2):
@@ -971,16 +937,14 @@ class FormationCore:
         return acc
 
     def _min_separation(self, pos: np.ndarray) -> np.ndarray:
-        """(B, N) gap from each vehicle to its nearest neighbour (the dense matrix per batch;
-        a k-d tree per episode for large teams, as :func:`~auv_marl.obstacles.min_separation`)."""
+        """(B, N) gap from each vehicle to its nearest neighbour (the dense matrix per batch,
+        :func:`~auv_marl.stages.min_separation`; a k-d tree per episode for large teams, as
+        :func:`~auv_marl.obstacles.min_separation`)."""
         from .obstacles import min_separation
 
         if self.n >= 64:
             return np.stack([min_separation(pos[b], self.radius[b]) for b in range(self.batch)])
-        d = pos[..., :, None, :] - pos[..., None, :, :]  # vehicle_separation's arithmetic, inline
-        gap = np.sqrt(np.add.reduce(d * d, axis=-1)) - 2.0 * self.radius[:, None, None]
-        gap[:, self._agent_index, self._agent_index] = np.inf
-        return gap.min(axis=-1, initial=np.inf)
+        return stages.min_separation(pos, self.radius)
 
     @property
     def true_states(self) -> np.ndarray:

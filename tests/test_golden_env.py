@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import auv_marl.core
+import auv_marl.stages
 
 from . import golden as G
 
@@ -84,7 +85,7 @@ def z1_nudged(monkeypatch):
     """The env with the leader's true x error nudged by ``delta`` m from step 40 on (reset is
     call 0 of the errors; a reward term reads it, nothing feeds it back)."""
     calls = {"n": 0, "delta": 0.0}
-    errors = auv_marl.core.formation_errors
+    errors = auv_marl.stages.formation_errors
 
     def nudged(*a, **kw):
         z1, z2 = errors(*a, **kw)
@@ -94,7 +95,7 @@ def z1_nudged(monkeypatch):
         calls["n"] += 1
         return z1, z2
 
-    monkeypatch.setattr(auv_marl.core, "formation_errors", nudged)
+    monkeypatch.setattr(auv_marl.stages, "formation_errors", nudged)
 
     def nudge(delta):
         calls.update(n=0, delta=delta)
