@@ -584,7 +584,7 @@ def reproduce(out, quick, seeds, jobs, as_json, quiet, backend, address, ray_all
         click.echo(dumps(reproduce_doc(res["summary"], res["claims"]), indent=1))
         return
     for c in res["claims"]:
-        v = "n/a" if c["holds"] is None else ("holds" if c["holds"] else "DOES NOT HOLD")
+        v = {"holds": "holds", "fails": "FAILS", "undecided": "undecided"}.get(c.get("verdict"), "n/a")
         click.echo(f"- {c['claim']}: {v} -- {c['detail']}")
     click.echo(f"wrote {out_dir}/REPORT.md and {out_dir}/report.html")
 

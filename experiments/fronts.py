@@ -190,6 +190,20 @@ def _finite_for_ranks(x: np.ndarray) -> np.ndarray:
     return x
 
 
+def _most(rows: Sequence[dict]) -> str:
+    """ "At most matched rates", over the rates both fronts reach (a rate one front never reaches
+    is not a failure, it is not measured): "holds" when more of them hold than do not, "fails"
+    when more fail than do not, else "undecided" (also when no rate is reached)."""
+    measured = [r["verdict"] for r in rows if r["n"] >= 2]
+    if not measured:
+        return "undecided"
+    if 2 * measured.count("holds") > len(measured):
+        return "holds"
+    if 2 * measured.count("fails") > len(measured):
+        return "fails"
+    return "undecided"
+
+
 def trigger_claims(
     cv: dict, tuned: dict[str, list[dict]], paper: str, baselines: Sequence[str], periodic: str | None
 ) -> list[dict]:
@@ -228,11 +242,16 @@ def trigger_claims(
         ps.append(test["p"])
     for row, padj in zip(rows, stats.holm(ps)):
         row["p_holm"] = padj
-        row["fewer"] = bool(row["median_difference"] < 0 and padj < ALPHA and row["never_reached"] == 0)
+        row["verdict"] = stats.verdict(padj, row["median_difference"], row["n"], len(rows), ALPHA)
+        if row["verdict"] == "holds" and row["never_reached"]:  # some seeds never get that accurate
+            row["verdict"] = "undecided"
+        row["fewer"] = row["verdict"] == "holds"
+    v = stats.combine([r["verdict"] for r in rows])
     out.append(
         {
             "claim": "fewer triggers at each baseline's accuracy",
-            "holds": bool(rows) and all(r["fewer"] for r in rows),
+            "verdict": v,
+            "holds": v == "holds",
             "rows": rows,
         }
     )
@@ -249,13 +268,16 @@ def trigger_claims(
             test = stats.paired_test(a, b)
             rows.append({"rate": r, **test})
             ps.append(test["p"])
+        family = sum(r["n"] >= 2 for r in rows)  # the rates both fronts reach: Holm's family
         for row, padj in zip(rows, stats.holm(ps)):
             row["p_holm"] = padj
-            row["better"] = bool(row["n"] >= 2 and row["median_difference"] < 0 and padj < ALPHA)
+            row["verdict"] = stats.verdict(padj, row["median_difference"], row["n"], family, ALPHA)
+            row["better"] = row["verdict"] == "holds"
         out.append(
             {
                 "claim": "lower steady-state error than periodic MPC at most matched rates",
-                "holds": sum(r["better"] for r in rows) * 2 > len(rows),
+                "verdict": _most(rows),
+                "holds": _most(rows) == "holds",
                 "rows": rows,
             }
         )

@@ -259,8 +259,25 @@ def _initial_error_bound(scenario) -> float:
     return worst
 
 
+def _claim(claim: str, verdict: str, detail: str) -> dict:
+    """A report row: the claim, its verdict (:data:`~auv_marl.experiments.stats.VERDICTS`) and the
+    numbers; ``holds`` is True / False where it holds / fails, None where undecided or not a test."""
+    return {
+        "claim": claim,
+        "verdict": verdict,
+        "holds": {"holds": True, "fails": False}.get(verdict),
+        "detail": detail,
+    }
+
+
+def _yes_no(ok: bool) -> str:
+    """A claim decided without a test (a count, a deterministic measure): holds or fails."""
+    return "holds" if ok else "fails"
+
+
 def claims(records, methods) -> list[dict]:
-    """Each of the paper's claims, judged on our runs, with the numbers."""
+    """Each of the paper's claims, judged on our runs, with the numbers: a paired claim holds or
+    fails only where its test could decide (:func:`~auv_marl.experiments.stats.verdict`)."""
     out = []
     paper = [m for m in PAPER_ORDER if m in methods]
 
@@ -287,31 +304,34 @@ def claims(records, methods) -> list[dict]:
                 rows.append((m, t, tables.mean_ci([scale * other[k][key] for k in seeds])))
                 ps.append(t["p"])
             adj = stats.holm(ps)
-            wins = [r[1]["median_difference"] < 0 and q < fronts.ALPHA for r, q in zip(rows, adj)]
+            each = [
+                stats.verdict(q, t["median_difference"], t["n"], len(rows), fronts.ALPHA)
+                for (_, t, _), q in zip(rows, adj)
+            ]
             own = tables.mean_ci([scale * v[key] for v in mine.values()])
             out.append(
-                {
-                    "claim": f"ETM-MPC has {what} at the tuned points ({s}; paired by seed, Wilcoxon, "
+                _claim(
+                    f"ETM-MPC has {what} at the tuned points ({s}; paired by seed, Wilcoxon, "
                     "Holm within the claim)",
-                    "holds": bool(rows) and all(wins),
-                    "detail": f"etm_mpc {tables.pm(own, 2)} {unit}; "
+                    stats.combine(each),
+                    f"etm_mpc {tables.pm(own, 2)} {unit}; "
                     + "; ".join(
                         f"{m} {tables.pm(mc, 2)} (median diff {scale * t['median_difference']:+.2f}, "
-                        f"r = {t['rank_biserial']:+.2f}, p_Holm = {q:.3g})"
-                        for (m, t, mc), q in zip(rows, adj)
+                        f"r = {t['rank_biserial']:+.2f}, p_Holm = {q:.3g}: {v})"
+                        for (m, t, mc), q, v in zip(rows, adj, each)
                     ),
-                }
+                )
             )
         em = by(s, "etm_mpc")
         if em:
             per = np.mean([r["metrics"]["triggers"] for r in em], axis=0)
             out.append(
-                {
-                    "claim": f"the leader {agent_label(0, role=False)} triggers least ({s}, ETM-MPC)",
-                    "holds": bool(np.argmin(per) == 0),
-                    "detail": "mean triggers per AUV: "
+                _claim(
+                    f"the leader {agent_label(0, role=False)} triggers least ({s}, ETM-MPC)",
+                    _yes_no(bool(np.argmin(per) == 0)),
+                    "mean triggers per AUV: "
                     + ", ".join(f"{agent_label(i)} {c:.0f}" for i, c in enumerate(per)),
-                }
+                )
             )
     for s in ("obstacles", "cluttered"):
         rs = by(s, "etm_mpc")
@@ -324,14 +344,14 @@ def claims(records, methods) -> list[dict]:
                 if m != "etm_mpc" and by(s, m)
             }
             out.append(
-                {
-                    "claim": f"the formation avoids the obstacles ({s})",
-                    "holds": coll == 0,
-                    "detail": f"ETM-MPC: {coll} collision steps over {len(rs)} seeds, least "
+                _claim(
+                    f"the formation avoids the obstacles ({s})",
+                    _yes_no(coll == 0),
+                    f"ETM-MPC: {coll} collision steps over {len(rs)} seeds, least "
                     f"clearance {clr:.2f} m; "
                     + "others' collision steps: "
                     + ", ".join(f"{m} {c}" for m, c in others.items()),
-                }
+                )
             )
     rs = by("paper_wc1", "etm_mpc")
     if rs:
@@ -349,6 +369,7 @@ def claims(records, methods) -> list[dict]:
         out.append(
             {
                 "claim": "errors converge within about 3 s (paper: position errors only in the first 3 s)",
+                "verdict": _yes_no(bool(never == 0 and conv_m[0] <= 3.0)),
                 "holds": bool(never == 0 and conv_m[0] <= 3.0),
                 "detail": f"ETM-MPC, paper_wc1: |z1| stays below {tol} m for every AUV {when}; for "
                 "scale, one vehicle "
@@ -364,6 +385,7 @@ def claims(records, methods) -> list[dict]:
         out.append(
             {
                 "claim": "maximum position error 3.8 m and maximum velocity error 3.7 m/s (paper_wc1)",
+                "verdict": "n/a",
                 "holds": None,
                 "detail": f"measured: {tables.pm(emax, 2)} m and {tables.pm(vmax, 2)} m/s "
                 "(a 3.7 m/s velocity error is five times the BlueROV2's top speed; the paper's "
@@ -620,45 +642,48 @@ def _front_claim_rows(front_claims) -> list[dict]:
                 + f" against {100 * r['baseline_rate_median']:.2f} % of steps"
                 + (f", never reached on {r['never_reached']} of {r['n']} seeds" if r["never_reached"] else "")
                 + f" (r = {r['rank_biserial']:+.2f}, p_Holm = {r['p_holm']:.3g})"
+                + f": {r['verdict']}"
                 for r in c["rows"]
             )
+            rates = [r["baseline_rate_median"] for r in c["rows"]]
+            if rates:  # the rates the comparison was measured at: the baselines' tuned points
+                detail += (
+                    f" (measured at the baselines' {100 * min(rates):.1f}–{100 * max(rates):.1f} % of steps)"
+                )
         else:
             detail = "; ".join(
                 f"at {r['rate']:.0%}: "
                 + (
-                    f"n/a ({r['n']} seed(s) with both curves at this rate)"
+                    f"not measured ({r['n']} seed(s) with both curves at this rate)"
                     if r["n"] < 2
                     else f"median diff {100 * r['median_difference']:+.2f} cm over {r['n']} seeds "
-                    f"(r = {r['rank_biserial']:+.2f}, p_Holm = {r['p_holm']:.3g})"
+                    f"(r = {r['rank_biserial']:+.2f}, p_Holm = {r['p_holm']:.3g}: {r['verdict']})"
                 )
                 for r in c["rows"]
             )
+            reached = [f"{r['rate']:.0%}" for r in c["rows"] if r["n"] >= 2]
+            detail += f" (decided over the rates both fronts reach: {', '.join(reached) or 'none'})"
         out.append(
-            {
-                "claim": f"ETM-MPC: {c['claim']} ({c['scenario']}, {c['mode']} mode; fronts, "
-                "paired Wilcoxon, "
+            _claim(
+                f"ETM-MPC: {c['claim']} ({c['scenario']}, {c['mode']} mode; fronts, paired Wilcoxon, "
                 "Holm within the claim)",
-                "holds": c["holds"],
-                "detail": detail or "no comparison possible",
-            }
+                c["verdict"],
+                detail or "no comparison possible",
+            )
         )
     pairs: dict = {}
     for c in front_claims:
-        pairs.setdefault((c["scenario"], c["mode"]), []).append(c["holds"])
-    for (s, mode), holds in pairs.items():
+        pairs.setdefault((c["scenario"], c["mode"]), []).append(c["verdict"])
+    for (s, mode), vs in pairs.items():
         out.append(
-            {
-                "claim": f"the paper's trigger claim: comparable accuracy with fewer triggers ({s}, {mode} "
+            _claim(
+                f"the paper's trigger claim: comparable accuracy with fewer triggers ({s}, {mode} "
                 "mode; both of the two claims above must hold)",
-                "holds": len(holds) == 2 and all(holds),
-                "detail": "fewer triggers at each baseline's accuracy: "
-                + ("yes" if holds[0] else "no")
-                + (
-                    f"; better than periodic MPC at most matched rates: {'yes' if holds[1] else 'no'}"
-                    if len(holds) > 1
-                    else ""
-                ),
-            }
+                stats.combine(vs) if len(vs) == 2 else "undecided",
+                "fewer triggers at each baseline's accuracy: "
+                + vs[0]
+                + (f"; better than periodic MPC at most matched rates: {vs[1]}" if len(vs) > 1 else ""),
+            )
         )
     return out
 
@@ -911,17 +936,25 @@ def _report_md(summary, methods, t2, t3, cl, figs, out, records, extra) -> str:
         "",
         "The trigger claim is decided on the fronts: it holds for a scenario only if ETM-MPC needs "
         "clearly fewer triggers than each compared method at that method's accuracy **and** has the "
-        "lower steady-state error against periodic MPC at most matched rates. Every comparison is a "
-        f"paired Wilcoxon signed-rank test over seeds (effect size: rank-biserial r), Holm-corrected "
-        f"within its claim; with {summary['seeds']} seeds the smallest exact p is "
-        f"{stats.min_exact_p(summary['seeds']):.3g}.",
+        "lower steady-state error against periodic MPC at most of the matched rates both fronts "
+        "reach. Every comparison is a paired Wilcoxon signed-rank test over seeds (effect size: "
+        "rank-biserial r), Holm-corrected within its claim; with "
+        f"{summary['seeds']} seeds the smallest exact p is {stats.min_exact_p(summary['seeds']):.3g}, "
+        f"with {summary['moment_seeds']} (the moment mode) {stats.min_exact_p(summary['moment_seeds']):.3g}. "
+        f"A comparison **holds** when its Holm-adjusted p is below {fronts.ALPHA:g} in the claim's "
+        "favour, **fails** when it is below it against the claim, and is **undecided** otherwise, "
+        "and always when no outcome could be significant at its number of seeds (the smallest exact p "
+        "times the family's size is at least the level); a claim of several comparisons fails if one "
+        "fails, holds if all hold, and is undecided otherwise. A matched rate a front never reaches is "
+        "not measured, not a failure. (No equivalence margin is stated yet, so a claim cannot fail "
+        "by equivalence.)",
         "",
-        "| claim | holds here? | numbers |",
+        "| claim | verdict | numbers |",
         "|---|---|---|",
     ]
     for c in cl:
-        verdict = "n/a" if c["holds"] is None else ("**yes**" if c["holds"] else "**no**")
-        L.append(f"| {c['claim']} | {verdict} | {c['detail']} |")
+        verdict = c.get("verdict", "n/a")
+        L.append(f"| {c['claim']} | {verdict if verdict == 'n/a' else f'**{verdict}**'} | {c['detail']} |")
     L += ["", "## Error against trigger rate", ""]
     L += [
         "Each event-triggered method's front is a threshold sweep around its tuned point (its rule's "

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["at_rate", "paired_test", "holm", "min_exact_p"]
+__all__ = ["VERDICTS", "verdict", "combine", "at_rate", "paired_test", "holm", "min_exact_p"]
 
 
 def at_rate(rates: Sequence[float], errors: Sequence[float], rate: float) -> float:
@@ -46,8 +46,9 @@ def at_rate(rates: Sequence[float], errors: Sequence[float], rate: float) -> flo
 
 
 def min_exact_p(n: int) -> float:
-    """The smallest two-sided p an exact signed-rank test can give with ``n`` pairs."""
-    return 2.0 / 2.0**n
+    """The smallest two-sided p an exact signed-rank test can give with ``n`` pairs (every
+    difference of one sign): 2 / 2^n, at most 1."""
+    return min(1.0, 2.0 / 2.0**n)
 
 
 def paired_test(a: Sequence[float], b: Sequence[float]) -> dict:
@@ -68,6 +69,36 @@ def paired_test(a: Sequence[float], b: Sequence[float]) -> dict:
     ranks = stats.rankdata(np.abs(nz))
     pos, neg = ranks[nz > 0].sum(), ranks[nz < 0].sum()
     return {**out, "p": float(res.pvalue), "rank_biserial": float((pos - neg) / (pos + neg))}
+
+
+VERDICTS = ("holds", "fails", "undecided", "n/a")
+"""What a claim can read: it holds, it fails, the data cannot decide, or it is not a test."""
+
+
+def verdict(
+    p_holm: float, median_difference: float, n: int, family: int, alpha: float, favour: int = -1
+) -> str:
+    """One paired comparison's verdict, by power: "holds" when its Holm-adjusted p is below
+    ``alpha`` with the median difference of the sign the claim needs (``favour``: -1, the claimed
+    method lower; +1 higher), "fails" when it is below ``alpha`` against it, "undecided" otherwise,
+    and always "undecided" when no outcome could be significant: the smallest exact p at ``n``
+    pairs times the ``family`` size is at least ``alpha`` (3 seeds: 0.25 alone)."""
+    if n < 2 or not math.isfinite(p_holm) or min_exact_p(n) * max(family, 1) >= alpha:
+        return "undecided"
+    if p_holm >= alpha or median_difference == 0 or not math.isfinite(median_difference):
+        return "undecided"
+    return "holds" if np.sign(median_difference) == favour else "fails"
+
+
+def combine(verdicts: Sequence[str]) -> str:
+    """A claim that needs each of its comparisons: "fails" if any fails, "holds" if every one holds,
+    else "undecided" (no comparison: "undecided")."""
+    v = list(verdicts)
+    if "fails" in v:
+        return "fails"
+    if v and all(x == "holds" for x in v):
+        return "holds"
+    return "undecided"
 
 
 def holm(pvalues: Sequence[float]) -> list[float]:

@@ -1155,7 +1155,8 @@ def test_claims_follow_the_numbers():
 
     cl = reproduce.claims(team(0.05, 0.04), methods)
     best = _claim(cl, "ETM-MPC has the lowest steady-state ‖z1‖ RMS at the tuned points (paper_wc2")
-    assert best["holds"] is True and best["detail"].startswith("etm_mpc 5.35") and "pd" not in best["detail"]
+    assert best["verdict"] == "holds" and best["holds"] is True
+    assert best["detail"].startswith("etm_mpc 5.35") and "pd" not in best["detail"]
     assert "p_Holm = 0.0156" in best["detail"]  # 2 / 2^8, times 2 hypotheses
     assert _claim(cl, "ETM-MPC has the fewest triggers at the tuned points (paper_wc2")["holds"] is True
     leader = _claim(cl, "the leader auv_0 (AUV1) triggers least (paper_wc2")
@@ -1163,10 +1164,11 @@ def test_claims_follow_the_numbers():
     assert not [c for c in cl if "paper_wc1" in c["claim"] or "obstacles" in c["claim"]]
 
     few = reproduce.claims([r for r in team(0.05, 0.04) if r["seed"] < 2], methods)
-    assert _claim(few, "ETM-MPC has the lowest steady-state")["holds"] is False  # p = 0.5 with 2 pairs
+    low = _claim(few, "ETM-MPC has the lowest steady-state")
+    assert low["verdict"] == "undecided" and low["holds"] is None  # p >= 0.5 with 2 pairs: cannot decide
 
-    cl2 = reproduce.claims(team(0.25, 0.15), methods)  # worse than rbfnn on both: no claim holds
-    assert _claim(cl2, "ETM-MPC has the lowest steady-state")["holds"] is False
+    cl2 = reproduce.claims(team(0.25, 0.15), methods)  # worse than rbfnn on both: the claims fail
+    assert _claim(cl2, "ETM-MPC has the lowest steady-state")["verdict"] == "fails"
     assert _claim(cl2, "ETM-MPC has the fewest triggers")["holds"] is False
 
     # obstacle avoidance: any collision step of ETM-MPC breaks it

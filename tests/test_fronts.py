@@ -98,17 +98,52 @@ def test_trigger_claim_holds_only_when_clearly_fewer_triggers_and_better_than_pe
     tuned = {"detm": [_seed_values(k, 0.10, 0.10 * (1 + 0.01 * k)) for k in range(10)]}
     cl = fronts.trigger_claims(cv, tuned, "etm_mpc", ["detm"], "mpc")
     fewer, better = cl
-    assert fewer["holds"] and fewer["rows"][0]["paper_rate_median"] < 0.05 < 0.10
+    assert fewer["verdict"] == "holds" and fewer["rows"][0]["paper_rate_median"] < 0.05 < 0.10
     assert fewer["rows"][0]["p_holm"] < 0.05
-    assert better["holds"] and sum(r["better"] for r in better["rows"]) >= 3
+    assert better["verdict"] == "holds" and sum(r["better"] for r in better["rows"]) >= 3
     # a baseline more accurate than anything on the paper method's front: never reached, fails
     sharp = {"detm": [_seed_values(k, 0.10, 0.01) for k in range(10)]}
     cl2 = fronts.trigger_claims(cv, sharp, "etm_mpc", ["detm"], "mpc")
-    assert not cl2[0]["holds"] and cl2[0]["rows"][0]["never_reached"] == 10
-    # two seeds can never reject (smallest exact p 0.5): the claim does not hold
+    assert cl2[0]["verdict"] == "fails" and cl2[0]["rows"][0]["never_reached"] == 10
+    # two seeds can never reject (smallest exact p 0.5): undecided, not "no"
     cv2 = fronts.curves({"etm_mpc": [s[:2] for s in good], "mpc": [s[:2] for s in periodic]})
     two = fronts.trigger_claims(cv2, {"detm": tuned["detm"][:2]}, "etm_mpc", ["detm"], "mpc")
-    assert not two[0]["holds"] and not two[1]["holds"]
+    assert two[0]["verdict"] == two[1]["verdict"] == "undecided"
+
+
+def test_a_claim_on_three_seeds_or_an_unreached_rate_reads_undecided():
+    """The verdict issue's rule: with 3 seeds the smallest exact p is 0.25, so no outcome is
+    significant: undecided, whatever the data; a matched rate the paper's front never reaches is
+    not measured, not a failure: decided over the rates both fronts reach."""
+    good = _front([(0.02, 0.30), (0.04, 0.10), (0.08, 0.05), (0.2, 0.04)], noise=0.01)
+    periodic = _front([(0.016, 0.6), (0.03, 0.4), (0.0625, 0.2), (0.125, 0.1), (0.25, 0.08)], noise=0.01)
+    tuned = {"detm": [_seed_values(k, 0.10, 0.10 * (1 + 0.01 * k)) for k in range(10)]}
+    cv3 = fronts.curves({"etm_mpc": [s[:3] for s in good], "mpc": [s[:3] for s in periodic]})
+    three = fronts.trigger_claims(cv3, {"detm": tuned["detm"][:3]}, "etm_mpc", ["detm"], "mpc")
+    assert [c["verdict"] for c in three] == ["undecided", "undecided"]
+    # the paper's front confined to 4-6 % of steps: only the 5 % rate is matched, where it is better
+    narrow = _front([(0.04, 0.10), (0.06, 0.08)], noise=0.01)
+    cv = fronts.curves({"etm_mpc": narrow, "mpc": periodic})
+    _, better = fronts.trigger_claims(cv, tuned, "etm_mpc", ["detm"], "mpc")
+    measured = [r for r in better["rows"] if r["n"] >= 2]
+    assert [r["rate"] for r in measured] == [0.05] and measured[0]["verdict"] == "holds"
+    assert better["verdict"] == "holds"  # not "no" for the rates the front never reaches
+    # nothing measured at all: undecided
+    far = fronts.curves({"etm_mpc": _front([(0.3, 0.05), (0.4, 0.04)]), "mpc": periodic})
+    assert fronts.trigger_claims(far, tuned, "etm_mpc", ["detm"], "mpc")[1]["verdict"] == "undecided"
+
+
+def test_verdicts_by_power_on_hand_built_numbers():
+    from auv_marl.experiments import stats
+
+    assert stats.verdict(0.01, -0.2, 10, 3, 0.05) == "holds"
+    assert stats.verdict(0.01, +0.2, 10, 3, 0.05) == "fails"
+    assert stats.verdict(0.20, -0.2, 10, 3, 0.05) == "undecided"
+    assert stats.verdict(0.25, -0.2, 3, 1, 0.05) == "undecided"  # min p 0.25 at 3 seeds
+    assert stats.verdict(0.0156, -0.2, 6, 3, 0.05) == "undecided"  # 2/64 x 3 = 0.094 >= alpha
+    assert stats.combine(["holds", "holds"]) == "holds"
+    assert stats.combine(["holds", "undecided"]) == "undecided"
+    assert stats.combine(["undecided", "fails"]) == "fails" and stats.combine([]) == "undecided"
 
 
 # ============================================================================ scenario changes
