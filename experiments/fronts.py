@@ -40,6 +40,10 @@ __all__ = [
     "matched_markdown",
     "rate_at_error",
     "trigger_claims",
+    "NON_EVENT_CAUSES",
+    "MIN_EVENT_SHARE",
+    "event_share",
+    "admit",
 ]
 
 #: threshold factors of an event-triggered method's front (1: its tuned point). Denser above 1,
@@ -50,6 +54,13 @@ PERIODS = (1, 2, 4, 8, 16, 32, 64)
 #: matched trigger rates, share of control steps
 MATCHED_RATES = (0.02, 0.05, 0.10, 0.20)
 ALPHA = 0.05
+#: the trigger causes that are not an event rule's own condition: the first step, its heartbeat
+#: floor, the shared safety event, a schedule, a rule that does not say
+NON_EVENT_CAUSES = ("first", "heartbeat", "safety", "periodic", "unspecified")
+#: the least share of a point's triggers its event condition must cause for it to be a front point
+#: of an event-triggered method: a point whose triggers are mostly heartbeats measures the floor,
+#: not the rule
+MIN_EVENT_SHARE = 0.5
 
 
 def front_points(method: str, mode: str, factors=FACTORS, periods=PERIODS) -> list[tuple[str, dict]]:
@@ -95,6 +106,7 @@ def point_values(record: dict, dt: float) -> dict:
 
     return {
         "seed": int(record["seed"]),
+        "event_share": event_share(record),
         "rate": rate,
         "per_s": rate / dt,
         "steady": err("steady_rms_z1_norm"),
@@ -103,6 +115,31 @@ def point_values(record: dict, dt: float) -> dict:
         "failed": failed,
         "collided": sum(m.get("collision_steps", [])) > 0,
     }
+
+
+def event_share(record: dict) -> float:
+    """The share of one episode's triggers caused by the event condition itself (not
+    :data:`NON_EVENT_CAUSES`), from its cause log; nan without a trigger."""
+    causes = record["metrics"].get("trigger_causes", {})
+    total = sum(causes.values())
+    if not total:
+        return math.nan
+    return sum(c for k, c in causes.items() if k not in NON_EVENT_CAUSES) / total
+
+
+def admit(points: list[list[dict]], labels: Sequence[str]) -> tuple[list[list[dict]], dict[str, float]]:
+    """An event-triggered method's front points (per point, its seeds' :func:`point_values`) with
+    those refused whose triggers the event condition caused less than :data:`MIN_EVENT_SHARE` of
+    (mean over seeds); returns (the admitted points, {label: event share} of the refused)."""
+    kept, refused = [], {}
+    for label, seeds in zip(labels, points):
+        shares = [v["event_share"] for v in seeds if math.isfinite(v.get("event_share", math.nan))]
+        share = float(np.mean(shares)) if shares else math.nan
+        if seeds and not share >= MIN_EVENT_SHARE:
+            refused[label] = share
+        else:
+            kept.append(seeds)
+    return kept, refused
 
 
 def curves(points: dict[str, list[list[dict]]]) -> dict[str, dict[int, tuple[np.ndarray, ...]]]:

@@ -444,12 +444,24 @@ def reproduce(
 
     # ------------------------------------------------------------------ fronts, per scenario and mode
     front_vals: dict = {}  # (scenario, mode) -> method -> [per-seed values of each point]
+    front_labels: dict = {}  # (scenario, mode) -> method -> the points' labels
     tuned_jobs: dict = {}  # (scenario, mode) -> method -> jobs of its tuned point
-    for s, mode, m, _label, js in parts["fronts"]:
+    for s, mode, m, label, js in parts["fronts"]:
         front_vals.setdefault((s, mode), {}).setdefault(m, []).append(vals(js))
+        front_labels.setdefault((s, mode), {}).setdefault(m, []).append(label)
         if js[0].params:  # the tuned point is the front's point without overrides
             continue
         tuned_jobs.setdefault((s, mode), {})[m] = js
+    # an event-triggered method's point whose triggers are mostly its heartbeat is no front point
+    from auv_marl.policies.registry import SPECS
+
+    refused: dict = {}  # (scenario, mode) -> method -> {label: event share}
+    for key, fv in front_vals.items():
+        for m in list(fv):
+            if SPECS[m].thresholds and not SPECS[m].periodic and not SPECS[m].learned:
+                fv[m], out_ = fronts.admit(fv[m], front_labels[key][m])
+                if out_:
+                    refused.setdefault(key, {})[m] = out_
     figs: dict = {}
     matched_md, front_claims, front_ranges, front_cv = [], [], {}, {}
     baselines = [m for m in PAPER_ORDER if m != "etm_mpc" and m in methods]
@@ -600,6 +612,7 @@ def reproduce(
         "matched": matched_md,
         "front_claims": front_claims,
         "ranges": front_ranges,
+        "refused": refused,
         "moment": tuned_records("moment", p.moment_scenarios),
         "randomised": [R[j] for j in parts["randomised"] if j in R],
         "noise_free": [R[j] for j in parts["noise_free"] if j in R],
@@ -974,6 +987,20 @@ def _report_md(summary, methods, t2, t3, cl, figs, out, records, extra) -> str:
         L.append(
             "Measured rate range per method (mean over seeds, % of steps): "
             + ", ".join(f"{m} {100 * lo:.1f}–{100 * hi:.1f}" for m, (lo, hi) in ranges.items())
+        )
+        out_ = extra.get("refused", {}).get((s, mode), {})
+        L.append("")
+        L.append(
+            f"Front points refused (their event condition caused under {fronts.MIN_EVENT_SHARE:.0%} of "
+            "their triggers, the rest mostly heartbeats; mean over seeds): "
+            + (
+                "; ".join(
+                    f"{m} " + ", ".join(f"{lab} ({100 * sh:.0f} %)" for lab, sh in pts.items())
+                    for m, pts in out_.items()
+                )
+                if out_
+                else "none"
+            )
         )
         L.append("")
     L += extra["matched"]

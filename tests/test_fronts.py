@@ -291,3 +291,31 @@ def test_learned_targets_read_the_hand_rules_fronts_at_the_learned_error():
     assert not p["error_ok"] and not p["collision_ok"]  # 1.8x; and no obstacle run is no evidence
     lines = learned.section([], {}, None, None, None)
     assert any("make train" in x for x in lines)
+
+
+def test_a_front_point_whose_triggers_are_mostly_heartbeats_is_refused():
+    """The cause log decides: a point whose event condition caused under half its triggers
+    measures the heartbeat's floor, not the rule, and is no front point."""
+
+    def rec(seed, causes):
+        return {"seed": seed, "metrics": {"trigger_causes": causes}}
+
+    assert fronts.event_share(rec(0, {"first": 1, "heartbeat": 9, "error_translation": 30})) == 0.75
+    assert math.isnan(fronts.event_share(rec(0, {})))
+    good = [dict(_seed_values(k, 0.05, 0.1), event_share=0.9) for k in range(3)]
+    floor = [dict(_seed_values(k, 0.02, 0.3), event_share=0.2) for k in range(3)]
+    kept, refused = fronts.admit([good, floor], ["x1", "x4"])
+    assert kept == [good] and refused == {"x4": pytest.approx(0.2)}
+    # the values of a record carry their share
+    r = {
+        "seed": 2,
+        "failed": False,
+        "metrics": {
+            "trigger_fraction": [0.1],
+            "steady_rms_z1_norm": [0.1],
+            "transient_ise_z1": [1.0],
+            "steady_rms_heading": [0.0],
+            "trigger_causes": {"heartbeat": 3, "safety": 1},
+        },
+    }
+    assert fronts.point_values(r, 0.02)["event_share"] == 0.0
