@@ -82,8 +82,8 @@ LEADER: int = 0
 @dataclass(frozen=True)
 class ChannelConfig:
     """Parameters of the acoustic channel. The default delivers every broadcast, at once, without
-    loss, at any range, under an acoustic modem's capacity (:data:`~auv_marl.packets.
-    DEFAULT_PACKET_RATE`: one frame per 2 s per vehicle)."""
+    loss, at any range, under an acoustic modem's capacity
+    (:data:`~auv_marl.packets.DEFAULT_PACKET_RATE`: one frame per 2 s per vehicle)."""
 
     delay_steps: int = 0
     """Extra delivery delay in control steps (>= 0). 0: a packet sent at step

@@ -690,9 +690,9 @@ class FormationCore:
         return acc
 
     def _imu_sample(self, acc_ned: np.ndarray) -> None:
-        """The ``imu`` episodes' accelerometers sample the step's start (:func:`~auv_marl.packets.
-        imu_update`: the true specific force, their bias and white noise drawn from each episode's
-        ``imu`` stream, rotated by the measured attitude, filtered)."""
+        """The ``imu`` episodes' accelerometers sample the step's start
+        (:func:`~auv_marl.packets.imu_update`: the true specific force, their bias and white noise
+        drawn from each episode's ``imu`` stream, rotated by the measured attitude, filtered)."""
         eps = [b for b, o in enumerate(self._packet_option) if o == "imu"]
         if not eps:
             return

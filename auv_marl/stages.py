@@ -89,15 +89,15 @@ def judge(
     triggered: np.ndarray,
     weights,
 ):
-    """The true formation errors z1, z2 (B, N, 3) (paper Eq. (1)/(7), :func:`~auv_marl.reward.
-    formation_errors`) of the true states ``x`` (B, N, 12) with their rotations ``R`` (B, N, 3, 3)
-    and NED velocities (B, N, 3) against the reference ``ref`` (:func:`reference_now`) and the NED
-    ``offsets`` (B, N, 3); the clearance (B, N): the least surface distance ``obstacle_distance``
-    (B, N, K) minus the hull ``radius`` (B,), and the gap to the nearest vehicle ``separation``
-    (B, N) where given; collisions (clearance < 0); the reward's terms (:data:`~auv_marl.reward.
-    REWARD_TERMS`, with ``effort`` the normalised commands it prices, ``triggered`` who updated, the
-    heading error against the path's course) and their sum, in the terms' order. Returns (z1, z2,
-    clearance, collided, terms, reward)."""
+    """The true formation errors z1, z2 (B, N, 3) (paper Eq. (1)/(7),
+    :func:`~auv_marl.reward.formation_errors`) of the true states ``x`` (B, N, 12), with their
+    rotations ``R`` (B, N, 3, 3) and NED velocities (B, N, 3), against the reference ``ref``
+    (:func:`reference_now`) and the NED ``offsets`` (B, N, 3). The clearance (B, N): the least
+    surface distance ``obstacle_distance`` (B, N, K) minus the hull ``radius`` (B,), and the gap to
+    the nearest vehicle ``separation`` (B, N) where given; collisions where it is below 0. The
+    reward's terms (:data:`~auv_marl.reward.REWARD_TERMS`: ``effort`` the normalised commands it
+    prices, ``triggered`` who updated, the heading error against the path's course) and their sum,
+    in the terms' order. Returns (z1, z2, clearance, collided, terms, reward)."""
     z1, z2 = formation_errors(x[..., :3], vel_ned, x[..., 3:6], ref["p"], ref["v"], offsets, R=R)
     clear = obstacle_distance.min(axis=-1, initial=np.inf) - radius[:, None]
     if separation is not None:
