@@ -163,7 +163,8 @@ class RewardWeights:
     effort: float = 0.01
     """Per unit mean squared normalised command (X, Y, Z, N)."""
     trigger_price: float = 0.01
-    """Per trigger (control update + broadcast): the trigger price (:class:`~auv_marl.price.TriggerPrice`;
+    """Per trigger, that is per actuator update (a solve for the scripted methods; its broadcast may
+    wait for the modem, ``channel.packet_rate``): the trigger price (:class:`~auv_marl.price.TriggerPrice`;
     the TOML key ``trigger_price``, or its older spelling ``trigger``)."""
     collision: float = 10.0
     """Per step spent in collision."""

@@ -336,9 +336,9 @@ def episode_metrics(traj: Trajectory, scenario: Scenario, tol: float = 0.2) -> d
         tol=tol,
         heading_error=heading_error,
     )
-    # Table 3's columns: one trigger = one broadcast + one actuator update (the env's rule); the
-    # controller computes once per trigger (unless the policy counted otherwise); QP solves are
-    # the MPC's real ones (the exact unconstrained shortcut solves none)
+    # Table 3's columns: one trigger = one actuator update (its broadcast may wait for the modem:
+    # counted apart below); the controller computes once per trigger (unless the policy counted
+    # otherwise); QP solves are the MPC's real ones (the exact unconstrained shortcut solves none)
     from auv_marl.policies.triggers import CAUSES
 
     codes = np.asarray(traj.extra.get("cause", np.full(traj.trig.shape, -1)))
