@@ -286,11 +286,11 @@ def claims(records, methods) -> list[dict]:
 
     for s in ("paper_wc1", "paper_wc2"):
         # at the tuned points, paired by seed: the paper's method against each compared method
-        # (one family of at most three tests per claim, Holm-corrected within it)
-        for key, what, unit, scale in (
-            ("steady", "the lowest steady-state ‖z1‖ RMS", "cm", 100.0),
-            ("rate", "the fewest triggers", "% of steps", 100.0),
-        ):
+        # (one family of at most three tests per claim, Holm-corrected within it). The paper's
+        # "fewest triggers" is judged on the fronts only (fewer triggers at each baseline's
+        # accuracy): at the tuned points every method's rate is what the tuning's rule chose, so a
+        # comparison of rates there compares that rule with itself (the verdict issue)
+        for key, what, unit, scale in (("steady", "the lowest steady-state ‖z1‖ RMS", "cm", 100.0),):
             mine = {v["seed"]: v for v in (_values(r) for r in by(s, "etm_mpc"))}
             if not mine:
                 continue

@@ -1158,7 +1158,8 @@ def test_claims_follow_the_numbers():
     assert best["verdict"] == "holds" and best["holds"] is True
     assert best["detail"].startswith("etm_mpc 5.35") and "pd" not in best["detail"]
     assert "p_Holm = 0.0156" in best["detail"]  # 2 / 2^8, times 2 hypotheses
-    assert _claim(cl, "ETM-MPC has the fewest triggers at the tuned points (paper_wc2")["holds"] is True
+    # the fewest triggers is a front claim only: at the tuned points the tuning chose every rate
+    assert not [c for c in cl if "fewest triggers" in c["claim"]]
     leader = _claim(cl, "the leader auv_0 (AUV1) triggers least (paper_wc2")
     assert leader["holds"] is True and "auv_0 (AUV1, leader) 5, auv_1 (AUV2) 8" in leader["detail"]
     assert not [c for c in cl if "paper_wc1" in c["claim"] or "obstacles" in c["claim"]]
@@ -1169,7 +1170,6 @@ def test_claims_follow_the_numbers():
 
     cl2 = reproduce.claims(team(0.25, 0.15), methods)  # worse than rbfnn on both: the claims fail
     assert _claim(cl2, "ETM-MPC has the lowest steady-state")["verdict"] == "fails"
-    assert _claim(cl2, "ETM-MPC has the fewest triggers")["holds"] is False
 
     # obstacle avoidance: any collision step of ETM-MPC breaks it
     for coll, holds in (((0,) * 5, True), ((0, 0, 3, 0, 0), False)):
