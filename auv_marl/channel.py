@@ -1,4 +1,5 @@
-"""Acoustic broadcast channel between the vehicles of a formation.
+"""Acoustic broadcast channel between the vehicles of a formation (the packet's layout and what it
+carries are in :mod:`auv_marl.packets`).
 
 A triggered agent broadcasts a fixed-layout packet (its own state and a time
 stamp).  Every listener that listens to that sender on the *listening graph*
@@ -39,30 +40,14 @@ from .packets import (
     DEFAULT_PACKET_RATE,
     PACKET_ACCELERATIONS,
     PACKET_SIZE,
-    PKT_ACC,
     PKT_POS,
-    PKT_PSI,
-    PKT_R,
-    PKT_SENDER,
     PKT_STAMP,
-    PKT_VEL,
     STATE_FRAME_BYTES,
-    make_packets,
 )
 from .validation import MAX_INT, choice, integer, number
 
 __all__ = [
-    "PACKET_SIZE",
-    "PKT_SENDER",
-    "PKT_POS",
-    "PKT_VEL",
-    "PKT_ACC",
-    "PKT_PSI",
-    "PKT_R",
-    "PKT_STAMP",
     "GRAPHS",
-    "PACKET_ACCELERATIONS",
-    "make_packets",
     "ChannelConfig",
     "listening_graph",
     "BatchChannel",

@@ -338,8 +338,8 @@ def build_observation(layout: ObsLayout, x: ObsInputs, out: np.ndarray | None = 
     Empty neighbour and obstacle slots are 0, except an empty obstacle slot's distance, the
     sensor range.
     """
-    from .channel import PKT_ACC, PKT_POS, PKT_PSI, PKT_R, PKT_STAMP, PKT_VEL
     from .dynamics import wrap_angle
+    from .packets import PKT_ACC, PKT_POS, PKT_PSI, PKT_R, PKT_STAMP, PKT_VEL
 
     B, n = x.meas.shape[:2]
     if out is None:
@@ -410,7 +410,7 @@ def fill_observation(layout: ObsLayout, x: ObsInputs, out: np.ndarray) -> np.nda
     """:func:`build_observation` into ``out`` (B, N, layout.size) float32 in one compiled pass
     over the agents (what the env's step calls): the same numbers, bit for bit (a test holds it to
     the pure function on hand-built and simulated inputs)."""
-    from .channel import PKT_ACC, PKT_POS, PKT_PSI, PKT_R, PKT_STAMP, PKT_VEL
+    from .packets import PKT_ACC, PKT_POS, PKT_PSI, PKT_R, PKT_STAMP, PKT_VEL
 
     missing = [f for f in layout.slices if f not in _FUSED_FIELDS]
     if missing:  # a layout with a field the kernel does not know: the pure function

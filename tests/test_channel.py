@@ -8,8 +8,8 @@ import pickle
 import numpy as np
 import pytest
 
-from auv_marl.channel import (
-    GRAPHS,
+from auv_marl.channel import GRAPHS, AcousticChannel, ChannelConfig, listening_graph
+from auv_marl.packets import (
     PACKET_SIZE,
     PKT_ACC,
     PKT_POS,
@@ -18,9 +18,6 @@ from auv_marl.channel import (
     PKT_SENDER,
     PKT_STAMP,
     PKT_VEL,
-    AcousticChannel,
-    ChannelConfig,
-    listening_graph,
     make_packets,
 )
 

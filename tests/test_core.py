@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 import auv_marl
-from auv_marl.channel import PACKET_SIZE, ChannelConfig, make_packets
+from auv_marl.channel import ChannelConfig
 from auv_marl.core import FormationCore
 from auv_marl.layout import ObsInputs, ObsLayout, build_observation
+from auv_marl.packets import PACKET_SIZE, make_packets
 from auv_marl.scenarios import Formation, load_scenario
 
 STEPS = 60
