@@ -165,6 +165,8 @@ NOISE_BLOCK = 16
 class FormationCore:
     """``B`` episodes of a scenario family, stepped together. See the module docstring."""
 
+    _state_skip = ("_option_groups",)  # a cache of _packet_option's grouping (auv_marl.state)
+
     def __init__(
         self,
         scenarios: Scenario | str | Sequence[Scenario | str],
@@ -210,6 +212,7 @@ class FormationCore:
         self._noise_next = np.full(B, NOISE_BLOCK, np.int64)
         self._force_noisy = np.zeros(B, dtype=bool)
         self._packet_option = [""] * B  # channel.packet_acceleration, per episode (set_episode)
+        self._option_groups: dict | None = None  # derived from it (_packet_groups)
         self.modem_gap = np.ones(B, dtype=np.int64)  # steps between broadcasts (channel.packet_rate)
         sets = [s.obstacle_set() for s in scenarios]
         capacity = max([len(o) for o in sets] + [0 if distribution is None else distribution.max_obstacles])
@@ -325,6 +328,7 @@ class FormationCore:
         self.obstacles.write(b, obstacles)
         self.channel.configure(b, s.channel)
         self._packet_option[b] = s.channel.packet_acceleration
+        self._option_groups = None
         self.modem_gap[b] = modem_gap_steps(s.channel.packet_rate, s.dt)
 
     def _allocate(self) -> None:
@@ -663,40 +667,45 @@ class FormationCore:
         ``zero``, ``commanded`` what its last action said its controller intends, ``imu`` its
         filtered inertial estimate (:meth:`_imu_sample`), ``nominal`` its nominal model under the
         held command at its measured state, ``true`` the plant's."""
-        options = self._packet_option
-        if len(set(options)) == 1:  # one option for the batch: no copy
-            only = options[0]
-            if only == "reference":
-                return self.known_acc
-            if only == "true":
-                return acc_ned
-            if only == "imu":
-                return self.imu_filtered
-            if only == "commanded":
-                return self.intent_acc
-        acc = np.zeros((self.batch, self.n, 3))
-        for option in set(options):
-            rows = np.array([o == option for o in options])
+        groups = self._packet_groups()
+
+        def source(option: str) -> np.ndarray:
             if option == "reference":
-                acc[rows] = self.known_acc[rows]
-            elif option == "true":
-                acc[rows] = acc_ned[rows]
-            elif option == "imu":
-                acc[rows] = self.imu_filtered[rows]
-            elif option == "commanded":
-                acc[rows] = self.intent_acc[rows]
-            elif option == "nominal":
-                acc[rows] = self._nominal_acceleration(self.meas, hs)[rows]
+                return self.known_acc
+            if option == "true":
+                return acc_ned
+            if option == "imu":
+                return self.imu_filtered
+            if option == "commanded":
+                return self.intent_acc
+            if option == "nominal":
+                return self._nominal_acceleration(self.meas, hs)
+            return np.zeros((self.batch, self.n, 3))  # zero
+
+        if len(groups) == 1:  # one option for the batch: its array, no copy
+            return source(next(iter(groups)))
+        acc = np.zeros((self.batch, self.n, 3))
+        for option, rows in groups.items():
+            acc[rows] = source(option)[rows]
         return acc
+
+    def _packet_groups(self) -> dict[str, np.ndarray]:
+        """{packet option: the episodes (sorted) that use it}, derived from the episodes' scenarios
+        once after :meth:`set_episode` changed one (not on every step)."""
+        if self._option_groups is None:
+            options = np.array(self._packet_option)
+            unique = dict.fromkeys(self._packet_option)
+            self._option_groups = {o: np.flatnonzero(options == o) for o in unique}
+        return self._option_groups
 
     def _imu_sample(self, acc_ned: np.ndarray) -> None:
         """The ``imu`` episodes' accelerometers sample the step's start
         (:func:`~auv_marl.packets.imu_update`: the true specific force, their bias and white noise
         drawn from each episode's ``imu`` stream, rotated by the measured attitude, filtered)."""
-        eps = [b for b, o in enumerate(self._packet_option) if o == "imu"]
-        if not eps:
+        eps = self._packet_groups().get("imu")
+        if eps is None:
             return
-        n, m = self.n, len(eps)
+        n, m = self.n, eps.size
         R_true, R_meas = np.empty((m * n, 3, 3)), np.empty((m * n, 3, 3))
         dynamics.rotation_batch(np.ascontiguousarray(self.x[eps].reshape(m * n, 12)), R_true)
         dynamics.rotation_batch(np.ascontiguousarray(self.meas[eps].reshape(m * n, 12)), R_meas)
